@@ -1,0 +1,2 @@
+//! The `d2reg` command line.
+fn main() {}

@@ -1,0 +1,313 @@
+//! The point cloud: f32 working coordinates relative to an f64 origin, plus optional normals,
+//! principal-curvature frames and named scalar attributes.
+//!
+//! Why an f64 origin: georeferenced scans carry coordinates such as UTM northings of 4,500,000 m,
+//! where an f32 has a resolution of 0.5 m. Every per-point computation (CPU and GPU) runs in f32
+//! on coordinates relative to `origin`, which keeps sub-millimetre precision for clouds up to a
+//! few kilometres across; poses and reductions are kept in f64.
+
+use bytemuck::{Pod, Zeroable};
+use glam::{DVec3, Vec3};
+
+use crate::error::Error;
+
+/// Principal curvatures and directions of the surface at one point, in the frame of its normal.
+///
+/// `k1 >= k2` (signed, in 1/length units). A positive curvature means the surface bends toward
+/// `+n` (the centre of curvature lies on the side the normal points to). `e1`, `e2` are unit
+/// principal directions, orthogonal to each other and to the normal.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct Curvature {
+    /// Larger principal curvature.
+    pub k1: f32,
+    /// Smaller principal curvature.
+    pub k2: f32,
+    /// Principal direction of `k1`.
+    pub e1: [f32; 3],
+    /// Principal direction of `k2`.
+    pub e2: [f32; 3],
+}
+
+/// A named per-point scalar attribute (intensity, red, green, blue, ...), kept through
+/// reading, preprocessing and writing.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Attribute {
+    /// Property name as in the source file (e.g. `intensity`, `scalar_intensity`, `red`).
+    pub name: String,
+    /// One value per point.
+    pub values: Vec<f32>,
+}
+
+/// A point cloud in f32 working coordinates relative to an f64 origin.
+///
+/// Invariant: every per-point array has `len()` entries and every position is finite.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct PointCloud {
+    origin: DVec3,
+    positions: Vec<Vec3>,
+    normals: Option<Vec<Vec3>>,
+    curvatures: Option<Vec<Curvature>>,
+    attributes: Vec<Attribute>,
+    viewpoint: Option<DVec3>,
+}
+
+/// How many points a constructor dropped because a coordinate was NaN or infinite.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct FiniteReport {
+    /// Points dropped for a non-finite coordinate.
+    pub dropped: usize,
+}
+
+impl PointCloud {
+    /// A cloud from working coordinates relative to `origin`.
+    ///
+    /// Returns [`Error::InvalidInput`] if a position is not finite (use
+    /// [`PointCloud::from_world`] to filter instead).
+    pub fn new(origin: DVec3, positions: Vec<Vec3>) -> Result<Self, Error> {
+        if let Some(i) = positions.iter().position(|p| !p.is_finite()) {
+            return Err(Error::InvalidInput(format!(
+                "point {i} has a non-finite coordinate {:?}",
+                positions[i]
+            )));
+        }
+        if !origin.is_finite() {
+            return Err(Error::InvalidInput(format!("origin {origin:?} is not finite")));
+        }
+        Ok(Self { origin, positions, ..Default::default() })
+    }
+
+    /// A cloud from f64 world coordinates. Points with a non-finite coordinate are dropped and
+    /// counted; the origin is chosen as the rounded centroid of the finite points so that the
+    /// f32 working coordinates stay small.
+    ///
+    /// Returns the cloud and the indices (into `points`) of the points kept, so that callers can
+    /// carry other per-point data along.
+    pub fn from_world(points: &[[f64; 3]]) -> (Self, Vec<usize>, FiniteReport) {
+        let kept: Vec<usize> = (0..points.len())
+            .filter(|&i| points[i].iter().all(|c| c.is_finite()))
+            .collect();
+        let origin = choose_origin(kept.iter().map(|&i| DVec3::from(points[i])));
+        let positions = kept
+            .iter()
+            .map(|&i| (DVec3::from(points[i]) - origin).as_vec3())
+            .collect();
+        let report = FiniteReport { dropped: points.len() - kept.len() };
+        (Self { origin, positions, ..Default::default() }, kept, report)
+    }
+
+    /// A cloud from f32 coordinates that are already in working units (origin zero), dropping
+    /// non-finite points. Returns the kept indices and the count dropped.
+    pub fn from_f32_filtered(points: &[[f32; 3]]) -> (Self, Vec<usize>, FiniteReport) {
+        let kept: Vec<usize> = (0..points.len())
+            .filter(|&i| points[i].iter().all(|c| c.is_finite()))
+            .collect();
+        let positions = kept.iter().map(|&i| Vec3::from(points[i])).collect();
+        let report = FiniteReport { dropped: points.len() - kept.len() };
+        (Self { positions, ..Default::default() }, kept, report)
+    }
+
+    /// Number of points.
+    pub fn len(&self) -> usize {
+        self.positions.len()
+    }
+
+    /// True if the cloud has no points.
+    pub fn is_empty(&self) -> bool {
+        self.positions.is_empty()
+    }
+
+    /// The f64 origin that working coordinates are relative to.
+    pub fn origin(&self) -> DVec3 {
+        self.origin
+    }
+
+    /// Working coordinates (relative to [`origin`](Self::origin)).
+    pub fn positions(&self) -> &[Vec3] {
+        &self.positions
+    }
+
+    /// Mutable working coordinates. Callers must keep them finite.
+    pub fn positions_mut(&mut self) -> &mut [Vec3] {
+        &mut self.positions
+    }
+
+    /// The world (f64) coordinates of point `i`.
+    pub fn world(&self, i: usize) -> DVec3 {
+        self.origin + self.positions[i].as_dvec3()
+    }
+
+    /// Unit normals, if present.
+    pub fn normals(&self) -> Option<&[Vec3]> {
+        self.normals.as_deref()
+    }
+
+    /// Principal curvature frames, if present.
+    pub fn curvatures(&self) -> Option<&[Curvature]> {
+        self.curvatures.as_deref()
+    }
+
+    /// Named scalar attributes.
+    pub fn attributes(&self) -> &[Attribute] {
+        &self.attributes
+    }
+
+    /// The attribute called `name`, if present.
+    pub fn attribute(&self, name: &str) -> Option<&[f32]> {
+        self.attributes.iter().find(|a| a.name == name).map(|a| a.values.as_slice())
+    }
+
+    /// The sensor position recorded with the cloud (PCD `VIEWPOINT`), in world coordinates.
+    pub fn viewpoint(&self) -> Option<DVec3> {
+        self.viewpoint
+    }
+
+    /// Sets the recorded sensor position (world coordinates).
+    pub fn set_viewpoint(&mut self, viewpoint: Option<DVec3>) {
+        self.viewpoint = viewpoint;
+    }
+
+    /// Sets (or clears) the normals. Errors if the length does not match.
+    pub fn set_normals(&mut self, normals: Option<Vec<Vec3>>) -> Result<(), Error> {
+        self.check_len("normals", normals.as_ref().map(Vec::len))?;
+        self.normals = normals;
+        Ok(())
+    }
+
+    /// Sets (or clears) the curvature frames. Errors if the length does not match.
+    pub fn set_curvatures(&mut self, curvatures: Option<Vec<Curvature>>) -> Result<(), Error> {
+        self.check_len("curvatures", curvatures.as_ref().map(Vec::len))?;
+        self.curvatures = curvatures;
+        Ok(())
+    }
+
+    /// Adds or replaces a named attribute. Errors if the length does not match.
+    pub fn set_attribute(&mut self, name: &str, values: Vec<f32>) -> Result<(), Error> {
+        self.check_len(name, Some(values.len()))?;
+        match self.attributes.iter_mut().find(|a| a.name == name) {
+            Some(a) => a.values = values,
+            None => self.attributes.push(Attribute { name: name.to_string(), values }),
+        }
+        Ok(())
+    }
+
+    fn check_len(&self, what: &str, len: Option<usize>) -> Result<(), Error> {
+        match len {
+            Some(n) if n != self.len() => Err(Error::InvalidInput(format!(
+                "{what} has {n} entries for a cloud of {} points",
+                self.len()
+            ))),
+            _ => Ok(()),
+        }
+    }
+
+    /// A new cloud with the points at `indices` (in that order), every attribute carried along.
+    pub fn select(&self, indices: &[usize]) -> PointCloud {
+        let pick3 = |v: &Vec<Vec3>| indices.iter().map(|&i| v[i]).collect::<Vec<_>>();
+        PointCloud {
+            origin: self.origin,
+            positions: pick3(&self.positions),
+            normals: self.normals.as_ref().map(pick3),
+            curvatures: self
+                .curvatures
+                .as_ref()
+                .map(|c| indices.iter().map(|&i| c[i]).collect()),
+            attributes: self
+                .attributes
+                .iter()
+                .map(|a| Attribute {
+                    name: a.name.clone(),
+                    values: indices.iter().map(|&i| a.values[i]).collect(),
+                })
+                .collect(),
+            viewpoint: self.viewpoint,
+        }
+    }
+
+    /// Moves the origin to `origin`, rewriting working coordinates so that world coordinates
+    /// are unchanged (up to f32 rounding of the new working coordinates).
+    pub fn rebase(&mut self, origin: DVec3) {
+        // Shift in f64 per point so that the rounding of the shift is not added to every point.
+        let delta = self.origin - origin;
+        if delta == DVec3::ZERO {
+            return;
+        }
+        for p in &mut self.positions {
+            *p = (p.as_dvec3() + delta).as_vec3();
+        }
+        self.origin = origin;
+    }
+
+    /// Axis-aligned bounding box of the working coordinates, `None` for an empty cloud.
+    pub fn bounds(&self) -> Option<(Vec3, Vec3)> {
+        let first = *self.positions.first()?;
+        Some(self.positions.iter().fold((first, first), |(lo, hi), p| (lo.min(*p), hi.max(*p))))
+    }
+
+    /// Centroid of the working coordinates (f64 accumulation), `None` for an empty cloud.
+    pub fn centroid(&self) -> Option<Vec3> {
+        if self.is_empty() {
+            return None;
+        }
+        let s = self.positions.iter().fold(DVec3::ZERO, |s, p| s + p.as_dvec3());
+        Some((s / self.len() as f64).as_vec3())
+    }
+}
+
+/// The rounded centroid of a set of world points: working coordinates stay small, and a round
+/// origin keeps written files readable.
+fn choose_origin(points: impl Iterator<Item = DVec3>) -> DVec3 {
+    let (sum, n) = points.fold((DVec3::ZERO, 0usize), |(s, n), p| (s + p, n + 1));
+    if n == 0 {
+        return DVec3::ZERO;
+    }
+    let c = sum / n as f64;
+    // Only move the origin when coordinates are large enough for f32 to lose precision.
+    if c.abs().max_element() < 1.0e4 {
+        DVec3::ZERO
+    } else {
+        c.round()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn georeferenced_points_keep_submillimetre_precision() {
+        let base = [500_000.123_456, 4_500_000.654_321, 200.5];
+        let pts: Vec<[f64; 3]> = (0..100)
+            .map(|i| [base[0] + i as f64 * 0.0001, base[1] - i as f64 * 0.0003, base[2]])
+            .collect();
+        let (cloud, kept, rep) = PointCloud::from_world(&pts);
+        assert_eq!(rep.dropped, 0);
+        assert_eq!(kept.len(), 100);
+        for (i, p) in pts.iter().enumerate() {
+            let w = cloud.world(i);
+            assert!((w - DVec3::from(*p)).abs().max_element() < 1e-4, "{w:?} vs {p:?}");
+        }
+    }
+
+    #[test]
+    fn non_finite_points_are_dropped_and_counted() {
+        let pts = [[0.0, 0.0, 0.0], [f64::NAN, 1.0, 1.0], [1.0, f64::INFINITY, 0.0], [1.0, 2.0, 3.0]];
+        let (cloud, kept, rep) = PointCloud::from_world(&pts);
+        assert_eq!(rep.dropped, 2);
+        assert_eq!(kept, vec![0, 3]);
+        assert_eq!(cloud.len(), 2);
+        assert!(PointCloud::new(DVec3::ZERO, vec![Vec3::new(f32::NAN, 0.0, 0.0)]).is_err());
+    }
+
+    #[test]
+    fn select_carries_attributes_and_lengths_are_checked() {
+        let mut c = PointCloud::new(DVec3::ZERO, vec![Vec3::X, Vec3::Y, Vec3::Z]).unwrap();
+        c.set_attribute("intensity", vec![1.0, 2.0, 3.0]).unwrap();
+        c.set_normals(Some(vec![Vec3::Z; 3])).unwrap();
+        assert!(c.set_attribute("bad", vec![1.0]).is_err());
+        let s = c.select(&[2, 0]);
+        assert_eq!(s.positions(), &[Vec3::Z, Vec3::X]);
+        assert_eq!(s.attribute("intensity").unwrap(), &[3.0, 1.0]);
+        assert_eq!(s.normals().unwrap().len(), 2);
+    }
+}

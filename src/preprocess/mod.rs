@@ -1,0 +1,2 @@
+//! Preprocessing: finite/zero filters, voxel downsampling, subsampling, outlier removal,
+//! neighbour search, normals and principal curvatures. (Being written.)
