@@ -1,2 +1,6 @@
 //! Preprocessing: finite/zero filters, voxel downsampling, subsampling, outlier removal,
-//! neighbour search, normals and principal curvatures. (Being written.)
+//! neighbour search, normals and principal curvatures.
+
+pub mod neighbors;
+
+pub use neighbors::{point_spacing, KdTree, Neighbor};
