@@ -28,7 +28,10 @@ impl KdTree {
     /// Builds the tree. Points must be finite (a [`crate::PointCloud`] guarantees it).
     pub fn new(points: &[Vec3]) -> Self {
         let pts: Vec<[f32; 3]> = points.iter().map(|p| p.to_array()).collect();
-        Self { tree: ImmutableKdTree::new_from_slice(&pts), len: points.len() }
+        Self {
+            tree: ImmutableKdTree::new_from_slice(&pts),
+            len: points.len(),
+        }
     }
 
     /// Number of points in the tree.
@@ -47,7 +50,10 @@ impl KdTree {
             return None;
         }
         let n = self.tree.nearest_one::<SquaredEuclidean>(&q.to_array());
-        Some(Neighbor { index: n.item as usize, dist2: n.distance })
+        Some(Neighbor {
+            index: n.item as usize,
+            dist2: n.distance,
+        })
     }
 
     /// The `k` nearest points, nearest first (fewer if the tree is smaller).
@@ -58,7 +64,10 @@ impl KdTree {
         self.tree
             .nearest_n::<SquaredEuclidean>(&q.to_array(), k)
             .into_iter()
-            .map(|n| Neighbor { index: n.item as usize, dist2: n.distance })
+            .map(|n| Neighbor {
+                index: n.item as usize,
+                dist2: n.distance,
+            })
             .collect()
     }
 
@@ -70,7 +79,10 @@ impl KdTree {
         self.tree
             .within::<SquaredEuclidean>(&q.to_array(), radius * radius)
             .into_iter()
-            .map(|n| Neighbor { index: n.item as usize, dist2: n.distance })
+            .map(|n| Neighbor {
+                index: n.item as usize,
+                dist2: n.distance,
+            })
             .collect()
     }
 }
@@ -119,8 +131,11 @@ mod tests {
             .collect();
         let tree = KdTree::new(&pts);
         let q = Vec3::new(0.3, -0.2, 0.1);
-        let mut brute: Vec<(f32, usize)> =
-            pts.iter().enumerate().map(|(i, p)| (p.distance_squared(q), i)).collect();
+        let mut brute: Vec<(f32, usize)> = pts
+            .iter()
+            .enumerate()
+            .map(|(i, p)| (p.distance_squared(q), i))
+            .collect();
         brute.sort_by(|a, b| a.0.total_cmp(&b.0));
         let got = tree.knn(q, 7);
         for (g, b) in got.iter().zip(&brute) {

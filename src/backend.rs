@@ -1,0 +1,83 @@
+//! The backend interface: the stages the registration loop runs, executed on the CPU
+//! ([`crate::cpu::CpuBackend`]) or the GPU ([`crate::gpu`]). The loop does not know which.
+
+use std::sync::Arc;
+
+use glam::Vec3;
+use serde::Serialize;
+
+use crate::cpu::linearize::{LinearSystem, LinearizeParams};
+use crate::error::Error;
+use crate::field::{FieldOptions, Model, SquaredDistanceField};
+
+/// Which backend to use.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BackendChoice {
+    /// A GPU if one is present (software Vulkan counts), else the CPU.
+    #[default]
+    Auto,
+    /// The CPU (rayon).
+    Cpu,
+    /// The GPU; an error if there is no adapter.
+    Gpu,
+}
+
+impl std::str::FromStr for BackendChoice {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(Self::Auto),
+            "cpu" => Ok(Self::Cpu),
+            "gpu" => Ok(Self::Gpu),
+            _ => Err(format!("unknown backend '{s}' (expected auto, cpu or gpu)")),
+        }
+    }
+}
+
+/// What ran a registration.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct BackendReport {
+    /// `"cpu"` or `"gpu"`.
+    pub kind: String,
+    /// CPU threads used (CPU backend).
+    pub threads: Option<usize>,
+    /// Adapter name, driver and graphics backend (GPU backend).
+    pub adapter: Option<String>,
+    /// Why a GPU was not used, when `auto` fell back to the CPU.
+    pub fallback: Option<String>,
+}
+
+/// The stages of one registration, executed by a backend.
+pub trait Backend {
+    /// What this backend is.
+    fn report(&self) -> BackendReport;
+    /// Builds the squared distance field of `model`.
+    fn build_field(
+        &mut self,
+        model: Arc<Model>,
+        opts: &FieldOptions,
+    ) -> Result<SquaredDistanceField, Error>;
+    /// Sets the data points (data frame) for the following calls; called once per registration.
+    fn set_data(&mut self, points: &[Vec3]) -> Result<(), Error>;
+    /// Linearizes every data point at the pose in `params` and reduces to normal equations.
+    fn linearize(
+        &mut self,
+        field: &SquaredDistanceField,
+        params: &LinearizeParams,
+    ) -> Result<LinearSystem, Error>;
+    /// Per-point residual norms (negative: no correspondence), for robust scale estimation.
+    fn residual_norms(
+        &mut self,
+        field: &SquaredDistanceField,
+        params: &LinearizeParams,
+    ) -> Result<Vec<f32>, Error>;
+    /// Linearizes the same data at many poses (batched hypotheses).
+    fn linearize_batch(
+        &mut self,
+        field: &SquaredDistanceField,
+        params: &[LinearizeParams],
+    ) -> Result<Vec<LinearSystem>, Error> {
+        params.iter().map(|p| self.linearize(field, p)).collect()
+    }
+}

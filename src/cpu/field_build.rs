@@ -1,0 +1,358 @@
+//! Field build, CPU twin of `shaders/field_build.wgsl`.
+//!
+//! Two steps. [`bin_points`] (host-side for both backends) sorts the model points by cell and
+//! records, in a brick grid of the same layout as the field, where each occupied cell's run of
+//! points starts; it also lists the bricks within the band of any occupied cell. That is linear
+//! in the number of model points (plus a sort). [`field_build_brick`] then fills one band brick:
+//! for every cell, the nearest model point to its centre among the `(2b+1)³` window of cells.
+//! The GPU runs the same per-brick function, one workgroup per brick.
+
+use std::sync::Arc;
+
+use glam::Vec3;
+use rayon::prelude::*;
+
+use crate::error::Error;
+use crate::field::{
+    FieldOptions, GridParams, Model, ModelPoint, SquaredDistanceField, BRICK, BRICK_CELLS, EMPTY,
+};
+
+/// Model points binned into cells (see the module docs).
+#[derive(Clone, Debug)]
+pub struct Binning {
+    /// Per brick: slot into `occ_cells` / [`BRICK_CELLS`] for bricks holding points, else EMPTY.
+    pub occ_top: Vec<u32>,
+    /// Per occupied brick, per cell: index into `run_start` of the cell's run, or EMPTY.
+    pub occ_cells: Vec<u32>,
+    /// Start of each run in `sorted` (one extra entry at the end).
+    pub run_start: Vec<u32>,
+    /// Model point indices sorted by cell.
+    pub sorted: Vec<u32>,
+    /// Linear indices of the bricks to allocate in the field (sorted), slot = position.
+    pub band_bricks: Vec<u32>,
+}
+
+fn cell_key(grid: &GridParams, c: [u32; 3]) -> u64 {
+    (c[2] as u64 * grid.dims[1] as u64 + c[1] as u64) * grid.dims[0] as u64 + c[0] as u64
+}
+
+fn key_cell(grid: &GridParams, k: u64) -> [u32; 3] {
+    let x = k % grid.dims[0] as u64;
+    let yz = k / grid.dims[0] as u64;
+    [
+        x as u32,
+        (yz % grid.dims[1] as u64) as u32,
+        (yz / grid.dims[1] as u64) as u32,
+    ]
+}
+
+/// Bins the model points (host-side step shared by both backends).
+pub fn bin_points(grid: &GridParams, points: &[ModelPoint]) -> Binning {
+    let mut keyed: Vec<(u64, u32)> = points
+        .par_iter()
+        .enumerate()
+        .map(|(i, m)| {
+            // Every model point lies inside the grid by construction (bounds plus margin).
+            let c = grid.cell_of(Vec3::from(m.p)).unwrap_or([0, 0, 0]);
+            (cell_key(grid, c), i as u32)
+        })
+        .collect();
+    keyed.par_sort_unstable();
+    let sorted: Vec<u32> = keyed.iter().map(|k| k.1).collect();
+    let mut run_keys = Vec::new();
+    let mut run_start = Vec::new();
+    for (i, k) in keyed.iter().enumerate() {
+        if run_keys.last() != Some(&k.0) {
+            run_keys.push(k.0);
+            run_start.push(i as u32);
+        }
+    }
+    run_start.push(keyed.len() as u32);
+
+    let nb = grid.bricks.iter().map(|&b| b as usize).product::<usize>();
+    let mut occ_top = vec![EMPTY; nb];
+    let mut occ_cells: Vec<u32> = Vec::new();
+    let b = grid.band_cells;
+    let mut band = Vec::new();
+    for (run, &k) in run_keys.iter().enumerate() {
+        let c = key_cell(grid, k);
+        let bi = grid.brick_index([c[0] / BRICK, c[1] / BRICK, c[2] / BRICK]);
+        if occ_top[bi] == EMPTY {
+            occ_top[bi] = (occ_cells.len() / BRICK_CELLS as usize) as u32;
+            occ_cells.resize(occ_cells.len() + BRICK_CELLS as usize, EMPTY);
+        }
+        occ_cells[occ_top[bi] as usize * BRICK_CELLS as usize + GridParams::local_index(c)] =
+            run as u32;
+        // Bricks touched by the band window of this cell (the margin keeps it inside the grid).
+        let lo = c.map(|v| v.saturating_sub(b) / BRICK);
+        let hi: Vec<u32> = (0..3)
+            .map(|a| ((c[a] + b) / BRICK).min(grid.bricks[a] - 1))
+            .collect();
+        for z in lo[2]..=hi[2] {
+            for y in lo[1]..=hi[1] {
+                for x in lo[0]..=hi[0] {
+                    band.push(grid.brick_index([x, y, z]) as u32);
+                }
+            }
+        }
+    }
+    band.par_sort_unstable();
+    band.dedup();
+    Binning {
+        occ_top,
+        occ_cells,
+        run_start,
+        sorted,
+        band_bricks: band,
+    }
+}
+
+/// Fills one band brick (`brick` is its linear index): for every cell, the index of the model
+/// point nearest to the cell centre within the band radius, or EMPTY. Twin of the
+/// `field_build` entry point in `shaders/field_build.wgsl`.
+pub fn field_build_brick(
+    grid: &GridParams,
+    points: &[ModelPoint],
+    bins: &Binning,
+    brick: u32,
+    out: &mut [u32],
+) {
+    let bx = brick % grid.bricks[0];
+    let by = (brick / grid.bricks[0]) % grid.bricks[1];
+    let bz = brick / (grid.bricks[0] * grid.bricks[1]);
+    let b = grid.band_cells as i64;
+    let band2 = (grid.band() * grid.band()) as f64;
+    for (local, slot) in out.iter_mut().enumerate() {
+        let l = local as u32;
+        let c = [
+            bx * BRICK + l % BRICK,
+            by * BRICK + (l / BRICK) % BRICK,
+            bz * BRICK + l / (BRICK * BRICK),
+        ];
+        let centre = grid.cell_center(c);
+        let mut best = (f32::INFINITY, EMPTY);
+        for dz in -b..=b {
+            for dy in -b..=b {
+                for dx in -b..=b {
+                    let n = [c[0] as i64 + dx, c[1] as i64 + dy, c[2] as i64 + dz];
+                    if n.iter()
+                        .zip(grid.dims)
+                        .any(|(&v, d)| v < 0 || v >= d as i64)
+                    {
+                        continue;
+                    }
+                    let n = n.map(|v| v as u32);
+                    let ob =
+                        bins.occ_top[grid.brick_index([n[0] / BRICK, n[1] / BRICK, n[2] / BRICK])];
+                    if ob == EMPTY {
+                        continue;
+                    }
+                    let run = bins.occ_cells
+                        [ob as usize * BRICK_CELLS as usize + GridParams::local_index(n)];
+                    if run == EMPTY {
+                        continue;
+                    }
+                    let (s, e) = (
+                        bins.run_start[run as usize],
+                        bins.run_start[run as usize + 1],
+                    );
+                    for &pi in &bins.sorted[s as usize..e as usize] {
+                        let d2 = Vec3::from(points[pi as usize].p).distance_squared(centre);
+                        // Ties go to the lower index so that the result does not depend on the
+                        // order in which cells are visited (the GPU visits in the same order).
+                        if d2 < best.0 || (d2 == best.0 && pi < best.1) {
+                            best = (d2, pi);
+                        }
+                    }
+                }
+            }
+        }
+        *slot = if (best.0 as f64) <= band2 {
+            best.1
+        } else {
+            EMPTY
+        };
+    }
+}
+
+/// Bytes the field of `grid` with `bricks` allocated bricks needs.
+pub fn field_bytes(grid: &GridParams, bricks: usize) -> u64 {
+    let top: u64 = grid.bricks.iter().map(|&b| b as u64).product();
+    (top + bricks as u64 * BRICK_CELLS as u64) * 4
+}
+
+/// Builds the whole field on the CPU.
+pub fn build(model: Arc<Model>, opts: &FieldOptions) -> Result<SquaredDistanceField, Error> {
+    let grid = GridParams::plan(model.bounds(), opts)?;
+    let bins = bin_points(&grid, &model.points);
+    let bytes = field_bytes(&grid, bins.band_bricks.len());
+    if bytes > opts.max_bytes {
+        return Err(Error::GridTooLarge {
+            dims: grid.dims.map(u64::from),
+            voxel: opts.cell as f64,
+            bytes,
+            limit: opts.max_bytes,
+        });
+    }
+    let mut top = vec![EMPTY; bins.occ_top.len()];
+    for (slot, &b) in bins.band_bricks.iter().enumerate() {
+        top[b as usize] = slot as u32;
+    }
+    let mut cells = vec![EMPTY; bins.band_bricks.len() * BRICK_CELLS as usize];
+    cells
+        .par_chunks_mut(BRICK_CELLS as usize)
+        .zip(bins.band_bricks.par_iter())
+        .for_each(|(out, &b)| field_build_brick(&grid, &model.points, &bins, b, out));
+    Ok(SquaredDistanceField {
+        id: crate::field::next_field_id(),
+        grid,
+        top,
+        cells,
+        model,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::metric::Metric;
+    use crate::PointCloud;
+    use glam::DVec3;
+
+    fn sphere_model(n: usize, r: f32) -> Arc<Model> {
+        let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
+        let pts: Vec<Vec3> = (0..n)
+            .map(|i| {
+                let y = 1.0 - 2.0 * (i as f32 + 0.5) / n as f32;
+                let rr = (1.0 - y * y).sqrt();
+                let t = golden * i as f32;
+                Vec3::new(rr * t.cos(), y, rr * t.sin()) * r
+            })
+            .collect();
+        let normals = pts.iter().map(|p| p.normalize()).collect();
+        let mut c = PointCloud::new(DVec3::ZERO, pts).unwrap();
+        c.set_normals(Some(normals)).unwrap();
+        Arc::new(Model::from_cloud(&c).unwrap())
+    }
+
+    #[test]
+    fn band_cells_are_exact_nearest_points() {
+        let model = sphere_model(3000, 1.0);
+        let opts = FieldOptions {
+            cell: 0.05,
+            band: 0.15,
+            max_bytes: 1 << 30,
+        };
+        let f = SquaredDistanceField::build(model.clone(), &opts).unwrap();
+        let band = f.grid.band();
+        let mut checked = 0;
+        // Every cell centre on a lattice through the grid: brute-force nearest point.
+        for iz in 0..f.grid.dims[2] {
+            for iy in (0..f.grid.dims[1]).step_by(3) {
+                for ix in (0..f.grid.dims[0]).step_by(3) {
+                    let c = [ix, iy, iz];
+                    let x = f.grid.cell_center(c);
+                    let (bd, bi) =
+                        model
+                            .points
+                            .iter()
+                            .enumerate()
+                            .fold((f32::INFINITY, 0), |b, (i, m)| {
+                                let d = Vec3::from(m.p).distance_squared(x);
+                                if d < b.0 {
+                                    (d, i)
+                                } else {
+                                    b
+                                }
+                            });
+                    let got = f.nearest(x);
+                    if bd.sqrt() <= band * 0.999 {
+                        let gi = got.expect("a cell within the band must be filled") as usize;
+                        let gd = Vec3::from(model.points[gi].p).distance_squared(x);
+                        assert!(
+                            (gd - bd).abs() <= 1e-6,
+                            "cell {c:?}: {gi} at {gd} vs {bi} at {bd}"
+                        );
+                        checked += 1;
+                    } else if bd.sqrt() > band * 1.001 {
+                        assert!(
+                            got.is_none(),
+                            "cell {c:?} at {} beyond band {band}",
+                            bd.sqrt()
+                        );
+                    }
+                }
+            }
+        }
+        assert!(checked > 1000, "only {checked} band cells checked");
+    }
+
+    #[test]
+    fn field_is_zero_at_model_points() {
+        let model = sphere_model(2000, 0.5);
+        // A cell much finer than the spacing, so each model point is alone near its cell centre.
+        let f = SquaredDistanceField::build(
+            model.clone(),
+            &FieldOptions {
+                cell: 0.002,
+                band: 0.006,
+                max_bytes: 1 << 30,
+            },
+        )
+        .unwrap();
+        for m in model.points.iter().step_by(7) {
+            let x = Vec3::from(m.p);
+            for metric in Metric::ALL {
+                let v = f.value(x, metric).unwrap();
+                assert!(v < 1e-10, "{metric} at a model point: {v}");
+            }
+        }
+    }
+
+    #[test]
+    fn sparse_grid_memory_follows_the_surface() {
+        let model = sphere_model(20000, 1.0);
+        let f = SquaredDistanceField::build(
+            model,
+            &FieldOptions {
+                cell: 0.005,
+                band: 0.015,
+                max_bytes: 1 << 30,
+            },
+        )
+        .unwrap();
+        let dense = f.grid.dims.iter().map(|&d| d as usize).product::<usize>() * 4;
+        assert!(
+            f.grid_bytes() * 4 < dense,
+            "{} vs dense {dense}",
+            f.grid_bytes()
+        );
+    }
+
+    #[test]
+    fn absurd_cell_sizes_are_refused_with_dimensions() {
+        let model = sphere_model(100, 1.0);
+        let e = SquaredDistanceField::build(
+            model.clone(),
+            &FieldOptions {
+                cell: 1e-7,
+                band: 3e-7,
+                max_bytes: 1 << 32,
+            },
+        )
+        .unwrap_err();
+        let msg = e.to_string();
+        assert!(matches!(e, Error::GridTooLarge { .. }), "{msg}");
+        assert!(msg.contains("bytes") && msg.contains('x'), "{msg}");
+        let e = SquaredDistanceField::build(
+            model,
+            &FieldOptions {
+                cell: -1.0,
+                band: 1.0,
+                max_bytes: 1 << 32,
+            },
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("-1"), "{e}");
+    }
+}

@@ -1,0 +1,9 @@
+//! The CPU backend: rayon-parallel twins of the WGSL stages in `shaders/`, one file per stage
+//! with the same name (`field_build.rs` ↔ `field_build.wgsl`, `linearize.rs` ↔
+//! `linearize.wgsl`).
+
+pub mod backend;
+pub mod field_build;
+pub mod linearize;
+
+pub use backend::CpuBackend;

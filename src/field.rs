@@ -1,0 +1,320 @@
+//! The squared distance field of a model cloud: a sparse voxel grid whose cells hold the index
+//! of their nearest model point, and the per-point quadratic forms that approximate the squared
+//! distance `F` around each model point.
+//!
+//! **Layout (shared with `shaders/field_build.wgsl` and `shaders/linearize.wgsl`).** The grid is
+//! two-level: a dense top grid of bricks of `8³` cells, each entry the slot of an allocated brick
+//! or [`EMPTY`]; allocated bricks store one `u32` per cell, the nearest model point's index or
+//! [`EMPTY`] ("far"). Only bricks within the band of the surface are allocated, so memory grows
+//! with the surface area, not the volume (a LiDAR sweep of 42 m × 58 m × 12 m at 0.1 m needs
+//! tens of MB, not 117 MB for a dense grid).
+//!
+//! **Exactness.** A cell holds the model point nearest to the cell centre among all model
+//! points within the band radius `band_cells · cell` of the centre; cells with no model point
+//! that near are far. Exact because every point within that radius lies in the
+//! `(2·band_cells + 1)³` window of cells that the build searches.
+//!
+//! Coordinates: model points are stored in the *field frame*: the target's working coordinates
+//! minus [`Model::center`] (its centroid), which keeps f32 values small and the rotation part of
+//! the normal equations well conditioned.
+
+use std::sync::Arc;
+
+use bytemuck::{Pod, Zeroable};
+use glam::{DVec3, Vec3};
+
+use crate::cloud::PointCloud;
+use crate::error::Error;
+use crate::metric::{quadric_lambda, Metric};
+
+/// Cells per brick side.
+pub const BRICK: u32 = 8;
+/// Cells per brick.
+pub const BRICK_CELLS: u32 = BRICK * BRICK * BRICK;
+/// Marker for an unallocated brick or a far cell.
+pub const EMPTY: u32 = u32::MAX;
+/// Largest band half-width in cells: the build searches `(2b+1)³` cells per band cell, so wide
+/// bands use coarser cells instead (see [`FieldOptions`]).
+pub const MAX_BAND_CELLS: u32 = 6;
+
+/// One model point as the linearize stage reads it (48 bytes; WGSL `ModelPoint`).
+///
+/// `e2 = n × e1` is not stored. Without normals `n = 0`; without curvature `k1 = k2 = 0` and `e1`
+/// is any unit vector orthogonal to `n`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct ModelPoint {
+    /// Position in the field frame.
+    pub p: [f32; 3],
+    /// Principal curvature along `e1` (positive: bends toward `+n`).
+    pub k1: f32,
+    /// Unit normal.
+    pub n: [f32; 3],
+    /// Principal curvature along `e2 = n × e1`.
+    pub k2: f32,
+    /// First principal direction.
+    pub e1: [f32; 3],
+    /// Padding to WGSL's 16-byte alignment.
+    pub pad: f32,
+}
+
+/// The model: its points packed for the linearize stage, and the frame they are in.
+#[derive(Clone, Debug)]
+pub struct Model {
+    /// Points in the field frame.
+    pub points: Vec<ModelPoint>,
+    /// Field frame origin in the target cloud's working coordinates.
+    pub center: Vec3,
+    /// The target cloud's f64 origin.
+    pub origin: DVec3,
+    /// True if the points carry normals (needed by the plane and quadric metrics).
+    pub has_normals: bool,
+    /// True if the points carry curvature frames (needed by the quadric metric).
+    pub has_curvature: bool,
+}
+
+impl Model {
+    /// Packs a target cloud. Normals and curvature frames are taken when present.
+    pub fn from_cloud(cloud: &PointCloud) -> Result<Self, Error> {
+        if cloud.is_empty() {
+            return Err(Error::InvalidInput(
+                "the model (target) cloud is empty".into(),
+            ));
+        }
+        let center = cloud.centroid().unwrap_or(Vec3::ZERO);
+        let normals = cloud.normals();
+        let curv = cloud.curvatures();
+        let points = (0..cloud.len())
+            .map(|i| {
+                let n = normals.map(|n| n[i]).unwrap_or(Vec3::ZERO);
+                let (k1, k2, e1) = match curv {
+                    Some(c) => (c[i].k1, c[i].k2, Vec3::from(c[i].e1)),
+                    None => (0.0, 0.0, n.any_orthonormal_vector()),
+                };
+                ModelPoint {
+                    p: (cloud.positions()[i] - center).to_array(),
+                    k1,
+                    n: n.to_array(),
+                    k2,
+                    e1: e1.to_array(),
+                    pad: 0.0,
+                }
+            })
+            .collect();
+        Ok(Self {
+            points,
+            center,
+            origin: cloud.origin(),
+            has_normals: normals.is_some(),
+            has_curvature: curv.is_some(),
+        })
+    }
+
+    /// Bounds of the model points in the field frame.
+    pub fn bounds(&self) -> (Vec3, Vec3) {
+        self.points
+            .iter()
+            .fold((Vec3::INFINITY, Vec3::NEG_INFINITY), |(lo, hi), m| {
+                let p = Vec3::from(m.p);
+                (lo.min(p), hi.max(p))
+            })
+    }
+}
+
+/// The grid's geometry (48 bytes; WGSL `GridParams`).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct GridParams {
+    /// Corner of cell (0, 0, 0) in the field frame.
+    pub lo: [f32; 3],
+    /// 1 / cell size.
+    pub inv_cell: f32,
+    /// Cells along x, y, z (multiples of [`BRICK`]).
+    pub dims: [u32; 3],
+    /// Cell size.
+    pub cell: f32,
+    /// Bricks along x, y, z.
+    pub bricks: [u32; 3],
+    /// Band half-width in cells.
+    pub band_cells: u32,
+}
+
+/// How to build a field.
+#[derive(Clone, Copy, Debug)]
+pub struct FieldOptions {
+    /// Cell size (model units).
+    pub cell: f32,
+    /// Distance from the surface within which cells are exact (clamped to
+    /// [`MAX_BAND_CELLS`] cells).
+    pub band: f32,
+    /// Refuse grids that would need more than this many bytes.
+    pub max_bytes: u64,
+}
+
+impl GridParams {
+    /// Plans a grid over `bounds` plus a margin of one band, or explains why it cannot exist.
+    pub fn plan(bounds: (Vec3, Vec3), opts: &FieldOptions) -> Result<Self, Error> {
+        if !(opts.cell > 0.0 && opts.cell.is_finite()) {
+            return Err(Error::InvalidInput(format!(
+                "voxel (cell) size must be positive and finite, got {}",
+                opts.cell
+            )));
+        }
+        if !(opts.band > 0.0 && opts.band.is_finite()) {
+            return Err(Error::InvalidInput(format!(
+                "field band must be positive and finite, got {}",
+                opts.band
+            )));
+        }
+        let band_cells = ((opts.band / opts.cell).ceil() as u32).clamp(1, MAX_BAND_CELLS);
+        let margin = (band_cells + 1) as f32 * opts.cell;
+        let lo = bounds.0 - Vec3::splat(margin);
+        let extent = (bounds.1 + Vec3::splat(margin)) - lo;
+        let cells_f = (extent.as_dvec3() / opts.cell as f64).ceil();
+        let bricks_f = (cells_f / BRICK as f64).ceil().max(DVec3::ONE);
+        let dims_u64 = [bricks_f.x, bricks_f.y, bricks_f.z].map(|b| b as u64 * BRICK as u64);
+        let top_entries = bricks_f.x * bricks_f.y * bricks_f.z;
+        // The top grid is dense; each occupied brick adds 2 KiB. The brick count is bounded below
+        // by the surface, so refusing on the top grid alone catches absurd cell sizes early.
+        let top_bytes = top_entries * 4.0;
+        if top_bytes > opts.max_bytes as f64 || dims_u64.iter().any(|&d| d > u32::MAX as u64 / 2) {
+            return Err(Error::GridTooLarge {
+                dims: dims_u64,
+                voxel: opts.cell as f64,
+                bytes: top_bytes.min(u64::MAX as f64) as u64,
+                limit: opts.max_bytes,
+            });
+        }
+        let bricks = [bricks_f.x as u32, bricks_f.y as u32, bricks_f.z as u32];
+        Ok(Self {
+            lo: lo.to_array(),
+            inv_cell: 1.0 / opts.cell,
+            dims: bricks.map(|b| b * BRICK),
+            cell: opts.cell,
+            bricks,
+            band_cells,
+        })
+    }
+
+    /// Integer cell of `x`, or `None` outside the grid.
+    #[inline]
+    pub fn cell_of(&self, x: Vec3) -> Option<[u32; 3]> {
+        let c = (x - Vec3::from(self.lo)) * self.inv_cell;
+        if !(c.x >= 0.0 && c.y >= 0.0 && c.z >= 0.0) {
+            return None;
+        }
+        let c = [c.x as u32, c.y as u32, c.z as u32];
+        if c[0] >= self.dims[0] || c[1] >= self.dims[1] || c[2] >= self.dims[2] {
+            return None;
+        }
+        Some(c)
+    }
+
+    /// Linear index of a brick.
+    #[inline]
+    pub fn brick_index(&self, b: [u32; 3]) -> usize {
+        ((b[2] as usize * self.bricks[1] as usize) + b[1] as usize) * self.bricks[0] as usize
+            + b[0] as usize
+    }
+
+    /// Index of a cell within its brick.
+    #[inline]
+    pub fn local_index(c: [u32; 3]) -> usize {
+        let m = BRICK - 1;
+        (((c[2] & m) * BRICK + (c[1] & m)) * BRICK + (c[0] & m)) as usize
+    }
+
+    /// Centre of a cell in the field frame.
+    #[inline]
+    pub fn cell_center(&self, c: [u32; 3]) -> Vec3 {
+        Vec3::from(self.lo) + (Vec3::new(c[0] as f32, c[1] as f32, c[2] as f32) + 0.5) * self.cell
+    }
+
+    /// Band radius in model units.
+    pub fn band(&self) -> f32 {
+        self.band_cells as f32 * self.cell
+    }
+}
+
+/// A sparse two-level grid of nearest-model-point indices (see the module docs).
+#[derive(Clone, Debug)]
+pub struct SquaredDistanceField {
+    /// Unique id of this build, so that a backend can cache its device copy.
+    pub id: u64,
+    /// Grid geometry.
+    pub grid: GridParams,
+    /// Per brick: slot in `cells` / [`BRICK_CELLS`], or [`EMPTY`].
+    pub top: Vec<u32>,
+    /// Per allocated brick, [`BRICK_CELLS`] nearest-point indices or [`EMPTY`].
+    pub cells: Vec<u32>,
+    /// The model the indices refer to.
+    pub model: Arc<Model>,
+}
+
+/// A fresh field id.
+pub fn next_field_id() -> u64 {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static NEXT: AtomicU64 = AtomicU64::new(1);
+    NEXT.fetch_add(1, Ordering::Relaxed)
+}
+
+/// Looks up the nearest model point index stored for the cell containing `x` (the twin of
+/// `lookup` in `shaders/linearize.wgsl`).
+#[inline]
+pub fn lookup(grid: &GridParams, top: &[u32], cells: &[u32], x: Vec3) -> Option<u32> {
+    let c = grid.cell_of(x)?;
+    let slot = top[grid.brick_index([c[0] / BRICK, c[1] / BRICK, c[2] / BRICK])];
+    if slot == EMPTY {
+        return None;
+    }
+    let idx = cells[slot as usize * BRICK_CELLS as usize + GridParams::local_index(c)];
+    (idx != EMPTY).then_some(idx)
+}
+
+impl SquaredDistanceField {
+    /// Builds the field of `model` on the CPU (see [`crate::cpu::field_build`]).
+    pub fn build(model: Arc<Model>, opts: &FieldOptions) -> Result<Self, Error> {
+        crate::cpu::field_build::build(model, opts)
+    }
+
+    /// The nearest model point stored for the cell containing `x` (field frame), if `x` is
+    /// within the band.
+    pub fn nearest(&self, x: Vec3) -> Option<u32> {
+        lookup(&self.grid, &self.top, &self.cells, x)
+    }
+
+    /// The approximation of the squared distance `F` at `x` (field frame) under `metric`, or
+    /// `None` if `x` is outside the band.
+    pub fn value(&self, x: Vec3, metric: Metric) -> Option<f32> {
+        let m = self.model.points[self.nearest(x)? as usize];
+        let d = x - Vec3::from(m.p);
+        let n = Vec3::from(m.n);
+        Some(match metric {
+            Metric::Point => d.length_squared(),
+            Metric::Plane => d.dot(n).powi(2),
+            Metric::Quadric => {
+                let e1 = Vec3::from(m.e1);
+                let e2 = n.cross(e1);
+                let dn = d.dot(n);
+                quadric_lambda(dn, m.k1) * d.dot(e1).powi(2)
+                    + quadric_lambda(dn, m.k2) * d.dot(e2).powi(2)
+                    + dn * dn
+            }
+        })
+    }
+
+    /// Memory held by the grid (not the model), in bytes.
+    pub fn grid_bytes(&self) -> usize {
+        (self.top.len() + self.cells.len()) * 4
+    }
+
+    /// Memory held by the grid and the model, in bytes.
+    pub fn memory_bytes(&self) -> usize {
+        self.grid_bytes() + self.model.points.len() * std::mem::size_of::<ModelPoint>()
+    }
+
+    /// Number of allocated bricks.
+    pub fn allocated_bricks(&self) -> usize {
+        self.cells.len() / BRICK_CELLS as usize
+    }
+}
