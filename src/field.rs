@@ -58,11 +58,21 @@ pub struct ModelPoint {
     pub pad: f32,
 }
 
+/// Neighbours per model point in [`Model::neighbors`].
+pub const MODEL_NEIGHBORS: usize = 8;
+/// Most descent steps a lookup takes on the neighbour graph.
+pub const MAX_DESCENT: u32 = 8;
+
 /// The model: its points packed for the linearize stage, and the frame they are in.
 #[derive(Clone, Debug)]
 pub struct Model {
     /// Points in the field frame.
     pub points: Vec<ModelPoint>,
+    /// For point `i`, its [`MODEL_NEIGHBORS`] nearest other points at
+    /// `neighbors[i * MODEL_NEIGHBORS..]` (padded with `i` itself). A cell stores the point
+    /// nearest to its centre; a lookup then descends this graph to the sample nearest to the
+    /// query itself, so that the foot point does not depend on where `x` lies in its cell.
+    pub neighbors: Vec<u32>,
     /// Field frame origin in the target cloud's working coordinates.
     pub center: Vec3,
     /// The target cloud's f64 origin.
@@ -100,9 +110,11 @@ impl Model {
                     pad: 0.0,
                 }
             })
-            .collect();
+            .collect::<Vec<ModelPoint>>();
+        let neighbors = neighbor_graph(cloud.positions());
         Ok(Self {
             points,
+            neighbors,
             center,
             origin: cloud.origin(),
             has_normals: normals.is_some(),
@@ -119,6 +131,54 @@ impl Model {
                 (lo.min(p), hi.max(p))
             })
     }
+}
+
+/// The [`MODEL_NEIGHBORS`]-nearest-neighbour graph of a point set (k-d tree, parallel).
+fn neighbor_graph(points: &[Vec3]) -> Vec<u32> {
+    use rayon::prelude::*;
+    let tree = crate::preprocess::KdTree::new(points);
+    points
+        .par_iter()
+        .enumerate()
+        .flat_map_iter(|(i, p)| {
+            let mut row = [i as u32; MODEL_NEIGHBORS];
+            let found = tree.knn(*p, MODEL_NEIGHBORS + 1);
+            let mut k = 0;
+            for n in found {
+                if n.index != i && k < MODEL_NEIGHBORS {
+                    row[k] = n.index as u32;
+                    k += 1;
+                }
+            }
+            row
+        })
+        .collect()
+}
+
+/// From model point `start`, walks the neighbour graph to the sample nearest to `x` (a local
+/// minimum of the distance, the global one on any reasonably sampled surface). Twin of
+/// `descend` in `shaders/linearize.wgsl`. Returns the index and its squared distance.
+#[inline]
+pub fn descend(points: &[ModelPoint], neighbors: &[u32], x: Vec3, start: u32) -> (u32, f32) {
+    let mut best = start;
+    let mut bd = Vec3::from(points[start as usize].p).distance_squared(x);
+    for _ in 0..MAX_DESCENT {
+        let mut next = best;
+        let base = best as usize * MODEL_NEIGHBORS;
+        for &j in &neighbors[base..base + MODEL_NEIGHBORS] {
+            let d = Vec3::from(points[j as usize].p).distance_squared(x);
+            // Strictly closer, ties to the lower index: deterministic on both backends.
+            if d < bd || (d == bd && j < next) {
+                bd = d;
+                next = j;
+            }
+        }
+        if next == best {
+            break;
+        }
+        best = next;
+    }
+    (best, bd)
 }
 
 /// The grid's geometry (48 bytes; WGSL `GridParams`).
@@ -277,10 +337,11 @@ impl SquaredDistanceField {
         crate::cpu::field_build::build(model, opts)
     }
 
-    /// The nearest model point stored for the cell containing `x` (field frame), if `x` is
-    /// within the band.
+    /// The model sample nearest to `x` (field frame): the cell's point refined by
+    /// [`descend`]; `None` if `x` is outside the band.
     pub fn nearest(&self, x: Vec3) -> Option<u32> {
-        lookup(&self.grid, &self.top, &self.cells, x)
+        let start = lookup(&self.grid, &self.top, &self.cells, x)?;
+        Some(descend(&self.model.points, &self.model.neighbors, x, start).0)
     }
 
     /// The approximation of the squared distance `F` at `x` (field frame) under `metric`, or

@@ -16,6 +16,7 @@ pub mod preprocess;
 pub mod registration;
 pub mod se3;
 pub mod solver;
+pub mod synthetic;
 
 pub use backend::{Backend, BackendChoice, BackendReport};
 pub use cloud::{Attribute, Curvature, FiniteReport, PointCloud};

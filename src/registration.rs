@@ -317,7 +317,14 @@ pub fn register_with(
     let mut fields: Vec<SquaredDistanceField> = Vec::new();
 
     for (si, &dmax) in stages.iter().enumerate() {
-        let cell = fine_cell.max(dmax / 3.0);
+        // Coarse stages use cells of a third of their distance (a band of 3 cells); the last one
+        // the fine cell, whatever its band, so that a tiny cell asked for is honoured (or
+        // refused as too large).
+        let cell = if si + 1 == stages.len() {
+            fine_cell
+        } else {
+            fine_cell.max(dmax / 3.0)
+        };
         let t_field = Instant::now();
         let fopts = FieldOptions {
             cell: cell as f32,

@@ -16,7 +16,7 @@ use glam::Vec3;
 use nalgebra::{Isometry3, Matrix6, Vector6};
 use rayon::prelude::*;
 
-use crate::field::{lookup, GridParams, ModelPoint, SquaredDistanceField};
+use crate::field::{descend, lookup, GridParams, ModelPoint, SquaredDistanceField};
 use crate::metric::{quadric_lambda, robust_weight_cost};
 
 /// Data points per CPU work item.
@@ -162,16 +162,17 @@ pub fn linearize_point(
     top: &[u32],
     cells: &[u32],
     model: &[ModelPoint],
+    neighbors: &[u32],
     q: Vec3,
     acc: &mut [f64; PARTIAL_LEN],
 ) -> bool {
     let x = transform(p, q);
-    let Some(idx) = lookup(grid, top, cells, x) else {
+    let Some(start) = lookup(grid, top, cells, x) else {
         return false;
     };
+    let (idx, dist2) = descend(model, neighbors, x, start);
     let m = &model[idx as usize];
     let d = x - Vec3::from(m.p);
-    let dist2 = d.length_squared();
     if dist2 > p.max_dist2 {
         return false;
     }
@@ -233,6 +234,7 @@ pub fn linearize(
                     &field.top,
                     &field.cells,
                     &field.model.points,
+                    &field.model.neighbors,
                     q,
                     &mut acc,
                 );
@@ -266,6 +268,7 @@ pub fn linearize_serial(
                 &field.top,
                 &field.cells,
                 &field.model.points,
+                &field.model.neighbors,
                 q,
                 &mut acc,
             );

@@ -1,0 +1,151 @@
+//! Registration on the built-in analytic surface (exact normals and curvatures), so that these
+//! tests check the engine alone, independent of normal and curvature estimation.
+
+use d2reg::cpu::CpuBackend;
+use d2reg::registration::register_with;
+use d2reg::{se3, synthetic, Error, Metric, PointCloud, RegistrationOptions};
+use glam::{DVec3, Vec3};
+use nalgebra::{Isometry3, Vector6};
+use proptest::prelude::*;
+
+fn motion(rx: f64, ry: f64, rz: f64, tx: f64, ty: f64, tz: f64) -> Isometry3<f64> {
+    se3::exp(&Vector6::new(rx, ry, rz, tx, ty, tz))
+}
+
+fn run(source: &PointCloud, target: &PointCloud, metric: Metric) -> d2reg::Registration {
+    let mut be = CpuBackend::new(None).unwrap();
+    let opts = RegistrationOptions {
+        metric,
+        ..Default::default()
+    };
+    register_with(&mut be, source, target, &opts).unwrap()
+}
+
+#[test]
+fn every_metric_recovers_a_partial_noisy_scan() {
+    let target = synthetic::model(120);
+    let m = motion(0.08, -0.12, 0.15, 0.05, -0.08, 0.04);
+    let source = synthetic::scan(8000, -0.6, 0.002, &m, 7);
+    let truth = m.inverse();
+    for metric in Metric::ALL {
+        let r = run(&source, &target, metric);
+        let (dr, dt) = se3::distance(&r.transform, &truth);
+        eprintln!(
+            "{metric}: {:.4}° {:.5} after {} iterations, {:?}",
+            dr.to_degrees(),
+            dt,
+            r.iterations,
+            r.reason
+        );
+        // Point-to-point converges linearly and may use its whole iteration budget; it must
+        // still get close. The other two must converge, and tightly.
+        let (tol_deg, tol_t) = if metric == Metric::Point {
+            (3.0, 3e-2)
+        } else {
+            (0.05, 1e-3)
+        };
+        assert!(
+            metric == Metric::Point || r.converged,
+            "{metric}: {:?}",
+            r.reason
+        );
+        assert!(
+            dr.to_degrees() < tol_deg && dt < tol_t,
+            "{metric}: {:.4}° {:.5} after {} iterations",
+            dr.to_degrees(),
+            dt,
+            r.iterations
+        );
+        assert!(r.fitness > 0.9, "{metric}: fitness {}", r.fitness);
+        assert!(r.rmse < 0.02, "{metric}: rmse {}", r.rmse);
+    }
+}
+
+#[test]
+fn plane_and_quadric_need_far_fewer_iterations_than_point() {
+    let target = synthetic::model(120);
+    let m = motion(0.1, 0.05, -0.1, 0.03, 0.02, -0.05);
+    let source = synthetic::scan(6000, -0.5, 0.0, &m, 3);
+    let it: Vec<usize> = Metric::ALL
+        .iter()
+        .map(|&mt| run(&source, &target, mt).iterations)
+        .collect();
+    assert!(
+        it[1] * 3 <= it[0] && it[2] * 3 <= it[0],
+        "iterations point/plane/quadric: {it:?}"
+    );
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 8, ..ProptestConfig::default() })]
+    /// A cloud registered to a rigidly moved copy of itself recovers the motion.
+    #[test]
+    fn rigidly_moved_copy_recovers_the_motion(
+        rx in -0.1f64..0.1, ry in -0.1f64..0.1, rz in -0.1f64..0.1,
+        tx in -0.05f64..0.05, ty in -0.05f64..0.05, tz in -0.05f64..0.05,
+    ) {
+        let target = synthetic::model(90);
+        let m = motion(rx, ry, rz, tx, ty, tz);
+        let pts: Vec<Vec3> = target.positions().iter().map(|p| {
+            let q = m * nalgebra::Point3::new(p.x as f64, p.y as f64, p.z as f64);
+            Vec3::new(q.x as f32, q.y as f32, q.z as f32)
+        }).collect();
+        let source = PointCloud::new(DVec3::ZERO, pts).unwrap();
+        let r = run(&source, &target, Metric::Plane);
+        let (dr, dt) = se3::distance(&r.transform, &m.inverse());
+        prop_assert!(dr < 1e-5 && dt < 1e-5, "{dr} rad, {dt}");
+    }
+}
+
+#[test]
+fn non_overlapping_clouds_report_no_convergence_and_zero_fitness() {
+    let target = synthetic::model(60);
+    let far = motion(0.0, 0.0, 0.0, 50.0, 0.0, 0.0);
+    let source = synthetic::scan(2000, -1.0, 0.0, &far, 1);
+    let r = run(&source, &target, Metric::Quadric);
+    assert!(!r.converged);
+    assert_eq!(r.fitness, 0.0);
+}
+
+#[test]
+fn bad_inputs_are_rejected_with_a_message() {
+    let target = synthetic::model(40);
+    let mut be = CpuBackend::new(None).unwrap();
+    let two = PointCloud::new(DVec3::ZERO, vec![Vec3::ZERO, Vec3::X]).unwrap();
+    let e = register_with(&mut be, &two, &target, &RegistrationOptions::default()).unwrap_err();
+    assert!(e.to_string().contains("at least 3"), "{e}");
+    let line = PointCloud::new(DVec3::ZERO, (0..50).map(|i| Vec3::X * i as f32).collect()).unwrap();
+    let e = register_with(&mut be, &line, &target, &RegistrationOptions::default()).unwrap_err();
+    assert!(matches!(e, Error::Degenerate(_)), "{e}");
+    let empty = PointCloud::default();
+    assert!(register_with(&mut be, &target, &empty, &RegistrationOptions::default()).is_err());
+    for bad in [0.0, -1.0, f64::NAN] {
+        let o = RegistrationOptions {
+            max_distance: Some(bad),
+            ..Default::default()
+        };
+        let e = register_with(&mut be, &target, &target, &o).unwrap_err();
+        assert!(e.to_string().contains("max distance"), "{e}");
+        let o = RegistrationOptions {
+            cell: Some(bad),
+            ..Default::default()
+        };
+        assert!(register_with(&mut be, &target, &target, &o).is_err());
+    }
+    let o = RegistrationOptions {
+        cell: Some(1e-9),
+        ..Default::default()
+    };
+    let e = register_with(&mut be, &target, &target, &o).unwrap_err();
+    assert!(matches!(e, Error::GridTooLarge { .. }), "{e}");
+    // Normals missing for the plane metric.
+    let bare = PointCloud::new(DVec3::ZERO, target.positions().to_vec()).unwrap();
+    let o = RegistrationOptions {
+        metric: Metric::Plane,
+        ..Default::default()
+    };
+    assert!(register_with(&mut be, &target, &bare, &o)
+        .unwrap_err()
+        .to_string()
+        .contains("normals"));
+}
