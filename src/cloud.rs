@@ -269,6 +269,53 @@ impl PointCloud {
         self.origin = origin;
     }
 
+    /// The cloud moved by a rigid motion `t` of world coordinates (`x ↦ t x`), normals and
+    /// curvature directions rotated with it. The origin moves with the cloud's centroid so that
+    /// working coordinates stay small; positions are transformed in f64.
+    pub fn transformed(&self, t: &nalgebra::Isometry3<f64>) -> PointCloud {
+        let o = self.origin;
+        let c = self.centroid().unwrap_or(Vec3::ZERO).as_dvec3() + o;
+        let moved = t * nalgebra::Point3::new(c.x, c.y, c.z);
+        let new_origin = if moved.coords.abs().max() < 1.0e4 {
+            DVec3::ZERO
+        } else {
+            DVec3::new(moved.x, moved.y, moved.z).round()
+        };
+        let r = t.rotation;
+        let rot = |v: Vec3| {
+            let w = r * nalgebra::Vector3::new(v.x as f64, v.y as f64, v.z as f64);
+            Vec3::new(w.x as f32, w.y as f32, w.z as f32)
+        };
+        let positions = self
+            .positions
+            .iter()
+            .map(|p| {
+                let w = o + p.as_dvec3();
+                let m = t * nalgebra::Point3::new(w.x, w.y, w.z);
+                (DVec3::new(m.x, m.y, m.z) - new_origin).as_vec3()
+            })
+            .collect();
+        PointCloud {
+            origin: new_origin,
+            positions,
+            normals: self.normals.as_ref().map(|n| n.iter().map(|v| rot(*v)).collect()),
+            curvatures: self.curvatures.as_ref().map(|cs| {
+                cs.iter()
+                    .map(|c| Curvature {
+                        e1: rot(Vec3::from(c.e1)).to_array(),
+                        e2: rot(Vec3::from(c.e2)).to_array(),
+                        ..*c
+                    })
+                    .collect()
+            }),
+            attributes: self.attributes.clone(),
+            viewpoint: self.viewpoint.map(|v| {
+                let m = t * nalgebra::Point3::new(v.x, v.y, v.z);
+                DVec3::new(m.x, m.y, m.z)
+            }),
+        }
+    }
+
     /// Axis-aligned bounding box of the working coordinates, `None` for an empty cloud.
     pub fn bounds(&self) -> Option<(Vec3, Vec3)> {
         let first = *self.positions.first()?;
