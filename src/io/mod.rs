@@ -1,25 +1,295 @@
 //! Reading and writing point clouds: PLY, PCD, XYZ/CSV text, LAS/LAZ, and 4x4 matrix files.
-//! (Being written: this stub is replaced by the I/O work.)
+//!
+//! Every reader produces named columns (`table`), and one function turns those into a
+//! [`PointCloud`]: `x y z` become positions (non-finite points dropped and counted), `nx ny nz`
+//! or `normal_x normal_y normal_z` become normals, `k1 k2 e1x .. e2z` a curvature frame, and
+//! every other scalar field a named [`crate::Attribute`].
+//!
+//! Bad input never panics and never allocates more than the file's size justifies: counts from
+//! a header are checked against the bytes that follow before anything is reserved.
 
-use std::path::PathBuf;
-use thiserror::Error;
+mod error;
+mod lidar;
+mod pcd;
+mod ply;
+mod scalar;
+mod table;
+mod text;
 
-/// Reading a file failed.
-#[derive(Debug, Error)]
-#[error("{path}: {message}")]
-pub struct ReadError {
-    /// The file.
-    pub path: PathBuf,
-    /// What went wrong.
-    pub message: String,
+use std::fmt;
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use glam::DVec3;
+
+pub use error::{Location, ReadError, ReadErrorKind, WriteError, WriteErrorKind};
+pub use pcd::PcdEncoding;
+
+use crate::cloud::PointCloud;
+use table::{Column, CURVATURE_NAMES};
+
+/// A file format, as detected by [`read`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Format {
+    /// PLY, `format ascii`.
+    PlyAscii,
+    /// PLY, `format binary_little_endian`.
+    PlyBinaryLe,
+    /// PLY, `format binary_big_endian`.
+    PlyBinaryBe,
+    /// PCD, `DATA ascii`.
+    PcdAscii,
+    /// PCD, `DATA binary`.
+    PcdBinary,
+    /// PCD, `DATA binary_compressed` (LZF).
+    PcdBinaryCompressed,
+    /// Whitespace-separated text.
+    Xyz,
+    /// Comma-separated text.
+    Csv,
+    /// ASPRS LAS.
+    Las,
+    /// LASzip-compressed LAS.
+    Laz,
 }
 
-/// Writing a file failed.
-#[derive(Debug, Error)]
-#[error("{path}: {message}")]
-pub struct WriteError {
-    /// The file.
-    pub path: PathBuf,
-    /// What went wrong.
-    pub message: String,
+impl fmt::Display for Format {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Format::PlyAscii => "PLY ascii",
+            Format::PlyBinaryLe => "PLY binary_little_endian",
+            Format::PlyBinaryBe => "PLY binary_big_endian",
+            Format::PcdAscii => "PCD ascii",
+            Format::PcdBinary => "PCD binary",
+            Format::PcdBinaryCompressed => "PCD binary_compressed",
+            Format::Xyz => "XYZ text",
+            Format::Csv => "CSV text",
+            Format::Las => "LAS",
+            Format::Laz => "LAZ",
+        })
+    }
+}
+
+/// A point cloud read from a file, with what the file said about itself.
+#[derive(Clone, Debug)]
+pub struct Loaded {
+    /// The points, normals, curvature frames and attributes.
+    pub cloud: PointCloud,
+    /// The detected format.
+    pub format: Format,
+    /// The per-point scalar fields in the file, in file order (`x`, `y`, `z`, ...).
+    pub fields: Vec<String>,
+    /// Points dropped because a coordinate was NaN or infinite.
+    pub dropped: usize,
+}
+
+/// What a format parser hands back before the cloud is assembled.
+pub(crate) struct Parsed {
+    columns: Vec<Column>,
+    format: Format,
+    fields: Vec<String>,
+    viewpoint: Option<DVec3>,
+}
+
+/// The broad family, decided before parsing.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Family {
+    Ply,
+    Pcd,
+    Las,
+    Text { csv: bool },
+}
+
+/// Detects the family by magic bytes first, then by extension.
+fn detect(path: &Path, bytes: &[u8]) -> Result<Family, ReadErrorKind> {
+    let starts = |m: &[u8]| bytes.starts_with(m);
+    if starts(b"ply\n") || starts(b"ply\r\n") {
+        return Ok(Family::Ply);
+    }
+    if starts(b"LASF") {
+        return Ok(Family::Las);
+    }
+    if starts(b"# .PCD") || starts(b"VERSION") || starts(b"FIELDS") {
+        return Ok(Family::Pcd);
+    }
+    let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
+    match ext.as_deref() {
+        Some("ply") => Ok(Family::Ply),
+        Some("pcd") => Ok(Family::Pcd),
+        Some("las" | "laz") => Ok(Family::Las),
+        Some("xyz" | "txt" | "pts" | "asc" | "xyzn") => Ok(Family::Text { csv: false }),
+        Some("csv") => Ok(Family::Text { csv: true }),
+        _ => {
+            let head: String = bytes
+                .iter()
+                .take(8)
+                .map(|&b| if b.is_ascii_graphic() { (b as char).to_string() } else { format!("\\x{b:02x}") })
+                .collect();
+            Err(ReadErrorKind::UnknownFormat {
+                reason: format!(
+                    "first bytes `{head}` are not PLY, PCD or LAS, and the extension {} is not \
+                     one of ply, pcd, las, laz, xyz, txt, pts, asc, csv",
+                    ext.map_or("(none)".to_string(), |e| format!("`.{e}`"))
+                ),
+            })
+        }
+    }
+}
+
+/// Reads a point cloud, detecting the format from the first bytes, then the extension.
+///
+/// # Errors
+/// A [`ReadError`] naming the file and, in its [`ReadErrorKind`], the line or record, field
+/// and value at fault. An empty file and one whose points are all non-finite are errors.
+///
+/// # Example
+/// ```no_run
+/// let loaded = d2reg::io::read(std::path::Path::new("scan.ply"))?;
+/// println!("{} points ({})", loaded.cloud.len(), loaded.format);
+/// # Ok::<(), d2reg::io::ReadError>(())
+/// ```
+pub fn read(path: &Path) -> Result<Loaded, ReadError> {
+    let err = |kind| ReadError::new(path, kind);
+    let bytes = std::fs::read(path).map_err(|e| err(e.into()))?;
+    read_bytes(path, bytes).map_err(err)
+}
+
+/// Like [`read`], from bytes already in memory; `name` is used for format detection by
+/// extension and in error messages.
+pub fn read_from_bytes(name: &Path, bytes: Vec<u8>) -> Result<Loaded, ReadError> {
+    read_bytes(name, bytes).map_err(|kind| ReadError::new(name, kind))
+}
+
+fn read_bytes(path: &Path, bytes: Vec<u8>) -> Result<Loaded, ReadErrorKind> {
+    let parsed = match detect(path, &bytes)? {
+        Family::Ply => ply::read(&bytes)?,
+        Family::Pcd => pcd::read(&bytes)?,
+        Family::Text { csv } => text::read_points(&bytes, csv)?,
+        Family::Las => lidar::read(bytes)?,
+    };
+    let (mut cloud, dropped) = table::assemble(parsed.columns)?;
+    cloud.set_viewpoint(parsed.viewpoint);
+    if dropped > 0 {
+        log::info!("{}: dropped {dropped} points with non-finite coordinates", path.display());
+    }
+    Ok(Loaded { cloud, format: parsed.format, fields: parsed.fields, dropped })
+}
+
+/// Reads a 4x4 matrix from text: four lines of four numbers (whitespace- or comma-separated;
+/// blank lines and `#` comments ignored). Every entry must be finite. The matrix is returned
+/// row-major (`m[row][col]`) and is not checked to be rigid: that is the caller's business.
+///
+/// # Errors
+/// [`ReadErrorKind::WrongValueCount`], [`ReadErrorKind::BadValue`],
+/// [`ReadErrorKind::NonFinite`] with the line, or [`ReadErrorKind::WrongRowCount`].
+pub fn read_matrix4(path: &Path) -> Result<[[f64; 4]; 4], ReadError> {
+    let err = |kind| ReadError::new(path, kind);
+    let bytes = std::fs::read(path).map_err(|e| err(e.into()))?;
+    text::read_matrix4(&bytes).map_err(err)
+}
+
+/// Splits header lines off the front of `bytes` up to and including the first line for which
+/// `is_last` holds. Returns `(1-based line number, line without CR/LF)` pairs and the offset
+/// of the first data byte.
+pub(crate) fn header_lines<'a>(
+    bytes: &'a [u8],
+    expected: &'static str,
+    is_last: impl Fn(&str) -> bool,
+) -> Result<(Vec<(usize, &'a str)>, usize), ReadErrorKind> {
+    let mut lines = Vec::new();
+    let mut pos = 0;
+    while pos < bytes.len() {
+        let end = bytes[pos..].iter().position(|&b| b == b'\n').map_or(bytes.len(), |e| pos + e);
+        let line = lines.len() + 1;
+        let raw = &bytes[pos..end];
+        let raw = raw.strip_suffix(b"\r").unwrap_or(raw);
+        let text = std::str::from_utf8(raw).map_err(|_| ReadErrorKind::NotText { line })?;
+        lines.push((line, text));
+        pos = (end + 1).min(bytes.len());
+        if is_last(text.trim()) {
+            return Ok((lines, pos));
+        }
+    }
+    Err(ReadErrorKind::UnterminatedHeader { expected })
+}
+
+/// Checks that every attribute name can be written to a header and does not clash with the
+/// names the writer uses for positions, normals and curvature frames.
+fn check_names(path: &Path, cloud: &PointCloud, normal_names: [&str; 3]) -> Result<(), WriteError> {
+    let mut used: Vec<&str> = vec!["x", "y", "z"];
+    if cloud.normals().is_some() {
+        used.extend(normal_names);
+    }
+    if cloud.curvatures().is_some() {
+        used.extend(CURVATURE_NAMES);
+    }
+    for a in cloud.attributes() {
+        let problem = if a.name.is_empty() {
+            Some("it is empty")
+        } else if !a.name.bytes().all(|b| b.is_ascii_graphic()) {
+            Some("headers need printable ASCII without spaces")
+        } else if a.name == "_" {
+            Some("`_` marks padding in PCD")
+        } else if used.contains(&a.name.as_str()) {
+            Some("another field of the file has this name")
+        } else {
+            None
+        };
+        if let Some(problem) = problem {
+            return Err(WriteError {
+                path: path.to_path_buf(),
+                kind: WriteErrorKind::BadName { name: a.name.clone(), problem },
+            });
+        }
+        used.push(&a.name);
+    }
+    Ok(())
+}
+
+/// Writes through a temporary file in the same folder, renamed over `path` only once complete:
+/// a failed write never leaves a half-written file, and readers never see one.
+fn write_atomic(
+    path: &Path,
+    body: impl FnOnce(&mut BufWriter<File>) -> std::io::Result<()>,
+) -> Result<(), WriteError> {
+    let err = |e: std::io::Error| WriteError { path: path.to_path_buf(), kind: e.into() };
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp: PathBuf = path.with_file_name(format!(".{name}.{}.d2reg-tmp", std::process::id()));
+    let result = (|| {
+        let mut w = BufWriter::new(File::create(&tmp)?);
+        body(&mut w)?;
+        w.flush()?;
+        w.into_inner().map_err(|e| e.into_error())?.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    if result.is_err() {
+        // Best effort: the temporary file is ours and incomplete.
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result.map_err(err)
+}
+
+/// Writes `cloud` as binary little-endian PLY: `x y z` (double when the cloud has a non-zero
+/// origin, so world coordinates keep their precision; float otherwise), `nx ny nz` if the cloud
+/// has normals, `k1 k2 e1x e1y e1z e2x e2y e2z` if it has curvature frames, then every
+/// attribute as float. The file is written atomically (temporary file, then rename).
+///
+/// # Errors
+/// [`WriteErrorKind::BadName`] for an attribute name a header cannot hold, or
+/// [`WriteErrorKind::Io`].
+pub fn write_ply(path: &Path, cloud: &PointCloud) -> Result<(), WriteError> {
+    check_names(path, cloud, ["nx", "ny", "nz"])?;
+    write_atomic(path, |w| ply::write(w, cloud))
+}
+
+/// Writes `cloud` as PCD v0.7 (`ascii` or little-endian `binary`): fields as for
+/// [`write_ply`], with normals named `normal_x normal_y normal_z`, and `VIEWPOINT` from
+/// [`PointCloud::viewpoint`] (identity rotation). Written atomically.
+///
+/// # Errors
+/// As [`write_ply`].
+pub fn write_pcd(path: &Path, cloud: &PointCloud, encoding: PcdEncoding) -> Result<(), WriteError> {
+    check_names(path, cloud, ["normal_x", "normal_y", "normal_z"])?;
+    write_atomic(path, |w| pcd::write(w, cloud, encoding))
 }

@@ -1,0 +1,245 @@
+//! Typed errors for reading and writing. Every variant names where the problem is (line,
+//! element, field) and the offending value, so that a message points at the byte to look at.
+
+use std::fmt;
+use std::path::PathBuf;
+
+use thiserror::Error;
+
+/// Reading a point cloud or matrix file failed. Displays as `FILE: PROBLEM`.
+#[derive(Debug, Error)]
+#[error("{}: {kind}", path.display())]
+pub struct ReadError {
+    /// The file that was being read.
+    pub path: PathBuf,
+    /// What went wrong, and where in the file.
+    pub kind: ReadErrorKind,
+}
+
+impl ReadError {
+    /// An error for `path`.
+    pub fn new(path: impl Into<PathBuf>, kind: ReadErrorKind) -> Self {
+        Self { path: path.into(), kind }
+    }
+}
+
+/// Where in a file a problem was found.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Location {
+    /// A (1-based) text line.
+    Line(usize),
+    /// Record `index` (0-based) of element `element` in binary data.
+    Record {
+        /// Element name (PLY element, `point` for PCD).
+        element: String,
+        /// 0-based record index.
+        index: usize,
+    },
+}
+
+impl fmt::Display for Location {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Location::Line(l) => write!(f, "line {l}"),
+            Location::Record { element, index } => write!(f, "element `{element}` record {index}"),
+        }
+    }
+}
+
+/// The problems a reader can report.
+#[derive(Debug, Error)]
+pub enum ReadErrorKind {
+    /// The operating system refused to open or read the file.
+    #[error("I/O error: {0}")]
+    Io(#[from] std::io::Error),
+    /// Neither the first bytes nor the extension identify a known format.
+    #[error("unknown format: {reason}")]
+    UnknownFormat {
+        /// Why detection failed (the extension seen, the first bytes).
+        reason: String,
+    },
+    /// The header ended (end of file) before its terminator (`end_header`, `DATA`).
+    #[error("header is not terminated: no `{expected}` line before the end of the file")]
+    UnterminatedHeader {
+        /// The terminator that was expected.
+        expected: &'static str,
+    },
+    /// Text where text was expected is not UTF-8.
+    #[error("line {line}: not UTF-8 text")]
+    NotText {
+        /// 1-based line.
+        line: usize,
+    },
+    /// A header line is malformed.
+    #[error("line {line}: bad header line `{text}`: {problem}")]
+    BadHeader {
+        /// 1-based line.
+        line: usize,
+        /// The line as read.
+        text: String,
+        /// What is wrong with it.
+        problem: String,
+    },
+    /// A property or field has an unknown or unsupported type.
+    #[error("line {line}: field `{field}` has unknown type `{ty}`")]
+    UnknownType {
+        /// 1-based header line.
+        line: usize,
+        /// Field or property name.
+        field: String,
+        /// The type as written.
+        ty: String,
+    },
+    /// An encoding (PLY `format`, PCD `DATA`) that this reader does not support.
+    #[error("line {line}: unsupported data encoding `{value}`")]
+    UnsupportedEncoding {
+        /// 1-based header line.
+        line: usize,
+        /// The encoding as written.
+        value: String,
+    },
+    /// Header counts that disagree with each other (PCD `SIZE` vs `FIELDS`, `WIDTH*HEIGHT` vs
+    /// `POINTS`).
+    #[error("line {line}: {what}: expected {expected}, found {found}")]
+    CountMismatch {
+        /// 1-based header line.
+        line: usize,
+        /// What was counted.
+        what: String,
+        /// The count the rest of the header implies.
+        expected: u64,
+        /// The count found.
+        found: u64,
+    },
+    /// A field needed to make a point cloud is missing.
+    #[error("no `{field}` field")]
+    MissingField {
+        /// The missing field.
+        field: String,
+    },
+    /// The same field name appears twice.
+    #[error("field `{field}` appears twice")]
+    DuplicateField {
+        /// The repeated name.
+        field: String,
+    },
+    /// A PLY file has no `vertex` element.
+    #[error("no `vertex` element (elements: {found})")]
+    MissingElement {
+        /// The elements that are there.
+        found: String,
+    },
+    /// Binary data is shorter than the header's counts say (also catches counts that claim
+    /// gigabytes: checked before anything is allocated).
+    #[error(
+        "element `{element}`: header claims {count} records needing {needed} bytes, \
+         but only {available} bytes follow"
+    )]
+    Truncated {
+        /// Element name.
+        element: String,
+        /// Record count from the header.
+        count: u64,
+        /// Bytes the records need (saturating).
+        needed: u64,
+        /// Bytes there are.
+        available: u64,
+    },
+    /// Text data ends before the header's count of records.
+    #[error("element `{element}`: header claims {expected} records, the data ends after {found}")]
+    TooFewRecords {
+        /// Element name.
+        element: String,
+        /// Record count from the header.
+        expected: u64,
+        /// Records found.
+        found: u64,
+    },
+    /// A variable-size record (with a list property) runs past the end of the data.
+    #[error("{at}: record runs past the end of the data")]
+    RecordPastEnd {
+        /// Where.
+        at: Location,
+    },
+    /// A text line holds the wrong number of values.
+    #[error("line {line}: expected {expected} values, found {found}")]
+    WrongValueCount {
+        /// 1-based line.
+        line: usize,
+        /// Values expected.
+        expected: usize,
+        /// Values found.
+        found: usize,
+    },
+    /// A value does not parse as its field's type.
+    #[error("line {line}: field `{field}`: `{value}` is not a valid {ty}")]
+    BadValue {
+        /// 1-based line.
+        line: usize,
+        /// Field name.
+        field: String,
+        /// The token as written.
+        value: String,
+        /// The type expected.
+        ty: &'static str,
+    },
+    /// A value that must be finite (matrix entries) is NaN or infinite.
+    #[error("line {line}: `{value}` is not finite")]
+    NonFinite {
+        /// 1-based line.
+        line: usize,
+        /// The token as written.
+        value: String,
+    },
+    /// A matrix file without exactly four rows.
+    #[error("expected 4 matrix rows, found {found}")]
+    WrongRowCount {
+        /// Rows found.
+        found: usize,
+    },
+    /// LZF decompression of PCD `binary_compressed` data failed.
+    #[error("binary_compressed data: {problem}")]
+    Decompress {
+        /// What failed.
+        problem: String,
+    },
+    /// The LAS/LAZ library rejected the file.
+    #[error("LAS/LAZ: {0}")]
+    Las(#[from] las::Error),
+    /// The file holds no points.
+    #[error("the file holds no points")]
+    Empty,
+    /// Every point has a NaN or infinite coordinate.
+    #[error("all {points} points have a non-finite coordinate")]
+    AllInvalid {
+        /// Points in the file.
+        points: usize,
+    },
+}
+
+/// Writing a point cloud failed. Displays as `FILE: PROBLEM`.
+#[derive(Debug, Error)]
+#[error("{}: {kind}", path.display())]
+pub struct WriteError {
+    /// The file that was being written.
+    pub path: PathBuf,
+    /// What went wrong.
+    pub kind: WriteErrorKind,
+}
+
+/// The problems a writer can report.
+#[derive(Debug, Error)]
+pub enum WriteErrorKind {
+    /// Creating, writing or renaming the file failed.
+    #[error("I/O error: {0}")]
+    Io(#[from] std::io::Error),
+    /// An attribute name cannot be written in the format's header (empty, whitespace,
+    /// non-ASCII) or clashes with a name the writer uses.
+    #[error("attribute name `{name}` cannot be written: {problem}")]
+    BadName {
+        /// The attribute name.
+        name: String,
+        /// Why not.
+        problem: &'static str,
+    },
+}

@@ -1,0 +1,154 @@
+//! The format-neutral intermediate every reader produces: named columns of numbers. One
+//! function turns it into a [`PointCloud`], so that the rules (which names are normals, what
+//! becomes an attribute, how non-finite points are dropped) live in one place.
+
+use glam::{DVec3, Vec3};
+
+use super::error::ReadErrorKind;
+use crate::cloud::{Curvature, PointCloud};
+
+/// One column of values, kept in the narrowest type that holds the file's values exactly.
+#[derive(Debug)]
+pub(crate) enum ColumnData {
+    /// Values from float32 fields and integers of up to 16 bits (exact in f32).
+    F32(Vec<f32>),
+    /// Values from float64 fields and 32/64-bit integers.
+    F64(Vec<f64>),
+}
+
+impl ColumnData {
+    fn len(&self) -> usize {
+        match self {
+            ColumnData::F32(v) => v.len(),
+            ColumnData::F64(v) => v.len(),
+        }
+    }
+
+    fn get(&self, i: usize) -> f64 {
+        match self {
+            ColumnData::F32(v) => f64::from(v[i]),
+            ColumnData::F64(v) => v[i],
+        }
+    }
+
+    fn into_f32(self) -> Vec<f32> {
+        match self {
+            ColumnData::F32(v) => v,
+            ColumnData::F64(v) => v.into_iter().map(|x| x as f32).collect(),
+        }
+    }
+}
+
+/// A named column.
+#[derive(Debug)]
+pub(crate) struct Column {
+    pub name: String,
+    pub data: ColumnData,
+}
+
+/// Names that become normals, in x, y, z order.
+const NORMAL_NAMES: [[&str; 3]; 2] = [["nx", "ny", "nz"], ["normal_x", "normal_y", "normal_z"]];
+/// Names of a curvature frame, as [`super::write_ply`] and [`super::write_pcd`] write them.
+pub(crate) const CURVATURE_NAMES: [&str; 8] = ["k1", "k2", "e1x", "e1y", "e1z", "e2x", "e2y", "e2z"];
+
+/// Coordinates at or beyond this magnitude go through the f64 path so that the cloud gets a
+/// non-zero origin (same threshold as `PointCloud::from_world`).
+const LARGE: f32 = 1.0e4;
+
+/// Builds the cloud from columns (all of the same length). Returns the cloud and the number of
+/// points dropped for a non-finite coordinate.
+pub(crate) fn assemble(mut columns: Vec<Column>) -> Result<(PointCloud, usize), ReadErrorKind> {
+    for (i, c) in columns.iter().enumerate() {
+        if columns[..i].iter().any(|d| d.name == c.name) {
+            return Err(ReadErrorKind::DuplicateField { field: c.name.clone() });
+        }
+    }
+    let mut take = |name: &str| columns.iter().position(|c| c.name == name).map(|i| columns.remove(i));
+    let mut xyz = Vec::with_capacity(3);
+    for name in ["x", "y", "z"] {
+        match take(name) {
+            Some(c) => xyz.push(c.data),
+            None => return Err(ReadErrorKind::MissingField { field: name.into() }),
+        }
+    }
+    let normals = NORMAL_NAMES.iter().find_map(|names| {
+        let found: Vec<usize> =
+            names.iter().filter_map(|n| columns.iter().position(|c| c.name == *n)).collect();
+        (found.len() == 3).then_some(*names)
+    });
+    let normals = normals.map(|names| names.map(|n| take_f32(&mut columns, n)));
+    let has_curv = CURVATURE_NAMES.iter().all(|n| columns.iter().any(|c| c.name == *n));
+    let curv = has_curv.then(|| CURVATURE_NAMES.map(|n| take_f32(&mut columns, n)));
+
+    let n = xyz[0].len();
+    if n == 0 {
+        return Err(ReadErrorKind::Empty);
+    }
+    let (mut cloud, kept) = positions(xyz);
+    if cloud.is_empty() {
+        return Err(ReadErrorKind::AllInvalid { points: n });
+    }
+    let dropped = n - cloud.len();
+    // `kept` is None when every point was kept: per-point arrays are moved, not copied.
+    let pick = |v: Vec<f32>| -> Vec<f32> {
+        match &kept {
+            None => v,
+            Some(k) => k.iter().map(|&i| v[i]).collect(),
+        }
+    };
+    let len_err = |e: crate::Error| ReadErrorKind::BadHeader {
+        line: 0,
+        text: String::new(),
+        problem: e.to_string(),
+    };
+    if let Some([x, y, z]) = normals {
+        let (x, y, z) = (pick(x), pick(y), pick(z));
+        let v = x.iter().zip(&y).zip(&z).map(|((&x, &y), &z)| Vec3::new(x, y, z)).collect();
+        cloud.set_normals(Some(v)).map_err(len_err)?;
+    }
+    if let Some(c) = curv {
+        let c = c.map(pick);
+        let v = (0..cloud.len())
+            .map(|i| Curvature {
+                k1: c[0][i],
+                k2: c[1][i],
+                e1: [c[2][i], c[3][i], c[4][i]],
+                e2: [c[5][i], c[6][i], c[7][i]],
+            })
+            .collect();
+        cloud.set_curvatures(Some(v)).map_err(len_err)?;
+    }
+    for c in columns {
+        let v = pick(c.data.into_f32());
+        cloud.set_attribute(&c.name, v).map_err(len_err)?;
+    }
+    Ok((cloud, dropped))
+}
+
+fn take_f32(columns: &mut Vec<Column>, name: &str) -> Vec<f32> {
+    match columns.iter().position(|c| c.name == name) {
+        Some(i) => columns.remove(i).data.into_f32(),
+        None => Vec::new(),
+    }
+}
+
+/// Positions from three coordinate columns. Float32 coordinates of moderate size take a fast
+/// path (origin zero, no per-point index list); everything else goes through f64 world
+/// coordinates and `PointCloud::from_world`. Returns the kept indices when points were dropped.
+fn positions(xyz: Vec<ColumnData>) -> (PointCloud, Option<Vec<usize>>) {
+    if let [ColumnData::F32(x), ColumnData::F32(y), ColumnData::F32(z)] = xyz.as_slice() {
+        let pts: Vec<Vec3> =
+            x.iter().zip(y).zip(z).map(|((&x, &y), &z)| Vec3::new(x, y, z)).collect();
+        let fine = pts.iter().all(|p| p.is_finite() && p.abs().max_element() < LARGE);
+        if fine {
+            if let Ok(cloud) = PointCloud::new(DVec3::ZERO, pts) {
+                return (cloud, None);
+            }
+        }
+    }
+    let n = xyz[0].len();
+    let world: Vec<[f64; 3]> =
+        (0..n).map(|i| [xyz[0].get(i), xyz[1].get(i), xyz[2].get(i)]).collect();
+    let (cloud, kept, report) = PointCloud::from_world(&world);
+    (cloud, (report.dropped > 0).then_some(kept))
+}
