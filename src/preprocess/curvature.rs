@@ -1,0 +1,504 @@
+//! Principal curvatures by a local quadric fit in each point's normal frame, and the shared
+//! per-point pass that also estimates normals (one neighbour search for both).
+//!
+//! Sign convention (the registration engine depends on it): a positive principal curvature
+//! means the surface bends toward `+n`, i.e. the centre of curvature lies on the side the
+//! normal points to. A sphere of radius r with normals toward its centre has k1 = k2 = +1/r;
+//! with outward normals, -1/r.
+
+use glam::{DVec3, Vec3};
+use rayon::prelude::*;
+
+use crate::cloud::{Curvature, PointCloud};
+use crate::error::Error;
+use crate::preprocess::neighbors::{KdTree, Neighbor};
+use crate::preprocess::normals::{
+    pca_normal, resolve, resolve_orientation_for, NormalOptions, NormalReport, Neighborhood, Orient,
+    ResolvedNeighborhood, AUTO_NORMAL_K,
+};
+use crate::preprocess::sort::morton_order;
+
+/// Neighbours used for curvatures under [`Neighborhood::Auto`] (see there for why).
+pub const AUTO_CURVATURE_K: usize = 30;
+
+/// Points sampled for [`CurvatureReport::stability`]: enough for a median to about 2%, cheap
+/// next to the full pass.
+const STABILITY_SAMPLES: usize = 4096;
+
+/// Options of [`estimate_curvatures`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CurvatureOptions {
+    /// Neighbours of each point the quadric is fitted to (at least 6).
+    pub neighborhood: Neighborhood,
+}
+
+impl Default for CurvatureOptions {
+    /// [`Neighborhood::Auto`].
+    fn default() -> Self {
+        Self { neighborhood: Neighborhood::Auto }
+    }
+}
+
+/// What [`estimate_curvatures`] did and how trustworthy the result is.
+///
+/// Medians are over the points whose fit succeeded.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CurvatureReport {
+    /// The neighbourhood used.
+    pub neighborhood: ResolvedNeighborhood,
+    /// Median distance to the farthest neighbour used (working units).
+    pub median_radius: f32,
+    /// Median of |k1| (1 / working units).
+    pub median_abs_k1: f32,
+    /// Median of |k2|.
+    pub median_abs_k2: f32,
+    /// Median over points of the RMS height residual of the quadric fit (working units): about
+    /// the scan noise when the quadric model holds.
+    pub median_residual_rms: f32,
+    /// Median over sampled points of the deviation of a point's curvatures from those of its
+    /// neighbours: `(|k1 - median_N k1| + |k2 - median_N k2|) / 2`, with the medians over the
+    /// point's own (curvature) neighbourhood, itself excluded (1 / working units). A smooth
+    /// surface has a smooth curvature field, so this measures the point-to-point noise of the
+    /// estimate.
+    pub median_deviation: f32,
+    /// `median_deviation / ((median |k1| + median |k2|) / 2 + 1 / extent)`, `extent` being the
+    /// diagonal of the cloud's bounding box: the noise of the estimate relative to the typical
+    /// curvature. Near 0: stable, coherent curvatures. Around 1 or more: the curvature of a
+    /// point is mostly noise (expected on a plane, whose true curvature is 0; elsewhere use a
+    /// larger neighbourhood). The `1 / extent` term keeps it finite on a perfect plane.
+    pub stability: f32,
+    /// Points the stability was measured on (an evenly strided sample).
+    pub stability_samples: usize,
+    /// Points whose fit failed (fewer than 6 neighbours, a singular system, or a zero normal);
+    /// they get k1 = k2 = 0 and an arbitrary tangent frame.
+    pub degenerate: usize,
+}
+
+/// Estimates principal curvatures and directions at every point from its neighbourhood and
+/// the cloud's normals, and stores them with [`PointCloud::set_curvatures`].
+///
+/// For each point p with unit normal n, the neighbours (p included) are expressed in a frame
+/// (t1, t2, n) at p and the height function h(u, v) = a u² + b uv + c v² + d u + e v + f is
+/// fitted by least squares (f64, coordinates scaled by the neighbourhood radius). The
+/// principal curvatures are the eigenvalues of the shape operator I⁻¹ II of that graph at the
+/// origin (first fundamental form I from d, e; second from a, b, c), so a tilted normal is
+/// corrected rather than mistaken for curvature. k1 >= k2, signs as in the module docs (the
+/// cloud's normals decide the sign). e1 and e2 are the principal directions projected onto the
+/// plane orthogonal to n, with e2 = n × e1 (so e1, e2, n is right-handed).
+///
+/// # Errors
+/// [`Error::InvalidInput`] if the cloud has no normals or the neighbourhood is too small
+/// (fewer than 6 points) or a non-positive radius.
+pub fn estimate_curvatures(cloud: &mut PointCloud, opts: &CurvatureOptions) -> Result<CurvatureReport, Error> {
+    let nb = resolve(opts.neighborhood, AUTO_CURVATURE_K, 6, "curvature")?;
+    let Some(normals) = cloud.normals() else {
+        return Err(Error::InvalidInput(
+            "curvature estimation needs normals: the cloud has none (call estimate_normals first)".into(),
+        ));
+    };
+    let tree = KdTree::new(cloud.positions());
+    let spec = PassSpec { normals: None, curvatures: Some(nb) };
+    let out = surface_pass(cloud.positions(), &tree, &spec, Some(normals));
+    let report = out.curvature_report(cloud.positions(), &tree, nb);
+    cloud.set_curvatures(Some(out.curvatures))?;
+    Ok(report)
+}
+
+/// [`estimate_normals`](crate::preprocess::estimate_normals) and [`estimate_curvatures`] in one
+/// pass that shares the neighbour search: when both neighbourhoods are counts (or both radii),
+/// the larger one is searched once and the normals use its nearest part.
+///
+/// # Errors
+/// As for the two functions.
+pub fn estimate_normals_and_curvatures(
+    cloud: &mut PointCloud,
+    normal_opts: &NormalOptions,
+    curvature_opts: &CurvatureOptions,
+) -> Result<(NormalReport, CurvatureReport), Error> {
+    let nn = resolve(normal_opts.neighborhood, AUTO_NORMAL_K, 3, "normal")?;
+    let nc = resolve(curvature_opts.neighborhood, AUTO_CURVATURE_K, 6, "curvature")?;
+    let orient = resolve_orientation_for(cloud, normal_opts.orientation)?;
+    let tree = KdTree::new(cloud.positions());
+    let spec = PassSpec { normals: Some((nn, orient)), curvatures: Some(nc) };
+    let out = surface_pass(cloud.positions(), &tree, &spec, None);
+    let nrep = out.normal_report(nn);
+    let crep = out.curvature_report(cloud.positions(), &tree, nc);
+    cloud.set_normals(Some(out.normals))?;
+    cloud.set_curvatures(Some(out.curvatures))?;
+    Ok((nrep, crep))
+}
+
+/// What a [`surface_pass`] computes.
+pub(crate) struct PassSpec {
+    /// Estimate normals from this neighbourhood, oriented so.
+    pub normals: Option<(ResolvedNeighborhood, Orient)>,
+    /// Fit curvatures on this neighbourhood (with the estimated normals, or the given ones).
+    pub curvatures: Option<ResolvedNeighborhood>,
+}
+
+/// Per-point results of a [`surface_pass`], in the cloud's order.
+pub(crate) struct PassOut {
+    pub normals: Vec<Vec3>,
+    normal_radius: Vec<f32>,
+    variation: Vec<f32>,
+    normal_ok: Vec<bool>,
+    pub curvatures: Vec<Curvature>,
+    curv_radius: Vec<f32>,
+    residual: Vec<f32>,
+    curv_ok: Vec<bool>,
+}
+
+#[derive(Clone, Copy, Default)]
+struct PointOut {
+    normal: Vec3,
+    normal_radius: f32,
+    variation: f32,
+    normal_ok: bool,
+    curv: Curvature,
+    curv_radius: f32,
+    residual: f32,
+    curv_ok: bool,
+}
+
+fn query(tree: &KdTree, p: Vec3, nb: ResolvedNeighborhood) -> Vec<Neighbor> {
+    match nb {
+        ResolvedNeighborhood::Knn(k) => tree.knn(p, k),
+        ResolvedNeighborhood::Radius(r) => tree.within_radius(p, r),
+    }
+}
+
+/// The part of a nearest-first neighbour list that `nb` selects.
+fn prefix(all: &[Neighbor], nb: ResolvedNeighborhood) -> &[Neighbor] {
+    match nb {
+        ResolvedNeighborhood::Knn(k) => &all[..k.min(all.len())],
+        ResolvedNeighborhood::Radius(r) => &all[..all.partition_point(|b| b.dist2 <= r * r)],
+    }
+}
+
+/// One search covering both neighbourhoods, if they are of the same kind.
+fn shared(a: ResolvedNeighborhood, b: ResolvedNeighborhood) -> Option<ResolvedNeighborhood> {
+    use ResolvedNeighborhood::*;
+    match (a, b) {
+        (Knn(x), Knn(y)) => Some(Knn(x.max(y))),
+        (Radius(x), Radius(y)) => Some(Radius(x.max(y))),
+        _ => None,
+    }
+}
+
+/// Runs the per-point estimation. Points are visited in Z-order of the cloud (neighbouring
+/// queries touch the same tree leaves and positions, which roughly halves the search time on
+/// an unsorted scan) and the results are put back in the cloud's order. Every point's result
+/// depends only on its own neighbourhood, so the output does not depend on the thread count.
+pub(crate) fn surface_pass(pts: &[Vec3], tree: &KdTree, spec: &PassSpec, given: Option<&[Vec3]>) -> PassOut {
+    let n = pts.len();
+    let extent = bounds_diagonal(pts);
+    let order = morton_order(pts, (extent / 1024.0).max(f32::MIN_POSITIVE));
+    let common = match (spec.normals, spec.curvatures) {
+        (Some((a, _)), Some(b)) => shared(a, b),
+        (Some((a, _)), None) => Some(a),
+        (None, Some(b)) => Some(b),
+        (None, None) => None,
+    };
+    let results: Vec<PointOut> = order
+        .par_iter()
+        .with_min_len(256)
+        .map(|&i| {
+            let p = pts[i];
+            let all = common.map(|q| query(tree, p, q));
+            let mut o = PointOut::default();
+            let mut normal = given.map(|g| g[i].as_dvec3());
+            if let Some((nn, orient)) = spec.normals {
+                let own;
+                let nb = match &all {
+                    Some(v) => prefix(v, nn),
+                    None => {
+                        own = query(tree, p, nn);
+                        &own[..]
+                    }
+                };
+                o.normal_radius = nb.last().map_or(0.0, |b| b.dist2.sqrt());
+                match pca_normal(pts, p, nb) {
+                    Some((nrm, var)) => {
+                        let nrm = orient.apply(p, nrm);
+                        o.normal = nrm.as_vec3();
+                        o.variation = var as f32;
+                        o.normal_ok = true;
+                        normal = Some(nrm);
+                    }
+                    None => {
+                        o.normal = orient.fallback(p);
+                        normal = None;
+                    }
+                }
+            }
+            if let Some(nc) = spec.curvatures {
+                let own;
+                let nb = match &all {
+                    Some(v) => prefix(v, nc),
+                    None => {
+                        own = query(tree, p, nc);
+                        &own[..]
+                    }
+                };
+                o.curv_radius = nb.last().map_or(0.0, |b| b.dist2.sqrt());
+                let nrm = normal.and_then(|v| v.try_normalize());
+                match nrm.and_then(|nrm| fit_quadric(pts, p, nrm, nb)) {
+                    Some((c, res)) => {
+                        o.curv = c;
+                        o.residual = res as f32;
+                        o.curv_ok = true;
+                    }
+                    None => o.curv = flat_frame(nrm.unwrap_or(DVec3::Z)),
+                }
+            }
+            o
+        })
+        .collect();
+    let mut full = vec![PointOut::default(); n];
+    for (j, &i) in order.iter().enumerate() {
+        full[i] = results[j];
+    }
+    PassOut {
+        normals: full.iter().map(|o| o.normal).collect(),
+        normal_radius: full.iter().map(|o| o.normal_radius).collect(),
+        variation: full.iter().map(|o| o.variation).collect(),
+        normal_ok: full.iter().map(|o| o.normal_ok).collect(),
+        curvatures: full.iter().map(|o| o.curv).collect(),
+        curv_radius: full.iter().map(|o| o.curv_radius).collect(),
+        residual: full.iter().map(|o| o.residual).collect(),
+        curv_ok: full.iter().map(|o| o.curv_ok).collect(),
+    }
+}
+
+fn bounds_diagonal(pts: &[Vec3]) -> f32 {
+    let Some(first) = pts.first() else {
+        return 0.0;
+    };
+    let (lo, hi) = pts.iter().fold((*first, *first), |(lo, hi), p| (lo.min(*p), hi.max(*p)));
+    (hi - lo).length()
+}
+
+/// Median of the values whose flag is set (0 if none).
+fn median_where(v: &[f32], ok: &[bool]) -> f32 {
+    let mut w: Vec<f32> = v.iter().zip(ok).filter(|(_, &k)| k).map(|(x, _)| *x).collect();
+    median(&mut w)
+}
+
+fn median(w: &mut [f32]) -> f32 {
+    if w.is_empty() {
+        return 0.0;
+    }
+    let mid = w.len() / 2;
+    *w.select_nth_unstable_by(mid, f32::total_cmp).1
+}
+
+impl PassOut {
+    pub(crate) fn normal_report(&self, nb: ResolvedNeighborhood) -> NormalReport {
+        let all = vec![true; self.normal_radius.len()];
+        NormalReport {
+            neighborhood: nb,
+            median_radius: median_where(&self.normal_radius, &all),
+            median_surface_variation: median_where(&self.variation, &self.normal_ok),
+            degenerate: self.normal_ok.iter().filter(|&&k| !k).count(),
+        }
+    }
+
+    pub(crate) fn curvature_report(&self, pts: &[Vec3], tree: &KdTree, nb: ResolvedNeighborhood) -> CurvatureReport {
+        let ok = &self.curv_ok;
+        let abs1: Vec<f32> = self.curvatures.iter().map(|c| c.k1.abs()).collect();
+        let abs2: Vec<f32> = self.curvatures.iter().map(|c| c.k2.abs()).collect();
+        let (m1, m2) = (median_where(&abs1, ok), median_where(&abs2, ok));
+        let all = vec![true; ok.len()];
+        let stride = pts.len().div_ceil(STABILITY_SAMPLES).max(1);
+        let mut dev: Vec<f32> = (0..pts.len())
+            .into_par_iter()
+            .step_by(stride)
+            .filter(|&i| ok[i])
+            .filter_map(|i| {
+                let nbrs = query(tree, pts[i], nb);
+                let (mut a, mut b): (Vec<f32>, Vec<f32>) = nbrs
+                    .iter()
+                    .filter(|x| x.index != i && ok[x.index])
+                    .map(|x| (self.curvatures[x.index].k1, self.curvatures[x.index].k2))
+                    .unzip();
+                if a.len() < 2 {
+                    return None;
+                }
+                let c = self.curvatures[i];
+                Some(((c.k1 - median(&mut a)).abs() + (c.k2 - median(&mut b)).abs()) / 2.0)
+            })
+            .collect();
+        let samples = dev.len();
+        let md = median(&mut dev);
+        let extent = bounds_diagonal(pts);
+        let floor = if extent > 0.0 { 1.0 / extent } else { 1.0 };
+        CurvatureReport {
+            neighborhood: nb,
+            median_radius: median_where(&self.curv_radius, &all),
+            median_abs_k1: m1,
+            median_abs_k2: m2,
+            median_residual_rms: median_where(&self.residual, ok),
+            median_deviation: md,
+            stability: md / ((m1 + m2) / 2.0 + floor),
+            stability_samples: samples,
+            degenerate: ok.iter().filter(|&&k| !k).count(),
+        }
+    }
+}
+
+/// The right-handed tangent frame (t1, t2 = n × t1) of a unit normal, chosen deterministically.
+fn tangent_frame(n: DVec3) -> (DVec3, DVec3) {
+    let t1 = n.any_orthonormal_vector();
+    (t1, n.cross(t1))
+}
+
+/// Zero curvatures in some tangent frame of `n` (for points whose fit failed).
+fn flat_frame(n: DVec3) -> Curvature {
+    let (t1, t2) = tangent_frame(n);
+    Curvature { k1: 0.0, k2: 0.0, e1: t1.as_vec3().to_array(), e2: t2.as_vec3().to_array() }
+}
+
+/// Fits h(u, v) = a u² + b uv + c v² + d u + e v + f to the neighbourhood of `p` in the frame of
+/// the unit normal `n`; returns the curvature frame and the RMS height residual, or `None` if
+/// the neighbourhood has fewer than 6 points or does not determine the quadric.
+fn fit_quadric(pts: &[Vec3], p: Vec3, n: DVec3, nb: &[Neighbor]) -> Option<(Curvature, f64)> {
+    let m = nb.len();
+    if m < 6 {
+        return None;
+    }
+    let rho = nb.iter().map(|b| b.dist2).fold(0.0f32, f32::max).sqrt() as f64;
+    if !(rho > 0.0) {
+        return None;
+    }
+    // Coordinates scaled by 1/ρ: the normal equations then have entries of order one whatever
+    // the units, which keeps the 6x6 solve well conditioned.
+    let s = 1.0 / rho;
+    let (t1, t2) = tangent_frame(n);
+    let mut ata = [[0.0f64; 6]; 6];
+    let mut atb = [0.0f64; 6];
+    let mut rows: [([f64; 6], f64); 64] = [([0.0; 6], 0.0); 64];
+    let row_of = |b: &Neighbor| {
+        let d = (pts[b.index] - p).as_dvec3() * s;
+        let (u, v, h) = (d.dot(t1), d.dot(t2), d.dot(n));
+        ([u * u, u * v, v * v, u, v, 1.0], h)
+    };
+    for (k, b) in nb.iter().enumerate() {
+        let (phi, h) = row_of(b);
+        if k < rows.len() {
+            rows[k] = (phi, h);
+        }
+        for r in 0..6 {
+            atb[r] += phi[r] * h;
+            for c in r..6 {
+                ata[r][c] += phi[r] * phi[c];
+            }
+        }
+    }
+    let x = solve_spd6(ata, atb)?;
+    // Residual: recompute rows beyond the cached 64 (large radius neighbourhoods).
+    let mut ss = 0.0;
+    for (k, b) in nb.iter().enumerate() {
+        let (phi, h) = if k < rows.len() { rows[k] } else { row_of(b) };
+        let r = h - (0..6).map(|j| phi[j] * x[j]).sum::<f64>();
+        ss += r * r;
+    }
+    let residual = (ss / m as f64).sqrt() * rho;
+    let (a, b, c, d, e) = (x[0] * s, x[1] * s, x[2] * s, x[3], x[4]);
+    // Shape operator S = I⁻¹ II of the graph at (0, 0), in the (x_u, x_v) basis.
+    let (ee, ff, gg) = (1.0 + d * d, d * e, 1.0 + e * e);
+    let w = (1.0 + d * d + e * e).sqrt();
+    let (l, mm, nn) = (2.0 * a / w, b / w, 2.0 * c / w);
+    let det_i = ee * gg - ff * ff;
+    let s11 = (gg * l - ff * mm) / det_i;
+    let s12 = (gg * mm - ff * nn) / det_i;
+    let s21 = (ee * mm - ff * l) / det_i;
+    let s22 = (ee * nn - ff * mm) / det_i;
+    let half_tr = (s11 + s22) / 2.0;
+    let disc = (half_tr * half_tr - (s11 * s22 - s12 * s21)).max(0.0).sqrt();
+    let (k1, k2) = (half_tr + disc, half_tr - disc);
+    // Eigenvector of k1 from whichever row of S - k1 I is better conditioned.
+    let va = (s12, k1 - s11);
+    let vb = (k1 - s22, s21);
+    let v = if va.0 * va.0 + va.1 * va.1 >= vb.0 * vb.0 + vb.1 * vb.1 { va } else { vb };
+    // x_u = t1 + d n, x_v = t2 + e n; projected onto the plane orthogonal to n.
+    let e1 = (t1 * v.0 + t2 * v.1).try_normalize().unwrap_or(t1);
+    let e2 = n.cross(e1);
+    if !(k1.is_finite() && k2.is_finite()) {
+        return None;
+    }
+    let curv = Curvature {
+        k1: k1 as f32,
+        k2: k2 as f32,
+        e1: e1.as_vec3().to_array(),
+        e2: e2.as_vec3().to_array(),
+    };
+    Some((curv, residual))
+}
+
+/// Solves A x = b for a symmetric positive definite 6x6 A (upper triangle given) by Cholesky;
+/// `None` if A is (numerically) singular.
+fn solve_spd6(a: [[f64; 6]; 6], b: [f64; 6]) -> Option<[f64; 6]> {
+    let mut l = [[0.0f64; 6]; 6];
+    let max_diag = (0..6).map(|i| a[i][i]).fold(0.0, f64::max);
+    for j in 0..6 {
+        let mut d = a[j][j];
+        for k in 0..j {
+            d -= l[j][k] * l[j][k];
+        }
+        if !(d > 1e-12 * max_diag) {
+            return None;
+        }
+        let dj = d.sqrt();
+        l[j][j] = dj;
+        for i in j + 1..6 {
+            let mut v = a[j][i];
+            for k in 0..j {
+                v -= l[i][k] * l[j][k];
+            }
+            l[i][j] = v / dj;
+        }
+    }
+    let mut y = [0.0f64; 6];
+    for i in 0..6 {
+        let mut v = b[i];
+        for k in 0..i {
+            v -= l[i][k] * y[k];
+        }
+        y[i] = v / l[i][i];
+    }
+    let mut x = [0.0f64; 6];
+    for i in (0..6).rev() {
+        let mut v = y[i];
+        for k in i + 1..6 {
+            v -= l[k][i] * x[k];
+        }
+        x[i] = v / l[i][i];
+    }
+    Some(x)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cholesky_solves_a_known_system() {
+        // A = Mᵀ M for a fixed well-conditioned M; check A x = b.
+        let mut a = [[0.0; 6]; 6];
+        for i in 0..6 {
+            for j in 0..6 {
+                a[i][j] = (0..6).map(|k| ((k * 7 + i * 3) % 5) as f64 * ((k * 7 + j * 3) % 5) as f64).sum::<f64>()
+                    + if i == j { 1.0 } else { 0.0 };
+            }
+        }
+        let b = [1.0, -2.0, 0.5, 3.0, 0.0, -1.0];
+        let x = solve_spd6(a, b).unwrap();
+        for i in 0..6 {
+            let r: f64 = (0..6).map(|j| a[i][j] * x[j]).sum();
+            assert!((r - b[i]).abs() < 1e-9, "{r} vs {}", b[i]);
+        }
+        let mut sing = [[0.0; 6]; 6];
+        sing[0][0] = 1.0;
+        assert!(solve_spd6(sing, b).is_none());
+    }
+}
