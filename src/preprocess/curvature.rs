@@ -223,7 +223,9 @@ pub(crate) fn surface_pass(pts: &[Vec3], tree: &KdTree, spec: &PassSpec, given: 
                         o.normal = nrm.as_vec3();
                         o.variation = var as f32;
                         o.normal_ok = true;
-                        normal = Some(nrm);
+                        // Curvatures use the stored (f32) normal, so that this combined pass
+                        // and two separate passes give identical results.
+                        normal = Some(o.normal.as_dvec3());
                     }
                     None => {
                         o.normal = orient.fallback(p);
