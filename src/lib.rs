@@ -23,5 +23,5 @@ pub use cloud::{Attribute, Curvature, FiniteReport, PointCloud};
 pub use error::{Error, Result};
 pub use field::SquaredDistanceField;
 pub use metric::{Metric, RobustKernel};
-pub use registration::{register_with, Registration, RegistrationOptions, StopReason};
+pub use registration::{register, register_with, Registration, RegistrationOptions, StopReason};
 pub use solver::DofMask;

@@ -42,11 +42,13 @@ pub struct RegistrationOptions {
     /// Maximum correspondence distance of the last stage; `None`: 3 target point spacings.
     pub max_distance: Option<f64>,
     /// Maximum correspondence distance of the first stage; `None`: a tenth of the target's
-    /// bounding-box diagonal (at least the last stage's).
+    /// bounding-box diagonal or 30 point spacings, whichever is smaller (at least the last
+    /// stage's).
     pub initial_max_distance: Option<f64>,
     /// Ratio between successive stages' distances (> 1).
     pub stage_ratio: f64,
-    /// Cell size of the finest field; `None`: the target's point spacing.
+    /// Cell size of the finest field; `None`: twice the target's point spacing. (The cell only
+    /// picks where the descent to the nearest sample starts, so it need not be finer.)
     pub cell: Option<f64>,
     /// Iteration cap per stage.
     pub max_iterations: usize,
@@ -296,7 +298,7 @@ pub fn register_with(
     let first = opts
         .initial_max_distance
         .unwrap_or((0.1 * extent).max(last));
-    let fine_cell = opts.cell.unwrap_or(spacing);
+    let fine_cell = opts.cell.unwrap_or(2.0 * spacing);
     let stages = schedule(first, last, opts.stage_ratio);
 
     // Data frame: source working coordinates minus the source centroid.
@@ -457,6 +459,59 @@ pub fn register_with(
         backend: backend.report(),
         metric: opts.metric,
     })
+}
+
+/// Estimates what `metric` needs on the target and is missing: normals (oriented toward the
+/// cloud's recorded viewpoint when it has one; the quadric form does not depend on their sign)
+/// and principal curvatures. Returns the milliseconds spent.
+pub fn prepare_target(target: &mut PointCloud, metric: Metric) -> Result<f64, Error> {
+    use crate::preprocess::{
+        estimate_curvatures, estimate_normals_and_curvatures, CurvatureOptions, NormalOptions, Orientation,
+    };
+    let t = Instant::now();
+    let normals = NormalOptions {
+        orientation: if target.viewpoint().is_some() { Orientation::FileViewpoint } else { Orientation::None },
+        ..Default::default()
+    };
+    match metric {
+        Metric::Point => {}
+        Metric::Plane if target.normals().is_none() => {
+            crate::preprocess::estimate_normals(target, &normals)?;
+        }
+        Metric::Quadric if target.normals().is_none() => {
+            estimate_normals_and_curvatures(target, &normals, &CurvatureOptions::default())?;
+        }
+        Metric::Quadric if target.curvatures().is_none() => {
+            estimate_curvatures(target, &CurvatureOptions::default())?;
+        }
+        _ => {}
+    }
+    Ok(t.elapsed().as_secs_f64() * 1e3)
+}
+
+/// Registers `source` to `target` on the CPU backend, first estimating the target normals and
+/// curvatures the metric needs. For the GPU or a bounded thread count, build a backend and call
+/// [`register_with`].
+///
+/// # Example
+/// ```
+/// use d2reg::{register, se3, synthetic, Metric, RegistrationOptions};
+/// let target = synthetic::model(60);
+/// let motion = se3::exp(&nalgebra::Vector6::new(0.05, 0.0, 0.02, 0.03, 0.0, 0.0));
+/// let source = synthetic::scan(3000, -0.5, 0.0, &motion, 1);
+/// let r = register(&source, &target, &RegistrationOptions { metric: Metric::Plane, ..Default::default() })?;
+/// let (rot, trans) = se3::distance(&r.transform, &motion.inverse());
+/// assert!(r.converged && rot < 1e-3 && trans < 1e-3);
+/// # Ok::<(), d2reg::Error>(())
+/// ```
+pub fn register(source: &PointCloud, target: &PointCloud, opts: &RegistrationOptions) -> Result<Registration, Error> {
+    let mut backend = crate::cpu::CpuBackend::new(None)?;
+    let mut target = target.clone();
+    let pre = prepare_target(&mut target, opts.metric)?;
+    let mut r = register_with(&mut backend, source, &target, opts)?;
+    r.timings.preprocess += pre;
+    r.timings.total += pre;
+    Ok(r)
 }
 
 /// Robust scale from residual norms: 1.4826 × their median (the MAD about zero).

@@ -1,6 +1,8 @@
 //! The `d2reg` command line: `info`, `register`, `demo`.
 
+mod demo;
 mod info;
+mod register;
 
 use std::process::ExitCode;
 
@@ -18,6 +20,10 @@ struct Cli {
 enum Command {
     /// Print a point cloud file's format, point count, fields, bounds and spacing.
     Info(info::InfoArgs),
+    /// Register SOURCE to TARGET and print T_target_source.
+    Register(register::RegisterArgs),
+    /// Register a built-in partial, noisy scan of a curved surface with each metric (no files).
+    Demo(demo::DemoArgs),
 }
 
 fn main() -> ExitCode {
@@ -25,6 +31,8 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Info(args) => info::run(&args),
+        Command::Register(args) => register::run(&args),
+        Command::Demo(args) => demo::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,218 @@
+//! `d2reg register SOURCE TARGET ...`
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use d2reg::cpu::CpuBackend;
+use d2reg::io::{self, PcdEncoding};
+use d2reg::preprocess::{remove_zeros, voxel_downsample};
+use d2reg::registration::prepare_target;
+use d2reg::{se3, BackendChoice, Error, Metric, PointCloud, Registration, RegistrationOptions};
+use serde_json::json;
+
+/// Arguments of `d2reg register`.
+#[derive(clap::Args)]
+pub struct RegisterArgs {
+    /// The data cloud, moved onto the target.
+    pub source: PathBuf,
+    /// The model cloud.
+    pub target: PathBuf,
+    /// Initial T_target_source: a 4x4 text matrix.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    /// Error metric.
+    #[arg(long, default_value = "quadric")]
+    pub metric: Metric,
+    /// Backend: auto (GPU if present, else CPU), cpu or gpu.
+    #[arg(long, default_value = "auto")]
+    pub backend: BackendChoice,
+    /// Voxel size to downsample both clouds first.
+    #[arg(long)]
+    pub voxel: Option<f64>,
+    /// Maximum correspondence distance of the last stage (default: 3 target point spacings).
+    #[arg(long)]
+    pub max_distance: Option<f64>,
+    /// Iteration cap per stage.
+    #[arg(long, default_value_t = 50)]
+    pub max_iterations: usize,
+    /// CPU threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Write the result as JSON to this file, or `-` for standard output.
+    #[arg(long)]
+    pub json: Option<String>,
+    /// Write the source, moved into the target frame, to this cloud file (.ply or .pcd).
+    #[arg(long)]
+    pub output: Option<PathBuf>,
+    /// Keep points at exactly (0, 0, 0) (LiDAR drivers mark invalid returns so; dropped by default).
+    #[arg(long)]
+    pub keep_zeros: bool,
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+fn same_file(a: &Path, b: &Path) -> bool {
+    match (a.canonicalize(), b.canonicalize()) {
+        (Ok(x), Ok(y)) => x == y,
+        _ => a == b,
+    }
+}
+
+pub fn run(args: &RegisterArgs) -> Result<(), Error> {
+    let t_total = Instant::now();
+    if let Some(out) = &args.output {
+        for input in [&args.source, &args.target] {
+            if same_file(out, input) {
+                return Err(Error::InvalidInput(format!(
+                    "--output {} is an input file; refusing to overwrite it",
+                    out.display()
+                )));
+            }
+        }
+    }
+    if let Some(v) = args.voxel {
+        if !(v > 0.0 && v.is_finite()) {
+            return Err(Error::InvalidInput(format!("--voxel must be positive, got {v}")));
+        }
+    }
+    if let Some(d) = args.max_distance {
+        if !(d > 0.0 && d.is_finite()) {
+            return Err(Error::InvalidInput(format!("--max-distance must be positive, got {d}")));
+        }
+    }
+    let initial = match &args.init {
+        None => nalgebra::Isometry3::identity(),
+        Some(p) => {
+            let m = io::read_matrix4(p)?;
+            se3::from_matrix(&m, 1e-4).map_err(|e| Error::InvalidInput(format!("--init {}: {e}", p.display())))?
+        }
+    };
+    let pool = match args.threads {
+        Some(0) => return Err(Error::InvalidInput("--threads must be at least 1".into())),
+        Some(n) => Some(
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(n)
+                .build()
+                .map_err(|e| Error::InvalidInput(format!("cannot start {n} threads: {e}")))?,
+        ),
+        None => None,
+    };
+    let work = || -> Result<(Registration, PointCloud, f64, f64), Error> {
+        eprintln!("loading {} and {}", args.source.display(), args.target.display());
+        let t = Instant::now();
+        let source_full = io::read(&args.source)?.cloud;
+        let target = io::read(&args.target)?.cloud;
+        let load = ms(t);
+        let t = Instant::now();
+        let (mut source, mut target) = if args.keep_zeros {
+            (source_full.clone(), target)
+        } else {
+            (remove_zeros(&source_full).0, remove_zeros(&target).0)
+        };
+        if let Some(v) = args.voxel {
+            source = voxel_downsample(&source, v)?;
+            target = voxel_downsample(&target, v)?;
+        }
+        eprintln!("preprocessing: {} source and {} target points; estimating target {}", source.len(), target.len(),
+            if args.metric == Metric::Point { "nothing" } else { "normals and curvatures" });
+        prepare_target(&mut target, args.metric)?;
+        let pre = ms(t);
+        let opts = RegistrationOptions {
+            metric: args.metric,
+            initial,
+            max_distance: args.max_distance,
+            max_iterations: args.max_iterations,
+            ..Default::default()
+        };
+        eprintln!("registering ({} metric)", args.metric);
+        let mut backend = make_backend(args.backend, args.threads)?;
+        let r = d2reg::register_with(backend.as_mut(), &source, &target, &opts)?;
+        Ok((r, source_full, load, pre))
+    };
+    let (mut r, source_full, load, pre) = match &pool {
+        Some(p) => p.install(work)?,
+        None => work()?,
+    };
+    r.timings.preprocess += pre;
+    let total = ms(t_total);
+
+    if let Some(out) = &args.output {
+        let moved = source_full.transformed(&r.transform);
+        match out.extension().and_then(|e| e.to_str()) {
+            Some("pcd") => io::write_pcd(out, &moved, PcdEncoding::Binary)?,
+            Some("ply") => io::write_ply(out, &moved)?,
+            _ => {
+                return Err(Error::InvalidInput(format!(
+                    "--output {}: unknown extension (expected .ply or .pcd)",
+                    out.display()
+                )))
+            }
+        }
+    }
+    let m = se3::to_matrix(&r.transform);
+    let doc = json!({
+        "transform": m,
+        "converged": r.converged,
+        "reason": r.reason,
+        "iterations": r.iterations,
+        "hit_iteration_cap": r.hit_iteration_cap,
+        "fitness": r.fitness,
+        "rmse": r.rmse,
+        "metric": r.metric,
+        "backend": r.backend,
+        "stages": r.stages,
+        "degeneracy": r.degeneracy,
+        "information": r.information.row_iter().map(|row| row.iter().copied().collect::<Vec<f64>>()).collect::<Vec<_>>(),
+        "history": r.history,
+        "timings_ms": {
+            "load": load,
+            "preprocess": r.timings.preprocess,
+            "field": r.timings.field,
+            "register": r.timings.register,
+            "total": total,
+        },
+    });
+    let text = serde_json::to_string_pretty(&doc).map_err(|e| Error::InvalidInput(e.to_string()))?;
+    match args.json.as_deref() {
+        Some("-") => println!("{text}"),
+        Some(path) => std::fs::write(path, text + "\n")
+            .map_err(|e| Error::InvalidInput(format!("cannot write --json {path}: {e}")))?,
+        None => {}
+    }
+    if args.json.as_deref() != Some("-") {
+        println!("T_target_source:");
+        for row in &m {
+            println!("  {:>12.8} {:>12.8} {:>12.8} {:>14.8}", row[0], row[1], row[2], row[3]);
+        }
+        let (rot, tr) = se3::magnitude(&r.transform);
+        println!("motion: {:.4} deg, {:.5} units", rot.to_degrees(), tr);
+        println!(
+            "converged: {} ({:?}), iterations: {}, fitness: {:.4}, inlier rmse: {:.6}",
+            r.converged, r.reason, r.iterations, r.fitness, r.rmse
+        );
+        println!("condition of H: {:.3e}, weak directions: {}", r.degeneracy.condition, r.degeneracy.weak_directions.len());
+        println!(
+            "backend: {}{}",
+            r.backend.kind,
+            r.backend.adapter.as_deref().map(|a| format!(" ({a})")).unwrap_or_default()
+        );
+        if let Some(f) = &r.backend.fallback {
+            println!("  fell back to the CPU: {f}");
+        }
+        println!(
+            "timings ms: load {:.1}, preprocess {:.1}, field {:.1}, register {:.1}, total {:.1}",
+            load, r.timings.preprocess, r.timings.field, r.timings.register, total
+        );
+    }
+    Ok(())
+}
+
+/// The backend for `--backend`. (The GPU backend is wired in once it lands.)
+fn make_backend(choice: BackendChoice, threads: Option<usize>) -> Result<Box<dyn d2reg::Backend>, Error> {
+    match choice {
+        BackendChoice::Cpu | BackendChoice::Auto => Ok(Box::new(CpuBackend::new(threads)?)),
+        BackendChoice::Gpu => Err(Error::Gpu(d2reg::gpu::GpuError::NoAdapter("the GPU backend is not available in this build".into()))),
+    }
+}

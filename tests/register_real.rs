@@ -1,0 +1,98 @@
+//! Registration on the real scans in `../shared/data` against their ground-truth poses.
+
+use std::path::PathBuf;
+
+use d2reg::cpu::CpuBackend;
+use d2reg::preprocess::{remove_zeros, voxel_downsample};
+use d2reg::registration::prepare_target;
+use d2reg::{io, register_with, se3, Metric, PointCloud, RegistrationOptions};
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector6};
+
+fn data(rel: &str) -> PathBuf {
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data")).join(rel)
+}
+
+fn load(rel: &str) -> PointCloud {
+    io::read(&data(rel)).unwrap_or_else(|e| panic!("{e}")).cloud
+}
+
+/// `T_common_scan` from `bun.conf`: p_common = R p_scan + t with R the rotation of the
+/// quaternion (−qx, −qy, −qz, qw) (see the data README).
+fn bunny_pose(name: &str) -> Isometry3<f64> {
+    let conf = std::fs::read_to_string(data("stanford_bunny/bun.conf")).unwrap();
+    let line = conf.lines().find(|l| l.starts_with("bmesh") && l.contains(name)).unwrap();
+    let v: Vec<f64> = line.split_whitespace().skip(2).map(|t| t.parse().unwrap()).collect();
+    let q = UnitQuaternion::from_quaternion(Quaternion::new(v[6], -v[3], -v[4], -v[5]));
+    Isometry3::from_parts(Translation3::new(v[0], v[1], v[2]), q)
+}
+
+fn bunny_truth(source: &str) -> Isometry3<f64> {
+    bunny_pose("bun000.ply").inverse() * bunny_pose(source)
+}
+
+/// Starts around the truth: identity-free perturbations of a few degrees and millimetres.
+fn perturbed_starts(truth: &Isometry3<f64>, angle_deg: f64, trans: f64) -> Vec<Isometry3<f64>> {
+    let a = angle_deg.to_radians();
+    [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.577, -0.577, 0.577]]
+        .iter()
+        .enumerate()
+        .map(|(i, ax)| {
+            let s = if i % 2 == 0 { 1.0 } else { -1.0 };
+            se3::exp(&Vector6::new(ax[0] * a * s, ax[1] * a * s, ax[2] * a * s, trans * s, -trans, trans * 0.5)) * truth
+        })
+        .collect()
+}
+
+fn check_bunny(source: &str) {
+    let src = load(&format!("stanford_bunny/{source}"));
+    let mut tgt = load("stanford_bunny/bun000.ply");
+    prepare_target(&mut tgt, Metric::Quadric).unwrap();
+    let truth = bunny_truth(source);
+    let mut starts = vec![Isometry3::identity()];
+    starts.extend(perturbed_starts(&truth, 5.0, 0.005));
+    for metric in [Metric::Plane, Metric::Quadric] {
+        for (k, init) in starts.iter().enumerate() {
+            let mut be = CpuBackend::new(None).unwrap();
+            let opts = RegistrationOptions { metric, initial: *init, ..Default::default() };
+            let r = register_with(&mut be, &src, &tgt, &opts).unwrap();
+            let (dr, dt) = se3::distance(&r.transform, &truth);
+            eprintln!("{source} {metric} start {k}: {:.3}° {:.3} mm, {} iterations", dr.to_degrees(), dt * 1e3, r.iterations);
+            assert!(r.converged, "{source} {metric} start {k}: {:?}", r.reason);
+            assert!(dr.to_degrees() < 0.25 && dt < 0.5e-3, "{source} {metric} start {k}: {:.3}° {:.3} mm", dr.to_degrees(), dt * 1e3);
+        }
+    }
+}
+
+#[test]
+fn bun045_lands_on_bun000() {
+    check_bunny("bun045.ply");
+}
+
+#[test]
+fn bun315_lands_on_bun000() {
+    check_bunny("bun315.ply");
+}
+
+fn lidar_truth() -> Isometry3<f64> {
+    se3::from_matrix(&io::read_matrix4(&data("small_gicp/T_target_source.txt")).unwrap(), 1e-4).unwrap()
+}
+
+#[test]
+fn lidar_pair_lands_within_0_3_degrees_and_5_cm() {
+    let src = voxel_downsample(&remove_zeros(&load("small_gicp/source.ply")).0, 0.1).unwrap();
+    let mut tgt = voxel_downsample(&remove_zeros(&load("small_gicp/target.ply")).0, 0.1).unwrap();
+    prepare_target(&mut tgt, Metric::Quadric).unwrap();
+    let truth = lidar_truth();
+    let mut starts = vec![Isometry3::identity()];
+    starts.extend(perturbed_starts(&truth, 2.0, 0.2));
+    for metric in [Metric::Plane, Metric::Quadric] {
+        for (k, init) in starts.iter().enumerate() {
+            let mut be = CpuBackend::new(None).unwrap();
+            let opts = RegistrationOptions { metric, initial: *init, ..Default::default() };
+            let r = register_with(&mut be, &src, &tgt, &opts).unwrap();
+            let (dr, dt) = se3::distance(&r.transform, &truth);
+            eprintln!("lidar {metric} start {k}: {:.3}° {:.3} m, {} iterations", dr.to_degrees(), dt, r.iterations);
+            assert!(dr.to_degrees() < 0.3 && dt < 0.05, "lidar {metric} start {k}: {:.3}° {:.3} m", dr.to_degrees(), dt);
+        }
+    }
+}
