@@ -22,20 +22,39 @@ fn load(rel: &str) -> PointCloud {
 }
 
 fn pool(n: usize) -> rayon::ThreadPool {
-    rayon::ThreadPoolBuilder::new().num_threads(n).build().expect("thread pool")
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(n)
+        .build()
+        .expect("thread pool")
 }
 
 fn bench_field(c: &mut Criterion) {
     let mut g = c.benchmark_group("field_build");
-    for (name, rel) in [("bunny_bun000", "stanford_bunny/bun000.ply"), ("lidar_target", "small_gicp/target.ply")] {
+    for (name, rel) in [
+        ("bunny_bun000", "stanford_bunny/bun000.ply"),
+        ("lidar_target", "small_gicp/target.ply"),
+    ] {
         let mut t = load(rel);
         prepare_target(&mut t, Metric::Quadric).expect("normals");
         let model = Arc::new(Model::from_cloud(&t).expect("model"));
         let s = point_spacing(t.positions()).expect("spacing");
-        let opts = FieldOptions { cell: 2.0 * s, band: 3.0 * s, max_bytes: 1 << 31 };
+        let opts = FieldOptions {
+            cell: 2.0 * s,
+            band: 3.0 * s,
+            max_bytes: 1 << 31,
+        };
         let f = SquaredDistanceField::build(model.clone(), &opts).expect("field");
-        eprintln!("{name}: {} points, cell {:.5}, {} bricks, {} bytes (grid {})", t.len(), 2.0 * s, f.allocated_bricks(), f.memory_bytes(), f.grid_bytes());
-        g.bench_function(name, |b| b.iter(|| SquaredDistanceField::build(model.clone(), &opts).expect("field")));
+        eprintln!(
+            "{name}: {} points, cell {:.5}, {} bricks, {} bytes (grid {})",
+            t.len(),
+            2.0 * s,
+            f.allocated_bricks(),
+            f.memory_bytes(),
+            f.grid_bytes()
+        );
+        g.bench_function(name, |b| {
+            b.iter(|| SquaredDistanceField::build(model.clone(), &opts).expect("field"))
+        });
     }
     g.finish();
 }
@@ -45,7 +64,15 @@ fn bench_linearize(c: &mut Criterion) {
     prepare_target(&mut t, Metric::Quadric).expect("normals");
     let model = Arc::new(Model::from_cloud(&t).expect("model"));
     let s = point_spacing(t.positions()).expect("spacing");
-    let f = SquaredDistanceField::build(model.clone(), &FieldOptions { cell: 2.0 * s, band: 3.0 * s, max_bytes: 1 << 31 }).expect("field");
+    let f = SquaredDistanceField::build(
+        model.clone(),
+        &FieldOptions {
+            cell: 2.0 * s,
+            band: 3.0 * s,
+            max_bytes: 1 << 31,
+        },
+    )
+    .expect("field");
     // 1M data points: the model's own points with small offsets, so nearly all find a partner.
     let pts: Vec<glam::Vec3> = (0..1_000_000)
         .map(|i| {
@@ -58,10 +85,19 @@ fn bench_linearize(c: &mut Criterion) {
     for threads in [1, 2] {
         let p = pool(threads);
         for metric in Metric::ALL {
-            let params = LinearizeParams::new(&Isometry3::identity(), 3.0 * s, metric.code(), 0, 1.0, pts.len() as u32);
-            g.bench_with_input(BenchmarkId::new(metric.to_string(), threads), &threads, |b, _| {
-                b.iter(|| p.install(|| linearize(&f, &pts, &params)))
-            });
+            let params = LinearizeParams::new(
+                &Isometry3::identity(),
+                3.0 * s,
+                metric.code(),
+                0,
+                1.0,
+                pts.len() as u32,
+            );
+            g.bench_with_input(
+                BenchmarkId::new(metric.to_string(), threads),
+                &threads,
+                |b, _| b.iter(|| p.install(|| linearize(&f, &pts, &params))),
+            );
         }
     }
     g.finish();
@@ -75,20 +111,27 @@ fn bench_end_to_end(c: &mut Criterion) {
     for threads in [1, 2] {
         let p = pool(threads);
         for metric in [Metric::Plane, Metric::Quadric] {
-            g.bench_with_input(BenchmarkId::new(metric.to_string(), threads), &threads, |b, _| {
-                b.iter(|| {
-                    p.install(|| {
-                        // Everything but loading: downsampling, target normals and curvatures,
-                        // fields and iterations.
-                        let src = voxel_downsample(&src0, 0.1).expect("voxel");
-                        let mut tgt = voxel_downsample(&tgt0, 0.1).expect("voxel");
-                        prepare_target(&mut tgt, metric).expect("normals");
-                        let mut be = CpuBackend::new(None).expect("backend");
-                        let opts = RegistrationOptions { metric, ..Default::default() };
-                        register_with(&mut be, &src, &tgt, &opts).expect("registration")
+            g.bench_with_input(
+                BenchmarkId::new(metric.to_string(), threads),
+                &threads,
+                |b, _| {
+                    b.iter(|| {
+                        p.install(|| {
+                            // Everything but loading: downsampling, target normals and curvatures,
+                            // fields and iterations.
+                            let src = voxel_downsample(&src0, 0.1).expect("voxel");
+                            let mut tgt = voxel_downsample(&tgt0, 0.1).expect("voxel");
+                            prepare_target(&mut tgt, metric).expect("normals");
+                            let mut be = CpuBackend::new(None).expect("backend");
+                            let opts = RegistrationOptions {
+                                metric,
+                                ..Default::default()
+                            };
+                            register_with(&mut be, &src, &tgt, &opts).expect("registration")
+                        })
                     })
-                })
-            });
+                },
+            );
         }
     }
     g.finish();

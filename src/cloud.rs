@@ -298,7 +298,10 @@ impl PointCloud {
         PointCloud {
             origin: new_origin,
             positions,
-            normals: self.normals.as_ref().map(|n| n.iter().map(|v| rot(*v)).collect()),
+            normals: self
+                .normals
+                .as_ref()
+                .map(|n| n.iter().map(|v| rot(*v)).collect()),
             curvatures: self.curvatures.as_ref().map(|cs| {
                 cs.iter()
                     .map(|c| Curvature {

@@ -3,6 +3,15 @@
 //! GPU-accelerated geometric registration of point clouds in the squared distance field
 //! (Mitra, Gelfand, Pottmann, Guibas 2004; Pottmann and Hofer 2003).
 #![warn(missing_docs)]
+// Numeric kernels index several parallel arrays by the same loop variable, `!(x > 0.0)` is how
+// they reject NaN together with non-positive values, and the stage twins mirror WGSL entry points
+// whose bindings are many separate buffers: these lints would make that code harder to hold side
+// by side with the shaders.
+#![allow(
+    clippy::needless_range_loop,
+    clippy::neg_cmp_op_on_partial_ord,
+    clippy::too_many_arguments
+)]
 
 pub mod backend;
 pub mod cloud;

@@ -466,11 +466,16 @@ pub fn register_with(
 /// and principal curvatures. Returns the milliseconds spent.
 pub fn prepare_target(target: &mut PointCloud, metric: Metric) -> Result<f64, Error> {
     use crate::preprocess::{
-        estimate_curvatures, estimate_normals_and_curvatures, CurvatureOptions, NormalOptions, Orientation,
+        estimate_curvatures, estimate_normals_and_curvatures, CurvatureOptions, NormalOptions,
+        Orientation,
     };
     let t = Instant::now();
     let normals = NormalOptions {
-        orientation: if target.viewpoint().is_some() { Orientation::FileViewpoint } else { Orientation::None },
+        orientation: if target.viewpoint().is_some() {
+            Orientation::FileViewpoint
+        } else {
+            Orientation::None
+        },
         ..Default::default()
     };
     match metric {
@@ -504,7 +509,11 @@ pub fn prepare_target(target: &mut PointCloud, metric: Metric) -> Result<f64, Er
 /// assert!(r.converged && rot < 1e-3 && trans < 1e-3);
 /// # Ok::<(), d2reg::Error>(())
 /// ```
-pub fn register(source: &PointCloud, target: &PointCloud, opts: &RegistrationOptions) -> Result<Registration, Error> {
+pub fn register(
+    source: &PointCloud,
+    target: &PointCloud,
+    opts: &RegistrationOptions,
+) -> Result<Registration, Error> {
     let mut backend = crate::cpu::CpuBackend::new(None)?;
     let mut target = target.clone();
     let pre = prepare_target(&mut target, opts.metric)?;
@@ -564,11 +573,9 @@ mod tests {
     // Abramowitz–Stegun 7.1.26 (|error| < 1.5e-7), enough for the test above.
     fn libm_erf(x: f64) -> f64 {
         let t = 1.0 / (1.0 + 0.3275911 * x);
-        let y = 1.0
-            - (((((1.061405429 * t - 1.453152027) * t) + 1.421413741) * t - 0.284496736) * t
-                + 0.254829592)
-                * t
-                * (-x * x).exp();
-        y
+        1.0 - (((((1.061405429 * t - 1.453152027) * t) + 1.421413741) * t - 0.284496736) * t
+            + 0.254829592)
+            * t
+            * (-x * x).exp()
     }
 }

@@ -20,8 +20,15 @@ fn load(rel: &str) -> PointCloud {
 /// quaternion (−qx, −qy, −qz, qw) (see the data README).
 fn bunny_pose(name: &str) -> Isometry3<f64> {
     let conf = std::fs::read_to_string(data("stanford_bunny/bun.conf")).unwrap();
-    let line = conf.lines().find(|l| l.starts_with("bmesh") && l.contains(name)).unwrap();
-    let v: Vec<f64> = line.split_whitespace().skip(2).map(|t| t.parse().unwrap()).collect();
+    let line = conf
+        .lines()
+        .find(|l| l.starts_with("bmesh") && l.contains(name))
+        .unwrap();
+    let v: Vec<f64> = line
+        .split_whitespace()
+        .skip(2)
+        .map(|t| t.parse().unwrap())
+        .collect();
     let q = UnitQuaternion::from_quaternion(Quaternion::new(v[6], -v[3], -v[4], -v[5]));
     Isometry3::from_parts(Translation3::new(v[0], v[1], v[2]), q)
 }
@@ -33,14 +40,26 @@ fn bunny_truth(source: &str) -> Isometry3<f64> {
 /// Starts around the truth: identity-free perturbations of a few degrees and millimetres.
 fn perturbed_starts(truth: &Isometry3<f64>, angle_deg: f64, trans: f64) -> Vec<Isometry3<f64>> {
     let a = angle_deg.to_radians();
-    [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.577, -0.577, 0.577]]
-        .iter()
-        .enumerate()
-        .map(|(i, ax)| {
-            let s = if i % 2 == 0 { 1.0 } else { -1.0 };
-            se3::exp(&Vector6::new(ax[0] * a * s, ax[1] * a * s, ax[2] * a * s, trans * s, -trans, trans * 0.5)) * truth
-        })
-        .collect()
+    [
+        [1.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0],
+        [0.0, 0.0, 1.0],
+        [0.577, -0.577, 0.577],
+    ]
+    .iter()
+    .enumerate()
+    .map(|(i, ax)| {
+        let s = if i % 2 == 0 { 1.0 } else { -1.0 };
+        se3::exp(&Vector6::new(
+            ax[0] * a * s,
+            ax[1] * a * s,
+            ax[2] * a * s,
+            trans * s,
+            -trans,
+            trans * 0.5,
+        )) * truth
+    })
+    .collect()
 }
 
 fn check_bunny(source: &str) {
@@ -53,12 +72,26 @@ fn check_bunny(source: &str) {
     for metric in [Metric::Plane, Metric::Quadric] {
         for (k, init) in starts.iter().enumerate() {
             let mut be = CpuBackend::new(None).unwrap();
-            let opts = RegistrationOptions { metric, initial: *init, ..Default::default() };
+            let opts = RegistrationOptions {
+                metric,
+                initial: *init,
+                ..Default::default()
+            };
             let r = register_with(&mut be, &src, &tgt, &opts).unwrap();
             let (dr, dt) = se3::distance(&r.transform, &truth);
-            eprintln!("{source} {metric} start {k}: {:.3}° {:.3} mm, {} iterations", dr.to_degrees(), dt * 1e3, r.iterations);
+            eprintln!(
+                "{source} {metric} start {k}: {:.3}° {:.3} mm, {} iterations",
+                dr.to_degrees(),
+                dt * 1e3,
+                r.iterations
+            );
             assert!(r.converged, "{source} {metric} start {k}: {:?}", r.reason);
-            assert!(dr.to_degrees() < 0.25 && dt < 0.5e-3, "{source} {metric} start {k}: {:.3}° {:.3} mm", dr.to_degrees(), dt * 1e3);
+            assert!(
+                dr.to_degrees() < 0.25 && dt < 0.5e-3,
+                "{source} {metric} start {k}: {:.3}° {:.3} mm",
+                dr.to_degrees(),
+                dt * 1e3
+            );
         }
     }
 }
@@ -74,7 +107,11 @@ fn bun315_lands_on_bun000() {
 }
 
 fn lidar_truth() -> Isometry3<f64> {
-    se3::from_matrix(&io::read_matrix4(&data("small_gicp/T_target_source.txt")).unwrap(), 1e-4).unwrap()
+    se3::from_matrix(
+        &io::read_matrix4(&data("small_gicp/T_target_source.txt")).unwrap(),
+        1e-4,
+    )
+    .unwrap()
 }
 
 #[test]
@@ -88,11 +125,25 @@ fn lidar_pair_lands_within_0_3_degrees_and_5_cm() {
     for metric in [Metric::Plane, Metric::Quadric] {
         for (k, init) in starts.iter().enumerate() {
             let mut be = CpuBackend::new(None).unwrap();
-            let opts = RegistrationOptions { metric, initial: *init, ..Default::default() };
+            let opts = RegistrationOptions {
+                metric,
+                initial: *init,
+                ..Default::default()
+            };
             let r = register_with(&mut be, &src, &tgt, &opts).unwrap();
             let (dr, dt) = se3::distance(&r.transform, &truth);
-            eprintln!("lidar {metric} start {k}: {:.3}° {:.3} m, {} iterations", dr.to_degrees(), dt, r.iterations);
-            assert!(dr.to_degrees() < 0.3 && dt < 0.05, "lidar {metric} start {k}: {:.3}° {:.3} m", dr.to_degrees(), dt);
+            eprintln!(
+                "lidar {metric} start {k}: {:.3}° {:.3} m, {} iterations",
+                dr.to_degrees(),
+                dt,
+                r.iterations
+            );
+            assert!(
+                dr.to_degrees() < 0.3 && dt < 0.05,
+                "lidar {metric} start {k}: {:.3}° {:.3} m",
+                dr.to_degrees(),
+                dt
+            );
         }
     }
 }

@@ -132,7 +132,8 @@ pub fn field_build_brick(
     ];
     let b = grid.band_cells;
     let lo: [u32; 3] = std::array::from_fn(|a| (bc[a] * BRICK).saturating_sub(b));
-    let hi: [u32; 3] = std::array::from_fn(|a| (bc[a] * BRICK + BRICK - 1 + b).min(grid.dims[a] - 1));
+    let hi: [u32; 3] =
+        std::array::from_fn(|a| (bc[a] * BRICK + BRICK - 1 + b).min(grid.dims[a] - 1));
     let mut cand: Vec<(Vec3, u32)> = Vec::new();
     for z in lo[2]..=hi[2] {
         for y in lo[1]..=hi[1] {
@@ -142,19 +143,31 @@ pub fn field_build_brick(
                 if ob == EMPTY {
                     continue;
                 }
-                let run = bins.occ_cells[ob as usize * BRICK_CELLS as usize + GridParams::local_index(n)];
+                let run =
+                    bins.occ_cells[ob as usize * BRICK_CELLS as usize + GridParams::local_index(n)];
                 if run == EMPTY {
                     continue;
                 }
-                let (s, e) = (bins.run_start[run as usize], bins.run_start[run as usize + 1]);
-                cand.extend(bins.sorted[s as usize..e as usize].iter().map(|&pi| (Vec3::from(points[pi as usize].p), pi)));
+                let (s, e) = (
+                    bins.run_start[run as usize],
+                    bins.run_start[run as usize + 1],
+                );
+                cand.extend(
+                    bins.sorted[s as usize..e as usize]
+                        .iter()
+                        .map(|&pi| (Vec3::from(points[pi as usize].p), pi)),
+                );
             }
         }
     }
     let band2 = grid.band() * grid.band();
     for (local, slot) in out.iter_mut().enumerate() {
         let l = local as u32;
-        let c = [bc[0] * BRICK + l % BRICK, bc[1] * BRICK + (l / BRICK) % BRICK, bc[2] * BRICK + l / (BRICK * BRICK)];
+        let c = [
+            bc[0] * BRICK + l % BRICK,
+            bc[1] * BRICK + (l / BRICK) % BRICK,
+            bc[2] * BRICK + l / (BRICK * BRICK),
+        ];
         let centre = grid.cell_center(c);
         let mut best = (f32::INFINITY, EMPTY);
         for &(p, pi) in &cand {
@@ -204,13 +217,17 @@ pub fn build(model: Arc<Model>, opts: &FieldOptions) -> Result<SquaredDistanceFi
             for dy in -b..=b {
                 for dx in -b..=b {
                     let n = [c[0] as i64 + dx, c[1] as i64 + dy, c[2] as i64 + dz];
-                    if n.iter().zip(grid.dims).any(|(&v, d)| v < 0 || v >= d as i64) {
+                    if n.iter()
+                        .zip(grid.dims)
+                        .any(|(&v, d)| v < 0 || v >= d as i64)
+                    {
                         continue;
                     }
                     let n = n.map(|v| v as u32);
                     let slot = top[grid.brick_index([n[0] / BRICK, n[1] / BRICK, n[2] / BRICK])];
                     if slot != EMPTY {
-                        cells[slot as usize * BRICK_CELLS as usize + GridParams::local_index(n)] = CANDIDATE;
+                        cells[slot as usize * BRICK_CELLS as usize + GridParams::local_index(n)] =
+                            CANDIDATE;
                     }
                 }
             }
@@ -234,7 +251,11 @@ pub fn build(model: Arc<Model>, opts: &FieldOptions) -> Result<SquaredDistanceFi
                 }
                 *slot = EMPTY;
                 let l = local as u32;
-                let c = [bc[0] * BRICK + l % BRICK, bc[1] * BRICK + (l / BRICK) % BRICK, bc[2] * BRICK + l / (BRICK * BRICK)];
+                let c = [
+                    bc[0] * BRICK + l % BRICK,
+                    bc[1] * BRICK + (l / BRICK) % BRICK,
+                    bc[2] * BRICK + l / (BRICK * BRICK),
+                ];
                 if let Some(n) = tree.nearest(grid.cell_center(c)) {
                     if n.dist2 <= band2 {
                         *slot = n.index as u32;
@@ -329,7 +350,11 @@ mod tests {
     #[test]
     fn kd_tree_build_matches_the_shader_twin() {
         let model = sphere_model(4000, 1.0);
-        let opts = FieldOptions { cell: 0.04, band: 0.12, max_bytes: 1 << 30 };
+        let opts = FieldOptions {
+            cell: 0.04,
+            band: 0.12,
+            max_bytes: 1 << 30,
+        };
         let f = SquaredDistanceField::build(model.clone(), &opts).unwrap();
         let bins = bin_points(&f.grid, &model.points);
         let mut out = vec![0u32; BRICK_CELLS as usize];
@@ -341,9 +366,17 @@ mod tests {
                 // Same point, or an equally near one (ties may resolve differently).
                 if a != t {
                     assert!(a != EMPTY && t != EMPTY, "brick {b} cell {l}: {a} vs {t}");
-                    let bc = [b % f.grid.bricks[0], (b / f.grid.bricks[0]) % f.grid.bricks[1], b / (f.grid.bricks[0] * f.grid.bricks[1])];
+                    let bc = [
+                        b % f.grid.bricks[0],
+                        (b / f.grid.bricks[0]) % f.grid.bricks[1],
+                        b / (f.grid.bricks[0] * f.grid.bricks[1]),
+                    ];
                     let l = l as u32;
-                    let c = [bc[0] * BRICK + l % BRICK, bc[1] * BRICK + (l / BRICK) % BRICK, bc[2] * BRICK + l / (BRICK * BRICK)];
+                    let c = [
+                        bc[0] * BRICK + l % BRICK,
+                        bc[1] * BRICK + (l / BRICK) % BRICK,
+                        bc[2] * BRICK + l / (BRICK * BRICK),
+                    ];
                     let x = f.grid.cell_center(c);
                     let da = Vec3::from(model.points[a as usize].p).distance(x);
                     let dt = Vec3::from(model.points[t as usize].p).distance(x);

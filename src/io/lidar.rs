@@ -19,7 +19,11 @@ pub(crate) fn read(bytes: Vec<u8>) -> Result<Parsed, ReadErrorKind> {
     let header = reader.header();
     let total = header.number_of_points();
     let pf = *header.point_format();
-    let format = if pf.is_compressed { Format::Laz } else { Format::Las };
+    let format = if pf.is_compressed {
+        Format::Laz
+    } else {
+        Format::Las
+    };
     let record = u64::from(pf.len());
     if !pf.is_compressed && total.saturating_mul(record) > file_len {
         return Err(ReadErrorKind::Truncated {
@@ -34,12 +38,27 @@ pub(crate) fn read(bytes: Vec<u8>) -> Result<Parsed, ReadErrorKind> {
     let cap = total.min(file_len / record.max(1)) as usize;
     let mut xyz: [Vec<f64>; 3] = std::array::from_fn(|_| Vec::with_capacity(cap));
     let names: Vec<&str> = if has_rgb {
-        vec!["intensity", "classification", "return_number", "number_of_returns", "red", "green", "blue"]
+        vec![
+            "intensity",
+            "classification",
+            "return_number",
+            "number_of_returns",
+            "red",
+            "green",
+            "blue",
+        ]
     } else {
-        vec!["intensity", "classification", "return_number", "number_of_returns"]
+        vec![
+            "intensity",
+            "classification",
+            "return_number",
+            "number_of_returns",
+        ]
     };
     let mut attrs: Vec<Vec<f32>> = names.iter().map(|_| Vec::with_capacity(cap)).collect();
-    let mut pd = las::PointDataBuilder::new().for_header(reader.header()).build();
+    let mut pd = las::PointDataBuilder::new()
+        .for_header(reader.header())
+        .build();
     let mut done = 0u64;
     while done < total {
         let want = CHUNK.min(total - done);
@@ -70,11 +89,20 @@ pub(crate) fn read(bytes: Vec<u8>) -> Result<Parsed, ReadErrorKind> {
     let mut columns: Vec<Column> = ["x", "y", "z"]
         .into_iter()
         .zip(xyz)
-        .map(|(n, v)| Column { name: n.into(), data: ColumnData::F64(v) })
+        .map(|(n, v)| Column {
+            name: n.into(),
+            data: ColumnData::F64(v),
+        })
         .collect();
-    columns.extend(
-        names.iter().zip(attrs).map(|(n, v)| Column { name: n.to_string(), data: ColumnData::F32(v) }),
-    );
+    columns.extend(names.iter().zip(attrs).map(|(n, v)| Column {
+        name: n.to_string(),
+        data: ColumnData::F32(v),
+    }));
     let fields = columns.iter().map(|c| c.name.clone()).collect();
-    Ok(Parsed { columns, format, fields, viewpoint: None })
+    Ok(Parsed {
+        columns,
+        format,
+        fields,
+        viewpoint: None,
+    })
 }

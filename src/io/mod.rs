@@ -113,7 +113,10 @@ fn detect(path: &Path, bytes: &[u8]) -> Result<Family, ReadErrorKind> {
     if starts(b"# .PCD") || starts(b"VERSION") || starts(b"FIELDS") {
         return Ok(Family::Pcd);
     }
-    let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase);
     match ext.as_deref() {
         Some("ply") => Ok(Family::Ply),
         Some("pcd") => Ok(Family::Pcd),
@@ -124,7 +127,13 @@ fn detect(path: &Path, bytes: &[u8]) -> Result<Family, ReadErrorKind> {
             let head: String = bytes
                 .iter()
                 .take(8)
-                .map(|&b| if b.is_ascii_graphic() { (b as char).to_string() } else { format!("\\x{b:02x}") })
+                .map(|&b| {
+                    if b.is_ascii_graphic() {
+                        (b as char).to_string()
+                    } else {
+                        format!("\\x{b:02x}")
+                    }
+                })
                 .collect();
             Err(ReadErrorKind::UnknownFormat {
                 reason: format!(
@@ -171,9 +180,17 @@ fn read_bytes(path: &Path, bytes: Vec<u8>) -> Result<Loaded, ReadErrorKind> {
     let (mut cloud, dropped) = table::assemble(parsed.columns)?;
     cloud.set_viewpoint(parsed.viewpoint);
     if dropped > 0 {
-        log::info!("{}: dropped {dropped} points with non-finite coordinates", path.display());
+        log::info!(
+            "{}: dropped {dropped} points with non-finite coordinates",
+            path.display()
+        );
     }
-    Ok(Loaded { cloud, format: parsed.format, fields: parsed.fields, dropped })
+    Ok(Loaded {
+        cloud,
+        format: parsed.format,
+        fields: parsed.fields,
+        dropped,
+    })
 }
 
 /// Reads a 4x4 matrix from text: four lines of four numbers (whitespace- or comma-separated;
@@ -200,7 +217,10 @@ pub(crate) fn header_lines<'a>(
     let mut lines = Vec::new();
     let mut pos = 0;
     while pos < bytes.len() {
-        let end = bytes[pos..].iter().position(|&b| b == b'\n').map_or(bytes.len(), |e| pos + e);
+        let end = bytes[pos..]
+            .iter()
+            .position(|&b| b == b'\n')
+            .map_or(bytes.len(), |e| pos + e);
         let line = lines.len() + 1;
         let raw = &bytes[pos..end];
         let raw = raw.strip_suffix(b"\r").unwrap_or(raw);
@@ -239,7 +259,10 @@ fn check_names(path: &Path, cloud: &PointCloud, normal_names: [&str; 3]) -> Resu
         if let Some(problem) = problem {
             return Err(WriteError {
                 path: path.to_path_buf(),
-                kind: WriteErrorKind::BadName { name: a.name.clone(), problem },
+                kind: WriteErrorKind::BadName {
+                    name: a.name.clone(),
+                    problem,
+                },
             });
         }
         used.push(&a.name);
@@ -253,8 +276,14 @@ fn write_atomic(
     path: &Path,
     body: impl FnOnce(&mut BufWriter<File>) -> std::io::Result<()>,
 ) -> Result<(), WriteError> {
-    let err = |e: std::io::Error| WriteError { path: path.to_path_buf(), kind: e.into() };
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let err = |e: std::io::Error| WriteError {
+        path: path.to_path_buf(),
+        kind: e.into(),
+    };
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let tmp: PathBuf = path.with_file_name(format!(".{name}.{}.d2reg-tmp", std::process::id()));
     let result = (|| {
         let mut w = BufWriter::new(File::create(&tmp)?);

@@ -48,9 +48,13 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
             problem: problem.to_string(),
         };
         let toks: Vec<&str> = text.split_ascii_whitespace().collect();
-        let Some((&key, vals)) = toks.split_first() else { continue };
+        let Some((&key, vals)) = toks.split_first() else {
+            continue;
+        };
         let nums = |what: &str| -> Result<Vec<usize>, ReadErrorKind> {
-            vals.iter().map(|v| v.parse::<usize>().map_err(|_| bad(what))).collect()
+            vals.iter()
+                .map(|v| v.parse::<usize>().map_err(|_| bad(what)))
+                .collect()
         };
         let one = |what: &str| -> Result<u64, ReadErrorKind> {
             match vals {
@@ -97,8 +101,9 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
     }
     let data_line = lines.len();
     let format = data.ok_or(ReadErrorKind::UnterminatedHeader { expected: "DATA" })?;
-    let (fline, names) =
-        names.ok_or_else(|| ReadErrorKind::MissingField { field: "FIELDS".into() })?;
+    let (fline, names) = names.ok_or_else(|| ReadErrorKind::MissingField {
+        field: "FIELDS".into(),
+    })?;
     let n = names.len();
     let check = |what: &str, line: usize, found: usize| {
         if found == n {
@@ -136,7 +141,11 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
             });
         }
         let name = (names[i] != "_").then(|| names[i].clone());
-        fields.push(Field { name, ty, count: counts[i] });
+        fields.push(Field {
+            name,
+            ty,
+            count: counts[i],
+        });
     }
     let npts = match (width, height, points) {
         (Some((_, w)), h, p) => {
@@ -154,7 +163,11 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
             wh
         }
         (None, _, Some((_, p))) => p,
-        (None, _, None) => return Err(ReadErrorKind::MissingField { field: "POINTS".into() }),
+        (None, _, None) => {
+            return Err(ReadErrorKind::MissingField {
+                field: "POINTS".into(),
+            })
+        }
     };
     let data = &bytes[data_start..];
     // Output columns: (name, field index, component).
@@ -162,7 +175,11 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
     for (fi, f) in fields.iter().enumerate() {
         if let Some(name) = &f.name {
             for k in 0..f.count {
-                let nm = if f.count == 1 { name.clone() } else { format!("{name}_{k}") };
+                let nm = if f.count == 1 {
+                    name.clone()
+                } else {
+                    format!("{name}_{k}")
+                };
                 out.push((nm, fi, k));
             }
         }
@@ -194,7 +211,10 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
                     let f = &fields[*fi];
                     let off = offsets[*fi] + k * f.ty.size();
                     let data = decode_column(f.ty, false, data, stride, off, npts as usize);
-                    Column { name: name.clone(), data }
+                    Column {
+                        name: name.clone(),
+                        data,
+                    }
                 })
                 .collect()
         }
@@ -214,13 +234,21 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
                     let block = &raw[starts[*fi]..starts[*fi] + fstride * npts as usize];
                     let off = k * f.ty.size();
                     let data = decode_column(f.ty, false, block, fstride, off, npts as usize);
-                    Column { name: name.clone(), data }
+                    Column {
+                        name: name.clone(),
+                        data,
+                    }
                 })
                 .collect()
         }
     };
     let fields = out.into_iter().map(|(n, _, _)| n).collect();
-    Ok(Parsed { columns, format, fields, viewpoint })
+    Ok(Parsed {
+        columns,
+        format,
+        fields,
+        viewpoint,
+    })
 }
 
 fn decompress(data: &[u8], npts: u64, stride: usize) -> Result<Vec<u8>, ReadErrorKind> {
@@ -256,8 +284,11 @@ fn decompress(data: &[u8], npts: u64, stride: usize) -> Result<Vec<u8>, ReadErro
     if usize_ == 0 {
         return Ok(Vec::new());
     }
-    let raw = lzf::decompress(&body[..csize as usize], usize_ as usize)
-        .map_err(|e| ReadErrorKind::Decompress { problem: format!("LZF: {e:?}") })?;
+    let raw = lzf::decompress(&body[..csize as usize], usize_ as usize).map_err(|e| {
+        ReadErrorKind::Decompress {
+            problem: format!("LZF: {e:?}"),
+        }
+    })?;
     if raw.len() as u64 != usize_ {
         return Err(ReadErrorKind::Decompress {
             problem: format!("LZF gave {} bytes, the header says {usize_}", raw.len()),
@@ -335,7 +366,10 @@ fn read_ascii(
     Ok(cols
         .into_iter()
         .zip(out)
-        .map(|(data, (name, _, _))| Column { name: name.clone(), data })
+        .map(|(data, (name, _, _))| Column {
+            name: name.clone(),
+            data,
+        })
         .collect())
 }
 
@@ -354,8 +388,9 @@ pub(crate) fn write(
         names.extend(CURVATURE_NAMES.map(String::from));
     }
     names.extend(cloud.attributes().iter().map(|a| a.name.clone()));
-    let sizes: Vec<&str> =
-        (0..names.len()).map(|i| if i < 3 && double { "8" } else { "4" }).collect();
+    let sizes: Vec<&str> = (0..names.len())
+        .map(|i| if i < 3 && double { "8" } else { "4" })
+        .collect();
     let vp = cloud.viewpoint().unwrap_or(DVec3::ZERO);
     let mut h = String::from("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\n");
     h += &format!("FIELDS {}\n", names.join(" "));
@@ -379,7 +414,9 @@ pub(crate) fn write(
         }
         if let Some(k) = cloud.curvatures() {
             let k = &k[i];
-            rest.extend([k.k1, k.k2, k.e1[0], k.e1[1], k.e1[2], k.e2[0], k.e2[1], k.e2[2]]);
+            rest.extend([
+                k.k1, k.k2, k.e1[0], k.e1[1], k.e1[2], k.e2[0], k.e2[1], k.e2[2],
+            ]);
         }
         rest.extend(cloud.attributes().iter().map(|a| a.values[i]));
         match encoding {

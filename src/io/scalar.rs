@@ -173,7 +173,10 @@ pub(crate) fn decode_column(
         ($variant:ident, $t:ty, $conv:expr) => {{
             let w = std::mem::size_of::<$t>();
             let conv = $conv;
-            let it = data.chunks_exact(stride).take(n).map(|r| &r[offset..offset + w]);
+            let it = data
+                .chunks_exact(stride)
+                .take(n)
+                .map(|r| &r[offset..offset + w]);
             let v = if big {
                 it.map(|b| conv(read_as!($t, b, true))).collect()
             } else {

@@ -49,7 +49,8 @@ pub(crate) struct Column {
 /// Names that become normals, in x, y, z order.
 const NORMAL_NAMES: [[&str; 3]; 2] = [["nx", "ny", "nz"], ["normal_x", "normal_y", "normal_z"]];
 /// Names of a curvature frame, as [`super::write_ply`] and [`super::write_pcd`] write them.
-pub(crate) const CURVATURE_NAMES: [&str; 8] = ["k1", "k2", "e1x", "e1y", "e1z", "e2x", "e2y", "e2z"];
+pub(crate) const CURVATURE_NAMES: [&str; 8] =
+    ["k1", "k2", "e1x", "e1y", "e1z", "e2x", "e2y", "e2z"];
 
 /// Coordinates at or beyond this magnitude go through the f64 path so that the cloud gets a
 /// non-zero origin (same threshold as `PointCloud::from_world`).
@@ -60,10 +61,17 @@ const LARGE: f32 = 1.0e4;
 pub(crate) fn assemble(mut columns: Vec<Column>) -> Result<(PointCloud, usize), ReadErrorKind> {
     for (i, c) in columns.iter().enumerate() {
         if columns[..i].iter().any(|d| d.name == c.name) {
-            return Err(ReadErrorKind::DuplicateField { field: c.name.clone() });
+            return Err(ReadErrorKind::DuplicateField {
+                field: c.name.clone(),
+            });
         }
     }
-    let mut take = |name: &str| columns.iter().position(|c| c.name == name).map(|i| columns.remove(i));
+    let mut take = |name: &str| {
+        columns
+            .iter()
+            .position(|c| c.name == name)
+            .map(|i| columns.remove(i))
+    };
     let mut xyz = Vec::with_capacity(3);
     for name in ["x", "y", "z"] {
         match take(name) {
@@ -72,12 +80,16 @@ pub(crate) fn assemble(mut columns: Vec<Column>) -> Result<(PointCloud, usize), 
         }
     }
     let normals = NORMAL_NAMES.iter().find_map(|names| {
-        let found: Vec<usize> =
-            names.iter().filter_map(|n| columns.iter().position(|c| c.name == *n)).collect();
+        let found: Vec<usize> = names
+            .iter()
+            .filter_map(|n| columns.iter().position(|c| c.name == *n))
+            .collect();
         (found.len() == 3).then_some(*names)
     });
     let normals = normals.map(|names| names.map(|n| take_f32(&mut columns, n)));
-    let has_curv = CURVATURE_NAMES.iter().all(|n| columns.iter().any(|c| c.name == *n));
+    let has_curv = CURVATURE_NAMES
+        .iter()
+        .all(|n| columns.iter().any(|c| c.name == *n));
     let curv = has_curv.then(|| CURVATURE_NAMES.map(|n| take_f32(&mut columns, n)));
 
     let n = xyz[0].len();
@@ -103,7 +115,12 @@ pub(crate) fn assemble(mut columns: Vec<Column>) -> Result<(PointCloud, usize), 
     };
     if let Some([x, y, z]) = normals {
         let (x, y, z) = (pick(x), pick(y), pick(z));
-        let v = x.iter().zip(&y).zip(&z).map(|((&x, &y), &z)| Vec3::new(x, y, z)).collect();
+        let v = x
+            .iter()
+            .zip(&y)
+            .zip(&z)
+            .map(|((&x, &y), &z)| Vec3::new(x, y, z))
+            .collect();
         cloud.set_normals(Some(v)).map_err(len_err)?;
     }
     if let Some(c) = curv {
@@ -137,9 +154,15 @@ fn take_f32(columns: &mut Vec<Column>, name: &str) -> Vec<f32> {
 /// coordinates and `PointCloud::from_world`. Returns the kept indices when points were dropped.
 fn positions(xyz: Vec<ColumnData>) -> (PointCloud, Option<Vec<usize>>) {
     if let [ColumnData::F32(x), ColumnData::F32(y), ColumnData::F32(z)] = xyz.as_slice() {
-        let pts: Vec<Vec3> =
-            x.iter().zip(y).zip(z).map(|((&x, &y), &z)| Vec3::new(x, y, z)).collect();
-        let fine = pts.iter().all(|p| p.is_finite() && p.abs().max_element() < LARGE);
+        let pts: Vec<Vec3> = x
+            .iter()
+            .zip(y)
+            .zip(z)
+            .map(|((&x, &y), &z)| Vec3::new(x, y, z))
+            .collect();
+        let fine = pts
+            .iter()
+            .all(|p| p.is_finite() && p.abs().max_element() < LARGE);
         if fine {
             if let Ok(cloud) = PointCloud::new(DVec3::ZERO, pts) {
                 return (cloud, None);
@@ -147,8 +170,9 @@ fn positions(xyz: Vec<ColumnData>) -> (PointCloud, Option<Vec<usize>>) {
         }
     }
     let n = xyz[0].len();
-    let world: Vec<[f64; 3]> =
-        (0..n).map(|i| [xyz[0].get(i), xyz[1].get(i), xyz[2].get(i)]).collect();
+    let world: Vec<[f64; 3]> = (0..n)
+        .map(|i| [xyz[0].get(i), xyz[1].get(i), xyz[2].get(i)])
+        .collect();
     let (cloud, kept, report) = PointCloud::from_world(&world);
     (cloud, (report.dropped > 0).then_some(kept))
 }

@@ -13,8 +13,8 @@ use crate::cloud::{Curvature, PointCloud};
 use crate::error::Error;
 use crate::preprocess::neighbors::{KdTree, Neighbor};
 use crate::preprocess::normals::{
-    pca_normal, resolve, resolve_orientation_for, NormalOptions, NormalReport, Neighborhood, Orient,
-    ResolvedNeighborhood, AUTO_NORMAL_K,
+    pca_normal, resolve, resolve_orientation_for, Neighborhood, NormalOptions, NormalReport,
+    Orient, ResolvedNeighborhood, AUTO_NORMAL_K,
 };
 use crate::preprocess::sort::morton_order;
 
@@ -35,7 +35,9 @@ pub struct CurvatureOptions {
 impl Default for CurvatureOptions {
     /// [`Neighborhood::Auto`].
     fn default() -> Self {
-        Self { neighborhood: Neighborhood::Auto }
+        Self {
+            neighborhood: Neighborhood::Auto,
+        }
     }
 }
 
@@ -89,15 +91,22 @@ pub struct CurvatureReport {
 /// # Errors
 /// [`Error::InvalidInput`] if the cloud has no normals or the neighbourhood is too small
 /// (fewer than 6 points) or a non-positive radius.
-pub fn estimate_curvatures(cloud: &mut PointCloud, opts: &CurvatureOptions) -> Result<CurvatureReport, Error> {
+pub fn estimate_curvatures(
+    cloud: &mut PointCloud,
+    opts: &CurvatureOptions,
+) -> Result<CurvatureReport, Error> {
     let nb = resolve(opts.neighborhood, AUTO_CURVATURE_K, 6, "curvature")?;
     let Some(normals) = cloud.normals() else {
         return Err(Error::InvalidInput(
-            "curvature estimation needs normals: the cloud has none (call estimate_normals first)".into(),
+            "curvature estimation needs normals: the cloud has none (call estimate_normals first)"
+                .into(),
         ));
     };
     let tree = KdTree::new(cloud.positions());
-    let spec = PassSpec { normals: None, curvatures: Some(nb) };
+    let spec = PassSpec {
+        normals: None,
+        curvatures: Some(nb),
+    };
     let out = surface_pass(cloud.positions(), &tree, &spec, Some(normals));
     let report = out.curvature_report(cloud.positions(), &tree, nb);
     cloud.set_curvatures(Some(out.curvatures))?;
@@ -116,10 +125,18 @@ pub fn estimate_normals_and_curvatures(
     curvature_opts: &CurvatureOptions,
 ) -> Result<(NormalReport, CurvatureReport), Error> {
     let nn = resolve(normal_opts.neighborhood, AUTO_NORMAL_K, 3, "normal")?;
-    let nc = resolve(curvature_opts.neighborhood, AUTO_CURVATURE_K, 6, "curvature")?;
+    let nc = resolve(
+        curvature_opts.neighborhood,
+        AUTO_CURVATURE_K,
+        6,
+        "curvature",
+    )?;
     let orient = resolve_orientation_for(cloud, normal_opts.orientation)?;
     let tree = KdTree::new(cloud.positions());
-    let spec = PassSpec { normals: Some((nn, orient)), curvatures: Some(nc) };
+    let spec = PassSpec {
+        normals: Some((nn, orient)),
+        curvatures: Some(nc),
+    };
     let out = surface_pass(cloud.positions(), &tree, &spec, None);
     let nrep = out.normal_report(nn);
     let crep = out.curvature_report(cloud.positions(), &tree, nc);
@@ -189,7 +206,12 @@ fn shared(a: ResolvedNeighborhood, b: ResolvedNeighborhood) -> Option<ResolvedNe
 /// queries touch the same tree leaves and positions, which roughly halves the search time on
 /// an unsorted scan) and the results are put back in the cloud's order. Every point's result
 /// depends only on its own neighbourhood, so the output does not depend on the thread count.
-pub(crate) fn surface_pass(pts: &[Vec3], tree: &KdTree, spec: &PassSpec, given: Option<&[Vec3]>) -> PassOut {
+pub(crate) fn surface_pass(
+    pts: &[Vec3],
+    tree: &KdTree,
+    spec: &PassSpec,
+    given: Option<&[Vec3]>,
+) -> PassOut {
     let n = pts.len();
     let extent = bounds_diagonal(pts);
     let order = morton_order(pts, (extent / 1024.0).max(f32::MIN_POSITIVE));
@@ -276,13 +298,20 @@ fn bounds_diagonal(pts: &[Vec3]) -> f32 {
     let Some(first) = pts.first() else {
         return 0.0;
     };
-    let (lo, hi) = pts.iter().fold((*first, *first), |(lo, hi), p| (lo.min(*p), hi.max(*p)));
+    let (lo, hi) = pts
+        .iter()
+        .fold((*first, *first), |(lo, hi), p| (lo.min(*p), hi.max(*p)));
     (hi - lo).length()
 }
 
 /// Median of the values whose flag is set (0 if none).
 fn median_where(v: &[f32], ok: &[bool]) -> f32 {
-    let mut w: Vec<f32> = v.iter().zip(ok).filter(|(_, &k)| k).map(|(x, _)| *x).collect();
+    let mut w: Vec<f32> = v
+        .iter()
+        .zip(ok)
+        .filter(|(_, &k)| k)
+        .map(|(x, _)| *x)
+        .collect();
     median(&mut w)
 }
 
@@ -305,7 +334,12 @@ impl PassOut {
         }
     }
 
-    pub(crate) fn curvature_report(&self, pts: &[Vec3], tree: &KdTree, nb: ResolvedNeighborhood) -> CurvatureReport {
+    pub(crate) fn curvature_report(
+        &self,
+        pts: &[Vec3],
+        tree: &KdTree,
+        nb: ResolvedNeighborhood,
+    ) -> CurvatureReport {
         let ok = &self.curv_ok;
         let abs1: Vec<f32> = self.curvatures.iter().map(|c| c.k1.abs()).collect();
         let abs2: Vec<f32> = self.curvatures.iter().map(|c| c.k2.abs()).collect();
@@ -357,7 +391,12 @@ fn tangent_frame(n: DVec3) -> (DVec3, DVec3) {
 /// Zero curvatures in some tangent frame of `n` (for points whose fit failed).
 fn flat_frame(n: DVec3) -> Curvature {
     let (t1, t2) = tangent_frame(n);
-    Curvature { k1: 0.0, k2: 0.0, e1: t1.as_vec3().to_array(), e2: t2.as_vec3().to_array() }
+    Curvature {
+        k1: 0.0,
+        k2: 0.0,
+        e1: t1.as_vec3().to_array(),
+        e2: t2.as_vec3().to_array(),
+    }
 }
 
 /// Fits h(u, v) = a u² + b uv + c v² + d u + e v + f to the neighbourhood of `p` in the frame of
@@ -416,12 +455,18 @@ fn fit_quadric(pts: &[Vec3], p: Vec3, n: DVec3, nb: &[Neighbor]) -> Option<(Curv
     let s21 = (ee * mm - ff * l) / det_i;
     let s22 = (ee * nn - ff * mm) / det_i;
     let half_tr = (s11 + s22) / 2.0;
-    let disc = (half_tr * half_tr - (s11 * s22 - s12 * s21)).max(0.0).sqrt();
+    let disc = (half_tr * half_tr - (s11 * s22 - s12 * s21))
+        .max(0.0)
+        .sqrt();
     let (k1, k2) = (half_tr + disc, half_tr - disc);
     // Eigenvector of k1 from whichever row of S - k1 I is better conditioned.
     let va = (s12, k1 - s11);
     let vb = (k1 - s22, s21);
-    let v = if va.0 * va.0 + va.1 * va.1 >= vb.0 * vb.0 + vb.1 * vb.1 { va } else { vb };
+    let v = if va.0 * va.0 + va.1 * va.1 >= vb.0 * vb.0 + vb.1 * vb.1 {
+        va
+    } else {
+        vb
+    };
     // x_u = t1 + d n, x_v = t2 + e n; projected onto the plane orthogonal to n.
     let e1 = (t1 * v.0 + t2 * v.1).try_normalize().unwrap_or(t1);
     let e2 = n.cross(e1);
@@ -489,7 +534,9 @@ mod tests {
         let mut a = [[0.0; 6]; 6];
         for i in 0..6 {
             for j in 0..6 {
-                a[i][j] = (0..6).map(|k| ((k * 7 + i * 3) % 5) as f64 * ((k * 7 + j * 3) % 5) as f64).sum::<f64>()
+                a[i][j] = (0..6)
+                    .map(|k| ((k * 7 + i * 3) % 5) as f64 * ((k * 7 + j * 3) % 5) as f64)
+                    .sum::<f64>()
                     + if i == j { 1.0 } else { 0.0 };
             }
         }

@@ -27,7 +27,10 @@ pub fn run(args: &DemoArgs) -> Result<(), d2reg::Error> {
     let scan = synthetic::scan(20_000, -0.5, args.noise * 2.0, &motion, args.seed);
     let truth = motion.inverse();
     let (tr, tt) = se3::magnitude(&truth);
-    println!("d2reg demo: a curved surface (2 x 2 units, {} samples with exact normals and curvatures)", model.len());
+    println!(
+        "d2reg demo: a curved surface (2 x 2 units, {} samples with exact normals and curvatures)",
+        model.len()
+    );
     println!(
         "and a partial scan of it ({} points over 75% of the surface, noise {:.4} units), moved by {:.2} deg and {:.4} units.",
         scan.len(),
@@ -36,10 +39,16 @@ pub fn run(args: &DemoArgs) -> Result<(), d2reg::Error> {
         tt
     );
     println!();
-    println!("{:<8} {:>10} {:>12} {:>11} {:>9} {:>8} {:>9}", "metric", "iterations", "rot err deg", "trans err", "fitness", "rmse", "ms");
+    println!(
+        "{:<8} {:>10} {:>12} {:>11} {:>9} {:>8} {:>9}",
+        "metric", "iterations", "rot err deg", "trans err", "fitness", "rmse", "ms"
+    );
     for metric in Metric::ALL {
         let mut backend = CpuBackend::new(None)?;
-        let opts = RegistrationOptions { metric, ..Default::default() };
+        let opts = RegistrationOptions {
+            metric,
+            ..Default::default()
+        };
         let r = d2reg::register_with(&mut backend, &scan, &model, &opts)?;
         let (dr, dt) = se3::distance(&r.transform, &truth);
         println!(

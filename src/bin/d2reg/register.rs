@@ -74,19 +74,24 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
     }
     if let Some(v) = args.voxel {
         if !(v > 0.0 && v.is_finite()) {
-            return Err(Error::InvalidInput(format!("--voxel must be positive, got {v}")));
+            return Err(Error::InvalidInput(format!(
+                "--voxel must be positive, got {v}"
+            )));
         }
     }
     if let Some(d) = args.max_distance {
         if !(d > 0.0 && d.is_finite()) {
-            return Err(Error::InvalidInput(format!("--max-distance must be positive, got {d}")));
+            return Err(Error::InvalidInput(format!(
+                "--max-distance must be positive, got {d}"
+            )));
         }
     }
     let initial = match &args.init {
         None => nalgebra::Isometry3::identity(),
         Some(p) => {
             let m = io::read_matrix4(p)?;
-            se3::from_matrix(&m, 1e-4).map_err(|e| Error::InvalidInput(format!("--init {}: {e}", p.display())))?
+            se3::from_matrix(&m, 1e-4)
+                .map_err(|e| Error::InvalidInput(format!("--init {}: {e}", p.display())))?
         }
     };
     let pool = match args.threads {
@@ -100,7 +105,11 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
         None => None,
     };
     let work = || -> Result<(Registration, PointCloud, f64, f64), Error> {
-        eprintln!("loading {} and {}", args.source.display(), args.target.display());
+        eprintln!(
+            "loading {} and {}",
+            args.source.display(),
+            args.target.display()
+        );
         let t = Instant::now();
         let source_full = io::read(&args.source)?.cloud;
         let target = io::read(&args.target)?.cloud;
@@ -115,8 +124,16 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
             source = voxel_downsample(&source, v)?;
             target = voxel_downsample(&target, v)?;
         }
-        eprintln!("preprocessing: {} source and {} target points; estimating target {}", source.len(), target.len(),
-            if args.metric == Metric::Point { "nothing" } else { "normals and curvatures" });
+        eprintln!(
+            "preprocessing: {} source and {} target points; estimating target {}",
+            source.len(),
+            target.len(),
+            if args.metric == Metric::Point {
+                "nothing"
+            } else {
+                "normals and curvatures"
+            }
+        );
         prepare_target(&mut target, args.metric)?;
         let pre = ms(t);
         let opts = RegistrationOptions {
@@ -174,7 +191,8 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
             "total": total,
         },
     });
-    let text = serde_json::to_string_pretty(&doc).map_err(|e| Error::InvalidInput(e.to_string()))?;
+    let text =
+        serde_json::to_string_pretty(&doc).map_err(|e| Error::InvalidInput(e.to_string()))?;
     match args.json.as_deref() {
         Some("-") => println!("{text}"),
         Some(path) => std::fs::write(path, text + "\n")
@@ -184,7 +202,10 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
     if args.json.as_deref() != Some("-") {
         println!("T_target_source:");
         for row in &m {
-            println!("  {:>12.8} {:>12.8} {:>12.8} {:>14.8}", row[0], row[1], row[2], row[3]);
+            println!(
+                "  {:>12.8} {:>12.8} {:>12.8} {:>14.8}",
+                row[0], row[1], row[2], row[3]
+            );
         }
         let (rot, tr) = se3::magnitude(&r.transform);
         println!("motion: {:.4} deg, {:.5} units", rot.to_degrees(), tr);
@@ -192,11 +213,19 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
             "converged: {} ({:?}), iterations: {}, fitness: {:.4}, inlier rmse: {:.6}",
             r.converged, r.reason, r.iterations, r.fitness, r.rmse
         );
-        println!("condition of H: {:.3e}, weak directions: {}", r.degeneracy.condition, r.degeneracy.weak_directions.len());
+        println!(
+            "condition of H: {:.3e}, weak directions: {}",
+            r.degeneracy.condition,
+            r.degeneracy.weak_directions.len()
+        );
         println!(
             "backend: {}{}",
             r.backend.kind,
-            r.backend.adapter.as_deref().map(|a| format!(" ({a})")).unwrap_or_default()
+            r.backend
+                .adapter
+                .as_deref()
+                .map(|a| format!(" ({a})"))
+                .unwrap_or_default()
         );
         if let Some(f) = &r.backend.fallback {
             println!("  fell back to the CPU: {f}");
@@ -210,9 +239,14 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
 }
 
 /// The backend for `--backend`. (The GPU backend is wired in once it lands.)
-fn make_backend(choice: BackendChoice, threads: Option<usize>) -> Result<Box<dyn d2reg::Backend>, Error> {
+fn make_backend(
+    choice: BackendChoice,
+    threads: Option<usize>,
+) -> Result<Box<dyn d2reg::Backend>, Error> {
     match choice {
         BackendChoice::Cpu | BackendChoice::Auto => Ok(Box::new(CpuBackend::new(threads)?)),
-        BackendChoice::Gpu => Err(Error::Gpu(d2reg::gpu::GpuError::NoAdapter("the GPU backend is not available in this build".into()))),
+        BackendChoice::Gpu => Err(Error::Gpu(d2reg::gpu::GpuError::NoAdapter(
+            "the GPU backend is not available in this build".into(),
+        ))),
     }
 }
