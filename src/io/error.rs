@@ -203,9 +203,38 @@ pub enum ReadErrorKind {
         /// What failed.
         problem: String,
     },
+    /// A LAS/LAZ structure claims more than the file can hold (checked before the `las` crate
+    /// would allocate it).
+    #[error("LAS/LAZ: {what} claims {claimed}, more than {bytes} file bytes can hold")]
+    LasTooLarge {
+        /// The structure (`LAZ chunk table`, `extended VLR`, `compressed points`).
+        what: &'static str,
+        /// What it claims (a count or a byte length).
+        claimed: u64,
+        /// The file's size in bytes.
+        bytes: u64,
+    },
+    /// The LAS/LAZ decoder panicked on corrupt data (caught; the `laz` crate indexes slices
+    /// with lengths read from the file).
+    #[error("LAS/LAZ: corrupt data crashed the decoder: {message}")]
+    LasDecoder {
+        /// The decoder's panic message.
+        message: String,
+    },
     /// The LAS/LAZ library rejected the file.
     #[error("LAS/LAZ: {0}")]
     Las(#[from] las::Error),
+    /// A finite coordinate so large that it cannot be a position (the f32 working coordinates
+    /// would overflow or lose all precision).
+    #[error("point {point}: coordinate {value:e} is beyond +-{limit:e}")]
+    CoordinateOutOfRange {
+        /// 0-based index of the point in the file.
+        point: usize,
+        /// The coordinate.
+        value: f64,
+        /// The largest magnitude accepted.
+        limit: f64,
+    },
     /// The file holds no points.
     #[error("the file holds no points")]
     Empty,

@@ -157,6 +157,27 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
         (None, _, None) => return Err(ReadErrorKind::MissingField { field: "POINTS".into() }),
     };
     let data = &bytes[data_start..];
+    // Values per point and bytes per point, checked: a COUNT of 2^64 must not overflow or make
+    // us build 2^64 column names. No point can hold more values than the data has bytes.
+    let values: u64 = fields.iter().fold(0u64, |s, f| s.saturating_add(f.count as u64));
+    let stride_bytes: u64 = fields
+        .iter()
+        .fold(0u64, |s, f| s.saturating_add((f.ty.size() as u64).saturating_mul(f.count as u64)));
+    // Binary and text data hold at least one byte per value; LZF data expands at most
+    // LZF_MAX_RATIO times.
+    let expand = if format == Format::PcdBinaryCompressed { LZF_MAX_RATIO } else { 1 };
+    let room = (data.len() as u64).saturating_mul(expand);
+    if npts > 0 && (values > room || stride_bytes > room.saturating_mul(8)) {
+        return Err(ReadErrorKind::Truncated {
+            element: "point".into(),
+            count: npts,
+            needed: npts.saturating_mul(stride_bytes),
+            available: data.len() as u64,
+        });
+    }
+    if npts == 0 {
+        return Err(ReadErrorKind::Empty);
+    }
     // Output columns: (name, field index, component).
     let mut out = Vec::new();
     for (fi, f) in fields.iter().enumerate() {

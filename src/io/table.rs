@@ -55,6 +55,11 @@ pub(crate) const CURVATURE_NAMES: [&str; 8] = ["k1", "k2", "e1x", "e1y", "e1z", 
 /// non-zero origin (same threshold as `PointCloud::from_world`).
 const LARGE: f32 = 1.0e4;
 
+/// Largest coordinate magnitude accepted: Earth-centred coordinates in millimetres stay well
+/// inside, and f64 still resolves 0.1 mm here. Beyond it a centroid origin would leave the f32
+/// working coordinates without precision or overflow them.
+const MAX_COORD: f64 = 1.0e12;
+
 /// Builds the cloud from columns (all of the same length). Returns the cloud and the number of
 /// points dropped for a non-finite coordinate.
 pub(crate) fn assemble(mut columns: Vec<Column>) -> Result<(PointCloud, usize), ReadErrorKind> {
@@ -84,7 +89,7 @@ pub(crate) fn assemble(mut columns: Vec<Column>) -> Result<(PointCloud, usize), 
     if n == 0 {
         return Err(ReadErrorKind::Empty);
     }
-    let (mut cloud, kept) = positions(xyz);
+    let (mut cloud, kept) = positions(xyz)?;
     if cloud.is_empty() {
         return Err(ReadErrorKind::AllInvalid { points: n });
     }
@@ -135,20 +140,25 @@ fn take_f32(columns: &mut Vec<Column>, name: &str) -> Vec<f32> {
 /// Positions from three coordinate columns. Float32 coordinates of moderate size take a fast
 /// path (origin zero, no per-point index list); everything else goes through f64 world
 /// coordinates and `PointCloud::from_world`. Returns the kept indices when points were dropped.
-fn positions(xyz: Vec<ColumnData>) -> (PointCloud, Option<Vec<usize>>) {
+fn positions(xyz: Vec<ColumnData>) -> Result<(PointCloud, Option<Vec<usize>>), ReadErrorKind> {
     if let [ColumnData::F32(x), ColumnData::F32(y), ColumnData::F32(z)] = xyz.as_slice() {
         let pts: Vec<Vec3> =
             x.iter().zip(y).zip(z).map(|((&x, &y), &z)| Vec3::new(x, y, z)).collect();
         let fine = pts.iter().all(|p| p.is_finite() && p.abs().max_element() < LARGE);
         if fine {
             if let Ok(cloud) = PointCloud::new(DVec3::ZERO, pts) {
-                return (cloud, None);
+                return Ok((cloud, None));
             }
         }
     }
     let n = xyz[0].len();
     let world: Vec<[f64; 3]> =
         (0..n).map(|i| [xyz[0].get(i), xyz[1].get(i), xyz[2].get(i)]).collect();
+    for (point, p) in world.iter().enumerate() {
+        if let Some(&value) = p.iter().find(|c| c.is_finite() && c.abs() > MAX_COORD) {
+            return Err(ReadErrorKind::CoordinateOutOfRange { point, value, limit: MAX_COORD });
+        }
+    }
     let (cloud, kept, report) = PointCloud::from_world(&world);
-    (cloud, (report.dropped > 0).then_some(kept))
+    Ok((cloud, (report.dropped > 0).then_some(kept)))
 }
