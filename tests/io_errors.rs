@@ -13,7 +13,8 @@ fn read_as(name: &str, bytes: &[u8]) -> ReadError {
 }
 
 fn ply(format: &str, props: &str, n: usize, body: &[u8]) -> Vec<u8> {
-    let mut v = format!("ply\nformat {format} 1.0\nelement vertex {n}\n{props}end_header\n").into_bytes();
+    let mut v =
+        format!("ply\nformat {format} 1.0\nelement vertex {n}\n{props}end_header\n").into_bytes();
     v.extend_from_slice(body);
     v
 }
@@ -47,83 +48,165 @@ fn missing_file_is_io_error_naming_the_path() {
 #[test]
 fn unknown_format() {
     let e = read_as("blob.bin", b"\x00\x01\x02garbage");
-    assert!(matches!(e.kind, ReadErrorKind::UnknownFormat { .. }), "{e:?}");
-    assert!(msg(&e).contains("`.bin`") && msg(&e).contains("\\x00"), "{e}");
+    assert!(
+        matches!(e.kind, ReadErrorKind::UnknownFormat { .. }),
+        "{e:?}"
+    );
+    assert!(
+        msg(&e).contains("`.bin`") && msg(&e).contains("\\x00"),
+        "{e}"
+    );
 }
 
 #[test]
 fn ply_header_without_end_header() {
     let e = read_as("a.ply", b"ply\nformat ascii 1.0\nelement vertex 3\n");
-    assert!(matches!(e.kind, ReadErrorKind::UnterminatedHeader { expected: "end_header" }), "{e:?}");
+    assert!(
+        matches!(
+            e.kind,
+            ReadErrorKind::UnterminatedHeader {
+                expected: "end_header"
+            }
+        ),
+        "{e:?}"
+    );
 }
 
 #[test]
 fn ply_unknown_property_type_names_line_field_and_type() {
-    let e = read_as("a.ply", &ply("ascii", "property float x\nproperty quad y\n", 0, b""));
+    let e = read_as(
+        "a.ply",
+        &ply("ascii", "property float x\nproperty quad y\n", 0, b""),
+    );
     match &e.kind {
         ReadErrorKind::UnknownType { line, field, ty } => {
             assert_eq!((*line, field.as_str(), ty.as_str()), (5, "y", "quad"));
         }
         k => panic!("{k:?}"),
     }
-    assert!(msg(&e).contains("line 5") && msg(&e).contains("quad"), "{e}");
+    assert!(
+        msg(&e).contains("line 5") && msg(&e).contains("quad"),
+        "{e}"
+    );
 }
 
 #[test]
 fn ply_unknown_format_encoding() {
     let e = read_as("a.ply", &ply("binary_middle_endian", XYZ_F, 0, b""));
-    assert!(matches!(&e.kind, ReadErrorKind::UnsupportedEncoding { line: 2, value } if value == "binary_middle_endian"), "{e:?}");
+    assert!(
+        matches!(&e.kind, ReadErrorKind::UnsupportedEncoding { line: 2, value } if value == "binary_middle_endian"),
+        "{e:?}"
+    );
 }
 
 #[test]
 fn ply_bad_header_keyword() {
-    let e = read_as("a.ply", b"ply\nformat ascii 1.0\nelement vertex 1\nproprety float x\nend_header\n1\n");
-    assert!(matches!(&e.kind, ReadErrorKind::BadHeader { line: 4, text, .. } if text.contains("proprety")), "{e:?}");
+    let e = read_as(
+        "a.ply",
+        b"ply\nformat ascii 1.0\nelement vertex 1\nproprety float x\nend_header\n1\n",
+    );
+    assert!(
+        matches!(&e.kind, ReadErrorKind::BadHeader { line: 4, text, .. } if text.contains("proprety")),
+        "{e:?}"
+    );
 }
 
 #[test]
 fn ply_bad_element_count() {
-    let e = read_as("a.ply", b"ply\nformat ascii 1.0\nelement vertex -5\nend_header\n");
-    assert!(matches!(e.kind, ReadErrorKind::BadHeader { line: 3, .. }), "{e:?}");
+    let e = read_as(
+        "a.ply",
+        b"ply\nformat ascii 1.0\nelement vertex -5\nend_header\n",
+    );
+    assert!(
+        matches!(e.kind, ReadErrorKind::BadHeader { line: 3, .. }),
+        "{e:?}"
+    );
 }
 
 #[test]
 fn ply_without_vertex_element() {
-    let e = read_as("a.ply", b"ply\nformat ascii 1.0\nelement face 0\nproperty list uchar int i\nend_header\n");
-    assert!(matches!(&e.kind, ReadErrorKind::MissingElement { found } if found == "face"), "{e:?}");
+    let e = read_as(
+        "a.ply",
+        b"ply\nformat ascii 1.0\nelement face 0\nproperty list uchar int i\nend_header\n",
+    );
+    assert!(
+        matches!(&e.kind, ReadErrorKind::MissingElement { found } if found == "face"),
+        "{e:?}"
+    );
 }
 
 #[test]
 fn ply_without_z() {
-    let e = read_as("a.ply", &ply("ascii", "property float x\nproperty float y\n", 1, b"1 2\n"));
-    assert!(matches!(&e.kind, ReadErrorKind::MissingField { field } if field == "z"), "{e:?}");
+    let e = read_as(
+        "a.ply",
+        &ply("ascii", "property float x\nproperty float y\n", 1, b"1 2\n"),
+    );
+    assert!(
+        matches!(&e.kind, ReadErrorKind::MissingField { field } if field == "z"),
+        "{e:?}"
+    );
 }
 
 #[test]
 fn ply_duplicate_property() {
-    let e = read_as("a.ply", &ply("ascii", "property float x\nproperty float x\n", 0, b""));
-    assert!(matches!(&e.kind, ReadErrorKind::DuplicateField { field } if field == "x"), "{e:?}");
+    let e = read_as(
+        "a.ply",
+        &ply("ascii", "property float x\nproperty float x\n", 0, b""),
+    );
+    assert!(
+        matches!(&e.kind, ReadErrorKind::DuplicateField { field } if field == "x"),
+        "{e:?}"
+    );
 }
 
 #[test]
 fn ply_binary_truncated_names_element_and_sizes() {
-    let e = read_as("a.ply", &ply("binary_little_endian", XYZ_F, 10, &[0u8; 100]));
+    let e = read_as(
+        "a.ply",
+        &ply("binary_little_endian", XYZ_F, 10, &[0u8; 100]),
+    );
     match &e.kind {
-        ReadErrorKind::Truncated { element, count, needed, available } => {
-            assert_eq!((element.as_str(), *count, *needed, *available), ("vertex", 10, 120, 100));
+        ReadErrorKind::Truncated {
+            element,
+            count,
+            needed,
+            available,
+        } => {
+            assert_eq!(
+                (element.as_str(), *count, *needed, *available),
+                ("vertex", 10, 120, 100)
+            );
         }
         k => panic!("{k:?}"),
     }
-    assert!(msg(&e).contains("`vertex`") && msg(&e).contains("120"), "{e}");
+    assert!(
+        msg(&e).contains("`vertex`") && msg(&e).contains("120"),
+        "{e}"
+    );
 }
 
 #[test]
 fn ply_count_claiming_terabytes_is_refused_before_allocating() {
     // 10^12 records of 12 bytes would be 12 TB: must fail fast, not abort on allocation.
-    let e = read_as("a.ply", &ply("binary_little_endian", XYZ_F, 1_000_000_000_000, &[0u8; 24]));
-    assert!(matches!(e.kind, ReadErrorKind::Truncated { needed: 12_000_000_000_000, .. }), "{e:?}");
+    let e = read_as(
+        "a.ply",
+        &ply("binary_little_endian", XYZ_F, 1_000_000_000_000, &[0u8; 24]),
+    );
+    assert!(
+        matches!(
+            e.kind,
+            ReadErrorKind::Truncated {
+                needed: 12_000_000_000_000,
+                ..
+            }
+        ),
+        "{e:?}"
+    );
     let e = read_as("a.ply", &ply("ascii", XYZ_F, 1_000_000_000_000, b"1 2 3\n"));
-    assert!(matches!(e.kind, ReadErrorKind::TooFewRecords { found: 1, .. }), "{e:?}");
+    assert!(
+        matches!(e.kind, ReadErrorKind::TooFewRecords { found: 1, .. }),
+        "{e:?}"
+    );
 }
 
 #[test]
@@ -132,45 +215,79 @@ fn ply_binary_list_running_past_the_end() {
     let mut body = vec![0u8; 12];
     body.push(200); // claims 200 ints, none follow
     let e = read_as("a.ply", &ply("binary_little_endian", props, 1, &body));
-    assert!(matches!(&e.kind, ReadErrorKind::RecordPastEnd { .. }), "{e:?}");
+    assert!(
+        matches!(&e.kind, ReadErrorKind::RecordPastEnd { .. }),
+        "{e:?}"
+    );
     assert!(msg(&e).contains("record 0"), "{e}");
 }
 
 #[test]
 fn ply_ascii_too_few_records() {
     let e = read_as("a.ply", &ply("ascii", XYZ_F, 3, b"1 2 3\n4 5 6\n"));
-    assert!(matches!(e.kind, ReadErrorKind::TooFewRecords { expected: 3, found: 2, .. }), "{e:?}");
+    assert!(
+        matches!(
+            e.kind,
+            ReadErrorKind::TooFewRecords {
+                expected: 3,
+                found: 2,
+                ..
+            }
+        ),
+        "{e:?}"
+    );
 }
 
 #[test]
 fn ply_ascii_wrong_value_count_names_the_line() {
     let e = read_as("a.ply", &ply("ascii", XYZ_F, 2, b"1 2 3\n4 5\n"));
-    assert!(matches!(e.kind, ReadErrorKind::WrongValueCount { line: 9, expected: 3, found: 2 }), "{e:?}");
+    assert!(
+        matches!(
+            e.kind,
+            ReadErrorKind::WrongValueCount {
+                line: 9,
+                expected: 3,
+                found: 2
+            }
+        ),
+        "{e:?}"
+    );
 }
 
 #[test]
 fn ply_ascii_bad_value_names_line_field_value() {
     let e = read_as("a.ply", &ply("ascii", XYZ_F, 2, b"1 2 3\n4 five 6\n"));
     match &e.kind {
-        ReadErrorKind::BadValue { line, field, value, .. } => {
+        ReadErrorKind::BadValue {
+            line, field, value, ..
+        } => {
             assert_eq!((*line, field.as_str(), value.as_str()), (9, "y", "five"));
         }
         k => panic!("{k:?}"),
     }
-    assert_eq!(msg(&e), "a.ply: line 9: field `y`: `five` is not a valid float32");
+    assert_eq!(
+        msg(&e),
+        "a.ply: line 9: field `y`: `five` is not a valid float32"
+    );
 }
 
 #[test]
 fn ply_ascii_integer_out_of_range() {
     let props = "property float x\nproperty float y\nproperty float z\nproperty uchar red\n";
     let e = read_as("a.ply", &ply("ascii", props, 1, b"1 2 3 300\n"));
-    assert!(matches!(&e.kind, ReadErrorKind::BadValue { field, value, .. } if field == "red" && value == "300"), "{e:?}");
+    assert!(
+        matches!(&e.kind, ReadErrorKind::BadValue { field, value, .. } if field == "red" && value == "300"),
+        "{e:?}"
+    );
 }
 
 #[test]
 fn ply_not_utf8_data() {
     let e = read_as("a.ply", &ply("ascii", XYZ_F, 1, b"1 \xff 3\n"));
-    assert!(matches!(e.kind, ReadErrorKind::NotText { line: 8 }), "{e:?}");
+    assert!(
+        matches!(e.kind, ReadErrorKind::NotText { line: 8 }),
+        "{e:?}"
+    );
 }
 
 #[test]
@@ -184,13 +301,22 @@ fn empty_cloud() {
 #[test]
 fn only_non_finite_points() {
     let e = read_as("a.pcd", &pcd("x y z", "ascii", 2, b"nan 0 0\n1 inf 2\n"));
-    assert!(matches!(e.kind, ReadErrorKind::AllInvalid { points: 2 }), "{e:?}");
+    assert!(
+        matches!(e.kind, ReadErrorKind::AllInvalid { points: 2 }),
+        "{e:?}"
+    );
 }
 
 #[test]
 fn pcd_without_data_line() {
     let e = read_as("a.pcd", b"VERSION 0.7\nFIELDS x y z\nPOINTS 1\n");
-    assert!(matches!(e.kind, ReadErrorKind::UnterminatedHeader { expected: "DATA" }), "{e:?}");
+    assert!(
+        matches!(
+            e.kind,
+            ReadErrorKind::UnterminatedHeader { expected: "DATA" }
+        ),
+        "{e:?}"
+    );
 }
 
 #[test]
@@ -199,38 +325,88 @@ fn pcd_size_list_shorter_than_fields() {
         "a.pcd",
         b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4\nTYPE F F F\nWIDTH 1\nPOINTS 1\nDATA ascii\n1 2 3\n",
     );
-    assert!(matches!(e.kind, ReadErrorKind::CountMismatch { line: 3, expected: 3, found: 2, .. }), "{e:?}");
+    assert!(
+        matches!(
+            e.kind,
+            ReadErrorKind::CountMismatch {
+                line: 3,
+                expected: 3,
+                found: 2,
+                ..
+            }
+        ),
+        "{e:?}"
+    );
 }
 
 #[test]
 fn pcd_points_disagreeing_with_width_height() {
-    let e = read_as("a.pcd", b"FIELDS x y z\nWIDTH 4\nHEIGHT 2\nPOINTS 7\nDATA ascii\n");
-    assert!(matches!(e.kind, ReadErrorKind::CountMismatch { line: 4, expected: 8, found: 7, .. }), "{e:?}");
+    let e = read_as(
+        "a.pcd",
+        b"FIELDS x y z\nWIDTH 4\nHEIGHT 2\nPOINTS 7\nDATA ascii\n",
+    );
+    assert!(
+        matches!(
+            e.kind,
+            ReadErrorKind::CountMismatch {
+                line: 4,
+                expected: 8,
+                found: 7,
+                ..
+            }
+        ),
+        "{e:?}"
+    );
     assert!(msg(&e).contains("POINTS"), "{e}");
 }
 
 #[test]
 fn pcd_unknown_type() {
-    let e = read_as("a.pcd", b"FIELDS x y z\nSIZE 4 4 3\nTYPE F F F\nPOINTS 1\nDATA ascii\n1 2 3\n");
-    assert!(matches!(&e.kind, ReadErrorKind::UnknownType { line: 3, field, .. } if field == "z"), "{e:?}");
+    let e = read_as(
+        "a.pcd",
+        b"FIELDS x y z\nSIZE 4 4 3\nTYPE F F F\nPOINTS 1\nDATA ascii\n1 2 3\n",
+    );
+    assert!(
+        matches!(&e.kind, ReadErrorKind::UnknownType { line: 3, field, .. } if field == "z"),
+        "{e:?}"
+    );
 }
 
 #[test]
 fn pcd_unknown_data_encoding() {
     let e = read_as("a.pcd", &pcd("x y z", "binary_squashed", 1, b""));
-    assert!(matches!(&e.kind, ReadErrorKind::UnsupportedEncoding { value, .. } if value == "binary_squashed"), "{e:?}");
+    assert!(
+        matches!(&e.kind, ReadErrorKind::UnsupportedEncoding { value, .. } if value == "binary_squashed"),
+        "{e:?}"
+    );
 }
 
 #[test]
 fn pcd_bad_viewpoint() {
-    let e = read_as("a.pcd", b"FIELDS x y z\nVIEWPOINT 0 0 0 1 0 0\nPOINTS 1\nDATA ascii\n1 2 3\n");
-    assert!(matches!(e.kind, ReadErrorKind::BadHeader { line: 2, .. }), "{e:?}");
+    let e = read_as(
+        "a.pcd",
+        b"FIELDS x y z\nVIEWPOINT 0 0 0 1 0 0\nPOINTS 1\nDATA ascii\n1 2 3\n",
+    );
+    assert!(
+        matches!(e.kind, ReadErrorKind::BadHeader { line: 2, .. }),
+        "{e:?}"
+    );
 }
 
 #[test]
 fn pcd_binary_truncated_and_huge_counts() {
     let e = read_as("a.pcd", &pcd("x y z", "binary", 5, &[0u8; 59]));
-    assert!(matches!(e.kind, ReadErrorKind::Truncated { needed: 60, available: 59, .. }), "{e:?}");
+    assert!(
+        matches!(
+            e.kind,
+            ReadErrorKind::Truncated {
+                needed: 60,
+                available: 59,
+                ..
+            }
+        ),
+        "{e:?}"
+    );
     let e = read_as("a.pcd", &pcd("x y z", "binary", usize::MAX / 2, &[0u8; 12]));
     assert!(matches!(e.kind, ReadErrorKind::Truncated { .. }), "{e:?}");
 }
@@ -252,12 +428,18 @@ fn pcd_compressed_with_lying_sizes() {
     body.extend(((n * 12) as u32).to_le_bytes());
     body.extend([0u8; 4]);
     let e = read_as("a.pcd", &pcd("x y z", "binary_compressed", n, &body));
-    assert!(matches!(&e.kind, ReadErrorKind::Decompress { problem } if problem.contains("cannot expand")), "{e:?}");
+    assert!(
+        matches!(&e.kind, ReadErrorKind::Decompress { problem } if problem.contains("cannot expand")),
+        "{e:?}"
+    );
     // More compressed bytes claimed than follow.
     let mut body = 400u32.to_le_bytes().to_vec();
     body.extend(12u32.to_le_bytes());
     let e = read_as("a.pcd", &pcd("x y z", "binary_compressed", 1, &body));
-    assert!(matches!(e.kind, ReadErrorKind::Truncated { needed: 400, .. }), "{e:?}");
+    assert!(
+        matches!(e.kind, ReadErrorKind::Truncated { needed: 400, .. }),
+        "{e:?}"
+    );
     // Garbage where LZF data should be.
     let mut body = 6u32.to_le_bytes().to_vec();
     body.extend(12u32.to_le_bytes());
@@ -269,27 +451,69 @@ fn pcd_compressed_with_lying_sizes() {
 #[test]
 fn pcd_ascii_bad_value_and_counts() {
     let e = read_as("a.pcd", &pcd("x y z", "ascii", 2, b"1 2 3\n1 2 x3\n"));
-    assert!(matches!(&e.kind, ReadErrorKind::BadValue { line: 11, field, value, .. } if field == "z" && value == "x3"), "{e:?}");
+    assert!(
+        matches!(&e.kind, ReadErrorKind::BadValue { line: 11, field, value, .. } if field == "z" && value == "x3"),
+        "{e:?}"
+    );
     let e = read_as("a.pcd", &pcd("x y z", "ascii", 1, b"1 2 3 4\n"));
-    assert!(matches!(e.kind, ReadErrorKind::WrongValueCount { line: 10, expected: 3, found: 4 }), "{e:?}");
+    assert!(
+        matches!(
+            e.kind,
+            ReadErrorKind::WrongValueCount {
+                line: 10,
+                expected: 3,
+                found: 4
+            }
+        ),
+        "{e:?}"
+    );
     let e = read_as("a.pcd", &pcd("x y z", "ascii", 3, b"1 2 3\n"));
-    assert!(matches!(e.kind, ReadErrorKind::TooFewRecords { expected: 3, found: 1, .. }), "{e:?}");
+    assert!(
+        matches!(
+            e.kind,
+            ReadErrorKind::TooFewRecords {
+                expected: 3,
+                found: 1,
+                ..
+            }
+        ),
+        "{e:?}"
+    );
 }
 
 #[test]
 fn text_wrong_column_count_and_bad_number() {
     let e = read_as("a.xyz", b"1 2 3\n4 5\n");
-    assert!(matches!(e.kind, ReadErrorKind::WrongValueCount { line: 2, expected: 3, found: 2 }), "{e:?}");
+    assert!(
+        matches!(
+            e.kind,
+            ReadErrorKind::WrongValueCount {
+                line: 2,
+                expected: 3,
+                found: 2
+            }
+        ),
+        "{e:?}"
+    );
     let e = read_as("a.csv", b"x,y,z\n1,2,3\n4,,6\n");
-    assert!(matches!(&e.kind, ReadErrorKind::BadValue { line: 3, field, .. } if field == "y"), "{e:?}");
+    assert!(
+        matches!(&e.kind, ReadErrorKind::BadValue { line: 3, field, .. } if field == "y"),
+        "{e:?}"
+    );
     let e = read_as("a.xyz", b"a b c\n1 2 3\n");
-    assert!(matches!(&e.kind, ReadErrorKind::MissingField { field } if field == "x"), "{e:?}");
+    assert!(
+        matches!(&e.kind, ReadErrorKind::MissingField { field } if field == "x"),
+        "{e:?}"
+    );
 }
 
 #[test]
 fn binary_garbage_with_a_text_extension() {
     let e = read_as("a.xyz", b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR");
-    assert!(matches!(e.kind, ReadErrorKind::NotText { line: 1 }), "{e:?}");
+    assert!(
+        matches!(e.kind, ReadErrorKind::NotText { line: 1 }),
+        "{e:?}"
+    );
 }
 
 #[test]
@@ -310,23 +534,54 @@ fn matrix_err(text: &str) -> ReadError {
 #[test]
 fn matrix_errors_name_line_and_token() {
     let e = matrix_err("1 0 0 0\n0 1 0 0\n0 0 1 zero\n0 0 0 1\n");
-    assert!(matches!(&e.kind, ReadErrorKind::BadValue { line: 3, value, .. } if value == "zero"), "{e:?}");
-    assert!(msg(&e).contains("line 3") && msg(&e).contains("zero"), "{e}");
+    assert!(
+        matches!(&e.kind, ReadErrorKind::BadValue { line: 3, value, .. } if value == "zero"),
+        "{e:?}"
+    );
+    assert!(
+        msg(&e).contains("line 3") && msg(&e).contains("zero"),
+        "{e}"
+    );
     let e = matrix_err("1 0 0 0\n0 1 0 0\n0 0 1 0\nNaN 0 0 1\n");
-    assert!(matches!(&e.kind, ReadErrorKind::NonFinite { line: 4, value } if value == "NaN"), "{e:?}");
+    assert!(
+        matches!(&e.kind, ReadErrorKind::NonFinite { line: 4, value } if value == "NaN"),
+        "{e:?}"
+    );
     let e = matrix_err("1 0 0 0\n0 1 0 inf\n0 0 1 0\n0 0 0 1\n");
-    assert!(matches!(e.kind, ReadErrorKind::NonFinite { line: 2, .. }), "{e:?}");
+    assert!(
+        matches!(e.kind, ReadErrorKind::NonFinite { line: 2, .. }),
+        "{e:?}"
+    );
     let e = matrix_err("1 0 0 0\n0 1 0\n0 0 1 0\n0 0 0 1\n");
-    assert!(matches!(e.kind, ReadErrorKind::WrongValueCount { line: 2, expected: 4, found: 3 }), "{e:?}");
+    assert!(
+        matches!(
+            e.kind,
+            ReadErrorKind::WrongValueCount {
+                line: 2,
+                expected: 4,
+                found: 3
+            }
+        ),
+        "{e:?}"
+    );
     let e = matrix_err("1 0 0 0\n0 1 0 0\n0 0 1 0\n");
-    assert!(matches!(e.kind, ReadErrorKind::WrongRowCount { found: 3 }), "{e:?}");
+    assert!(
+        matches!(e.kind, ReadErrorKind::WrongRowCount { found: 3 }),
+        "{e:?}"
+    );
     let e = matrix_err("1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n0 0 0 1\n");
-    assert!(matches!(e.kind, ReadErrorKind::WrongRowCount { found: 5 }), "{e:?}");
+    assert!(
+        matches!(e.kind, ReadErrorKind::WrongRowCount { found: 5 }),
+        "{e:?}"
+    );
 }
 
 #[test]
 fn absurd_coordinates_are_refused_not_turned_into_infinities() {
     let e = read_as("a.xyz", b"1 2 3\n4 5e300 6\n");
-    assert!(matches!(e.kind, ReadErrorKind::CoordinateOutOfRange { point: 1, value, .. } if value == 5e300), "{e:?}");
+    assert!(
+        matches!(e.kind, ReadErrorKind::CoordinateOutOfRange { point: 1, value, .. } if value == 5e300),
+        "{e:?}"
+    );
     assert!(msg(&e).contains("point 1"), "{e}");
 }

@@ -32,7 +32,10 @@ fn stanford_bunny_scans_have_readme_counts() {
         // Metres, a bunny about 15 cm across: catches values read from the wrong column.
         let (lo, hi) = l.cloud.bounds().unwrap();
         let ext = hi - lo;
-        assert!(ext.max_element() < 0.3 && ext.min_element() > 0.01, "{name}: {ext:?}");
+        assert!(
+            ext.max_element() < 0.3 && ext.min_element() > 0.01,
+            "{name}: {ext:?}"
+        );
     }
 }
 
@@ -42,12 +45,18 @@ fn bunny_first_and_last_vertex_match_the_text() {
     let path = data("stanford_bunny/bun000.ply");
     let text = std::fs::read_to_string(&path).unwrap();
     // The bunny files have CRLF line ends; `lines()` strips them.
-    let body: Vec<&str> =
-        text.lines().skip_while(|l| l.trim() != "end_header").skip(1).collect();
+    let body: Vec<&str> = text
+        .lines()
+        .skip_while(|l| l.trim() != "end_header")
+        .skip(1)
+        .collect();
     let l = read(&path).unwrap();
     let n = l.cloud.len();
     for (i, line) in [(0, body[0]), (n - 1, body[n - 1])] {
-        let v: Vec<f32> = line.split_whitespace().map(|t| t.parse().unwrap()).collect();
+        let v: Vec<f32> = line
+            .split_whitespace()
+            .map(|t| t.parse().unwrap())
+            .collect();
         assert_eq!(l.cloud.positions()[i].to_array(), [v[0], v[1], v[2]]);
     }
 }
@@ -58,10 +67,15 @@ fn pcl_bunnies() {
     assert_eq!(b0.format, Format::PcdAscii);
     assert_eq!(b0.cloud.len(), 397);
     let normals = b0.cloud.normals().expect("bun0 has normals");
-    // First line of data: 0.0054215998 0.11349 0.040748999 -0.16884723 -0.45159745 -0.87609947 0.0030943851
-    assert_eq!(b0.cloud.positions()[0].to_array(), [0.0054215998, 0.11349, 0.040748999]);
-    assert_eq!(normals[0].to_array(), [-0.16884723, -0.45159745, -0.87609947]);
-    assert_eq!(b0.cloud.attribute("curvature").unwrap()[0], 0.0030943851);
+    // The first data line, parsed here as f32 text.
+    let first: Vec<f32> =
+        "0.0054215998 0.11349 0.040748999 -0.16884723 -0.45159745 -0.87609947 0.0030943851"
+            .split(' ')
+            .map(|t| t.parse().unwrap())
+            .collect();
+    assert_eq!(b0.cloud.positions()[0].to_array(), first[0..3]);
+    assert_eq!(normals[0].to_array(), first[3..6]);
+    assert_eq!(b0.cloud.attribute("curvature").unwrap()[0], first[6]);
     for n in normals {
         assert!((n.length() - 1.0).abs() < 1e-3, "{n:?}");
     }
@@ -71,15 +85,32 @@ fn pcl_bunnies() {
     assert_eq!(b4.cloud.len(), 361);
     assert_eq!(b4.fields, ["x", "y", "z"]);
     assert!(b4.cloud.normals().is_none());
-    assert_eq!(b4.cloud.viewpoint(), None, "bun4 (v.5) has no VIEWPOINT line");
-    assert_eq!(b4.cloud.positions()[360].to_array(), [-0.046917, 0.080411, 0.022365]);
+    assert_eq!(
+        b4.cloud.viewpoint(),
+        None,
+        "bun4 (v.5) has no VIEWPOINT line"
+    );
+    assert_eq!(
+        b4.cloud.positions()[360].to_array(),
+        [-0.046917, 0.080411, 0.022365]
+    );
 }
 
 #[test]
 fn lidar_pairs_have_readme_counts_and_agree_point_for_point() {
     for (ply, pcd, n, zeros) in [
-        ("small_gicp/source.ply", "fast_gicp/251371071.pcd", 69792, 5107),
-        ("small_gicp/target.ply", "fast_gicp/251370668.pcd", 69088, 5032),
+        (
+            "small_gicp/source.ply",
+            "fast_gicp/251371071.pcd",
+            69792,
+            5107,
+        ),
+        (
+            "small_gicp/target.ply",
+            "fast_gicp/251370668.pcd",
+            69088,
+            5032,
+        ),
     ] {
         let a = read(&data(ply)).unwrap();
         let b = read(&data(pcd)).unwrap();
@@ -94,9 +125,14 @@ fn lidar_pairs_have_readme_counts_and_agree_point_for_point() {
             max = max.max((a.cloud.world(i) - b.cloud.world(i)).abs().max_element());
         }
         assert_eq!(max, 0.0, "{ply} vs {pcd}");
-        assert_eq!(a.cloud.attribute("scalar_intensity"), b.cloud.attribute("intensity"));
+        assert_eq!(
+            a.cloud.attribute("scalar_intensity"),
+            b.cloud.attribute("intensity")
+        );
         // The invalid returns at the origin are kept by the reader.
-        let z = (0..n).filter(|&i| a.cloud.world(i) == glam::DVec3::ZERO).count();
+        let z = (0..n)
+            .filter(|&i| a.cloud.world(i) == glam::DVec3::ZERO)
+            .count();
         assert_eq!(z, zeros, "{ply}");
         let (_, removed) = d2reg::preprocess::remove_zeros(&b.cloud);
         assert_eq!(removed, zeros, "{pcd}");
@@ -110,6 +146,8 @@ fn reference_matrices_read_and_agree_roughly() {
     assert_eq!(a[0], [0.999925, 0.0121483, -0.00177009, 0.488882]);
     assert_eq!(b[3], [0.0, 0.0, 0.0, 1.0]);
     // README: the two disagree by about 2 cm.
-    let dt = ((a[0][3] - b[0][3]).powi(2) + (a[1][3] - b[1][3]).powi(2) + (a[2][3] - b[2][3]).powi(2)).sqrt();
+    let dt =
+        ((a[0][3] - b[0][3]).powi(2) + (a[1][3] - b[1][3]).powi(2) + (a[2][3] - b[2][3]).powi(2))
+            .sqrt();
     assert!(dt > 0.01 && dt < 0.03, "{dt}");
 }

@@ -11,8 +11,12 @@ use glam::{DVec3, Vec3};
 fn sample(world: &[[f64; 3]]) -> PointCloud {
     let (mut c, _, _) = PointCloud::from_world(world);
     let n = c.len();
-    c.set_normals(Some((0..n).map(|i| Vec3::new(i as f32, 1.0, -2.0).normalize()).collect()))
-        .unwrap();
+    c.set_normals(Some(
+        (0..n)
+            .map(|i| Vec3::new(i as f32, 1.0, -2.0).normalize())
+            .collect(),
+    ))
+    .unwrap();
     c.set_curvatures(Some(
         (0..n)
             .map(|i| Curvature {
@@ -24,19 +28,29 @@ fn sample(world: &[[f64; 3]]) -> PointCloud {
             .collect(),
     ))
     .unwrap();
-    c.set_attribute("intensity", (0..n).map(|i| i as f32 * 3.5).collect()).unwrap();
-    c.set_attribute("red", (0..n).map(|i| (i % 256) as f32).collect()).unwrap();
+    c.set_attribute("intensity", (0..n).map(|i| i as f32 * 3.5).collect())
+        .unwrap();
+    c.set_attribute("red", (0..n).map(|i| (i % 256) as f32).collect())
+        .unwrap();
     c.set_viewpoint(Some(DVec3::new(1.5, -2.0, 30.25)));
     c
 }
 
 fn small_world() -> Vec<[f64; 3]> {
-    (0..50).map(|i| [i as f64 * 0.1, (i as f64).sin(), -3.0 + i as f64 * 0.01]).collect()
+    (0..50)
+        .map(|i| [i as f64 * 0.1, (i as f64).sin(), -3.0 + i as f64 * 0.01])
+        .collect()
 }
 
 fn utm_world() -> Vec<[f64; 3]> {
     (0..50)
-        .map(|i| [500_000.123 + i as f64 * 0.0013, 4_500_000.456 - i as f64 * 0.0021, 212.5 + i as f64 * 0.001])
+        .map(|i| {
+            [
+                500_000.123 + i as f64 * 0.0013,
+                4_500_000.456 - i as f64 * 0.0021,
+                212.5 + i as f64 * 0.001,
+            ]
+        })
         .collect()
 }
 
@@ -81,7 +95,11 @@ fn pcd_round_trip_ascii_and_binary() {
             let p = dir.path().join("c.pcd");
             write_pcd(&p, &c, enc).unwrap();
             let l = read(&p).unwrap();
-            let want = if enc == PcdEncoding::Ascii { Format::PcdAscii } else { Format::PcdBinary };
+            let want = if enc == PcdEncoding::Ascii {
+                Format::PcdAscii
+            } else {
+                Format::PcdBinary
+            };
             assert_eq!(l.format, want);
             assert_same(&c, &l.cloud, 0.0);
             assert_eq!(l.cloud.viewpoint(), c.viewpoint());
@@ -96,7 +114,10 @@ fn writes_are_atomic_and_replace_the_target() {
     std::fs::write(&p, b"old").unwrap();
     write_ply(&p, &sample(&small_world())).unwrap();
     assert_eq!(read(&p).unwrap().cloud.len(), 50);
-    let names: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+    let names: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
     assert_eq!(names.len(), 1, "no temporary file left behind: {names:?}");
     // A bad attribute name is refused before anything is written.
     let mut c = sample(&small_world());
@@ -146,7 +167,10 @@ fn ply_big_endian_with_mixed_types_and_a_list_element_first() {
     assert_eq!(l.format, Format::PlyBinaryBe);
     assert_eq!(l.fields, ["x", "y", "z", "red"]);
     assert_eq!(l.cloud.world(0), DVec3::new(1.5, f64::from(-2.5f32), 7.0));
-    assert_eq!(l.cloud.world(1), DVec3::new(-0.25, f64::from(1e-3f32), -300.0));
+    assert_eq!(
+        l.cloud.world(1),
+        DVec3::new(-0.25, f64::from(1e-3f32), -300.0)
+    );
     assert_eq!(l.cloud.attribute("red").unwrap(), &[200.0, 0.0]);
 }
 
@@ -166,7 +190,9 @@ fn ply_ascii_with_lists_and_non_finite_points() {
 fn pcd_binary_compressed_is_column_major() {
     // 64 points, fields x y z (F4) and a COUNT-2 field `t` (U2), compressed with lzf
     // (repetitive values, so that LZF finds something to compress).
-    let pts: Vec<[f32; 3]> = (0..64).map(|i| [(i % 4) as f32, 2.0, -0.5 * (i % 3) as f32]).collect();
+    let pts: Vec<[f32; 3]> = (0..64)
+        .map(|i| [(i % 4) as f32, 2.0, -0.5 * (i % 3) as f32])
+        .collect();
     let ts: Vec<[u16; 2]> = (0..64).map(|i| [i as u16, 7]).collect();
     let mut raw = Vec::new();
     for c in 0..3 {
@@ -214,9 +240,18 @@ fn write_las(path: &Path, world: &[[f64; 3]]) {
     b.point_format = las::point::Format::new(2).unwrap();
     b.point_format.is_compressed = path.extension().is_some_and(|e| e == "laz");
     b.transforms = las::Vector {
-        x: las::Transform { scale: 0.0001, offset: 500_000.0 },
-        y: las::Transform { scale: 0.0001, offset: 4_500_000.0 },
-        z: las::Transform { scale: 0.0001, offset: 0.0 },
+        x: las::Transform {
+            scale: 0.0001,
+            offset: 500_000.0,
+        },
+        y: las::Transform {
+            scale: 0.0001,
+            offset: 4_500_000.0,
+        },
+        z: las::Transform {
+            scale: 0.0001,
+            offset: 0.0,
+        },
     };
     let header = b.into_header().unwrap();
     let mut w = las::Writer::from_path(path, header).unwrap();
@@ -226,7 +261,11 @@ fn write_las(path: &Path, world: &[[f64; 3]]) {
             y: p[1],
             z: p[2],
             intensity: i as u16 * 10,
-            color: Some(las::Color { red: i as u16, green: 2, blue: 3 }),
+            color: Some(las::Color {
+                red: i as u16,
+                green: 2,
+                blue: 3,
+            }),
             ..Default::default()
         })
         .unwrap();
@@ -244,10 +283,18 @@ fn las_and_laz_keep_utm_coordinates_to_submillimetre() {
         let l = read(&p).unwrap();
         assert_eq!(l.format, fmt);
         assert_eq!(l.cloud.len(), world.len());
-        assert!(l.cloud.origin().x > 400_000.0, "origin {:?}", l.cloud.origin());
+        assert!(
+            l.cloud.origin().x > 400_000.0,
+            "origin {:?}",
+            l.cloud.origin()
+        );
         for (i, w) in world.iter().enumerate() {
             let d = (l.cloud.world(i) - DVec3::from(*w)).abs().max_element();
-            assert!(d < 1e-4, "{name} point {i}: {:?} vs {w:?}", l.cloud.world(i));
+            assert!(
+                d < 1e-4,
+                "{name} point {i}: {:?} vs {w:?}",
+                l.cloud.world(i)
+            );
         }
         assert_eq!(l.cloud.attribute("intensity").unwrap()[3], 30.0);
         assert_eq!(l.cloud.attribute("red").unwrap()[4], 4.0);

@@ -19,7 +19,10 @@ pub struct ReadError {
 impl ReadError {
     /// An error for `path`.
     pub fn new(path: impl Into<PathBuf>, kind: ReadErrorKind) -> Self {
-        Self { path: path.into(), kind }
+        Self {
+            path: path.into(),
+            kind,
+        }
     }
 }
 

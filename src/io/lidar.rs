@@ -18,7 +18,8 @@ const CHUNK: u64 = 1 << 18;
 const LAZ_MAX_RATIO: u64 = 1000;
 
 fn u32_at(b: &[u8], at: usize) -> Option<u64> {
-    b.get(at..at + 4).map(|s| u64::from(u32::from_le_bytes([s[0], s[1], s[2], s[3]])))
+    b.get(at..at + 4)
+        .map(|s| u64::from(u32::from_le_bytes([s[0], s[1], s[2], s[3]])))
 }
 
 fn u64_at(b: &[u8], at: usize) -> Option<u64> {
@@ -33,7 +34,11 @@ fn u64_at(b: &[u8], at: usize) -> Option<u64> {
 /// those of the LAS 1.x public header block.
 fn precheck(b: &[u8]) -> Result<(), ReadErrorKind> {
     let len = b.len() as u64;
-    let too_large = |what, claimed| ReadErrorKind::LasTooLarge { what, claimed, bytes: len };
+    let too_large = |what, claimed| ReadErrorKind::LasTooLarge {
+        what,
+        claimed,
+        bytes: len,
+    };
     // LAS 1.4: start of first EVLR (u64 at 235); its record length is a u64 at +20.
     if b.get(25).is_some_and(|&minor| minor >= 4) {
         if let Some(start) = u64_at(b, 235).filter(|&s| s > 0) {
@@ -44,14 +49,24 @@ fn precheck(b: &[u8]) -> Result<(), ReadErrorKind> {
             }
         }
     }
-    let compressed = b.get(104).is_some_and(|&id| id & 0xC0 == 0xC0 || id & 0x80 == 0x80);
+    let compressed = b
+        .get(104)
+        .is_some_and(|&id| id & 0xC0 == 0xC0 || id & 0x80 == 0x80);
     if compressed {
-        let Some(data) = u32_at(b, 96) else { return Ok(()) };
+        let Some(data) = u32_at(b, 96) else {
+            return Ok(());
+        };
         // As laz does: the chunk-table offset is the first i64 of the point data, or the last
         // 8 bytes of the file when the writer could not seek back.
-        let mut table = usize::try_from(data).ok().and_then(|d| u64_at(b, d)).unwrap_or(0);
+        let mut table = usize::try_from(data)
+            .ok()
+            .and_then(|d| u64_at(b, d))
+            .unwrap_or(0);
         if table as i64 <= data as i64 {
-            table = len.checked_sub(8).and_then(|e| u64_at(b, e as usize)).unwrap_or(0);
+            table = len
+                .checked_sub(8)
+                .and_then(|e| u64_at(b, e as usize))
+                .unwrap_or(0);
         }
         if table as i64 > data as i64 {
             if let Some(chunks) = usize::try_from(table).ok().and_then(|t| u32_at(b, t + 4)) {
@@ -89,7 +104,11 @@ fn read_unguarded(bytes: Vec<u8>) -> Result<Parsed, ReadErrorKind> {
     let header = reader.header();
     let total = header.number_of_points();
     let pf = *header.point_format();
-    let format = if pf.is_compressed { Format::Laz } else { Format::Las };
+    let format = if pf.is_compressed {
+        Format::Laz
+    } else {
+        Format::Las
+    };
     let record = u64::from(pf.len());
     if !pf.is_compressed && total.saturating_mul(record) > file_len {
         return Err(ReadErrorKind::Truncated {
@@ -111,12 +130,27 @@ fn read_unguarded(bytes: Vec<u8>) -> Result<Parsed, ReadErrorKind> {
     let cap = total.min(file_len / record.max(1)) as usize;
     let mut xyz: [Vec<f64>; 3] = std::array::from_fn(|_| Vec::with_capacity(cap));
     let names: Vec<&str> = if has_rgb {
-        vec!["intensity", "classification", "return_number", "number_of_returns", "red", "green", "blue"]
+        vec![
+            "intensity",
+            "classification",
+            "return_number",
+            "number_of_returns",
+            "red",
+            "green",
+            "blue",
+        ]
     } else {
-        vec!["intensity", "classification", "return_number", "number_of_returns"]
+        vec![
+            "intensity",
+            "classification",
+            "return_number",
+            "number_of_returns",
+        ]
     };
     let mut attrs: Vec<Vec<f32>> = names.iter().map(|_| Vec::with_capacity(cap)).collect();
-    let mut pd = las::PointDataBuilder::new().for_header(reader.header()).build();
+    let mut pd = las::PointDataBuilder::new()
+        .for_header(reader.header())
+        .build();
     let mut done = 0u64;
     while done < total {
         let want = CHUNK.min(total - done);
@@ -147,11 +181,21 @@ fn read_unguarded(bytes: Vec<u8>) -> Result<Parsed, ReadErrorKind> {
     let mut columns: Vec<Column> = ["x", "y", "z"]
         .into_iter()
         .zip(xyz)
-        .map(|(n, v)| Column { name: n.into(), data: ColumnData::F64(v) })
+        .map(|(n, v)| Column {
+            name: n.into(),
+            data: ColumnData::F64(v),
+        })
         .collect();
-    columns.extend(
-        names.iter().zip(attrs).map(|(n, v)| Column { name: n.to_string(), data: ColumnData::F32(v) }),
-    );
+    columns.extend(names.iter().zip(attrs).map(|(n, v)| Column {
+        name: n.to_string(),
+        data: ColumnData::F32(v),
+    }));
     let fields = columns.iter().map(|c| c.name.clone()).collect();
-    Ok(Parsed { columns, format, fields, viewpoint: None })
+    Ok(Parsed {
+        columns,
+        xyz: None,
+        format,
+        fields,
+        viewpoint: None,
+    })
 }

@@ -87,6 +87,8 @@ pub struct Loaded {
 /// What a format parser hands back before the cloud is assembled.
 pub(crate) struct Parsed {
     columns: Vec<Column>,
+    /// Positions already packed by a binary float32 fast path; `columns` then has no x, y, z.
+    xyz: Option<Vec<glam::Vec3>>,
     format: Format,
     fields: Vec<String>,
     viewpoint: Option<DVec3>,
@@ -113,7 +115,10 @@ fn detect(path: &Path, bytes: &[u8]) -> Result<Family, ReadErrorKind> {
     if starts(b"# .PCD") || starts(b"VERSION") || starts(b"FIELDS") {
         return Ok(Family::Pcd);
     }
-    let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase);
     match ext.as_deref() {
         Some("ply") => Ok(Family::Ply),
         Some("pcd") => Ok(Family::Pcd),
@@ -124,7 +129,13 @@ fn detect(path: &Path, bytes: &[u8]) -> Result<Family, ReadErrorKind> {
             let head: String = bytes
                 .iter()
                 .take(8)
-                .map(|&b| if b.is_ascii_graphic() { (b as char).to_string() } else { format!("\\x{b:02x}") })
+                .map(|&b| {
+                    if b.is_ascii_graphic() {
+                        (b as char).to_string()
+                    } else {
+                        format!("\\x{b:02x}")
+                    }
+                })
                 .collect();
             Err(ReadErrorKind::UnknownFormat {
                 reason: format!(
@@ -168,12 +179,20 @@ fn read_bytes(path: &Path, bytes: Vec<u8>) -> Result<Loaded, ReadErrorKind> {
         Family::Text { csv } => text::read_points(&bytes, csv)?,
         Family::Las => lidar::read(bytes)?,
     };
-    let (mut cloud, dropped) = table::assemble(parsed.columns)?;
+    let (mut cloud, dropped) = table::assemble(parsed.columns, parsed.xyz)?;
     cloud.set_viewpoint(parsed.viewpoint);
     if dropped > 0 {
-        log::info!("{}: dropped {dropped} points with non-finite coordinates", path.display());
+        log::info!(
+            "{}: dropped {dropped} points with non-finite coordinates",
+            path.display()
+        );
     }
-    Ok(Loaded { cloud, format: parsed.format, fields: parsed.fields, dropped })
+    Ok(Loaded {
+        cloud,
+        format: parsed.format,
+        fields: parsed.fields,
+        dropped,
+    })
 }
 
 /// Reads a 4x4 matrix from text: four lines of four numbers (whitespace- or comma-separated;
@@ -189,6 +208,9 @@ pub fn read_matrix4(path: &Path) -> Result<[[f64; 4]; 4], ReadError> {
     text::read_matrix4(&bytes).map_err(err)
 }
 
+/// Header lines as `(1-based line number, text)`.
+pub(crate) type HeaderLines<'a> = Vec<(usize, &'a str)>;
+
 /// Splits header lines off the front of `bytes` up to and including the first line for which
 /// `is_last` holds. Returns `(1-based line number, line without CR/LF)` pairs and the offset
 /// of the first data byte.
@@ -196,11 +218,14 @@ pub(crate) fn header_lines<'a>(
     bytes: &'a [u8],
     expected: &'static str,
     is_last: impl Fn(&str) -> bool,
-) -> Result<(Vec<(usize, &'a str)>, usize), ReadErrorKind> {
+) -> Result<(HeaderLines<'a>, usize), ReadErrorKind> {
     let mut lines = Vec::new();
     let mut pos = 0;
     while pos < bytes.len() {
-        let end = bytes[pos..].iter().position(|&b| b == b'\n').map_or(bytes.len(), |e| pos + e);
+        let end = bytes[pos..]
+            .iter()
+            .position(|&b| b == b'\n')
+            .map_or(bytes.len(), |e| pos + e);
         let line = lines.len() + 1;
         let raw = &bytes[pos..end];
         let raw = raw.strip_suffix(b"\r").unwrap_or(raw);
@@ -239,7 +264,10 @@ fn check_names(path: &Path, cloud: &PointCloud, normal_names: [&str; 3]) -> Resu
         if let Some(problem) = problem {
             return Err(WriteError {
                 path: path.to_path_buf(),
-                kind: WriteErrorKind::BadName { name: a.name.clone(), problem },
+                kind: WriteErrorKind::BadName {
+                    name: a.name.clone(),
+                    problem,
+                },
             });
         }
         used.push(&a.name);
@@ -253,8 +281,14 @@ fn write_atomic(
     path: &Path,
     body: impl FnOnce(&mut BufWriter<File>) -> std::io::Result<()>,
 ) -> Result<(), WriteError> {
-    let err = |e: std::io::Error| WriteError { path: path.to_path_buf(), kind: e.into() };
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let err = |e: std::io::Error| WriteError {
+        path: path.to_path_buf(),
+        kind: e.into(),
+    };
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let tmp: PathBuf = path.with_file_name(format!(".{name}.{}.d2reg-tmp", std::process::id()));
     let result = (|| {
         let mut w = BufWriter::new(File::create(&tmp)?);

@@ -6,7 +6,7 @@ use std::io::Write;
 use glam::DVec3;
 
 use super::error::ReadErrorKind;
-use super::scalar::{decode_column, push, ScalarType};
+use super::scalar::{decode_column, decode_xyz_f32, push, ScalarType};
 use super::table::{Column, CURVATURE_NAMES};
 use super::{header_lines, Format, Parsed};
 use crate::cloud::PointCloud;
@@ -48,9 +48,13 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
             problem: problem.to_string(),
         };
         let toks: Vec<&str> = text.split_ascii_whitespace().collect();
-        let Some((&key, vals)) = toks.split_first() else { continue };
+        let Some((&key, vals)) = toks.split_first() else {
+            continue;
+        };
         let nums = |what: &str| -> Result<Vec<usize>, ReadErrorKind> {
-            vals.iter().map(|v| v.parse::<usize>().map_err(|_| bad(what))).collect()
+            vals.iter()
+                .map(|v| v.parse::<usize>().map_err(|_| bad(what)))
+                .collect()
         };
         let one = |what: &str| -> Result<u64, ReadErrorKind> {
             match vals {
@@ -97,8 +101,9 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
     }
     let data_line = lines.len();
     let format = data.ok_or(ReadErrorKind::UnterminatedHeader { expected: "DATA" })?;
-    let (fline, names) =
-        names.ok_or_else(|| ReadErrorKind::MissingField { field: "FIELDS".into() })?;
+    let (fline, names) = names.ok_or_else(|| ReadErrorKind::MissingField {
+        field: "FIELDS".into(),
+    })?;
     let n = names.len();
     let check = |what: &str, line: usize, found: usize| {
         if found == n {
@@ -136,7 +141,11 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
             });
         }
         let name = (names[i] != "_").then(|| names[i].clone());
-        fields.push(Field { name, ty, count: counts[i] });
+        fields.push(Field {
+            name,
+            ty,
+            count: counts[i],
+        });
     }
     let npts = match (width, height, points) {
         (Some((_, w)), h, p) => {
@@ -154,18 +163,28 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
             wh
         }
         (None, _, Some((_, p))) => p,
-        (None, _, None) => return Err(ReadErrorKind::MissingField { field: "POINTS".into() }),
+        (None, _, None) => {
+            return Err(ReadErrorKind::MissingField {
+                field: "POINTS".into(),
+            })
+        }
     };
     let data = &bytes[data_start..];
     // Values per point and bytes per point, checked: a COUNT of 2^64 must not overflow or make
     // us build 2^64 column names. No point can hold more values than the data has bytes.
-    let values: u64 = fields.iter().fold(0u64, |s, f| s.saturating_add(f.count as u64));
-    let stride_bytes: u64 = fields
+    let values: u64 = fields
         .iter()
-        .fold(0u64, |s, f| s.saturating_add((f.ty.size() as u64).saturating_mul(f.count as u64)));
+        .fold(0u64, |s, f| s.saturating_add(f.count as u64));
+    let stride_bytes: u64 = fields.iter().fold(0u64, |s, f| {
+        s.saturating_add((f.ty.size() as u64).saturating_mul(f.count as u64))
+    });
     // Binary and text data hold at least one byte per value; LZF data expands at most
     // LZF_MAX_RATIO times.
-    let expand = if format == Format::PcdBinaryCompressed { LZF_MAX_RATIO } else { 1 };
+    let expand = if format == Format::PcdBinaryCompressed {
+        LZF_MAX_RATIO
+    } else {
+        1
+    };
     let room = (data.len() as u64).saturating_mul(expand);
     if npts > 0 && (values > room || stride_bytes > room.saturating_mul(8)) {
         return Err(ReadErrorKind::Truncated {
@@ -183,7 +202,11 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
     for (fi, f) in fields.iter().enumerate() {
         if let Some(name) = &f.name {
             for k in 0..f.count {
-                let nm = if f.count == 1 { name.clone() } else { format!("{name}_{k}") };
+                let nm = if f.count == 1 {
+                    name.clone()
+                } else {
+                    format!("{name}_{k}")
+                };
                 out.push((nm, fi, k));
             }
         }
@@ -195,32 +218,27 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
         needed,
         available: available as u64,
     };
-    let columns: Vec<Column> = match format {
-        Format::PcdAscii => read_ascii(data, data_line, &fields, &out, npts)?,
+    let raw;
+    // Where each output column's values are: (bytes, record stride, offset in a record).
+    let sources: Vec<(&[u8], usize, usize)> = match format {
+        Format::PcdAscii => Vec::new(),
         Format::PcdBinary => {
             let needed = npts.saturating_mul(stride as u64);
             if needed > data.len() as u64 {
                 return Err(truncated(needed, data.len()));
             }
-            let offsets: Vec<usize> = fields
-                .iter()
-                .scan(0, |o, f| {
-                    let here = *o;
-                    *o += f.ty.size() * f.count;
-                    Some(here)
-                })
-                .collect();
+            let mut offsets = Vec::with_capacity(fields.len());
+            let mut o = 0;
+            for f in &fields {
+                offsets.push(o);
+                o += f.ty.size() * f.count;
+            }
             out.iter()
-                .map(|(name, fi, k)| {
-                    let f = &fields[*fi];
-                    let off = offsets[*fi] + k * f.ty.size();
-                    let data = decode_column(f.ty, false, data, stride, off, npts as usize);
-                    Column { name: name.clone(), data }
-                })
+                .map(|(_, fi, k)| (data, stride, offsets[*fi] + k * fields[*fi].ty.size()))
                 .collect()
         }
         _ => {
-            let raw = decompress(data, npts, stride)?;
+            raw = decompress(data, npts, stride)?;
             // Column-major: each field's values for all points, one block after the other.
             let mut starts = Vec::with_capacity(fields.len());
             let mut s = 0;
@@ -229,19 +247,55 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
                 s += f.ty.size() * f.count * npts as usize;
             }
             out.iter()
-                .map(|(name, fi, k)| {
+                .map(|(_, fi, k)| {
                     let f = &fields[*fi];
                     let fstride = f.ty.size() * f.count;
                     let block = &raw[starts[*fi]..starts[*fi] + fstride * npts as usize];
-                    let off = k * f.ty.size();
-                    let data = decode_column(f.ty, false, block, fstride, off, npts as usize);
-                    Column { name: name.clone(), data }
+                    (block, fstride, k * f.ty.size())
                 })
                 .collect()
         }
     };
+    let (columns, xyz) = if format == Format::PcdAscii {
+        (read_ascii(data, data_line, &fields, &out, npts)?, None)
+    } else {
+        let n = npts as usize;
+        let ty = |i: usize| fields[out[i].1].ty;
+        let find = |name: &str| {
+            out.iter()
+                .position(|o| o.0 == name)
+                .filter(|&i| ty(i) == ScalarType::F32)
+        };
+        let xyz = match (find("x"), find("y"), find("z")) {
+            (Some(x), Some(y), Some(z)) => Some(decode_xyz_f32(
+                [sources[x], sources[y], sources[z]],
+                false,
+                n,
+            )),
+            _ => None,
+        };
+        let columns = out
+            .iter()
+            .zip(&sources)
+            .enumerate()
+            .filter(|(_, ((name, _, _), _))| {
+                xyz.is_none() || !matches!(name.as_str(), "x" | "y" | "z")
+            })
+            .map(|(i, ((name, _, _), &(bytes, stride, off)))| Column {
+                name: name.clone(),
+                data: decode_column(ty(i), false, bytes, stride, off, n),
+            })
+            .collect();
+        (columns, xyz)
+    };
     let fields = out.into_iter().map(|(n, _, _)| n).collect();
-    Ok(Parsed { columns, format, fields, viewpoint })
+    Ok(Parsed {
+        columns,
+        xyz,
+        format,
+        fields,
+        viewpoint,
+    })
 }
 
 fn decompress(data: &[u8], npts: u64, stride: usize) -> Result<Vec<u8>, ReadErrorKind> {
@@ -277,8 +331,11 @@ fn decompress(data: &[u8], npts: u64, stride: usize) -> Result<Vec<u8>, ReadErro
     if usize_ == 0 {
         return Ok(Vec::new());
     }
-    let raw = lzf::decompress(&body[..csize as usize], usize_ as usize)
-        .map_err(|e| ReadErrorKind::Decompress { problem: format!("LZF: {e:?}") })?;
+    let raw = lzf::decompress(&body[..csize as usize], usize_ as usize).map_err(|e| {
+        ReadErrorKind::Decompress {
+            problem: format!("LZF: {e:?}"),
+        }
+    })?;
     if raw.len() as u64 != usize_ {
         return Err(ReadErrorKind::Decompress {
             problem: format!("LZF gave {} bytes, the header says {usize_}", raw.len()),
@@ -326,8 +383,7 @@ fn read_ascii(
         };
         let text = std::str::from_utf8(raw).map_err(|_| ReadErrorKind::NotText { line })?;
         let mut toks = text.split_ascii_whitespace();
-        let mut k = 0;
-        for (slot, ty, name) in &slots {
+        for (k, (slot, ty, name)) in slots.iter().enumerate() {
             let tok = toks.next().ok_or(ReadErrorKind::WrongValueCount {
                 line,
                 expected: per_line,
@@ -342,7 +398,6 @@ fn read_ascii(
             if let Some(c) = slot {
                 push(&mut cols[*c], v);
             }
-            k += 1;
         }
         let extra = toks.count();
         if extra > 0 {
@@ -356,7 +411,10 @@ fn read_ascii(
     Ok(cols
         .into_iter()
         .zip(out)
-        .map(|(data, (name, _, _))| Column { name: name.clone(), data })
+        .map(|(data, (name, _, _))| Column {
+            name: name.clone(),
+            data,
+        })
         .collect())
 }
 
@@ -375,8 +433,9 @@ pub(crate) fn write(
         names.extend(CURVATURE_NAMES.map(String::from));
     }
     names.extend(cloud.attributes().iter().map(|a| a.name.clone()));
-    let sizes: Vec<&str> =
-        (0..names.len()).map(|i| if i < 3 && double { "8" } else { "4" }).collect();
+    let sizes: Vec<&str> = (0..names.len())
+        .map(|i| if i < 3 && double { "8" } else { "4" })
+        .collect();
     let vp = cloud.viewpoint().unwrap_or(DVec3::ZERO);
     let mut h = String::from("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\n");
     h += &format!("FIELDS {}\n", names.join(" "));
@@ -400,7 +459,9 @@ pub(crate) fn write(
         }
         if let Some(k) = cloud.curvatures() {
             let k = &k[i];
-            rest.extend([k.k1, k.k2, k.e1[0], k.e1[1], k.e1[2], k.e2[0], k.e2[1], k.e2[2]]);
+            rest.extend([
+                k.k1, k.k2, k.e1[0], k.e1[1], k.e1[2], k.e2[0], k.e2[1], k.e2[2],
+            ]);
         }
         rest.extend(cloud.attributes().iter().map(|a| a.values[i]));
         match encoding {

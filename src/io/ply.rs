@@ -10,7 +10,7 @@
 use std::io::Write;
 
 use super::error::{Location, ReadErrorKind};
-use super::scalar::{decode_column, push, ScalarType};
+use super::scalar::{decode_column, decode_xyz_f32, push, ScalarType};
 use super::table::{Column, ColumnData, CURVATURE_NAMES};
 use super::{header_lines, Format, Parsed};
 use crate::cloud::PointCloud;
@@ -89,12 +89,20 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
             }
             ["format", ..] => return Err(bad("expected `format ENCODING VERSION`")),
             ["element", name, count] => {
-                let count = count.parse::<u64>().map_err(|_| bad("element count is not a count"))?;
-                elements.push(Element { name: name.to_string(), count, props: Vec::new() });
+                let count = count
+                    .parse::<u64>()
+                    .map_err(|_| bad("element count is not a count"))?;
+                elements.push(Element {
+                    name: name.to_string(),
+                    count,
+                    props: Vec::new(),
+                });
             }
             ["element", ..] => return Err(bad("expected `element NAME COUNT`")),
             ["property", rest @ ..] => {
-                let el = elements.last_mut().ok_or_else(|| bad("property before any element"))?;
+                let el = elements
+                    .last_mut()
+                    .ok_or_else(|| bad("property before any element"))?;
                 let ty = |t: &str, name: &str| {
                     ScalarType::from_ply(t).ok_or_else(|| ReadErrorKind::UnknownType {
                         line,
@@ -105,12 +113,20 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
                 let prop = match rest {
                     ["list", c, i, name] => Prop {
                         name: name.to_string(),
-                        kind: Kind::List { count: ty(c, name)?, item: ty(i, name)? },
+                        kind: Kind::List {
+                            count: ty(c, name)?,
+                            item: ty(i, name)?,
+                        },
                     },
-                    [t, name] if *t != "list" => {
-                        Prop { name: name.to_string(), kind: Kind::Scalar(ty(t, name)?) }
+                    [t, name] if *t != "list" => Prop {
+                        name: name.to_string(),
+                        kind: Kind::Scalar(ty(t, name)?),
+                    },
+                    _ => {
+                        return Err(bad(
+                            "expected `property TYPE NAME` or `property list T T NAME`",
+                        ))
                     }
-                    _ => return Err(bad("expected `property TYPE NAME` or `property list T T NAME`")),
                 };
                 if el.props.iter().any(|p| p.name == prop.name) {
                     return Err(ReadErrorKind::DuplicateField { field: prop.name });
@@ -127,11 +143,13 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
     })?;
     let Some(vi) = elements.iter().position(|e| e.name == "vertex") else {
         let found: Vec<&str> = elements.iter().map(|e| e.name.as_str()).collect();
-        return Err(ReadErrorKind::MissingElement { found: found.join(", ") });
+        return Err(ReadErrorKind::MissingElement {
+            found: found.join(", "),
+        });
     };
     let data = &bytes[data_start..];
-    let columns = match format {
-        Format::PlyAscii => read_ascii(data, lines.len(), &elements, vi)?,
+    let (columns, xyz) = match format {
+        Format::PlyAscii => (read_ascii(data, lines.len(), &elements, vi)?, None),
         _ => read_binary(data, format == Format::PlyBinaryBe, &elements, vi)?,
     };
     let fields = elements[vi]
@@ -140,7 +158,13 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
         .filter(|p| matches!(p.kind, Kind::Scalar(_)))
         .map(|p| p.name.clone())
         .collect();
-    Ok(Parsed { columns, format, fields, viewpoint: None })
+    Ok(Parsed {
+        columns,
+        xyz,
+        format,
+        fields,
+        viewpoint: None,
+    })
 }
 
 fn truncated(el: &Element, needed: u64, available: usize) -> ReadErrorKind {
@@ -152,12 +176,15 @@ fn truncated(el: &Element, needed: u64, available: usize) -> ReadErrorKind {
     }
 }
 
+/// Decoded scalar columns, and the positions when x, y, z are float32 (then not in the columns).
+type Decoded = (Vec<Column>, Option<Vec<glam::Vec3>>);
+
 fn read_binary(
     data: &[u8],
     big: bool,
     elements: &[Element],
     vi: usize,
-) -> Result<Vec<Column>, ReadErrorKind> {
+) -> Result<Decoded, ReadErrorKind> {
     let mut pos = 0usize;
     for el in &elements[..vi] {
         pos = skip_binary(data, pos, el, big)?;
@@ -201,13 +228,31 @@ fn read_binary(
         compacted = buf;
         &compacted
     };
-    Ok(layout
+    let find = |name: &str| {
+        layout
+            .iter()
+            .find(|l| l.0 == name && l.1 == ScalarType::F32)
+    };
+    let xyz = match (find("x"), find("y"), find("z")) {
+        (Some(x), Some(y), Some(z)) => {
+            let parts = [
+                (records, stride, x.2),
+                (records, stride, y.2),
+                (records, stride, z.2),
+            ];
+            Some(decode_xyz_f32(parts, big, n))
+        }
+        _ => None,
+    };
+    let columns = layout
         .into_iter()
+        .filter(|l| xyz.is_none() || !matches!(l.0, "x" | "y" | "z"))
         .map(|(name, t, off)| Column {
             name: name.to_string(),
             data: decode_column(t, big, records, stride, off, n),
         })
-        .collect())
+        .collect();
+    Ok((columns, xyz))
 }
 
 /// Skips a whole element in binary data, returning the position after it.
@@ -243,7 +288,10 @@ fn walk_record(
     mut scalar: impl FnMut(&[u8]),
 ) -> Result<usize, ReadErrorKind> {
     let past_end = || ReadErrorKind::RecordPastEnd {
-        at: Location::Record { element: el.name.clone(), index },
+        at: Location::Record {
+            element: el.name.clone(),
+            index,
+        },
     };
     for p in &el.props {
         match p.kind {
@@ -313,7 +361,11 @@ fn read_ascii(
         let text = std::str::from_utf8(raw).map_err(|_| ReadErrorKind::NotText { line })?;
         let toks: Vec<&str> = text.split_ascii_whitespace().collect();
         let mut k = 0;
-        let short = |expected| ReadErrorKind::WrongValueCount { line, expected, found: toks.len() };
+        let short = |expected| ReadErrorKind::WrongValueCount {
+            line,
+            expected,
+            found: toks.len(),
+        };
         for (col, p) in cols.iter_mut() {
             let bad = |tok: &str, t: ScalarType| ReadErrorKind::BadValue {
                 line,
@@ -329,7 +381,10 @@ fn read_ascii(
                 }
                 (Kind::List { count, .. }, _) => {
                     let tok = *toks.get(k).ok_or_else(|| short(k + 1))?;
-                    let n = count.parse(tok).filter(|v| *v >= 0.0).ok_or_else(|| bad(tok, count))?;
+                    let n = count
+                        .parse(tok)
+                        .filter(|v| *v >= 0.0)
+                        .ok_or_else(|| bad(tok, count))?;
                     k += 1 + n as usize;
                     if k > toks.len() {
                         return Err(short(k));
@@ -344,7 +399,12 @@ fn read_ascii(
     }
     Ok(cols
         .into_iter()
-        .filter_map(|(c, p)| c.map(|data| Column { name: p.name.clone(), data }))
+        .filter_map(|(c, p)| {
+            c.map(|data| Column {
+                name: p.name.clone(),
+                data,
+            })
+        })
         .collect())
 }
 
@@ -389,7 +449,9 @@ pub(crate) fn write(out: &mut impl Write, cloud: &PointCloud) -> std::io::Result
         }
         if let Some(k) = cloud.curvatures() {
             let k = &k[i];
-            for c in [k.k1, k.k2, k.e1[0], k.e1[1], k.e1[2], k.e2[0], k.e2[1], k.e2[2]] {
+            for c in [
+                k.k1, k.k2, k.e1[0], k.e1[1], k.e1[2], k.e2[0], k.e2[1], k.e2[2],
+            ] {
                 buf.extend_from_slice(&c.to_le_bytes());
             }
         }

@@ -1,6 +1,8 @@
 //! Scalar types shared by PLY and PCD, and the strided column decoder that is the inner loop of
 //! every binary reader.
 
+use glam::Vec3;
+
 use super::table::ColumnData;
 
 /// A scalar property type.
@@ -173,7 +175,10 @@ pub(crate) fn decode_column(
         ($variant:ident, $t:ty, $conv:expr) => {{
             let w = std::mem::size_of::<$t>();
             let conv = $conv;
-            let it = data.chunks_exact(stride).take(n).map(|r| &r[offset..offset + w]);
+            let it = data
+                .chunks_exact(stride)
+                .take(n)
+                .map(|r| &r[offset..offset + w]);
             let v = if big {
                 it.map(|b| conv(read_as!($t, b, true))).collect()
             } else {
@@ -194,6 +199,22 @@ pub(crate) fn decode_column(
         ScalarType::F32 => col!(F32, f32, |v: f32| v),
         ScalarType::F64 => col!(F64, f64, |v: f64| v),
     }
+}
+
+/// Decodes float32 `x y z` straight into packed positions: component `k` is at byte
+/// `parts[k].2` of each `parts[k].1`-byte record of `parts[k].0`. One pass and one allocation
+/// instead of three columns zipped afterwards (on a VM, page faults on fresh memory cost as
+/// much as the decoding).
+pub(crate) fn decode_xyz_f32(parts: [(&[u8], usize, usize); 3], big: bool, n: usize) -> Vec<Vec3> {
+    let [(dx, sx, ox), (dy, sy, oy), (dz, sz, oz)] = parts;
+    let rx = dx.chunks_exact(sx).take(n);
+    let ry = dy.chunks_exact(sy);
+    let rz = dz.chunks_exact(sz);
+    let load = |r: &[u8], o: usize| -> f32 { read_as!(f32, r[o..o + 4], big) };
+    rx.zip(ry)
+        .zip(rz)
+        .map(|((a, b), c)| Vec3::new(load(a, ox), load(b, oy), load(c, oz)))
+        .collect()
 }
 
 #[cfg(test)]

@@ -49,7 +49,8 @@ pub(crate) struct Column {
 /// Names that become normals, in x, y, z order.
 const NORMAL_NAMES: [[&str; 3]; 2] = [["nx", "ny", "nz"], ["normal_x", "normal_y", "normal_z"]];
 /// Names of a curvature frame, as [`super::write_ply`] and [`super::write_pcd`] write them.
-pub(crate) const CURVATURE_NAMES: [&str; 8] = ["k1", "k2", "e1x", "e1y", "e1z", "e2x", "e2y", "e2z"];
+pub(crate) const CURVATURE_NAMES: [&str; 8] =
+    ["k1", "k2", "e1x", "e1y", "e1z", "e2x", "e2y", "e2z"];
 
 /// Coordinates at or beyond this magnitude go through the f64 path so that the cloud gets a
 /// non-zero origin (same threshold as `PointCloud::from_world`).
@@ -62,30 +63,47 @@ const MAX_COORD: f64 = 1.0e12;
 
 /// Builds the cloud from columns (all of the same length). Returns the cloud and the number of
 /// points dropped for a non-finite coordinate.
-pub(crate) fn assemble(mut columns: Vec<Column>) -> Result<(PointCloud, usize), ReadErrorKind> {
+pub(crate) fn assemble(
+    mut columns: Vec<Column>,
+    packed: Option<Vec<Vec3>>,
+) -> Result<(PointCloud, usize), ReadErrorKind> {
     for (i, c) in columns.iter().enumerate() {
         if columns[..i].iter().any(|d| d.name == c.name) {
-            return Err(ReadErrorKind::DuplicateField { field: c.name.clone() });
+            return Err(ReadErrorKind::DuplicateField {
+                field: c.name.clone(),
+            });
         }
     }
-    let mut take = |name: &str| columns.iter().position(|c| c.name == name).map(|i| columns.remove(i));
-    let mut xyz = Vec::with_capacity(3);
-    for name in ["x", "y", "z"] {
-        match take(name) {
-            Some(c) => xyz.push(c.data),
-            None => return Err(ReadErrorKind::MissingField { field: name.into() }),
+    let xyz = match packed {
+        Some(p) => Xyz::Packed(p),
+        None => {
+            let mut xyz = Vec::with_capacity(3);
+            for name in ["x", "y", "z"] {
+                match columns.iter().position(|c| c.name == name) {
+                    Some(i) => xyz.push(columns.remove(i).data),
+                    None => return Err(ReadErrorKind::MissingField { field: name.into() }),
+                }
+            }
+            Xyz::Columns(xyz)
         }
-    }
+    };
     let normals = NORMAL_NAMES.iter().find_map(|names| {
-        let found: Vec<usize> =
-            names.iter().filter_map(|n| columns.iter().position(|c| c.name == *n)).collect();
+        let found: Vec<usize> = names
+            .iter()
+            .filter_map(|n| columns.iter().position(|c| c.name == *n))
+            .collect();
         (found.len() == 3).then_some(*names)
     });
     let normals = normals.map(|names| names.map(|n| take_f32(&mut columns, n)));
-    let has_curv = CURVATURE_NAMES.iter().all(|n| columns.iter().any(|c| c.name == *n));
+    let has_curv = CURVATURE_NAMES
+        .iter()
+        .all(|n| columns.iter().any(|c| c.name == *n));
     let curv = has_curv.then(|| CURVATURE_NAMES.map(|n| take_f32(&mut columns, n)));
 
-    let n = xyz[0].len();
+    let n = match &xyz {
+        Xyz::Packed(p) => p.len(),
+        Xyz::Columns(c) => c[0].len(),
+    };
     if n == 0 {
         return Err(ReadErrorKind::Empty);
     }
@@ -108,7 +126,12 @@ pub(crate) fn assemble(mut columns: Vec<Column>) -> Result<(PointCloud, usize), 
     };
     if let Some([x, y, z]) = normals {
         let (x, y, z) = (pick(x), pick(y), pick(z));
-        let v = x.iter().zip(&y).zip(&z).map(|((&x, &y), &z)| Vec3::new(x, y, z)).collect();
+        let v = x
+            .iter()
+            .zip(&y)
+            .zip(&z)
+            .map(|((&x, &y), &z)| Vec3::new(x, y, z))
+            .collect();
         cloud.set_normals(Some(v)).map_err(len_err)?;
     }
     if let Some(c) = curv {
@@ -137,26 +160,59 @@ fn take_f32(columns: &mut Vec<Column>, name: &str) -> Vec<f32> {
     }
 }
 
-/// Positions from three coordinate columns. Float32 coordinates of moderate size take a fast
-/// path (origin zero, no per-point index list); everything else goes through f64 world
-/// coordinates and `PointCloud::from_world`. Returns the kept indices when points were dropped.
-fn positions(xyz: Vec<ColumnData>) -> Result<(PointCloud, Option<Vec<usize>>), ReadErrorKind> {
-    if let [ColumnData::F32(x), ColumnData::F32(y), ColumnData::F32(z)] = xyz.as_slice() {
-        let pts: Vec<Vec3> =
-            x.iter().zip(y).zip(z).map(|((&x, &y), &z)| Vec3::new(x, y, z)).collect();
-        let fine = pts.iter().all(|p| p.is_finite() && p.abs().max_element() < LARGE);
-        if fine {
-            if let Ok(cloud) = PointCloud::new(DVec3::ZERO, pts) {
-                return Ok((cloud, None));
+/// Positions as a reader delivers them.
+enum Xyz {
+    /// Float32 positions decoded in one pass.
+    Packed(Vec<Vec3>),
+    /// Three columns x, y, z.
+    Columns(Vec<ColumnData>),
+}
+
+/// Builds the positions. Float32 coordinates of moderate size take a fast path (origin zero,
+/// the vector moved into the cloud, no per-point index list); everything else goes through
+/// f64 world coordinates and `PointCloud::from_world`. Returns the kept indices when points
+/// were dropped.
+fn positions(xyz: Xyz) -> Result<(PointCloud, Option<Vec<usize>>), ReadErrorKind> {
+    let pts = match xyz {
+        Xyz::Packed(p) => Some(p),
+        Xyz::Columns(c) => match c.as_slice() {
+            [ColumnData::F32(x), ColumnData::F32(y), ColumnData::F32(z)] => Some(
+                x.iter()
+                    .zip(y)
+                    .zip(z)
+                    .map(|((&x, &y), &z)| Vec3::new(x, y, z))
+                    .collect(),
+            ),
+            _ => {
+                return from_world(
+                    (0..c[0].len())
+                        .map(|i| [c[0].get(i), c[1].get(i), c[2].get(i)])
+                        .collect(),
+                )
             }
-        }
+        },
+    };
+    let pts: Vec<Vec3> = pts.unwrap_or_default();
+    if pts
+        .iter()
+        .all(|p| p.is_finite() && p.abs().max_element() < LARGE)
+    {
+        // `new` only refuses non-finite positions, excluded just above.
+        return PointCloud::new(DVec3::ZERO, pts)
+            .map(|c| (c, None))
+            .map_err(|_| ReadErrorKind::AllInvalid { points: 0 });
     }
-    let n = xyz[0].len();
-    let world: Vec<[f64; 3]> =
-        (0..n).map(|i| [xyz[0].get(i), xyz[1].get(i), xyz[2].get(i)]).collect();
+    from_world(pts.iter().map(|p| p.as_dvec3().to_array()).collect())
+}
+
+fn from_world(world: Vec<[f64; 3]>) -> Result<(PointCloud, Option<Vec<usize>>), ReadErrorKind> {
     for (point, p) in world.iter().enumerate() {
         if let Some(&value) = p.iter().find(|c| c.is_finite() && c.abs() > MAX_COORD) {
-            return Err(ReadErrorKind::CoordinateOutOfRange { point, value, limit: MAX_COORD });
+            return Err(ReadErrorKind::CoordinateOutOfRange {
+                point,
+                value,
+                limit: MAX_COORD,
+            });
         }
     }
     let (cloud, kept, report) = PointCloud::from_world(&world);

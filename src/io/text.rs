@@ -7,16 +7,19 @@ use super::{Format, Parsed};
 
 /// Yields `(1-based line number, text)` for lines that are neither blank nor `#` comments.
 fn content_lines(bytes: &[u8]) -> impl Iterator<Item = Result<(usize, &str), ReadErrorKind>> {
-    bytes.split(|&b| b == b'\n').enumerate().filter_map(|(i, raw)| {
-        let line = i + 1;
-        match std::str::from_utf8(raw) {
-            Err(_) => Some(Err(ReadErrorKind::NotText { line })),
-            Ok(t) => {
-                let t = t.trim();
-                (!t.is_empty() && !t.starts_with('#')).then_some(Ok((line, t)))
+    bytes
+        .split(|&b| b == b'\n')
+        .enumerate()
+        .filter_map(|(i, raw)| {
+            let line = i + 1;
+            match std::str::from_utf8(raw) {
+                Err(_) => Some(Err(ReadErrorKind::NotText { line })),
+                Ok(t) => {
+                    let t = t.trim();
+                    (!t.is_empty() && !t.starts_with('#')).then_some(Ok((line, t)))
+                }
             }
-        }
-    })
+        })
 }
 
 fn tokens(line: &str, comma: bool) -> Vec<&str> {
@@ -55,13 +58,18 @@ pub(crate) fn read_points(bytes: &[u8], csv_hint: bool) -> Result<Parsed, ReadEr
     let first_data = (!is_header).then_some(Ok((fline, first)));
     let ncol = names.len();
     let cap = bytes.len() / (2 * ncol.max(1)) + 1;
-    let mut cols: Vec<ColumnData> =
-        (0..ncol).map(|_| ColumnData::F64(Vec::with_capacity(cap))).collect();
+    let mut cols: Vec<ColumnData> = (0..ncol)
+        .map(|_| ColumnData::F64(Vec::with_capacity(cap)))
+        .collect();
     for l in first_data.into_iter().chain(lines) {
         let (line, text) = l?;
         let toks = tokens(text, comma);
         if toks.len() != ncol {
-            return Err(ReadErrorKind::WrongValueCount { line, expected: ncol, found: toks.len() });
+            return Err(ReadErrorKind::WrongValueCount {
+                line,
+                expected: ncol,
+                found: toks.len(),
+            });
         }
         for ((tok, col), name) in toks.iter().zip(&mut cols).zip(&names) {
             let v = tok.parse::<f64>().map_err(|_| ReadErrorKind::BadValue {
@@ -76,9 +84,18 @@ pub(crate) fn read_points(bytes: &[u8], csv_hint: bool) -> Result<Parsed, ReadEr
     let columns = names
         .iter()
         .zip(cols)
-        .map(|(name, data)| Column { name: name.clone(), data })
+        .map(|(name, data)| Column {
+            name: name.clone(),
+            data,
+        })
         .collect();
-    Ok(Parsed { columns, format, fields: names, viewpoint: None })
+    Ok(Parsed {
+        columns,
+        xyz: None,
+        format,
+        fields: names,
+        viewpoint: None,
+    })
 }
 
 /// Parses a 4x4 matrix: four content lines of four whitespace-separated finite numbers.
@@ -88,11 +105,20 @@ pub(crate) fn read_matrix4(bytes: &[u8]) -> Result<[[f64; 4]; 4], ReadErrorKind>
     for l in content_lines(bytes) {
         let (line, text) = l?;
         if rows == 4 {
-            return Err(ReadErrorKind::WrongRowCount { found: content_lines(bytes).count() });
+            return Err(ReadErrorKind::WrongRowCount {
+                found: content_lines(bytes).count(),
+            });
         }
-        let toks: Vec<&str> = text.split(|c: char| c.is_ascii_whitespace() || c == ',').filter(|t| !t.is_empty()).collect();
+        let toks: Vec<&str> = text
+            .split(|c: char| c.is_ascii_whitespace() || c == ',')
+            .filter(|t| !t.is_empty())
+            .collect();
         if toks.len() != 4 {
-            return Err(ReadErrorKind::WrongValueCount { line, expected: 4, found: toks.len() });
+            return Err(ReadErrorKind::WrongValueCount {
+                line,
+                expected: 4,
+                found: toks.len(),
+            });
         }
         for (j, tok) in toks.iter().enumerate() {
             let v = tok.parse::<f64>().map_err(|_| ReadErrorKind::BadValue {
@@ -102,7 +128,10 @@ pub(crate) fn read_matrix4(bytes: &[u8]) -> Result<[[f64; 4]; 4], ReadErrorKind>
                 ty: "number",
             })?;
             if !v.is_finite() {
-                return Err(ReadErrorKind::NonFinite { line, value: tok.to_string() });
+                return Err(ReadErrorKind::NonFinite {
+                    line,
+                    value: tok.to_string(),
+                });
             }
             m[rows][j] = v;
         }

@@ -30,7 +30,10 @@ pub fn run(args: &InfoArgs) -> Result<(), d2reg::Error> {
         dropped += zeros;
     }
     let (lo, hi) = match cloud.bounds() {
-        Some((lo, hi)) => (cloud.origin() + lo.as_dvec3(), cloud.origin() + hi.as_dvec3()),
+        Some((lo, hi)) => (
+            cloud.origin() + lo.as_dvec3(),
+            cloud.origin() + hi.as_dvec3(),
+        ),
         None => (DVec3::ZERO, DVec3::ZERO),
     };
     let spacing = d2reg::preprocess::point_spacing(cloud.positions());
@@ -56,7 +59,10 @@ pub fn run(args: &InfoArgs) -> Result<(), d2reg::Error> {
             Some(s) => println!("spacing:  {s} (median nearest-neighbour distance)"),
             None => println!("spacing:  - (fewer than two points)"),
         }
-        println!("dropped:  {dropped} (non-finite{})", if args.drop_zeros { " or zero" } else { "" });
+        println!(
+            "dropped:  {dropped} (non-finite{})",
+            if args.drop_zeros { " or zero" } else { "" }
+        );
     }
     Ok(())
 }
