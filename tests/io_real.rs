@@ -67,16 +67,15 @@ fn pcl_bunnies() {
     assert_eq!(b0.format, Format::PcdAscii);
     assert_eq!(b0.cloud.len(), 397);
     let normals = b0.cloud.normals().expect("bun0 has normals");
-    // First line of data: 0.0054215998 0.11349 0.040748999 -0.16884723 -0.45159745 -0.87609947 0.0030943851
-    assert_eq!(
-        b0.cloud.positions()[0].to_array(),
-        [0.0054215998, 0.11349, 0.040748999]
-    );
-    assert_eq!(
-        normals[0].to_array(),
-        [-0.16884723, -0.45159745, -0.87609947]
-    );
-    assert_eq!(b0.cloud.attribute("curvature").unwrap()[0], 0.0030943851);
+    // The first data line, parsed here as f32 text.
+    let first: Vec<f32> =
+        "0.0054215998 0.11349 0.040748999 -0.16884723 -0.45159745 -0.87609947 0.0030943851"
+            .split(' ')
+            .map(|t| t.parse().unwrap())
+            .collect();
+    assert_eq!(b0.cloud.positions()[0].to_array(), first[0..3]);
+    assert_eq!(normals[0].to_array(), first[3..6]);
+    assert_eq!(b0.cloud.attribute("curvature").unwrap()[0], first[6]);
     for n in normals {
         assert!((n.length() - 1.0).abs() < 1e-3, "{n:?}");
     }

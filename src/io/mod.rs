@@ -87,6 +87,8 @@ pub struct Loaded {
 /// What a format parser hands back before the cloud is assembled.
 pub(crate) struct Parsed {
     columns: Vec<Column>,
+    /// Positions already packed by a binary float32 fast path; `columns` then has no x, y, z.
+    xyz: Option<Vec<glam::Vec3>>,
     format: Format,
     fields: Vec<String>,
     viewpoint: Option<DVec3>,
@@ -177,7 +179,7 @@ fn read_bytes(path: &Path, bytes: Vec<u8>) -> Result<Loaded, ReadErrorKind> {
         Family::Text { csv } => text::read_points(&bytes, csv)?,
         Family::Las => lidar::read(bytes)?,
     };
-    let (mut cloud, dropped) = table::assemble(parsed.columns)?;
+    let (mut cloud, dropped) = table::assemble(parsed.columns, parsed.xyz)?;
     cloud.set_viewpoint(parsed.viewpoint);
     if dropped > 0 {
         log::info!(
@@ -206,6 +208,9 @@ pub fn read_matrix4(path: &Path) -> Result<[[f64; 4]; 4], ReadError> {
     text::read_matrix4(&bytes).map_err(err)
 }
 
+/// Header lines as `(1-based line number, text)`.
+pub(crate) type HeaderLines<'a> = Vec<(usize, &'a str)>;
+
 /// Splits header lines off the front of `bytes` up to and including the first line for which
 /// `is_last` holds. Returns `(1-based line number, line without CR/LF)` pairs and the offset
 /// of the first data byte.
@@ -213,7 +218,7 @@ pub(crate) fn header_lines<'a>(
     bytes: &'a [u8],
     expected: &'static str,
     is_last: impl Fn(&str) -> bool,
-) -> Result<(Vec<(usize, &'a str)>, usize), ReadErrorKind> {
+) -> Result<(HeaderLines<'a>, usize), ReadErrorKind> {
     let mut lines = Vec::new();
     let mut pos = 0;
     while pos < bytes.len() {

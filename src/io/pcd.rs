@@ -6,7 +6,7 @@ use std::io::Write;
 use glam::DVec3;
 
 use super::error::ReadErrorKind;
-use super::scalar::{decode_column, push, ScalarType};
+use super::scalar::{decode_column, decode_xyz_f32, push, ScalarType};
 use super::table::{Column, CURVATURE_NAMES};
 use super::{header_lines, Format, Parsed};
 use crate::cloud::PointCloud;
@@ -170,6 +170,33 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
         }
     };
     let data = &bytes[data_start..];
+    // Values per point and bytes per point, checked: a COUNT of 2^64 must not overflow or make
+    // us build 2^64 column names. No point can hold more values than the data has bytes.
+    let values: u64 = fields
+        .iter()
+        .fold(0u64, |s, f| s.saturating_add(f.count as u64));
+    let stride_bytes: u64 = fields.iter().fold(0u64, |s, f| {
+        s.saturating_add((f.ty.size() as u64).saturating_mul(f.count as u64))
+    });
+    // Binary and text data hold at least one byte per value; LZF data expands at most
+    // LZF_MAX_RATIO times.
+    let expand = if format == Format::PcdBinaryCompressed {
+        LZF_MAX_RATIO
+    } else {
+        1
+    };
+    let room = (data.len() as u64).saturating_mul(expand);
+    if npts > 0 && (values > room || stride_bytes > room.saturating_mul(8)) {
+        return Err(ReadErrorKind::Truncated {
+            element: "point".into(),
+            count: npts,
+            needed: npts.saturating_mul(stride_bytes),
+            available: data.len() as u64,
+        });
+    }
+    if npts == 0 {
+        return Err(ReadErrorKind::Empty);
+    }
     // Output columns: (name, field index, component).
     let mut out = Vec::new();
     for (fi, f) in fields.iter().enumerate() {
@@ -191,35 +218,27 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
         needed,
         available: available as u64,
     };
-    let columns: Vec<Column> = match format {
-        Format::PcdAscii => read_ascii(data, data_line, &fields, &out, npts)?,
+    let raw;
+    // Where each output column's values are: (bytes, record stride, offset in a record).
+    let sources: Vec<(&[u8], usize, usize)> = match format {
+        Format::PcdAscii => Vec::new(),
         Format::PcdBinary => {
             let needed = npts.saturating_mul(stride as u64);
             if needed > data.len() as u64 {
                 return Err(truncated(needed, data.len()));
             }
-            let offsets: Vec<usize> = fields
-                .iter()
-                .scan(0, |o, f| {
-                    let here = *o;
-                    *o += f.ty.size() * f.count;
-                    Some(here)
-                })
-                .collect();
+            let mut offsets = Vec::with_capacity(fields.len());
+            let mut o = 0;
+            for f in &fields {
+                offsets.push(o);
+                o += f.ty.size() * f.count;
+            }
             out.iter()
-                .map(|(name, fi, k)| {
-                    let f = &fields[*fi];
-                    let off = offsets[*fi] + k * f.ty.size();
-                    let data = decode_column(f.ty, false, data, stride, off, npts as usize);
-                    Column {
-                        name: name.clone(),
-                        data,
-                    }
-                })
+                .map(|(_, fi, k)| (data, stride, offsets[*fi] + k * fields[*fi].ty.size()))
                 .collect()
         }
         _ => {
-            let raw = decompress(data, npts, stride)?;
+            raw = decompress(data, npts, stride)?;
             // Column-major: each field's values for all points, one block after the other.
             let mut starts = Vec::with_capacity(fields.len());
             let mut s = 0;
@@ -228,23 +247,51 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
                 s += f.ty.size() * f.count * npts as usize;
             }
             out.iter()
-                .map(|(name, fi, k)| {
+                .map(|(_, fi, k)| {
                     let f = &fields[*fi];
                     let fstride = f.ty.size() * f.count;
                     let block = &raw[starts[*fi]..starts[*fi] + fstride * npts as usize];
-                    let off = k * f.ty.size();
-                    let data = decode_column(f.ty, false, block, fstride, off, npts as usize);
-                    Column {
-                        name: name.clone(),
-                        data,
-                    }
+                    (block, fstride, k * f.ty.size())
                 })
                 .collect()
         }
     };
+    let (columns, xyz) = if format == Format::PcdAscii {
+        (read_ascii(data, data_line, &fields, &out, npts)?, None)
+    } else {
+        let n = npts as usize;
+        let ty = |i: usize| fields[out[i].1].ty;
+        let find = |name: &str| {
+            out.iter()
+                .position(|o| o.0 == name)
+                .filter(|&i| ty(i) == ScalarType::F32)
+        };
+        let xyz = match (find("x"), find("y"), find("z")) {
+            (Some(x), Some(y), Some(z)) => Some(decode_xyz_f32(
+                [sources[x], sources[y], sources[z]],
+                false,
+                n,
+            )),
+            _ => None,
+        };
+        let columns = out
+            .iter()
+            .zip(&sources)
+            .enumerate()
+            .filter(|(_, ((name, _, _), _))| {
+                xyz.is_none() || !matches!(name.as_str(), "x" | "y" | "z")
+            })
+            .map(|(i, ((name, _, _), &(bytes, stride, off)))| Column {
+                name: name.clone(),
+                data: decode_column(ty(i), false, bytes, stride, off, n),
+            })
+            .collect();
+        (columns, xyz)
+    };
     let fields = out.into_iter().map(|(n, _, _)| n).collect();
     Ok(Parsed {
         columns,
+        xyz,
         format,
         fields,
         viewpoint,
@@ -336,8 +383,7 @@ fn read_ascii(
         };
         let text = std::str::from_utf8(raw).map_err(|_| ReadErrorKind::NotText { line })?;
         let mut toks = text.split_ascii_whitespace();
-        let mut k = 0;
-        for (slot, ty, name) in &slots {
+        for (k, (slot, ty, name)) in slots.iter().enumerate() {
             let tok = toks.next().ok_or(ReadErrorKind::WrongValueCount {
                 line,
                 expected: per_line,
@@ -352,7 +398,6 @@ fn read_ascii(
             if let Some(c) = slot {
                 push(&mut cols[*c], v);
             }
-            k += 1;
         }
         let extra = toks.count();
         if extra > 0 {

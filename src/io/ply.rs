@@ -10,7 +10,7 @@
 use std::io::Write;
 
 use super::error::{Location, ReadErrorKind};
-use super::scalar::{decode_column, push, ScalarType};
+use super::scalar::{decode_column, decode_xyz_f32, push, ScalarType};
 use super::table::{Column, ColumnData, CURVATURE_NAMES};
 use super::{header_lines, Format, Parsed};
 use crate::cloud::PointCloud;
@@ -148,8 +148,8 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
         });
     };
     let data = &bytes[data_start..];
-    let columns = match format {
-        Format::PlyAscii => read_ascii(data, lines.len(), &elements, vi)?,
+    let (columns, xyz) = match format {
+        Format::PlyAscii => (read_ascii(data, lines.len(), &elements, vi)?, None),
         _ => read_binary(data, format == Format::PlyBinaryBe, &elements, vi)?,
     };
     let fields = elements[vi]
@@ -160,6 +160,7 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
         .collect();
     Ok(Parsed {
         columns,
+        xyz,
         format,
         fields,
         viewpoint: None,
@@ -175,12 +176,15 @@ fn truncated(el: &Element, needed: u64, available: usize) -> ReadErrorKind {
     }
 }
 
+/// Decoded scalar columns, and the positions when x, y, z are float32 (then not in the columns).
+type Decoded = (Vec<Column>, Option<Vec<glam::Vec3>>);
+
 fn read_binary(
     data: &[u8],
     big: bool,
     elements: &[Element],
     vi: usize,
-) -> Result<Vec<Column>, ReadErrorKind> {
+) -> Result<Decoded, ReadErrorKind> {
     let mut pos = 0usize;
     for el in &elements[..vi] {
         pos = skip_binary(data, pos, el, big)?;
@@ -224,13 +228,31 @@ fn read_binary(
         compacted = buf;
         &compacted
     };
-    Ok(layout
+    let find = |name: &str| {
+        layout
+            .iter()
+            .find(|l| l.0 == name && l.1 == ScalarType::F32)
+    };
+    let xyz = match (find("x"), find("y"), find("z")) {
+        (Some(x), Some(y), Some(z)) => {
+            let parts = [
+                (records, stride, x.2),
+                (records, stride, y.2),
+                (records, stride, z.2),
+            ];
+            Some(decode_xyz_f32(parts, big, n))
+        }
+        _ => None,
+    };
+    let columns = layout
         .into_iter()
+        .filter(|l| xyz.is_none() || !matches!(l.0, "x" | "y" | "z"))
         .map(|(name, t, off)| Column {
             name: name.to_string(),
             data: decode_column(t, big, records, stride, off, n),
         })
-        .collect())
+        .collect();
+    Ok((columns, xyz))
 }
 
 /// Skips a whole element in binary data, returning the position after it.

@@ -91,6 +91,7 @@ pub(crate) fn read_points(bytes: &[u8], csv_hint: bool) -> Result<Parsed, ReadEr
         .collect();
     Ok(Parsed {
         columns,
+        xyz: None,
         format,
         fields: names,
         viewpoint: None,
