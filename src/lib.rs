@@ -20,6 +20,7 @@ pub mod error;
 pub mod field;
 pub mod gpu;
 pub mod io;
+pub mod kabsch;
 pub mod metric;
 pub mod preprocess;
 pub mod registration;

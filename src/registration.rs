@@ -56,7 +56,8 @@ pub struct RegistrationOptions {
     pub rotation_tolerance: f64,
     /// ... and the translation step below this times the target's extent.
     pub translation_tolerance: f64,
-    /// Or when the relative decrease of the cost stays below this for 3 accepted steps.
+    /// Or when the relative decrease of the cost stays below this for 3 accepted steps. (A stage
+    /// also stops, on its best pose, after 3 consecutive steps that did not decrease the cost.)
     pub cost_tolerance: f64,
     /// Degrees of freedom to estimate.
     pub mask: DofMask,
@@ -76,8 +77,8 @@ impl Default for RegistrationOptions {
             stage_ratio: 3.0,
             cell: None,
             max_iterations: 50,
-            rotation_tolerance: 1e-6,
-            translation_tolerance: 1e-6,
+            rotation_tolerance: 1e-5,
+            translation_tolerance: 1e-5,
             cost_tolerance: 1e-7,
             mask: DofMask::ALL,
             max_field_bytes: 2 << 30,
@@ -363,60 +364,19 @@ pub fn register_with(
             )
         };
         let outlier_cost = robust_weight_cost(opts.kernel.code(), dmax as f32, scale).1 as f64;
-        let truncated = |s: &LinearSystem| s.cost + (n - s.inliers) as f64 * outlier_cost;
-
-        let mut sys = backend.linearize(&field, &params(&pose))?;
-        let mut lambda = 1e-6;
-        let mut small_changes = 0;
-        let mut iters = 0;
-        reason = StopReason::IterationCap;
-        while iters < opts.max_iterations {
-            if sys.inliers < 6 {
-                reason = StopReason::NoCorrespondences;
-                break;
-            }
-            iters += 1;
-            let delta = solve_step(&sys, &opts.mask, lambda);
-            let step = se3::exp(&delta);
-            let (rot, tr) = se3::magnitude(&step);
-            let candidate = step * pose;
-            let next = backend.linearize(&field, &params(&candidate))?;
-            let (c0, c1) = (truncated(&sys), truncated(&next));
-            let accepted = c1 <= c0 && next.inliers >= 6;
-            history.push(IterationRecord {
-                stage: si,
-                cost: c0,
-                inliers: sys.inliers,
-                rotation_step: rot,
-                translation_step: tr,
-                lambda,
-                accepted,
-            });
-            if accepted {
-                pose = candidate;
-                sys = next;
-                lambda = (lambda * 0.3).max(1e-9);
-                if rot < opts.rotation_tolerance && tr < opts.translation_tolerance * extent {
-                    reason = StopReason::SmallStep;
-                    break;
-                }
-                small_changes = if c0 - c1 <= opts.cost_tolerance * c0 {
-                    small_changes + 1
-                } else {
-                    0
-                };
-                if small_changes >= 3 {
-                    reason = StopReason::SmallCostChange;
-                    break;
-                }
-            } else {
-                lambda *= 10.0;
-                if lambda > 1e4 {
-                    reason = StopReason::NoDecrease;
-                    break;
-                }
-            }
-        }
+        let mut lin = |t: &Isometry3<f64>| backend.linearize(&field, &params(t));
+        let tol = stage_tolerance(opts, extent, dmax, si + 1 == stages.len());
+        let (r, sys, iters) = run_stage(
+            &mut lin,
+            &mut pose,
+            si,
+            n,
+            outlier_cost,
+            tol,
+            opts,
+            &mut history,
+        )?;
+        reason = r;
         hit_cap |= reason == StopReason::IterationCap;
         timings.register += t_reg.elapsed().as_secs_f64() * 1e3;
         reports.push(StageReport {
@@ -521,6 +481,100 @@ pub fn register(
     r.timings.preprocess += pre;
     r.timings.total += pre;
     Ok(r)
+}
+
+/// Step sizes (rotation, translation) below which a stage has settled. Coarse stages only need
+/// to hand the next stage a pose well inside its basin: 1% of their distance (and the rotation
+/// that moves a point at the extent's radius that far). The last stage uses the options.
+pub(crate) fn stage_tolerance(
+    opts: &RegistrationOptions,
+    extent: f64,
+    dmax: f64,
+    last: bool,
+) -> (f64, f64) {
+    let (r, t) = (opts.rotation_tolerance, opts.translation_tolerance * extent);
+    if last {
+        (r, t)
+    } else {
+        let t_stage = 0.01 * dmax;
+        (r.max(t_stage / (0.5 * extent).max(1e-12)), t.max(t_stage))
+    }
+}
+
+/// Runs one stage of damped Gauss–Newton from `pose` with `linearize` evaluating the normal
+/// equations at a pose; shared by the field registration and classic ICP. Each step is accepted
+/// only if the truncated cost `Σ ρ(e) + (n − inliers) ρ(d_max)` does not increase. Returns why
+/// it stopped, the normal equations at the final pose and the iterations run.
+pub(crate) fn run_stage(
+    linearize: &mut dyn FnMut(&Isometry3<f64>) -> Result<LinearSystem, Error>,
+    pose: &mut Isometry3<f64>,
+    stage: usize,
+    n: u64,
+    outlier_cost: f64,
+    tol: (f64, f64),
+    opts: &RegistrationOptions,
+    history: &mut Vec<IterationRecord>,
+) -> Result<(StopReason, LinearSystem, usize), Error> {
+    let truncated = |s: &LinearSystem| s.cost + n.saturating_sub(s.inliers) as f64 * outlier_cost;
+    let mut sys = linearize(pose)?;
+    let mut lambda = 1e-6;
+    let mut small_changes = 0;
+    let mut rejections = 0;
+    let mut iters = 0;
+    let mut reason = StopReason::IterationCap;
+    while iters < opts.max_iterations {
+        if sys.inliers < 6 {
+            reason = StopReason::NoCorrespondences;
+            break;
+        }
+        iters += 1;
+        let delta = solve_step(&sys, &opts.mask, lambda);
+        let step = se3::exp(&delta);
+        let (rot, tr) = se3::magnitude(&step);
+        let settled = rot < tol.0 && tr < tol.1;
+        let candidate = step * *pose;
+        let next = linearize(&candidate)?;
+        let (c0, c1) = (truncated(&sys), truncated(&next));
+        let accepted = c1 <= c0 && next.inliers >= 6;
+        history.push(IterationRecord {
+            stage,
+            cost: c0,
+            inliers: sys.inliers,
+            rotation_step: rot,
+            translation_step: tr,
+            lambda,
+            accepted,
+        });
+        if accepted {
+            *pose = candidate;
+            sys = next;
+            lambda = (lambda * 0.3).max(1e-9);
+            rejections = 0;
+            small_changes = if c0 - c1 <= opts.cost_tolerance * c0 {
+                small_changes + 1
+            } else {
+                0
+            };
+            if small_changes >= 3 {
+                reason = StopReason::SmallCostChange;
+                break;
+            }
+        } else {
+            lambda *= 10.0;
+            rejections += 1;
+        }
+        if settled {
+            reason = StopReason::SmallStep;
+            break;
+        }
+        // Nearest-point correspondences under a hard radius can alternate between two sets:
+        // the cost then stops decreasing. Stop on the best pose after a few failed steps.
+        if rejections >= 3 {
+            reason = StopReason::NoDecrease;
+            break;
+        }
+    }
+    Ok((reason, sys, iters))
 }
 
 /// Robust scale from residual norms: 1.4826 × their median (the MAD about zero).
