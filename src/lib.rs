@@ -19,6 +19,7 @@ pub mod cpu;
 pub mod error;
 pub mod field;
 pub mod gpu;
+pub mod icp;
 pub mod io;
 pub mod kabsch;
 pub mod metric;

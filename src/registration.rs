@@ -247,16 +247,30 @@ fn schedule(first: f64, last: f64, ratio: f64) -> Vec<f64> {
     out
 }
 
-/// Registers `source` to `target` with `backend`. The target must already carry what the metric
-/// needs (normals for plane, normals and curvatures for quadric): see [`crate::register`] for
-/// the call that prepares it.
-pub fn register_with(
-    backend: &mut dyn Backend,
+/// What every registration loop needs, derived once from the inputs and options.
+pub(crate) struct Setup {
+    /// The target packed for the stages.
+    pub model: Arc<Model>,
+    /// Target bounding-box diagonal.
+    pub extent: f64,
+    /// Cell size of the finest field.
+    pub fine_cell: f64,
+    /// Maximum correspondence distance per stage, coarse to fine.
+    pub stages: Vec<f64>,
+    /// Source points in the data frame.
+    pub data: Vec<Vec3>,
+    world_of_field: Isometry3<f64>,
+    world_of_data: Isometry3<f64>,
+    /// Initial pose, field frame ← data frame.
+    pub pose: Isometry3<f64>,
+}
+
+/// Validates the inputs and options and derives the schedule and frames.
+pub(crate) fn setup(
     source: &PointCloud,
     target: &PointCloud,
     opts: &RegistrationOptions,
-) -> Result<Registration, Error> {
-    let t_start = Instant::now();
+) -> Result<Setup, Error> {
     check_cloud(source, "source")?;
     check_cloud(target, "target")?;
     if opts.metric != Metric::Point && target.normals().is_none() {
@@ -274,6 +288,7 @@ pub fn register_with(
         ("max distance", opts.max_distance),
         ("initial max distance", opts.initial_max_distance),
         ("cell", opts.cell),
+        ("kernel scale", opts.kernel_scale),
     ] {
         if let Some(v) = v {
             if !(v > 0.0 && v.is_finite()) {
@@ -289,7 +304,6 @@ pub fn register_with(
             opts.stage_ratio
         )));
     }
-
     let model = Arc::new(Model::from_cloud(target)?);
     let (lo, hi) = target.bounds().unwrap_or_default();
     let extent = (hi - lo).length() as f64;
@@ -298,59 +312,118 @@ pub fn register_with(
     let last = opts.max_distance.unwrap_or(3.0 * spacing);
     let first = opts
         .initial_max_distance
-        .unwrap_or((0.1 * extent).max(last));
-    let fine_cell = opts.cell.unwrap_or(2.0 * spacing);
-    let stages = schedule(first, last, opts.stage_ratio);
-
+        .unwrap_or((0.1 * extent).min(30.0 * spacing).max(last));
     // Data frame: source working coordinates minus the source centroid.
     let cs = source.centroid().unwrap_or(Vec3::ZERO);
     let data: Vec<Vec3> = source.positions().iter().map(|p| *p - cs).collect();
-    backend.set_data(&data)?;
-    let n = data.len() as u64;
     let world_of_field = translation(target.origin() + model.center.as_dvec3());
     let world_of_data = translation(source.origin() + cs.as_dvec3());
-    let mut pose = world_of_field.inverse() * opts.initial * world_of_data;
+    let pose = world_of_field.inverse() * opts.initial * world_of_data;
+    Ok(Setup {
+        model,
+        extent,
+        fine_cell: opts.cell.unwrap_or(2.0 * spacing),
+        stages: schedule(first, last, opts.stage_ratio),
+        data,
+        world_of_field,
+        world_of_data,
+        pose,
+    })
+}
 
+/// What the stages produced, turned into a [`Registration`].
+pub(crate) struct Outcome {
+    pub pose: Isometry3<f64>,
+    pub sys: LinearSystem,
+    pub reason: StopReason,
+    pub hit_cap: bool,
+    pub history: Vec<IterationRecord>,
+    pub stages: Vec<StageReport>,
+    pub timings: Timings,
+}
+
+impl Setup {
+    /// The result, in world coordinates.
+    pub(crate) fn finish(
+        &self,
+        o: Outcome,
+        opts: &RegistrationOptions,
+        backend: BackendReport,
+    ) -> Registration {
+        let n = self.data.len() as f64;
+        let sys = o.sys;
+        Registration {
+            transform: self.world_of_field * o.pose * self.world_of_data.inverse(),
+            converged: o.reason.converged() && sys.inliers >= 6,
+            reason: o.reason,
+            iterations: o.history.len(),
+            hit_iteration_cap: o.hit_cap,
+            history: o.history,
+            stages: o.stages,
+            fitness: sys.inliers as f64 / n,
+            rmse: if sys.inliers > 0 {
+                (sys.sq_dist / sys.inliers as f64).sqrt()
+            } else {
+                0.0
+            },
+            information: sys.h,
+            degeneracy: degeneracy(&sys.h, &opts.mask, self.extent, 1e6),
+            timings: o.timings,
+            backend,
+            metric: opts.metric,
+        }
+    }
+}
+
+/// Where a stage's normal equations come from: the field on a backend, or (classic ICP) a
+/// k-d tree.
+pub(crate) trait StageSource {
+    /// Prepares the stage with this maximum distance and cell size; returns the bytes it holds.
+    fn begin_stage(
+        &mut self,
+        max_distance: f64,
+        cell: f64,
+        timings: &mut Timings,
+    ) -> Result<usize, Error>;
+    /// Normal equations at the pose in `p`.
+    fn linearize(&mut self, p: &LinearizeParams) -> Result<LinearSystem, Error>;
+    /// Residual norms at the pose in `p` (negative: no correspondence).
+    fn residual_norms(&mut self, p: &LinearizeParams) -> Result<Vec<f32>, Error>;
+}
+
+/// Runs the coarse-to-fine schedule on `src`.
+pub(crate) fn run_schedule(
+    su: &Setup,
+    opts: &RegistrationOptions,
+    mut timings: Timings,
+    src: &mut dyn StageSource,
+) -> Result<Outcome, Error> {
+    let n = su.data.len() as u64;
+    let mut pose = su.pose;
     let mut history = Vec::new();
     let mut reports = Vec::new();
-    let mut timings = Timings::default();
-    let mut last_sys: Option<(LinearSystem, f64)> = None;
+    let mut last: Option<LinearSystem> = None;
     let mut hit_cap = false;
     let mut reason = StopReason::NoCorrespondences;
-    let mut fields: Vec<SquaredDistanceField> = Vec::new();
-
-    for (si, &dmax) in stages.iter().enumerate() {
+    for (si, &dmax) in su.stages.iter().enumerate() {
+        let is_last = si + 1 == su.stages.len();
         // Coarse stages use cells of a third of their distance (a band of 3 cells); the last one
         // the fine cell, whatever its band, so that a tiny cell asked for is honoured (or
         // refused as too large).
-        let cell = if si + 1 == stages.len() {
-            fine_cell
+        let cell = if is_last {
+            su.fine_cell
         } else {
-            fine_cell.max(dmax / 3.0)
+            su.fine_cell.max(dmax / 3.0)
         };
-        let t_field = Instant::now();
-        let fopts = FieldOptions {
-            cell: cell as f32,
-            band: dmax as f32,
-            max_bytes: opts.max_field_bytes,
-        };
-        let field = match fields
-            .iter()
-            .position(|f| f.grid.cell == fopts.cell && f.grid.band() >= fopts.band)
-        {
-            Some(i) => fields.swap_remove(i),
-            None => backend.build_field(model.clone(), &fopts)?,
-        };
-        timings.field += t_field.elapsed().as_secs_f64() * 1e3;
+        let bytes = src.begin_stage(dmax, cell, &mut timings)?;
         let t_reg = Instant::now();
-
         let scale = match (opts.kernel, opts.kernel_scale) {
             (RobustKernel::None, _) => 1.0,
             (_, Some(s)) => s,
             _ => {
                 let p =
                     LinearizeParams::new(&pose, dmax as f32, opts.metric.code(), 0, 1.0, n as u32);
-                mad_scale(&backend.residual_norms(&field, &p)?).unwrap_or(dmax / 3.0)
+                mad_scale(&src.residual_norms(&p)?).unwrap_or(dmax / 3.0)
             }
         } as f32;
         let params = |t: &Isometry3<f64>| {
@@ -364,8 +437,8 @@ pub fn register_with(
             )
         };
         let outlier_cost = robust_weight_cost(opts.kernel.code(), dmax as f32, scale).1 as f64;
-        let mut lin = |t: &Isometry3<f64>| backend.linearize(&field, &params(t));
-        let tol = stage_tolerance(opts, extent, dmax, si + 1 == stages.len());
+        let tol = stage_tolerance(opts, su.extent, dmax, is_last);
+        let mut lin = |t: &Isometry3<f64>| src.linearize(&params(t));
         let (r, sys, iters) = run_stage(
             &mut lin,
             &mut pose,
@@ -382,105 +455,91 @@ pub fn register_with(
         reports.push(StageReport {
             max_distance: dmax,
             cell,
-            field_bytes: field.memory_bytes(),
+            field_bytes: bytes,
             iterations: iters,
             reason,
         });
-        last_sys = Some((sys, dmax));
-        fields.push(field);
+        last = Some(sys);
         if reason == StopReason::NoCorrespondences {
             break;
         }
     }
-
-    let (sys, _) = last_sys.expect("the schedule has at least one stage");
-    let transform = world_of_field * pose * world_of_data.inverse();
-    let fitness = sys.inliers as f64 / n as f64;
-    let rmse = if sys.inliers > 0 {
-        (sys.sq_dist / sys.inliers as f64).sqrt()
-    } else {
-        0.0
-    };
-    let converged = reason.converged() && sys.inliers >= 6;
-    timings.total = t_start.elapsed().as_secs_f64() * 1e3;
-    Ok(Registration {
-        transform,
-        converged,
+    let sys = last.ok_or_else(|| Error::InvalidInput("empty schedule".into()))?;
+    Ok(Outcome {
+        pose,
+        sys,
         reason,
-        iterations: history.len(),
-        hit_iteration_cap: hit_cap,
+        hit_cap,
         history,
         stages: reports,
-        fitness,
-        rmse,
-        information: sys.h,
-        degeneracy: degeneracy(&sys.h, &opts.mask, extent, 1e6),
         timings,
-        backend: backend.report(),
-        metric: opts.metric,
     })
 }
 
-/// Estimates what `metric` needs on the target and is missing: normals (oriented toward the
-/// cloud's recorded viewpoint when it has one; the quadric form does not depend on their sign)
-/// and principal curvatures. Returns the milliseconds spent.
-pub fn prepare_target(target: &mut PointCloud, metric: Metric) -> Result<f64, Error> {
-    use crate::preprocess::{
-        estimate_curvatures, estimate_normals_and_curvatures, CurvatureOptions, NormalOptions,
-        Orientation,
-    };
-    let t = Instant::now();
-    let normals = NormalOptions {
-        orientation: if target.viewpoint().is_some() {
-            Orientation::FileViewpoint
-        } else {
-            Orientation::None
-        },
-        ..Default::default()
-    };
-    match metric {
-        Metric::Point => {}
-        Metric::Plane if target.normals().is_none() => {
-            crate::preprocess::estimate_normals(target, &normals)?;
-        }
-        Metric::Quadric if target.normals().is_none() => {
-            estimate_normals_and_curvatures(target, &normals, &CurvatureOptions::default())?;
-        }
-        Metric::Quadric if target.curvatures().is_none() => {
-            estimate_curvatures(target, &CurvatureOptions::default())?;
-        }
-        _ => {}
-    }
-    Ok(t.elapsed().as_secs_f64() * 1e3)
+/// The field method: one field per stage, built and evaluated by a backend. Fields are kept and
+/// reused when a later stage asks for the same cell and no wider band.
+struct FieldSource<'a> {
+    backend: &'a mut dyn Backend,
+    model: Arc<Model>,
+    max_bytes: u64,
+    fields: Vec<SquaredDistanceField>,
+    current: usize,
 }
 
-/// Registers `source` to `target` on the CPU backend, first estimating the target normals and
-/// curvatures the metric needs. For the GPU or a bounded thread count, build a backend and call
-/// [`register_with`].
-///
-/// # Example
-/// ```
-/// use d2reg::{register, se3, synthetic, Metric, RegistrationOptions};
-/// let target = synthetic::model(60);
-/// let motion = se3::exp(&nalgebra::Vector6::new(0.05, 0.0, 0.02, 0.03, 0.0, 0.0));
-/// let source = synthetic::scan(3000, -0.5, 0.0, &motion, 1);
-/// let r = register(&source, &target, &RegistrationOptions { metric: Metric::Plane, ..Default::default() })?;
-/// let (rot, trans) = se3::distance(&r.transform, &motion.inverse());
-/// assert!(r.converged && rot < 1e-3 && trans < 1e-3);
-/// # Ok::<(), d2reg::Error>(())
-/// ```
-pub fn register(
+impl StageSource for FieldSource<'_> {
+    fn begin_stage(&mut self, dmax: f64, cell: f64, timings: &mut Timings) -> Result<usize, Error> {
+        let t = Instant::now();
+        let fopts = FieldOptions {
+            cell: cell as f32,
+            band: dmax as f32,
+            max_bytes: self.max_bytes,
+        };
+        self.current = match self
+            .fields
+            .iter()
+            .position(|f| f.grid.cell == fopts.cell && f.grid.band() >= fopts.band)
+        {
+            Some(i) => i,
+            None => {
+                self.fields
+                    .push(self.backend.build_field(self.model.clone(), &fopts)?);
+                self.fields.len() - 1
+            }
+        };
+        timings.field += t.elapsed().as_secs_f64() * 1e3;
+        Ok(self.fields[self.current].memory_bytes())
+    }
+    fn linearize(&mut self, p: &LinearizeParams) -> Result<LinearSystem, Error> {
+        self.backend.linearize(&self.fields[self.current], p)
+    }
+    fn residual_norms(&mut self, p: &LinearizeParams) -> Result<Vec<f32>, Error> {
+        self.backend.residual_norms(&self.fields[self.current], p)
+    }
+}
+
+/// Registers `source` to `target` with `backend`. The target must already carry what the metric
+/// needs (normals for plane, normals and curvatures for quadric): see [`register`] for the call
+/// that prepares it.
+pub fn register_with(
+    backend: &mut dyn Backend,
     source: &PointCloud,
     target: &PointCloud,
     opts: &RegistrationOptions,
 ) -> Result<Registration, Error> {
-    let mut backend = crate::cpu::CpuBackend::new(None)?;
-    let mut target = target.clone();
-    let pre = prepare_target(&mut target, opts.metric)?;
-    let mut r = register_with(&mut backend, source, &target, opts)?;
-    r.timings.preprocess += pre;
-    r.timings.total += pre;
-    Ok(r)
+    let t_start = Instant::now();
+    let su = setup(source, target, opts)?;
+    backend.set_data(&su.data)?;
+    let report = backend.report();
+    let mut src = FieldSource {
+        backend,
+        model: su.model.clone(),
+        max_bytes: opts.max_field_bytes,
+        fields: Vec::new(),
+        current: 0,
+    };
+    let mut o = run_schedule(&su, opts, Timings::default(), &mut src)?;
+    o.timings.total = t_start.elapsed().as_secs_f64() * 1e3;
+    Ok(su.finish(o, opts, report))
 }
 
 /// Step sizes (rotation, translation) below which a stage has settled. Coarse stages only need
@@ -575,6 +634,68 @@ pub(crate) fn run_stage(
         }
     }
     Ok((reason, sys, iters))
+}
+
+/// Estimates what `metric` needs on the target and is missing: normals (oriented toward the
+/// cloud's recorded viewpoint when it has one; the quadric form does not depend on their sign)
+/// and principal curvatures. Returns the milliseconds spent.
+pub fn prepare_target(target: &mut PointCloud, metric: Metric) -> Result<f64, Error> {
+    use crate::preprocess::{
+        estimate_curvatures, estimate_normals_and_curvatures, CurvatureOptions, NormalOptions,
+        Orientation,
+    };
+    let t = Instant::now();
+    let normals = NormalOptions {
+        orientation: if target.viewpoint().is_some() {
+            Orientation::FileViewpoint
+        } else {
+            Orientation::None
+        },
+        ..Default::default()
+    };
+    match metric {
+        Metric::Point => {}
+        Metric::Plane if target.normals().is_none() => {
+            crate::preprocess::estimate_normals(target, &normals)?;
+        }
+        Metric::Quadric if target.normals().is_none() => {
+            estimate_normals_and_curvatures(target, &normals, &CurvatureOptions::default())?;
+        }
+        Metric::Quadric if target.curvatures().is_none() => {
+            estimate_curvatures(target, &CurvatureOptions::default())?;
+        }
+        _ => {}
+    }
+    Ok(t.elapsed().as_secs_f64() * 1e3)
+}
+
+/// Registers `source` to `target` on the CPU backend, first estimating the target normals and
+/// curvatures the metric needs. For the GPU or a bounded thread count, build a backend and call
+/// [`register_with`].
+///
+/// # Example
+/// ```
+/// use d2reg::{register, se3, synthetic, Metric, RegistrationOptions};
+/// let target = synthetic::model(60);
+/// let motion = se3::exp(&nalgebra::Vector6::new(0.05, 0.0, 0.02, 0.03, 0.0, 0.0));
+/// let source = synthetic::scan(3000, -0.5, 0.0, &motion, 1);
+/// let r = register(&source, &target, &RegistrationOptions { metric: Metric::Plane, ..Default::default() })?;
+/// let (rot, trans) = se3::distance(&r.transform, &motion.inverse());
+/// assert!(r.converged && rot < 1e-3 && trans < 1e-3);
+/// # Ok::<(), d2reg::Error>(())
+/// ```
+pub fn register(
+    source: &PointCloud,
+    target: &PointCloud,
+    opts: &RegistrationOptions,
+) -> Result<Registration, Error> {
+    let mut backend = crate::cpu::CpuBackend::new(None)?;
+    let mut target = target.clone();
+    let pre = prepare_target(&mut target, opts.metric)?;
+    let mut r = register_with(&mut backend, source, &target, opts)?;
+    r.timings.preprocess += pre;
+    r.timings.total += pre;
+    Ok(r)
 }
 
 /// Robust scale from residual norms: 1.4826 × their median (the MAD about zero).

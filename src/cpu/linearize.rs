@@ -171,11 +171,25 @@ pub fn linearize_point(
         return false;
     };
     let (idx, dist2) = descend(model, neighbors, x, start);
-    let m = &model[idx as usize];
-    let d = x - Vec3::from(m.p);
     if dist2 > p.max_dist2 {
         return false;
     }
+    accumulate(p, x, &model[idx as usize], dist2, acc);
+    true
+}
+
+/// Adds one correspondence (transformed data point `x`, model point `m` at squared distance
+/// `dist2`) to `acc`: the metric's rows, the robust weight, and `w JᵀJ`, `w Jᵀr`, cost, inlier
+/// count, `|x − f|²`. Twin of `accumulate` in WGSL; classic ICP uses it too.
+#[inline(always)]
+pub fn accumulate(
+    p: &LinearizeParams,
+    x: Vec3,
+    m: &ModelPoint,
+    dist2: f32,
+    acc: &mut [f64; PARTIAL_LEN],
+) {
+    let d = x - Vec3::from(m.p);
     let mut rows = [(Vec3::ZERO, 0.0f32); 3];
     let nrows = metric_rows(p.metric, m, d, &mut rows);
     let mut e2 = 0.0f32;
@@ -214,7 +228,6 @@ pub fn linearize_point(
     acc[27] += cost as f64;
     acc[28] += 1.0;
     acc[29] += dist2 as f64;
-    true
 }
 
 /// Linearizes every data point (rayon over fixed chunks) and reduces to one [`LinearSystem`].
