@@ -13,10 +13,9 @@ use crate::cloud::{Curvature, PointCloud};
 use crate::error::Error;
 use crate::preprocess::neighbors::{KdTree, Neighbor};
 use crate::preprocess::normals::{
-    pca_normal, resolve, resolve_orientation_for, NormalOptions, NormalReport, Neighborhood, Orient,
-    ResolvedNeighborhood, AUTO_NORMAL_K,
+    pca_normal, resolve, resolve_orientation_for, Neighborhood, NormalOptions, NormalReport,
+    Orient, ResolvedNeighborhood, AUTO_NORMAL_K,
 };
-use crate::preprocess::sort::morton_order;
 
 /// Neighbours used for curvatures under [`Neighborhood::Auto`] (see there for why).
 pub const AUTO_CURVATURE_K: usize = 30;
@@ -35,7 +34,9 @@ pub struct CurvatureOptions {
 impl Default for CurvatureOptions {
     /// [`Neighborhood::Auto`].
     fn default() -> Self {
-        Self { neighborhood: Neighborhood::Auto }
+        Self {
+            neighborhood: Neighborhood::Auto,
+        }
     }
 }
 
@@ -89,15 +90,22 @@ pub struct CurvatureReport {
 /// # Errors
 /// [`Error::InvalidInput`] if the cloud has no normals or the neighbourhood is too small
 /// (fewer than 6 points) or a non-positive radius.
-pub fn estimate_curvatures(cloud: &mut PointCloud, opts: &CurvatureOptions) -> Result<CurvatureReport, Error> {
+pub fn estimate_curvatures(
+    cloud: &mut PointCloud,
+    opts: &CurvatureOptions,
+) -> Result<CurvatureReport, Error> {
     let nb = resolve(opts.neighborhood, AUTO_CURVATURE_K, 6, "curvature")?;
     let Some(normals) = cloud.normals() else {
         return Err(Error::InvalidInput(
-            "curvature estimation needs normals: the cloud has none (call estimate_normals first)".into(),
+            "curvature estimation needs normals: the cloud has none (call estimate_normals first)"
+                .into(),
         ));
     };
     let tree = KdTree::new(cloud.positions());
-    let spec = PassSpec { normals: None, curvatures: Some(nb) };
+    let spec = PassSpec {
+        normals: None,
+        curvatures: Some(nb),
+    };
     let out = surface_pass(cloud.positions(), &tree, &spec, Some(normals));
     let report = out.curvature_report(cloud.positions(), &tree, nb);
     cloud.set_curvatures(Some(out.curvatures))?;
@@ -116,10 +124,18 @@ pub fn estimate_normals_and_curvatures(
     curvature_opts: &CurvatureOptions,
 ) -> Result<(NormalReport, CurvatureReport), Error> {
     let nn = resolve(normal_opts.neighborhood, AUTO_NORMAL_K, 3, "normal")?;
-    let nc = resolve(curvature_opts.neighborhood, AUTO_CURVATURE_K, 6, "curvature")?;
+    let nc = resolve(
+        curvature_opts.neighborhood,
+        AUTO_CURVATURE_K,
+        6,
+        "curvature",
+    )?;
     let orient = resolve_orientation_for(cloud, normal_opts.orientation)?;
     let tree = KdTree::new(cloud.positions());
-    let spec = PassSpec { normals: Some((nn, orient)), curvatures: Some(nc) };
+    let spec = PassSpec {
+        normals: Some((nn, orient)),
+        curvatures: Some(nc),
+    };
     let out = surface_pass(cloud.positions(), &tree, &spec, None);
     let nrep = out.normal_report(nn);
     let crep = out.curvature_report(cloud.positions(), &tree, nc);
@@ -161,9 +177,15 @@ struct PointOut {
 }
 
 fn query(tree: &KdTree, p: Vec3, nb: ResolvedNeighborhood) -> Vec<Neighbor> {
+    let mut v = Vec::new();
+    query_into(tree, p, nb, &mut v);
+    v
+}
+
+fn query_into(tree: &KdTree, p: Vec3, nb: ResolvedNeighborhood, out: &mut Vec<Neighbor>) {
     match nb {
-        ResolvedNeighborhood::Knn(k) => tree.knn(p, k),
-        ResolvedNeighborhood::Radius(r) => tree.within_radius(p, r),
+        ResolvedNeighborhood::Knn(k) => tree.knn_into(p, k, out),
+        ResolvedNeighborhood::Radius(r) => *out = tree.within_radius(p, r),
     }
 }
 
@@ -185,77 +207,91 @@ fn shared(a: ResolvedNeighborhood, b: ResolvedNeighborhood) -> Option<ResolvedNe
     }
 }
 
-/// Runs the per-point estimation. Points are visited in Z-order of the cloud (neighbouring
-/// queries touch the same tree leaves and positions, which roughly halves the search time on
-/// an unsorted scan) and the results are put back in the cloud's order. Every point's result
+/// Runs the per-point estimation. Points are visited in the tree's leaf order (consecutive
+/// queries touch the same leaves and positions, which keeps them in cache on an unsorted scan)
+/// and the results are put back in the cloud's order. Every point's result
 /// depends only on its own neighbourhood, so the output does not depend on the thread count.
-pub(crate) fn surface_pass(pts: &[Vec3], tree: &KdTree, spec: &PassSpec, given: Option<&[Vec3]>) -> PassOut {
+pub(crate) fn surface_pass(
+    pts: &[Vec3],
+    tree: &KdTree,
+    spec: &PassSpec,
+    given: Option<&[Vec3]>,
+) -> PassOut {
     let n = pts.len();
-    let extent = bounds_diagonal(pts);
-    let order = morton_order(pts, (extent / 1024.0).max(f32::MIN_POSITIVE));
+    let order: Vec<usize> = tree.leaf_order().collect();
     let common = match (spec.normals, spec.curvatures) {
         (Some((a, _)), Some(b)) => shared(a, b),
         (Some((a, _)), None) => Some(a),
         (None, Some(b)) => Some(b),
         (None, None) => None,
     };
-    let results: Vec<PointOut> = order
-        .par_iter()
-        .with_min_len(256)
-        .map(|&i| {
-            let p = pts[i];
-            let all = common.map(|q| query(tree, p, q));
-            let mut o = PointOut::default();
-            let mut normal = given.map(|g| g[i].as_dvec3());
-            if let Some((nn, orient)) = spec.normals {
-                let own;
-                let nb = match &all {
-                    Some(v) => prefix(v, nn),
-                    None => {
-                        own = query(tree, p, nn);
-                        &own[..]
-                    }
-                };
-                o.normal_radius = nb.last().map_or(0.0, |b| b.dist2.sqrt());
-                match pca_normal(pts, p, nb) {
-                    Some((nrm, var)) => {
-                        let nrm = orient.apply(p, nrm);
-                        o.normal = nrm.as_vec3();
-                        o.variation = var as f32;
-                        o.normal_ok = true;
-                        // Curvatures use the stored (f32) normal, so that this combined pass
-                        // and two separate passes give identical results.
-                        normal = Some(o.normal.as_dvec3());
-                    }
-                    None => {
-                        o.normal = orient.fallback(p);
-                        normal = None;
-                    }
+    let work = |i: usize, all: Option<&[Neighbor]>| -> PointOut {
+        let p = pts[i];
+        let mut o = PointOut::default();
+        let mut normal = given.map(|g| g[i].as_dvec3());
+        if let Some((nn, orient)) = spec.normals {
+            let own;
+            let nb = match all {
+                Some(v) => prefix(v, nn),
+                None => {
+                    own = query(tree, p, nn);
+                    &own[..]
+                }
+            };
+            o.normal_radius = nb.last().map_or(0.0, |b| b.dist2.sqrt());
+            match pca_normal(pts, p, nb) {
+                Some((nrm, var)) => {
+                    let nrm = orient.apply(p, nrm);
+                    o.normal = nrm.as_vec3();
+                    o.variation = var as f32;
+                    o.normal_ok = true;
+                    // Curvatures use the stored (f32) normal, so that this combined pass
+                    // and two separate passes give identical results.
+                    normal = Some(o.normal.as_dvec3());
+                }
+                None => {
+                    o.normal = orient.fallback(p);
+                    normal = None;
                 }
             }
-            if let Some(nc) = spec.curvatures {
-                let own;
-                let nb = match &all {
-                    Some(v) => prefix(v, nc),
-                    None => {
-                        own = query(tree, p, nc);
-                        &own[..]
-                    }
-                };
-                o.curv_radius = nb.last().map_or(0.0, |b| b.dist2.sqrt());
-                let nrm = normal.and_then(|v| v.try_normalize());
-                match nrm.and_then(|nrm| fit_quadric(pts, p, nrm, nb)) {
-                    Some((c, res)) => {
-                        o.curv = c;
-                        o.residual = res as f32;
-                        o.curv_ok = true;
-                    }
-                    None => o.curv = flat_frame(nrm.unwrap_or(DVec3::Z)),
+        }
+        if let Some(nc) = spec.curvatures {
+            let own;
+            let nb = match all {
+                Some(v) => prefix(v, nc),
+                None => {
+                    own = query(tree, p, nc);
+                    &own[..]
                 }
+            };
+            o.curv_radius = nb.last().map_or(0.0, |b| b.dist2.sqrt());
+            let nrm = normal.and_then(|v| v.try_normalize());
+            match nrm.and_then(|nrm| fit_quadric(pts, p, nrm, nb)) {
+                Some((c, res)) => {
+                    o.curv = c;
+                    o.residual = res as f32;
+                    o.curv_ok = true;
+                }
+                None => o.curv = flat_frame(nrm.unwrap_or(DVec3::Z)),
             }
-            o
-        })
-        .collect();
+        }
+        o
+    };
+    let results: Vec<PointOut> = match common {
+        // The common case (counts): all-points k-NN, batched per tree leaf.
+        Some(ResolvedNeighborhood::Knn(k)) => tree.self_knn_map(k, |i, nb| work(i, Some(nb))),
+        _ => order
+            .par_iter()
+            .with_min_len(256)
+            .map_init(Vec::new, |buf, &i| {
+                let all = common.map(|q| {
+                    query_into(tree, pts[i], q, buf);
+                    &buf[..]
+                });
+                work(i, all)
+            })
+            .collect(),
+    };
     let mut full = vec![PointOut::default(); n];
     for (j, &i) in order.iter().enumerate() {
         full[i] = results[j];
@@ -276,13 +312,20 @@ fn bounds_diagonal(pts: &[Vec3]) -> f32 {
     let Some(first) = pts.first() else {
         return 0.0;
     };
-    let (lo, hi) = pts.iter().fold((*first, *first), |(lo, hi), p| (lo.min(*p), hi.max(*p)));
+    let (lo, hi) = pts
+        .iter()
+        .fold((*first, *first), |(lo, hi), p| (lo.min(*p), hi.max(*p)));
     (hi - lo).length()
 }
 
 /// Median of the values whose flag is set (0 if none).
 fn median_where(v: &[f32], ok: &[bool]) -> f32 {
-    let mut w: Vec<f32> = v.iter().zip(ok).filter(|(_, &k)| k).map(|(x, _)| *x).collect();
+    let mut w: Vec<f32> = v
+        .iter()
+        .zip(ok)
+        .filter(|(_, &k)| k)
+        .map(|(x, _)| *x)
+        .collect();
     median(&mut w)
 }
 
@@ -305,7 +348,12 @@ impl PassOut {
         }
     }
 
-    pub(crate) fn curvature_report(&self, pts: &[Vec3], tree: &KdTree, nb: ResolvedNeighborhood) -> CurvatureReport {
+    pub(crate) fn curvature_report(
+        &self,
+        pts: &[Vec3],
+        tree: &KdTree,
+        nb: ResolvedNeighborhood,
+    ) -> CurvatureReport {
         let ok = &self.curv_ok;
         let abs1: Vec<f32> = self.curvatures.iter().map(|c| c.k1.abs()).collect();
         let abs2: Vec<f32> = self.curvatures.iter().map(|c| c.k2.abs()).collect();
@@ -357,7 +405,12 @@ fn tangent_frame(n: DVec3) -> (DVec3, DVec3) {
 /// Zero curvatures in some tangent frame of `n` (for points whose fit failed).
 fn flat_frame(n: DVec3) -> Curvature {
     let (t1, t2) = tangent_frame(n);
-    Curvature { k1: 0.0, k2: 0.0, e1: t1.as_vec3().to_array(), e2: t2.as_vec3().to_array() }
+    Curvature {
+        k1: 0.0,
+        k2: 0.0,
+        e1: t1.as_vec3().to_array(),
+        e2: t2.as_vec3().to_array(),
+    }
 }
 
 /// Fits h(u, v) = a u² + b uv + c v² + d u + e v + f to the neighbourhood of `p` in the frame of
@@ -416,12 +469,18 @@ fn fit_quadric(pts: &[Vec3], p: Vec3, n: DVec3, nb: &[Neighbor]) -> Option<(Curv
     let s21 = (ee * mm - ff * l) / det_i;
     let s22 = (ee * nn - ff * mm) / det_i;
     let half_tr = (s11 + s22) / 2.0;
-    let disc = (half_tr * half_tr - (s11 * s22 - s12 * s21)).max(0.0).sqrt();
+    let disc = (half_tr * half_tr - (s11 * s22 - s12 * s21))
+        .max(0.0)
+        .sqrt();
     let (k1, k2) = (half_tr + disc, half_tr - disc);
     // Eigenvector of k1 from whichever row of S - k1 I is better conditioned.
     let va = (s12, k1 - s11);
     let vb = (k1 - s22, s21);
-    let v = if va.0 * va.0 + va.1 * va.1 >= vb.0 * vb.0 + vb.1 * vb.1 { va } else { vb };
+    let v = if va.0 * va.0 + va.1 * va.1 >= vb.0 * vb.0 + vb.1 * vb.1 {
+        va
+    } else {
+        vb
+    };
     // x_u = t1 + d n, x_v = t2 + e n; projected onto the plane orthogonal to n.
     let e1 = (t1 * v.0 + t2 * v.1).try_normalize().unwrap_or(t1);
     let e2 = n.cross(e1);
@@ -489,7 +548,9 @@ mod tests {
         let mut a = [[0.0; 6]; 6];
         for i in 0..6 {
             for j in 0..6 {
-                a[i][j] = (0..6).map(|k| ((k * 7 + i * 3) % 5) as f64 * ((k * 7 + j * 3) % 5) as f64).sum::<f64>()
+                a[i][j] = (0..6)
+                    .map(|k| ((k * 7 + i * 3) % 5) as f64 * ((k * 7 + j * 3) % 5) as f64)
+                    .sum::<f64>()
                     + if i == j { 1.0 } else { 0.0 };
             }
         }

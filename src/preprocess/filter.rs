@@ -10,7 +10,9 @@ use crate::cloud::PointCloud;
 /// Exact zeros, not a small radius: a real return can lie near the sensor origin, a driver's
 /// "no return" marker is bit-exact zero.
 pub fn remove_zeros(cloud: &PointCloud) -> (PointCloud, usize) {
-    let keep: Vec<usize> = (0..cloud.len()).filter(|&i| cloud.world(i) != DVec3::ZERO).collect();
+    let keep: Vec<usize> = (0..cloud.len())
+        .filter(|&i| cloud.world(i) != DVec3::ZERO)
+        .collect();
     let removed = cloud.len() - keep.len();
     if removed == 0 {
         return (cloud.clone(), 0);
@@ -24,10 +26,16 @@ mod tests {
 
     #[test]
     fn exact_zeros_go_and_near_zeros_stay() {
-        let (c, _, _) = PointCloud::from_world(&[[0.0; 3], [1e-7, 0.0, 0.0], [0.0; 3], [1.0, 2.0, 3.0]]);
+        let (c, _, _) =
+            PointCloud::from_world(&[[0.0; 3], [1e-7, 0.0, 0.0], [0.0; 3], [1.0, 2.0, 3.0]]);
         let (f, removed) = remove_zeros(&c);
         assert_eq!(removed, 2);
         assert_eq!(f.len(), 2);
-        assert_eq!(f.world(0), DVec3::new(1e-7, 0.0, 0.0));
+        // Working coordinates are f32: 1e-7 survives to f32 precision, not bit for bit.
+        assert!(
+            (f.world(0) - DVec3::new(1e-7, 0.0, 0.0)).length() < 1e-13,
+            "{:?}",
+            f.world(0)
+        );
     }
 }

@@ -15,12 +15,14 @@ pub mod sort;
 pub mod voxel;
 
 pub use curvature::{
-    estimate_curvatures, estimate_normals_and_curvatures, CurvatureOptions, CurvatureReport, AUTO_CURVATURE_K,
+    estimate_curvatures, estimate_normals_and_curvatures, CurvatureOptions, CurvatureReport,
+    AUTO_CURVATURE_K,
 };
 pub use filter::remove_zeros;
 pub use neighbors::{point_spacing, KdTree, Neighbor};
 pub use normals::{
-    estimate_normals, Neighborhood, NormalOptions, NormalReport, Orientation, ResolvedNeighborhood, AUTO_NORMAL_K,
+    estimate_normals, Neighborhood, NormalOptions, NormalReport, Orientation, ResolvedNeighborhood,
+    AUTO_NORMAL_K,
 };
 pub use outliers::statistical_outlier_removal;
 pub use sample::random_subsample;

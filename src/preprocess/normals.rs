@@ -71,7 +71,10 @@ impl Default for NormalOptions {
     /// [`Neighborhood::Auto`], [`Orientation::FileViewpoint`] (most scanners record where they
     /// stood; without it, choose a viewpoint or direction explicitly).
     fn default() -> Self {
-        Self { neighborhood: Neighborhood::Auto, orientation: Orientation::FileViewpoint }
+        Self {
+            neighborhood: Neighborhood::Auto,
+            orientation: Orientation::FileViewpoint,
+        }
     }
 }
 
@@ -104,11 +107,17 @@ pub struct NormalReport {
 /// [`Error::InvalidInput`] for a neighbourhood of fewer than 3 points or a non-positive radius,
 /// a zero or non-finite direction or viewpoint, or [`Orientation::FileViewpoint`] on a cloud
 /// without a viewpoint.
-pub fn estimate_normals(cloud: &mut PointCloud, opts: &NormalOptions) -> Result<NormalReport, Error> {
+pub fn estimate_normals(
+    cloud: &mut PointCloud,
+    opts: &NormalOptions,
+) -> Result<NormalReport, Error> {
     let nb = resolve(opts.neighborhood, AUTO_NORMAL_K, 3, "normal")?;
     let orient = resolve_orientation_for(cloud, opts.orientation)?;
     let tree = KdTree::new(cloud.positions());
-    let spec = PassSpec { normals: Some((nb, orient)), curvatures: None };
+    let spec = PassSpec {
+        normals: Some((nb, orient)),
+        curvatures: None,
+    };
     let out = surface_pass(cloud.positions(), &tree, &spec, None);
     let report = out.normal_report(nb);
     cloud.set_curvatures(None)?;
@@ -128,9 +137,9 @@ pub(crate) fn resolve(
             "{what} estimation needs at least {min_k} neighbours, got Knn({k})"
         ))),
         Neighborhood::Knn(k) => Ok(ResolvedNeighborhood::Knn(k)),
-        Neighborhood::Radius(r) if !(r.is_finite() && r > 0.0) => Err(Error::InvalidInput(format!(
-            "{what} estimation radius must be finite and positive, got Radius({r})"
-        ))),
+        Neighborhood::Radius(r) if !(r.is_finite() && r > 0.0) => Err(Error::InvalidInput(
+            format!("{what} estimation radius must be finite and positive, got Radius({r})"),
+        )),
         Neighborhood::Radius(r) => Ok(ResolvedNeighborhood::Radius(r)),
         Neighborhood::Auto => Ok(ResolvedNeighborhood::Knn(auto_k)),
     }
@@ -150,7 +159,9 @@ pub(crate) enum Orient {
 pub(crate) fn resolve_orientation_for(cloud: &PointCloud, o: Orientation) -> Result<Orient, Error> {
     let toward = |vp: DVec3| -> Result<Orient, Error> {
         if !vp.is_finite() {
-            return Err(Error::InvalidInput(format!("normal orientation viewpoint {vp:?} is not finite")));
+            return Err(Error::InvalidInput(format!(
+                "normal orientation viewpoint {vp:?} is not finite"
+            )));
         }
         Ok(Orient::Toward((vp - cloud.origin()).as_vec3()))
     };
@@ -240,13 +251,26 @@ pub(crate) fn pca_normal(pts: &[Vec3], p: Vec3, nb: &[Neighbor]) -> Option<(DVec
 /// (numerically) equal, so that no unique normal exists (a line, a point, a blob).
 pub(crate) fn smallest_eigenvector(a: [f64; 6]) -> Option<(DVec3, [f64; 3])> {
     let [xx, xy, xz, yy, yz, zz] = a;
-    let scale = xx.abs().max(yy.abs()).max(zz.abs()).max(xy.abs()).max(xz.abs()).max(yz.abs());
+    let scale = xx
+        .abs()
+        .max(yy.abs())
+        .max(zz.abs())
+        .max(xy.abs())
+        .max(xz.abs())
+        .max(yz.abs());
     if !(scale.is_finite() && scale > 0.0) {
         return None;
     }
     // Closed form (trigonometric solution of the characteristic cubic), on the matrix scaled
     // to unit size so that no intermediate under- or overflows.
-    let (xx, xy, xz, yy, yz, zz) = (xx / scale, xy / scale, xz / scale, yy / scale, yz / scale, zz / scale);
+    let (xx, xy, xz, yy, yz, zz) = (
+        xx / scale,
+        xy / scale,
+        xz / scale,
+        yy / scale,
+        yz / scale,
+        zz / scale,
+    );
     let q = (xx + yy + zz) / 3.0;
     let p1 = xy * xy + xz * xz + yz * yz;
     let p2 = (xx - q).powi(2) + (yy - q).powi(2) + (zz - q).powi(2) + 2.0 * p1;
@@ -256,7 +280,8 @@ pub(crate) fn smallest_eigenvector(a: [f64; 6]) -> Option<(DVec3, [f64; 3])> {
     }
     let (bxx, byy, bzz) = ((xx - q) / p, (yy - q) / p, (zz - q) / p);
     let (bxy, bxz, byz) = (xy / p, xz / p, yz / p);
-    let det = bxx * (byy * bzz - byz * byz) - bxy * (bxy * bzz - byz * bxz) + bxz * (bxy * byz - byy * bxz);
+    let det = bxx * (byy * bzz - byz * byz) - bxy * (bxy * bzz - byz * bxz)
+        + bxz * (bxy * byz - byy * bxz);
     let r = (det / 2.0).clamp(-1.0, 1.0);
     let phi = r.acos() / 3.0;
     let l_max = q + 2.0 * p * phi.cos();
@@ -269,7 +294,10 @@ pub(crate) fn smallest_eigenvector(a: [f64; 6]) -> Option<(DVec3, [f64; 3])> {
     let r1 = DVec3::new(xy, yy - l_min, yz);
     let r2 = DVec3::new(xz, yz, zz - l_min);
     let cands = [r0.cross(r1), r0.cross(r2), r1.cross(r2)];
-    let best = cands.iter().copied().max_by(|a, b| a.length_squared().total_cmp(&b.length_squared()))?;
+    let best = cands
+        .iter()
+        .copied()
+        .max_by(|a, b| a.length_squared().total_cmp(&b.length_squared()))?;
     let len2 = best.length_squared();
     // |cross| ~ (λmid - λmin)(λmax - λmin); when the smaller gap is tiny the closed form loses
     // accuracy: refine with nalgebra's iterative solver, and give up if the gap is truly zero.
@@ -299,7 +327,9 @@ mod tests {
         // Deterministic pseudo-random symmetric matrices, including nearly flat ones.
         let mut s = 12345u64;
         let mut rnd = || {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((s >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
         };
         for t in 0..2000 {
@@ -309,8 +339,10 @@ mod tests {
             let l = [flat * rnd().abs(), 0.5 + rnd().abs(), 2.0 + rnd().abs()];
             let r = glam::DMat3::from_quat(q);
             let a = r * glam::DMat3::from_diagonal(DVec3::from(l)) * r.transpose();
-            let (n, ev) = smallest_eigenvector([a.x_axis.x, a.y_axis.x, a.z_axis.x, a.y_axis.y, a.z_axis.y, a.z_axis.z])
-                .expect("distinct eigenvalues");
+            let (n, ev) = smallest_eigenvector([
+                a.x_axis.x, a.y_axis.x, a.z_axis.x, a.y_axis.y, a.z_axis.y, a.z_axis.z,
+            ])
+            .expect("distinct eigenvalues");
             let truth = r.x_axis;
             assert!(n.dot(truth).abs() > 1.0 - 1e-9, "{t}: {n:?} vs {truth:?}");
             assert!((ev[0] - l[0]).abs() < 1e-9 * l[2], "{ev:?} vs {l:?}");

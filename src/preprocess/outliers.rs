@@ -22,10 +22,14 @@ pub fn statistical_outlier_removal(
     std_ratio: f32,
 ) -> Result<(PointCloud, usize), Error> {
     if k == 0 {
-        return Err(Error::InvalidInput("outlier removal needs k >= 1 neighbours, got k = 0".into()));
+        return Err(Error::InvalidInput(
+            "outlier removal needs k >= 1 neighbours, got k = 0".into(),
+        ));
     }
     if !std_ratio.is_finite() {
-        return Err(Error::InvalidInput(format!("outlier removal std_ratio must be finite, got {std_ratio}")));
+        return Err(Error::InvalidInput(format!(
+            "outlier removal std_ratio must be finite, got {std_ratio}"
+        )));
     }
     let n = cloud.len();
     if n <= k {
@@ -49,7 +53,11 @@ pub fn statistical_outlier_removal(
         .collect();
     // Sequential sums: the result must not depend on how rayon splits the work.
     let mean = mean_dist.iter().sum::<f64>() / n as f64;
-    let var = mean_dist.iter().map(|d| (d - mean) * (d - mean)).sum::<f64>() / n as f64;
+    let var = mean_dist
+        .iter()
+        .map(|d| (d - mean) * (d - mean))
+        .sum::<f64>()
+        / n as f64;
     let threshold = mean + std_ratio as f64 * var.sqrt();
     let keep: Vec<usize> = (0..n).filter(|&i| mean_dist[i] <= threshold).collect();
     let removed = n - keep.len();

@@ -37,7 +37,9 @@ pub(crate) fn morton_order(points: &[Vec3], cell: f32) -> Vec<usize> {
     let Some(first) = points.first() else {
         return Vec::new();
     };
-    let (lo, hi) = points.iter().fold((*first, *first), |(lo, hi), p| (lo.min(*p), hi.max(*p)));
+    let (lo, hi) = points
+        .iter()
+        .fold((*first, *first), |(lo, hi), p| (lo.min(*p), hi.max(*p)));
     let extent = (hi - lo).max_element() as f64;
     let max_cells = ((1u64 << MORTON_BITS) - 1) as f64;
     let cell = (cell as f64).max(extent / max_cells).max(f64::MIN_POSITIVE);
@@ -47,7 +49,9 @@ pub(crate) fn morton_order(points: &[Vec3], cell: f32) -> Vec<usize> {
         .par_iter()
         .enumerate()
         .map(|(i, p)| {
-            let c = ((p.as_dvec3() - lo) * inv).floor().clamp(glam::DVec3::ZERO, glam::DVec3::splat(max_cells));
+            let c = ((p.as_dvec3() - lo) * inv)
+                .floor()
+                .clamp(glam::DVec3::ZERO, glam::DVec3::splat(max_cells));
             (morton3(c.x as u32, c.y as u32, c.z as u32), i as u32)
         })
         .collect();
@@ -72,7 +76,10 @@ pub fn spatial_sort(cloud: &PointCloud) -> (PointCloud, Vec<usize>) {
 /// [`spatial_sort`] with an explicit cell size (working units).
 ///
 /// Returns [`Error::InvalidInput`] if `cell` is not finite and positive.
-pub fn spatial_sort_with_cell(cloud: &PointCloud, cell: f32) -> Result<(PointCloud, Vec<usize>), Error> {
+pub fn spatial_sort_with_cell(
+    cloud: &PointCloud,
+    cell: f32,
+) -> Result<(PointCloud, Vec<usize>), Error> {
     if !(cell.is_finite() && cell > 0.0) {
         return Err(Error::InvalidInput(format!(
             "spatial sort cell size must be finite and positive, got {cell}"

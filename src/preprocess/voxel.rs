@@ -31,7 +31,9 @@ const MAX_INDEX: f64 = (1u64 << 62) as f64;
 /// small that a voxel index or the number of cells in the bounding grid would overflow 64 bits.
 pub fn voxel_downsample(cloud: &PointCloud, voxel: f64) -> Result<PointCloud, Error> {
     if !(voxel.is_finite() && voxel > 0.0) {
-        return Err(Error::InvalidInput(format!("voxel size must be finite and positive, got {voxel}")));
+        return Err(Error::InvalidInput(format!(
+            "voxel size must be finite and positive, got {voxel:?}"
+        )));
     }
     if cloud.is_empty() {
         let mut out = cloud.clone();
@@ -39,7 +41,11 @@ pub fn voxel_downsample(cloud: &PointCloud, voxel: f64) -> Result<PointCloud, Er
         return Ok(out);
     }
     let keys = voxel_keys(cloud, voxel)?;
-    let mut order: Vec<(u64, u32)> = keys.into_iter().enumerate().map(|(i, k)| (k, i as u32)).collect();
+    let mut order: Vec<(u64, u32)> = keys
+        .into_iter()
+        .enumerate()
+        .map(|(i, k)| (k, i as u32))
+        .collect();
     // (key, index) pairs are unique, so the unstable sort is deterministic; members of a voxel
     // end up in original order, which fixes the summation order.
     order.par_sort_unstable();
@@ -70,7 +76,11 @@ pub fn voxel_downsample(cloud: &PointCloud, voxel: f64) -> Result<PointCloud, Er
                 } else {
                     // First member at the smallest distance: deterministic tie-break.
                     let best = members(r)
-                        .min_by(|&a, &b| pts[a].distance_squared(*c).total_cmp(&pts[b].distance_squared(*c)))
+                        .min_by(|&a, &b| {
+                            pts[a]
+                                .distance_squared(*c)
+                                .total_cmp(&pts[b].distance_squared(*c))
+                        })
                         .unwrap_or(r.0);
                     nrm[best]
                 }
@@ -97,7 +107,11 @@ pub fn voxel_downsample(cloud: &PointCloud, voxel: f64) -> Result<PointCloud, Er
         out.set_attribute(&a.name, a.values)?;
     }
     out.set_viewpoint(cloud.viewpoint());
-    log::debug!("voxel downsample at {voxel}: {} -> {} points", cloud.len(), out.len());
+    log::debug!(
+        "voxel downsample at {voxel}: {} -> {} points",
+        cloud.len(),
+        out.len()
+    );
     Ok(out)
 }
 
@@ -105,12 +119,20 @@ pub fn voxel_downsample(cloud: &PointCloud, voxel: f64) -> Result<PointCloud, Er
 fn voxel_keys(cloud: &PointCloud, voxel: f64) -> Result<Vec<u64>, Error> {
     let origin = cloud.origin();
     let inv = 1.0 / voxel;
-    let idx: Vec<DVec3> =
-        cloud.positions().par_iter().map(|p| ((origin + p.as_dvec3()) * inv).floor()).collect();
-    let (lo, hi) = idx.iter().fold((idx[0], idx[0]), |(lo, hi), c| (lo.min(*c), hi.max(*c)));
-    if !(lo.is_finite() && hi.is_finite()) || lo.min_element() < -MAX_INDEX || hi.max_element() > MAX_INDEX {
+    let idx: Vec<DVec3> = cloud
+        .positions()
+        .par_iter()
+        .map(|p| ((origin + p.as_dvec3()) * inv).floor())
+        .collect();
+    let (lo, hi) = idx
+        .iter()
+        .fold((idx[0], idx[0]), |(lo, hi), c| (lo.min(*c), hi.max(*c)));
+    if !(lo.is_finite() && hi.is_finite())
+        || lo.min_element() < -MAX_INDEX
+        || hi.max_element() > MAX_INDEX
+    {
         return Err(Error::InvalidInput(format!(
-            "voxel size {voxel} is too small: voxel indices of the cloud (world bounds {:?} to {:?}) overflow 64 bits",
+            "voxel size {voxel:?} is too small: voxel indices of the cloud (world bounds {:?} to {:?}) overflow 64 bits",
             origin + cloud.bounds().map_or(Vec3::ZERO, |b| b.0).as_dvec3(),
             origin + cloud.bounds().map_or(Vec3::ZERO, |b| b.1).as_dvec3(),
         )));
@@ -119,7 +141,7 @@ fn voxel_keys(cloud: &PointCloud, voxel: f64) -> Result<Vec<u64>, Error> {
     let (nx, ny, nz) = (dims.x as u64, dims.y as u64, dims.z as u64);
     if nx.checked_mul(ny).and_then(|v| v.checked_mul(nz)).is_none() {
         return Err(Error::InvalidInput(format!(
-            "voxel size {voxel} is too small: the grid of {nx}x{ny}x{nz} voxels overflows a 64-bit key"
+            "voxel size {voxel:?} is too small: the grid of {nx}x{ny}x{nz} voxels overflows a 64-bit key"
         )));
     }
     let ilo = lo.as_i64vec3();
