@@ -72,15 +72,9 @@ impl PointCloud {
             )));
         }
         if !origin.is_finite() {
-            return Err(Error::InvalidInput(format!(
-                "origin {origin:?} is not finite"
-            )));
+            return Err(Error::InvalidInput(format!("origin {origin:?} is not finite")));
         }
-        Ok(Self {
-            origin,
-            positions,
-            ..Default::default()
-        })
+        Ok(Self { origin, positions, ..Default::default() })
     }
 
     /// A cloud from f64 world coordinates. Points with a non-finite coordinate are dropped and
@@ -98,18 +92,8 @@ impl PointCloud {
             .iter()
             .map(|&i| (DVec3::from(points[i]) - origin).as_vec3())
             .collect();
-        let report = FiniteReport {
-            dropped: points.len() - kept.len(),
-        };
-        (
-            Self {
-                origin,
-                positions,
-                ..Default::default()
-            },
-            kept,
-            report,
-        )
+        let report = FiniteReport { dropped: points.len() - kept.len() };
+        (Self { origin, positions, ..Default::default() }, kept, report)
     }
 
     /// A cloud from f32 coordinates that are already in working units (origin zero), dropping
@@ -119,17 +103,8 @@ impl PointCloud {
             .filter(|&i| points[i].iter().all(|c| c.is_finite()))
             .collect();
         let positions = kept.iter().map(|&i| Vec3::from(points[i])).collect();
-        let report = FiniteReport {
-            dropped: points.len() - kept.len(),
-        };
-        (
-            Self {
-                positions,
-                ..Default::default()
-            },
-            kept,
-            report,
-        )
+        let report = FiniteReport { dropped: points.len() - kept.len() };
+        (Self { positions, ..Default::default() }, kept, report)
     }
 
     /// Number of points.
@@ -179,10 +154,7 @@ impl PointCloud {
 
     /// The attribute called `name`, if present.
     pub fn attribute(&self, name: &str) -> Option<&[f32]> {
-        self.attributes
-            .iter()
-            .find(|a| a.name == name)
-            .map(|a| a.values.as_slice())
+        self.attributes.iter().find(|a| a.name == name).map(|a| a.values.as_slice())
     }
 
     /// The sensor position recorded with the cloud (PCD `VIEWPOINT`), in world coordinates.
@@ -214,10 +186,7 @@ impl PointCloud {
         self.check_len(name, Some(values.len()))?;
         match self.attributes.iter_mut().find(|a| a.name == name) {
             Some(a) => a.values = values,
-            None => self.attributes.push(Attribute {
-                name: name.to_string(),
-                values,
-            }),
+            None => self.attributes.push(Attribute { name: name.to_string(), values }),
         }
         Ok(())
     }
@@ -272,11 +241,7 @@ impl PointCloud {
     /// Axis-aligned bounding box of the working coordinates, `None` for an empty cloud.
     pub fn bounds(&self) -> Option<(Vec3, Vec3)> {
         let first = *self.positions.first()?;
-        Some(
-            self.positions
-                .iter()
-                .fold((first, first), |(lo, hi), p| (lo.min(*p), hi.max(*p))),
-        )
+        Some(self.positions.iter().fold((first, first), |(lo, hi), p| (lo.min(*p), hi.max(*p))))
     }
 
     /// Centroid of the working coordinates (f64 accumulation), `None` for an empty cloud.
@@ -284,10 +249,7 @@ impl PointCloud {
         if self.is_empty() {
             return None;
         }
-        let s = self
-            .positions
-            .iter()
-            .fold(DVec3::ZERO, |s, p| s + p.as_dvec3());
+        let s = self.positions.iter().fold(DVec3::ZERO, |s, p| s + p.as_dvec3());
         Some((s / self.len() as f64).as_vec3())
     }
 }
@@ -316,34 +278,20 @@ mod tests {
     fn georeferenced_points_keep_submillimetre_precision() {
         let base = [500_000.123_456, 4_500_000.654_321, 200.5];
         let pts: Vec<[f64; 3]> = (0..100)
-            .map(|i| {
-                [
-                    base[0] + i as f64 * 0.0001,
-                    base[1] - i as f64 * 0.0003,
-                    base[2],
-                ]
-            })
+            .map(|i| [base[0] + i as f64 * 0.0001, base[1] - i as f64 * 0.0003, base[2]])
             .collect();
         let (cloud, kept, rep) = PointCloud::from_world(&pts);
         assert_eq!(rep.dropped, 0);
         assert_eq!(kept.len(), 100);
         for (i, p) in pts.iter().enumerate() {
             let w = cloud.world(i);
-            assert!(
-                (w - DVec3::from(*p)).abs().max_element() < 1e-4,
-                "{w:?} vs {p:?}"
-            );
+            assert!((w - DVec3::from(*p)).abs().max_element() < 1e-4, "{w:?} vs {p:?}");
         }
     }
 
     #[test]
     fn non_finite_points_are_dropped_and_counted() {
-        let pts = [
-            [0.0, 0.0, 0.0],
-            [f64::NAN, 1.0, 1.0],
-            [1.0, f64::INFINITY, 0.0],
-            [1.0, 2.0, 3.0],
-        ];
+        let pts = [[0.0, 0.0, 0.0], [f64::NAN, 1.0, 1.0], [1.0, f64::INFINITY, 0.0], [1.0, 2.0, 3.0]];
         let (cloud, kept, rep) = PointCloud::from_world(&pts);
         assert_eq!(rep.dropped, 2);
         assert_eq!(kept, vec![0, 3]);

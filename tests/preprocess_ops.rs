@@ -213,7 +213,7 @@ fn outlier_removal_removes_injected_far_points_only() {
     let ids = kept.attribute("id").unwrap();
     assert!(ids.iter().all(|&id| id < 5000.0), "an outlier survived");
     // Some inliers on the patch border may go too, but few.
-    assert!(removed >= 20 && removed < 20 + 50, "removed {removed}");
+    assert!((20..20 + 50).contains(&removed), "removed {removed}");
     assert_eq!(kept.len() + removed, c.len());
     assert!(matches!(
         statistical_outlier_removal(&c, 0, 1.0),

@@ -422,7 +422,7 @@ fn fit_quadric(pts: &[Vec3], p: Vec3, n: DVec3, nb: &[Neighbor]) -> Option<(Curv
         return None;
     }
     let rho = nb.iter().map(|b| b.dist2).fold(0.0f32, f32::max).sqrt() as f64;
-    if !(rho > 0.0) {
+    if rho.is_nan() || rho <= 0.0 {
         return None;
     }
     // Coordinates scaled by 1/ρ: the normal equations then have entries of order one whatever
@@ -498,6 +498,8 @@ fn fit_quadric(pts: &[Vec3], p: Vec3, n: DVec3, nb: &[Neighbor]) -> Option<(Curv
 
 /// Solves A x = b for a symmetric positive definite 6x6 A (upper triangle given) by Cholesky;
 /// `None` if A is (numerically) singular.
+// Index loops mirror the textbook recurrences, which iterator chains would obscure.
+#[allow(clippy::needless_range_loop)]
 fn solve_spd6(a: [[f64; 6]; 6], b: [f64; 6]) -> Option<[f64; 6]> {
     let mut l = [[0.0f64; 6]; 6];
     let max_diag = (0..6).map(|i| a[i][i]).fold(0.0, f64::max);
@@ -506,7 +508,7 @@ fn solve_spd6(a: [[f64; 6]; 6], b: [f64; 6]) -> Option<[f64; 6]> {
         for k in 0..j {
             d -= l[j][k] * l[j][k];
         }
-        if !(d > 1e-12 * max_diag) {
+        if d.is_nan() || d <= 1e-12 * max_diag {
             return None;
         }
         let dj = d.sqrt();
@@ -543,6 +545,7 @@ mod tests {
     use super::*;
 
     #[test]
+    #[allow(clippy::needless_range_loop)]
     fn cholesky_solves_a_known_system() {
         // A = Mᵀ M for a fixed well-conditioned M; check A x = b.
         let mut a = [[0.0; 6]; 6];

@@ -240,7 +240,7 @@ impl KdTree {
     /// All points within `radius` of `q` (inclusive), nearest first (ties by index).
     pub fn within_radius(&self, q: Vec3, radius: f32) -> Vec<Neighbor> {
         let mut out = Vec::new();
-        if self.is_empty() || !(radius >= 0.0) {
+        if self.is_empty() || radius.is_nan() || radius < 0.0 {
             return out;
         }
         self.radius_recurse(0, q, radius * radius, &mut out);

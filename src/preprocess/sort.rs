@@ -16,8 +16,8 @@ const MORTON_BITS: u32 = 21;
 /// Spreads the low 21 bits of `x` so that bit `i` moves to bit `3 i`.
 fn spread_bits(x: u64) -> u64 {
     let mut x = x & 0x1f_ffff;
-    x = (x | x << 32) & 0x1f00_0000_00ff_ff;
-    x = (x | x << 16) & 0x1f_0000_ff00_00ff;
+    x = (x | x << 32) & 0x001f_0000_0000_ffff;
+    x = (x | x << 16) & 0x001f_0000_ff00_00ff;
     x = (x | x << 8) & 0x100f_00f0_0f00_f00f;
     x = (x | x << 4) & 0x10c3_0c30_c30c_30c3;
     x = (x | x << 2) & 0x1249_2492_4924_9249;
