@@ -84,6 +84,25 @@ fn bench(c: &mut Criterion) {
                 })
             },
         );
+        // Normals and curvatures from one shared 20-NN search (Auto uses 20 and 30).
+        let n20 = NormalOptions {
+            neighborhood: Neighborhood::Knn(20),
+            ..nopts
+        };
+        let c20 = CurvatureOptions {
+            neighborhood: Neighborhood::Knn(20),
+        };
+        c.bench_function(
+            &format!("normals_and_curvatures_knn20/lidar_target/{threads}t"),
+            |b| {
+                b.iter(|| {
+                    let mut x = cloud.clone();
+                    pool.install(|| estimate_normals_and_curvatures(&mut x, &n20, &c20))
+                        .expect("surface");
+                    x
+                })
+            },
+        );
         c.bench_function(
             &format!("voxel_downsample_0.1m/lidar_target/{threads}t"),
             |b| {

@@ -2,10 +2,11 @@
 //!
 //! A small purpose-built tree rather than a general crate: the surface estimation runs one k-NN
 //! query per point of the cloud, so the query is the hot loop. Measured on the 64k-point LiDAR
-//! scan (k = 20), kiddo 5's `nearest_n` spent most of its time in a general bounded heap and
-//! took about 3x longer than this tree, which keeps the k best in a sorted fixed-size array (k
-//! is small), stores points contiguously in leaf order, and lets callers reuse the result
-//! buffer.
+//! scan (all 20-NN, one thread, CPU time on the 2-core VM): kiddo 5's `nearest_n` 133 ms, this
+//! tree's per-point [`KdTree::knn`] 81 ms, its batched [`KdTree::self_knn_map`] 70 ms (both
+//! including the 6 ms build). It keeps the k best in a short sorted array, prunes on the full
+//! distance to each cell, stores leaf points contiguously (and as separate coordinate arrays
+//! for a vectorised scan), and lets callers reuse the result buffer.
 
 use glam::Vec3;
 use rayon::prelude::*;
