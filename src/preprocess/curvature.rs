@@ -429,34 +429,52 @@ fn fit_quadric(pts: &[Vec3], p: Vec3, n: DVec3, nb: &[Neighbor]) -> Option<(Curv
     // the units, which keeps the 6x6 solve well conditioned.
     let s = 1.0 / rho;
     let (t1, t2) = tangent_frame(n);
-    let mut ata = [[0.0f64; 6]; 6];
+    // One pass over the neighbours: the normal equations need only the moments of (u, v) up to
+    // degree 4 and of h times the basis; the residual follows from them at the solution
+    // (|r|² = Σh² - xᵀAᵀh), which is accurate in f64 for the scaled coordinates.
+    let (mut u4, mut u3v, mut u2v2, mut uv3, mut v4) = (0.0f64, 0.0, 0.0, 0.0, 0.0);
+    let (mut u3, mut u2v, mut uv2, mut v3) = (0.0f64, 0.0, 0.0, 0.0);
+    let (mut u2, mut uv, mut v2, mut su, mut sv) = (0.0f64, 0.0, 0.0, 0.0, 0.0);
     let mut atb = [0.0f64; 6];
-    let mut rows: [([f64; 6], f64); 64] = [([0.0; 6], 0.0); 64];
-    let row_of = |b: &Neighbor| {
+    let mut hh = 0.0f64;
+    for b in nb {
         let d = (pts[b.index] - p).as_dvec3() * s;
         let (u, v, h) = (d.dot(t1), d.dot(t2), d.dot(n));
-        ([u * u, u * v, v * v, u, v, 1.0], h)
-    };
-    for (k, b) in nb.iter().enumerate() {
-        let (phi, h) = row_of(b);
-        if k < rows.len() {
-            rows[k] = (phi, h);
-        }
-        for r in 0..6 {
-            atb[r] += phi[r] * h;
-            for c in r..6 {
-                ata[r][c] += phi[r] * phi[c];
-            }
-        }
+        let (uu, vv, w) = (u * u, v * v, u * v);
+        u4 += uu * uu;
+        u3v += uu * w;
+        u2v2 += uu * vv;
+        uv3 += w * vv;
+        v4 += vv * vv;
+        u3 += uu * u;
+        u2v += uu * v;
+        uv2 += u * vv;
+        v3 += vv * v;
+        u2 += uu;
+        uv += w;
+        v2 += vv;
+        su += u;
+        sv += v;
+        atb[0] += uu * h;
+        atb[1] += w * h;
+        atb[2] += vv * h;
+        atb[3] += u * h;
+        atb[4] += v * h;
+        atb[5] += h;
+        hh += h * h;
     }
+    // Basis (u², uv, v², u, v, 1): upper triangle of AᵀA.
+    let mf = m as f64;
+    let ata = [
+        [u4, u3v, u2v2, u3, u2v, u2],
+        [0.0, u2v2, uv3, u2v, uv2, uv],
+        [0.0, 0.0, v4, uv2, v3, v2],
+        [0.0, 0.0, 0.0, u2, uv, su],
+        [0.0, 0.0, 0.0, 0.0, v2, sv],
+        [0.0, 0.0, 0.0, 0.0, 0.0, mf],
+    ];
     let x = solve_spd6(ata, atb)?;
-    // Residual: recompute rows beyond the cached 64 (large radius neighbourhoods).
-    let mut ss = 0.0;
-    for (k, b) in nb.iter().enumerate() {
-        let (phi, h) = if k < rows.len() { rows[k] } else { row_of(b) };
-        let r = h - (0..6).map(|j| phi[j] * x[j]).sum::<f64>();
-        ss += r * r;
-    }
+    let ss = (hh - (0..6).map(|j| x[j] * atb[j]).sum::<f64>()).max(0.0);
     let residual = (ss / m as f64).sqrt() * rho;
     let (a, b, c, d, e) = (x[0] * s, x[1] * s, x[2] * s, x[3], x[4]);
     // Shape operator S = I⁻¹ II of the graph at (0, 0), in the (x_u, x_v) basis.
