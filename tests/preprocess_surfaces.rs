@@ -98,6 +98,10 @@ fn noise_free_sphere_has_curvature_one_over_r_toward_inward_normals() {
             median(k.clone())
         );
         let within = frac(k, |x| (x / truth - 1.0).abs() < 0.02);
+        eprintln!(
+            "clean sphere: median {:.5} (truth {truth}), {within:.4} of points within 2%",
+            median(k.clone())
+        );
         assert!(within > 0.95, "only {within} of points within 2%");
     }
     assert!((crep.median_abs_k1 as f64 / truth - 1.0).abs() < 0.02);
@@ -172,6 +176,7 @@ fn noisy_sphere_within_ten_percent_with_a_neighbourhood_sized_for_the_noise() {
     let curv = noisy.curvatures().unwrap();
     let k1 = median(curv.iter().map(|c| c.k1 as f64).collect());
     let k2 = median(curv.iter().map(|c| c.k2 as f64).collect());
+    eprintln!("noisy sphere, radius 0.2 r: median k1 {k1:.4} k2 {k2:.4} (truth 1); stability {} (auto {})", rep.stability, auto_rep.stability);
     assert!(
         (k1 * r - 1.0).abs() < 0.10 && (k2 * r - 1.0).abs() < 0.10,
         "k1 {k1} k2 {k2}"
@@ -231,6 +236,10 @@ fn cylinder_has_curvatures_one_over_r_and_zero_with_e2_along_the_axis() {
         .collect();
     let k1 = median(inner.iter().map(|c| c.k1 as f64).collect());
     let k2 = median(inner.iter().map(|c| c.k2 as f64).collect());
+    eprintln!(
+        "cylinder: median k1 {k1:.4} k2 {k2:.5} (truth {:.4}, 0)",
+        1.0 / r
+    );
     assert!((k1 * r - 1.0).abs() < 0.02, "k1 {k1}");
     assert!((k2 * r).abs() < 0.02, "k2 {k2}");
     let along = frac(
