@@ -16,7 +16,6 @@ use crate::preprocess::normals::{
     pca_normal, resolve, resolve_orientation_for, Neighborhood, NormalOptions, NormalReport,
     Orient, ResolvedNeighborhood, AUTO_NORMAL_K,
 };
-use crate::preprocess::sort::morton_order;
 
 /// Neighbours used for curvatures under [`Neighborhood::Auto`] (see there for why).
 pub const AUTO_CURVATURE_K: usize = 30;
@@ -178,9 +177,15 @@ struct PointOut {
 }
 
 fn query(tree: &KdTree, p: Vec3, nb: ResolvedNeighborhood) -> Vec<Neighbor> {
+    let mut v = Vec::new();
+    query_into(tree, p, nb, &mut v);
+    v
+}
+
+fn query_into(tree: &KdTree, p: Vec3, nb: ResolvedNeighborhood, out: &mut Vec<Neighbor>) {
     match nb {
-        ResolvedNeighborhood::Knn(k) => tree.knn(p, k),
-        ResolvedNeighborhood::Radius(r) => tree.within_radius(p, r),
+        ResolvedNeighborhood::Knn(k) => tree.knn_into(p, k, out),
+        ResolvedNeighborhood::Radius(r) => *out = tree.within_radius(p, r),
     }
 }
 
@@ -202,9 +207,9 @@ fn shared(a: ResolvedNeighborhood, b: ResolvedNeighborhood) -> Option<ResolvedNe
     }
 }
 
-/// Runs the per-point estimation. Points are visited in Z-order of the cloud (neighbouring
-/// queries touch the same tree leaves and positions, which roughly halves the search time on
-/// an unsorted scan) and the results are put back in the cloud's order. Every point's result
+/// Runs the per-point estimation. Points are visited in the tree's leaf order (consecutive
+/// queries touch the same leaves and positions, which keeps them in cache on an unsorted scan)
+/// and the results are put back in the cloud's order. Every point's result
 /// depends only on its own neighbourhood, so the output does not depend on the thread count.
 pub(crate) fn surface_pass(
     pts: &[Vec3],
@@ -213,71 +218,80 @@ pub(crate) fn surface_pass(
     given: Option<&[Vec3]>,
 ) -> PassOut {
     let n = pts.len();
-    let extent = bounds_diagonal(pts);
-    let order = morton_order(pts, (extent / 1024.0).max(f32::MIN_POSITIVE));
+    let order: Vec<usize> = tree.leaf_order().collect();
     let common = match (spec.normals, spec.curvatures) {
         (Some((a, _)), Some(b)) => shared(a, b),
         (Some((a, _)), None) => Some(a),
         (None, Some(b)) => Some(b),
         (None, None) => None,
     };
-    let results: Vec<PointOut> = order
-        .par_iter()
-        .with_min_len(256)
-        .map(|&i| {
-            let p = pts[i];
-            let all = common.map(|q| query(tree, p, q));
-            let mut o = PointOut::default();
-            let mut normal = given.map(|g| g[i].as_dvec3());
-            if let Some((nn, orient)) = spec.normals {
-                let own;
-                let nb = match &all {
-                    Some(v) => prefix(v, nn),
-                    None => {
-                        own = query(tree, p, nn);
-                        &own[..]
-                    }
-                };
-                o.normal_radius = nb.last().map_or(0.0, |b| b.dist2.sqrt());
-                match pca_normal(pts, p, nb) {
-                    Some((nrm, var)) => {
-                        let nrm = orient.apply(p, nrm);
-                        o.normal = nrm.as_vec3();
-                        o.variation = var as f32;
-                        o.normal_ok = true;
-                        // Curvatures use the stored (f32) normal, so that this combined pass
-                        // and two separate passes give identical results.
-                        normal = Some(o.normal.as_dvec3());
-                    }
-                    None => {
-                        o.normal = orient.fallback(p);
-                        normal = None;
-                    }
+    let work = |i: usize, all: Option<&[Neighbor]>| -> PointOut {
+        let p = pts[i];
+        let mut o = PointOut::default();
+        let mut normal = given.map(|g| g[i].as_dvec3());
+        if let Some((nn, orient)) = spec.normals {
+            let own;
+            let nb = match all {
+                Some(v) => prefix(v, nn),
+                None => {
+                    own = query(tree, p, nn);
+                    &own[..]
+                }
+            };
+            o.normal_radius = nb.last().map_or(0.0, |b| b.dist2.sqrt());
+            match pca_normal(pts, p, nb) {
+                Some((nrm, var)) => {
+                    let nrm = orient.apply(p, nrm);
+                    o.normal = nrm.as_vec3();
+                    o.variation = var as f32;
+                    o.normal_ok = true;
+                    // Curvatures use the stored (f32) normal, so that this combined pass
+                    // and two separate passes give identical results.
+                    normal = Some(o.normal.as_dvec3());
+                }
+                None => {
+                    o.normal = orient.fallback(p);
+                    normal = None;
                 }
             }
-            if let Some(nc) = spec.curvatures {
-                let own;
-                let nb = match &all {
-                    Some(v) => prefix(v, nc),
-                    None => {
-                        own = query(tree, p, nc);
-                        &own[..]
-                    }
-                };
-                o.curv_radius = nb.last().map_or(0.0, |b| b.dist2.sqrt());
-                let nrm = normal.and_then(|v| v.try_normalize());
-                match nrm.and_then(|nrm| fit_quadric(pts, p, nrm, nb)) {
-                    Some((c, res)) => {
-                        o.curv = c;
-                        o.residual = res as f32;
-                        o.curv_ok = true;
-                    }
-                    None => o.curv = flat_frame(nrm.unwrap_or(DVec3::Z)),
+        }
+        if let Some(nc) = spec.curvatures {
+            let own;
+            let nb = match all {
+                Some(v) => prefix(v, nc),
+                None => {
+                    own = query(tree, p, nc);
+                    &own[..]
                 }
+            };
+            o.curv_radius = nb.last().map_or(0.0, |b| b.dist2.sqrt());
+            let nrm = normal.and_then(|v| v.try_normalize());
+            match nrm.and_then(|nrm| fit_quadric(pts, p, nrm, nb)) {
+                Some((c, res)) => {
+                    o.curv = c;
+                    o.residual = res as f32;
+                    o.curv_ok = true;
+                }
+                None => o.curv = flat_frame(nrm.unwrap_or(DVec3::Z)),
             }
-            o
-        })
-        .collect();
+        }
+        o
+    };
+    let results: Vec<PointOut> = match common {
+        // The common case (counts): all-points k-NN, batched per tree leaf.
+        Some(ResolvedNeighborhood::Knn(k)) => tree.self_knn_map(k, |i, nb| work(i, Some(nb))),
+        _ => order
+            .par_iter()
+            .with_min_len(256)
+            .map_init(Vec::new, |buf, &i| {
+                let all = common.map(|q| {
+                    query_into(tree, pts[i], q, buf);
+                    &buf[..]
+                });
+                work(i, all)
+            })
+            .collect(),
+    };
     let mut full = vec![PointOut::default(); n];
     for (j, &i) in order.iter().enumerate() {
         full[i] = results[j];
@@ -408,41 +422,59 @@ fn fit_quadric(pts: &[Vec3], p: Vec3, n: DVec3, nb: &[Neighbor]) -> Option<(Curv
         return None;
     }
     let rho = nb.iter().map(|b| b.dist2).fold(0.0f32, f32::max).sqrt() as f64;
-    if !(rho > 0.0) {
+    if rho.is_nan() || rho <= 0.0 {
         return None;
     }
     // Coordinates scaled by 1/ρ: the normal equations then have entries of order one whatever
     // the units, which keeps the 6x6 solve well conditioned.
     let s = 1.0 / rho;
     let (t1, t2) = tangent_frame(n);
-    let mut ata = [[0.0f64; 6]; 6];
+    // One pass over the neighbours: the normal equations need only the moments of (u, v) up to
+    // degree 4 and of h times the basis; the residual follows from them at the solution
+    // (|r|² = Σh² - xᵀAᵀh), which is accurate in f64 for the scaled coordinates.
+    let (mut u4, mut u3v, mut u2v2, mut uv3, mut v4) = (0.0f64, 0.0, 0.0, 0.0, 0.0);
+    let (mut u3, mut u2v, mut uv2, mut v3) = (0.0f64, 0.0, 0.0, 0.0);
+    let (mut u2, mut uv, mut v2, mut su, mut sv) = (0.0f64, 0.0, 0.0, 0.0, 0.0);
     let mut atb = [0.0f64; 6];
-    let mut rows: [([f64; 6], f64); 64] = [([0.0; 6], 0.0); 64];
-    let row_of = |b: &Neighbor| {
+    let mut hh = 0.0f64;
+    for b in nb {
         let d = (pts[b.index] - p).as_dvec3() * s;
         let (u, v, h) = (d.dot(t1), d.dot(t2), d.dot(n));
-        ([u * u, u * v, v * v, u, v, 1.0], h)
-    };
-    for (k, b) in nb.iter().enumerate() {
-        let (phi, h) = row_of(b);
-        if k < rows.len() {
-            rows[k] = (phi, h);
-        }
-        for r in 0..6 {
-            atb[r] += phi[r] * h;
-            for c in r..6 {
-                ata[r][c] += phi[r] * phi[c];
-            }
-        }
+        let (uu, vv, w) = (u * u, v * v, u * v);
+        u4 += uu * uu;
+        u3v += uu * w;
+        u2v2 += uu * vv;
+        uv3 += w * vv;
+        v4 += vv * vv;
+        u3 += uu * u;
+        u2v += uu * v;
+        uv2 += u * vv;
+        v3 += vv * v;
+        u2 += uu;
+        uv += w;
+        v2 += vv;
+        su += u;
+        sv += v;
+        atb[0] += uu * h;
+        atb[1] += w * h;
+        atb[2] += vv * h;
+        atb[3] += u * h;
+        atb[4] += v * h;
+        atb[5] += h;
+        hh += h * h;
     }
+    // Basis (u², uv, v², u, v, 1): upper triangle of AᵀA.
+    let mf = m as f64;
+    let ata = [
+        [u4, u3v, u2v2, u3, u2v, u2],
+        [0.0, u2v2, uv3, u2v, uv2, uv],
+        [0.0, 0.0, v4, uv2, v3, v2],
+        [0.0, 0.0, 0.0, u2, uv, su],
+        [0.0, 0.0, 0.0, 0.0, v2, sv],
+        [0.0, 0.0, 0.0, 0.0, 0.0, mf],
+    ];
     let x = solve_spd6(ata, atb)?;
-    // Residual: recompute rows beyond the cached 64 (large radius neighbourhoods).
-    let mut ss = 0.0;
-    for (k, b) in nb.iter().enumerate() {
-        let (phi, h) = if k < rows.len() { rows[k] } else { row_of(b) };
-        let r = h - (0..6).map(|j| phi[j] * x[j]).sum::<f64>();
-        ss += r * r;
-    }
+    let ss = (hh - (0..6).map(|j| x[j] * atb[j]).sum::<f64>()).max(0.0);
     let residual = (ss / m as f64).sqrt() * rho;
     let (a, b, c, d, e) = (x[0] * s, x[1] * s, x[2] * s, x[3], x[4]);
     // Shape operator S = I⁻¹ II of the graph at (0, 0), in the (x_u, x_v) basis.
@@ -484,6 +516,8 @@ fn fit_quadric(pts: &[Vec3], p: Vec3, n: DVec3, nb: &[Neighbor]) -> Option<(Curv
 
 /// Solves A x = b for a symmetric positive definite 6x6 A (upper triangle given) by Cholesky;
 /// `None` if A is (numerically) singular.
+// Index loops mirror the textbook recurrences, which iterator chains would obscure.
+#[allow(clippy::needless_range_loop)]
 fn solve_spd6(a: [[f64; 6]; 6], b: [f64; 6]) -> Option<[f64; 6]> {
     let mut l = [[0.0f64; 6]; 6];
     let max_diag = (0..6).map(|i| a[i][i]).fold(0.0, f64::max);
@@ -492,7 +526,7 @@ fn solve_spd6(a: [[f64; 6]; 6], b: [f64; 6]) -> Option<[f64; 6]> {
         for k in 0..j {
             d -= l[j][k] * l[j][k];
         }
-        if !(d > 1e-12 * max_diag) {
+        if d.is_nan() || d <= 1e-12 * max_diag {
             return None;
         }
         let dj = d.sqrt();
@@ -529,6 +563,7 @@ mod tests {
     use super::*;
 
     #[test]
+    #[allow(clippy::needless_range_loop)]
     fn cholesky_solves_a_known_system() {
         // A = Mᵀ M for a fixed well-conditioned M; check A x = b.
         let mut a = [[0.0; 6]; 6];

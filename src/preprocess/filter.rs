@@ -27,10 +27,15 @@ mod tests {
     #[test]
     fn exact_zeros_go_and_near_zeros_stay() {
         let (c, _, _) =
-            PointCloud::from_world(&[[0.0; 3], [0.5, 0.0, 0.0], [0.0; 3], [1.0, 2.0, 3.0]]);
+            PointCloud::from_world(&[[0.0; 3], [1e-7, 0.0, 0.0], [0.0; 3], [1.0, 2.0, 3.0]]);
         let (f, removed) = remove_zeros(&c);
         assert_eq!(removed, 2);
         assert_eq!(f.len(), 2);
-        assert_eq!(f.world(0), DVec3::new(0.5, 0.0, 0.0));
+        // Working coordinates are f32: 1e-7 survives to f32 precision, not bit for bit.
+        assert!(
+            (f.world(0) - DVec3::new(1e-7, 0.0, 0.0)).length() < 1e-13,
+            "{:?}",
+            f.world(0)
+        );
     }
 }

@@ -32,7 +32,7 @@ const MAX_INDEX: f64 = (1u64 << 62) as f64;
 pub fn voxel_downsample(cloud: &PointCloud, voxel: f64) -> Result<PointCloud, Error> {
     if !(voxel.is_finite() && voxel > 0.0) {
         return Err(Error::InvalidInput(format!(
-            "voxel size must be finite and positive, got {voxel}"
+            "voxel size must be finite and positive, got {voxel:?}"
         )));
     }
     if cloud.is_empty() {
@@ -132,7 +132,7 @@ fn voxel_keys(cloud: &PointCloud, voxel: f64) -> Result<Vec<u64>, Error> {
         || hi.max_element() > MAX_INDEX
     {
         return Err(Error::InvalidInput(format!(
-            "voxel size {voxel} is too small: voxel indices of the cloud (world bounds {:?} to {:?}) overflow 64 bits",
+            "voxel size {voxel:?} is too small: voxel indices of the cloud (world bounds {:?} to {:?}) overflow 64 bits",
             origin + cloud.bounds().map_or(Vec3::ZERO, |b| b.0).as_dvec3(),
             origin + cloud.bounds().map_or(Vec3::ZERO, |b| b.1).as_dvec3(),
         )));
@@ -141,7 +141,7 @@ fn voxel_keys(cloud: &PointCloud, voxel: f64) -> Result<Vec<u64>, Error> {
     let (nx, ny, nz) = (dims.x as u64, dims.y as u64, dims.z as u64);
     if nx.checked_mul(ny).and_then(|v| v.checked_mul(nz)).is_none() {
         return Err(Error::InvalidInput(format!(
-            "voxel size {voxel} is too small: the grid of {nx}x{ny}x{nz} voxels overflows a 64-bit key"
+            "voxel size {voxel:?} is too small: the grid of {nx}x{ny}x{nz} voxels overflows a 64-bit key"
         )));
     }
     let ilo = lo.as_i64vec3();
