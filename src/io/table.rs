@@ -94,7 +94,7 @@ pub(crate) fn assemble(
             .collect();
         (found.len() == 3).then_some(*names)
     });
-    let normals = normals.map(|names| names.map(|n| take_f32(&mut columns, n)));
+    let normals = normals.map(|names| (names, names.map(|n| take_f32(&mut columns, n))));
     let has_curv = CURVATURE_NAMES
         .iter()
         .all(|n| columns.iter().any(|c| c.name == *n));
@@ -106,6 +106,31 @@ pub(crate) fn assemble(
     };
     if n == 0 {
         return Err(ReadErrorKind::Empty);
+    }
+    // Every reader fills every column once per record; checking it here means that the
+    // indexing below cannot go out of bounds whatever a reader does.
+    let ragged = |name: &str, found: usize| ReadErrorKind::CountMismatch {
+        line: 0,
+        what: format!("values of field `{name}` (columns of unequal length)"),
+        expected: n as u64,
+        found: found as u64,
+    };
+    if let Xyz::Columns(c) = &xyz {
+        if let Some((k, col)) = c.iter().enumerate().find(|(_, col)| col.len() != n) {
+            return Err(ragged(["x", "y", "z"][k], col.len()));
+        }
+    }
+    if let Some(c) = columns.iter().find(|c| c.data.len() != n) {
+        return Err(ragged(&c.name, c.data.len()));
+    }
+    for (names, arrays) in normals
+        .iter()
+        .map(|(nm, a)| (&nm[..], &a[..]))
+        .chain(curv.iter().map(|a| (&CURVATURE_NAMES[..], &a[..])))
+    {
+        if let Some((k, a)) = arrays.iter().enumerate().find(|(_, a)| a.len() != n) {
+            return Err(ragged(names[k], a.len()));
+        }
     }
     let (mut cloud, kept) = positions(xyz)?;
     if cloud.is_empty() {
@@ -119,12 +144,14 @@ pub(crate) fn assemble(
             Some(k) => k.iter().map(|&i| v[i]).collect(),
         }
     };
-    let len_err = |e: crate::Error| ReadErrorKind::BadHeader {
+    // Lengths were checked above, so the setters cannot fail.
+    let len_err = |e: crate::Error| ReadErrorKind::CountMismatch {
         line: 0,
-        text: String::new(),
-        problem: e.to_string(),
+        what: e.to_string(),
+        expected: n as u64,
+        found: 0,
     };
-    if let Some([x, y, z]) = normals {
+    if let Some((_, [x, y, z])) = normals {
         let (x, y, z) = (pick(x), pick(y), pick(z));
         let v = x
             .iter()
