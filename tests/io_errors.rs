@@ -516,12 +516,92 @@ fn binary_garbage_with_a_text_extension() {
     );
 }
 
+fn las_bytes(compressed: bool) -> Vec<u8> {
+    let mut b = las::Builder::from((1, 2));
+    b.point_format = las::point::Format::new(0).unwrap();
+    b.point_format.is_compressed = compressed;
+    let mut w =
+        las::Writer::new(std::io::Cursor::new(Vec::new()), b.into_header().unwrap()).unwrap();
+    for i in 0..100 {
+        let p = las::Point {
+            x: i as f64,
+            y: 2.0,
+            z: 3.0,
+            ..Default::default()
+        };
+        w.write_point(p).unwrap();
+    }
+    w.into_inner().unwrap().into_inner()
+}
+
+fn u32_at(b: &[u8], at: usize) -> u32 {
+    u32::from_le_bytes(b[at..at + 4].try_into().unwrap())
+}
+
 #[test]
-fn las_garbage_and_truncation() {
+fn las_garbage_header() {
     let mut bytes = b"LASF".to_vec();
     bytes.extend([0u8; 50]);
     let e = read_as("a.las", &bytes);
     assert!(matches!(e.kind, ReadErrorKind::Las(_)), "{e:?}");
+}
+
+#[test]
+fn las_point_count_beyond_the_file() {
+    let mut b = las_bytes(false);
+    assert!(read_from_bytes(Path::new("a.las"), b.clone()).is_ok());
+    // LAS 1.2 "number of point records" is the u32 at byte 107.
+    b[107..111].copy_from_slice(&4_000_000_000u32.to_le_bytes());
+    let e = read_as("a.las", &b);
+    assert!(
+        matches!(
+            e.kind,
+            ReadErrorKind::Truncated {
+                count: 4_000_000_000,
+                ..
+            }
+        ),
+        "{e:?}"
+    );
+}
+
+#[test]
+fn laz_chunk_table_and_point_count_lies() {
+    let good = las_bytes(true);
+    assert!(read_from_bytes(Path::new("a.laz"), good.clone()).is_ok());
+    // The chunk-table offset is the first i64 of the point data; its chunk count the u32 at +4.
+    let data = u32_at(&good, 96) as usize;
+    let table = u64::from_le_bytes(good[data..data + 8].try_into().unwrap()) as usize;
+    let mut b = good.clone();
+    b[table + 4..table + 8].copy_from_slice(&u32::MAX.to_le_bytes());
+    let e = read_as("a.laz", &b);
+    assert!(
+        matches!(
+            e.kind,
+            ReadErrorKind::LasTooLarge {
+                what: "LAZ chunk table",
+                ..
+            }
+        ),
+        "{e:?}"
+    );
+    let mut b = good;
+    b[107..111].copy_from_slice(&u32::MAX.to_le_bytes());
+    let e = read_as("a.laz", &b);
+    assert!(
+        matches!(
+            e.kind,
+            ReadErrorKind::LasTooLarge {
+                what: "compressed points",
+                ..
+            }
+        ),
+        "{e:?}"
+    );
+    assert!(
+        msg(&e).starts_with("a.laz: LAS/LAZ: compressed points claims 4294967295"),
+        "{e}"
+    );
 }
 
 fn matrix_err(text: &str) -> ReadError {
@@ -584,4 +664,37 @@ fn absurd_coordinates_are_refused_not_turned_into_infinities() {
         "{e:?}"
     );
     assert!(msg(&e).contains("point 1"), "{e}");
+}
+
+#[test]
+fn las14_extended_vlr_longer_than_the_file() {
+    let mut b = las::Builder::from((1, 4));
+    b.point_format = las::point::Format::new(6).unwrap();
+    b.evlrs.push(las::Vlr {
+        user_id: "test".into(),
+        record_id: 1,
+        description: "x".into(),
+        data: vec![7; 100],
+    });
+    let mut w =
+        las::Writer::new(std::io::Cursor::new(Vec::new()), b.into_header().unwrap()).unwrap();
+    w.write_point(las::Point {
+        x: 1.0,
+        y: 2.0,
+        z: 3.0,
+        gps_time: Some(0.0),
+        ..Default::default()
+    })
+    .unwrap();
+    let good = w.into_inner().unwrap().into_inner();
+    assert!(read_from_bytes(Path::new("a.las"), good.clone()).is_ok());
+    // LAS 1.4: start of the first EVLR is the u64 at byte 235; its record length is at +20.
+    let start = u64::from_le_bytes(good[235..243].try_into().unwrap()) as usize;
+    let mut b = good;
+    b[start + 20..start + 28].copy_from_slice(&(1u64 << 40).to_le_bytes());
+    let e = read_as("a.las", &b);
+    assert!(
+        matches!(e.kind, ReadErrorKind::LasTooLarge { what: "extended VLR", claimed, .. } if claimed == 1 << 40),
+        "{e:?}"
+    );
 }
