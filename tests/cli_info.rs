@@ -81,3 +81,15 @@ fn info_text_and_errors() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("/no/such/file.ply"));
 }
+
+#[test]
+fn info_when_drop_zeros_leaves_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("zeros.xyz");
+    std::fs::write(&p, "0 0 0\n0 0 0\nnan 1 2\n").unwrap();
+    let v = info(&[p.to_str().unwrap(), "--json", "--drop-zeros"]);
+    assert_eq!(v["points"], 0);
+    assert_eq!(v["dropped"], 3, "one non-finite point and two zeros");
+    assert!(v["bbox_min"].is_null() && v["spacing"].is_null(), "{v}");
+    assert_eq!(v["format"], "XYZ text");
+}

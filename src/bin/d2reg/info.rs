@@ -29,21 +29,21 @@ pub fn run(args: &InfoArgs) -> Result<(), d2reg::Error> {
         cloud = kept;
         dropped += zeros;
     }
-    let (lo, hi) = match cloud.bounds() {
-        Some((lo, hi)) => (
+    // World-coordinate bounds; None when --drop-zeros removed every point.
+    let bbox: Option<(DVec3, DVec3)> = cloud.bounds().map(|(lo, hi)| {
+        (
             cloud.origin() + lo.as_dvec3(),
             cloud.origin() + hi.as_dvec3(),
-        ),
-        None => (DVec3::ZERO, DVec3::ZERO),
-    };
+        )
+    });
     let spacing = d2reg::preprocess::point_spacing(cloud.positions());
     if args.json {
         let v = serde_json::json!({
             "format": loaded.format.to_string(),
             "points": cloud.len(),
             "fields": loaded.fields,
-            "bbox_min": lo.to_array(),
-            "bbox_max": hi.to_array(),
+            "bbox_min": bbox.map(|b| b.0.to_array()),
+            "bbox_max": bbox.map(|b| b.1.to_array()),
             "spacing": spacing,
             "dropped": dropped,
         });
@@ -53,8 +53,13 @@ pub fn run(args: &InfoArgs) -> Result<(), d2reg::Error> {
         println!("format:   {}", loaded.format);
         println!("points:   {}", cloud.len());
         println!("fields:   {}", loaded.fields.join(" "));
-        println!("bbox min: {} {} {}", lo.x, lo.y, lo.z);
-        println!("bbox max: {} {} {}", hi.x, hi.y, hi.z);
+        match bbox {
+            Some((lo, hi)) => {
+                println!("bbox min: {} {} {}", lo.x, lo.y, lo.z);
+                println!("bbox max: {} {} {}", hi.x, hi.y, hi.z);
+            }
+            None => println!("bbox:     - (no points)"),
+        }
         match spacing {
             Some(s) => println!("spacing:  {s} (median nearest-neighbour distance)"),
             None => println!("spacing:  - (fewer than two points)"),
