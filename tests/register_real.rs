@@ -176,3 +176,48 @@ fn classic_icp_reference_agrees_with_the_field_method_on_bun045() {
         dt * 1e3
     );
 }
+
+#[test]
+fn plane_and_quadric_settle_3x_faster_than_point_with_as_wide_a_basin() {
+    let src = load("stanford_bunny/bun045.ply");
+    let mut tgt = load("stanford_bunny/bun000.ply");
+    prepare_target(&mut tgt, Metric::Quadric).unwrap();
+    let truth = bunny_truth("bun045.ply");
+    let c = tgt.centroid().unwrap().as_dvec3() + tgt.origin();
+    let c = nalgebra::Vector3::new(c.x, c.y, c.z);
+    // Three 30° starts about different axes through the target's centroid.
+    let starts: Vec<Isometry3<f64>> = [[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.577, 0.577, -0.577]]
+        .iter()
+        .map(|a| {
+            let w = nalgebra::Vector3::new(a[0], a[1], a[2]).normalize() * 30f64.to_radians();
+            let r = se3::exp(&Vector6::new(w.x, w.y, w.z, 0.0, 0.0, 0.0));
+            Translation3::from(c) * r * Translation3::from(-c) * truth
+        })
+        .collect();
+    let mut stats = Vec::new();
+    for metric in Metric::ALL {
+        let (mut ok, mut its) = (0, Vec::new());
+        for init in &starts {
+            let mut be = CpuBackend::new(None).unwrap();
+            let opts = RegistrationOptions {
+                metric,
+                initial: *init,
+                max_iterations: 100,
+                ..Default::default()
+            };
+            let r = register_with(&mut be, &src, &tgt, &opts).unwrap();
+            let (dr, dt) = se3::distance(&r.transform, &truth);
+            ok += (dr.to_degrees() < 1.0 && dt < 2e-3) as usize;
+            its.push(r.iterations);
+        }
+        its.sort_unstable();
+        stats.push((ok, its[1]));
+    }
+    eprintln!("(successes, median iterations) point/plane/quadric: {stats:?}");
+    let (point, plane, quadric) = (stats[0], stats[1], stats[2]);
+    assert!(
+        plane.1 * 3 <= point.1 && quadric.1 * 3 <= point.1,
+        "{stats:?}"
+    );
+    assert!(plane.0 >= point.0 && quadric.0 >= point.0, "{stats:?}");
+}
