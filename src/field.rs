@@ -54,8 +54,11 @@ pub struct ModelPoint {
     pub k2: f32,
     /// First principal direction.
     pub e1: [f32; 3],
-    /// Padding to WGSL's 16-byte alignment.
-    pub pad: f32,
+    /// Squared radius of the ball around `p` in which `p` is certainly the nearest sample:
+    /// `(d_nn / 2)²` with `d_nn` the distance to its nearest other sample (by the triangle
+    /// inequality). [`descend`] stops as soon as the query is inside it. (Also pads the struct
+    /// to WGSL's 16-byte alignment.)
+    pub r2: f32,
 }
 
 /// Neighbours per model point in [`Model::neighbors`].
@@ -85,12 +88,18 @@ pub struct Model {
 
 impl Model {
     /// Packs a target cloud. Normals and curvature frames are taken when present.
+    ///
+    /// The points are stored in Z-order (Morton order of voxels about one point spacing wide),
+    /// not in the cloud's order: the cells of a brick and the neighbours a lookup descends to
+    /// then lie in a few cache lines, which is most of the linearize stage's memory traffic.
     pub fn from_cloud(cloud: &PointCloud) -> Result<Self, Error> {
         if cloud.is_empty() {
             return Err(Error::InvalidInput(
                 "the model (target) cloud is empty".into(),
             ));
         }
+        let (sorted, _) = crate::preprocess::spatial_sort(cloud);
+        let cloud = &sorted;
         let center = cloud.centroid().unwrap_or(Vec3::ZERO);
         let normals = cloud.normals();
         let curv = cloud.curvatures();
@@ -107,11 +116,20 @@ impl Model {
                     n: n.to_array(),
                     k2,
                     e1: e1.to_array(),
-                    pad: 0.0,
+                    r2: 0.0,
                 }
             })
             .collect::<Vec<ModelPoint>>();
+        let mut points = points;
         let neighbors = neighbor_graph(cloud.positions());
+        for (i, m) in points.iter_mut().enumerate() {
+            let nn2 = neighbors[i * MODEL_NEIGHBORS..(i + 1) * MODEL_NEIGHBORS]
+                .iter()
+                .map(|&j| (cloud.positions()[j as usize] - cloud.positions()[i]).length_squared())
+                .fold(f32::INFINITY, f32::min);
+            // A duplicate sample (distance 0) gives radius 0: always descend from it.
+            m.r2 = if nn2.is_finite() { nn2 / 4.0 } else { 0.0 };
+        }
         Ok(Self {
             points,
             neighbors,
@@ -163,6 +181,10 @@ pub fn descend(points: &[ModelPoint], neighbors: &[u32], x: Vec3, start: u32) ->
     let mut best = start;
     let mut bd = Vec3::from(points[start as usize].p).distance_squared(x);
     for _ in 0..MAX_DESCENT {
+        // Inside the current sample's certain-nearest ball: no neighbour can be closer.
+        if bd < points[best as usize].r2 {
+            break;
+        }
         let mut next = best;
         let base = best as usize * MODEL_NEIGHBORS;
         for &j in &neighbors[base..base + MODEL_NEIGHBORS] {

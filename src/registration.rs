@@ -313,9 +313,11 @@ pub(crate) fn setup(
     let first = opts
         .initial_max_distance
         .unwrap_or((0.1 * extent).min(30.0 * spacing).max(last));
-    // Data frame: source working coordinates minus the source centroid.
+    // Data frame: source working coordinates minus the source centroid, in Z-order so that
+    // consecutive points look up neighbouring cells (the sums do not depend on the order).
     let cs = source.centroid().unwrap_or(Vec3::ZERO);
-    let data: Vec<Vec3> = source.positions().iter().map(|p| *p - cs).collect();
+    let (sorted, _) = crate::preprocess::spatial_sort(source);
+    let data: Vec<Vec3> = sorted.positions().iter().map(|p| *p - cs).collect();
     let world_of_field = translation(target.origin() + model.center.as_dvec3());
     let world_of_data = translation(source.origin() + cs.as_dvec3());
     let pose = world_of_field.inverse() * opts.initial * world_of_data;

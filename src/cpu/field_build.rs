@@ -389,6 +389,42 @@ mod tests {
     }
 
     #[test]
+    fn lookup_with_descent_finds_the_nearest_sample() {
+        let model = sphere_model(5000, 1.0);
+        let f = SquaredDistanceField::build(
+            model.clone(),
+            &FieldOptions {
+                cell: 0.06,
+                band: 0.15,
+                max_bytes: 1 << 30,
+            },
+        )
+        .unwrap();
+        let mut rng = 12345u64;
+        let mut next = || {
+            rng = rng
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (rng >> 40) as f32 / (1u64 << 24) as f32
+        };
+        let mut checked = 0;
+        for _ in 0..3000 {
+            let dir = Vec3::new(next() - 0.5, next() - 0.5, next() - 0.5).normalize_or_zero();
+            let x = dir * (0.92 + 0.16 * next());
+            let Some(got) = f.nearest(x) else { continue };
+            let brute = model
+                .points
+                .iter()
+                .map(|m| Vec3::from(m.p).distance_squared(x))
+                .fold(f32::INFINITY, f32::min);
+            let gd = Vec3::from(model.points[got as usize].p).distance_squared(x);
+            assert!(gd <= brute * (1.0 + 1e-6), "{x:?}: {gd} vs {brute}");
+            checked += 1;
+        }
+        assert!(checked > 2500);
+    }
+
+    #[test]
     fn field_is_zero_at_model_points() {
         let model = sphere_model(2000, 0.5);
         // A cell much finer than the spacing, so each model point is alone near its cell centre.
