@@ -27,10 +27,10 @@ pub struct RegisterArgs {
     #[arg(long, default_value = "auto")]
     pub backend: BackendChoice,
     /// Voxel size to downsample both clouds first.
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     pub voxel: Option<f64>,
     /// Maximum correspondence distance of the last stage (default: 3 target point spacings).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     pub max_distance: Option<f64>,
     /// Iteration cap per stage.
     #[arg(long, default_value_t = 50)]

@@ -1,0 +1,149 @@
+//! The `register` and `demo` commands, run as a user would.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_d2reg"))
+}
+
+fn data(rel: &str) -> PathBuf {
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data")).join(rel)
+}
+
+#[test]
+fn register_lidar_pair_prints_json_with_the_documented_keys() {
+    let out = bin()
+        .args([
+            "register",
+            "--backend",
+            "cpu",
+            "--voxel",
+            "0.1",
+            "--json",
+            "-",
+        ])
+        .arg(data("small_gicp/source.ply"))
+        .arg(data("small_gicp/target.ply"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    for key in [
+        "transform",
+        "converged",
+        "iterations",
+        "fitness",
+        "rmse",
+        "backend",
+        "timings_ms",
+    ] {
+        assert!(v.get(key).is_some(), "missing {key}");
+    }
+    for key in ["load", "preprocess", "field", "register", "total"] {
+        assert!(
+            v["timings_ms"][key].as_f64().unwrap() >= 0.0,
+            "timings_ms.{key}"
+        );
+    }
+    assert_eq!(v["converged"], true);
+    // Against the reference matrix: the translation is about 0.5 m along x.
+    let t = &v["transform"];
+    let truth = d2reg::io::read_matrix4(&data("small_gicp/T_target_source.txt")).unwrap();
+    for i in 0..3 {
+        let d = t[i][3].as_f64().unwrap() - truth[i][3];
+        assert!(d.abs() < 0.05, "translation {i} off by {d}");
+    }
+}
+
+#[test]
+fn init_output_and_bad_arguments() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = data("stanford_bunny/bun045.ply");
+    let tgt = data("stanford_bunny/bun000.ply");
+    // A NaN and a non-rigid --init are rejected with a message naming the problem.
+    let nan = dir.path().join("nan.txt");
+    std::fs::write(&nan, "1 0 0 0\n0 1 0 0\n0 0 1 nan\n0 0 0 1\n").unwrap();
+    let scaled = dir.path().join("scaled.txt");
+    std::fs::write(&scaled, "2 0 0 0\n0 2 0 0\n0 0 2 0\n0 0 0 1\n").unwrap();
+    for (file, needle) in [(&nan, "nan"), (&scaled, "orthonormal")] {
+        let out = bin()
+            .args(["register", "--backend", "cpu", "--init"])
+            .arg(file)
+            .arg(&src)
+            .arg(&tgt)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr).to_lowercase();
+        assert!(!out.status.success() && err.contains(needle), "{err}");
+    }
+    for args in [
+        ["--voxel", "0"],
+        ["--max-distance", "-1"],
+        ["--threads", "0"],
+    ] {
+        let out = bin()
+            .arg("register")
+            .args(args)
+            .arg(&src)
+            .arg(&tgt)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && err.contains(args[0]),
+            "{args:?}: {err}"
+        );
+    }
+    // --output refuses to overwrite an input, and writes the moved source otherwise.
+    let out = bin()
+        .args(["register", "--backend", "cpu", "--output"])
+        .arg(&src)
+        .arg(&src)
+        .arg(&tgt)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("refusing"));
+    let moved = dir.path().join("moved.ply");
+    let out = bin()
+        .args(["register", "--backend", "cpu", "--threads", "1", "--output"])
+        .arg(&moved)
+        .arg(&src)
+        .arg(&tgt)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains("T_target_source") && text.contains("timings ms"),
+        "{text}"
+    );
+    let written = d2reg::io::read(&moved).unwrap().cloud;
+    assert_eq!(written.len(), d2reg::io::read(&src).unwrap().cloud.len());
+}
+
+#[test]
+fn demo_runs_without_files_and_reports_each_metric() {
+    let out = bin().arg("demo").output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    for m in ["point", "plane", "quadric"] {
+        assert!(
+            text.lines().any(|l| l.starts_with(m)),
+            "no {m} row in:\n{text}"
+        );
+    }
+}
