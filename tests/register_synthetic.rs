@@ -149,3 +149,114 @@ fn bad_inputs_are_rejected_with_a_message() {
         .to_string()
         .contains("normals"));
 }
+
+#[test]
+fn robust_kernels_with_mad_scale_resist_gross_outliers() {
+    use d2reg::RobustKernel;
+    let target = synthetic::model(100);
+    let m = motion(0.05, -0.04, 0.06, 0.03, -0.02, 0.02);
+    let clean = synthetic::scan(5000, -0.6, 0.001, &m, 11);
+    // 25% of the points replaced by uniform clutter within the correspondence range.
+    let mut pts = clean.positions().to_vec();
+    let mut s = 99u64;
+    for p in pts.iter_mut().step_by(4) {
+        let mut r = || {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 0.3
+        };
+        *p += Vec3::new(r(), r(), r());
+    }
+    let source = PointCloud::new(DVec3::ZERO, pts).unwrap();
+    let truth = m.inverse();
+    let err = |kernel| {
+        let mut be = CpuBackend::new(None).unwrap();
+        let opts = RegistrationOptions {
+            metric: Metric::Plane,
+            kernel,
+            max_distance: Some(0.15),
+            ..Default::default()
+        };
+        let r = register_with(&mut be, &source, &target, &opts).unwrap();
+        se3::distance(&r.transform, &truth)
+    };
+    let (plain_r, plain_t) = err(RobustKernel::None);
+    eprintln!(
+        "least squares with 25% clutter: {:.4}° {plain_t:.5}",
+        plain_r.to_degrees()
+    );
+    for kernel in [
+        RobustKernel::Huber,
+        RobustKernel::Tukey,
+        RobustKernel::Cauchy,
+        RobustKernel::GemanMcClure,
+    ] {
+        let (dr, dt) = err(kernel);
+        assert!(
+            dr.to_degrees() < 0.1 && dt < 2e-3,
+            "{kernel:?}: {:.3}° {dt:.4} (plain: {:.3}° {plain_t:.4})",
+            dr.to_degrees(),
+            plain_r.to_degrees()
+        );
+        assert!(
+            dr <= plain_r && dt <= plain_t,
+            "{kernel:?} is no better than least squares"
+        );
+    }
+}
+
+#[test]
+fn planar_mask_estimates_only_theta_tx_ty() {
+    use d2reg::DofMask;
+    let target = synthetic::model(100);
+    let m = motion(0.0, 0.0, 0.12, 0.04, -0.03, 0.0);
+    let source = synthetic::scan(5000, -0.6, 0.0, &m, 5);
+    let mut be = CpuBackend::new(None).unwrap();
+    let opts = RegistrationOptions {
+        metric: Metric::Plane,
+        mask: DofMask::PLANAR,
+        ..Default::default()
+    };
+    let r = register_with(&mut be, &source, &target, &opts).unwrap();
+    let (dr, dt) = se3::distance(&r.transform, &m.inverse());
+    assert!(dr < 1e-4 && dt < 1e-4, "{dr} {dt}");
+    // The estimate stays in the plane: no tilt, no z translation.
+    let t = r.transform;
+    assert!(
+        t.translation.z.abs() < 1e-9
+            && (t.rotation * nalgebra::Vector3::z() - nalgebra::Vector3::z()).norm() < 1e-9
+    );
+}
+
+#[test]
+fn a_plane_is_reported_degenerate_without_nan() {
+    // A flat square: point-to-plane cannot see in-plane translation or rotation about z.
+    let pts: Vec<Vec3> = (0..60)
+        .flat_map(|i| (0..60).map(move |j| Vec3::new(i as f32 * 0.02, j as f32 * 0.02, 0.0)))
+        .collect();
+    let mut target = PointCloud::new(DVec3::ZERO, pts.clone()).unwrap();
+    target.set_normals(Some(vec![Vec3::Z; pts.len()])).unwrap();
+    let source = PointCloud::new(
+        DVec3::ZERO,
+        pts.iter().map(|p| *p + Vec3::new(0.0, 0.0, 0.01)).collect(),
+    )
+    .unwrap();
+    let mut be = CpuBackend::new(None).unwrap();
+    let opts = RegistrationOptions {
+        metric: Metric::Plane,
+        ..Default::default()
+    };
+    let r = register_with(&mut be, &source, &target, &opts).unwrap();
+    assert!(r.transform.to_homogeneous().iter().all(|v| v.is_finite()));
+    assert!(
+        r.degeneracy.weak_directions.len() >= 3,
+        "{:?}",
+        r.degeneracy
+    );
+    assert!(
+        (r.transform.translation.z + 0.01).abs() < 1e-5,
+        "the constrained offset is still found: {}",
+        r.transform.translation.z
+    );
+}
