@@ -192,38 +192,71 @@ pub fn accumulate(
     let d = x - Vec3::from(m.p);
     let mut rows = [(Vec3::ZERO, 0.0f32); 3];
     let nrows = metric_rows(p.metric, m, d, &mut rows);
-    let mut e2 = 0.0f32;
-    let mut js = [[0.0f32; 6]; 3];
-    let mut rs = [0.0f32; 3];
-    for k in 0..nrows {
-        let (a, s) = rows[k];
-        let r = s * d.dot(a);
-        let c = x.cross(a) * s;
-        js[k] = [c.x, c.y, c.z, a.x * s, a.y * s, a.z * s];
-        rs[k] = r;
-        e2 += r * r;
+    // The point's form as one symmetric 3x3 matrix A = Σ_k λ_k a_k a_kᵀ: its residual norm is
+    // e² = dᵀ A d, and with G = [[x]×; I] (so that J_k = √λ_k G a_k) the point adds
+    // H = G (wA) Gᵀ and b = G (wA) d. Forming H from the 3x3 blocks [x]×wA[x]×ᵀ, [x]×wA and wA
+    // takes about half the arithmetic of summing up to three rank-one 6x6 updates.
+    let mut am = [0.0f32; 6]; // a00 a01 a02 a11 a12 a22
+    for &(a, sk) in &rows[..nrows] {
+        let l = sk * sk;
+        am[0] += l * a.x * a.x;
+        am[1] += l * a.x * a.y;
+        am[2] += l * a.x * a.z;
+        am[3] += l * a.y * a.y;
+        am[4] += l * a.y * a.z;
+        am[5] += l * a.z * a.z;
     }
+    let ad = Vec3::new(
+        am[0] * d.x + am[1] * d.y + am[2] * d.z,
+        am[1] * d.x + am[3] * d.y + am[4] * d.z,
+        am[2] * d.x + am[4] * d.y + am[5] * d.z,
+    );
+    let e2 = d.dot(ad).max(0.0);
     let (w, cost) = robust_weight_cost(p.kernel, e2.sqrt(), p.scale);
-    // H upper triangle, then b, in f32 per point (as on the GPU) and summed in f64.
-    let mut h = [0.0f32; 21];
-    let mut b = [0.0f32; 6];
-    for k in 0..nrows {
-        let j = &js[k];
-        let mut t = 0;
-        for i in 0..6 {
-            let wi = w * j[i];
-            for jj in i..6 {
-                h[t] += wi * j[jj];
-                t += 1;
-            }
-            b[i] += wi * rs[k];
-        }
-    }
-    for t in 0..21 {
+    let aw = am.map(|v| v * w);
+    let r0 = Vec3::new(aw[0], aw[1], aw[2]);
+    let r1 = Vec3::new(aw[1], aw[3], aw[4]);
+    let r2 = Vec3::new(aw[2], aw[4], aw[5]);
+    let v = ad * w;
+    // B = [x]× wA, row by row; then H_tl = B [x]×ᵀ, whose (i, j) entry is B_i · ([x]× row j).
+    let b0 = r2 * x.y - r1 * x.z;
+    let b1 = r0 * x.z - r2 * x.x;
+    let b2 = r1 * x.x - r0 * x.y;
+    let k0 = Vec3::new(0.0, -x.z, x.y);
+    let k1 = Vec3::new(x.z, 0.0, -x.x);
+    let k2 = Vec3::new(-x.y, x.x, 0.0);
+    let bt = x.cross(v);
+    let h: [f32; 27] = [
+        b0.dot(k0),
+        b0.dot(k1),
+        b0.dot(k2),
+        b0.x,
+        b0.y,
+        b0.z,
+        b1.dot(k1),
+        b1.dot(k2),
+        b1.x,
+        b1.y,
+        b1.z,
+        b2.dot(k2),
+        b2.x,
+        b2.y,
+        b2.z,
+        aw[0],
+        aw[1],
+        aw[2],
+        aw[3],
+        aw[4],
+        aw[5],
+        bt.x,
+        bt.y,
+        bt.z,
+        v.x,
+        v.y,
+        v.z,
+    ];
+    for t in 0..27 {
         acc[t] += h[t] as f64;
-    }
-    for i in 0..6 {
-        acc[21 + i] += b[i] as f64;
     }
     acc[27] += cost as f64;
     acc[28] += 1.0;
@@ -443,6 +476,67 @@ mod tests {
             // H is symmetric positive semi-definite.
             assert!((sys.h - sys.h.transpose()).abs().max() < 1e-12);
             assert!(sys.h.symmetric_eigenvalues().min() > -1e-6 * sys.h.norm());
+        }
+    }
+
+    #[test]
+    fn h_equals_the_sum_of_numeric_jacobian_outer_products() {
+        let f = field();
+        let pts: Vec<Vec3> = data(&f.model).into_iter().step_by(97).collect();
+        let t0 = se3::exp(&Vector6::new(0.02, -0.01, 0.03, 0.004, 0.002, -0.003));
+        for metric in Metric::ALL {
+            for kernel in [0u32, 1, 4] {
+                let p =
+                    LinearizeParams::new(&t0, 0.1, metric.code(), kernel, 0.01, pts.len() as u32);
+                let sys = linearize(&f, &pts, &p);
+                // Reference: every row's Jacobian by central differences (rows frozen at t0),
+                // weighted by the kernel of the point's residual norm, summed in f64.
+                let mut h = nalgebra::Matrix6::<f64>::zeros();
+                let mut b = Vector6::<f64>::zeros();
+                for &q in &pts {
+                    let x0 = transform(&p, q);
+                    let Some(idx) = f.nearest(x0) else { continue };
+                    let m = f.model.points[idx as usize];
+                    let d0 = x0 - Vec3::from(m.p);
+                    if d0.length_squared() > p.max_dist2 {
+                        continue;
+                    }
+                    let mut rows = [(Vec3::ZERO, 0.0f32); 3];
+                    let n = metric_rows(metric.code(), &m, d0, &mut rows);
+                    let res = |t: &Isometry3<f64>, k: usize| {
+                        let x = t * nalgebra::Point3::new(q.x as f64, q.y as f64, q.z as f64);
+                        let (a, s) = rows[k];
+                        s as f64
+                            * ((x.x - m.p[0] as f64) * a.x as f64
+                                + (x.y - m.p[1] as f64) * a.y as f64
+                                + (x.z - m.p[2] as f64) * a.z as f64)
+                    };
+                    let e = (0..n).map(|k| res(&t0, k).powi(2)).sum::<f64>().sqrt();
+                    let (w, _) = robust_weight_cost(kernel, e as f32, 0.01);
+                    for k in 0..n {
+                        let mut j = Vector6::zeros();
+                        for c in 0..6 {
+                            let mut dx = Vector6::zeros();
+                            dx[c] = 1e-6;
+                            j[c] = (res(&se3::retract(&t0, &dx), k)
+                                - res(&se3::retract(&t0, &(-dx)), k))
+                                / 2e-6;
+                        }
+                        h += j * j.transpose() * w as f64;
+                        b += j * res(&t0, k) * w as f64;
+                    }
+                }
+                let scale = h.abs().max();
+                assert!(
+                    (sys.h - h).abs().max() < 1e-4 * scale,
+                    "{metric} kernel {kernel}: H differs by {}",
+                    (sys.h - h).abs().max() / scale
+                );
+                assert!(
+                    (sys.b - b).abs().max() < 1e-4 * b.abs().max() + 1e-12,
+                    "{metric} kernel {kernel}: b"
+                );
+            }
         }
     }
 
