@@ -46,10 +46,8 @@ impl StageSource for TreeSource<'_> {
                 let mut acc = [0.0f64; PARTIAL_LEN];
                 for &q in chunk {
                     let x = transform(p, q);
-                    if let Some(nn) = self.tree.nearest(x) {
-                        if nn.dist2 <= p.max_dist2 {
-                            accumulate(p, x, &self.model.points[nn.index], nn.dist2, &mut acc);
-                        }
+                    if let Some(nn) = self.tree.nearest_within(x, p.max_dist2) {
+                        accumulate(p, x, &self.model.points[nn.index], nn.dist2, &mut acc);
                     }
                 }
                 acc

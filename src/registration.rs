@@ -508,8 +508,15 @@ impl StageSource for FieldSource<'_> {
                 self.fields.len() - 1
             }
         };
-        timings.field += t.elapsed().as_secs_f64() * 1e3;
-        Ok(self.fields[self.current].memory_bytes())
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        timings.field += ms;
+        let f = &self.fields[self.current];
+        log::debug!(
+            "stage field: cell {cell:.4}, band {dmax:.4}, {} bricks, {} bytes, {ms:.1} ms",
+            f.allocated_bricks(),
+            f.memory_bytes()
+        );
+        Ok(f.memory_bytes())
     }
     fn linearize(&mut self, p: &LinearizeParams) -> Result<LinearSystem, Error> {
         self.backend.linearize(&self.fields[self.current], p)

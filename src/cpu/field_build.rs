@@ -256,10 +256,8 @@ pub fn build(model: Arc<Model>, opts: &FieldOptions) -> Result<SquaredDistanceFi
                     bc[1] * BRICK + (l / BRICK) % BRICK,
                     bc[2] * BRICK + l / (BRICK * BRICK),
                 ];
-                if let Some(n) = tree.nearest(grid.cell_center(c)) {
-                    if n.dist2 <= band2 {
-                        *slot = n.index as u32;
-                    }
+                if let Some(n) = tree.nearest_within(grid.cell_center(c), band2) {
+                    *slot = n.index as u32;
                 }
             }
         });

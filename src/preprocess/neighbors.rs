@@ -95,7 +95,69 @@ impl KdTree {
 
     /// The nearest point, or `None` for an empty tree.
     pub fn nearest(&self, q: Vec3) -> Option<Neighbor> {
-        self.knn(q, 1).first().copied()
+        self.nearest_within(q, f32::INFINITY)
+    }
+
+    /// The nearest point at squared distance at most `max_dist2`, if any. No allocation, and
+    /// the bound prunes from the first node: the field build asks this for every cell near the
+    /// surface, most of which only care about points within the band.
+    pub fn nearest_within(&self, q: Vec3, max_dist2: f32) -> Option<Neighbor> {
+        if self.pts.is_empty() {
+            return None;
+        }
+        // Ties go to the lower original index, as in the brute-force twins.
+        let mut best = (max_dist2, u32::MAX);
+        self.nearest_recurse(0, q, &mut best, 0.0, &mut [0.0; 3]);
+        (best.1 != u32::MAX).then(|| Neighbor {
+            index: best.1 as usize,
+            dist2: best.0,
+        })
+    }
+
+    fn nearest_recurse(
+        &self,
+        node: usize,
+        q: Vec3,
+        best: &mut (f32, u32),
+        rd: f32,
+        off: &mut [f32; 3],
+    ) {
+        match self.nodes[node] {
+            Node::Leaf { start, end } => {
+                let (s, e) = (start as usize, end as usize);
+                let (xs, ys, zs) = (&self.xs[s..e], &self.ys[s..e], &self.zs[s..e]);
+                for j in 0..e - s {
+                    let (dx, dy, dz) = (xs[j] - q.x, ys[j] - q.y, zs[j] - q.z);
+                    let d = dx * dx + dy * dy + dz * dz;
+                    let id = self.ids[s + j];
+                    if d < best.0 || (d == best.0 && id < best.1) {
+                        *best = (d, id);
+                    }
+                }
+            }
+            Node::Split {
+                dim,
+                value,
+                left,
+                right,
+            } => {
+                let dim = dim as usize;
+                let diff = q[dim] - value;
+                let (near, far) = if diff < 0.0 {
+                    (left, right)
+                } else {
+                    (right, left)
+                };
+                self.nearest_recurse(near as usize, q, best, rd, off);
+                let old = off[dim];
+                let far_rd = rd - old * old + diff * diff;
+                if far_rd <= best.0 {
+                    off[dim] = diff;
+                    self.nearest_recurse(far as usize, q, best, far_rd, off);
+                    off[dim] = old;
+                }
+            }
+        }
     }
 
     /// The `k` nearest points, nearest first (fewer if the tree is smaller).
