@@ -471,6 +471,36 @@ pub fn point_spacing_with(tree: &KdTree, points: &[Vec3]) -> Option<f32> {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn bounded_nearest_matches_brute_force_and_respects_the_bound() {
+        let pts: Vec<Vec3> = (0..3000)
+            .map(|i| {
+                let t = i as f32 * 0.61;
+                Vec3::new(t.sin() * 2.0, (t * 0.37).cos() * 3.0, (t * 1.7).sin())
+            })
+            .collect();
+        let tree = KdTree::new(&pts);
+        for k in 0..200 {
+            let q = Vec3::new(
+                (k as f32 * 0.3).cos() * 2.5,
+                (k as f32 * 0.7).sin() * 3.0,
+                0.2,
+            );
+            let (bd, bi) = pts
+                .iter()
+                .enumerate()
+                .map(|(i, p)| (p.distance_squared(q), i))
+                .fold((f32::INFINITY, 0), |a, b| if b.0 < a.0 { b } else { a });
+            let n = tree.nearest(q).unwrap();
+            assert_eq!((n.index, n.dist2), (bi, bd));
+            assert_eq!(
+                tree.nearest_within(q, bd * 1.0001).map(|n| n.index),
+                Some(bi)
+            );
+            assert!(tree.nearest_within(q, bd * 0.999).is_none());
+        }
+    }
+
     use super::*;
 
     #[test]
