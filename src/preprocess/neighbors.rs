@@ -108,7 +108,7 @@ impl KdTree {
         // Ties go to the lower original index, as in the brute-force twins.
         let mut best = (max_dist2, u32::MAX);
         self.nearest_recurse(0, q, &mut best, 0.0, &mut [0.0; 3]);
-        (best.1 != u32::MAX).then(|| Neighbor {
+        (best.1 != u32::MAX).then_some(Neighbor {
             index: best.1 as usize,
             dist2: best.0,
         })
