@@ -47,8 +47,9 @@ pub struct RegistrationOptions {
     pub initial_max_distance: Option<f64>,
     /// Ratio between successive stages' distances (> 1).
     pub stage_ratio: f64,
-    /// Cell size of the finest field; `None`: twice the target's point spacing. (The cell only
-    /// picks where the descent to the nearest sample starts, so it need not be finer.)
+    /// Cell size of the finest field; `None`: twice the target's point spacing, or a thousandth
+    /// of its extent if that is larger. (The cell only picks where the descent to the nearest
+    /// sample starts, so it need not be finer.)
     pub cell: Option<f64>,
     /// Iteration cap per stage.
     pub max_iterations: usize,
@@ -324,7 +325,11 @@ pub(crate) fn setup(
     Ok(Setup {
         model,
         extent,
-        fine_cell: opts.cell.unwrap_or(2.0 * spacing),
+        // Twice the median spacing, but no finer than a thousandth of the extent: a LiDAR sweep's
+        // median spacing comes from the dense ground near the sensor, and a grid at that pitch
+        // over 70 m costs more to build than the whole registration (the descent to the nearest
+        // sample makes the foot points exact whatever the cell).
+        fine_cell: opts.cell.unwrap_or((2.0 * spacing).max(extent / 1000.0)),
         stages: schedule(first, last, opts.stage_ratio),
         data,
         world_of_field,
