@@ -18,6 +18,8 @@ pub mod cloud;
 pub mod cpu;
 pub mod error;
 pub mod field;
+pub mod funnel;
+pub mod global;
 pub mod gpu;
 pub mod icp;
 pub mod io;

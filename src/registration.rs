@@ -247,7 +247,9 @@ fn schedule(first: f64, last: f64, ratio: f64) -> Vec<f64> {
     out
 }
 
-/// What every registration loop needs, derived once from the inputs and options.
+/// What every registration loop needs, derived once from the inputs and options. (Cloned per
+/// start by the funnel and the global search, which run many loops on one setup.)
+#[derive(Clone)]
 pub(crate) struct Setup {
     /// The target packed for the stages.
     pub model: Arc<Model>,

@@ -1,6 +1,7 @@
-//! The `d2reg` command line: `info`, `register`, `demo`.
+//! The `d2reg` command line: `info`, `register`, `demo`, `funnel`.
 
 mod demo;
+mod funnel;
 mod info;
 mod register;
 
@@ -24,6 +25,8 @@ enum Command {
     Register(register::RegisterArgs),
     /// Register a built-in partial, noisy scan of a curved surface with each metric (no files).
     Demo(demo::DemoArgs),
+    /// Convergence funnel: register from a grid or random set of starts around a known truth.
+    Funnel(funnel::FunnelArgs),
 }
 
 fn main() -> ExitCode {
@@ -33,6 +36,7 @@ fn main() -> ExitCode {
         Command::Info(args) => info::run(&args),
         Command::Register(args) => register::run(&args),
         Command::Demo(args) => demo::run(&args),
+        Command::Funnel(args) => funnel::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,188 @@
+//! `d2reg funnel SOURCE TARGET --truth FILE ...`
+
+use std::path::PathBuf;
+
+use d2reg::cpu::CpuBackend;
+use d2reg::funnel::{bunny_conf_truth, render_png, run_funnel, FunnelOptions, Sweep};
+use d2reg::io;
+use d2reg::preprocess::{remove_zeros, voxel_downsample};
+use d2reg::{se3, Error, Metric, RegistrationOptions};
+
+/// Arguments of `d2reg funnel`.
+#[derive(clap::Args)]
+pub struct FunnelArgs {
+    /// The data cloud.
+    pub source: PathBuf,
+    /// The model cloud.
+    pub target: PathBuf,
+    /// The true T_target_source: a 4x4 text matrix.
+    #[arg(long, conflicts_with = "truth_bunny_conf")]
+    pub truth: Option<PathBuf>,
+    /// Or a Stanford bun.conf: the truth is computed from the `bmesh` lines of the source's and
+    /// target's file names.
+    #[arg(long)]
+    pub truth_bunny_conf: Option<PathBuf>,
+    /// point, plane, quadric or all.
+    #[arg(long, default_value = "all")]
+    pub metric: String,
+    /// Grid steps per axis (xz-ry sweep).
+    #[arg(long, default_value_t = 15)]
+    pub grid: usize,
+    /// xz-ry (translations in x–z against rotations about y) or so3 (random axes).
+    #[arg(long, default_value = "xz-ry")]
+    pub sweep: String,
+    /// xz-ry: the largest angle (one value); so3: the angles (comma-separated), in degrees.
+    #[arg(long, default_value = "60")]
+    pub angles: String,
+    /// Largest translation of a start (target units).
+    #[arg(long, default_value_t = 0.05)]
+    pub max_translation: f64,
+    /// so3: starts per angle; xz-ry: translation directions per cell in the x–z plane.
+    #[arg(long)]
+    pub starts: Option<usize>,
+    /// Seed of the so3 sweep.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Success tolerance on rotation (degrees).
+    #[arg(long, default_value_t = 0.5)]
+    pub rotation_tolerance: f64,
+    /// Success tolerance on translation (target units).
+    #[arg(long, default_value_t = 1e-3)]
+    pub translation_tolerance: f64,
+    /// Write the full result as JSON here (`-`: standard output).
+    #[arg(long)]
+    pub json: Option<String>,
+    /// Draw the funnel into this PNG file.
+    #[arg(long)]
+    pub png: Option<PathBuf>,
+    /// Voxel size to downsample both clouds first.
+    #[arg(long)]
+    pub voxel: Option<f64>,
+    /// Threads over starts (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+fn file_name(p: &std::path::Path) -> Result<String, Error> {
+    p.file_name()
+        .and_then(|n| n.to_str())
+        .map(str::to_owned)
+        .ok_or_else(|| Error::InvalidInput(format!("{}: no file name", p.display())))
+}
+
+pub fn run(args: &FunnelArgs) -> Result<(), Error> {
+    let truth = match (&args.truth, &args.truth_bunny_conf) {
+        (Some(p), _) => se3::from_matrix(&io::read_matrix4(p)?, 1e-4)
+            .map_err(|e| Error::InvalidInput(format!("--truth {}: {e}", p.display())))?,
+        (None, Some(conf)) => {
+            bunny_conf_truth(conf, &file_name(&args.source)?, &file_name(&args.target)?)?
+        }
+        (None, None) => {
+            return Err(Error::InvalidInput(
+                "the funnel needs --truth FILE or --truth-bunny-conf FILE".into(),
+            ))
+        }
+    };
+    let metrics = match args.metric.as_str() {
+        "all" => vec![Metric::Point, Metric::Plane, Metric::Quadric],
+        m => vec![m
+            .parse::<Metric>()
+            .map_err(|e| Error::InvalidInput(format!("--metric: {e}")))?],
+    };
+    let angles = args
+        .angles
+        .split(',')
+        .map(|a| {
+            a.trim()
+                .parse::<f64>()
+                .ok()
+                .filter(|v| v.is_finite() && *v >= 0.0)
+                .ok_or_else(|| {
+                    Error::InvalidInput(format!(
+                        "--angles: '{a}' is not a non-negative number of degrees"
+                    ))
+                })
+        })
+        .collect::<Result<Vec<f64>, Error>>()?;
+    let sweep = match args.sweep.as_str() {
+        "xz-ry" => {
+            if angles.len() != 1 {
+                return Err(Error::InvalidInput(format!(
+                    "--angles: the xz-ry sweep takes one largest angle, got {}",
+                    angles.len()
+                )));
+            }
+            Sweep::XzRy {
+                n: args.grid,
+                max_translation: args.max_translation,
+                max_angle_deg: angles[0],
+                directions: args.starts.unwrap_or(2),
+            }
+        }
+        "so3" => Sweep::So3 {
+            angles_deg: angles,
+            starts: args.starts.unwrap_or(20),
+            max_translation: args.max_translation,
+            seed: args.seed,
+        },
+        s => {
+            return Err(Error::InvalidInput(format!(
+                "--sweep: unknown sweep '{s}' (expected xz-ry or so3)"
+            )))
+        }
+    };
+    let mut source = remove_zeros(&io::read(&args.source)?.cloud).0;
+    let mut target = remove_zeros(&io::read(&args.target)?.cloud).0;
+    if let Some(v) = args.voxel {
+        source = voxel_downsample(&source, v)?;
+        target = voxel_downsample(&target, v)?;
+    }
+    let opts = FunnelOptions {
+        metrics,
+        sweep,
+        rotation_tolerance_deg: args.rotation_tolerance,
+        translation_tolerance: args.translation_tolerance,
+        registration: RegistrationOptions::default(),
+        threads: args.threads,
+    };
+    let mut backend = CpuBackend::new(args.threads)?;
+    let result = run_funnel(&mut backend, &source, &target, &truth, &opts)?;
+    if let Some(png) = &args.png {
+        render_png(&result, png)?;
+    }
+    if let Some(j) = &args.json {
+        let text = serde_json::to_string_pretty(&result)
+            .map_err(|e| Error::InvalidInput(e.to_string()))?;
+        if j == "-" {
+            println!("{text}");
+        } else {
+            std::fs::write(j, text + "\n")
+                .map_err(|e| Error::InvalidInput(format!("cannot write --json {j}: {e}")))?;
+        }
+    }
+    if args.json.as_deref() != Some("-") {
+        println!(
+            "{} starts per metric on {} threads ({} source, {} target points)",
+            result.starts.len(),
+            result.threads,
+            result.points[0],
+            result.points[1]
+        );
+        for m in &result.metrics {
+            let area = m
+                .funnel_area
+                .map(|a| format!(", funnel area {:.2} mm·deg", a * 1e3))
+                .unwrap_or_default();
+            println!(
+                "{:>8}: {:>5.1}% succeeded{area}, {:.1} starts/s",
+                m.metric.to_string(),
+                m.success_rate * 100.0,
+                m.starts_per_second
+            );
+            for (a, r) in &m.rate_by_angle {
+                println!("          {a:>6.1}°: {:>5.1}%", r * 100.0);
+            }
+        }
+    }
+    Ok(())
+}

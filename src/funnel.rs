@@ -1,0 +1,832 @@
+//! Convergence funnels: how far from the truth a registration may start and still land on it.
+//!
+//! A funnel runs the ordinary coarse-to-fine registration ([`crate::register_with`]) of one pair
+//! from many starting poses around a known `T_target_source` and records, per start, whether it
+//! converged, whether it *succeeded* (final error within the tolerances of the truth), its final
+//! rotation and translation errors and its iterations.
+//!
+//! Two sweeps ([`Sweep`]):
+//! - [`Sweep::XzRy`], the classic funnel picture: translations along directions in the target's
+//!   x–z plane against rotations about its y axis, on an `n × n` grid (signed offset × signed
+//!   angle); each cell holds the share of its directions that succeeded.
+//! - [`Sweep::So3`]: random rotations in SO(3) of given angles about uniformly random axes,
+//!   combined with random translations up to a given length (seeded, deterministic).
+//!
+//! A start perturbs the truth about the source's centroid as the truth places it in the target
+//! frame, `c`: `T_start = Trans(c + t) · Rot · Trans(−c) · T_truth`, so its initial errors are
+//! the angle of `Rot` and the displacement `t` of the centroid.
+//!
+//! **Parallelism and determinism.** [`Prepared`] derives the schedule and builds the fields of
+//! every stage once (through a [`Backend`]); the starts then run in parallel with rayon, each
+//! registration on one thread ([`crate::cpu::linearize::linearize_serial`], whose chunked
+//! summation is bit-identical to the parallel CPU backend's). Results are gathered in start
+//! order, and the random starts are drawn on one thread from a ChaCha8 stream of the seed, so
+//! the same inputs and seed give bit-identical results whatever the thread count.
+
+use std::path::Path;
+use std::time::Instant;
+
+use glam::Vec3;
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::backend::Backend;
+use crate::cloud::PointCloud;
+use crate::cpu::linearize::{linearize_serial, residual_norms, LinearSystem, LinearizeParams};
+use crate::error::Error;
+use crate::field::{FieldOptions, SquaredDistanceField};
+use crate::metric::Metric;
+use crate::registration::{
+    prepare_target, run_schedule, setup, Registration, RegistrationOptions, Setup, StageSource,
+    StopReason, Timings,
+};
+use crate::se3;
+
+/// A registration problem prepared once and run from many initial poses: the schedule, the
+/// frames and the field of every stage are shared (read-only) by all runs, so runs can go in
+/// parallel. A run gives exactly what [`crate::register_with`] on the CPU backend gives for the
+/// same options and initial pose.
+pub struct Prepared {
+    setup: Setup,
+    opts: RegistrationOptions,
+    fields: Vec<SquaredDistanceField>,
+    /// Field index per stage.
+    stage_field: Vec<usize>,
+    world_of_field: Isometry3<f64>,
+    world_of_data: Isometry3<f64>,
+    backend: crate::backend::BackendReport,
+}
+
+impl Prepared {
+    /// Validates the inputs (as [`crate::register_with`]; the target must carry what the metric
+    /// needs) and builds the fields of every stage with `backend`. `opts.initial` is ignored:
+    /// each [`Prepared::register`] call gives its own.
+    pub fn new(
+        backend: &mut dyn Backend,
+        source: &PointCloud,
+        target: &PointCloud,
+        opts: &RegistrationOptions,
+    ) -> Result<Self, Error> {
+        let mut opts = opts.clone();
+        opts.initial = Isometry3::identity();
+        let su = setup(source, target, &opts)?;
+        let mut fields: Vec<SquaredDistanceField> = Vec::new();
+        let mut stage_field = Vec::new();
+        for (si, &dmax) in su.stages.iter().enumerate() {
+            // The same cells and reuse rule as the field stage source of `register_with`.
+            let cell = if si + 1 == su.stages.len() {
+                su.fine_cell
+            } else {
+                su.fine_cell.max(dmax / 3.0)
+            };
+            let fopts = FieldOptions {
+                cell: cell as f32,
+                band: dmax as f32,
+                max_bytes: opts.max_field_bytes,
+            };
+            let k = match fields
+                .iter()
+                .position(|f| f.grid.cell == fopts.cell && f.grid.band() >= fopts.band)
+            {
+                Some(k) => k,
+                None => {
+                    fields.push(backend.build_field(su.model.clone(), &fopts)?);
+                    fields.len() - 1
+                }
+            };
+            stage_field.push(k);
+        }
+        let cs = source.centroid().unwrap_or(Vec3::ZERO).as_dvec3() + source.origin();
+        let ct = target.origin() + su.model.center.as_dvec3();
+        Ok(Self {
+            setup: su,
+            opts,
+            fields,
+            stage_field,
+            world_of_field: Isometry3::translation(ct.x, ct.y, ct.z),
+            world_of_data: Isometry3::translation(cs.x, cs.y, cs.z),
+            backend: crate::backend::BackendReport {
+                kind: "cpu".into(),
+                threads: Some(1),
+                ..Default::default()
+            },
+        })
+    }
+
+    /// The options every run uses.
+    pub fn options(&self) -> &RegistrationOptions {
+        &self.opts
+    }
+
+    /// Registers from `initial` (`T_target_source`, world coordinates) on the calling thread.
+    pub fn register(&self, initial: &Isometry3<f64>) -> Result<Registration, Error> {
+        let t = Instant::now();
+        let mut su = self.setup.clone();
+        su.pose = self.world_of_field.inverse() * initial * self.world_of_data;
+        let mut src = SharedFields {
+            prepared: self,
+            stage: 0,
+        };
+        let mut o = run_schedule(&su, &self.opts, Timings::default(), &mut src)?;
+        o.timings.total = t.elapsed().as_secs_f64() * 1e3;
+        Ok(su.finish(o, &self.opts, self.backend.clone()))
+    }
+}
+
+/// The prepared fields as a stage source, evaluated serially.
+struct SharedFields<'a> {
+    prepared: &'a Prepared,
+    stage: usize,
+}
+
+impl SharedFields<'_> {
+    fn field(&self) -> &SquaredDistanceField {
+        let k = self.prepared.stage_field[self.stage.saturating_sub(1)];
+        &self.prepared.fields[k]
+    }
+}
+
+impl StageSource for SharedFields<'_> {
+    fn begin_stage(&mut self, _: f64, _: f64, _: &mut Timings) -> Result<usize, Error> {
+        // Stages begin in schedule order; `stage` counts them (1-based after the call).
+        self.stage += 1;
+        Ok(self.field().memory_bytes())
+    }
+    fn linearize(&mut self, p: &LinearizeParams) -> Result<LinearSystem, Error> {
+        Ok(linearize_serial(self.field(), &self.prepared.setup.data, p))
+    }
+    fn residual_norms(&mut self, p: &LinearizeParams) -> Result<Vec<f32>, Error> {
+        Ok(residual_norms(self.field(), &self.prepared.setup.data, p))
+    }
+}
+
+/// Which starting poses a funnel tries.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Sweep {
+    /// An `n × n` grid of signed translation offsets in `[−max_translation, max_translation]`
+    /// against signed rotations about the target's y axis in `[−max_angle_deg, max_angle_deg]`.
+    /// Each offset is tried along `directions` directions of the x–z plane, at angles
+    /// `k·180°/directions` from +x (1: x only; 2: x and z), so each cell holds `directions`
+    /// starts.
+    XzRy {
+        /// Grid size per axis (≥ 2).
+        n: usize,
+        /// Largest translation offset (target units).
+        max_translation: f64,
+        /// Largest rotation (degrees).
+        max_angle_deg: f64,
+        /// Translation directions per cell (≥ 1).
+        directions: usize,
+    },
+    /// For each angle, `starts` rotations of exactly that angle about uniformly random axes, each
+    /// with a translation uniform in the ball of radius `max_translation`.
+    So3 {
+        /// Rotation angles (degrees).
+        angles_deg: Vec<f64>,
+        /// Starts per angle (≥ 1).
+        starts: usize,
+        /// Radius of the translation ball (target units).
+        max_translation: f64,
+        /// Seed of the ChaCha8 stream the axes and translations are drawn from.
+        seed: u64,
+    },
+}
+
+/// Options of [`run_funnel`].
+#[derive(Clone, Debug)]
+pub struct FunnelOptions {
+    /// The metrics to sweep, each with the same starts.
+    pub metrics: Vec<Metric>,
+    /// The starting poses.
+    pub sweep: Sweep,
+    /// A start succeeds if its final rotation error is below this (degrees) ...
+    pub rotation_tolerance_deg: f64,
+    /// ... and its final translation error below this (target units).
+    pub translation_tolerance: f64,
+    /// The registration (its `metric` and `initial` are replaced per run).
+    pub registration: RegistrationOptions,
+    /// Threads over starts; `None`: rayon's global pool.
+    pub threads: Option<usize>,
+}
+
+impl Default for FunnelOptions {
+    /// Point, plane and quadric on a 15 × 15 x–z/y grid of ±5 cm and ±60° with 2 directions;
+    /// success within 0.5° and 1 mm (metre-scaled data).
+    fn default() -> Self {
+        Self {
+            metrics: vec![Metric::Point, Metric::Plane, Metric::Quadric],
+            sweep: Sweep::XzRy {
+                n: 15,
+                max_translation: 0.05,
+                max_angle_deg: 60.0,
+                directions: 2,
+            },
+            rotation_tolerance_deg: 0.5,
+            translation_tolerance: 1e-3,
+            registration: RegistrationOptions::default(),
+            threads: None,
+        }
+    }
+}
+
+/// One starting pose.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Start {
+    /// Grid cell `(translation index, angle index)` for [`Sweep::XzRy`].
+    pub cell: Option<[usize; 2]>,
+    /// Rotation axis of the perturbation (unit).
+    pub axis: [f64; 3],
+    /// Signed rotation angle of the perturbation (degrees).
+    pub angle_deg: f64,
+    /// Displacement of the source centroid (target units).
+    pub translation: [f64; 3],
+    /// The initial `T_target_source`.
+    #[serde(serialize_with = "ser_iso")]
+    pub initial: Isometry3<f64>,
+}
+
+/// What one start gave.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct StartResult {
+    /// Index into [`FunnelResult::starts`].
+    pub start: usize,
+    /// Whether the registration reported convergence.
+    pub converged: bool,
+    /// Whether the final pose is within the tolerances of the truth.
+    pub success: bool,
+    /// Final rotation error (degrees).
+    pub rotation_error_deg: f64,
+    /// Final translation error (target units).
+    pub translation_error: f64,
+    /// Iterations over all stages.
+    pub iterations: usize,
+    /// Why the last stage stopped.
+    pub reason: StopReason,
+}
+
+/// One metric's funnel.
+#[derive(Clone, Debug, Serialize)]
+pub struct MetricFunnel {
+    /// The metric.
+    pub metric: Metric,
+    /// Per start, in start order.
+    pub results: Vec<StartResult>,
+    /// Starts that succeeded.
+    pub successes: usize,
+    /// `successes / starts`.
+    pub success_rate: f64,
+    /// [`Sweep::XzRy`]: the area of the succeeding region, `success_rate × (2 max_translation)
+    /// × (2 max_angle_deg)` (units × degrees); `None` for [`Sweep::So3`].
+    pub funnel_area: Option<f64>,
+    /// [`Sweep::So3`]: success rate per angle, `(angle_deg, rate)`.
+    pub rate_by_angle: Vec<(f64, f64)>,
+    /// [`Sweep::XzRy`]: success share per cell, `[angle index][translation index]`.
+    pub grid: Vec<Vec<f64>>,
+    /// Wall time of all starts (seconds).
+    pub seconds: f64,
+    /// Starts per second.
+    pub starts_per_second: f64,
+}
+
+/// The result of [`run_funnel`].
+#[derive(Clone, Debug, Serialize)]
+pub struct FunnelResult {
+    /// The sweep run.
+    pub sweep: Sweep,
+    /// The truth `T_target_source`.
+    #[serde(serialize_with = "ser_iso")]
+    pub truth: Isometry3<f64>,
+    /// Success tolerance on rotation (degrees).
+    pub rotation_tolerance_deg: f64,
+    /// Success tolerance on translation.
+    pub translation_tolerance: f64,
+    /// The starting poses (shared by all metrics).
+    pub starts: Vec<Start>,
+    /// Per metric.
+    pub metrics: Vec<MetricFunnel>,
+    /// Source and target point counts.
+    pub points: [usize; 2],
+    /// Threads the starts ran on.
+    pub threads: usize,
+}
+
+fn ser_iso<S: serde::Serializer>(t: &Isometry3<f64>, s: S) -> Result<S::Ok, S::Error> {
+    se3::to_matrix(t).serialize(s)
+}
+
+/// The starting poses of `sweep` around `truth`, perturbing about `center` (the source centroid
+/// in the target frame, world coordinates).
+pub fn starts(
+    sweep: &Sweep,
+    truth: &Isometry3<f64>,
+    center: Vector3<f64>,
+) -> Result<Vec<Start>, Error> {
+    let make = |cell, axis: Vector3<f64>, angle_deg: f64, t: Vector3<f64>| {
+        let rot = UnitQuaternion::from_scaled_axis(axis * angle_deg.to_radians());
+        let p = Translation3::from(center + t) * rot * Translation3::from(-center);
+        Start {
+            cell,
+            axis: [axis.x, axis.y, axis.z],
+            angle_deg,
+            translation: [t.x, t.y, t.z],
+            initial: p * truth,
+        }
+    };
+    let finite = |name: &str, v: f64| {
+        if v.is_finite() && v >= 0.0 {
+            Ok(())
+        } else {
+            Err(Error::InvalidInput(format!(
+                "funnel {name} must be finite and non-negative, got {v}"
+            )))
+        }
+    };
+    match sweep {
+        Sweep::XzRy {
+            n,
+            max_translation,
+            max_angle_deg,
+            directions,
+        } => {
+            if *n < 2 {
+                return Err(Error::InvalidInput(format!(
+                    "funnel grid needs at least 2 steps per axis, got {n}"
+                )));
+            }
+            if *directions < 1 {
+                return Err(Error::InvalidInput(
+                    "funnel needs at least 1 translation direction".into(),
+                ));
+            }
+            finite("max translation", *max_translation)?;
+            finite("max angle", *max_angle_deg)?;
+            let step = |i: usize, m: f64| -m + 2.0 * m * i as f64 / (*n - 1) as f64;
+            let mut out = Vec::with_capacity(n * n * directions);
+            for j in 0..*n {
+                for i in 0..*n {
+                    for k in 0..*directions {
+                        let phi = std::f64::consts::PI * k as f64 / *directions as f64;
+                        let d = Vector3::new(phi.cos(), 0.0, phi.sin());
+                        out.push(make(
+                            Some([i, j]),
+                            Vector3::y(),
+                            step(j, *max_angle_deg),
+                            d * step(i, *max_translation),
+                        ));
+                    }
+                }
+            }
+            Ok(out)
+        }
+        Sweep::So3 {
+            angles_deg,
+            starts,
+            max_translation,
+            seed,
+        } => {
+            if *starts < 1 || angles_deg.is_empty() {
+                return Err(Error::InvalidInput(
+                    "an SO(3) funnel needs at least one angle and one start per angle".into(),
+                ));
+            }
+            finite("max translation", *max_translation)?;
+            for &a in angles_deg {
+                finite("angle", a)?;
+            }
+            let mut rng = ChaCha8Rng::seed_from_u64(*seed);
+            let mut out = Vec::new();
+            for &a in angles_deg {
+                for _ in 0..*starts {
+                    let axis = random_unit(&mut rng);
+                    let dir = random_unit(&mut rng);
+                    let r = max_translation * rng.random::<f64>().cbrt();
+                    out.push(make(None, axis, a, dir * r));
+                }
+            }
+            Ok(out)
+        }
+    }
+}
+
+/// A direction uniform on the unit sphere (uniform z and azimuth, Archimedes).
+pub fn random_unit(rng: &mut impl Rng) -> Vector3<f64> {
+    let z: f64 = rng.random_range(-1.0..=1.0);
+    let phi: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+    let s = (1.0 - z * z).max(0.0).sqrt();
+    Vector3::new(s * phi.cos(), s * phi.sin(), z)
+}
+
+/// Runs the funnel of `source` onto `target` around `truth` (`T_target_source`). Target normals
+/// and curvatures are estimated (on a copy) when a metric needs them and the target lacks them.
+/// `backend` builds the fields; the starts run on the CPU (see the module docs).
+///
+/// # Errors
+/// Invalid sweeps or tolerances, and whatever [`crate::register_with`] refuses.
+pub fn run_funnel(
+    backend: &mut dyn Backend,
+    source: &PointCloud,
+    target: &PointCloud,
+    truth: &Isometry3<f64>,
+    opts: &FunnelOptions,
+) -> Result<FunnelResult, Error> {
+    if opts.metrics.is_empty() {
+        return Err(Error::InvalidInput("the funnel needs at least one metric".into()));
+    }
+    for (name, v) in [
+        ("rotation tolerance", opts.rotation_tolerance_deg),
+        ("translation tolerance", opts.translation_tolerance),
+    ] {
+        if !(v > 0.0 && v.is_finite()) {
+            return Err(Error::InvalidInput(format!(
+                "funnel {name} must be positive, got {v}"
+            )));
+        }
+    }
+    let pool = match opts.threads {
+        Some(0) => return Err(Error::InvalidInput("threads must be at least 1".into())),
+        Some(n) => Some(
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(n)
+                .build()
+                .map_err(|e| Error::InvalidInput(format!("cannot start {n} threads: {e}")))?,
+        ),
+        None => None,
+    };
+    let threads = pool
+        .as_ref()
+        .map_or_else(rayon::current_num_threads, |p| p.current_num_threads());
+    let mut target = target.clone();
+    for &m in &opts.metrics {
+        prepare_target(&mut target, m)?;
+    }
+    let c = source.centroid().unwrap_or(Vec3::ZERO).as_dvec3() + source.origin();
+    let center = truth * nalgebra::Point3::new(c.x, c.y, c.z);
+    let starts = starts(&opts.sweep, truth, center.coords)?;
+    let mut metrics = Vec::new();
+    for &metric in &opts.metrics {
+        let ropts = RegistrationOptions {
+            metric,
+            ..opts.registration.clone()
+        };
+        let prepared = Prepared::new(backend, source, &target, &ropts)?;
+        let t = Instant::now();
+        let run = || -> Result<Vec<StartResult>, Error> {
+            starts
+                .par_iter()
+                .enumerate()
+                .map(|(k, s)| {
+                    let r = prepared.register(&s.initial)?;
+                    let (dr, dt) = se3::distance(&r.transform, truth);
+                    let rot = dr.to_degrees();
+                    Ok(StartResult {
+                        start: k,
+                        converged: r.converged,
+                        success: rot < opts.rotation_tolerance_deg
+                            && dt < opts.translation_tolerance,
+                        rotation_error_deg: rot,
+                        translation_error: dt,
+                        iterations: r.iterations,
+                        reason: r.reason,
+                    })
+                })
+                .collect()
+        };
+        let results = match &pool {
+            Some(p) => p.install(run)?,
+            None => run()?,
+        };
+        let seconds = t.elapsed().as_secs_f64();
+        metrics.push(summarize(metric, &opts.sweep, &starts, results, seconds));
+    }
+    Ok(FunnelResult {
+        sweep: opts.sweep.clone(),
+        truth: *truth,
+        rotation_tolerance_deg: opts.rotation_tolerance_deg,
+        translation_tolerance: opts.translation_tolerance,
+        starts,
+        metrics,
+        points: [source.len(), target.len()],
+        threads,
+    })
+}
+
+fn summarize(
+    metric: Metric,
+    sweep: &Sweep,
+    starts: &[Start],
+    results: Vec<StartResult>,
+    seconds: f64,
+) -> MetricFunnel {
+    let successes = results.iter().filter(|r| r.success).count();
+    let rate = successes as f64 / results.len().max(1) as f64;
+    let (mut grid, mut by_angle, mut area) = (Vec::new(), Vec::new(), None);
+    match sweep {
+        Sweep::XzRy {
+            n,
+            max_translation,
+            max_angle_deg,
+            directions,
+        } => {
+            grid = vec![vec![0.0; *n]; *n];
+            for (s, r) in starts.iter().zip(&results) {
+                if let (Some([i, j]), true) = (s.cell, r.success) {
+                    grid[j][i] += 1.0 / *directions as f64;
+                }
+            }
+            area = Some(rate * 4.0 * max_translation * max_angle_deg);
+        }
+        Sweep::So3 {
+            angles_deg, starts: per, ..
+        } => {
+            for (a, chunk) in angles_deg.iter().zip(results.chunks(*per)) {
+                let ok = chunk.iter().filter(|r| r.success).count();
+                by_angle.push((*a, ok as f64 / chunk.len() as f64));
+            }
+        }
+    }
+    MetricFunnel {
+        metric,
+        successes,
+        success_rate: rate,
+        funnel_area: area,
+        rate_by_angle: by_angle,
+        grid,
+        starts_per_second: results.len() as f64 / seconds.max(1e-9),
+        seconds,
+        results,
+    }
+}
+
+/// `T_common_scan` of the scan `name` (a file name such as `bun045.ply`) from the text of a
+/// Stanford `bun.conf`: its `bmesh NAME tx ty tz qx qy qz qw` line gives
+/// `p_common = R p_scan + t` with `R` the rotation of the quaternion `(−qx, −qy, −qz, qw)` (the
+/// convention that fits the points; see the data README).
+///
+/// # Errors
+/// [`Error::InvalidInput`] naming the file and line when the scan is missing or its line is
+/// malformed.
+pub fn bunny_conf_pose(conf: &str, file: &Path, name: &str) -> Result<Isometry3<f64>, Error> {
+    let (ln, line) = conf
+        .lines()
+        .enumerate()
+        .find(|(_, l)| {
+            let mut w = l.split_whitespace();
+            w.next() == Some("bmesh") && w.next() == Some(name)
+        })
+        .ok_or_else(|| {
+            Error::InvalidInput(format!(
+                "{}: no 'bmesh {name} ...' line",
+                file.display()
+            ))
+        })?;
+    let v = line
+        .split_whitespace()
+        .skip(2)
+        .map(|t| t.parse::<f64>().ok().filter(|x| x.is_finite()))
+        .collect::<Option<Vec<f64>>>()
+        .filter(|v| v.len() == 7)
+        .ok_or_else(|| {
+            Error::InvalidInput(format!(
+                "{} line {}: expected 'bmesh {name} tx ty tz qx qy qz qw' with 7 finite numbers",
+                file.display(),
+                ln + 1
+            ))
+        })?;
+    let q = Quaternion::new(v[6], -v[3], -v[4], -v[5]);
+    if !(q.norm() > 1e-9) {
+        return Err(Error::InvalidInput(format!(
+            "{} line {}: zero quaternion",
+            file.display(),
+            ln + 1
+        )));
+    }
+    Ok(Isometry3::from_parts(
+        Translation3::new(v[0], v[1], v[2]),
+        UnitQuaternion::from_quaternion(q),
+    ))
+}
+
+/// `T_target_source` of two scans of a `bun.conf` (`T_common_target⁻¹ T_common_source`).
+pub fn bunny_conf_truth(
+    conf_path: &Path,
+    source_name: &str,
+    target_name: &str,
+) -> Result<Isometry3<f64>, Error> {
+    let conf = std::fs::read_to_string(conf_path).map_err(|e| {
+        Error::InvalidInput(format!("cannot read {}: {e}", conf_path.display()))
+    })?;
+    Ok(bunny_conf_pose(&conf, conf_path, target_name)?.inverse()
+        * bunny_conf_pose(&conf, conf_path, source_name)?)
+}
+
+/// Font files tried, in order, for the text of the PNG (the `D2REG_FONT` environment variable
+/// first). d2reg ships no font; Debian's `fonts-dejavu-core` provides the first.
+const FONT_PATHS: [&str; 5] = [
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+    "/Library/Fonts/Arial.ttf",
+    "C:\\Windows\\Fonts\\arial.ttf",
+];
+
+/// Registers a font with plotters once per process.
+fn ensure_font() -> Result<(), Error> {
+    use std::sync::OnceLock;
+    static FONT: OnceLock<Result<(), String>> = OnceLock::new();
+    FONT.get_or_init(|| {
+        let env = std::env::var("D2REG_FONT").ok();
+        let candidates = env.iter().map(String::as_str).chain(FONT_PATHS);
+        for p in candidates {
+            if let Ok(bytes) = std::fs::read(p) {
+                // plotters keeps fonts for the whole process: leak the one copy.
+                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                if plotters::style::register_font(
+                    "sans-serif",
+                    plotters::style::FontStyle::Normal,
+                    bytes,
+                )
+                .is_ok()
+                {
+                    return Ok(());
+                }
+            }
+        }
+        Err(format!(
+            "no usable font for the PNG text: tried $D2REG_FONT and {FONT_PATHS:?} \
+             (install fonts-dejavu-core or set D2REG_FONT to a .ttf file)"
+        ))
+    })
+    .clone()
+    .map_err(Error::InvalidInput)
+}
+
+/// Draws the funnel as a PNG: for [`Sweep::XzRy`] one heat map per metric side by side
+/// (translation offset in mm across, rotation about y in degrees up, colour the share of the
+/// cell's starts that succeeded) with a colour bar; for [`Sweep::So3`] the success rate
+/// against the start angle, one line per metric.
+pub fn render_png(result: &FunnelResult, path: &Path) -> Result<(), Error> {
+    ensure_font()?;
+    let err = |e: String| Error::InvalidInput(format!("cannot draw {}: {e}", path.display()));
+    match &result.sweep {
+        Sweep::XzRy {
+            n,
+            max_translation,
+            max_angle_deg,
+            ..
+        } => draw_grid(result, path, *n, *max_translation, *max_angle_deg).map_err(err),
+        Sweep::So3 { angles_deg, .. } => draw_so3(result, path, angles_deg).map_err(err),
+    }
+}
+
+fn share_color(v: f64) -> plotters::style::RGBColor {
+    use plotters::style::colors::colormaps::{ColorMap, ViridisRGB};
+    ViridisRGB.get_color(v.clamp(0.0, 1.0) as f32)
+}
+
+fn draw_grid(
+    result: &FunnelResult,
+    path: &Path,
+    n: usize,
+    max_t: f64,
+    max_a: f64,
+) -> Result<(), String> {
+    use plotters::prelude::*;
+    let m = result.metrics.len() as u32;
+    let (panel, bar) = (430u32, 110u32);
+    let root = BitMapBackend::new(path, (panel * m + bar, 500)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| e.to_string())?;
+    let title = format!(
+        "convergence funnel: share of starts ending within {}° and {} mm of the truth",
+        result.rotation_tolerance_deg,
+        result.translation_tolerance * 1e3
+    );
+    let body = root
+        .titled(&title, ("sans-serif", 16))
+        .map_err(|e| e.to_string())?;
+    let (panels, legend) = body.split_horizontally(panel * m);
+    let (tmm, dt, da) = (
+        max_t * 1e3,
+        2.0 * max_t * 1e3 / (n - 1) as f64,
+        2.0 * max_a / (n - 1) as f64,
+    );
+    for (mf, area) in result
+        .metrics
+        .iter()
+        .zip(panels.split_evenly((1, m as usize)))
+    {
+        let caption = format!(
+            "{}: {:.0}% of {} starts",
+            mf.metric,
+            mf.success_rate * 100.0,
+            mf.results.len()
+        );
+        let mut chart = ChartBuilder::on(&area)
+            .caption(caption, ("sans-serif", 20))
+            .margin(10)
+            .x_label_area_size(45)
+            .y_label_area_size(50)
+            .build_cartesian_2d(
+                (-tmm - dt / 2.0)..(tmm + dt / 2.0),
+                (-max_a - da / 2.0)..(max_a + da / 2.0),
+            )
+            .map_err(|e| e.to_string())?;
+        chart
+            .configure_mesh()
+            .disable_mesh()
+            .x_desc("translation offset along x, z (mm)")
+            .y_desc("rotation about y (deg)")
+            .axis_desc_style(("sans-serif", 14))
+            .draw()
+            .map_err(|e| e.to_string())?;
+        let cells = (0..n).flat_map(|j| (0..n).map(move |i| (i, j)));
+        chart
+            .draw_series(cells.map(|(i, j)| {
+                let x = -tmm + i as f64 * dt;
+                let y = -max_a + j as f64 * da;
+                Rectangle::new(
+                    [(x - dt / 2.0, y - da / 2.0), (x + dt / 2.0, y + da / 2.0)],
+                    share_color(mf.grid[j][i]).filled(),
+                )
+            }))
+            .map_err(|e| e.to_string())?;
+    }
+    // Colour bar.
+    let mut chart = ChartBuilder::on(&legend)
+        .caption("share", ("sans-serif", 14))
+        .margin_top(40)
+        .margin_bottom(50)
+        .margin_left(5)
+        .margin_right(35)
+        .y_label_area_size(40)
+        .build_cartesian_2d(0.0..1.0, 0.0..1.0)
+        .map_err(|e| e.to_string())?;
+    chart
+        .configure_mesh()
+        .disable_mesh()
+        .disable_x_axis()
+        .y_labels(6)
+        .y_label_style(("sans-serif", 12))
+        .draw()
+        .map_err(|e| e.to_string())?;
+    chart
+        .draw_series((0..100).map(|k| {
+            let v = k as f64 / 100.0;
+            Rectangle::new([(0.0, v), (1.0, v + 0.01)], share_color(v + 0.005).filled())
+        }))
+        .map_err(|e| e.to_string())?;
+    root.present().map_err(|e| e.to_string())
+}
+
+fn draw_so3(result: &FunnelResult, path: &Path, angles: &[f64]) -> Result<(), String> {
+    use plotters::prelude::*;
+    let root = BitMapBackend::new(path, (720, 480)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| e.to_string())?;
+    let amax = angles.iter().copied().fold(0.0f64, f64::max).max(1.0);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            format!(
+                "success within {}° and {} mm vs. start angle",
+                result.rotation_tolerance_deg,
+                result.translation_tolerance * 1e3
+            ),
+            ("sans-serif", 20),
+        )
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(50)
+        .build_cartesian_2d(0.0..amax * 1.05, 0.0..1.05)
+        .map_err(|e| e.to_string())?;
+    chart
+        .configure_mesh()
+        .x_desc("start rotation angle (deg)")
+        .y_desc("success rate")
+        .draw()
+        .map_err(|e| e.to_string())?;
+    let palette = [RED, BLUE, GREEN, MAGENTA, CYAN];
+    for (k, mf) in result.metrics.iter().enumerate() {
+        let color = palette[k % palette.len()];
+        let pts: Vec<(f64, f64)> = mf.rate_by_angle.clone();
+        chart
+            .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))
+            .map_err(|e| e.to_string())?
+            .label(mf.metric.to_string())
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
+        chart
+            .draw_series(pts.into_iter().map(|p| Circle::new(p, 4, color.filled())))
+            .map_err(|e| e.to_string())?;
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .position(SeriesLabelPosition::LowerLeft)
+        .draw()
+        .map_err(|e| e.to_string())?;
+    root.present().map_err(|e| e.to_string())
+}

@@ -1,0 +1,1 @@
+//! Global registration (placeholder while being written).
