@@ -434,7 +434,9 @@ pub fn run_funnel(
     opts: &FunnelOptions,
 ) -> Result<FunnelResult, Error> {
     if opts.metrics.is_empty() {
-        return Err(Error::InvalidInput("the funnel needs at least one metric".into()));
+        return Err(Error::InvalidInput(
+            "the funnel needs at least one metric".into(),
+        ));
     }
     for (name, v) in [
         ("rotation tolerance", opts.rotation_tolerance_deg),
@@ -540,7 +542,9 @@ fn summarize(
             area = Some(rate * 4.0 * max_translation * max_angle_deg);
         }
         Sweep::So3 {
-            angles_deg, starts: per, ..
+            angles_deg,
+            starts: per,
+            ..
         } => {
             for (a, chunk) in angles_deg.iter().zip(results.chunks(*per)) {
                 let ok = chunk.iter().filter(|r| r.success).count();
@@ -578,10 +582,7 @@ pub fn bunny_conf_pose(conf: &str, file: &Path, name: &str) -> Result<Isometry3<
             w.next() == Some("bmesh") && w.next() == Some(name)
         })
         .ok_or_else(|| {
-            Error::InvalidInput(format!(
-                "{}: no 'bmesh {name} ...' line",
-                file.display()
-            ))
+            Error::InvalidInput(format!("{}: no 'bmesh {name} ...' line", file.display()))
         })?;
     let v = line
         .split_whitespace()
@@ -616,9 +617,8 @@ pub fn bunny_conf_truth(
     source_name: &str,
     target_name: &str,
 ) -> Result<Isometry3<f64>, Error> {
-    let conf = std::fs::read_to_string(conf_path).map_err(|e| {
-        Error::InvalidInput(format!("cannot read {}: {e}", conf_path.display()))
-    })?;
+    let conf = std::fs::read_to_string(conf_path)
+        .map_err(|e| Error::InvalidInput(format!("cannot read {}: {e}", conf_path.display())))?;
     Ok(bunny_conf_pose(&conf, conf_path, target_name)?.inverse()
         * bunny_conf_pose(&conf, conf_path, source_name)?)
 }

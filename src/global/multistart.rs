@@ -1,0 +1,106 @@
+//! Multi-start: many rotation hypotheses spread evenly over SO(3), scored at once on the
+//! squared distance field with one batched call ([`Backend::linearize_batch`]).
+//!
+//! Each hypothesis rotates the source about its centroid and puts that centroid on the
+//! target's. Its score is the truncated point-to-point cost at a coarse maximum distance,
+//! `Σ min(e², d_max²)` (every point without a correspondence costs `d_max²`): the lower, the
+//! more of the source lies near the target surface.
+//!
+//! The rotations are a super-Fibonacci spiral (Alexa, "Super-Fibonacci Spirals: Fast,
+//! Low-Discrepancy Sampling of SO(3)", CVPR 2022): sample `i` of `n`, with `s = i + ½`,
+//! `r = √(s/n)`, `R = √(1 − s/n)`, `α = 2π s / φ`, `β = 2π s / ψ` (`φ = √2`, `ψ` the real root
+//! of `ψ⁴ = ψ + 4`) is the unit quaternion `(r sin α, r cos α, R sin β, R cos β)`.
+
+use std::sync::Arc;
+
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+
+use crate::backend::Backend;
+use crate::cpu::linearize::LinearizeParams;
+use crate::error::Error;
+use crate::field::{FieldOptions, Model};
+use crate::metric::{robust_weight_cost, Metric};
+
+/// `ψ` of the super-Fibonacci spiral: the real root of `ψ⁴ = ψ + 4` above 1.
+const PSI: f64 = 1.533_751_168_755_204_3;
+
+/// `n` rotations spread evenly over SO(3) (deterministic).
+pub fn so3_grid(n: usize) -> Vec<UnitQuaternion<f64>> {
+    let phi = std::f64::consts::SQRT_2;
+    (0..n)
+        .map(|i| {
+            let s = i as f64 + 0.5;
+            let r = (s / n as f64).sqrt();
+            let big_r = (1.0 - s / n as f64).max(0.0).sqrt();
+            let a = std::f64::consts::TAU * s / phi;
+            let b = std::f64::consts::TAU * s / PSI;
+            // nalgebra's Quaternion::new takes (w, i, j, k).
+            UnitQuaternion::from_quaternion(Quaternion::new(
+                big_r * b.cos(),
+                r * a.sin(),
+                r * a.cos(),
+                big_r * b.sin(),
+            ))
+        })
+        .collect()
+}
+
+/// One scored rotation hypothesis.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Scored {
+    /// `T_target_source` (world coordinates).
+    pub transform: Isometry3<f64>,
+    /// Truncated cost (lower is better).
+    pub score: f64,
+    /// Index of the rotation in the grid.
+    pub index: usize,
+}
+
+/// Scores `rotations` of `data` (source points relative to their centroid, which sits at
+/// `source_centroid` in world coordinates) against `model` (whose field frame sits at
+/// `target_centroid`) at maximum distance `max_distance`, and returns all of them, best first
+/// (ties by index).
+pub fn score_rotations(
+    backend: &mut dyn Backend,
+    model: Arc<Model>,
+    data: &[glam::Vec3],
+    source_centroid: nalgebra::Vector3<f64>,
+    target_centroid: nalgebra::Vector3<f64>,
+    rotations: &[UnitQuaternion<f64>],
+    max_distance: f64,
+    max_field_bytes: u64,
+) -> Result<Vec<Scored>, Error> {
+    let field = backend.build_field(
+        model,
+        &FieldOptions {
+            cell: (max_distance / 3.0) as f32,
+            band: max_distance as f32,
+            max_bytes: max_field_bytes,
+        },
+    )?;
+    backend.set_data(data)?;
+    let n = data.len() as u32;
+    let params: Vec<LinearizeParams> = rotations
+        .iter()
+        .map(|q| {
+            let pose = Isometry3::from_parts(Translation3::identity(), *q);
+            LinearizeParams::new(&pose, max_distance as f32, Metric::Point.code(), 0, 1.0, n)
+        })
+        .collect();
+    let systems = backend.linearize_batch(&field, &params)?;
+    let outlier = robust_weight_cost(0, max_distance as f32, 1.0).1 as f64;
+    let mut out: Vec<Scored> = systems
+        .iter()
+        .zip(rotations)
+        .enumerate()
+        .map(|(k, (s, q))| Scored {
+            transform: Translation3::from(target_centroid)
+                * *q
+                * Translation3::from(-source_centroid),
+            score: s.cost + (n as u64).saturating_sub(s.inliers) as f64 * outlier,
+            index: k,
+        })
+        .collect();
+    out.sort_by(|a, b| a.score.total_cmp(&b.score).then(a.index.cmp(&b.index)));
+    Ok(out)
+}

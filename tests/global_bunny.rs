@@ -1,0 +1,98 @@
+//! Global registration on the Stanford bunny pairs from uniformly random rotations and
+//! translations up to 5 cm (the source cloud itself is moved, so the searches see a new pose
+//! every time), against the `bun.conf` ground truth.
+
+use std::path::PathBuf;
+
+use d2reg::cpu::CpuBackend;
+use d2reg::funnel::bunny_conf_truth;
+use d2reg::global::{register_global, GlobalOptions};
+use d2reg::registration::prepare_target;
+use d2reg::{io, se3, Metric, PointCloud, RegistrationOptions};
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn data(rel: &str) -> PathBuf {
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data")).join(rel)
+}
+
+fn load(rel: &str) -> PointCloud {
+    io::read(&data(rel)).unwrap_or_else(|e| panic!("{e}")).cloud
+}
+
+/// A rotation uniform over SO(3) (Shoemake's subgroup algorithm) and a translation uniform in
+/// the ball of radius `r`.
+fn random_motion(rng: &mut ChaCha8Rng, r: f64) -> Isometry3<f64> {
+    let (u1, u2, u3): (f64, f64, f64) = (rng.random(), rng.random(), rng.random());
+    let tau = std::f64::consts::TAU;
+    let (a, b) = ((1.0 - u1).sqrt(), u1.sqrt());
+    let q = Quaternion::new(
+        b * (tau * u3).cos(),
+        a * (tau * u2).sin(),
+        a * (tau * u2).cos(),
+        b * (tau * u3).sin(),
+    );
+    let d = d2reg::funnel::random_unit(rng) * (r * rng.random::<f64>().cbrt());
+    Isometry3::from_parts(Translation3::from(d), UnitQuaternion::from_quaternion(q))
+}
+
+fn starts() -> usize {
+    std::env::var("D2REG_GLOBAL_STARTS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(6)
+}
+
+fn check(source: &str, seed: u64) {
+    let src = load(&format!("stanford_bunny/{source}"));
+    let mut tgt = load("stanford_bunny/bun000.ply");
+    prepare_target(&mut tgt, Metric::Plane).unwrap();
+    let truth = bunny_conf_truth(&data("stanford_bunny/bun.conf"), source, "bun000.ply").unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let n = starts();
+    let mut ok = 0;
+    for k in 0..n {
+        let m = random_motion(&mut rng, 0.05);
+        let moved = src.transformed(&m);
+        let truth_k = truth * m.inverse();
+        let mut be = CpuBackend::new(None).unwrap();
+        let opts = GlobalOptions {
+            registration: RegistrationOptions {
+                metric: Metric::Plane,
+                ..Default::default()
+            },
+            seed: k as u64,
+            ..Default::default()
+        };
+        let g = register_global(&mut be, &moved, &tgt, &opts).unwrap();
+        let (dr, dt) = se3::distance(&g.registration.transform, &truth_k);
+        let success = dr.to_degrees() < 0.5 && dt < 1e-3;
+        ok += success as usize;
+        eprintln!(
+            "{source} start {k}: motion {:.1}°, {:.1} mm -> error {:.3}° {:.3} mm, from {:?}, {} corr, {:.0} ms {:?}",
+            m.rotation.angle().to_degrees(),
+            m.translation.vector.norm() * 1e3,
+            dr.to_degrees(),
+            dt * 1e3,
+            g.initial_from,
+            g.correspondences,
+            g.timings.total,
+            g.timings
+        );
+    }
+    assert!(
+        ok as f64 >= 0.95 * n as f64,
+        "{source}: {ok} of {n} global registrations within 0.5° and 1 mm"
+    );
+}
+
+#[test]
+fn bun045_global_from_random_poses() {
+    check("bun045.ply", 45);
+}
+
+#[test]
+fn bun315_global_from_random_poses() {
+    check("bun315.ply", 315);
+}
