@@ -4,6 +4,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use d2reg::cpu::CpuBackend;
+use d2reg::global::{register_global, GlobalOptions, GlobalRegistration};
 use d2reg::io::{self, PcdEncoding};
 use d2reg::preprocess::{remove_zeros, voxel_downsample};
 use d2reg::registration::prepare_target;
@@ -44,6 +45,19 @@ pub struct RegisterArgs {
     /// Write the source, moved into the target frame, to this cloud file (.ply or .pcd).
     #[arg(long)]
     pub output: Option<PathBuf>,
+    /// Find the initial pose globally first (FPFH + RANSAC and an SO(3) multi-start; --init is
+    /// then ignored). The JSON gains a "global" object whose "initial_from" says which produced it.
+    #[arg(long)]
+    pub global: bool,
+    /// Global searches: both, fpfh or multistart.
+    #[arg(long, default_value = "both", requires = "global")]
+    pub global_method: d2reg::global::GlobalMethod,
+    /// Voxel size of the global searches (default: 1/50 of the target's diagonal).
+    #[arg(long, requires = "global")]
+    pub global_voxel: Option<f64>,
+    /// Seed of the global RANSAC.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
     /// Keep points at exactly (0, 0, 0) (LiDAR drivers mark invalid returns so; dropped by default).
     #[arg(long)]
     pub keep_zeros: bool,
@@ -104,7 +118,7 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
         ),
         None => None,
     };
-    let work = || -> Result<(Registration, PointCloud, f64, f64), Error> {
+    let work = || -> Result<(Registration, Option<GlobalRegistration>, PointCloud, f64, f64), Error> {
         eprintln!(
             "loading {} and {}",
             args.source.display(),
@@ -145,10 +159,26 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
         };
         eprintln!("registering ({} metric)", args.metric);
         let mut backend = make_backend(args.backend, args.threads)?;
+        if args.global {
+            eprintln!("global search ({:?})", args.global_method);
+            let g = register_global(
+                backend.as_mut(),
+                &source,
+                &target,
+                &GlobalOptions {
+                    method: args.global_method,
+                    voxel: args.global_voxel,
+                    seed: args.seed,
+                    registration: opts,
+                    ..Default::default()
+                },
+            )?;
+            return Ok((g.registration.clone(), Some(g), source_full, load, pre));
+        }
         let r = d2reg::register_with(backend.as_mut(), &source, &target, &opts)?;
-        Ok((r, source_full, load, pre))
+        Ok((r, None, source_full, load, pre))
     };
-    let (mut r, source_full, load, pre) = match &pool {
+    let (mut r, global, source_full, load, pre) = match &pool {
         Some(p) => p.install(work)?,
         None => work()?,
     };
@@ -169,7 +199,19 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
         }
     }
     let m = se3::to_matrix(&r.transform);
-    let doc = json!({
+    let global_doc = global.as_ref().map(|g| {
+        json!({
+            "initial_from": g.initial_from,
+            "initial": se3::to_matrix(&g.initial),
+            "winner": g.winner,
+            "candidates": g.candidates,
+            "correspondences": g.correspondences,
+            "voxel": g.voxel,
+            "downsampled": g.downsampled,
+            "timings_ms": g.timings,
+        })
+    });
+    let mut doc = json!({
         "transform": m,
         "converged": r.converged,
         "reason": r.reason,
@@ -191,6 +233,9 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
             "total": total,
         },
     });
+    if let (Some(g), Some(obj)) = (global_doc, doc.as_object_mut()) {
+        obj.insert("global".into(), g);
+    }
     let text =
         serde_json::to_string_pretty(&doc).map_err(|e| Error::InvalidInput(e.to_string()))?;
     match args.json.as_deref() {
@@ -213,6 +258,15 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
             "converged: {} ({:?}), iterations: {}, fitness: {:.4}, inlier rmse: {:.6}",
             r.converged, r.reason, r.iterations, r.fitness, r.rmse
         );
+        if let Some(g) = &global {
+            println!(
+                "global: initial pose from {:?} (candidate {} of {}), {:.1} ms",
+                g.initial_from,
+                g.winner,
+                g.candidates.len(),
+                g.timings.total
+            );
+        }
         println!(
             "condition of H: {:.3e}, weak directions: {}",
             r.degeneracy.condition,

@@ -1,0 +1,80 @@
+//! Global registration is deterministic: the same inputs and seed give bit-identical results,
+//! whatever the number of CPU threads; another seed still lands on the same pose.
+
+use d2reg::cpu::CpuBackend;
+use d2reg::global::{register_global, GlobalMethod, GlobalOptions, GlobalRegistration};
+use d2reg::preprocess::voxel_downsample;
+use d2reg::registration::prepare_target;
+use d2reg::{io, se3, Metric, PointCloud, RegistrationOptions};
+use nalgebra::{Isometry3, Vector3};
+
+fn load(n: &str) -> PointCloud {
+    let p = format!(
+        "{}/../shared/data/stanford_bunny/{n}",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    voxel_downsample(&io::read(std::path::Path::new(&p)).unwrap().cloud, 0.002).unwrap()
+}
+
+fn run(src: &PointCloud, tgt: &PointCloud, threads: usize, seed: u64) -> GlobalRegistration {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .unwrap();
+    pool.install(|| {
+        let mut be = CpuBackend::new(Some(threads)).unwrap();
+        let opts = GlobalOptions {
+            method: GlobalMethod::Both,
+            seed,
+            registration: RegistrationOptions {
+                metric: Metric::Plane,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        register_global(&mut be, src, tgt, &opts).unwrap()
+    })
+}
+
+#[test]
+fn same_seed_same_bits_on_one_and_two_threads() {
+    let m = Isometry3::new(
+        Vector3::new(0.02, -0.01, 0.03),
+        Vector3::new(0.5, 2.5, -1.0),
+    );
+    let src = load("bun045.ply").transformed(&m);
+    let mut tgt = load("bun000.ply");
+    prepare_target(&mut tgt, Metric::Plane).unwrap();
+    let a = run(&src, &tgt, 1, 5);
+    let b = run(&src, &tgt, 2, 5);
+    let bits = |g: &GlobalRegistration| {
+        let mut v: Vec<u64> = se3::to_matrix(&g.registration.transform)
+            .iter()
+            .flatten()
+            .map(|x| x.to_bits())
+            .collect();
+        for c in &g.candidates {
+            v.extend(
+                se3::to_matrix(&c.refined)
+                    .iter()
+                    .flatten()
+                    .map(|x| x.to_bits()),
+            );
+            v.push(c.fitness.to_bits());
+            v.push(c.score.to_bits());
+        }
+        v
+    };
+    assert_eq!(bits(&a), bits(&b));
+    assert_eq!(a.initial_from, b.initial_from);
+    assert_eq!(a.correspondences, b.correspondences);
+    // A different seed draws other RANSAC samples but must find the same pose.
+    let c = run(&src, &tgt, 2, 6);
+    let (dr, dt) = se3::distance(&a.registration.transform, &c.registration.transform);
+    assert!(
+        dr.to_degrees() < 0.05 && dt < 2e-4,
+        "{} {}",
+        dr.to_degrees(),
+        dt
+    );
+}

@@ -1,0 +1,177 @@
+//! The parts of the global search on their own: the SO(3) grid covers SO(3), FPFH is invariant
+//! to rigid motion, RANSAC recovers a motion from correspondences with outliers, and bad options
+//! are refused.
+
+use d2reg::cpu::CpuBackend;
+use d2reg::global::{
+    compute_fpfh, match_descriptors, prepare_features_cloud, ransac, register_global, so3_grid,
+    GlobalOptions, RansacOptions,
+};
+use d2reg::{io, se3, PointCloud};
+use nalgebra::{Isometry3, Point3, UnitQuaternion, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn bunny() -> PointCloud {
+    let p = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../shared/data/stanford_bunny/bun000.ply"
+    );
+    io::read(std::path::Path::new(p)).unwrap().cloud
+}
+
+#[test]
+fn so3_grid_covers_random_rotations_within_its_spacing() {
+    let grid = so3_grid(1024);
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let mut worst = 0.0f64;
+    for _ in 0..300 {
+        let axis = d2reg::funnel::random_unit(&mut rng);
+        let q =
+            UnitQuaternion::from_scaled_axis(axis * rng.random_range(0.0..std::f64::consts::PI));
+        let best = grid
+            .iter()
+            .map(|g| g.angle_to(&q))
+            .fold(f64::INFINITY, f64::min);
+        worst = worst.max(best);
+    }
+    // 1024 evenly spread rotations: each covers a ball of about (π² · 8 / 1024 · 3/(4π))^(1/3)
+    // ≈ 16° radius; a clumped or degenerate set leaves random rotations much farther away.
+    eprintln!("worst distance to the grid: {:.1}°", worst.to_degrees());
+    assert!(worst.to_degrees() < 25.0, "{:.1}°", worst.to_degrees());
+    // And the grid is not degenerate: no two of its first 64 coincide.
+    for i in 0..64 {
+        for j in 0..i {
+            assert!(grid[i].angle_to(&grid[j]) > 1e-3);
+        }
+    }
+}
+
+#[test]
+fn fpfh_is_invariant_to_a_rigid_motion() {
+    let cloud = prepare_features_cloud(&bunny(), 0.005).unwrap();
+    let m = Isometry3::new(Vector3::new(0.3, -0.1, 0.2), Vector3::new(1.0, 2.0, -0.5));
+    let moved = cloud.transformed(&m);
+    // Recompute normals on the moved cloud too: the orientation convention must move with it.
+    let moved = {
+        let mut c = moved.clone();
+        c.set_normals(None).unwrap();
+        let mut d = c.clone();
+        let ctr = d.centroid().unwrap().as_dvec3() + d.origin();
+        d2reg::preprocess::estimate_normals(
+            &mut d,
+            &d2reg::preprocess::NormalOptions {
+                neighborhood: d2reg::preprocess::Neighborhood::Auto,
+                orientation: d2reg::preprocess::Orientation::Viewpoint(ctr),
+            },
+        )
+        .unwrap();
+        d
+    };
+    let a = compute_fpfh(&cloud, 0.025, 100).unwrap();
+    let b = compute_fpfh(&moved, 0.025, 100).unwrap();
+    let mut diffs: Vec<f32> = a
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| x.iter().zip(y).map(|(u, v)| (u - v).abs()).sum())
+        .collect();
+    diffs.sort_by(f32::total_cmp);
+    let (median, max) = (diffs[diffs.len() / 2], diffs[diffs.len() - 1]);
+    eprintln!("L1 differences of 300-sum descriptors: median {median}, max {max}");
+    // Each descriptor sums to 300. f32 rounding of the moved coordinates (and of the normals
+    // re-estimated from them) may move a pair feature across a bin edge, nothing more: a frame
+    // or orientation error would change most descriptors by tens.
+    assert!(median < 0.5 && max < 15.0, "median {median}, max {max}");
+    // Descriptors are informative: matching the cloud to its moved copy pairs most points
+    // with themselves.
+    let corr = match_descriptors(&a, &b, 30);
+    let right = corr.iter().filter(|(i, j)| i == j).count();
+    assert!(right * 10 >= cloud.len() * 9, "{right} of {}", cloud.len());
+}
+
+#[test]
+fn fpfh_needs_normals_and_a_positive_radius() {
+    let c = bunny();
+    assert!(compute_fpfh(&c, 0.01, 50)
+        .unwrap_err()
+        .to_string()
+        .contains("normals"));
+    let d = prepare_features_cloud(&c, 0.01).unwrap();
+    assert!(compute_fpfh(&d, -1.0, 50)
+        .unwrap_err()
+        .to_string()
+        .contains("radius"));
+}
+
+#[test]
+fn ransac_recovers_a_motion_from_mostly_wrong_correspondences() {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let truth = Isometry3::new(Vector3::new(0.5, -0.2, 0.1), Vector3::new(2.0, -1.0, 0.3));
+    let src: Vec<Point3<f64>> = (0..400)
+        .map(|_| Point3::new(rng.random(), rng.random(), rng.random()))
+        .collect();
+    let tgt: Vec<Point3<f64>> = src.iter().map(|p| truth * p).collect();
+    // 30% right, 70% random pairs.
+    let corr: Vec<(u32, u32)> = (0..400u32)
+        .map(|i| {
+            if rng.random::<f64>() < 0.3 {
+                (i, i)
+            } else {
+                (i, rng.random_range(0..400))
+            }
+        })
+        .collect();
+    let opts = RansacOptions {
+        iterations: 5000,
+        inlier_distance: 0.01,
+        edge_similarity: 0.9,
+        min_edge: 0.05,
+        seed: 1,
+        keep: 3,
+    };
+    let hyps = ransac(&src, &tgt, &corr, &opts);
+    let (dr, dt) = se3::distance(&hyps[0].transform, &truth);
+    assert!(dr < 1e-9 && dt < 1e-9, "{dr} {dt}");
+    let right = corr.iter().filter(|(i, j)| i == j).count();
+    assert_eq!(hyps[0].inliers, right);
+    // Same seed, same answer; fewer than 3 correspondences, no answer.
+    assert_eq!(ransac(&src, &tgt, &corr, &opts), hyps);
+    assert!(ransac(&src, &tgt, &corr[..2], &opts).is_empty());
+}
+
+#[test]
+fn global_options_are_checked() {
+    let c = bunny();
+    let mut be = CpuBackend::new(None).unwrap();
+    for (opts, what) in [
+        (
+            GlobalOptions {
+                voxel: Some(-1.0),
+                ..Default::default()
+            },
+            "voxel",
+        ),
+        (
+            GlobalOptions {
+                candidates: 0,
+                ..Default::default()
+            },
+            "candidate",
+        ),
+        (
+            GlobalOptions {
+                feature_radius_voxels: f64::NAN,
+                ..Default::default()
+            },
+            "feature radius",
+        ),
+    ] {
+        let e = register_global(&mut be, &c, &c, &opts)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(what), "{e}");
+    }
+    let two = PointCloud::new(Default::default(), vec![glam::Vec3::ZERO, glam::Vec3::X]).unwrap();
+    let e = register_global(&mut be, &two, &c, &GlobalOptions::default()).unwrap_err();
+    assert!(e.to_string().contains("source"), "{e}");
+}
