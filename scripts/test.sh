@@ -24,6 +24,21 @@ if ! have_vulkan_icd; then
   fi
 fi
 
+# The funnel PNG test draws text with a TrueType font found at run time (d2reg ships none).
+if [ ! -e /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] && [ -z "${D2REG_FONT:-}" ]; then
+  if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
+    echo "== installing fonts-dejavu-core for the funnel PNG test"
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq fonts-dejavu-core >/dev/null
+  elif command -v sudo >/dev/null 2>&1; then
+    echo "== installing fonts-dejavu-core for the funnel PNG test (sudo)"
+    sudo apt-get update -qq
+    sudo DEBIAN_FRONTEND=noninteractive apt-get install -y -qq fonts-dejavu-core >/dev/null
+  else
+    echo "== no DejaVu font and no way to install one: the funnel PNG test will fail (set D2REG_FONT)"
+  fi
+fi
+
 echo "== cargo fmt --check"
 cargo fmt --all -- --check
 echo "== cargo clippy -D warnings"

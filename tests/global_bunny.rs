@@ -37,6 +37,8 @@ fn random_motion(rng: &mut ChaCha8Rng, r: f64) -> Isometry3<f64> {
     Isometry3::from_parts(Translation3::from(d), UnitQuaternion::from_quaternion(q))
 }
 
+/// Starts per pair: 6 in CI (`D2REG_GLOBAL_STARTS` sets more; the benchmark runs 50), and
+/// `D2REG_GLOBAL_METHOD` (both, fpfh, multistart) picks the searches.
 fn starts() -> usize {
     std::env::var("D2REG_GLOBAL_STARTS")
         .ok()
@@ -57,7 +59,12 @@ fn check(source: &str, seed: u64) {
         let moved = src.transformed(&m);
         let truth_k = truth * m.inverse();
         let mut be = CpuBackend::new(None).unwrap();
+        let method = std::env::var("D2REG_GLOBAL_METHOD")
+            .ok()
+            .map(|m| m.parse().unwrap())
+            .unwrap_or_default();
         let opts = GlobalOptions {
+            method,
             registration: RegistrationOptions {
                 metric: Metric::Plane,
                 ..Default::default()
