@@ -1,11 +1,87 @@
-//! The GPU backend on wgpu. (Being written.)
+//! The GPU backend on wgpu.
+//!
+//! Layout of this module:
+//! - [`context`]: [`GpuContext`], the device and queue d2reg works on (borrowed from a host
+//!   application with [`GpuContext::from_device`], or created with
+//!   [`GpuContext::new_headless`]), the adapter report and the cache of compiled pipelines.
+//! - [`buffers`]: upload, zeroed storage, read-back and chunking helpers. Every allocation runs
+//!   inside an out-of-memory error scope, so a failed allocation is a [`GpuError`], not a panic.
+//! - [`shaders`]: the WGSL sources in `shaders/` and how they are put together into modules.
+//! - [`reduce`]: column sums of a row-major `f32` matrix (`shaders/reduce.wgsl`), the
+//!   second-level reduction of per-workgroup partial sums; the host finishes the sums in `f64`.
+//!
+//! WGSL has no float atomics, so every sum is reduced in workgroup memory (or with subgroup
+//! operations where the adapter offers them) into one partial per workgroup, and the partials are
+//! added on the host in `f64`.
+
+pub mod buffers;
+pub mod context;
+pub mod reduce;
+pub mod shaders;
+#[doc(hidden)]
+pub mod testing;
+
+pub use context::{AdapterReport, GpuContext, SkippedAdapter};
+pub use reduce::column_sums;
 
 use thiserror::Error;
 
 /// GPU failures.
+///
+/// Validation errors from wgpu are caught with error scopes around pipeline creation and every
+/// dispatch, and carry the name of the shader (or operation) that caused them.
 #[derive(Debug, Error)]
 pub enum GpuError {
-    /// No usable adapter.
+    /// No usable adapter; the message lists every adapter found and why it was skipped.
     #[error("no GPU adapter: {0}")]
     NoAdapter(String),
+    /// The adapter refused to create a device.
+    #[error("requesting a device failed: {0}")]
+    RequestDevice(String),
+    /// The device lacks a limit or feature that d2reg's shaders need.
+    #[error("the GPU device is unsupported: {0}")]
+    Unsupported(String),
+    /// A buffer (or other allocation) did not fit in GPU memory.
+    #[error("out of GPU memory allocating {what} ({bytes} bytes)")]
+    OutOfMemory {
+        /// What was being allocated.
+        what: String,
+        /// How many bytes were asked for.
+        bytes: u64,
+    },
+    /// The device was lost (driver reset, device destroyed, ...).
+    #[error("GPU device lost: {0}")]
+    DeviceLost(String),
+    /// wgpu reported a validation error; `shader` names the shader or operation.
+    #[error("GPU validation error in {shader}: {message}")]
+    Validation {
+        /// The shader (or operation) whose pipeline creation or dispatch failed.
+        shader: String,
+        /// wgpu's description of the error.
+        message: String,
+    },
+    /// wgpu reported an internal error (driver or system limit).
+    #[error("GPU internal error in {what}: {message}")]
+    Internal {
+        /// The operation that failed.
+        what: String,
+        /// wgpu's description of the error.
+        message: String,
+    },
+    /// Mapping a buffer for read-back, or waiting for the device, failed.
+    #[error("GPU buffer mapping failed: {0}")]
+    Map(String),
+    /// A buffer would exceed the device's limits.
+    #[error("{what} needs {bytes} bytes, more than the device's limit of {limit} bytes")]
+    TooLarge {
+        /// What the buffer holds.
+        what: String,
+        /// Bytes needed.
+        bytes: u64,
+        /// The limit in force (`max_storage_buffer_binding_size` or `max_buffer_size`).
+        limit: u64,
+    },
+    /// An argument is unusable (empty input, mismatched lengths, ...).
+    #[error("invalid GPU input: {0}")]
+    InvalidInput(String),
 }

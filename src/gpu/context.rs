@@ -1,0 +1,604 @@
+//! [`GpuContext`]: the device and queue d2reg runs on, and the pipelines compiled for it.
+//!
+//! Two ways in:
+//! - [`GpuContext::from_device`] for an application that already renders with wgpu: d2reg works
+//!   on the host's device and queue and creates no instance or adapter of its own.
+//! - [`GpuContext::new_headless`]: d2reg creates an instance on Vulkan, Metal or DX12 (never GL:
+//!   wgpu's GL fallback on llvmpipe takes 11-69 s for its first compute dispatch), enumerates the
+//!   adapters and picks a discrete GPU, then an integrated one, then a virtual one, then a CPU
+//!   adapter (lavapipe); [`GpuContext::adapter_report`] says which one and why the others were
+//!   skipped.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use serde::Serialize;
+
+use super::shaders::ShaderModuleId;
+use super::GpuError;
+
+/// The smallest `max_compute_invocations_per_workgroup` d2reg's shaders need (they use 256
+/// invocations per workgroup).
+pub const REQUIRED_INVOCATIONS: u32 = 256;
+
+/// An adapter that [`GpuContext::new_headless`] did not use, and why.
+#[derive(Clone, Debug, Serialize, PartialEq, Eq)]
+pub struct SkippedAdapter {
+    /// The adapter's name.
+    pub name: String,
+    /// The wgpu backend it was found on (`Vulkan`, `Metal`, `Dx12`).
+    pub backend: String,
+    /// Why it was not used.
+    pub reason: String,
+}
+
+/// Which adapter a [`GpuContext`] runs on. Serializable, so the CLI and
+/// registration results can report it.
+#[derive(Clone, Debug, Serialize, PartialEq, Eq)]
+pub struct AdapterReport {
+    /// Adapter name (`llvmpipe (LLVM 15.0.6, 256 bits)` for lavapipe).
+    pub name: String,
+    /// Driver name, if the backend reports one.
+    pub driver: String,
+    /// Driver version and details, if the backend reports them.
+    pub driver_info: String,
+    /// The wgpu backend (`Vulkan`, `Metal`, `Dx12`).
+    pub backend: String,
+    /// Device type: `DiscreteGpu`, `IntegratedGpu`, `VirtualGpu`, `Cpu` or `Other`.
+    pub device_type: String,
+    /// Whether subgroup operations are enabled on the device (faster reductions).
+    pub subgroups: bool,
+    /// True when the context wraps a host application's device
+    /// ([`GpuContext::from_device`]).
+    pub host_device: bool,
+    /// Adapters found but not used, with the reason (empty for a host device).
+    pub skipped: Vec<SkippedAdapter>,
+}
+
+struct Inner {
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    info: Option<wgpu::AdapterInfo>,
+    limits: wgpu::Limits,
+    features: wgpu::Features,
+    skipped: Vec<SkippedAdapter>,
+    host_device: bool,
+    /// Set by the device-lost callback (headless contexts only: a host's device keeps the host's
+    /// callback).
+    lost: Arc<Mutex<Option<String>>>,
+    /// Compiled pipelines by (module, entry point). Shader modules compile once per context.
+    pipelines: Mutex<PipelineCache>,
+}
+
+type PipelineCache = HashMap<(ShaderModuleId, &'static str), wgpu::ComputePipeline>;
+
+/// The device and queue d2reg runs on, and the pipelines compiled for them.
+///
+/// Cheap to clone (an `Arc` inside) and `Send + Sync`: several threads may run d2reg work on one
+/// context at the same time. Error scopes are per thread in wgpu, so each thread's errors are
+/// reported to that thread.
+#[derive(Clone)]
+pub struct GpuContext {
+    inner: Arc<Inner>,
+}
+
+impl std::fmt::Debug for GpuContext {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GpuContext")
+            .field("adapter", &self.adapter_report())
+            .finish_non_exhaustive()
+    }
+}
+
+// A context is shared across threads; a change in wgpu that broke this would be caught here.
+const _: () = {
+    const fn assert_send_sync<T: Send + Sync>() {}
+    assert_send_sync::<GpuContext>();
+};
+
+fn backend_name(b: wgpu::Backend) -> String {
+    format!("{b:?}")
+}
+
+/// Preference order of device types: lower is better.
+fn device_rank(t: wgpu::DeviceType) -> u8 {
+    match t {
+        wgpu::DeviceType::DiscreteGpu => 0,
+        wgpu::DeviceType::IntegratedGpu => 1,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Other => 3,
+        wgpu::DeviceType::Cpu => 4,
+    }
+}
+
+/// The limit and feature checks shared by both constructors; `None` when the device is usable.
+fn unsupported_reason(limits: &wgpu::Limits) -> Option<String> {
+    if limits.max_compute_invocations_per_workgroup < REQUIRED_INVOCATIONS
+        || limits.max_compute_workgroup_size_x < REQUIRED_INVOCATIONS
+    {
+        return Some(format!(
+            "max_compute_invocations_per_workgroup = {}, max_compute_workgroup_size_x = {}; \
+             d2reg needs {REQUIRED_INVOCATIONS}",
+            limits.max_compute_invocations_per_workgroup, limits.max_compute_workgroup_size_x
+        ));
+    }
+    if limits.max_storage_buffers_per_shader_stage < 6 {
+        return Some(format!(
+            "max_storage_buffers_per_shader_stage = {}; d2reg needs 6",
+            limits.max_storage_buffers_per_shader_stage
+        ));
+    }
+    None
+}
+
+impl GpuContext {
+    /// Wraps a device and queue the host application already has.
+    ///
+    /// Creates no instance, adapter or device: d2reg's buffers and pipelines live on `device`,
+    /// its work is submitted to `queue`. The device's own limits and features are used (enable
+    /// [`wgpu::Features::SUBGROUP`] on it for faster reductions). The host's uncaptured-error
+    /// handler and device-lost callback are left alone; d2reg catches its own errors with error
+    /// scopes.
+    ///
+    /// # Arguments
+    /// - `info`: the adapter's info, if the host has it; it only feeds [`Self::adapter_report`].
+    ///
+    /// # Errors
+    /// [`GpuError::Unsupported`] when the device allows fewer than 256 invocations per workgroup
+    /// or fewer than 6 storage buffers per shader stage.
+    pub fn from_device(
+        device: &wgpu::Device,
+        queue: &wgpu::Queue,
+        info: Option<wgpu::AdapterInfo>,
+    ) -> Result<Self, GpuError> {
+        let limits = device.limits();
+        if let Some(reason) = unsupported_reason(&limits) {
+            return Err(GpuError::Unsupported(reason));
+        }
+        Ok(Self {
+            inner: Arc::new(Inner {
+                device: device.clone(),
+                queue: queue.clone(),
+                info,
+                features: device.features(),
+                limits,
+                skipped: Vec::new(),
+                host_device: true,
+                lost: Arc::new(Mutex::new(None)),
+                pipelines: Mutex::new(HashMap::new()),
+            }),
+        })
+    }
+
+    /// Creates its own instance (Vulkan, Metal, DX12; never GL), picks an adapter and creates a
+    /// device on it.
+    ///
+    /// Preference: discrete GPU, integrated GPU, virtual GPU, other, CPU (lavapipe). If the
+    /// environment variable `D2REG_ADAPTER` is set, only adapters whose name contains it
+    /// (case-insensitive) are considered. The device gets the adapter's own limits (wgpu's
+    /// defaults allow only 16 KiB of workgroup memory) and [`wgpu::Features::SUBGROUP`] when
+    /// offered.
+    ///
+    /// # Errors
+    /// [`GpuError::NoAdapter`] listing every adapter found and why it was skipped (or saying
+    /// that none was found, which usually means no Vulkan driver is installed: on Debian,
+    /// `apt-get install mesa-vulkan-drivers` gives lavapipe); [`GpuError::RequestDevice`] when
+    /// every usable adapter refused to create a device.
+    pub fn new_headless() -> Result<Self, GpuError> {
+        pollster::block_on(Self::new_headless_async())
+    }
+
+    async fn new_headless_async() -> Result<Self, GpuError> {
+        let backends = wgpu::Backends::VULKAN | wgpu::Backends::METAL | wgpu::Backends::DX12;
+        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor {
+            backends,
+            ..wgpu::InstanceDescriptor::new_without_display_handle()
+        });
+        let name_filter = std::env::var("D2REG_ADAPTER")
+            .ok()
+            .filter(|s| !s.is_empty())
+            .map(|s| s.to_lowercase());
+
+        let mut skipped = Vec::new();
+        let mut candidates = Vec::new();
+        for adapter in instance.enumerate_adapters(backends).await {
+            let info = adapter.get_info();
+            let skip = |reason: String| SkippedAdapter {
+                name: info.name.clone(),
+                backend: backend_name(info.backend),
+                reason,
+            };
+            if info.backend == wgpu::Backend::Gl {
+                // Not enabled above; kept as a guard should the backend set ever change.
+                skipped.push(skip(
+                    "GL backend is never used (first dispatch takes 11-69 s)".into(),
+                ));
+                continue;
+            }
+            if let Some(filter) = &name_filter {
+                if !info.name.to_lowercase().contains(filter) {
+                    skipped.push(skip(format!(
+                        "name does not contain D2REG_ADAPTER={filter:?}"
+                    )));
+                    continue;
+                }
+            }
+            let downlevel = adapter.get_downlevel_capabilities();
+            if !downlevel
+                .flags
+                .contains(wgpu::DownlevelFlags::COMPUTE_SHADERS)
+            {
+                skipped.push(skip("no compute shaders".into()));
+                continue;
+            }
+            if let Some(reason) = unsupported_reason(&adapter.limits()) {
+                skipped.push(skip(reason));
+                continue;
+            }
+            candidates.push((adapter, info));
+        }
+        // Stable sort: among equal ranks the enumeration order (the driver's) decides.
+        candidates.sort_by_key(|(_, info)| device_rank(info.device_type));
+
+        let mut failures = Vec::new();
+        let mut chosen = None;
+        for (adapter, info) in candidates {
+            if chosen.is_some() {
+                skipped.push(SkippedAdapter {
+                    name: info.name.clone(),
+                    backend: backend_name(info.backend),
+                    reason: format!(
+                        "{:?} ranks below the chosen adapter's type",
+                        info.device_type
+                    ),
+                });
+                continue;
+            }
+            let wanted = wgpu::Features::SUBGROUP;
+            let desc = wgpu::DeviceDescriptor {
+                label: Some("d2reg"),
+                required_features: adapter.features() & wanted,
+                required_limits: adapter.limits(),
+                ..Default::default()
+            };
+            match adapter.request_device(&desc).await {
+                Ok((device, queue)) => chosen = Some((device, queue, info)),
+                Err(e) => {
+                    let msg = format!("{} ({:?}): {e}", info.name, info.backend);
+                    skipped.push(SkippedAdapter {
+                        name: info.name.clone(),
+                        backend: backend_name(info.backend),
+                        reason: format!("request_device failed: {e}"),
+                    });
+                    failures.push(msg);
+                }
+            }
+        }
+
+        let Some((device, queue, info)) = chosen else {
+            if !failures.is_empty() {
+                return Err(GpuError::RequestDevice(failures.join("; ")));
+            }
+            let listing = if skipped.is_empty() {
+                "no Vulkan, Metal or DX12 adapter found (is a Vulkan driver installed? \
+                 on Debian: apt-get install mesa-vulkan-drivers)"
+                    .to_string()
+            } else {
+                skipped
+                    .iter()
+                    .map(|s| format!("{} ({}): {}", s.name, s.backend, s.reason))
+                    .collect::<Vec<_>>()
+                    .join("; ")
+            };
+            return Err(GpuError::NoAdapter(listing));
+        };
+
+        let lost = Arc::new(Mutex::new(None));
+        {
+            let lost = Arc::clone(&lost);
+            device.set_device_lost_callback(move |reason, message| {
+                log::error!("GPU device lost ({reason:?}): {message}");
+                if let Ok(mut slot) = lost.lock() {
+                    *slot = Some(format!("{reason:?}: {message}"));
+                }
+            });
+        }
+        // wgpu's default handler panics; d2reg catches its errors in scopes, so anything that
+        // reaches here escaped a scope and is logged instead.
+        device.on_uncaptured_error(Arc::new(|e: wgpu::Error| {
+            log::error!("uncaptured wgpu error: {e}");
+        }));
+        log::info!(
+            "d2reg GPU: {} ({:?}, {:?}, driver {} {})",
+            info.name,
+            info.backend,
+            info.device_type,
+            info.driver,
+            info.driver_info
+        );
+        Ok(Self {
+            inner: Arc::new(Inner {
+                limits: device.limits(),
+                features: device.features(),
+                device,
+                queue,
+                info: Some(info),
+                skipped,
+                host_device: false,
+                lost,
+                pipelines: Mutex::new(HashMap::new()),
+            }),
+        })
+    }
+
+    /// The wgpu device.
+    pub fn device(&self) -> &wgpu::Device {
+        &self.inner.device
+    }
+
+    /// The wgpu queue.
+    pub fn queue(&self) -> &wgpu::Queue {
+        &self.inner.queue
+    }
+
+    /// The device's limits.
+    pub fn limits(&self) -> &wgpu::Limits {
+        &self.inner.limits
+    }
+
+    /// The device's enabled features.
+    pub fn features(&self) -> wgpu::Features {
+        self.inner.features
+    }
+
+    /// The adapter's info, when known (always for [`Self::new_headless`]; for
+    /// [`Self::from_device`] when the host passed it).
+    pub fn adapter_info(&self) -> Option<&wgpu::AdapterInfo> {
+        self.inner.info.as_ref()
+    }
+
+    /// Whether subgroup operations are enabled (the linearize and reduce shaders then use
+    /// `subgroupAdd` instead of a workgroup-memory tree).
+    pub fn has_subgroups(&self) -> bool {
+        self.inner.features.contains(wgpu::Features::SUBGROUP)
+    }
+
+    /// Which adapter this context runs on, and which were skipped and why.
+    pub fn adapter_report(&self) -> AdapterReport {
+        let (name, driver, driver_info, backend, device_type) = match &self.inner.info {
+            Some(i) => (
+                i.name.clone(),
+                i.driver.clone(),
+                i.driver_info.clone(),
+                backend_name(i.backend),
+                format!("{:?}", i.device_type),
+            ),
+            None => (
+                "host device (adapter info not given)".into(),
+                String::new(),
+                String::new(),
+                "unknown".into(),
+                "unknown".into(),
+            ),
+        };
+        AdapterReport {
+            name,
+            driver,
+            driver_info,
+            backend,
+            device_type,
+            subgroups: self.has_subgroups(),
+            host_device: self.inner.host_device,
+            skipped: self.inner.skipped.clone(),
+        }
+    }
+
+    /// `Err(DeviceLost)` once the device-lost callback has fired (headless contexts).
+    pub(crate) fn check_lost(&self) -> Result<(), GpuError> {
+        match self.inner.lost.lock() {
+            Ok(slot) => match &*slot {
+                Some(msg) => Err(GpuError::DeviceLost(msg.clone())),
+                None => Ok(()),
+            },
+            Err(_) => Err(GpuError::DeviceLost("device-lost state poisoned".into())),
+        }
+    }
+
+    /// Runs `f` inside validation, out-of-memory and internal error scopes and turns what they
+    /// catch into a [`GpuError`] naming `what` (a shader or operation). `bytes` is reported with
+    /// out-of-memory errors.
+    pub(crate) fn scoped<T>(
+        &self,
+        what: &str,
+        bytes: u64,
+        f: impl FnOnce() -> T,
+    ) -> Result<T, GpuError> {
+        self.check_lost()?;
+        let device = &self.inner.device;
+        // Scopes are a per-thread stack: pushed and popped in reverse order on this thread.
+        let internal = device.push_error_scope(wgpu::ErrorFilter::Internal);
+        let oom = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let validation = device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let value = f();
+        let errors = pollster::block_on(async {
+            [
+                validation.pop().await,
+                oom.pop().await,
+                internal.pop().await,
+            ]
+        });
+        if let Some(e) = errors.into_iter().flatten().next() {
+            self.check_lost()?;
+            return Err(match e {
+                wgpu::Error::OutOfMemory { .. } => GpuError::OutOfMemory {
+                    what: what.to_string(),
+                    bytes,
+                },
+                wgpu::Error::Validation { description, .. } => GpuError::Validation {
+                    shader: what.to_string(),
+                    message: description,
+                },
+                wgpu::Error::Internal { description, .. } => GpuError::Internal {
+                    what: what.to_string(),
+                    message: description,
+                },
+            });
+        }
+        Ok(value)
+    }
+
+    /// The compute pipeline for `entry` in shader module `id`, compiled on first use and cached.
+    ///
+    /// The layout is derived from the shader (bind group 0 holds all bindings).
+    ///
+    /// # Errors
+    /// [`GpuError::Validation`] naming the shader when it does not compile on this device, and
+    /// [`GpuError::Unsupported`] when it needs subgroups and the device has none.
+    pub(crate) fn pipeline(
+        &self,
+        id: ShaderModuleId,
+        entry: &'static str,
+    ) -> Result<wgpu::ComputePipeline, GpuError> {
+        let key = (id, entry);
+        if let Some(p) = self.lock_pipelines()?.get(&key) {
+            return Ok(p.clone());
+        }
+        if id.needs_subgroups() && !self.has_subgroups() {
+            return Err(GpuError::Unsupported(format!(
+                "shader {} needs wgpu::Features::SUBGROUP, which the device lacks",
+                id.name()
+            )));
+        }
+        let source = id.source();
+        let label = format!("{}::{entry}", id.name());
+        // Compiled outside the lock: two threads may both compile a missing pipeline once; the
+        // second insert wins and both are equivalent.
+        let pipeline = self.scoped(&label, 0, || {
+            let module = self
+                .inner
+                .device
+                .create_shader_module(wgpu::ShaderModuleDescriptor {
+                    label: Some(id.name()),
+                    source: wgpu::ShaderSource::Wgsl(source.into()),
+                });
+            self.inner
+                .device
+                .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                    label: Some(&label),
+                    layout: None,
+                    module: &module,
+                    entry_point: Some(entry),
+                    compilation_options: Default::default(),
+                    cache: None,
+                })
+        })?;
+        self.lock_pipelines()?.insert(key, pipeline.clone());
+        Ok(pipeline)
+    }
+
+    fn lock_pipelines(&self) -> Result<std::sync::MutexGuard<'_, PipelineCache>, GpuError> {
+        self.inner.pipelines.lock().map_err(|_| GpuError::Internal {
+            what: "pipeline cache".into(),
+            message: "a thread panicked while holding the cache lock".into(),
+        })
+    }
+
+    /// Submits `encoder`'s commands and blocks until the GPU has finished them.
+    pub(crate) fn submit_and_wait(
+        &self,
+        what: &str,
+        encoder: wgpu::CommandEncoder,
+    ) -> Result<(), GpuError> {
+        let index = self.scoped(what, 0, || self.inner.queue.submit([encoder.finish()]))?;
+        self.wait_for(what, index)
+    }
+
+    /// Blocks until submission `index` has finished.
+    pub(crate) fn wait_for(
+        &self,
+        what: &str,
+        index: wgpu::SubmissionIndex,
+    ) -> Result<(), GpuError> {
+        self.inner
+            .device
+            .poll(wgpu::PollType::Wait {
+                submission_index: Some(index),
+                timeout: None,
+            })
+            .map_err(|e| {
+                self.check_lost()
+                    .err()
+                    .unwrap_or_else(|| GpuError::Map(format!("waiting for {what}: {e}")))
+            })?;
+        self.check_lost()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ctx() -> Option<GpuContext> {
+        match crate::gpu::testing::shared_context() {
+            Ok(c) => Some(c),
+            Err(reason) => {
+                assert!(
+                    !crate::gpu::testing::gpu_required(),
+                    "a GPU is required but: {reason}"
+                );
+                log::warn!("SKIPPED: no GPU adapter: {reason}");
+                None
+            }
+        }
+    }
+
+    #[test]
+    fn a_validation_error_is_a_value_naming_the_shader() {
+        let Some(ctx) = ctx() else { return };
+        let r = ctx.scoped("broken_test_shader", 0, || {
+            ctx.device()
+                .create_shader_module(wgpu::ShaderModuleDescriptor {
+                    label: Some("broken"),
+                    source: wgpu::ShaderSource::Wgsl(
+                        "@compute @workgroup_size(1) fn main() { let x: f32 = 1u; }".into(),
+                    ),
+                })
+        });
+        match r {
+            Err(GpuError::Validation { shader, message }) => {
+                assert_eq!(shader, "broken_test_shader");
+                assert!(!message.is_empty());
+            }
+            other => panic!("expected a validation error, got {other:?}"),
+        }
+        // The scope stack is balanced afterwards: a valid operation succeeds.
+        assert!(ctx
+            .scoped("ok", 0, || ctx.device().limits().max_buffer_size)
+            .is_ok());
+    }
+
+    #[test]
+    fn a_dispatch_error_is_caught_at_submit() {
+        let Some(ctx) = ctx() else { return };
+        // Dispatching more workgroups than the device allows is a validation error of the pass.
+        let pipeline = ctx
+            .pipeline(ShaderModuleId::Reduce, "column_sums")
+            .expect("reduce compiles");
+        let mut encoder = ctx
+            .device()
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+        {
+            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor::default());
+            pass.set_pipeline(&pipeline);
+            // No bind group set: invalid.
+            pass.dispatch_workgroups(1, 1, 1);
+        }
+        let e = ctx
+            .submit_and_wait("reduce (no bind group)", encoder)
+            .unwrap_err();
+        assert!(
+            matches!(e, GpuError::Validation { ref shader, .. } if shader == "reduce (no bind group)"),
+            "{e}"
+        );
+    }
+}

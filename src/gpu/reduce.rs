@@ -1,0 +1,154 @@
+//! Column sums of a row-major `f32` matrix on the GPU (`shaders/reduce.wgsl`), the second-level
+//! reduction of per-workgroup partial sums. The GPU sums groups of rows in `f32`; the host adds
+//! the groups' results in `f64`.
+
+use super::buffers::{chunk_ranges, read_back, upload_storage, upload_uniform, zeroed};
+use super::shaders::ShaderModuleId;
+use super::{GpuContext, GpuError};
+
+/// Uniform parameters of `shaders/reduce.wgsl` (`ReduceParams` there; a test checks the layout).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct ReduceParams {
+    /// Rows in the input.
+    pub rows: u32,
+    /// Floats per row.
+    pub width: u32,
+    /// Rows summed by one workgroup.
+    pub rows_per_group: u32,
+    /// Padding to 16 bytes (uniform buffers).
+    pub _pad: u32,
+}
+
+/// Rows one workgroup sums at least (a few per invocation, so the tree's cost is amortised).
+const MIN_ROWS_PER_GROUP: u32 = 2048;
+
+/// CPU twin of [`column_sums`]: the `width` column sums of `data` (row-major), in `f64`.
+///
+/// # Errors
+/// [`GpuError::InvalidInput`] when `width` is 0 or does not divide `data.len()`.
+pub fn column_sums_cpu(data: &[f32], width: usize) -> Result<Vec<f64>, GpuError> {
+    check_shape(data.len(), width)?;
+    let mut out = vec![0.0f64; width];
+    for row in data.chunks_exact(width) {
+        for (o, &v) in out.iter_mut().zip(row) {
+            *o += f64::from(v);
+        }
+    }
+    Ok(out)
+}
+
+fn check_shape(len: usize, width: usize) -> Result<(), GpuError> {
+    if width == 0 || len % width != 0 {
+        return Err(GpuError::InvalidInput(format!(
+            "column_sums: {len} floats are not whole rows of width {width}"
+        )));
+    }
+    if width > u32::MAX as usize || len / width > u32::MAX as usize {
+        return Err(GpuError::InvalidInput(format!(
+            "column_sums: {} rows of width {width} exceed u32 indexing",
+            len / width
+        )));
+    }
+    Ok(())
+}
+
+/// The `width` column sums of the row-major matrix `data`, computed on the GPU.
+///
+/// Data larger than one storage binding is split into chunks of whole rows. Each workgroup sums
+/// a block of rows in `f32` (a per-invocation running sum, then a tree of 256); the host adds
+/// the blocks in `f64`, so the relative error is about `1e-7 * (rows per block / 256)`.
+///
+/// # Errors
+/// [`GpuError::InvalidInput`] when `width` is 0 or does not divide `data.len()`; GPU errors
+/// (out of memory, validation, device lost) otherwise.
+pub fn column_sums(ctx: &GpuContext, data: &[f32], width: usize) -> Result<Vec<f64>, GpuError> {
+    check_shape(data.len(), width)?;
+    let mut total = vec![0.0f64; width];
+    let max = ctx.limits().max_storage_buffer_binding_size;
+    for range in chunk_ranges(data.len(), 4, width, max)? {
+        let chunk = &data[range];
+        let input = upload_storage(ctx, "reduce input", chunk, wgpu::BufferUsages::empty())?;
+        let part = column_sums_of_buffer(ctx, &input, (chunk.len() / width) as u32, width as u32)?;
+        for (t, p) in total.iter_mut().zip(part) {
+            *t += p;
+        }
+    }
+    Ok(total)
+}
+
+/// Column sums of the first `rows` rows of `width` floats in `input` (a storage buffer with
+/// `COPY_SRC`), reduced on the GPU and finished on the host in `f64`.
+pub(crate) fn column_sums_of_buffer(
+    ctx: &GpuContext,
+    input: &wgpu::Buffer,
+    rows: u32,
+    width: u32,
+) -> Result<Vec<f64>, GpuError> {
+    if rows == 0 {
+        return Ok(vec![0.0; width as usize]);
+    }
+    let max_groups = ctx.limits().max_compute_workgroups_per_dimension.max(1);
+    let rows_per_group = MIN_ROWS_PER_GROUP.max(rows.div_ceil(max_groups));
+    let groups = rows.div_ceil(rows_per_group);
+    let params = ReduceParams {
+        rows,
+        width,
+        rows_per_group,
+        _pad: 0,
+    };
+    let out_len = groups as usize * width as usize;
+    let output = zeroed(
+        ctx,
+        "reduce output",
+        out_len as u64 * 4,
+        wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
+    )?;
+    let uniform = upload_uniform(ctx, "reduce params", &params)?;
+    let pipeline = ctx.pipeline(ShaderModuleId::Reduce, "column_sums")?;
+    let name = ShaderModuleId::Reduce.name();
+    let encoder = ctx.scoped(name, 0, || {
+        let bind_group = ctx.device().create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("reduce"),
+            layout: &pipeline.get_bind_group_layout(0),
+            entries: &[
+                wgpu::BindGroupEntry {
+                    binding: 0,
+                    resource: input.as_entire_binding(),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 1,
+                    resource: output.as_entire_binding(),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 2,
+                    resource: uniform.as_entire_binding(),
+                },
+            ],
+        });
+        let mut encoder = ctx
+            .device()
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("reduce"),
+            });
+        {
+            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some("reduce"),
+                timestamp_writes: None,
+            });
+            pass.set_pipeline(&pipeline);
+            pass.set_bind_group(0, &bind_group, &[]);
+            pass.dispatch_workgroups(groups, 1, 1);
+        }
+        encoder
+    })?;
+    ctx.submit_and_wait(name, encoder)?;
+    let partials: Vec<f32> = read_back(ctx, &output, 0, out_len)?;
+    let mut total = vec![0.0f64; width as usize];
+    for row in partials.chunks_exact(width as usize) {
+        for (t, &p) in total.iter_mut().zip(row) {
+            *t += f64::from(p);
+        }
+    }
+    Ok(total)
+}
