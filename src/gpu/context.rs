@@ -122,9 +122,9 @@ fn unsupported_reason(limits: &wgpu::Limits) -> Option<String> {
             limits.max_compute_invocations_per_workgroup, limits.max_compute_workgroup_size_x
         ));
     }
-    if limits.max_storage_buffers_per_shader_stage < 6 {
+    if limits.max_storage_buffers_per_shader_stage < 7 {
         return Some(format!(
-            "max_storage_buffers_per_shader_stage = {}; d2reg needs 6",
+            "max_storage_buffers_per_shader_stage = {}; d2reg needs 7",
             limits.max_storage_buffers_per_shader_stage
         ));
     }
@@ -145,7 +145,7 @@ impl GpuContext {
     ///
     /// # Errors
     /// [`GpuError::Unsupported`] when the device allows fewer than 256 invocations per workgroup
-    /// or fewer than 6 storage buffers per shader stage.
+    /// or fewer than 7 storage buffers per shader stage.
     pub fn from_device(
         device: &wgpu::Device,
         queue: &wgpu::Queue,
@@ -329,6 +329,25 @@ impl GpuContext {
                 pipelines: Mutex::new(HashMap::new()),
             }),
         })
+    }
+
+    /// The same device with subgroup operations hidden, so the workgroup-memory reductions run
+    /// (for tests and benchmarks that compare the two reductions on one device).
+    pub fn without_subgroups(&self) -> Self {
+        let i = &self.inner;
+        Self {
+            inner: Arc::new(Inner {
+                device: i.device.clone(),
+                queue: i.queue.clone(),
+                info: i.info.clone(),
+                limits: i.limits.clone(),
+                features: i.features - wgpu::Features::SUBGROUP,
+                skipped: i.skipped.clone(),
+                host_device: i.host_device,
+                lost: Arc::clone(&i.lost),
+                pipelines: Mutex::new(HashMap::new()),
+            }),
+        }
     }
 
     /// The wgpu device.

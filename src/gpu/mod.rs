@@ -14,6 +14,7 @@
 //! operations where the adapter offers them) into one partial per workgroup, and the partials are
 //! added on the host in `f64`.
 
+pub mod backend;
 pub mod buffers;
 pub mod context;
 pub mod reduce;
@@ -21,6 +22,7 @@ pub mod shaders;
 #[doc(hidden)]
 pub mod testing;
 
+pub use backend::GpuBackend;
 pub use context::{AdapterReport, GpuContext, SkippedAdapter};
 pub use reduce::column_sums;
 

@@ -14,26 +14,54 @@ pub struct ShaderFile {
     pub source: &'static str,
 }
 
+macro_rules! shader_file {
+    ($name:literal) => {
+        ShaderFile {
+            name: $name,
+            source: include_str!(concat!("../../shaders/", $name)),
+        }
+    };
+}
+
 /// Every file in `shaders/`.
-pub const FILES: &[ShaderFile] = &[ShaderFile {
-    name: "reduce.wgsl",
-    source: include_str!("../../shaders/reduce.wgsl"),
-}];
+pub const FILES: &[ShaderFile] = &[
+    shader_file!("field.wgsl"),
+    shader_file!("metric.wgsl"),
+    shader_file!("field_build.wgsl"),
+    shader_file!("linearize.wgsl"),
+    shader_file!("linearize_reduce_subgroup.wgsl"),
+    shader_file!("linearize_reduce_tree.wgsl"),
+    shader_file!("reduce.wgsl"),
+];
 
 /// A shader module d2reg compiles: which files it concatenates and what it needs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum ShaderModuleId {
+    /// Field build, one workgroup per band brick (`field.wgsl` + `field_build.wgsl`).
+    FieldBuild,
+    /// Linearize with a subgroup reduction (needs [`wgpu::Features::SUBGROUP`]).
+    LinearizeSubgroup,
+    /// Linearize with a workgroup-memory tree reduction (any device).
+    LinearizeTree,
     /// Column sums of a row-major matrix (`reduce.wgsl`).
     Reduce,
 }
 
 impl ShaderModuleId {
     /// Every module, for validation.
-    pub const ALL: &'static [ShaderModuleId] = &[ShaderModuleId::Reduce];
+    pub const ALL: &'static [ShaderModuleId] = &[
+        ShaderModuleId::FieldBuild,
+        ShaderModuleId::LinearizeSubgroup,
+        ShaderModuleId::LinearizeTree,
+        ShaderModuleId::Reduce,
+    ];
 
     /// The module's name (used as its label and in error messages).
     pub fn name(self) -> &'static str {
         match self {
+            ShaderModuleId::FieldBuild => "field_build",
+            ShaderModuleId::LinearizeSubgroup => "linearize (subgroup reduction)",
+            ShaderModuleId::LinearizeTree => "linearize (tree reduction)",
             ShaderModuleId::Reduce => "reduce",
         }
     }
@@ -41,17 +69,27 @@ impl ShaderModuleId {
     /// The files it concatenates, in order.
     pub fn files(self) -> &'static [&'static str] {
         match self {
+            ShaderModuleId::FieldBuild => &["field.wgsl", "field_build.wgsl"],
+            ShaderModuleId::LinearizeSubgroup => &[
+                "field.wgsl",
+                "metric.wgsl",
+                "linearize.wgsl",
+                "linearize_reduce_subgroup.wgsl",
+            ],
+            ShaderModuleId::LinearizeTree => &[
+                "field.wgsl",
+                "metric.wgsl",
+                "linearize.wgsl",
+                "linearize_reduce_tree.wgsl",
+            ],
             ShaderModuleId::Reduce => &["reduce.wgsl"],
         }
     }
 
     /// Whether it uses subgroup operations (needs [`wgpu::Features::SUBGROUP`]).
     pub fn needs_subgroups(self) -> bool {
-        match self {
-            ShaderModuleId::Reduce => false,
-        }
+        matches!(self, ShaderModuleId::LinearizeSubgroup)
     }
-
     /// The module's WGSL text.
     pub fn source(self) -> String {
         let mut out = String::new();

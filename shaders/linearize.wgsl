@@ -1,0 +1,184 @@
+// The linearize stage: WGSL twin of src/cpu/linearize.rs. Needs field.wgsl and metric.wgsl
+// before it and one of linearize_reduce_subgroup.wgsl / linearize_reduce_tree.wgsl (which
+// define `workgroup_reduce`) after it.
+//
+// For every data point q: x = R q + t (field frame), look up the nearest model point f, reject
+// it beyond the maximum correspondence distance, form the metric's rows r_k = √λ_k (x − f)·a_k
+// with Jacobians J_k = √λ_k [x × a_k, a_k] (left perturbation, rotation first: src/se3.rs),
+// weight the point by the robust kernel of its residual norm, and accumulate H = Σ w JᵀJ (upper
+// triangle, row-major), b = Σ w Jᵀ r, the cost, the inlier count and Σ|x − f|² into
+// PARTIAL_LEN floats. Each workgroup reduces its invocations' partials into one row of
+// `partials`; the host adds the rows in f64.
+//
+// Batched hypotheses: workgroup_id.y selects the pose, so K poses of the same data are
+// evaluated against one field in one dispatch, with K rows of partials per workgroup column.
+//
+// Bindings follow the CPU twin's arguments: linearize_point(p, grid, top, cells, model, q, acc).
+
+const WG: u32 = 256u;
+const PARTIAL_LEN: u32 = 32u;
+
+// Rust: crate::cpu::linearize::LinearizeParams (80 bytes).
+struct LinearizeParams {
+    rows: array<vec4<f32>, 3>,
+    max_dist2: f32,
+    scale: f32,
+    metric: u32,
+    kernel: u32,
+    n_points: u32,
+    pad: array<u32, 3>,
+}
+
+// Rust: crate::gpu::backend::LinearizeDispatch (16 bytes).
+struct LinearizeDispatch {
+    // Data points each invocation visits (consecutive blocks of WG points).
+    points_per_thread: u32,
+    // Workgroups along x (per pose).
+    groups: u32,
+    // Poses along y.
+    n_poses: u32,
+    pad: u32,
+}
+
+@group(0) @binding(0) var<storage, read> params: array<LinearizeParams>;
+@group(0) @binding(1) var<uniform> grid: GridParams;
+@group(0) @binding(2) var<storage, read> top: array<u32>;
+@group(0) @binding(3) var<storage, read> cells: array<u32>;
+@group(0) @binding(4) var<storage, read> model: array<ModelPoint>;
+@group(0) @binding(5) var<storage, read> points: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read_write> partials: array<f32>;
+@group(0) @binding(7) var<uniform> dispatch: LinearizeDispatch;
+@group(0) @binding(8) var<storage, read_write> norms: array<f32>;
+
+// Transforms q by the pose rows.
+fn transform(p: LinearizeParams, q: vec3<f32>) -> vec3<f32> {
+    return vec3<f32>(
+        dot(p.rows[0].xyz, q) + p.rows[0].w,
+        dot(p.rows[1].xyz, q) + p.rows[1].w,
+        dot(p.rows[2].xyz, q) + p.rows[2].w,
+    );
+}
+
+// The nearest model point index stored for the cell containing x, or EMPTY (twin of
+// crate::field::lookup; grid, top and cells are this module's bindings).
+fn lookup(x: vec3<f32>) -> u32 {
+    let co = cell_of(grid, x);
+    if (!co.ok) {
+        return EMPTY;
+    }
+    let c = co.c;
+    let slot = top[brick_index(grid, c / BRICK)];
+    if (slot == EMPTY) {
+        return EMPTY;
+    }
+    return cells[slot * BRICK_CELLS + local_index(c)];
+}
+
+// The residual rows of one correspondence: directions a0..a2 and their √λ in s. Rows a metric
+// does not use get s = 0 (the CPU twin skips them; zero rows add exact zeros).
+struct MetricRows {
+    a0: vec3<f32>,
+    a1: vec3<f32>,
+    a2: vec3<f32>,
+    s: vec3<f32>,
+}
+
+fn metric_rows(metric: u32, m: ModelPoint, d: vec3<f32>) -> MetricRows {
+    if (metric == 0u) {
+        return MetricRows(vec3<f32>(1.0, 0.0, 0.0), vec3<f32>(0.0, 1.0, 0.0),
+                          vec3<f32>(0.0, 0.0, 1.0), vec3<f32>(1.0));
+    }
+    if (metric == 1u) {
+        return MetricRows(m.n, vec3<f32>(0.0), vec3<f32>(0.0), vec3<f32>(1.0, 0.0, 0.0));
+    }
+    let e2 = cross(m.n, m.e1);
+    let dn = dot(d, m.n);
+    return MetricRows(m.n, m.e1, e2,
+        vec3<f32>(1.0, sqrt(quadric_lambda(dn, m.k1)), sqrt(quadric_lambda(dn, m.k2))));
+}
+
+// Adds w JᵀJ (upper triangle) and w Jᵀ r of one row with Jacobian (c, a) to acc.
+fn add_row(acc: ptr<function, array<f32, PARTIAL_LEN>>, c: vec3<f32>, a: vec3<f32>, r: f32,
+           w: f32) {
+    var j = array<f32, 6>(c.x, c.y, c.z, a.x, a.y, a.z);
+    var t = 0u;
+    for (var i = 0u; i < 6u; i = i + 1u) {
+        let wi = w * j[i];
+        for (var k = i; k < 6u; k = k + 1u) {
+            (*acc)[t] = (*acc)[t] + wi * j[k];
+            t = t + 1u;
+        }
+        (*acc)[21u + i] = (*acc)[21u + i] + wi * r;
+    }
+}
+
+// Linearizes one data point and adds it to acc; false if it has no correspondence.
+fn linearize_point(p: LinearizeParams, q: vec3<f32>,
+                   acc: ptr<function, array<f32, PARTIAL_LEN>>) -> bool {
+    let x = transform(p, q);
+    let idx = lookup(x);
+    if (idx == EMPTY) {
+        return false;
+    }
+    let m = model[idx];
+    let d = x - m.p;
+    let dist2 = dot(d, d);
+    if (dist2 > p.max_dist2) {
+        return false;
+    }
+    let rows = metric_rows(p.metric, m, d);
+    let r = rows.s * vec3<f32>(dot(d, rows.a0), dot(d, rows.a1), dot(d, rows.a2));
+    let e2 = dot(r, r);
+    let wc = robust_weight_cost(p.kernel, sqrt(e2), p.scale);
+    add_row(acc, cross(x, rows.a0) * rows.s.x, rows.a0 * rows.s.x, r.x, wc.x);
+    add_row(acc, cross(x, rows.a1) * rows.s.y, rows.a1 * rows.s.y, r.y, wc.x);
+    add_row(acc, cross(x, rows.a2) * rows.s.z, rows.a2 * rows.s.z, r.z, wc.x);
+    (*acc)[27] = (*acc)[27] + wc.y;
+    (*acc)[28] = (*acc)[28] + 1.0;
+    (*acc)[29] = (*acc)[29] + dist2;
+    return true;
+}
+
+// One row of PARTIAL_LEN floats per (pose, workgroup): partials[(pose * groups + group) * 32].
+@compute @workgroup_size(256)
+fn linearize(@builtin(workgroup_id) wg: vec3<u32>,
+             @builtin(local_invocation_index) lid: u32) {
+    let pose = wg.y;
+    let p = params[pose];
+    let first = wg.x * WG * dispatch.points_per_thread;
+    var acc = array<f32, PARTIAL_LEN>();
+    for (var k = 0u; k < dispatch.points_per_thread; k = k + 1u) {
+        let i = first + k * WG + lid;
+        if (i < p.n_points) {
+            linearize_point(p, points[i].xyz, &acc);
+        }
+    }
+    workgroup_reduce(lid, &acc, (pose * dispatch.groups + wg.x) * PARTIAL_LEN);
+}
+
+// Per data point residual norm before the robust kernel, or -1 without a correspondence (twin
+// of crate::cpu::linearize::residual_norms; pose 0 of `params`).
+@compute @workgroup_size(256)
+fn residual_norms(@builtin(workgroup_id) wg: vec3<u32>,
+                  @builtin(local_invocation_index) lid: u32) {
+    let p = params[0];
+    let i = (wg.y * dispatch.groups + wg.x) * WG + lid;
+    if (i >= p.n_points) {
+        return;
+    }
+    let x = transform(p, points[i].xyz);
+    let idx = lookup(x);
+    if (idx == EMPTY) {
+        norms[i] = -1.0;
+        return;
+    }
+    let m = model[idx];
+    let d = x - m.p;
+    if (dot(d, d) > p.max_dist2) {
+        norms[i] = -1.0;
+        return;
+    }
+    let rows = metric_rows(p.metric, m, d);
+    let r = rows.s * vec3<f32>(dot(d, rows.a0), dot(d, rows.a1), dot(d, rows.a2));
+    norms[i] = sqrt(dot(r, r));
+}

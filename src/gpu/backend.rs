@@ -1,0 +1,722 @@
+//! [`GpuBackend`]: the registration stages on wgpu, implementing [`crate::backend::Backend`].
+//!
+//! Stage by stage, with the CPU twin each shader computes the same function as:
+//!
+//! | stage | shader | CPU twin |
+//! |---|---|---|
+//! | field build | `shaders/field_build.wgsl` | `crate::cpu::field_build::field_build_brick` |
+//! | linearize | `shaders/linearize.wgsl` | `crate::cpu::linearize::linearize_point` |
+//! | residual norms | `shaders/linearize.wgsl` (`residual_norms`) | `crate::cpu::linearize::residual_norms` |
+//!
+//! Data movement per registration: [`Backend::set_data`] uploads the data points once (sorted
+//! along a Morton curve, so that neighbouring invocations read neighbouring cells; the sums do not
+//! depend on the order beyond rounding, and per-point outputs are put back in the caller's
+//! order). Each field is uploaded (or built) once and cached by its id. Per iteration only the
+//! pose goes up (80 bytes per pose) and only one row of 32 partial sums per workgroup comes
+//! back; the host adds them in `f64`.
+
+use std::sync::Arc;
+
+use glam::Vec3;
+
+use super::buffers::{map_and_copy, upload_storage, upload_uniform, zeroed};
+use super::reduce::column_sums_of_buffer;
+use super::shaders::ShaderModuleId;
+use super::{GpuContext, GpuError};
+use crate::backend::{Backend, BackendReport};
+use crate::cpu::field_build::{bin_points, field_bytes};
+use crate::cpu::linearize::{LinearSystem, LinearizeParams, PARTIAL_LEN};
+use crate::error::Error;
+use crate::field::{
+    next_field_id, FieldOptions, GridParams, Model, SquaredDistanceField, BRICK_CELLS, EMPTY,
+};
+
+/// Invocations per workgroup of every d2reg shader.
+const WG: u32 = 256;
+/// More workgroups than this per pose are first reduced on the GPU (`shaders/reduce.wgsl`)
+/// before coming back.
+const GPU_REDUCE_ABOVE: u32 = 4096;
+/// Fields kept on the device (a registration uses one per stage of its schedule).
+const FIELD_CACHE: usize = 6;
+
+/// Per-dispatch constants of `linearize.wgsl` (WGSL `LinearizeDispatch`).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct LinearizeDispatch {
+    /// Data points each invocation visits.
+    pub points_per_thread: u32,
+    /// Workgroups along x (per pose).
+    pub groups: u32,
+    /// Poses along y.
+    pub n_poses: u32,
+    /// Padding to 16 bytes.
+    pub pad: u32,
+}
+
+/// Per-dispatch constants of `field_build.wgsl` (WGSL `FieldBuildDispatch`).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct FieldBuildDispatch {
+    /// Band bricks to fill.
+    pub n_bricks: u32,
+    /// Workgroups along x; the brick slot is `wg.y * groups + wg.x`.
+    pub groups: u32,
+    /// Padding.
+    pub pad0: u32,
+    /// Padding.
+    pub pad1: u32,
+}
+
+/// A field's device copy.
+struct DeviceField {
+    id: u64,
+    grid: wgpu::Buffer,
+    top: wgpu::Buffer,
+    cells: wgpu::Buffer,
+    model: wgpu::Buffer,
+}
+
+/// The data points on the device, in chunks that each fit one storage binding.
+struct DeviceData {
+    chunks: Vec<(wgpu::Buffer, u32)>,
+    /// `order[i]` is the caller's index of the i-th uploaded point.
+    order: Vec<u32>,
+}
+
+/// Buffers reused across iterations for one (field, chunk, number of poses).
+struct Scratch {
+    field_id: u64,
+    n_poses: u32,
+    chunks: Vec<ChunkScratch>,
+}
+
+struct ChunkScratch {
+    params: wgpu::Buffer,
+    partials: wgpu::Buffer,
+    staging: wgpu::Buffer,
+    bind_group: wgpu::BindGroup,
+    dispatch: LinearizeDispatch,
+    n_points: u32,
+}
+
+/// The registration stages on a GPU through wgpu (see the module docs).
+pub struct GpuBackend {
+    ctx: GpuContext,
+    data: Option<DeviceData>,
+    fields: Vec<DeviceField>,
+    scratch: Option<Scratch>,
+    points_per_thread: Option<u32>,
+    /// Largest data chunk in points (tests lower it to exercise chunking).
+    max_chunk_points: Option<usize>,
+}
+
+impl std::fmt::Debug for GpuBackend {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GpuBackend")
+            .field("ctx", &self.ctx)
+            .finish_non_exhaustive()
+    }
+}
+
+/// 30-bit Morton code of a point quantised to 1024 steps per axis of `(lo, hi)`.
+fn morton(p: Vec3, lo: Vec3, inv: Vec3) -> u32 {
+    fn spread(v: u32) -> u32 {
+        let mut x = v & 0x3ff;
+        x = (x | (x << 16)) & 0x030000ff;
+        x = (x | (x << 8)) & 0x0300f00f;
+        x = (x | (x << 4)) & 0x030c30c3;
+        x = (x | (x << 2)) & 0x09249249;
+        x
+    }
+    let q = ((p - lo) * inv).clamp(Vec3::ZERO, Vec3::splat(1023.0));
+    spread(q.x as u32) | (spread(q.y as u32) << 1) | (spread(q.z as u32) << 2)
+}
+
+impl GpuBackend {
+    /// A backend on `ctx` (from [`GpuContext::new_headless`] or a host's device through
+    /// [`GpuContext::from_device`]).
+    pub fn new(ctx: GpuContext) -> Self {
+        Self {
+            ctx,
+            data: None,
+            fields: Vec::new(),
+            scratch: None,
+            points_per_thread: None,
+            max_chunk_points: None,
+        }
+    }
+
+    /// The context this backend runs on.
+    pub fn context(&self) -> &GpuContext {
+        &self.ctx
+    }
+
+    /// Fixes the data points each linearize invocation visits (`None`: chosen from the data
+    /// size and the device type). For benchmarks.
+    pub fn set_points_per_thread(&mut self, ppt: Option<u32>) {
+        self.points_per_thread = ppt.map(|p| p.max(1));
+        self.scratch = None;
+    }
+
+    /// Caps the data points per storage binding below the device's limit, so that tests can
+    /// exercise the multi-chunk path on small data. Takes effect at the next `set_data`.
+    #[doc(hidden)]
+    pub fn set_max_chunk_points(&mut self, n: Option<usize>) {
+        self.max_chunk_points = n.map(|n| n.max(1));
+    }
+
+    fn choose_ppt(&self, n: u32) -> u32 {
+        if let Some(p) = self.points_per_thread {
+            return p;
+        }
+        let is_cpu = self
+            .ctx
+            .adapter_info()
+            .is_some_and(|i| i.device_type == wgpu::DeviceType::Cpu);
+        // A CPU adapter (lavapipe) runs a few workgroups at a time: long per-invocation loops
+        // amortise the reduction. A GPU wants many workgroups in flight.
+        let target_groups = if is_cpu { 16 } else { 1024 };
+        n.div_ceil(WG * target_groups).clamp(1, 64)
+    }
+
+    fn linearize_module(&self) -> ShaderModuleId {
+        if self.ctx.has_subgroups() {
+            ShaderModuleId::LinearizeSubgroup
+        } else {
+            ShaderModuleId::LinearizeTree
+        }
+    }
+
+    /// Uploads (or finds) the device copy of `field`, most recently used last.
+    fn device_field(&mut self, field: &SquaredDistanceField) -> Result<usize, GpuError> {
+        if let Some(i) = self.fields.iter().position(|f| f.id == field.id) {
+            let f = self.fields.remove(i);
+            self.fields.push(f);
+            return Ok(self.fields.len() - 1);
+        }
+        let ctx = &self.ctx;
+        let grid = upload_uniform(ctx, "field grid", &field.grid)?;
+        let top = upload_storage(ctx, "field top grid", &field.top, wgpu::BufferUsages::empty())?;
+        let cells = upload_storage(ctx, "field cells", &field.cells, wgpu::BufferUsages::empty())?;
+        let model = upload_storage(
+            ctx,
+            "model points",
+            &field.model.points,
+            wgpu::BufferUsages::empty(),
+        )?;
+        self.push_field(DeviceField {
+            id: field.id,
+            grid,
+            top,
+            cells,
+            model,
+        });
+        Ok(self.fields.len() - 1)
+    }
+
+    fn push_field(&mut self, f: DeviceField) {
+        if self.fields.len() >= FIELD_CACHE {
+            self.fields.remove(0);
+        }
+        self.fields.push(f);
+    }
+
+    fn data(&self) -> Result<&DeviceData, GpuError> {
+        self.data.as_ref().ok_or_else(|| {
+            GpuError::InvalidInput("set_data must be called before linearize".into())
+        })
+    }
+
+    /// Prepares (or reuses) the per-chunk buffers and bind groups for `n_poses` poses.
+    fn scratch(&mut self, field_slot: usize, n_poses: u32) -> Result<(), GpuError> {
+        let field_id = self.fields[field_slot].id;
+        if let Some(s) = &self.scratch {
+            if s.field_id == field_id && s.n_poses == n_poses {
+                return Ok(());
+            }
+        }
+        let module = self.linearize_module();
+        let pipeline = self.ctx.pipeline(module, "linearize")?;
+        let layout = pipeline.get_bind_group_layout(0);
+        let data = self.data()?;
+        let f = &self.fields[field_slot];
+        let mut chunks = Vec::new();
+        for (points, n) in &data.chunks {
+            let ppt = self.choose_ppt(*n);
+            let groups = n.div_ceil(WG * ppt).max(1);
+            let dispatch = LinearizeDispatch {
+                points_per_thread: ppt,
+                groups,
+                n_poses,
+                pad: 0,
+            };
+            let ctx = &self.ctx;
+            let params = zeroed(
+                ctx,
+                "linearize poses",
+                n_poses as u64 * std::mem::size_of::<LinearizeParams>() as u64,
+                wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+            )?;
+            let partial_bytes = n_poses as u64 * groups as u64 * PARTIAL_LEN as u64 * 4;
+            let partials = zeroed(
+                ctx,
+                "linearize partial sums",
+                partial_bytes,
+                wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
+            )?;
+            let staging = zeroed(
+                ctx,
+                "linearize read-back",
+                partial_bytes,
+                wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            )?;
+            let dispatch_buf = upload_uniform(ctx, "linearize dispatch", &dispatch)?;
+            let bind_group = ctx.scoped(module.name(), 0, || {
+                ctx.device().create_bind_group(&wgpu::BindGroupDescriptor {
+                    label: Some("linearize"),
+                    layout: &layout,
+                    entries: &[
+                        entry(0, &params),
+                        entry(1, &f.grid),
+                        entry(2, &f.top),
+                        entry(3, &f.cells),
+                        entry(4, &f.model),
+                        entry(5, points),
+                        entry(6, &partials),
+                        entry(7, &dispatch_buf),
+                    ],
+                })
+            })?;
+            chunks.push(ChunkScratch {
+                params,
+                partials,
+                staging,
+                bind_group,
+                dispatch,
+                n_points: *n,
+            });
+        }
+        self.scratch = Some(Scratch {
+            field_id,
+            n_poses,
+            chunks,
+        });
+        Ok(())
+    }
+
+    /// Linearizes the data at every pose of `poses` (at most 65535) in one dispatch per data
+    /// chunk, returning one system per pose.
+    fn linearize_poses(
+        &mut self,
+        field: &SquaredDistanceField,
+        poses: &[LinearizeParams],
+    ) -> Result<Vec<LinearSystem>, GpuError> {
+        let slot = self.device_field(field)?;
+        let k = poses.len() as u32;
+        self.scratch(slot, k)?;
+        let module = self.linearize_module();
+        let pipeline = self.ctx.pipeline(module, "linearize")?;
+        let ctx = &self.ctx;
+        let scratch = self
+            .scratch
+            .as_ref()
+            .ok_or_else(|| GpuError::InvalidInput("no scratch buffers".into()))?;
+        let mut totals = vec![[0.0f64; PARTIAL_LEN]; poses.len()];
+        let mut upload = Vec::with_capacity(poses.len());
+        let mut encoder = ctx
+            .device()
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("linearize"),
+            });
+        for c in &scratch.chunks {
+            upload.clear();
+            upload.extend(poses.iter().map(|p| LinearizeParams {
+                n_points: c.n_points,
+                ..*p
+            }));
+            ctx.queue()
+                .write_buffer(&c.params, 0, bytemuck::cast_slice(&upload));
+            {
+                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some("linearize"),
+                    timestamp_writes: None,
+                });
+                pass.set_pipeline(&pipeline);
+                pass.set_bind_group(0, &c.bind_group, &[]);
+                pass.dispatch_workgroups(c.dispatch.groups, k, 1);
+            }
+            if !gpu_reduced(c, k) {
+                encoder.copy_buffer_to_buffer(&c.partials, 0, &c.staging, 0, c.partials.size());
+            }
+        }
+        ctx.submit_and_wait(module.name(), encoder)?;
+        for c in &scratch.chunks {
+            let rows = c.dispatch.groups as usize;
+            if gpu_reduced(c, k) {
+                // Many workgroups and one pose: a second-level reduction on the GPU first.
+                let sums =
+                    column_sums_of_buffer(ctx, &c.partials, c.dispatch.groups, PARTIAL_LEN as u32)?;
+                for (t, v) in totals[0].iter_mut().zip(sums) {
+                    *t += v;
+                }
+            } else {
+                let bytes = (poses.len() * rows * PARTIAL_LEN * 4) as u64;
+                let partials: Vec<f32> = map_and_copy(ctx, &c.staging, bytes)?;
+                for (pose, total) in totals.iter_mut().enumerate() {
+                    let block = &partials[pose * rows * PARTIAL_LEN..(pose + 1) * rows * PARTIAL_LEN];
+                    for row in block.chunks_exact(PARTIAL_LEN) {
+                        for (t, &v) in total.iter_mut().zip(row) {
+                            *t += f64::from(v);
+                        }
+                    }
+                }
+            }
+        }
+        Ok(totals.iter().map(LinearSystem::from_partial).collect())
+    }
+
+    /// Evaluates `poses` (K hypotheses of the same data cloud) against one field: one dispatch
+    /// per data chunk with K accumulators, so the data is read once per pose but uploaded and
+    /// bound once. Returns one [`LinearSystem`] per pose, in order.
+    ///
+    /// # Errors
+    /// [`GpuError::InvalidInput`] without data ([`Backend::set_data`]); GPU errors otherwise.
+    pub fn linearize_hypotheses(
+        &mut self,
+        field: &SquaredDistanceField,
+        poses: &[LinearizeParams],
+    ) -> Result<Vec<LinearSystem>, GpuError> {
+        let max_y = self.ctx.limits().max_compute_workgroups_per_dimension.max(1) as usize;
+        let mut out = Vec::with_capacity(poses.len());
+        for batch in poses.chunks(max_y) {
+            out.extend(self.linearize_poses(field, batch)?);
+        }
+        Ok(out)
+    }
+
+    /// Builds the field of `model` with `shaders/field_build.wgsl` (binning on the host, as for
+    /// the CPU backend) and keeps its device copy for the linearize stage.
+    pub fn build_field_gpu(
+        &mut self,
+        model: Arc<Model>,
+        opts: &FieldOptions,
+    ) -> Result<SquaredDistanceField, Error> {
+        let grid = GridParams::plan(model.bounds(), opts)?;
+        let bins = bin_points(&grid, &model.points);
+        let bytes = field_bytes(&grid, bins.band_bricks.len());
+        if bytes > opts.max_bytes {
+            return Err(Error::GridTooLarge {
+                dims: grid.dims.map(u64::from),
+                voxel: opts.cell as f64,
+                bytes,
+                limit: opts.max_bytes,
+            });
+        }
+        let mut top = vec![EMPTY; bins.occ_top.len()];
+        for (slot, &b) in bins.band_bricks.iter().enumerate() {
+            top[b as usize] = slot as u32;
+        }
+        let n_bricks = bins.band_bricks.len() as u32;
+        let n_cells = bins.band_bricks.len() * BRICK_CELLS as usize;
+        let ctx = &self.ctx;
+        let grid_buf = upload_uniform(ctx, "field grid", &grid)?;
+        let model_buf = upload_storage(
+            ctx,
+            "model points",
+            &model.points,
+            wgpu::BufferUsages::empty(),
+        )?;
+        let none = wgpu::BufferUsages::empty();
+        let occ_top = upload_storage(ctx, "binning top grid", &bins.occ_top, none)?;
+        let occ_cells = upload_storage(ctx, "binning cells", &bins.occ_cells, none)?;
+        let run_start = upload_storage(ctx, "binning runs", &bins.run_start, none)?;
+        let sorted = upload_storage(ctx, "binning order", &bins.sorted, none)?;
+        let band = upload_storage(ctx, "band bricks", &bins.band_bricks, none)?;
+        let cells_buf = zeroed(
+            ctx,
+            "field cells",
+            n_cells as u64 * 4,
+            wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
+        )?;
+        let cells = if n_bricks == 0 {
+            Vec::new()
+        } else {
+            let max_x = ctx.limits().max_compute_workgroups_per_dimension.max(1);
+            let groups = n_bricks.min(max_x);
+            let rows = n_bricks.div_ceil(groups);
+            let dispatch = FieldBuildDispatch {
+                n_bricks,
+                groups,
+                pad0: 0,
+                pad1: 0,
+            };
+            let dispatch_buf = upload_uniform(ctx, "field build dispatch", &dispatch)?;
+            let module = ShaderModuleId::FieldBuild;
+            let pipeline = ctx.pipeline(module, "field_build")?;
+            let encoder = ctx.scoped(module.name(), 0, || {
+                let bind_group = ctx.device().create_bind_group(&wgpu::BindGroupDescriptor {
+                    label: Some("field_build"),
+                    layout: &pipeline.get_bind_group_layout(0),
+                    entries: &[
+                        entry(0, &grid_buf),
+                        entry(1, &model_buf),
+                        entry(2, &occ_top),
+                        entry(3, &occ_cells),
+                        entry(4, &run_start),
+                        entry(5, &sorted),
+                        entry(6, &band),
+                        entry(7, &cells_buf),
+                        entry(8, &dispatch_buf),
+                    ],
+                });
+                let mut encoder =
+                    ctx.device()
+                        .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                            label: Some("field_build"),
+                        });
+                {
+                    let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                        label: Some("field_build"),
+                        timestamp_writes: None,
+                    });
+                    pass.set_pipeline(&pipeline);
+                    pass.set_bind_group(0, &bind_group, &[]);
+                    pass.dispatch_workgroups(groups, rows, 1);
+                }
+                encoder
+            })?;
+            ctx.submit_and_wait(module.name(), encoder)?;
+            super::buffers::read_back::<u32>(ctx, &cells_buf, 0, n_cells)?
+        };
+        let top_buf = upload_storage(ctx, "field top grid", &top, none)?;
+        let id = next_field_id();
+        self.push_field(DeviceField {
+            id,
+            grid: grid_buf,
+            top: top_buf,
+            cells: cells_buf,
+            model: model_buf,
+        });
+        Ok(SquaredDistanceField {
+            id,
+            grid,
+            top,
+            cells,
+            model,
+        })
+    }
+
+    /// Per data point residual norms (negative: no correspondence), in the order of the points
+    /// given to `set_data`.
+    pub fn residual_norms_gpu(
+        &mut self,
+        field: &SquaredDistanceField,
+        params: &LinearizeParams,
+    ) -> Result<Vec<f32>, GpuError> {
+        let slot = self.device_field(field)?;
+        let module = self.linearize_module();
+        let pipeline = self.ctx.pipeline(module, "residual_norms")?;
+        let layout = pipeline.get_bind_group_layout(0);
+        let ctx = &self.ctx;
+        let data = self.data()?;
+        let f = &self.fields[slot];
+        let mut sorted_norms = Vec::with_capacity(data.order.len());
+        for (points, n) in &data.chunks {
+            let blocks = n.div_ceil(WG).max(1);
+            let max_x = ctx.limits().max_compute_workgroups_per_dimension.max(1);
+            let groups = blocks.min(max_x);
+            let rows = blocks.div_ceil(groups);
+            let p = LinearizeParams {
+                n_points: *n,
+                ..*params
+            };
+            let params_buf = upload_storage(ctx, "residual pose", &[p], none())?;
+            let dispatch = LinearizeDispatch {
+                points_per_thread: 1,
+                groups,
+                n_poses: 1,
+                pad: 0,
+            };
+            let dispatch_buf = upload_uniform(ctx, "residual dispatch", &dispatch)?;
+            let norms = zeroed(
+                ctx,
+                "residual norms",
+                *n as u64 * 4,
+                wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
+            )?;
+            let encoder = ctx.scoped(module.name(), 0, || {
+                let bind_group = ctx.device().create_bind_group(&wgpu::BindGroupDescriptor {
+                    label: Some("residual_norms"),
+                    layout: &layout,
+                    entries: &[
+                        entry(0, &params_buf),
+                        entry(1, &f.grid),
+                        entry(2, &f.top),
+                        entry(3, &f.cells),
+                        entry(4, &f.model),
+                        entry(5, points),
+                        entry(7, &dispatch_buf),
+                        entry(8, &norms),
+                    ],
+                });
+                let mut encoder =
+                    ctx.device()
+                        .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                            label: Some("residual_norms"),
+                        });
+                {
+                    let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                        label: Some("residual_norms"),
+                        timestamp_writes: None,
+                    });
+                    pass.set_pipeline(&pipeline);
+                    pass.set_bind_group(0, &bind_group, &[]);
+                    pass.dispatch_workgroups(groups, rows, 1);
+                }
+                encoder
+            })?;
+            ctx.submit_and_wait(module.name(), encoder)?;
+            sorted_norms.extend(super::buffers::read_back::<f32>(
+                ctx,
+                &norms,
+                0,
+                *n as usize,
+            )?);
+        }
+        let mut out = vec![-1.0f32; data.order.len()];
+        for (v, &i) in sorted_norms.iter().zip(&data.order) {
+            out[i as usize] = *v;
+        }
+        Ok(out)
+    }
+
+    /// Uploads the data points (see [`Backend::set_data`]).
+    pub fn set_data_gpu(&mut self, points: &[Vec3]) -> Result<(), GpuError> {
+        if points.len() > u32::MAX as usize {
+            return Err(GpuError::InvalidInput(format!(
+                "{} data points exceed u32 indexing",
+                points.len()
+            )));
+        }
+        let (lo, hi) = points
+            .iter()
+            .fold((Vec3::INFINITY, Vec3::NEG_INFINITY), |(lo, hi), &p| {
+                (lo.min(p), hi.max(p))
+            });
+        let inv = Vec3::splat(1023.0) / (hi - lo).max(Vec3::splat(1e-20));
+        let mut keyed: Vec<(u32, u32)> = points
+            .iter()
+            .enumerate()
+            .map(|(i, &p)| (morton(p, lo, inv), i as u32))
+            .collect();
+        // Stable on ties through the index, so the upload is deterministic.
+        keyed.sort_unstable();
+        let order: Vec<u32> = keyed.iter().map(|k| k.1).collect();
+        let packed: Vec<[f32; 4]> = order
+            .iter()
+            .map(|&i| {
+                let p = points[i as usize];
+                [p.x, p.y, p.z, 0.0]
+            })
+            .collect();
+        let max = self.ctx.limits().max_storage_buffer_binding_size;
+        let mut ranges = super::buffers::chunk_ranges(packed.len(), 16, WG as usize, max)?;
+        if let Some(cap) = self.max_chunk_points {
+            ranges = ranges
+                .into_iter()
+                .flat_map(|r| {
+                    let mut v = Vec::new();
+                    let mut s = r.start;
+                    while s < r.end {
+                        let e = (s + cap).min(r.end);
+                        v.push(s..e);
+                        s = e;
+                    }
+                    v
+                })
+                .collect();
+        }
+        let mut chunks = Vec::with_capacity(ranges.len());
+        for r in ranges {
+            let n = r.len() as u32;
+            let buf = upload_storage(&self.ctx, "data points", &packed[r], none())?;
+            chunks.push((buf, n));
+        }
+        self.data = Some(DeviceData { chunks, order });
+        self.scratch = None;
+        Ok(())
+    }
+}
+
+/// Whether a chunk's partials are summed on the GPU before read-back (one pose, many groups).
+fn gpu_reduced(c: &ChunkScratch, k: u32) -> bool {
+    k == 1 && c.dispatch.groups > GPU_REDUCE_ABOVE
+}
+
+fn none() -> wgpu::BufferUsages {
+    wgpu::BufferUsages::empty()
+}
+
+fn entry(binding: u32, buffer: &wgpu::Buffer) -> wgpu::BindGroupEntry<'_> {
+    wgpu::BindGroupEntry {
+        binding,
+        resource: buffer.as_entire_binding(),
+    }
+}
+
+impl Backend for GpuBackend {
+    fn report(&self) -> BackendReport {
+        let a = self.ctx.adapter_report();
+        BackendReport {
+            kind: "gpu".into(),
+            threads: None,
+            adapter: Some(format!(
+                "{} ({}, {} {}, {})",
+                a.name, a.device_type, a.driver, a.driver_info, a.backend
+            )),
+            fallback: None,
+        }
+    }
+
+    fn build_field(
+        &mut self,
+        model: Arc<Model>,
+        opts: &FieldOptions,
+    ) -> Result<SquaredDistanceField, Error> {
+        self.build_field_gpu(model, opts)
+    }
+
+    fn set_data(&mut self, points: &[Vec3]) -> Result<(), Error> {
+        Ok(self.set_data_gpu(points)?)
+    }
+
+    fn linearize(
+        &mut self,
+        field: &SquaredDistanceField,
+        params: &LinearizeParams,
+    ) -> Result<LinearSystem, Error> {
+        let mut v = self.linearize_hypotheses(field, std::slice::from_ref(params))?;
+        v.pop().ok_or_else(|| {
+            Error::Gpu(GpuError::Internal {
+                what: "linearize".into(),
+                message: "no system returned".into(),
+            })
+        })
+    }
+
+    fn residual_norms(
+        &mut self,
+        field: &SquaredDistanceField,
+        params: &LinearizeParams,
+    ) -> Result<Vec<f32>, Error> {
+        Ok(self.residual_norms_gpu(field, params)?)
+    }
+
+    fn linearize_batch(
+        &mut self,
+        field: &SquaredDistanceField,
+        params: &[LinearizeParams],
+    ) -> Result<Vec<LinearSystem>, Error> {
+        Ok(self.linearize_hypotheses(field, params)?)
+    }
+}

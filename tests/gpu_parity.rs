@@ -1,0 +1,370 @@
+//! Parity of every GPU stage with its CPU twin, on random inputs and on a real LiDAR scan, and
+//! of whole registrations run on either backend.
+
+mod gpu_common;
+
+use std::sync::Arc;
+
+use d2reg::backend::Backend;
+use d2reg::cpu::linearize::{self, LinearSystem, LinearizeParams};
+use d2reg::cpu::CpuBackend;
+use d2reg::field::{FieldOptions, Model, SquaredDistanceField};
+use d2reg::gpu::{GpuBackend, GpuContext};
+use d2reg::metric::{Metric, RobustKernel};
+use d2reg::{se3, Curvature, PointCloud};
+use glam::{DVec3, Vec3};
+use nalgebra::{Isometry3, Vector6};
+use rand::{Rng, SeedableRng};
+
+const KERNELS: [RobustKernel; 5] = [
+    RobustKernel::None,
+    RobustKernel::Huber,
+    RobustKernel::Tukey,
+    RobustKernel::Cauchy,
+    RobustKernel::GemanMcClure,
+];
+
+/// A wavy surface z = 0.1 sin(3x) cos(2y) with analytic normals and random curvature frames,
+/// plus a few points off the surface.
+fn wavy_model(seed: u64) -> Arc<Model> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut pts = Vec::new();
+    let mut normals = Vec::new();
+    let mut curv = Vec::new();
+    for _ in 0..6000 {
+        let (x, y) = (rng.random_range(-1.0f32..1.0), rng.random_range(-1.0f32..1.0));
+        let z = 0.1 * (3.0 * x).sin() * (2.0 * y).cos();
+        let zx = 0.3 * (3.0 * x).cos() * (2.0 * y).cos();
+        let zy = -0.2 * (3.0 * x).sin() * (2.0 * y).sin();
+        let n = Vec3::new(-zx, -zy, 1.0).normalize();
+        pts.push(Vec3::new(x, y, z));
+        normals.push(n);
+        let t = n.any_orthonormal_vector();
+        curv.push(Curvature {
+            k1: rng.random_range(-5.0..5.0),
+            k2: rng.random_range(-5.0..5.0),
+            e1: t.to_array(),
+            e2: n.cross(t).to_array(),
+        });
+    }
+    let mut c = PointCloud::new(DVec3::ZERO, pts).unwrap();
+    c.set_normals(Some(normals)).unwrap();
+    c.set_curvatures(Some(curv)).unwrap();
+    Arc::new(Model::from_cloud(&c).unwrap())
+}
+
+fn data_near(model: &Model, n: usize, noise: f32, seed: u64) -> Vec<Vec3> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    (0..n)
+        .map(|_| {
+            let m = &model.points[rng.random_range(0..model.points.len())];
+            Vec3::from(m.p)
+                + Vec3::new(
+                    rng.random_range(-noise..noise),
+                    rng.random_range(-noise..noise),
+                    rng.random_range(-noise..noise),
+                )
+        })
+        .collect()
+}
+
+fn random_pose(rng: &mut impl Rng, rot: f64, tr: f64) -> Isometry3<f64> {
+    se3::exp(&Vector6::from_fn(|i, _| {
+        let s = if i < 3 { rot } else { tr };
+        rng.random_range(-s..s)
+    }))
+}
+
+/// GPU and CPU systems agree to what f32 per-point arithmetic and f32 partial sums allow.
+/// Inlier counts may differ by the few points that sit on a cell or distance boundary, where
+/// a last-bit difference in `R q + t` (fused multiply-adds on the GPU) flips the decision.
+fn assert_systems_close(gpu: &LinearSystem, cpu: &LinearSystem, what: &str) {
+    let n = cpu.inliers.max(1) as f64;
+    let flips = gpu.inliers.abs_diff(cpu.inliers) as f64;
+    assert!(flips <= 2.0 + 1e-4 * n, "{what}: inliers gpu {} cpu {}", gpu.inliers, cpu.inliers);
+    // Each flipped point moves a sum by at most one point's contribution; allow that plus
+    // f32 rounding.
+    let tol = |scale: f64| (2e-5 + 3.0 * flips / n) * scale + 1e-9;
+    let hs = cpu.h.abs().max();
+    assert!((gpu.h - cpu.h).abs().max() <= tol(hs), "{what}: H differs\n{}\n{}", gpu.h, cpu.h);
+    let bs = cpu.b.abs().max().max(1e-3 * hs);
+    assert!((gpu.b - cpu.b).abs().max() <= tol(bs), "{what}: b differs {} vs {}", gpu.b, cpu.b);
+    assert!((gpu.cost - cpu.cost).abs() <= tol(cpu.cost.abs()), "{what}: cost {} vs {}", gpu.cost, cpu.cost);
+    assert!(
+        (gpu.sq_dist - cpu.sq_dist).abs() <= tol(cpu.sq_dist.abs()),
+        "{what}: sq_dist {} vs {}",
+        gpu.sq_dist,
+        cpu.sq_dist
+    );
+}
+
+fn wavy_field(model: Arc<Model>) -> SquaredDistanceField {
+    SquaredDistanceField::build(model, &FieldOptions { cell: 0.02, band: 0.1, max_bytes: 1 << 30 })
+        .unwrap()
+}
+
+#[test]
+fn linearize_matches_cpu_for_every_metric_and_kernel() {
+    let Some(ctx) = gpu_common::gpu("linearize_parity") else { return };
+    let model = wavy_model(1);
+    let field = wavy_field(model.clone());
+    let data = data_near(&model, 20_000, 0.02, 2);
+    let mut gpu = GpuBackend::new(ctx);
+    gpu.set_data(&data).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    for metric in Metric::ALL {
+        for kernel in KERNELS {
+            for _ in 0..2 {
+                let pose = random_pose(&mut rng, 0.02, 0.02);
+                let p = LinearizeParams::new(&pose, 0.08, metric.code(), kernel.code(), 0.03, data.len() as u32);
+                let cpu = linearize::linearize(&field, &data, &p);
+                assert!(cpu.inliers > 10_000, "{metric} {kernel:?}: {} inliers", cpu.inliers);
+                let g = gpu.linearize(&field, &p).unwrap();
+                assert_systems_close(&g, &cpu, &format!("{metric} {kernel:?}"));
+            }
+        }
+    }
+}
+
+#[test]
+fn both_reductions_match_cpu() {
+    // The subgroup and the tree reductions are separate shader modules; run each one that the
+    // device supports by hiding subgroups behind a second context on the same device.
+    let Some(ctx) = gpu_common::gpu("reductions") else { return };
+    let model = wavy_model(4);
+    let field = wavy_field(model.clone());
+    let data = data_near(&model, 30_000, 0.01, 5);
+    let p = LinearizeParams::new(&Isometry3::identity(), 0.05, Metric::Plane.code(), 1, 0.01, data.len() as u32);
+    let cpu = linearize::linearize(&field, &data, &p);
+    let tree_ctx = GpuContext::from_device(ctx.device(), ctx.queue(), None)
+        .unwrap()
+        .without_subgroups();
+    assert!(!tree_ctx.has_subgroups());
+    for (name, c) in [("default", ctx.clone()), ("tree", tree_ctx)] {
+        for ppt in [None, Some(1), Some(7), Some(64)] {
+            let mut gpu = GpuBackend::new(c.clone());
+            gpu.set_points_per_thread(ppt);
+            gpu.set_data(&data).unwrap();
+            let g = gpu.linearize(&field, &p).unwrap();
+            assert_systems_close(&g, &cpu, &format!("{name} reduction, ppt {ppt:?}"));
+        }
+    }
+}
+
+#[test]
+fn chunked_data_matches_unchunked() {
+    let Some(ctx) = gpu_common::gpu("chunked") else { return };
+    let model = wavy_model(6);
+    let field = wavy_field(model.clone());
+    let data = data_near(&model, 10_001, 0.02, 7);
+    let p = LinearizeParams::new(&Isometry3::identity(), 0.08, Metric::Quadric.code(), 0, 1.0, data.len() as u32);
+    let cpu = linearize::linearize(&field, &data, &p);
+    let mut gpu = GpuBackend::new(ctx);
+    gpu.set_max_chunk_points(Some(3000));
+    gpu.set_data(&data).unwrap();
+    assert_systems_close(&gpu.linearize(&field, &p).unwrap(), &cpu, "4 chunks");
+    let norms = gpu.residual_norms(&field, &p).unwrap();
+    let cpu_norms = linearize::residual_norms(&field, &data, &p);
+    assert_norms_close(&norms, &cpu_norms);
+}
+
+fn assert_norms_close(gpu: &[f32], cpu: &[f32]) {
+    assert_eq!(gpu.len(), cpu.len());
+    let mut flips = 0;
+    for (i, (&g, &c)) in gpu.iter().zip(cpu).enumerate() {
+        if (g < 0.0) != (c < 0.0) {
+            flips += 1;
+            continue;
+        }
+        assert!((g - c).abs() <= 1e-5 * c.abs().max(1e-2), "point {i}: gpu {g} cpu {c}");
+    }
+    assert!(flips <= 2 + cpu.len() / 10_000, "{flips} points changed correspondence");
+}
+
+#[test]
+fn residual_norms_match_cpu_in_the_callers_order() {
+    let Some(ctx) = gpu_common::gpu("residual_norms") else { return };
+    let model = wavy_model(8);
+    let field = wavy_field(model.clone());
+    let data = data_near(&model, 15_000, 0.05, 9);
+    let mut gpu = GpuBackend::new(ctx);
+    gpu.set_data(&data).unwrap();
+    for metric in Metric::ALL {
+        let p = LinearizeParams::new(&Isometry3::identity(), 0.03, metric.code(), 0, 1.0, data.len() as u32);
+        let g = gpu.residual_norms(&field, &p).unwrap();
+        let c = linearize::residual_norms(&field, &data, &p);
+        assert!(c.iter().filter(|&&v| v < 0.0).count() > 100, "some points must be rejected");
+        assert_norms_close(&g, &c);
+    }
+}
+
+#[test]
+fn batched_hypotheses_match_one_by_one() {
+    let Some(ctx) = gpu_common::gpu("batched") else { return };
+    let model = wavy_model(10);
+    let field = wavy_field(model.clone());
+    let data = data_near(&model, 12_000, 0.02, 11);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12);
+    let poses: Vec<LinearizeParams> = (0..17)
+        .map(|_| {
+            let t = random_pose(&mut rng, 0.05, 0.05);
+            LinearizeParams::new(&t, 0.08, Metric::Quadric.code(), 3, 0.02, data.len() as u32)
+        })
+        .collect();
+    let mut gpu = GpuBackend::new(ctx);
+    gpu.set_data(&data).unwrap();
+    let batch = gpu.linearize_hypotheses(&field, &poses).unwrap();
+    assert_eq!(batch.len(), poses.len());
+    for (i, (g, p)) in batch.iter().zip(&poses).enumerate() {
+        let cpu = linearize::linearize(&field, &data, p);
+        assert_systems_close(g, &cpu, &format!("hypothesis {i}"));
+    }
+    // Distinct poses give distinct systems: the K accumulators are not mixed up.
+    assert!(batch.windows(2).all(|w| w[0].cost != w[1].cost));
+}
+
+/// GPU and CPU fields agree cell by cell, except where two model points are (nearly) equally
+/// far from a cell centre, and then the chosen points are equally far.
+fn assert_fields_match(g: &SquaredDistanceField, c: &SquaredDistanceField) {
+    assert_eq!(g.grid, c.grid);
+    assert_eq!(g.top, c.top);
+    assert_eq!(g.cells.len(), c.cells.len());
+    let mut differ = 0;
+    for (slot, (gb, cb)) in g.cells.chunks(512).zip(c.cells.chunks(512)).enumerate() {
+        for (local, (&gi, &ci)) in gb.iter().zip(cb).enumerate() {
+            if gi == ci {
+                continue;
+            }
+            differ += 1;
+            let brick = c.top.iter().position(|&s| s == slot as u32).unwrap() as u32;
+            let grid = &c.grid;
+            let l = local as u32;
+            let cell = [
+                (brick % grid.bricks[0]) * 8 + l % 8,
+                ((brick / grid.bricks[0]) % grid.bricks[1]) * 8 + (l / 8) % 8,
+                (brick / (grid.bricks[0] * grid.bricks[1])) * 8 + l / 64,
+            ];
+            let centre = grid.cell_center(cell);
+            let d = |i: u32| -> f32 {
+                if i == u32::MAX {
+                    grid.band() * grid.band()
+                } else {
+                    Vec3::from(c.model.points[i as usize].p).distance_squared(centre)
+                }
+            };
+            assert!(
+                (d(gi) - d(ci)).abs() <= 1e-6 * d(ci).max(grid.cell * grid.cell),
+                "cell {cell:?}: gpu {gi} at {} vs cpu {ci} at {}",
+                d(gi),
+                d(ci)
+            );
+        }
+    }
+    assert!(differ * 10_000 <= c.cells.len(), "{differ} cells differ");
+}
+
+#[test]
+fn field_build_matches_cpu() {
+    let Some(ctx) = gpu_common::gpu("field_build") else { return };
+    let mut gpu = GpuBackend::new(ctx);
+    for (seed, cell, band) in [(13u64, 0.02f32, 0.06f32), (14, 0.05, 0.3), (15, 0.01, 0.01)] {
+        let model = wavy_model(seed);
+        let opts = FieldOptions { cell, band, max_bytes: 1 << 30 };
+        let c = SquaredDistanceField::build(model.clone(), &opts).unwrap();
+        let g = gpu.build_field(model, &opts).unwrap();
+        assert!(c.allocated_bricks() > 0);
+        assert_fields_match(&g, &c);
+    }
+}
+
+fn lidar() -> Option<(Vec<Vec3>, Vec<Vec3>, Isometry3<f64>)> {
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data/small_gicp/");
+    if !std::path::Path::new(dir).exists() {
+        eprintln!("SKIPPED: no test data at {dir}");
+        return None;
+    }
+    let src = gpu_common::read_ply_xyz(&format!("{dir}source.ply"));
+    let tgt = gpu_common::read_ply_xyz(&format!("{dir}target.ply"));
+    let text = std::fs::read_to_string(format!("{dir}T_target_source.txt")).unwrap();
+    let v: Vec<f64> = text.split_whitespace().map(|s| s.parse().unwrap()).collect();
+    let m = nalgebra::Matrix4::from_row_slice(&v);
+    let rot = nalgebra::Rotation3::from_matrix(&m.fixed_view::<3, 3>(0, 0).into_owned());
+    let t = Isometry3::from_parts(
+        nalgebra::Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]),
+        nalgebra::UnitQuaternion::from_rotation_matrix(&rot),
+    );
+    Some((src, tgt, t))
+}
+
+#[test]
+fn stages_match_cpu_on_a_real_lidar_scan() {
+    let Some(ctx) = gpu_common::gpu("lidar_stages") else { return };
+    let Some((src, tgt, gt)) = lidar() else { return };
+    let target = gpu_common::cloud(tgt);
+    let model = Arc::new(Model::from_cloud(&target).unwrap());
+    let opts = FieldOptions { cell: 0.25, band: 1.0, max_bytes: 1 << 30 };
+    let cpu_field = SquaredDistanceField::build(model.clone(), &opts).unwrap();
+    let mut gpu = GpuBackend::new(ctx);
+    let gpu_field = gpu.build_field(model.clone(), &opts).unwrap();
+    assert_fields_match(&gpu_field, &cpu_field);
+    // Data in the field frame at the reference pose: centred source, pose from data to field.
+    let center = model.center.as_dvec3();
+    let data = src;
+    let to_field = Isometry3::translation(-center.x, -center.y, -center.z) * gt;
+    gpu.set_data(&data).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(16);
+    for _ in 0..3 {
+        let pose = random_pose(&mut rng, 0.01, 0.1) * to_field;
+        let p = LinearizeParams::new(&pose, 1.0, Metric::Point.code(), 1, 0.3, data.len() as u32);
+        let cpu = linearize::linearize(&cpu_field, &data, &p);
+        assert!(cpu.inliers > 30_000, "{} inliers", cpu.inliers);
+        let g = gpu.linearize(&gpu_field, &p).unwrap();
+        assert_systems_close(&g, &cpu, "lidar point/huber");
+        assert_norms_close(
+            &gpu.residual_norms(&gpu_field, &p).unwrap(),
+            &linearize::residual_norms(&cpu_field, &data, &p),
+        );
+    }
+}
+
+#[test]
+fn registration_on_gpu_matches_cpu() {
+    let Some(ctx) = gpu_common::gpu("registration_parity") else { return };
+    let Some((src, tgt, gt)) = lidar() else { return };
+    let source = gpu_common::cloud(src);
+    let target = gpu_common::cloud(tgt);
+    let (lo, hi) = target.bounds().unwrap();
+    let extent = (hi - lo).length() as f64;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(17);
+    for start in 0..2 {
+        let initial = random_pose(&mut rng, 0.02, 0.2) * gt;
+        let opts = d2reg::RegistrationOptions {
+            metric: Metric::Point,
+            initial,
+            // The default cell (the target's point spacing, about 1 cm near the sensor) makes the
+            // dense top grid 201 MB, beyond lavapipe's 128 MiB storage binding; see the report.
+            cell: Some(0.1),
+            ..Default::default()
+        };
+        let mut cpu_backend = CpuBackend::new(None).unwrap();
+        let t0 = std::time::Instant::now();
+        let cpu = d2reg::register_with(&mut cpu_backend, &source, &target, &opts).unwrap();
+        let t1 = std::time::Instant::now();
+        let mut gpu_backend = GpuBackend::new(ctx.clone());
+        let gpu = d2reg::register_with(&mut gpu_backend, &source, &target, &opts).unwrap();
+        eprintln!("cpu {:?}, gpu {:?}", t1 - t0, t1.elapsed());
+        assert_eq!(gpu.backend.kind, "gpu");
+        let diff = gpu.transform.inverse() * cpu.transform;
+        let (rot, tr) = se3::magnitude(&diff);
+        eprintln!(
+            "start {start}: gpu vs cpu {rot:.2e} rad, {tr:.2e} m (extent {extent:.1} m); \
+             iterations gpu {} cpu {}",
+            gpu.iterations, cpu.iterations
+        );
+        assert!(rot <= 1e-4, "start {start}: rotation differs by {rot} rad");
+        assert!(tr <= 1e-4 * extent, "start {start}: translation differs by {tr}");
+        // Both actually registered: near the reference pose.
+        let (r_err, t_err) = se3::magnitude(&(gt.inverse() * gpu.transform));
+        assert!(r_err < 0.05 && t_err < 0.3, "gpu result far from reference: {r_err} rad {t_err} m");
+    }
+}
