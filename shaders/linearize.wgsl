@@ -97,24 +97,52 @@ fn metric_rows(metric: u32, m: ModelPoint, d: vec3<f32>) -> MetricRows {
         vec3<f32>(1.0, sqrt(quadric_lambda(dn, m.k1)), sqrt(quadric_lambda(dn, m.k2))));
 }
 
-// Adds w JᵀJ (upper triangle) and w Jᵀ r of one row with Jacobian (c, a) to acc.
-fn add_row(acc: ptr<function, array<f32, PARTIAL_LEN>>, c: vec3<f32>, a: vec3<f32>, r: f32,
-           w: f32) {
-    var j = array<f32, 6>(c.x, c.y, c.z, a.x, a.y, a.z);
-    var t = 0u;
-    for (var i = 0u; i < 6u; i = i + 1u) {
-        let wi = w * j[i];
-        for (var k = i; k < 6u; k = k + 1u) {
-            (*acc)[t] = (*acc)[t] + wi * j[k];
-            t = t + 1u;
-        }
-        (*acc)[21u + i] = (*acc)[21u + i] + wi * r;
+// One invocation's running partial sums: the PARTIAL_LEN floats of a partial-sum row as eight
+// vec4s, so that every access has a constant index and stays in registers (an array indexed
+// in a loop spills to memory on lavapipe and ran 3-4x slower). Floats 0-20: H's upper
+// triangle, row-major; 21-26: b; 27: cost; 28: inliers; 29: Σ|x − f|²; 30-31: zero.
+struct Acc {
+    v0: vec4<f32>,
+    v1: vec4<f32>,
+    v2: vec4<f32>,
+    v3: vec4<f32>,
+    v4: vec4<f32>,
+    v5: vec4<f32>,
+    v6: vec4<f32>,
+    v7: vec4<f32>,
+}
+
+// Float i / 4 of the row as a vec4 (constant-folded wherever i is constant).
+fn acc_vec(acc: Acc, i: u32) -> vec4<f32> {
+    switch i {
+        case 0u: { return acc.v0; }
+        case 1u: { return acc.v1; }
+        case 2u: { return acc.v2; }
+        case 3u: { return acc.v3; }
+        case 4u: { return acc.v4; }
+        case 5u: { return acc.v5; }
+        case 6u: { return acc.v6; }
+        default: { return acc.v7; }
     }
 }
 
+// Adds w JᵀJ (upper triangle) and w Jᵀ r of one row with Jacobian J = (c, a) to acc.
+fn add_row(acc: ptr<function, Acc>, c: vec3<f32>, a: vec3<f32>, r: f32, w: f32) {
+    let wc = w * c;
+    let wa = w * a;
+    // H rows 0..2 (rotation) and 3..5 (translation), upper triangle in row-major order.
+    (*acc).v0 = (*acc).v0 + wc.x * vec4<f32>(c.x, c.y, c.z, a.x);
+    (*acc).v1 = (*acc).v1 + vec4<f32>(wc.x * a.y, wc.x * a.z, wc.y * c.y, wc.y * c.z);
+    (*acc).v2 = (*acc).v2 + vec4<f32>(wc.y * a.x, wc.y * a.y, wc.y * a.z, wc.z * c.z);
+    (*acc).v3 = (*acc).v3 + vec4<f32>(wc.z * a.x, wc.z * a.y, wc.z * a.z, wa.x * a.x);
+    (*acc).v4 = (*acc).v4 + vec4<f32>(wa.x * a.y, wa.x * a.z, wa.y * a.y, wa.y * a.z);
+    // H(5,5), then b.
+    (*acc).v5 = (*acc).v5 + vec4<f32>(wa.z * a.z, wc.x * r, wc.y * r, wc.z * r);
+    (*acc).v6 = (*acc).v6 + vec4<f32>(wa.x * r, wa.y * r, wa.z * r, 0.0);
+}
+
 // Linearizes one data point and adds it to acc; false if it has no correspondence.
-fn linearize_point(p: LinearizeParams, q: vec3<f32>,
-                   acc: ptr<function, array<f32, PARTIAL_LEN>>) -> bool {
+fn linearize_point(p: LinearizeParams, q: vec3<f32>, acc: ptr<function, Acc>) -> bool {
     let x = transform(p, q);
     let idx = lookup(x);
     if (idx == EMPTY) {
@@ -133,9 +161,8 @@ fn linearize_point(p: LinearizeParams, q: vec3<f32>,
     add_row(acc, cross(x, rows.a0) * rows.s.x, rows.a0 * rows.s.x, r.x, wc.x);
     add_row(acc, cross(x, rows.a1) * rows.s.y, rows.a1 * rows.s.y, r.y, wc.x);
     add_row(acc, cross(x, rows.a2) * rows.s.z, rows.a2 * rows.s.z, r.z, wc.x);
-    (*acc)[27] = (*acc)[27] + wc.y;
-    (*acc)[28] = (*acc)[28] + 1.0;
-    (*acc)[29] = (*acc)[29] + dist2;
+    (*acc).v6.w = (*acc).v6.w + wc.y;
+    (*acc).v7 = (*acc).v7 + vec4<f32>(1.0, dist2, 0.0, 0.0);
     return true;
 }
 
@@ -146,7 +173,7 @@ fn linearize(@builtin(workgroup_id) wg: vec3<u32>,
     let pose = wg.y;
     let p = params[pose];
     let first = wg.x * WG * dispatch.points_per_thread;
-    var acc = array<f32, PARTIAL_LEN>();
+    var acc = Acc();
     for (var k = 0u; k < dispatch.points_per_thread; k = k + 1u) {
         let i = first + k * WG + lid;
         if (i < p.n_points) {

@@ -52,6 +52,70 @@ fn reduce_params_match() {
 }
 
 #[test]
+fn linearize_structs_match() {
+    for id in [ShaderModuleId::LinearizeSubgroup, ShaderModuleId::LinearizeTree] {
+        assert_layout!(
+            id,
+            "LinearizeParams",
+            d2reg::cpu::linearize::LinearizeParams,
+            [rows, max_dist2, scale, metric, kernel, n_points, pad]
+        );
+        assert_layout!(
+            id,
+            "LinearizeDispatch",
+            d2reg::gpu::backend::LinearizeDispatch,
+            [points_per_thread, groups, n_poses, pad]
+        );
+        assert_layout!(
+            id,
+            "GridParams",
+            d2reg::field::GridParams,
+            [lo, inv_cell, dims, cell, bricks, band_cells]
+        );
+        assert_layout!(
+            id,
+            "ModelPoint",
+            d2reg::field::ModelPoint,
+            [p, k1, n, k2, e1, pad]
+        );
+    }
+}
+
+#[test]
+fn field_build_structs_match() {
+    let id = ShaderModuleId::FieldBuild;
+    assert_layout!(
+        id,
+        "GridParams",
+        d2reg::field::GridParams,
+        [lo, inv_cell, dims, cell, bricks, band_cells]
+    );
+    assert_layout!(id, "ModelPoint", d2reg::field::ModelPoint, [p, k1, n, k2, e1, pad]);
+    assert_layout!(
+        id,
+        "FieldBuildDispatch",
+        d2reg::gpu::backend::FieldBuildDispatch,
+        [n_bricks, groups, pad0, pad1]
+    );
+}
+
+#[test]
+fn partial_len_matches() {
+    // The partial-sum row length is a WGSL constant; read it from the module.
+    let source = ShaderModuleId::LinearizeTree.source();
+    let module = naga::front::wgsl::parse_str(&source).unwrap();
+    let (_, c) = module
+        .constants
+        .iter()
+        .find(|(_, c)| c.name.as_deref() == Some("PARTIAL_LEN"))
+        .expect("PARTIAL_LEN in linearize.wgsl");
+    let naga::Expression::Literal(naga::Literal::U32(v)) = module.global_expressions[c.init] else {
+        panic!("PARTIAL_LEN is not a u32 literal");
+    };
+    assert_eq!(v as usize, d2reg::cpu::linearize::PARTIAL_LEN);
+}
+
+#[test]
 fn the_layout_check_can_fail() {
     // A Rust struct with a different field order must not pass.
     #[repr(C)]

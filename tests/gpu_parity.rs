@@ -327,44 +327,99 @@ fn stages_match_cpu_on_a_real_lidar_scan() {
     }
 }
 
+fn register_both(
+    ctx: &GpuContext,
+    source: &PointCloud,
+    target: &PointCloud,
+    opts: &d2reg::RegistrationOptions,
+    field_on_gpu: Option<bool>,
+) -> (d2reg::Registration, d2reg::Registration) {
+    let mut cpu_backend = CpuBackend::new(None).unwrap();
+    let cpu = d2reg::register_with(&mut cpu_backend, source, target, opts).unwrap();
+    let mut gpu_backend = GpuBackend::new(ctx.clone());
+    if let Some(on) = field_on_gpu {
+        gpu_backend.set_field_build_on_gpu(on);
+    }
+    let gpu = d2reg::register_with(&mut gpu_backend, source, target, opts).unwrap();
+    assert_eq!(gpu.backend.kind, "gpu");
+    (cpu, gpu)
+}
+
 #[test]
-fn registration_on_gpu_matches_cpu() {
-    let Some(ctx) = gpu_common::gpu("registration_parity") else { return };
+fn registration_on_gpu_matches_cpu_on_a_moved_real_scan() {
+    // The real LiDAR target against a rigidly moved subsample of itself: the minimum is exact
+    // (zero residual), so both backends must land on the same pose.
+    let Some(ctx) = gpu_common::gpu("registration_parity_self") else { return };
+    let Some((_, tgt, _)) = lidar() else { return };
+    let target = gpu_common::cloud(tgt.clone());
+    let (lo, hi) = target.bounds().unwrap();
+    let extent = (hi - lo).length() as f64;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(18);
+    let motion = random_pose(&mut rng, 0.03, 0.3);
+    // source = motion⁻¹ · (every 3rd target point), so T_target_source = motion.
+    let inv = motion.inverse();
+    let src: Vec<Vec3> = tgt
+        .iter()
+        .step_by(3)
+        .map(|p| {
+            let q = inv * nalgebra::Point3::new(p.x as f64, p.y as f64, p.z as f64);
+            Vec3::new(q.x as f32, q.y as f32, q.z as f32)
+        })
+        .collect();
+    let source = gpu_common::cloud(src);
+    let opts = d2reg::RegistrationOptions {
+        metric: Metric::Point,
+        cell: Some(0.1),
+        ..Default::default()
+    };
+    let (cpu, gpu) = register_both(&ctx, &source, &target, &opts, None);
+    let (rot, tr) = se3::magnitude(&(gpu.transform.inverse() * cpu.transform));
+    eprintln!("moved scan: gpu vs cpu {rot:.2e} rad {tr:.2e} m; its gpu {} cpu {}", gpu.iterations, cpu.iterations);
+    assert!(rot <= 1e-4, "rotation differs by {rot} rad");
+    assert!(tr <= 1e-4 * extent, "translation differs by {tr} (extent {extent})");
+    let (re, te) = se3::magnitude(&(motion.inverse() * gpu.transform));
+    assert!(re < 1e-3 && te < 1e-2, "gpu missed the known motion: {re} rad {te} m");
+}
+
+#[test]
+fn registration_on_gpu_matches_cpu_on_the_real_pair() {
+    let Some(ctx) = gpu_common::gpu("registration_parity_pair") else { return };
     let Some((src, tgt, gt)) = lidar() else { return };
     let source = gpu_common::cloud(src);
     let target = gpu_common::cloud(tgt);
     let (lo, hi) = target.bounds().unwrap();
     let extent = (hi - lo).length() as f64;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(17);
-    for start in 0..2 {
-        let initial = random_pose(&mut rng, 0.02, 0.2) * gt;
-        let opts = d2reg::RegistrationOptions {
-            metric: Metric::Point,
-            initial,
-            // The default cell (the target's point spacing, about 1 cm near the sensor) makes the
-            // dense top grid 201 MB, beyond lavapipe's 128 MiB storage binding; see the report.
-            cell: Some(0.1),
-            ..Default::default()
-        };
-        let mut cpu_backend = CpuBackend::new(None).unwrap();
-        let t0 = std::time::Instant::now();
-        let cpu = d2reg::register_with(&mut cpu_backend, &source, &target, &opts).unwrap();
-        let t1 = std::time::Instant::now();
-        let mut gpu_backend = GpuBackend::new(ctx.clone());
-        let gpu = d2reg::register_with(&mut gpu_backend, &source, &target, &opts).unwrap();
-        eprintln!("cpu {:?}, gpu {:?}", t1 - t0, t1.elapsed());
-        assert_eq!(gpu.backend.kind, "gpu");
-        let diff = gpu.transform.inverse() * cpu.transform;
-        let (rot, tr) = se3::magnitude(&diff);
-        eprintln!(
-            "start {start}: gpu vs cpu {rot:.2e} rad, {tr:.2e} m (extent {extent:.1} m); \
-             iterations gpu {} cpu {}",
-            gpu.iterations, cpu.iterations
-        );
-        assert!(rot <= 1e-4, "start {start}: rotation differs by {rot} rad");
-        assert!(tr <= 1e-4 * extent, "start {start}: translation differs by {tr}");
-        // Both actually registered: near the reference pose.
-        let (r_err, t_err) = se3::magnitude(&(gt.inverse() * gpu.transform));
-        assert!(r_err < 0.05 && t_err < 0.3, "gpu result far from reference: {r_err} rad {t_err} m");
-    }
+    let initial = random_pose(&mut rng, 0.02, 0.2) * gt;
+    let opts = d2reg::RegistrationOptions {
+        metric: Metric::Point,
+        initial,
+        // The default cell (the target's point spacing, about 1 cm near the sensor) makes the
+        // dense top grid 201 MB, beyond lavapipe's 128 MiB storage binding.
+        cell: Some(0.1),
+        ..Default::default()
+    };
+    // Fields built by the same function on the CPU (the default on a CPU adapter), linearize
+    // on the GPU: the strict bound.
+    let (cpu, gpu) = register_both(&ctx, &source, &target, &opts, Some(false));
+    let (rot, tr) = se3::magnitude(&(gpu.transform.inverse() * cpu.transform));
+    eprintln!(
+        "real pair, CPU fields: gpu vs cpu {rot:.2e} rad {tr:.2e} m (extent {extent:.1} m); \
+         its gpu {} cpu {}",
+        gpu.iterations, cpu.iterations
+    );
+    assert!(rot <= 1e-4, "rotation differs by {rot} rad");
+    assert!(tr <= 1e-4 * extent, "translation differs by {tr}");
+    let (r_err, t_err) = se3::magnitude(&(gt.inverse() * gpu.transform));
+    assert!(r_err < 0.05 && t_err < 0.3, "gpu result far from reference: {r_err} rad {t_err} m");
+
+    // Fields built on the GPU too. A few cells pick a different one of two model points that
+    // are equally far from the cell centre to within f32 rounding (the GPU fuses multiply-adds);
+    // on this pair, whose last stage admits pairs 4 cm apart on a 10 cm field, that moves the
+    // converged pose by about 8e-4 rad (measured), so only a looser rotation bound holds here.
+    let (_, gpu_f) = register_both(&ctx, &source, &target, &opts, Some(true));
+    let (rot, tr) = se3::magnitude(&(gpu_f.transform.inverse() * cpu.transform));
+    eprintln!("real pair, GPU fields: gpu vs cpu {rot:.2e} rad {tr:.2e} m");
+    assert!(tr <= 1e-4 * extent, "translation differs by {tr}");
+    assert!(rot <= 2e-3, "rotation differs by {rot} rad");
 }

@@ -108,6 +108,7 @@ pub struct GpuBackend {
     points_per_thread: Option<u32>,
     /// Largest data chunk in points (tests lower it to exercise chunking).
     max_chunk_points: Option<usize>,
+    field_on_gpu: bool,
 }
 
 impl std::fmt::Debug for GpuBackend {
@@ -137,13 +138,23 @@ impl GpuBackend {
     /// [`GpuContext::from_device`]).
     pub fn new(ctx: GpuContext) -> Self {
         Self {
-            ctx,
             data: None,
             fields: Vec::new(),
             scratch: None,
             points_per_thread: None,
             max_chunk_points: None,
+            // On a CPU adapter (lavapipe) the field build's divergent window search runs about
+            // 5x slower than the rayon twin on the same cores (13.7 s vs 2.5 s for the LiDAR
+            // schedule), so Backend::build_field uses the CPU twin there.
+            field_on_gpu: !ctx.adapter_info().is_some_and(|i| i.device_type == wgpu::DeviceType::Cpu),
+            ctx,
         }
+    }
+
+    /// Whether [`Backend::build_field`] runs `field_build.wgsl` (true) or the CPU twin (false).
+    /// The default is true except on CPU adapters such as lavapipe.
+    pub fn set_field_build_on_gpu(&mut self, on_gpu: bool) {
+        self.field_on_gpu = on_gpu;
     }
 
     /// The context this backend runs on.
@@ -669,7 +680,7 @@ impl Backend for GpuBackend {
         let a = self.ctx.adapter_report();
         BackendReport {
             kind: "gpu".into(),
-            threads: None,
+            threads: (!self.field_on_gpu).then(rayon::current_num_threads),
             adapter: Some(format!(
                 "{} ({}, {} {}, {})",
                 a.name, a.device_type, a.driver, a.driver_info, a.backend
@@ -683,7 +694,11 @@ impl Backend for GpuBackend {
         model: Arc<Model>,
         opts: &FieldOptions,
     ) -> Result<SquaredDistanceField, Error> {
-        self.build_field_gpu(model, opts)
+        if self.field_on_gpu {
+            self.build_field_gpu(model, opts)
+        } else {
+            SquaredDistanceField::build(model, opts)
+        }
     }
 
     fn set_data(&mut self, points: &[Vec3]) -> Result<(), Error> {
