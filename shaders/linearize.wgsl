@@ -75,7 +75,7 @@ fn lookup(x: vec3<f32>) -> u32 {
 }
 
 // The residual rows of one correspondence: directions a0..a2 and their √λ in s. Rows a metric
-// does not use get s = 0 (the CPU twin skips them; zero rows add exact zeros).
+// does not use get s = 0 and are skipped by linearize_point, like the CPU twin's `nrows`.
 struct MetricRows {
     a0: vec3<f32>,
     a1: vec3<f32>,
@@ -159,8 +159,12 @@ fn linearize_point(p: LinearizeParams, q: vec3<f32>, acc: ptr<function, Acc>) ->
     let e2 = dot(r, r);
     let wc = robust_weight_cost(p.kernel, sqrt(e2), p.scale);
     add_row(acc, cross(x, rows.a0) * rows.s.x, rows.a0 * rows.s.x, r.x, wc.x);
-    add_row(acc, cross(x, rows.a1) * rows.s.y, rows.a1 * rows.s.y, r.y, wc.x);
-    add_row(acc, cross(x, rows.a2) * rows.s.z, rows.a2 * rows.s.z, r.z, wc.x);
+    // The plane metric has one row (nrows = 1 on the CPU side); the metric is the same for the
+    // whole dispatch, so this branch is uniform and costs nothing.
+    if (p.metric != 1u) {
+        add_row(acc, cross(x, rows.a1) * rows.s.y, rows.a1 * rows.s.y, r.y, wc.x);
+        add_row(acc, cross(x, rows.a2) * rows.s.z, rows.a2 * rows.s.z, r.z, wc.x);
+    }
     (*acc).v6.w = (*acc).v6.w + wc.y;
     (*acc).v7 = (*acc).v7 + vec4<f32>(1.0, dist2, 0.0, 0.0);
     return true;

@@ -53,7 +53,10 @@ fn reduce_params_match() {
 
 #[test]
 fn linearize_structs_match() {
-    for id in [ShaderModuleId::LinearizeSubgroup, ShaderModuleId::LinearizeTree] {
+    for id in [
+        ShaderModuleId::LinearizeSubgroup,
+        ShaderModuleId::LinearizeTree,
+    ] {
         assert_layout!(
             id,
             "LinearizeParams",
@@ -90,7 +93,12 @@ fn field_build_structs_match() {
         d2reg::field::GridParams,
         [lo, inv_cell, dims, cell, bricks, band_cells]
     );
-    assert_layout!(id, "ModelPoint", d2reg::field::ModelPoint, [p, k1, n, k2, e1, pad]);
+    assert_layout!(
+        id,
+        "ModelPoint",
+        d2reg::field::ModelPoint,
+        [p, k1, n, k2, e1, pad]
+    );
     assert_layout!(
         id,
         "FieldBuildDispatch",

@@ -32,7 +32,10 @@ fn wavy_model(seed: u64) -> Arc<Model> {
     let mut normals = Vec::new();
     let mut curv = Vec::new();
     for _ in 0..6000 {
-        let (x, y) = (rng.random_range(-1.0f32..1.0), rng.random_range(-1.0f32..1.0));
+        let (x, y) = (
+            rng.random_range(-1.0f32..1.0),
+            rng.random_range(-1.0f32..1.0),
+        );
         let z = 0.1 * (3.0 * x).sin() * (2.0 * y).cos();
         let zx = 0.3 * (3.0 * x).cos() * (2.0 * y).cos();
         let zy = -0.2 * (3.0 * x).sin() * (2.0 * y).sin();
@@ -81,15 +84,35 @@ fn random_pose(rng: &mut impl Rng, rot: f64, tr: f64) -> Isometry3<f64> {
 fn assert_systems_close(gpu: &LinearSystem, cpu: &LinearSystem, what: &str) {
     let n = cpu.inliers.max(1) as f64;
     let flips = gpu.inliers.abs_diff(cpu.inliers) as f64;
-    assert!(flips <= 2.0 + 1e-4 * n, "{what}: inliers gpu {} cpu {}", gpu.inliers, cpu.inliers);
+    assert!(
+        flips <= 2.0 + 1e-4 * n,
+        "{what}: inliers gpu {} cpu {}",
+        gpu.inliers,
+        cpu.inliers
+    );
     // Each flipped point moves a sum by at most one point's contribution; allow that plus
     // f32 rounding.
     let tol = |scale: f64| (2e-5 + 3.0 * flips / n) * scale + 1e-9;
     let hs = cpu.h.abs().max();
-    assert!((gpu.h - cpu.h).abs().max() <= tol(hs), "{what}: H differs\n{}\n{}", gpu.h, cpu.h);
+    assert!(
+        (gpu.h - cpu.h).abs().max() <= tol(hs),
+        "{what}: H differs\n{}\n{}",
+        gpu.h,
+        cpu.h
+    );
     let bs = cpu.b.abs().max().max(1e-3 * hs);
-    assert!((gpu.b - cpu.b).abs().max() <= tol(bs), "{what}: b differs {} vs {}", gpu.b, cpu.b);
-    assert!((gpu.cost - cpu.cost).abs() <= tol(cpu.cost.abs()), "{what}: cost {} vs {}", gpu.cost, cpu.cost);
+    assert!(
+        (gpu.b - cpu.b).abs().max() <= tol(bs),
+        "{what}: b differs {} vs {}",
+        gpu.b,
+        cpu.b
+    );
+    assert!(
+        (gpu.cost - cpu.cost).abs() <= tol(cpu.cost.abs()),
+        "{what}: cost {} vs {}",
+        gpu.cost,
+        cpu.cost
+    );
     assert!(
         (gpu.sq_dist - cpu.sq_dist).abs() <= tol(cpu.sq_dist.abs()),
         "{what}: sq_dist {} vs {}",
@@ -99,13 +122,22 @@ fn assert_systems_close(gpu: &LinearSystem, cpu: &LinearSystem, what: &str) {
 }
 
 fn wavy_field(model: Arc<Model>) -> SquaredDistanceField {
-    SquaredDistanceField::build(model, &FieldOptions { cell: 0.02, band: 0.1, max_bytes: 1 << 30 })
-        .unwrap()
+    SquaredDistanceField::build(
+        model,
+        &FieldOptions {
+            cell: 0.02,
+            band: 0.1,
+            max_bytes: 1 << 30,
+        },
+    )
+    .unwrap()
 }
 
 #[test]
 fn linearize_matches_cpu_for_every_metric_and_kernel() {
-    let Some(ctx) = gpu_common::gpu("linearize_parity") else { return };
+    let Some(ctx) = gpu_common::gpu("linearize_parity") else {
+        return;
+    };
     let model = wavy_model(1);
     let field = wavy_field(model.clone());
     let data = data_near(&model, 20_000, 0.02, 2);
@@ -116,9 +148,20 @@ fn linearize_matches_cpu_for_every_metric_and_kernel() {
         for kernel in KERNELS {
             for _ in 0..2 {
                 let pose = random_pose(&mut rng, 0.02, 0.02);
-                let p = LinearizeParams::new(&pose, 0.08, metric.code(), kernel.code(), 0.03, data.len() as u32);
+                let p = LinearizeParams::new(
+                    &pose,
+                    0.08,
+                    metric.code(),
+                    kernel.code(),
+                    0.03,
+                    data.len() as u32,
+                );
                 let cpu = linearize::linearize(&field, &data, &p);
-                assert!(cpu.inliers > 10_000, "{metric} {kernel:?}: {} inliers", cpu.inliers);
+                assert!(
+                    cpu.inliers > 10_000,
+                    "{metric} {kernel:?}: {} inliers",
+                    cpu.inliers
+                );
                 let g = gpu.linearize(&field, &p).unwrap();
                 assert_systems_close(&g, &cpu, &format!("{metric} {kernel:?}"));
             }
@@ -130,11 +173,20 @@ fn linearize_matches_cpu_for_every_metric_and_kernel() {
 fn both_reductions_match_cpu() {
     // The subgroup and the tree reductions are separate shader modules; run each one that the
     // device supports by hiding subgroups behind a second context on the same device.
-    let Some(ctx) = gpu_common::gpu("reductions") else { return };
+    let Some(ctx) = gpu_common::gpu("reductions") else {
+        return;
+    };
     let model = wavy_model(4);
     let field = wavy_field(model.clone());
     let data = data_near(&model, 30_000, 0.01, 5);
-    let p = LinearizeParams::new(&Isometry3::identity(), 0.05, Metric::Plane.code(), 1, 0.01, data.len() as u32);
+    let p = LinearizeParams::new(
+        &Isometry3::identity(),
+        0.05,
+        Metric::Plane.code(),
+        1,
+        0.01,
+        data.len() as u32,
+    );
     let cpu = linearize::linearize(&field, &data, &p);
     let tree_ctx = GpuContext::from_device(ctx.device(), ctx.queue(), None)
         .unwrap()
@@ -153,11 +205,20 @@ fn both_reductions_match_cpu() {
 
 #[test]
 fn chunked_data_matches_unchunked() {
-    let Some(ctx) = gpu_common::gpu("chunked") else { return };
+    let Some(ctx) = gpu_common::gpu("chunked") else {
+        return;
+    };
     let model = wavy_model(6);
     let field = wavy_field(model.clone());
     let data = data_near(&model, 10_001, 0.02, 7);
-    let p = LinearizeParams::new(&Isometry3::identity(), 0.08, Metric::Quadric.code(), 0, 1.0, data.len() as u32);
+    let p = LinearizeParams::new(
+        &Isometry3::identity(),
+        0.08,
+        Metric::Quadric.code(),
+        0,
+        1.0,
+        data.len() as u32,
+    );
     let cpu = linearize::linearize(&field, &data, &p);
     let mut gpu = GpuBackend::new(ctx);
     gpu.set_max_chunk_points(Some(3000));
@@ -176,31 +237,51 @@ fn assert_norms_close(gpu: &[f32], cpu: &[f32]) {
             flips += 1;
             continue;
         }
-        assert!((g - c).abs() <= 1e-5 * c.abs().max(1e-2), "point {i}: gpu {g} cpu {c}");
+        assert!(
+            (g - c).abs() <= 1e-5 * c.abs().max(1e-2),
+            "point {i}: gpu {g} cpu {c}"
+        );
     }
-    assert!(flips <= 2 + cpu.len() / 10_000, "{flips} points changed correspondence");
+    assert!(
+        flips <= 2 + cpu.len() / 10_000,
+        "{flips} points changed correspondence"
+    );
 }
 
 #[test]
 fn residual_norms_match_cpu_in_the_callers_order() {
-    let Some(ctx) = gpu_common::gpu("residual_norms") else { return };
+    let Some(ctx) = gpu_common::gpu("residual_norms") else {
+        return;
+    };
     let model = wavy_model(8);
     let field = wavy_field(model.clone());
     let data = data_near(&model, 15_000, 0.05, 9);
     let mut gpu = GpuBackend::new(ctx);
     gpu.set_data(&data).unwrap();
     for metric in Metric::ALL {
-        let p = LinearizeParams::new(&Isometry3::identity(), 0.03, metric.code(), 0, 1.0, data.len() as u32);
+        let p = LinearizeParams::new(
+            &Isometry3::identity(),
+            0.03,
+            metric.code(),
+            0,
+            1.0,
+            data.len() as u32,
+        );
         let g = gpu.residual_norms(&field, &p).unwrap();
         let c = linearize::residual_norms(&field, &data, &p);
-        assert!(c.iter().filter(|&&v| v < 0.0).count() > 100, "some points must be rejected");
+        assert!(
+            c.iter().filter(|&&v| v < 0.0).count() > 100,
+            "some points must be rejected"
+        );
         assert_norms_close(&g, &c);
     }
 }
 
 #[test]
 fn batched_hypotheses_match_one_by_one() {
-    let Some(ctx) = gpu_common::gpu("batched") else { return };
+    let Some(ctx) = gpu_common::gpu("batched") else {
+        return;
+    };
     let model = wavy_model(10);
     let field = wavy_field(model.clone());
     let data = data_near(&model, 12_000, 0.02, 11);
@@ -265,11 +346,17 @@ fn assert_fields_match(g: &SquaredDistanceField, c: &SquaredDistanceField) {
 
 #[test]
 fn field_build_matches_cpu() {
-    let Some(ctx) = gpu_common::gpu("field_build") else { return };
+    let Some(ctx) = gpu_common::gpu("field_build") else {
+        return;
+    };
     let mut gpu = GpuBackend::new(ctx);
     for (seed, cell, band) in [(13u64, 0.02f32, 0.06f32), (14, 0.05, 0.3), (15, 0.01, 0.01)] {
         let model = wavy_model(seed);
-        let opts = FieldOptions { cell, band, max_bytes: 1 << 30 };
+        let opts = FieldOptions {
+            cell,
+            band,
+            max_bytes: 1 << 30,
+        };
         let c = SquaredDistanceField::build(model.clone(), &opts).unwrap();
         let g = gpu.build_field(model, &opts).unwrap();
         assert!(c.allocated_bricks() > 0);
@@ -286,7 +373,10 @@ fn lidar() -> Option<(Vec<Vec3>, Vec<Vec3>, Isometry3<f64>)> {
     let src = gpu_common::read_ply_xyz(&format!("{dir}source.ply"));
     let tgt = gpu_common::read_ply_xyz(&format!("{dir}target.ply"));
     let text = std::fs::read_to_string(format!("{dir}T_target_source.txt")).unwrap();
-    let v: Vec<f64> = text.split_whitespace().map(|s| s.parse().unwrap()).collect();
+    let v: Vec<f64> = text
+        .split_whitespace()
+        .map(|s| s.parse().unwrap())
+        .collect();
     let m = nalgebra::Matrix4::from_row_slice(&v);
     let rot = nalgebra::Rotation3::from_matrix(&m.fixed_view::<3, 3>(0, 0).into_owned());
     let t = Isometry3::from_parts(
@@ -298,11 +388,19 @@ fn lidar() -> Option<(Vec<Vec3>, Vec<Vec3>, Isometry3<f64>)> {
 
 #[test]
 fn stages_match_cpu_on_a_real_lidar_scan() {
-    let Some(ctx) = gpu_common::gpu("lidar_stages") else { return };
-    let Some((src, tgt, gt)) = lidar() else { return };
+    let Some(ctx) = gpu_common::gpu("lidar_stages") else {
+        return;
+    };
+    let Some((src, tgt, gt)) = lidar() else {
+        return;
+    };
     let target = gpu_common::cloud(tgt);
     let model = Arc::new(Model::from_cloud(&target).unwrap());
-    let opts = FieldOptions { cell: 0.25, band: 1.0, max_bytes: 1 << 30 };
+    let opts = FieldOptions {
+        cell: 0.25,
+        band: 1.0,
+        max_bytes: 1 << 30,
+    };
     let cpu_field = SquaredDistanceField::build(model.clone(), &opts).unwrap();
     let mut gpu = GpuBackend::new(ctx);
     let gpu_field = gpu.build_field(model.clone(), &opts).unwrap();
@@ -349,7 +447,9 @@ fn register_both(
 fn registration_on_gpu_matches_cpu_on_a_moved_real_scan() {
     // The real LiDAR target against a rigidly moved subsample of itself: the minimum is exact
     // (zero residual), so both backends must land on the same pose.
-    let Some(ctx) = gpu_common::gpu("registration_parity_self") else { return };
+    let Some(ctx) = gpu_common::gpu("registration_parity_self") else {
+        return;
+    };
     let Some((_, tgt, _)) = lidar() else { return };
     let target = gpu_common::cloud(tgt.clone());
     let (lo, hi) = target.bounds().unwrap();
@@ -374,17 +474,30 @@ fn registration_on_gpu_matches_cpu_on_a_moved_real_scan() {
     };
     let (cpu, gpu) = register_both(&ctx, &source, &target, &opts, None);
     let (rot, tr) = se3::magnitude(&(gpu.transform.inverse() * cpu.transform));
-    eprintln!("moved scan: gpu vs cpu {rot:.2e} rad {tr:.2e} m; its gpu {} cpu {}", gpu.iterations, cpu.iterations);
+    eprintln!(
+        "moved scan: gpu vs cpu {rot:.2e} rad {tr:.2e} m; its gpu {} cpu {}",
+        gpu.iterations, cpu.iterations
+    );
     assert!(rot <= 1e-4, "rotation differs by {rot} rad");
-    assert!(tr <= 1e-4 * extent, "translation differs by {tr} (extent {extent})");
+    assert!(
+        tr <= 1e-4 * extent,
+        "translation differs by {tr} (extent {extent})"
+    );
     let (re, te) = se3::magnitude(&(motion.inverse() * gpu.transform));
-    assert!(re < 1e-3 && te < 1e-2, "gpu missed the known motion: {re} rad {te} m");
+    assert!(
+        re < 1e-3 && te < 1e-2,
+        "gpu missed the known motion: {re} rad {te} m"
+    );
 }
 
 #[test]
 fn registration_on_gpu_matches_cpu_on_the_real_pair() {
-    let Some(ctx) = gpu_common::gpu("registration_parity_pair") else { return };
-    let Some((src, tgt, gt)) = lidar() else { return };
+    let Some(ctx) = gpu_common::gpu("registration_parity_pair") else {
+        return;
+    };
+    let Some((src, tgt, gt)) = lidar() else {
+        return;
+    };
     let source = gpu_common::cloud(src);
     let target = gpu_common::cloud(tgt);
     let (lo, hi) = target.bounds().unwrap();
@@ -411,7 +524,10 @@ fn registration_on_gpu_matches_cpu_on_the_real_pair() {
     assert!(rot <= 1e-4, "rotation differs by {rot} rad");
     assert!(tr <= 1e-4 * extent, "translation differs by {tr}");
     let (r_err, t_err) = se3::magnitude(&(gt.inverse() * gpu.transform));
-    assert!(r_err < 0.05 && t_err < 0.3, "gpu result far from reference: {r_err} rad {t_err} m");
+    assert!(
+        r_err < 0.05 && t_err < 0.3,
+        "gpu result far from reference: {r_err} rad {t_err} m"
+    );
 
     // Fields built on the GPU too. A few cells pick a different one of two model points that
     // are equally far from the cell centre to within f32 rounding (the GPU fuses multiply-adds);

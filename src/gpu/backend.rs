@@ -146,7 +146,9 @@ impl GpuBackend {
             // On a CPU adapter (lavapipe) the field build's divergent window search runs about
             // 5x slower than the rayon twin on the same cores (13.7 s vs 2.5 s for the LiDAR
             // schedule), so Backend::build_field uses the CPU twin there.
-            field_on_gpu: !ctx.adapter_info().is_some_and(|i| i.device_type == wgpu::DeviceType::Cpu),
+            field_on_gpu: !ctx
+                .adapter_info()
+                .is_some_and(|i| i.device_type == wgpu::DeviceType::Cpu),
             ctx,
         }
     }
@@ -207,8 +209,18 @@ impl GpuBackend {
         }
         let ctx = &self.ctx;
         let grid = upload_uniform(ctx, "field grid", &field.grid)?;
-        let top = upload_storage(ctx, "field top grid", &field.top, wgpu::BufferUsages::empty())?;
-        let cells = upload_storage(ctx, "field cells", &field.cells, wgpu::BufferUsages::empty())?;
+        let top = upload_storage(
+            ctx,
+            "field top grid",
+            &field.top,
+            wgpu::BufferUsages::empty(),
+        )?;
+        let cells = upload_storage(
+            ctx,
+            "field cells",
+            &field.cells,
+            wgpu::BufferUsages::empty(),
+        )?;
         let model = upload_storage(
             ctx,
             "model points",
@@ -374,7 +386,8 @@ impl GpuBackend {
                 let bytes = (poses.len() * rows * PARTIAL_LEN * 4) as u64;
                 let partials: Vec<f32> = map_and_copy(ctx, &c.staging, bytes)?;
                 for (pose, total) in totals.iter_mut().enumerate() {
-                    let block = &partials[pose * rows * PARTIAL_LEN..(pose + 1) * rows * PARTIAL_LEN];
+                    let block =
+                        &partials[pose * rows * PARTIAL_LEN..(pose + 1) * rows * PARTIAL_LEN];
                     for row in block.chunks_exact(PARTIAL_LEN) {
                         for (t, &v) in total.iter_mut().zip(row) {
                             *t += f64::from(v);
@@ -397,7 +410,11 @@ impl GpuBackend {
         field: &SquaredDistanceField,
         poses: &[LinearizeParams],
     ) -> Result<Vec<LinearSystem>, GpuError> {
-        let max_y = self.ctx.limits().max_compute_workgroups_per_dimension.max(1) as usize;
+        let max_y = self
+            .ctx
+            .limits()
+            .max_compute_workgroups_per_dimension
+            .max(1) as usize;
         let mut out = Vec::with_capacity(poses.len());
         for batch in poses.chunks(max_y) {
             out.extend(self.linearize_poses(field, batch)?);

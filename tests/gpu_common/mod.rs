@@ -32,7 +32,10 @@ pub fn read_ply_xyz(path: &str) -> Vec<Vec3> {
         .unwrap_or_else(|| panic!("{path}: no end_header"))
         + end.len();
     let header = std::str::from_utf8(&bytes[..header_len]).expect("ASCII header");
-    assert!(header.contains("binary_little_endian"), "{path}: not binary LE");
+    assert!(
+        header.contains("binary_little_endian"),
+        "{path}: not binary LE"
+    );
     let mut count = 0usize;
     let mut props: Vec<(String, usize)> = Vec::new();
     for line in header.lines() {
