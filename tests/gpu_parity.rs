@@ -539,3 +539,74 @@ fn registration_on_gpu_matches_cpu_on_the_real_pair() {
     assert!(tr <= 1e-4 * extent, "translation differs by {tr}");
     assert!(rot <= 2e-3, "rotation differs by {rot} rad");
 }
+
+/// A wavy surface target with normals and a moved copy of every other point as the source.
+fn moved_surface(motion: &Isometry3<f64>) -> (PointCloud, PointCloud) {
+    let (mut pts, mut normals) = (Vec::new(), Vec::new());
+    for i in 0..120 {
+        for j in 0..120 {
+            let (x, y) = (-1.0 + i as f32 / 60.0, -1.0 + j as f32 / 60.0);
+            let z = 0.15 * (3.0 * x).sin() * (2.0 * y).cos();
+            let zx = 0.45 * (3.0 * x).cos() * (2.0 * y).cos();
+            let zy = -0.3 * (3.0 * x).sin() * (2.0 * y).sin();
+            pts.push(Vec3::new(x, y, z));
+            normals.push(Vec3::new(-zx, -zy, 1.0).normalize());
+        }
+    }
+    let mut target = PointCloud::new(DVec3::ZERO, pts.clone()).unwrap();
+    target.set_normals(Some(normals)).unwrap();
+    let inv = motion.inverse();
+    let src = pts
+        .iter()
+        .step_by(2)
+        .map(|p| {
+            let q = inv * nalgebra::Point3::new(p.x as f64, p.y as f64, p.z as f64);
+            Vec3::new(q.x as f32, q.y as f32, q.z as f32)
+        })
+        .collect();
+    (PointCloud::new(DVec3::ZERO, src).unwrap(), target)
+}
+
+#[test]
+fn two_threads_register_on_one_context_at_the_same_time() {
+    let Some(ctx) = gpu_common::gpu("two_thread_registration") else {
+        return;
+    };
+    let results: Vec<(Isometry3<f64>, Isometry3<f64>)> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..2u64)
+            .map(|t| {
+                let ctx = ctx.clone();
+                s.spawn(move || {
+                    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(100 + t);
+                    let mut out = Vec::new();
+                    for _ in 0..2 {
+                        let motion = random_pose(&mut rng, 0.04, 0.05);
+                        let (source, target) = moved_surface(&motion);
+                        let opts = d2reg::RegistrationOptions {
+                            metric: Metric::Plane,
+                            ..Default::default()
+                        };
+                        let mut backend = GpuBackend::new(ctx.clone());
+                        backend.set_field_build_on_gpu(true);
+                        let r = d2reg::register_with(&mut backend, &source, &target, &opts)
+                            .expect("registration");
+                        out.push((motion, r.transform));
+                    }
+                    out
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().expect("thread"))
+            .collect()
+    });
+    assert_eq!(results.len(), 4);
+    for (motion, found) in &results {
+        let (rot, tr) = se3::magnitude(&(motion.inverse() * found));
+        assert!(
+            rot < 1e-4 && tr < 1e-4,
+            "missed the motion by {rot} rad, {tr}"
+        );
+    }
+}

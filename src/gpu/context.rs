@@ -479,7 +479,11 @@ impl GpuContext {
         entry: &'static str,
     ) -> Result<wgpu::ComputePipeline, GpuError> {
         let key = (id, entry);
-        if let Some(p) = self.lock_pipelines()?.get(&key) {
+        // Compiled while holding the lock: the bind group layouts of a pipeline with a derived
+        // layout are exclusive to it, so two threads must never end up with two pipelines for
+        // one key (a bind group made for one would not fit the other).
+        let mut cache = self.lock_pipelines()?;
+        if let Some(p) = cache.get(&key) {
             return Ok(p.clone());
         }
         if id.needs_subgroups() && !self.has_subgroups() {
@@ -490,8 +494,6 @@ impl GpuContext {
         }
         let source = id.source();
         let label = format!("{}::{entry}", id.name());
-        // Compiled outside the lock: two threads may both compile a missing pipeline once; the
-        // second insert wins and both are equivalent.
         let pipeline = self.scoped(&label, 0, || {
             let module = self
                 .inner
@@ -511,7 +513,7 @@ impl GpuContext {
                     cache: None,
                 })
         })?;
-        self.lock_pipelines()?.insert(key, pipeline.clone());
+        cache.insert(key, pipeline.clone());
         Ok(pipeline)
     }
 
@@ -565,7 +567,12 @@ mod tests {
                     !crate::gpu::testing::gpu_required(),
                     "a GPU is required but: {reason}"
                 );
-                log::warn!("SKIPPED: no GPU adapter: {reason}");
+                // Straight to the stderr handle, which libtest does not capture.
+                use std::io::Write;
+                let _ = writeln!(
+                    std::io::stderr(),
+                    "===== SKIPPED: no GPU adapter: {reason} ====="
+                );
                 None
             }
         }

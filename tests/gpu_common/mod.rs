@@ -12,7 +12,13 @@ pub fn gpu(test: &str) -> Option<GpuContext> {
             if d2reg::gpu::testing::gpu_required() {
                 panic!("{test}: a GPU is required (CI=true or D2REG_REQUIRE_GPU=1) but: {reason}");
             }
-            eprintln!("\n===== SKIPPED: no GPU adapter ({test}): {reason} =====\n");
+            // Written to the stderr handle directly: libtest captures eprintln! of passing
+            // tests, and a skip must be visible in a plain `cargo test`.
+            use std::io::Write;
+            let _ = writeln!(
+                std::io::stderr(),
+                "\n===== SKIPPED: no GPU adapter ({test}): {reason} =====\n"
+            );
             None
         }
     }
