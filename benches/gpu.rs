@@ -98,8 +98,6 @@ fn bench(c: &mut Criterion) {
                 let variants = [
                     ("default", ctx.clone(), None),
                     ("tree", ctx.without_subgroups(), None),
-                    ("ppt64", ctx.clone(), Some(64)),
-                    ("ppt8", ctx.clone(), Some(8)),
                 ];
                 for (label, ctx, ppt) in variants {
                     let mut gpu = GpuBackend::new(ctx);

@@ -22,6 +22,23 @@ fn surface(x: f32, y: f32) -> (Vec3, Vec3) {
     (Vec3::new(x, y, z), Vec3::new(-zx, -zy, 1.0).normalize())
 }
 
+/// This process's user + system CPU time in seconds (Linux; 0 elsewhere). On a CPU adapter the
+/// driver's worker threads are part of the process, so CPU time per iteration is a measure
+/// that other load on the machine does not inflate the way it inflates wall time.
+fn cpu_seconds() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return 0.0;
+    };
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let Some(rest) = stat.rsplit_once(')').map(|(_, r)| r) else {
+        return 0.0;
+    };
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = f.get(11).and_then(|v| v.parse().ok()).unwrap_or(0.0)
+        + f.get(12).and_then(|v| v.parse().ok()).unwrap_or(0.0);
+    ticks / 100.0
+}
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     env_logger::init();
     let n: usize = match std::env::args().nth(1) {
@@ -82,17 +99,21 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             n as u32,
         );
         gpu.linearize(&field, &p)?; // compiles the shader
-        let reps = 10;
+        let reps = 30;
+        let c0 = cpu_seconds();
         let t = Instant::now();
         let mut inliers = 0;
         for _ in 0..reps {
             inliers = gpu.linearize(&field, &p)?.inliers;
         }
         let s = t.elapsed().as_secs_f64() / reps as f64;
+        let cpu = (cpu_seconds() - c0) / reps as f64;
         println!(
-            "linearize {metric:>7}: {:.1} M points/s ({:.2} ms per iteration, {n} points, {inliers} inliers)",
+            "linearize {metric:>7}: {:.1} M points/s ({:.2} ms per iteration, {:.2} ms of CPU \
+             time, {n} points, {inliers} inliers)",
             n as f64 / s / 1e6,
-            s * 1e3
+            s * 1e3,
+            cpu * 1e3
         );
     }
     Ok(())
