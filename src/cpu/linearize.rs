@@ -16,7 +16,7 @@ use glam::Vec3;
 use nalgebra::{Isometry3, Matrix6, Vector6};
 use rayon::prelude::*;
 
-use crate::field::{lookup, GridParams, ModelPoint, SquaredDistanceField};
+use crate::field::{descend, lookup, GridParams, ModelPoint, SquaredDistanceField};
 use crate::metric::{quadric_lambda, robust_weight_cost};
 
 /// Data points per CPU work item.
@@ -162,19 +162,34 @@ pub fn linearize_point(
     top: &[u32],
     cells: &[u32],
     model: &[ModelPoint],
+    neighbors: &[u32],
     q: Vec3,
     acc: &mut [f64; PARTIAL_LEN],
 ) -> bool {
     let x = transform(p, q);
-    let Some(idx) = lookup(grid, top, cells, x) else {
+    let Some(start) = lookup(grid, top, cells, x) else {
         return false;
     };
-    let m = &model[idx as usize];
-    let d = x - Vec3::from(m.p);
-    let dist2 = d.length_squared();
+    let (idx, dist2) = descend(model, neighbors, x, start);
     if dist2 > p.max_dist2 {
         return false;
     }
+    accumulate(p, x, &model[idx as usize], dist2, acc);
+    true
+}
+
+/// Adds one correspondence (transformed data point `x`, model point `m` at squared distance
+/// `dist2`) to `acc`: the metric's rows, the robust weight, and `w JᵀJ`, `w Jᵀr`, cost, inlier
+/// count, `|x − f|²`. Twin of `accumulate` in WGSL; classic ICP uses it too.
+#[inline(always)]
+pub fn accumulate(
+    p: &LinearizeParams,
+    x: Vec3,
+    m: &ModelPoint,
+    dist2: f32,
+    acc: &mut [f64; PARTIAL_LEN],
+) {
+    let d = x - Vec3::from(m.p);
     let mut rows = [(Vec3::ZERO, 0.0f32); 3];
     let nrows = metric_rows(p.metric, m, d, &mut rows);
     let mut e2 = 0.0f32;
@@ -213,7 +228,6 @@ pub fn linearize_point(
     acc[27] += cost as f64;
     acc[28] += 1.0;
     acc[29] += dist2 as f64;
-    true
 }
 
 /// Linearizes every data point (rayon over fixed chunks) and reduces to one [`LinearSystem`].
@@ -233,6 +247,7 @@ pub fn linearize(
                     &field.top,
                     &field.cells,
                     &field.model.points,
+                    &field.model.neighbors,
                     q,
                     &mut acc,
                 );
@@ -266,6 +281,7 @@ pub fn linearize_serial(
                 &field.top,
                 &field.cells,
                 &field.model.points,
+                &field.model.neighbors,
                 q,
                 &mut acc,
             );
