@@ -2,7 +2,8 @@
 // before it and one of linearize_reduce_subgroup.wgsl / linearize_reduce_tree.wgsl (which
 // define `workgroup_reduce`) after it.
 //
-// For every data point q: x = R q + t (field frame), look up the nearest model point f, reject
+// For every data point q: x = R q + t (field frame), look up the model point stored for x's
+// cell and descend the model's neighbour graph to the sample f nearest to x, reject
 // it beyond the maximum correspondence distance, form the metric's rows r_k = √λ_k (x − f)·a_k
 // with Jacobians J_k = √λ_k [x × a_k, a_k] (left perturbation, rotation first: src/se3.rs),
 // weight the point by the robust kernel of its residual norm, and accumulate H = Σ w JᵀJ (upper
@@ -13,7 +14,8 @@
 // Batched hypotheses: workgroup_id.y selects the pose, so K poses of the same data are
 // evaluated against one field in one dispatch, with K rows of partials per workgroup column.
 //
-// Bindings follow the CPU twin's arguments: linearize_point(p, grid, top, cells, model, q, acc).
+// Bindings follow the CPU twin's arguments:
+// linearize_point(p, grid, top, cells, model, neighbors, q, acc).
 
 const WG: u32 = 256u;
 const PARTIAL_LEN: u32 = 32u;
@@ -45,10 +47,15 @@ struct LinearizeDispatch {
 @group(0) @binding(2) var<storage, read> top: array<u32>;
 @group(0) @binding(3) var<storage, read> cells: array<u32>;
 @group(0) @binding(4) var<storage, read> model: array<ModelPoint>;
-@group(0) @binding(5) var<storage, read> points: array<vec4<f32>>;
-@group(0) @binding(6) var<storage, read_write> partials: array<f32>;
-@group(0) @binding(7) var<uniform> dispatch: LinearizeDispatch;
-@group(0) @binding(8) var<storage, read_write> norms: array<f32>;
+@group(0) @binding(5) var<storage, read> neighbors: array<u32>;
+@group(0) @binding(6) var<storage, read> points: array<vec4<f32>>;
+@group(0) @binding(7) var<storage, read_write> partials: array<f32>;
+@group(0) @binding(8) var<uniform> dispatch: LinearizeDispatch;
+@group(0) @binding(9) var<storage, read_write> norms: array<f32>;
+
+// Rust: crate::field::{MODEL_NEIGHBORS, MAX_DESCENT} (tests/gpu_layout.rs compares them).
+const MODEL_NEIGHBORS: u32 = 8u;
+const MAX_DESCENT: u32 = 8u;
 
 // Transforms q by the pose rows.
 fn transform(p: LinearizeParams, q: vec3<f32>) -> vec3<f32> {
@@ -72,6 +79,42 @@ fn lookup(x: vec3<f32>) -> u32 {
         return EMPTY;
     }
     return cells[slot * BRICK_CELLS + local_index(c)];
+}
+
+// The result of `descend`: a model point index and its squared distance to the query.
+struct Nearest {
+    idx: u32,
+    d2: f32,
+}
+
+fn dist2_to(i: u32, x: vec3<f32>) -> f32 {
+    let v = model[i].p - x;
+    return v.x * v.x + v.y * v.y + v.z * v.z;
+}
+
+// From model point `start`, walks the neighbour graph to the sample nearest to x (twin of
+// crate::field::descend; model and neighbors are this module's bindings).
+fn descend(x: vec3<f32>, start: u32) -> Nearest {
+    var best = start;
+    var bd = dist2_to(start, x);
+    for (var step = 0u; step < MAX_DESCENT; step = step + 1u) {
+        var next = best;
+        let base = best * MODEL_NEIGHBORS;
+        for (var k = 0u; k < MODEL_NEIGHBORS; k = k + 1u) {
+            let j = neighbors[base + k];
+            let d = dist2_to(j, x);
+            // Strictly closer, ties to the lower index, as on the CPU.
+            if (d < bd || (d == bd && j < next)) {
+                bd = d;
+                next = j;
+            }
+        }
+        if (next == best) {
+            break;
+        }
+        best = next;
+    }
+    return Nearest(best, bd);
 }
 
 // The residual rows of one correspondence: directions a0..a2 and their √λ in s. Rows a metric
@@ -144,16 +187,23 @@ fn add_row(acc: ptr<function, Acc>, c: vec3<f32>, a: vec3<f32>, r: f32, w: f32) 
 // Linearizes one data point and adds it to acc; false if it has no correspondence.
 fn linearize_point(p: LinearizeParams, q: vec3<f32>, acc: ptr<function, Acc>) -> bool {
     let x = transform(p, q);
-    let idx = lookup(x);
-    if (idx == EMPTY) {
+    let start = lookup(x);
+    if (start == EMPTY) {
         return false;
     }
-    let m = model[idx];
+    let near = descend(x, start);
+    if (near.d2 > p.max_dist2) {
+        return false;
+    }
+    accumulate(p, x, model[near.idx], near.d2, acc);
+    return true;
+}
+
+// Adds one correspondence (transformed data point x, model point m at squared distance dist2)
+// to acc: the metric's rows, the robust weight, w JᵀJ, w Jᵀr, cost, inlier count, |x − f|².
+fn accumulate(p: LinearizeParams, x: vec3<f32>, m: ModelPoint, dist2: f32,
+              acc: ptr<function, Acc>) {
     let d = x - m.p;
-    let dist2 = dot(d, d);
-    if (dist2 > p.max_dist2) {
-        return false;
-    }
     let rows = metric_rows(p.metric, m, d);
     let r = rows.s * vec3<f32>(dot(d, rows.a0), dot(d, rows.a1), dot(d, rows.a2));
     let e2 = dot(r, r);
@@ -167,7 +217,6 @@ fn linearize_point(p: LinearizeParams, q: vec3<f32>, acc: ptr<function, Acc>) ->
     }
     (*acc).v6.w = (*acc).v6.w + wc.y;
     (*acc).v7 = (*acc).v7 + vec4<f32>(1.0, dist2, 0.0, 0.0);
-    return true;
 }
 
 // One row of PARTIAL_LEN floats per (pose, workgroup): partials[(pose * groups + group) * 32].
@@ -198,12 +247,12 @@ fn residual_norms(@builtin(workgroup_id) wg: vec3<u32>,
         return;
     }
     let x = transform(p, points[i].xyz);
-    let idx = lookup(x);
-    if (idx == EMPTY) {
+    let start = lookup(x);
+    if (start == EMPTY) {
         norms[i] = -1.0;
         return;
     }
-    let m = model[idx];
+    let m = model[descend(x, start).idx];
     let d = x - m.p;
     if (dot(d, d) > p.max_dist2) {
         norms[i] = -1.0;

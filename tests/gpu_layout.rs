@@ -107,20 +107,35 @@ fn field_build_structs_match() {
     );
 }
 
-#[test]
-fn partial_len_matches() {
-    // The partial-sum row length is a WGSL constant; read it from the module.
-    let source = ShaderModuleId::LinearizeTree.source();
+/// The value of WGSL `const name: u32` in module `id`.
+fn wgsl_u32_const(id: ShaderModuleId, name: &str) -> u32 {
+    let source = id.source();
     let module = naga::front::wgsl::parse_str(&source).unwrap();
     let (_, c) = module
         .constants
         .iter()
-        .find(|(_, c)| c.name.as_deref() == Some("PARTIAL_LEN"))
-        .expect("PARTIAL_LEN in linearize.wgsl");
-    let naga::Expression::Literal(naga::Literal::U32(v)) = module.global_expressions[c.init] else {
-        panic!("PARTIAL_LEN is not a u32 literal");
-    };
-    assert_eq!(v as usize, d2reg::cpu::linearize::PARTIAL_LEN);
+        .find(|(_, c)| c.name.as_deref() == Some(name))
+        .unwrap_or_else(|| panic!("const {name} not in {}", id.name()));
+    match module.global_expressions[c.init] {
+        naga::Expression::Literal(naga::Literal::U32(v)) => v,
+        ref e => panic!("{name} is not a u32 literal: {e:?}"),
+    }
+}
+
+#[test]
+fn shared_constants_match() {
+    use d2reg::field;
+    for id in [ShaderModuleId::LinearizeSubgroup, ShaderModuleId::LinearizeTree] {
+        let c = |n| wgsl_u32_const(id, n) as usize;
+        assert_eq!(c("PARTIAL_LEN"), d2reg::cpu::linearize::PARTIAL_LEN);
+        assert_eq!(c("MODEL_NEIGHBORS"), field::MODEL_NEIGHBORS);
+        assert_eq!(c("MAX_DESCENT") as u32, field::MAX_DESCENT);
+    }
+    for id in [ShaderModuleId::LinearizeTree, ShaderModuleId::FieldBuild] {
+        assert_eq!(wgsl_u32_const(id, "BRICK"), field::BRICK);
+        assert_eq!(wgsl_u32_const(id, "BRICK_CELLS"), field::BRICK_CELLS);
+        assert_eq!(wgsl_u32_const(id, "EMPTY"), field::EMPTY);
+    }
 }
 
 #[test]

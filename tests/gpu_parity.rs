@@ -440,6 +440,11 @@ fn register_both(
     }
     let gpu = d2reg::register_with(&mut gpu_backend, source, target, opts).unwrap();
     assert_eq!(gpu.backend.kind, "gpu");
+    eprintln!(
+        "timings (ms): cpu field {:.0} register {:.0}; gpu (field on gpu: {field_on_gpu:?}) field \
+         {:.0} register {:.0}",
+        cpu.timings.field, cpu.timings.register, gpu.timings.field, gpu.timings.register
+    );
     (cpu, gpu)
 }
 
@@ -529,15 +534,14 @@ fn registration_on_gpu_matches_cpu_on_the_real_pair() {
         "gpu result far from reference: {r_err} rad {t_err} m"
     );
 
-    // Fields built on the GPU too. A few cells pick a different one of two model points that
-    // are equally far from the cell centre to within f32 rounding (the GPU fuses multiply-adds);
-    // on this pair, whose last stage admits pairs 4 cm apart on a 10 cm field, that moves the
-    // converged pose by about 8e-4 rad (measured), so only a looser rotation bound holds here.
+    // Fields built on the GPU too. A few cells may pick a different one of two model points
+    // equally far from the cell centre to within f32 rounding (the GPU fuses multiply-adds),
+    // but the descent on the neighbour graph then reaches the same nearest sample.
     let (_, gpu_f) = register_both(&ctx, &source, &target, &opts, Some(true));
     let (rot, tr) = se3::magnitude(&(gpu_f.transform.inverse() * cpu.transform));
     eprintln!("real pair, GPU fields: gpu vs cpu {rot:.2e} rad {tr:.2e} m");
+    assert!(rot <= 1e-4, "rotation differs by {rot} rad");
     assert!(tr <= 1e-4 * extent, "translation differs by {tr}");
-    assert!(rot <= 2e-3, "rotation differs by {rot} rad");
 }
 
 /// A wavy surface target with normals and a moved copy of every other point as the source.

@@ -5,7 +5,7 @@
 //! | stage | shader | CPU twin |
 //! |---|---|---|
 //! | field build | `shaders/field_build.wgsl` | `crate::cpu::field_build::field_build_brick` |
-//! | linearize | `shaders/linearize.wgsl` | `crate::cpu::linearize::linearize_point` |
+//! | linearize | `shaders/linearize.wgsl` | `crate::cpu::linearize::linearize_point` (with `crate::field::lookup`, `crate::field::descend`, `crate::cpu::linearize::accumulate`) |
 //! | residual norms | `shaders/linearize.wgsl` (`residual_norms`) | `crate::cpu::linearize::residual_norms` |
 //!
 //! Data movement per registration: [`Backend::set_data`] uploads the data points once (sorted
@@ -74,6 +74,7 @@ struct DeviceField {
     top: wgpu::Buffer,
     cells: wgpu::Buffer,
     model: wgpu::Buffer,
+    neighbors: wgpu::Buffer,
 }
 
 /// The data points on the device, in chunks that each fit one storage binding.
@@ -227,12 +228,19 @@ impl GpuBackend {
             &field.model.points,
             wgpu::BufferUsages::empty(),
         )?;
+        let neighbors = upload_storage(
+            ctx,
+            "model neighbour graph",
+            &field.model.neighbors,
+            wgpu::BufferUsages::empty(),
+        )?;
         self.push_field(DeviceField {
             id: field.id,
             grid,
             top,
             cells,
             model,
+            neighbors,
         });
         Ok(self.fields.len() - 1)
     }
@@ -304,9 +312,10 @@ impl GpuBackend {
                         entry(2, &f.top),
                         entry(3, &f.cells),
                         entry(4, &f.model),
-                        entry(5, points),
-                        entry(6, &partials),
-                        entry(7, &dispatch_buf),
+                        entry(5, &f.neighbors),
+                        entry(6, points),
+                        entry(7, &partials),
+                        entry(8, &dispatch_buf),
                     ],
                 })
             })?;
@@ -517,6 +526,7 @@ impl GpuBackend {
             super::buffers::read_back::<u32>(ctx, &cells_buf, 0, n_cells)?
         };
         let top_buf = upload_storage(ctx, "field top grid", &top, none)?;
+        let neighbors = upload_storage(ctx, "model neighbour graph", &model.neighbors, none)?;
         let id = next_field_id();
         self.push_field(DeviceField {
             id,
@@ -524,6 +534,7 @@ impl GpuBackend {
             top: top_buf,
             cells: cells_buf,
             model: model_buf,
+            neighbors,
         });
         Ok(SquaredDistanceField {
             id,
@@ -582,9 +593,10 @@ impl GpuBackend {
                         entry(2, &f.top),
                         entry(3, &f.cells),
                         entry(4, &f.model),
-                        entry(5, points),
-                        entry(7, &dispatch_buf),
-                        entry(8, &norms),
+                        entry(5, &f.neighbors),
+                        entry(6, points),
+                        entry(8, &dispatch_buf),
+                        entry(9, &norms),
                     ],
                 });
                 let mut encoder =
