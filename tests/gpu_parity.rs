@@ -229,6 +229,36 @@ fn chunked_data_matches_unchunked() {
     assert_norms_close(&norms, &cpu_norms);
 }
 
+#[test]
+fn second_level_gpu_reduction_matches_cpu() {
+    // Many workgroups per pose: the partial rows are summed by reduce.wgsl before read-back.
+    let Some(ctx) = gpu_common::gpu("gpu_reduce") else {
+        return;
+    };
+    let model = wavy_model(19);
+    let field = wavy_field(model.clone());
+    let data = data_near(&model, 20_000, 0.02, 20);
+    let p = LinearizeParams::new(
+        &Isometry3::identity(),
+        0.08,
+        Metric::Quadric.code(),
+        2,
+        0.03,
+        data.len() as u32,
+    );
+    let cpu = linearize::linearize(&field, &data, &p);
+    let mut gpu = GpuBackend::new(ctx);
+    gpu.set_points_per_thread(Some(1));
+    gpu.set_gpu_reduce_above(4);
+    gpu.set_data(&data).unwrap();
+    // 79 workgroups > 4: the GPU reduction path.
+    assert_systems_close(
+        &gpu.linearize(&field, &p).unwrap(),
+        &cpu,
+        "reduced on the GPU",
+    );
+}
+
 fn assert_norms_close(gpu: &[f32], cpu: &[f32]) {
     assert_eq!(gpu.len(), cpu.len());
     let mut flips = 0;
@@ -370,8 +400,8 @@ fn lidar() -> Option<(Vec<Vec3>, Vec<Vec3>, Isometry3<f64>)> {
         eprintln!("SKIPPED: no test data at {dir}");
         return None;
     }
-    let src = gpu_common::read_ply_xyz(&format!("{dir}source.ply"));
-    let tgt = gpu_common::read_ply_xyz(&format!("{dir}target.ply"));
+    let src = gpu_common::read_xyz(&format!("{dir}source.ply"));
+    let tgt = gpu_common::read_xyz(&format!("{dir}target.ply"));
     let text = std::fs::read_to_string(format!("{dir}T_target_source.txt")).unwrap();
     let v: Vec<f64> = text
         .split_whitespace()
@@ -613,4 +643,84 @@ fn two_threads_register_on_one_context_at_the_same_time() {
             "missed the motion by {rot} rad, {tr}"
         );
     }
+}
+
+#[test]
+fn quadric_stages_and_registration_match_cpu_on_the_real_pair() {
+    // The default metric, with normals and curvature frames estimated from the real scan.
+    let Some(ctx) = gpu_common::gpu("registration_parity_quadric") else {
+        return;
+    };
+    let Some((src, tgt, gt)) = lidar() else {
+        return;
+    };
+    let source = gpu_common::cloud(src);
+    let mut target = gpu_common::cloud(tgt);
+    // A LiDAR sweep: the sensor sits at the origin of its own frame.
+    let normal_opts = d2reg::preprocess::NormalOptions {
+        orientation: d2reg::preprocess::Orientation::Viewpoint(DVec3::ZERO),
+        ..Default::default()
+    };
+    d2reg::preprocess::estimate_normals_and_curvatures(
+        &mut target,
+        &normal_opts,
+        &Default::default(),
+    )
+    .unwrap();
+    let (lo, hi) = target.bounds().unwrap();
+    let extent = (hi - lo).length() as f64;
+
+    // Stage parity with real curvature frames, plane and quadric, two kernels.
+    let model = Arc::new(Model::from_cloud(&target).unwrap());
+    let field = SquaredDistanceField::build(
+        model.clone(),
+        &FieldOptions {
+            cell: 0.2,
+            band: 0.6,
+            max_bytes: 1 << 30,
+        },
+    )
+    .unwrap();
+    let data: Vec<Vec3> = source.positions().to_vec();
+    let c = model.center.as_dvec3();
+    let to_field = Isometry3::translation(-c.x, -c.y, -c.z) * gt;
+    let mut gpu = GpuBackend::new(ctx.clone());
+    gpu.set_data(&data).unwrap();
+    for metric in [Metric::Plane, Metric::Quadric] {
+        for kernel in [RobustKernel::None, RobustKernel::Tukey] {
+            let p = LinearizeParams::new(
+                &to_field,
+                0.6,
+                metric.code(),
+                kernel.code(),
+                0.3,
+                data.len() as u32,
+            );
+            let cpu = linearize::linearize(&field, &data, &p);
+            assert!(cpu.inliers > 30_000, "{} inliers", cpu.inliers);
+            let g = gpu.linearize(&field, &p).unwrap();
+            assert_systems_close(&g, &cpu, &format!("lidar {metric} {kernel:?}"));
+        }
+    }
+
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
+    let opts = d2reg::RegistrationOptions {
+        metric: Metric::Quadric,
+        initial: random_pose(&mut rng, 0.02, 0.2) * gt,
+        cell: Some(0.1),
+        ..Default::default()
+    };
+    let (cpu, gpu) = register_both(&ctx, &source, &target, &opts, None);
+    let (rot, tr) = se3::magnitude(&(gpu.transform.inverse() * cpu.transform));
+    eprintln!(
+        "real pair, quadric: gpu vs cpu {rot:.2e} rad {tr:.2e} m; its gpu {} cpu {}",
+        gpu.iterations, cpu.iterations
+    );
+    assert!(rot <= 1e-4, "rotation differs by {rot} rad");
+    assert!(tr <= 1e-4 * extent, "translation differs by {tr}");
+    let (r_err, t_err) = se3::magnitude(&(gt.inverse() * gpu.transform));
+    assert!(
+        r_err < 0.05 && t_err < 0.3,
+        "gpu result far from reference: {r_err} rad {t_err} m"
+    );
 }

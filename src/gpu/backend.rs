@@ -110,6 +110,7 @@ pub struct GpuBackend {
     /// Largest data chunk in points (tests lower it to exercise chunking).
     max_chunk_points: Option<usize>,
     field_on_gpu: bool,
+    gpu_reduce_above: u32,
 }
 
 impl std::fmt::Debug for GpuBackend {
@@ -144,6 +145,7 @@ impl GpuBackend {
             scratch: None,
             points_per_thread: None,
             max_chunk_points: None,
+            gpu_reduce_above: GPU_REDUCE_ABOVE,
             // On a CPU adapter (lavapipe) the field build's divergent window search runs about
             // 5x slower than the rayon twin on the same cores (13.7 s vs 2.5 s for the LiDAR
             // schedule), so Backend::build_field uses the CPU twin there.
@@ -177,6 +179,13 @@ impl GpuBackend {
     #[doc(hidden)]
     pub fn set_max_chunk_points(&mut self, n: Option<usize>) {
         self.max_chunk_points = n.map(|n| n.max(1));
+    }
+
+    /// Lowers the workgroup count above which one pose's partials are reduced on the GPU
+    /// (`shaders/reduce.wgsl`) before read-back, so that tests reach that path on small data.
+    #[doc(hidden)]
+    pub fn set_gpu_reduce_above(&mut self, groups: u32) {
+        self.gpu_reduce_above = groups;
     }
 
     fn choose_ppt(&self, n: u32) -> u32 {
@@ -377,14 +386,14 @@ impl GpuBackend {
                 pass.set_bind_group(0, &c.bind_group, &[]);
                 pass.dispatch_workgroups(c.dispatch.groups, k, 1);
             }
-            if !gpu_reduced(c, k) {
+            if !gpu_reduced(c, k, self.gpu_reduce_above) {
                 encoder.copy_buffer_to_buffer(&c.partials, 0, &c.staging, 0, c.partials.size());
             }
         }
         ctx.submit_and_wait(module.name(), encoder)?;
         for c in &scratch.chunks {
             let rows = c.dispatch.groups as usize;
-            if gpu_reduced(c, k) {
+            if gpu_reduced(c, k, self.gpu_reduce_above) {
                 // Many workgroups and one pose: a second-level reduction on the GPU first.
                 let sums =
                     column_sums_of_buffer(ctx, &c.partials, c.dispatch.groups, PARTIAL_LEN as u32)?;
@@ -689,8 +698,8 @@ impl GpuBackend {
 }
 
 /// Whether a chunk's partials are summed on the GPU before read-back (one pose, many groups).
-fn gpu_reduced(c: &ChunkScratch, k: u32) -> bool {
-    k == 1 && c.dispatch.groups > GPU_REDUCE_ABOVE
+fn gpu_reduced(c: &ChunkScratch, k: u32, above: u32) -> bool {
+    k == 1 && c.dispatch.groups > above
 }
 
 fn none() -> wgpu::BufferUsages {

@@ -26,59 +26,12 @@ pub fn gpu(test: &str) -> Option<GpuContext> {
 
 use glam::{DVec3, Vec3};
 
-/// Reads the x, y, z float properties of a binary little-endian PLY file (test data only; the
-/// library's readers live in `d2reg::io`). Drops the points at exactly (0, 0, 0), which are the
-/// invalid returns of the LiDAR pair.
-pub fn read_ply_xyz(path: &str) -> Vec<Vec3> {
-    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{path}: {e}"));
-    let end = b"end_header\n";
-    let header_len = bytes
-        .windows(end.len())
-        .position(|w| w == end)
-        .unwrap_or_else(|| panic!("{path}: no end_header"))
-        + end.len();
-    let header = std::str::from_utf8(&bytes[..header_len]).expect("ASCII header");
-    assert!(
-        header.contains("binary_little_endian"),
-        "{path}: not binary LE"
-    );
-    let mut count = 0usize;
-    let mut props: Vec<(String, usize)> = Vec::new();
-    for line in header.lines() {
-        let f: Vec<&str> = line.split_whitespace().collect();
-        match f.as_slice() {
-            ["element", "vertex", n] => count = n.parse().expect("vertex count"),
-            ["property", ty, name] => {
-                let size = match *ty {
-                    "float" | "float32" | "int" | "uint" => 4,
-                    "double" | "float64" => 8,
-                    "uchar" | "char" | "uint8" => 1,
-                    "short" | "ushort" => 2,
-                    other => panic!("{path}: property type {other}"),
-                };
-                props.push((name.to_string(), size));
-            }
-            _ => {}
-        }
-    }
-    let stride: usize = props.iter().map(|p| p.1).sum();
-    let offset = |name: &str| {
-        let mut o = 0;
-        for (n, s) in &props {
-            if n == name {
-                return o;
-            }
-            o += s;
-        }
-        panic!("{path}: no property {name}")
-    };
-    let (ox, oy, oz) = (offset("x"), offset("y"), offset("z"));
-    let f = |b: &[u8], o: usize| f32::from_le_bytes([b[o], b[o + 1], b[o + 2], b[o + 3]]);
-    bytes[header_len..header_len + count * stride]
-        .chunks_exact(stride)
-        .map(|r| Vec3::new(f(r, ox), f(r, oy), f(r, oz)))
-        .filter(|p| p.length_squared() >= 1e-3)
-        .collect()
+/// The positions of a point cloud file read with `d2reg::io::read`, in world coordinates, minus
+/// the points at exactly (0, 0, 0) (the invalid returns of the LiDAR pair).
+pub fn read_xyz(path: &str) -> Vec<Vec3> {
+    let loaded = d2reg::io::read(std::path::Path::new(path)).unwrap_or_else(|e| panic!("{e}"));
+    let (cloud, _) = d2reg::preprocess::filter::remove_zeros(&loaded.cloud);
+    (0..cloud.len()).map(|i| cloud.world(i).as_vec3()).collect()
 }
 
 /// A cloud from world points with a zero origin.
