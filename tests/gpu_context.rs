@@ -155,3 +155,16 @@ fn from_device_uses_the_hosts_device() {
     let gpu = column_sums(&ctx, &data, 2).expect("sums on host device");
     assert_close(&gpu, &column_sums_cpu(&data, 2).unwrap(), 40.0);
 }
+
+#[test]
+fn a_destroyed_device_gives_errors_not_panics() {
+    // A private context (not the shared one), whose device is destroyed under it.
+    if gpu_common::gpu("device_lost").is_none() {
+        return;
+    }
+    let ctx = GpuContext::new_headless().expect("a second headless context");
+    ctx.device().destroy();
+    let e = column_sums(&ctx, &[1.0, 2.0, 3.0, 4.0], 2).unwrap_err();
+    assert!(matches!(e, GpuError::DeviceLost(_)), "{e}");
+    eprintln!("after destroy: {e}");
+}

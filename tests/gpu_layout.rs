@@ -125,7 +125,10 @@ fn wgsl_u32_const(id: ShaderModuleId, name: &str) -> u32 {
 #[test]
 fn shared_constants_match() {
     use d2reg::field;
-    for id in [ShaderModuleId::LinearizeSubgroup, ShaderModuleId::LinearizeTree] {
+    for id in [
+        ShaderModuleId::LinearizeSubgroup,
+        ShaderModuleId::LinearizeTree,
+    ] {
         let c = |n| wgsl_u32_const(id, n) as usize;
         assert_eq!(c("PARTIAL_LEN"), d2reg::cpu::linearize::PARTIAL_LEN);
         assert_eq!(c("MODEL_NEIGHBORS"), field::MODEL_NEIGHBORS);

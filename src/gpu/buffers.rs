@@ -6,8 +6,6 @@
 
 use std::ops::Range;
 
-use wgpu::util::DeviceExt;
-
 use super::{GpuContext, GpuError};
 
 /// wgpu rejects zero-sized bindings; empty buffers get this many bytes instead.
@@ -53,13 +51,30 @@ pub fn upload_storage<T: bytemuck::Pod>(
     if bytes.is_empty() {
         return zeroed(ctx, label, MIN_BUFFER_BYTES, usage);
     }
+    let buffer = zeroed(ctx, label, bytes.len() as u64, usage)?;
+    write(ctx, label, &buffer, bytes)?;
+    Ok(buffer)
+}
+
+/// Writes `bytes` at the start of `buffer` through the queue (padded to 4 bytes).
+///
+/// `create_buffer_init` is not used: it panics when the device is lost, where this returns an
+/// error.
+fn write(
+    ctx: &GpuContext,
+    label: &str,
+    buffer: &wgpu::Buffer,
+    bytes: &[u8],
+) -> Result<(), GpuError> {
+    let rem = bytes.len() % wgpu::COPY_BUFFER_ALIGNMENT as usize;
     ctx.scoped(label, bytes.len() as u64, || {
-        ctx.device()
-            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some(label),
-                contents: bytes,
-                usage,
-            })
+        if rem == 0 {
+            ctx.queue().write_buffer(buffer, 0, bytes);
+        } else {
+            let mut padded = bytes.to_vec();
+            padded.resize(bytes.len() + wgpu::COPY_BUFFER_ALIGNMENT as usize - rem, 0);
+            ctx.queue().write_buffer(buffer, 0, &padded);
+        }
     })
 }
 
@@ -74,14 +89,14 @@ pub fn upload_uniform<T: bytemuck::Pod>(
     value: &T,
 ) -> Result<wgpu::Buffer, GpuError> {
     let bytes = bytemuck::bytes_of(value);
-    ctx.scoped(label, bytes.len() as u64, || {
-        ctx.device()
-            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some(label),
-                contents: bytes,
-                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
-            })
-    })
+    let buffer = zeroed(
+        ctx,
+        label,
+        bytes.len() as u64,
+        wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+    )?;
+    write(ctx, label, &buffer, bytes)?;
+    Ok(buffer)
 }
 
 /// A zero-filled buffer of `bytes` bytes (at least 16) with `usage`.

@@ -447,6 +447,9 @@ impl GpuContext {
             ]
         });
         if let Some(e) = errors.into_iter().flatten().next() {
+            // A lost device shows up first as validation errors on its objects; a non-blocking
+            // poll delivers the device-lost callback so the error can say what happened.
+            let _ = device.poll(wgpu::PollType::Poll);
             self.check_lost()?;
             return Err(match e {
                 wgpu::Error::OutOfMemory { .. } => GpuError::OutOfMemory {
