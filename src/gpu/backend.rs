@@ -14,6 +14,13 @@
 //! order). Each field is uploaded (or built) once and cached by its id. Per iteration only the
 //! pose goes up (80 bytes per pose) and only one row of 32 partial sums per workgroup comes
 //! back; the host adds them in `f64`.
+//!
+//! A field's device copy is found by [`SquaredDistanceField::id`]: build a new field rather than
+//! editing one in place, or the device keeps the old contents.
+//!
+//! Limits: every buffer must fit one storage binding (`max_storage_buffer_binding_size`, 128 MiB
+//! on lavapipe, usually 2-4 GiB on real GPUs). Data points are split into chunks automatically;
+//! a field whose dense top grid or cell array is larger gives [`GpuError::TooLarge`] naming it.
 
 use std::sync::Arc;
 
