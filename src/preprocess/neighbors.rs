@@ -95,7 +95,69 @@ impl KdTree {
 
     /// The nearest point, or `None` for an empty tree.
     pub fn nearest(&self, q: Vec3) -> Option<Neighbor> {
-        self.knn(q, 1).first().copied()
+        self.nearest_within(q, f32::INFINITY)
+    }
+
+    /// The nearest point at squared distance at most `max_dist2`, if any. No allocation, and
+    /// the bound prunes from the first node: the field build asks this for every cell near the
+    /// surface, most of which only care about points within the band.
+    pub fn nearest_within(&self, q: Vec3, max_dist2: f32) -> Option<Neighbor> {
+        if self.pts.is_empty() {
+            return None;
+        }
+        // Ties go to the lower original index, as in the brute-force twins.
+        let mut best = (max_dist2, u32::MAX);
+        self.nearest_recurse(0, q, &mut best, 0.0, &mut [0.0; 3]);
+        (best.1 != u32::MAX).then(|| Neighbor {
+            index: best.1 as usize,
+            dist2: best.0,
+        })
+    }
+
+    fn nearest_recurse(
+        &self,
+        node: usize,
+        q: Vec3,
+        best: &mut (f32, u32),
+        rd: f32,
+        off: &mut [f32; 3],
+    ) {
+        match self.nodes[node] {
+            Node::Leaf { start, end } => {
+                let (s, e) = (start as usize, end as usize);
+                let (xs, ys, zs) = (&self.xs[s..e], &self.ys[s..e], &self.zs[s..e]);
+                for j in 0..e - s {
+                    let (dx, dy, dz) = (xs[j] - q.x, ys[j] - q.y, zs[j] - q.z);
+                    let d = dx * dx + dy * dy + dz * dz;
+                    let id = self.ids[s + j];
+                    if d < best.0 || (d == best.0 && id < best.1) {
+                        *best = (d, id);
+                    }
+                }
+            }
+            Node::Split {
+                dim,
+                value,
+                left,
+                right,
+            } => {
+                let dim = dim as usize;
+                let diff = q[dim] - value;
+                let (near, far) = if diff < 0.0 {
+                    (left, right)
+                } else {
+                    (right, left)
+                };
+                self.nearest_recurse(near as usize, q, best, rd, off);
+                let old = off[dim];
+                let far_rd = rd - old * old + diff * diff;
+                if far_rd <= best.0 {
+                    off[dim] = diff;
+                    self.nearest_recurse(far as usize, q, best, far_rd, off);
+                    off[dim] = old;
+                }
+            }
+        }
     }
 
     /// The `k` nearest points, nearest first (fewer if the tree is smaller).
@@ -409,6 +471,36 @@ pub fn point_spacing_with(tree: &KdTree, points: &[Vec3]) -> Option<f32> {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn bounded_nearest_matches_brute_force_and_respects_the_bound() {
+        let pts: Vec<Vec3> = (0..3000)
+            .map(|i| {
+                let t = i as f32 * 0.61;
+                Vec3::new(t.sin() * 2.0, (t * 0.37).cos() * 3.0, (t * 1.7).sin())
+            })
+            .collect();
+        let tree = KdTree::new(&pts);
+        for k in 0..200 {
+            let q = Vec3::new(
+                (k as f32 * 0.3).cos() * 2.5,
+                (k as f32 * 0.7).sin() * 3.0,
+                0.2,
+            );
+            let (bd, bi) = pts
+                .iter()
+                .enumerate()
+                .map(|(i, p)| (p.distance_squared(q), i))
+                .fold((f32::INFINITY, 0), |a, b| if b.0 < a.0 { b } else { a });
+            let n = tree.nearest(q).unwrap();
+            assert_eq!((n.index, n.dist2), (bi, bd));
+            assert_eq!(
+                tree.nearest_within(q, bd * 1.0001).map(|n| n.index),
+                Some(bi)
+            );
+            assert!(tree.nearest_within(q, bd * 0.999).is_none());
+        }
+    }
+
     use super::*;
 
     #[test]
