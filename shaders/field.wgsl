@@ -24,7 +24,8 @@ struct ModelPoint {
     n: vec3<f32>,
     k2: f32,
     e1: vec3<f32>,
-    pad: f32,
+    // Squared radius of the ball around p in which p is certainly the nearest sample.
+    r2: f32,
 }
 
 // `Option<[u32; 3]>` of the Rust side: `ok` false outside the grid.

@@ -98,6 +98,10 @@ fn descend(x: vec3<f32>, start: u32) -> Nearest {
     var best = start;
     var bd = dist2_to(start, x);
     for (var step = 0u; step < MAX_DESCENT; step = step + 1u) {
+        // Inside the current sample's certain-nearest ball: no neighbour can be closer.
+        if (bd < model[best].r2) {
+            break;
+        }
         var next = best;
         let base = best * MODEL_NEIGHBORS;
         for (var k = 0u; k < MODEL_NEIGHBORS; k = k + 1u) {

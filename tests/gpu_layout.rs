@@ -79,7 +79,7 @@ fn linearize_structs_match() {
             id,
             "ModelPoint",
             d2reg::field::ModelPoint,
-            [p, k1, n, k2, e1, pad]
+            [p, k1, n, k2, e1, r2]
         );
     }
 }
@@ -97,7 +97,7 @@ fn field_build_structs_match() {
         id,
         "ModelPoint",
         d2reg::field::ModelPoint,
-        [p, k1, n, k2, e1, pad]
+        [p, k1, n, k2, e1, r2]
     );
     assert_layout!(
         id,
