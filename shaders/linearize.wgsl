@@ -173,21 +173,6 @@ fn acc_vec(acc: Acc, i: u32) -> vec4<f32> {
     }
 }
 
-// Adds w JᵀJ (upper triangle) and w Jᵀ r of one row with Jacobian J = (c, a) to acc.
-fn add_row(acc: ptr<function, Acc>, c: vec3<f32>, a: vec3<f32>, r: f32, w: f32) {
-    let wc = w * c;
-    let wa = w * a;
-    // H rows 0..2 (rotation) and 3..5 (translation), upper triangle in row-major order.
-    (*acc).v0 = (*acc).v0 + wc.x * vec4<f32>(c.x, c.y, c.z, a.x);
-    (*acc).v1 = (*acc).v1 + vec4<f32>(wc.x * a.y, wc.x * a.z, wc.y * c.y, wc.y * c.z);
-    (*acc).v2 = (*acc).v2 + vec4<f32>(wc.y * a.x, wc.y * a.y, wc.y * a.z, wc.z * c.z);
-    (*acc).v3 = (*acc).v3 + vec4<f32>(wc.z * a.x, wc.z * a.y, wc.z * a.z, wa.x * a.x);
-    (*acc).v4 = (*acc).v4 + vec4<f32>(wa.x * a.y, wa.x * a.z, wa.y * a.y, wa.y * a.z);
-    // H(5,5), then b.
-    (*acc).v5 = (*acc).v5 + vec4<f32>(wa.z * a.z, wc.x * r, wc.y * r, wc.z * r);
-    (*acc).v6 = (*acc).v6 + vec4<f32>(wa.x * r, wa.y * r, wa.z * r, 0.0);
-}
-
 // Linearizes one data point and adds it to acc; false if it has no correspondence.
 fn linearize_point(p: LinearizeParams, q: vec3<f32>, acc: ptr<function, Acc>) -> bool {
     let x = transform(p, q);
@@ -205,21 +190,51 @@ fn linearize_point(p: LinearizeParams, q: vec3<f32>, acc: ptr<function, Acc>) ->
 
 // Adds one correspondence (transformed data point x, model point m at squared distance dist2)
 // to acc: the metric's rows, the robust weight, w JᵀJ, w Jᵀr, cost, inlier count, |x − f|².
+//
+// As on the CPU side: the point's form is one symmetric 3x3 matrix A = Σ_k λ_k a_k a_kᵀ, so
+// e² = dᵀ A d, and with G = [[x]×; I] (J_k = √λ_k G a_k) the point adds H = G (wA) Gᵀ and
+// b = G (wA) d, formed from the 3x3 blocks [x]× wA [x]×ᵀ, [x]× wA and wA.
 fn accumulate(p: LinearizeParams, x: vec3<f32>, m: ModelPoint, dist2: f32,
               acc: ptr<function, Acc>) {
     let d = x - m.p;
     let rows = metric_rows(p.metric, m, d);
-    let r = rows.s * vec3<f32>(dot(d, rows.a0), dot(d, rows.a1), dot(d, rows.a2));
-    let e2 = dot(r, r);
+    // λ_k = s_k²; rows a metric does not use have s = 0 and add exact zeros.
+    let l = rows.s * rows.s;
+    let a0 = rows.a0;
+    let a1 = rows.a1;
+    let a2 = rows.a2;
+    let am0 = l.x * a0.x * a0.x + l.y * a1.x * a1.x + l.z * a2.x * a2.x;
+    let am1 = l.x * a0.x * a0.y + l.y * a1.x * a1.y + l.z * a2.x * a2.y;
+    let am2 = l.x * a0.x * a0.z + l.y * a1.x * a1.z + l.z * a2.x * a2.z;
+    let am3 = l.x * a0.y * a0.y + l.y * a1.y * a1.y + l.z * a2.y * a2.y;
+    let am4 = l.x * a0.y * a0.z + l.y * a1.y * a1.z + l.z * a2.y * a2.z;
+    let am5 = l.x * a0.z * a0.z + l.y * a1.z * a1.z + l.z * a2.z * a2.z;
+    let ad = vec3<f32>(am0 * d.x + am1 * d.y + am2 * d.z,
+                       am1 * d.x + am3 * d.y + am4 * d.z,
+                       am2 * d.x + am4 * d.y + am5 * d.z);
+    let e2 = max(dot(d, ad), 0.0);
     let wc = robust_weight_cost(p.kernel, sqrt(e2), p.scale);
-    add_row(acc, cross(x, rows.a0) * rows.s.x, rows.a0 * rows.s.x, r.x, wc.x);
-    // The plane metric has one row (nrows = 1 on the CPU side); the metric is the same for the
-    // whole dispatch, so this branch is uniform and costs nothing.
-    if (p.metric != 1u) {
-        add_row(acc, cross(x, rows.a1) * rows.s.y, rows.a1 * rows.s.y, r.y, wc.x);
-        add_row(acc, cross(x, rows.a2) * rows.s.z, rows.a2 * rows.s.z, r.z, wc.x);
-    }
-    (*acc).v6.w = (*acc).v6.w + wc.y;
+    let w = wc.x;
+    let r0 = vec3<f32>(am0, am1, am2) * w;
+    let r1 = vec3<f32>(am1, am3, am4) * w;
+    let r2 = vec3<f32>(am2, am4, am5) * w;
+    let v = ad * w;
+    // B = [x]× wA, row by row; H's rotation block entry (i, j) is B_i · ([x]× row j).
+    let b0 = r2 * x.y - r1 * x.z;
+    let b1 = r0 * x.z - r2 * x.x;
+    let b2 = r1 * x.x - r0 * x.y;
+    let k0 = vec3<f32>(0.0, -x.z, x.y);
+    let k1 = vec3<f32>(x.z, 0.0, -x.x);
+    let k2 = vec3<f32>(-x.y, x.x, 0.0);
+    let bt = cross(x, v);
+    // Floats 0-20: H's upper triangle row-major; 21-26: b; 27 cost; 28 inliers; 29 |x − f|².
+    (*acc).v0 = (*acc).v0 + vec4<f32>(dot(b0, k0), dot(b0, k1), dot(b0, k2), b0.x);
+    (*acc).v1 = (*acc).v1 + vec4<f32>(b0.y, b0.z, dot(b1, k1), dot(b1, k2));
+    (*acc).v2 = (*acc).v2 + vec4<f32>(b1.x, b1.y, b1.z, dot(b2, k2));
+    (*acc).v3 = (*acc).v3 + vec4<f32>(b2.x, b2.y, b2.z, r0.x);
+    (*acc).v4 = (*acc).v4 + vec4<f32>(r0.y, r0.z, r1.y, r1.z);
+    (*acc).v5 = (*acc).v5 + vec4<f32>(r2.z, bt.x, bt.y, bt.z);
+    (*acc).v6 = (*acc).v6 + vec4<f32>(v.x, v.y, v.z, wc.y);
     (*acc).v7 = (*acc).v7 + vec4<f32>(1.0, dist2, 0.0, 0.0);
 }
 
