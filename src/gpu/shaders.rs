@@ -1,0 +1,108 @@
+//! The WGSL sources in `shaders/` and the shader modules built from them.
+//!
+//! A module is the concatenation of one or more files (shared helpers first), so that helpers
+//! exist once and variants (subgroup or workgroup-memory reductions) differ only in the file that
+//! differs. `tests/gpu_shaders.rs` validates every module with naga and checks that every file in
+//! `shaders/` is listed in [`FILES`] and used by some module.
+
+/// One WGSL file of `shaders/`, embedded at compile time.
+#[derive(Clone, Copy, Debug)]
+pub struct ShaderFile {
+    /// File name inside `shaders/`.
+    pub name: &'static str,
+    /// Its text.
+    pub source: &'static str,
+}
+
+macro_rules! shader_file {
+    ($name:literal) => {
+        ShaderFile {
+            name: $name,
+            source: include_str!(concat!("../../shaders/", $name)),
+        }
+    };
+}
+
+/// Every file in `shaders/`.
+pub const FILES: &[ShaderFile] = &[
+    shader_file!("field.wgsl"),
+    shader_file!("metric.wgsl"),
+    shader_file!("field_build.wgsl"),
+    shader_file!("linearize.wgsl"),
+    shader_file!("linearize_reduce_subgroup.wgsl"),
+    shader_file!("linearize_reduce_tree.wgsl"),
+    shader_file!("reduce.wgsl"),
+];
+
+/// A shader module d2reg compiles: which files it concatenates and what it needs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum ShaderModuleId {
+    /// Field build, one workgroup per band brick (`field.wgsl` + `field_build.wgsl`).
+    FieldBuild,
+    /// Linearize with a subgroup reduction (needs [`wgpu::Features::SUBGROUP`]).
+    LinearizeSubgroup,
+    /// Linearize with a workgroup-memory tree reduction (any device).
+    LinearizeTree,
+    /// Column sums of a row-major matrix (`reduce.wgsl`).
+    Reduce,
+}
+
+impl ShaderModuleId {
+    /// Every module, for validation.
+    pub const ALL: &'static [ShaderModuleId] = &[
+        ShaderModuleId::FieldBuild,
+        ShaderModuleId::LinearizeSubgroup,
+        ShaderModuleId::LinearizeTree,
+        ShaderModuleId::Reduce,
+    ];
+
+    /// The module's name (used as its label and in error messages).
+    pub fn name(self) -> &'static str {
+        match self {
+            ShaderModuleId::FieldBuild => "field_build",
+            ShaderModuleId::LinearizeSubgroup => "linearize (subgroup reduction)",
+            ShaderModuleId::LinearizeTree => "linearize (tree reduction)",
+            ShaderModuleId::Reduce => "reduce",
+        }
+    }
+
+    /// The files it concatenates, in order.
+    pub fn files(self) -> &'static [&'static str] {
+        match self {
+            ShaderModuleId::FieldBuild => &["field.wgsl", "field_build.wgsl"],
+            ShaderModuleId::LinearizeSubgroup => &[
+                "field.wgsl",
+                "metric.wgsl",
+                "linearize.wgsl",
+                "linearize_reduce_subgroup.wgsl",
+            ],
+            ShaderModuleId::LinearizeTree => &[
+                "field.wgsl",
+                "metric.wgsl",
+                "linearize.wgsl",
+                "linearize_reduce_tree.wgsl",
+            ],
+            ShaderModuleId::Reduce => &["reduce.wgsl"],
+        }
+    }
+
+    /// Whether it uses subgroup operations (needs [`wgpu::Features::SUBGROUP`]).
+    pub fn needs_subgroups(self) -> bool {
+        matches!(self, ShaderModuleId::LinearizeSubgroup)
+    }
+    /// The module's WGSL text.
+    pub fn source(self) -> String {
+        let mut out = String::new();
+        for name in self.files() {
+            // Every name in `files()` is in FILES; the shader test checks it.
+            if let Some(f) = FILES.iter().find(|f| f.name == *name) {
+                out.push_str("// ---- ");
+                out.push_str(f.name);
+                out.push_str(" ----\n");
+                out.push_str(f.source);
+                out.push('\n');
+            }
+        }
+        out
+    }
+}
