@@ -81,3 +81,37 @@ pub trait Backend {
         params.iter().map(|p| self.linearize(field, p)).collect()
     }
 }
+
+/// A backend for `choice`: `Cpu` → [`crate::cpu::CpuBackend`] (with `threads`); `Gpu` →
+/// [`crate::gpu::GpuBackend`] on a headless context, or the error that says why there is none;
+/// `Auto` → the GPU if an adapter is found (software Vulkan counts), else the CPU, with the
+/// reason recorded in [`BackendReport::fallback`].
+pub fn make_backend(
+    choice: BackendChoice,
+    threads: Option<usize>,
+) -> Result<Box<dyn Backend>, Error> {
+    use crate::cpu::CpuBackend;
+    use crate::gpu::{GpuBackend, GpuContext};
+    match choice {
+        BackendChoice::Cpu => Ok(Box::new(CpuBackend::new(threads)?)),
+        BackendChoice::Gpu => Ok(Box::new(GpuBackend::new(GpuContext::new_headless()?))),
+        BackendChoice::Auto => match GpuContext::new_headless() {
+            Ok(ctx) => Ok(Box::new(GpuBackend::new(ctx))),
+            Err(e) => {
+                log::info!("no GPU backend, using the CPU: {e}");
+                Ok(Box::new(
+                    CpuBackend::new(threads)?.with_fallback(e.to_string()),
+                ))
+            }
+        },
+    }
+}
+
+/// True for GPU failures that the CPU can recover from by running the same registration:
+/// out of memory and device loss (not validation errors, which are bugs to report).
+pub fn recoverable_on_cpu(e: &Error) -> bool {
+    matches!(
+        e,
+        Error::Gpu(crate::gpu::GpuError::OutOfMemory { .. } | crate::gpu::GpuError::DeviceLost(_))
+    )
+}

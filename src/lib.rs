@@ -31,10 +31,12 @@ pub mod se3;
 pub mod solver;
 pub mod synthetic;
 
-pub use backend::{Backend, BackendChoice, BackendReport};
+pub use backend::{make_backend, Backend, BackendChoice, BackendReport};
 pub use cloud::{Attribute, Curvature, FiniteReport, PointCloud};
 pub use error::{Error, Result};
 pub use field::SquaredDistanceField;
 pub use metric::{Metric, RobustKernel};
-pub use registration::{register, register_with, Registration, RegistrationOptions, StopReason};
+pub use registration::{
+    register, register_prepared, register_with, Registration, RegistrationOptions, StopReason,
+};
 pub use solver::DofMask;

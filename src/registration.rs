@@ -19,7 +19,7 @@ use glam::{DVec3, Vec3};
 use nalgebra::{Isometry3, Matrix6, Translation3};
 use serde::Serialize;
 
-use crate::backend::{Backend, BackendReport};
+use crate::backend::{make_backend, recoverable_on_cpu, Backend, BackendChoice, BackendReport};
 use crate::cloud::PointCloud;
 use crate::cpu::linearize::{LinearSystem, LinearizeParams};
 use crate::error::Error;
@@ -64,6 +64,10 @@ pub struct RegistrationOptions {
     pub mask: DofMask,
     /// Largest field (bytes) to build.
     pub max_field_bytes: u64,
+    /// Backend for [`register`] and [`register_prepared`] (not used by [`register_with`]).
+    pub backend: BackendChoice,
+    /// CPU threads for the CPU backend (`None`: all cores).
+    pub threads: Option<usize>,
 }
 
 impl Default for RegistrationOptions {
@@ -83,6 +87,8 @@ impl Default for RegistrationOptions {
             cost_tolerance: 1e-7,
             mask: DofMask::ALL,
             max_field_bytes: 2 << 30,
+            backend: BackendChoice::Auto,
+            threads: None,
         }
     }
 }
@@ -685,17 +691,18 @@ pub fn prepare_target(target: &mut PointCloud, metric: Metric) -> Result<f64, Er
     Ok(t.elapsed().as_secs_f64() * 1e3)
 }
 
-/// Registers `source` to `target` on the CPU backend, first estimating the target normals and
-/// curvatures the metric needs. For the GPU or a bounded thread count, build a backend and call
-/// [`register_with`].
+/// Registers `source` to `target`, first estimating the target normals and curvatures the
+/// metric needs, on the backend that `opts.backend` asks for (`Auto`: a GPU if one is present,
+/// else the CPU). For full control build a backend and call [`register_with`].
 ///
 /// # Example
 /// ```
-/// use d2reg::{register, se3, synthetic, Metric, RegistrationOptions};
+/// use d2reg::{register, se3, synthetic, BackendChoice, Metric, RegistrationOptions};
 /// let target = synthetic::model(60);
 /// let motion = se3::exp(&nalgebra::Vector6::new(0.05, 0.0, 0.02, 0.03, 0.0, 0.0));
 /// let source = synthetic::scan(3000, -0.5, 0.0, &motion, 1);
-/// let r = register(&source, &target, &RegistrationOptions { metric: Metric::Plane, ..Default::default() })?;
+/// let opts = RegistrationOptions { metric: Metric::Plane, backend: BackendChoice::Cpu, ..Default::default() };
+/// let r = register(&source, &target, &opts)?;
 /// let (rot, trans) = se3::distance(&r.transform, &motion.inverse());
 /// assert!(r.converged && rot < 1e-3 && trans < 1e-3);
 /// # Ok::<(), d2reg::Error>(())
@@ -705,13 +712,32 @@ pub fn register(
     target: &PointCloud,
     opts: &RegistrationOptions,
 ) -> Result<Registration, Error> {
-    let mut backend = crate::cpu::CpuBackend::new(None)?;
     let mut target = target.clone();
     let pre = prepare_target(&mut target, opts.metric)?;
-    let mut r = register_with(&mut backend, source, &target, opts)?;
+    let mut r = register_prepared(source, &target, opts)?;
     r.timings.preprocess += pre;
     r.timings.total += pre;
     Ok(r)
+}
+
+/// [`register`] for a target that already carries what the metric needs. Under
+/// `BackendChoice::Auto`, a GPU that runs out of memory or is lost mid-registration is replaced
+/// by the CPU, which reruns the registration; the result says so in `backend.fallback`.
+pub fn register_prepared(
+    source: &PointCloud,
+    target: &PointCloud,
+    opts: &RegistrationOptions,
+) -> Result<Registration, Error> {
+    let mut backend = make_backend(opts.backend, opts.threads)?;
+    match register_with(backend.as_mut(), source, target, opts) {
+        Err(e) if opts.backend == BackendChoice::Auto && recoverable_on_cpu(&e) => {
+            log::warn!("GPU registration failed ({e}); rerunning on the CPU");
+            let mut cpu = crate::cpu::CpuBackend::new(opts.threads)?
+                .with_fallback(format!("the GPU failed: {e}"));
+            register_with(&mut cpu, source, target, opts)
+        }
+        r => r,
+    }
 }
 
 /// Robust scale from residual norms: 1.4826 × their median (the MAD about zero).

@@ -147,3 +147,42 @@ fn demo_runs_without_files_and_reports_each_metric() {
         );
     }
 }
+
+#[test]
+fn gpu_without_an_adapter_is_a_clear_error_and_auto_falls_back_to_the_cpu() {
+    let src = data("stanford_bunny/bun045.ply");
+    let tgt = data("stanford_bunny/bun000.ply");
+    // D2REG_ADAPTER filters adapters by name: no adapter is called this.
+    let out = bin()
+        .env("D2REG_ADAPTER", "no-such-adapter-xyz")
+        .args(["register", "--backend", "gpu"])
+        .arg(&src)
+        .arg(&tgt)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).to_lowercase();
+    assert!(!out.status.success() && err.contains("adapter"), "{err}");
+    let out = bin()
+        .env("D2REG_ADAPTER", "no-such-adapter-xyz")
+        .args(["register", "--backend", "auto", "--json", "-"])
+        .arg(&src)
+        .arg(&tgt)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["backend"]["kind"], "cpu");
+    assert!(
+        v["backend"]["fallback"]
+            .as_str()
+            .unwrap_or("")
+            .to_lowercase()
+            .contains("adapter"),
+        "{}",
+        v["backend"]
+    );
+}

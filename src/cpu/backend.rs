@@ -14,6 +14,7 @@ use crate::field::{FieldOptions, Model, SquaredDistanceField};
 pub struct CpuBackend {
     points: Vec<Vec3>,
     pool: Option<Arc<rayon::ThreadPool>>,
+    fallback: Option<String>,
 }
 
 impl CpuBackend {
@@ -36,7 +37,14 @@ impl CpuBackend {
         Ok(Self {
             points: Vec::new(),
             pool,
+            fallback: None,
         })
+    }
+
+    /// Records why this CPU backend runs instead of a GPU (reported in the result).
+    pub fn with_fallback(mut self, reason: String) -> Self {
+        self.fallback = Some(reason);
+        self
     }
 
     fn run<R: Send>(&self, f: impl FnOnce() -> R + Send) -> R {
@@ -59,7 +67,8 @@ impl Backend for CpuBackend {
         BackendReport {
             kind: "cpu".into(),
             threads: Some(self.threads()),
-            ..Default::default()
+            adapter: None,
+            fallback: self.fallback.clone(),
         }
     }
 

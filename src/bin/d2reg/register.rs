@@ -3,7 +3,6 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use d2reg::cpu::CpuBackend;
 use d2reg::global::{register_global, GlobalOptions, GlobalRegistration};
 use d2reg::io::{self, PcdEncoding};
 use d2reg::preprocess::{remove_zeros, voxel_downsample};
@@ -155,11 +154,13 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
             initial,
             max_distance: args.max_distance,
             max_iterations: args.max_iterations,
+            backend: args.backend,
+            threads: args.threads,
             ..Default::default()
         };
         eprintln!("registering ({} metric)", args.metric);
-        let mut backend = make_backend(args.backend, args.threads)?;
         if args.global {
+            let mut backend = d2reg::make_backend(args.backend, args.threads)?;
             eprintln!("global search ({:?})", args.global_method);
             let g = register_global(
                 backend.as_mut(),
@@ -175,7 +176,7 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
             )?;
             return Ok((g.registration.clone(), Some(g), source_full, load, pre));
         }
-        let r = d2reg::register_with(backend.as_mut(), &source, &target, &opts)?;
+        let r = d2reg::register_prepared(&source, &target, &opts)?;
         Ok((r, None, source_full, load, pre))
     };
     let (mut r, global, source_full, load, pre) = match &pool {
@@ -290,17 +291,4 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
         );
     }
     Ok(())
-}
-
-/// The backend for `--backend`. (The GPU backend is wired in once it lands.)
-fn make_backend(
-    choice: BackendChoice,
-    threads: Option<usize>,
-) -> Result<Box<dyn d2reg::Backend>, Error> {
-    match choice {
-        BackendChoice::Cpu | BackendChoice::Auto => Ok(Box::new(CpuBackend::new(threads)?)),
-        BackendChoice::Gpu => Err(Error::Gpu(d2reg::gpu::GpuError::NoAdapter(
-            "the GPU backend is not available in this build".into(),
-        ))),
-    }
 }
