@@ -542,8 +542,7 @@ fn registration_on_gpu_matches_cpu_on_the_real_pair() {
     let opts = d2reg::RegistrationOptions {
         metric: Metric::Point,
         initial,
-        // The default cell (the target's point spacing, about 1 cm near the sensor) makes the
-        // dense top grid 201 MB, beyond lavapipe's 128 MiB storage binding.
+        // A fixed 10 cm cell; the quadric test below runs the default cell.
         cell: Some(0.1),
         ..Default::default()
     };
@@ -707,7 +706,8 @@ fn quadric_stages_and_registration_match_cpu_on_the_real_pair() {
     let opts = d2reg::RegistrationOptions {
         metric: Metric::Quadric,
         initial: random_pose(&mut rng, 0.02, 0.2) * gt,
-        cell: Some(0.1),
+        // The default cell: since main @ b070029 no finer than a thousandth of the extent, so
+        // the field's top grid fits lavapipe's 128 MiB storage binding.
         ..Default::default()
     };
     let (cpu, gpu) = register_both(&ctx, &source, &target, &opts, None);
