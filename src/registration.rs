@@ -422,13 +422,15 @@ pub(crate) fn run_schedule(
     let mut reason = StopReason::NoCorrespondences;
     for (si, &dmax) in su.stages.iter().enumerate() {
         let is_last = si + 1 == su.stages.len();
-        // Coarse stages use cells of a third of their distance (a band of 3 cells); the last one
-        // the fine cell, whatever its band, so that a tiny cell asked for is honoured (or
+        // All coarse stages share one field: cells of a third of the first stage's distance (a
+        // band of 3 cells), reused with a shorter maximum distance by the later coarse stages
+        // (the descent from a cell's sample to the nearest one does the rest). The last stage
+        // gets the fine cell, whatever its band, so that a tiny cell asked for is honoured (or
         // refused as too large).
         let cell = if is_last {
             su.fine_cell
         } else {
-            su.fine_cell.max(dmax / 3.0)
+            su.fine_cell.max(su.stages[0] / 3.0)
         };
         let bytes = src.begin_stage(dmax, cell, &mut timings)?;
         let t_reg = Instant::now();

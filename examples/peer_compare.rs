@@ -1,0 +1,113 @@
+//! d2reg on the same pairs and starting poses as `../shared/bench/peers.py`, for side-by-side
+//! numbers. The starts come from peers.py's own perturbation function:
+//!
+//!     ~/peers/bin/python -c "import sys, json; sys.path.insert(0, '../shared/bench'); import peers; \
+//!         print(json.dumps([[l, None if d is None else d.tolist()] for l, d in peers.make_perturbations(False)]))" > /tmp/inits_lidar.json
+//!     cargo run --release --example peer_compare -- /tmp/inits_lidar.json [threads] [reps]
+//!
+//! Pair: fast_gicp 251371071 → 251370668 at a 0.10 m voxel (points with |p|² < 1e-3 dropped,
+//! as peers.py does), reference `fast_gicp/relative.txt`, start = T_ref · ΔT. Timed: everything
+//! but loading (voxel downsampling of both clouds, target normals and curvatures, fields,
+//! iterations), median of `reps` runs; success as in peers.py: within 2.5° and 0.2 m.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use d2reg::preprocess::voxel_downsample;
+use d2reg::registration::prepare_target;
+use d2reg::{io, register_with, se3, Metric, PointCloud, RegistrationOptions};
+use nalgebra::Isometry3;
+
+fn data(rel: &str) -> PathBuf {
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data")).join(rel)
+}
+
+fn drop_near_origin(c: &PointCloud) -> PointCloud {
+    let keep: Vec<usize> = (0..c.len())
+        .filter(|&i| c.world(i).length_squared() >= 1e-3)
+        .collect();
+    c.select(&keep)
+}
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let args: Vec<String> = std::env::args().collect();
+    let inits: Vec<(String, Option<[[f64; 4]; 4]>)> =
+        serde_json::from_str(&std::fs::read_to_string(
+            args.get(1)
+                .ok_or("usage: peer_compare INITS.json [threads] [reps]")?,
+        )?)?;
+    let threads: usize = args.get(2).and_then(|v| v.parse().ok()).unwrap_or(1);
+    let reps: usize = args.get(3).and_then(|v| v.parse().ok()).unwrap_or(5);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()?;
+    let src0 = drop_near_origin(&io::read(&data("fast_gicp/251371071.pcd"))?.cloud);
+    let tgt0 = drop_near_origin(&io::read(&data("fast_gicp/251370668.pcd"))?.cloud);
+    let m = io::read_matrix4(&data("fast_gicp/relative.txt"))?;
+    // The shipped matrix has about 6 significant digits: project onto SO(3) as peers.py does.
+    let r = nalgebra::Matrix3::from_fn(|i, j| m[i][j]);
+    let svd = r.svd(true, true);
+    let mut rot = svd.u.unwrap() * svd.v_t.unwrap();
+    if rot.determinant() < 0.0 {
+        rot = -rot;
+    }
+    let reference = Isometry3::from_parts(
+        nalgebra::Translation3::new(m[0][3], m[1][3], m[2][3]),
+        nalgebra::UnitQuaternion::from_matrix(&rot),
+    );
+    println!("threads {threads}, reps {reps}; pair fast_gicp 251371071 -> 251370668 @0.10 m");
+    println!("| metric | start | ms (median) | iterations | rot err ° | trans err m | success |");
+    println!("|---|---|---|---|---|---|---|");
+    for metric in [Metric::Plane, Metric::Quadric] {
+        let mut times_all = Vec::new();
+        let mut ok = 0;
+        for (label, delta) in &inits {
+            let init = match delta {
+                None => Isometry3::identity(),
+                Some(d) => {
+                    reference * se3::from_matrix(d, 1e-6).map_err(|e| format!("{label}: {e}"))?
+                }
+            };
+            let mut times = Vec::new();
+            let mut last = None;
+            for _ in 0..reps {
+                let t = Instant::now();
+                let r = pool.install(|| -> Result<_, d2reg::Error> {
+                    let src = voxel_downsample(&src0, 0.10)?;
+                    let mut tgt = voxel_downsample(&tgt0, 0.10)?;
+                    prepare_target(&mut tgt, metric)?;
+                    let mut be = d2reg::cpu::CpuBackend::new(None)?;
+                    let opts = RegistrationOptions {
+                        metric,
+                        initial: init,
+                        ..Default::default()
+                    };
+                    register_with(&mut be, &src, &tgt, &opts)
+                })?;
+                times.push(t.elapsed().as_secs_f64() * 1e3);
+                last = Some(r);
+            }
+            times.sort_by(f64::total_cmp);
+            let med = times[times.len() / 2];
+            times_all.push(med);
+            let r = last.ok_or("no run")?;
+            let (dr, dt) = se3::distance(&r.transform, &reference);
+            let success = dr.to_degrees() < 2.5 && dt < 0.2;
+            ok += success as usize;
+            println!(
+                "| {metric} | {label} | {med:.1} | {} | {:.3} | {:.4} | {} |",
+                r.iterations,
+                dr.to_degrees(),
+                dt,
+                if success { "Y" } else { "." }
+            );
+        }
+        times_all.sort_by(f64::total_cmp);
+        println!(
+            "| {metric} | **median over starts** | **{:.1}** | | | | {ok}/{} |",
+            times_all[times_all.len() / 2],
+            inits.len()
+        );
+    }
+    Ok(())
+}
