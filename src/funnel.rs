@@ -420,6 +420,26 @@ pub fn random_unit(rng: &mut impl Rng) -> Vector3<f64> {
     Vector3::new(s * phi.cos(), s * phi.sin(), z)
 }
 
+/// A rigid motion with a rotation uniform over SO(3) (Shoemake's subgroup algorithm) and a
+/// translation uniform in the ball of radius `r`: the random starts of the global-registration
+/// acceptance test and of its Open3D comparison (`examples/global_starts.rs`).
+pub fn random_motion(rng: &mut impl Rng, r: f64) -> nalgebra::Isometry3<f64> {
+    let (u1, u2, u3): (f64, f64, f64) = (rng.random(), rng.random(), rng.random());
+    let tau = std::f64::consts::TAU;
+    let (a, b) = ((1.0 - u1).sqrt(), u1.sqrt());
+    let q = nalgebra::Quaternion::new(
+        b * (tau * u3).cos(),
+        a * (tau * u2).sin(),
+        a * (tau * u2).cos(),
+        b * (tau * u3).sin(),
+    );
+    let d = random_unit(rng) * (r * rng.random::<f64>().cbrt());
+    nalgebra::Isometry3::from_parts(
+        nalgebra::Translation3::from(d),
+        nalgebra::UnitQuaternion::from_quaternion(q),
+    )
+}
+
 /// Runs the funnel of `source` onto `target` around `truth` (`T_target_source`). Target normals
 /// and curvatures are estimated (on a copy) when a metric needs them and the target lacks them.
 /// `backend` builds the fields; the starts run on the CPU (see the module docs).

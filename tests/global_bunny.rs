@@ -9,8 +9,7 @@ use d2reg::funnel::bunny_conf_truth;
 use d2reg::global::{register_global, GlobalOptions};
 use d2reg::registration::prepare_target;
 use d2reg::{io, se3, Metric, PointCloud, RegistrationOptions};
-use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 fn data(rel: &str) -> PathBuf {
@@ -21,21 +20,7 @@ fn load(rel: &str) -> PointCloud {
     io::read(&data(rel)).unwrap_or_else(|e| panic!("{e}")).cloud
 }
 
-/// A rotation uniform over SO(3) (Shoemake's subgroup algorithm) and a translation uniform in
-/// the ball of radius `r`.
-fn random_motion(rng: &mut ChaCha8Rng, r: f64) -> Isometry3<f64> {
-    let (u1, u2, u3): (f64, f64, f64) = (rng.random(), rng.random(), rng.random());
-    let tau = std::f64::consts::TAU;
-    let (a, b) = ((1.0 - u1).sqrt(), u1.sqrt());
-    let q = Quaternion::new(
-        b * (tau * u3).cos(),
-        a * (tau * u2).sin(),
-        a * (tau * u2).cos(),
-        b * (tau * u3).sin(),
-    );
-    let d = d2reg::funnel::random_unit(rng) * (r * rng.random::<f64>().cbrt());
-    Isometry3::from_parts(Translation3::from(d), UnitQuaternion::from_quaternion(q))
-}
+use d2reg::funnel::random_motion;
 
 /// Starts per pair: 6 in CI (`D2REG_GLOBAL_STARTS` sets more; the benchmark runs 50), and
 /// `D2REG_GLOBAL_METHOD` (both, fpfh, multistart) picks the searches.
