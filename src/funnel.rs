@@ -468,16 +468,7 @@ pub fn run_funnel(
             )));
         }
     }
-    let pool = match opts.threads {
-        Some(0) => return Err(Error::InvalidInput("threads must be at least 1".into())),
-        Some(n) => Some(
-            rayon::ThreadPoolBuilder::new()
-                .num_threads(n)
-                .build()
-                .map_err(|e| Error::InvalidInput(format!("cannot start {n} threads: {e}")))?,
-        ),
-        None => None,
-    };
+    let pool = crate::cpu::backend::thread_pool(opts.threads)?;
     let threads = pool
         .as_ref()
         .map_or_else(rayon::current_num_threads, |p| p.current_num_threads());

@@ -13,7 +13,7 @@ use rayon::prelude::*;
 use crate::backend::BackendReport;
 use crate::cloud::PointCloud;
 use crate::cpu::linearize::{
-    accumulate, transform, LinearSystem, LinearizeParams, CHUNK, PARTIAL_LEN,
+    accumulate, sum_partials, transform, LinearSystem, LinearizeParams, CHUNK, PARTIAL_LEN,
 };
 use crate::error::Error;
 use crate::field::Model;
@@ -53,13 +53,7 @@ impl StageSource for TreeSource<'_> {
                 acc
             })
             .collect();
-        let mut total = [0.0f64; PARTIAL_LEN];
-        for part in &partials {
-            for (t, v) in total.iter_mut().zip(part) {
-                *t += v;
-            }
-        }
-        Ok(LinearSystem::from_partial(&total))
+        Ok(LinearSystem::from_partial(&sum_partials(&partials)))
     }
 
     fn residual_norms(&mut self, p: &LinearizeParams) -> Result<Vec<f32>, Error> {

@@ -10,6 +10,22 @@ use crate::cpu::linearize::{self, LinearSystem, LinearizeParams};
 use crate::error::Error;
 use crate::field::{FieldOptions, Model, SquaredDistanceField};
 
+/// A rayon pool of `threads` threads, or `None` (rayon's global pool) for `None`; zero threads
+/// is an error naming the value.
+pub fn thread_pool(threads: Option<usize>) -> Result<Option<rayon::ThreadPool>, Error> {
+    match threads {
+        None => Ok(None),
+        Some(0) => Err(Error::InvalidInput(
+            "--threads must be at least 1, got 0".into(),
+        )),
+        Some(n) => rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build()
+            .map(Some)
+            .map_err(|e| Error::InvalidInput(format!("cannot start {n} threads: {e}"))),
+    }
+}
+
 /// Runs every stage on the CPU. Needs no GPU device at all.
 pub struct CpuBackend {
     points: Vec<Vec3>,
@@ -20,23 +36,9 @@ pub struct CpuBackend {
 impl CpuBackend {
     /// A backend on rayon's global pool (`threads = None`) or a pool of `threads` threads.
     pub fn new(threads: Option<usize>) -> Result<Self, Error> {
-        let pool = match threads {
-            None => None,
-            Some(0) => {
-                return Err(Error::InvalidInput(
-                    "--threads must be at least 1, got 0".into(),
-                ))
-            }
-            Some(n) => Some(Arc::new(
-                rayon::ThreadPoolBuilder::new()
-                    .num_threads(n)
-                    .build()
-                    .map_err(|e| Error::InvalidInput(format!("cannot start {n} threads: {e}")))?,
-            )),
-        };
         Ok(Self {
             points: Vec::new(),
-            pool,
+            pool: thread_pool(threads)?.map(Arc::new),
             fallback: None,
         })
     }

@@ -263,6 +263,42 @@ pub fn accumulate(
     acc[29] += dist2 as f64;
 }
 
+/// The partial sums of one chunk of data points (the unit of work of both CPU paths).
+fn chunk_partial(
+    field: &SquaredDistanceField,
+    chunk: &[Vec3],
+    p: &LinearizeParams,
+) -> [f64; PARTIAL_LEN] {
+    let mut acc = [0.0f64; PARTIAL_LEN];
+    for &q in chunk {
+        linearize_point(
+            p,
+            &field.grid,
+            &field.top,
+            &field.cells,
+            &field.model.points,
+            &field.model.neighbors,
+            q,
+            &mut acc,
+        );
+    }
+    acc
+}
+
+/// Adds partial sums in the order given (fixed chunk order: the result does not depend on the
+/// thread count).
+pub fn sum_partials<'a>(
+    parts: impl IntoIterator<Item = &'a [f64; PARTIAL_LEN]>,
+) -> [f64; PARTIAL_LEN] {
+    let mut total = [0.0f64; PARTIAL_LEN];
+    for part in parts {
+        for (t, v) in total.iter_mut().zip(part) {
+            *t += v;
+        }
+    }
+    total
+}
+
 /// Linearizes every data point (rayon over fixed chunks) and reduces to one [`LinearSystem`].
 pub fn linearize(
     field: &SquaredDistanceField,
@@ -271,30 +307,9 @@ pub fn linearize(
 ) -> LinearSystem {
     let partials: Vec<[f64; PARTIAL_LEN]> = points
         .par_chunks(CHUNK)
-        .map(|chunk| {
-            let mut acc = [0.0f64; PARTIAL_LEN];
-            for &q in chunk {
-                linearize_point(
-                    p,
-                    &field.grid,
-                    &field.top,
-                    &field.cells,
-                    &field.model.points,
-                    &field.model.neighbors,
-                    q,
-                    &mut acc,
-                );
-            }
-            acc
-        })
+        .map(|c| chunk_partial(field, c, p))
         .collect();
-    let mut total = [0.0f64; PARTIAL_LEN];
-    for part in &partials {
-        for (t, v) in total.iter_mut().zip(part) {
-            *t += v;
-        }
-    }
-    LinearSystem::from_partial(&total)
+    LinearSystem::from_partial(&sum_partials(&partials))
 }
 
 /// [`linearize`] on the calling thread only, with the same chunked summation (so the result is
@@ -304,26 +319,11 @@ pub fn linearize_serial(
     points: &[Vec3],
     p: &LinearizeParams,
 ) -> LinearSystem {
-    let mut total = [0.0f64; PARTIAL_LEN];
-    for chunk in points.chunks(CHUNK) {
-        let mut acc = [0.0f64; PARTIAL_LEN];
-        for &q in chunk {
-            linearize_point(
-                p,
-                &field.grid,
-                &field.top,
-                &field.cells,
-                &field.model.points,
-                &field.model.neighbors,
-                q,
-                &mut acc,
-            );
-        }
-        for (t, v) in total.iter_mut().zip(&acc) {
-            *t += v;
-        }
-    }
-    LinearSystem::from_partial(&total)
+    let partials: Vec<[f64; PARTIAL_LEN]> = points
+        .chunks(CHUNK)
+        .map(|c| chunk_partial(field, c, p))
+        .collect();
+    LinearSystem::from_partial(&sum_partials(&partials))
 }
 
 /// Per data point residual norm `e` (before the robust kernel), or a negative value for points

@@ -6,4 +6,4 @@ pub mod backend;
 pub mod field_build;
 pub mod linearize;
 
-pub use backend::CpuBackend;
+pub use backend::{thread_pool, CpuBackend};

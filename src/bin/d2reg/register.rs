@@ -107,16 +107,7 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
                 .map_err(|e| Error::InvalidInput(format!("--init {}: {e}", p.display())))?
         }
     };
-    let pool = match args.threads {
-        Some(0) => return Err(Error::InvalidInput("--threads must be at least 1".into())),
-        Some(n) => Some(
-            rayon::ThreadPoolBuilder::new()
-                .num_threads(n)
-                .build()
-                .map_err(|e| Error::InvalidInput(format!("cannot start {n} threads: {e}")))?,
-        ),
-        None => None,
-    };
+    let pool = d2reg::cpu::backend::thread_pool(args.threads)?;
     let work = || -> Result<(Registration, Option<GlobalRegistration>, PointCloud, f64, f64), Error> {
         eprintln!(
             "loading {} and {}",
