@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Runs every test of d2reg on a fresh Debian 12 machine that has only the Rust toolchain.
 # Installs what the tests need first: a Vulkan driver (Mesa's lavapipe, software Vulkan) for the
-# GPU tests, when none is present. Under CI=true the GPU tests fail (rather than skip) when no
+# GPU tests and a TrueType font for the funnel PNG test, when missing. Under CI=true the GPU tests fail (rather than skip) when no
 # adapter is found, so a missing driver cannot pass silently.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -10,33 +10,26 @@ have_vulkan_icd() {
   compgen -G '/usr/share/vulkan/icd.d/*.json' >/dev/null || compgen -G '/etc/vulkan/icd.d/*.json' >/dev/null
 }
 
-if ! have_vulkan_icd; then
-  if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
-    echo "== installing mesa-vulkan-drivers (lavapipe) for the GPU tests"
-    apt-get update -qq
-    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mesa-vulkan-drivers >/dev/null
-  elif command -v sudo >/dev/null 2>&1; then
-    echo "== installing mesa-vulkan-drivers (lavapipe) for the GPU tests (sudo)"
-    sudo apt-get update -qq
-    sudo DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mesa-vulkan-drivers >/dev/null
-  else
-    echo "== no Vulkan driver and no way to install one: GPU tests will skip (or fail under CI=true)"
+# apt_install PACKAGE WHY: installs a Debian package as root, or through sudo, or says why not.
+apt_install() {
+  local sudo=""
+  if [ "$(id -u)" != 0 ]; then
+    if command -v sudo >/dev/null 2>&1; then sudo="sudo"; else
+      echo "== cannot install $1 (not root, no sudo): $2 will fail or skip"; return 0
+    fi
   fi
-fi
+  if ! command -v apt-get >/dev/null 2>&1; then
+    echo "== cannot install $1 (no apt-get): $2 will fail or skip"; return 0
+  fi
+  echo "== installing $1 for $2"
+  $sudo apt-get update -qq
+  $sudo env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "$1" >/dev/null
+}
 
+have_vulkan_icd || apt_install mesa-vulkan-drivers "the GPU tests (lavapipe, software Vulkan)"
 # The funnel PNG test draws text with a TrueType font found at run time (d2reg ships none).
 if [ ! -e /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] && [ -z "${D2REG_FONT:-}" ]; then
-  if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
-    echo "== installing fonts-dejavu-core for the funnel PNG test"
-    apt-get update -qq
-    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq fonts-dejavu-core >/dev/null
-  elif command -v sudo >/dev/null 2>&1; then
-    echo "== installing fonts-dejavu-core for the funnel PNG test (sudo)"
-    sudo apt-get update -qq
-    sudo DEBIAN_FRONTEND=noninteractive apt-get install -y -qq fonts-dejavu-core >/dev/null
-  else
-    echo "== no DejaVu font and no way to install one: the funnel PNG test will fail (set D2REG_FONT)"
-  fi
+  apt_install fonts-dejavu-core "the funnel PNG test"
 fi
 
 # Mesa's Vulkan loader warns on every device creation when this is unset (headless machines).
