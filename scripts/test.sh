@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Runs every test of d2reg on a fresh Debian 12 machine that has only the Rust toolchain.
-# Installs what the tests need first: a Vulkan driver (Mesa's lavapipe, software Vulkan) for the
-# GPU tests and a TrueType font for the funnel PNG test, when missing. Under CI=true the GPU tests fail (rather than skip) when no
-# adapter is found, so a missing driver cannot pass silently.
+# Installs what the tests need first, when missing: a Vulkan driver (Mesa's lavapipe, software
+# Vulkan) for the GPU tests and a TrueType font for the funnel PNG test. Under CI=true the GPU
+# tests fail (rather than skip) when no adapter is found, so a missing driver cannot pass silently.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
