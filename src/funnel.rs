@@ -77,11 +77,7 @@ impl Prepared {
         let mut stage_field = Vec::new();
         for (si, &dmax) in su.stages.iter().enumerate() {
             // The same cells and reuse rule as the field stage source of `register_with`.
-            let cell = if si + 1 == su.stages.len() {
-                su.fine_cell
-            } else {
-                su.fine_cell.max(dmax / 3.0)
-            };
+            let cell = su.stage_cell(si);
             let fopts = FieldOptions {
                 cell: cell as f32,
                 band: dmax as f32,

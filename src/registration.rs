@@ -358,6 +358,19 @@ pub(crate) struct Outcome {
 }
 
 impl Setup {
+    /// Cell size of stage `si`'s field. All coarse stages share one field: cells of a third of
+    /// the first stage's distance (a band of 3 cells), reused with a shorter maximum distance by
+    /// the later coarse stages (the descent from a cell's sample to the nearest one does the
+    /// rest). The last stage gets the fine cell, whatever its band, so that a tiny cell asked for
+    /// is honoured (or refused as too large).
+    pub(crate) fn stage_cell(&self, si: usize) -> f64 {
+        if si + 1 == self.stages.len() {
+            self.fine_cell
+        } else {
+            self.fine_cell.max(self.stages[0] / 3.0)
+        }
+    }
+
     /// The result, in world coordinates.
     pub(crate) fn finish(
         &self,
@@ -422,16 +435,7 @@ pub(crate) fn run_schedule(
     let mut reason = StopReason::NoCorrespondences;
     for (si, &dmax) in su.stages.iter().enumerate() {
         let is_last = si + 1 == su.stages.len();
-        // All coarse stages share one field: cells of a third of the first stage's distance (a
-        // band of 3 cells), reused with a shorter maximum distance by the later coarse stages
-        // (the descent from a cell's sample to the nearest one does the rest). The last stage
-        // gets the fine cell, whatever its band, so that a tiny cell asked for is honoured (or
-        // refused as too large).
-        let cell = if is_last {
-            su.fine_cell
-        } else {
-            su.fine_cell.max(su.stages[0] / 3.0)
-        };
+        let cell = su.stage_cell(si);
         let bytes = src.begin_stage(dmax, cell, &mut timings)?;
         let t_reg = Instant::now();
         let scale = match (opts.kernel, opts.kernel_scale) {
