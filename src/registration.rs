@@ -602,66 +602,141 @@ pub(crate) fn run_stage(
     opts: &RegistrationOptions,
     history: &mut Vec<IterationRecord>,
 ) -> Result<(StopReason, LinearSystem, usize), Error> {
-    let truncated = |s: &LinearSystem| s.cost + n.saturating_sub(s.inliers) as f64 * outlier_cost;
-    let mut sys = linearize(pose)?;
-    let mut lambda = 1e-6;
-    let mut small_changes = 0;
-    let mut rejections = 0;
-    let mut iters = 0;
-    let mut reason = StopReason::IterationCap;
-    while iters < opts.max_iterations {
-        if sys.inliers < 6 {
-            reason = StopReason::NoCorrespondences;
-            break;
+    let mut run = StageRun::new(
+        *pose,
+        linearize(pose)?,
+        StageRules {
+            stage,
+            n,
+            outlier_cost,
+            tol,
+        },
+    );
+    while let Some(candidate) = run.propose(opts) {
+        let next = linearize(&candidate)?;
+        run.update(next, opts, history);
+    }
+    *pose = run.pose;
+    Ok((
+        run.reason.unwrap_or(StopReason::IterationCap),
+        run.sys,
+        run.iters,
+    ))
+}
+
+/// What a stage's steps are judged by.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct StageRules {
+    pub stage: usize,
+    pub n: u64,
+    pub outlier_cost: f64,
+    pub tol: (f64, f64),
+}
+
+/// One stage of damped Gauss–Newton as a state machine: `propose` the next pose to evaluate,
+/// `update` with its normal equations. [`run_stage`] drives one; the batched funnel drives many
+/// in lockstep, evaluating all proposals in one `linearize_batch` call.
+pub(crate) struct StageRun {
+    pub pose: Isometry3<f64>,
+    pub sys: LinearSystem,
+    pub iters: usize,
+    pub reason: Option<StopReason>,
+    rules: StageRules,
+    lambda: f64,
+    small_changes: usize,
+    rejections: usize,
+    pending: Option<(Isometry3<f64>, f64, f64)>,
+}
+
+impl StageRun {
+    pub fn new(pose: Isometry3<f64>, sys: LinearSystem, rules: StageRules) -> Self {
+        Self {
+            pose,
+            sys,
+            iters: 0,
+            reason: None,
+            rules,
+            lambda: 1e-6,
+            small_changes: 0,
+            rejections: 0,
+            pending: None,
         }
-        iters += 1;
-        let delta = solve_step(&sys, &opts.mask, lambda);
+    }
+
+    fn truncated(&self, s: &LinearSystem) -> f64 {
+        s.cost + self.rules.n.saturating_sub(s.inliers) as f64 * self.rules.outlier_cost
+    }
+
+    /// The next pose to evaluate, or `None` once the stage has stopped.
+    pub fn propose(&mut self, opts: &RegistrationOptions) -> Option<Isometry3<f64>> {
+        if self.reason.is_some() {
+            return None;
+        }
+        if self.iters >= opts.max_iterations {
+            self.reason = Some(StopReason::IterationCap);
+            return None;
+        }
+        if self.sys.inliers < 6 {
+            self.reason = Some(StopReason::NoCorrespondences);
+            return None;
+        }
+        self.iters += 1;
+        let delta = solve_step(&self.sys, &opts.mask, self.lambda);
         let step = se3::exp(&delta);
         let (rot, tr) = se3::magnitude(&step);
-        let settled = rot < tol.0 && tr < tol.1;
-        let candidate = step * *pose;
-        let next = linearize(&candidate)?;
-        let (c0, c1) = (truncated(&sys), truncated(&next));
+        let candidate = step * self.pose;
+        self.pending = Some((candidate, rot, tr));
+        Some(candidate)
+    }
+
+    /// Judges the proposed pose by its normal equations `next`.
+    pub fn update(
+        &mut self,
+        next: LinearSystem,
+        opts: &RegistrationOptions,
+        history: &mut Vec<IterationRecord>,
+    ) {
+        let Some((candidate, rot, tr)) = self.pending.take() else {
+            return;
+        };
+        let settled = rot < self.rules.tol.0 && tr < self.rules.tol.1;
+        let (c0, c1) = (self.truncated(&self.sys), self.truncated(&next));
         let accepted = c1 <= c0 && next.inliers >= 6;
         history.push(IterationRecord {
-            stage,
+            stage: self.rules.stage,
             cost: c0,
-            inliers: sys.inliers,
+            inliers: self.sys.inliers,
             rotation_step: rot,
             translation_step: tr,
-            lambda,
+            lambda: self.lambda,
             accepted,
         });
         if accepted {
-            *pose = candidate;
-            sys = next;
-            lambda = (lambda * 0.3).max(1e-9);
-            rejections = 0;
-            small_changes = if c0 - c1 <= opts.cost_tolerance * c0 {
-                small_changes + 1
+            self.pose = candidate;
+            self.sys = next;
+            self.lambda = (self.lambda * 0.3).max(1e-9);
+            self.rejections = 0;
+            self.small_changes = if c0 - c1 <= opts.cost_tolerance * c0 {
+                self.small_changes + 1
             } else {
                 0
             };
-            if small_changes >= 3 {
-                reason = StopReason::SmallCostChange;
-                break;
+            if self.small_changes >= 3 {
+                self.reason = Some(StopReason::SmallCostChange);
+                return;
             }
         } else {
-            lambda *= 10.0;
-            rejections += 1;
+            self.lambda *= 10.0;
+            self.rejections += 1;
         }
         if settled {
-            reason = StopReason::SmallStep;
-            break;
-        }
-        // Nearest-point correspondences under a hard radius can alternate between two sets:
-        // the cost then stops decreasing. Stop on the best pose after a few failed steps.
-        if rejections >= 3 {
-            reason = StopReason::NoDecrease;
-            break;
+            self.reason = Some(StopReason::SmallStep);
+        } else if self.rejections >= 3 {
+            // Nearest-point correspondences under a hard radius can alternate between two sets:
+            // the cost then stops decreasing. Stop on the best pose after a few failed steps.
+            self.reason = Some(StopReason::NoDecrease);
         }
     }
-    Ok((reason, sys, iters))
 }
 
 /// Estimates what `metric` needs on the target and is missing: normals (oriented toward the
