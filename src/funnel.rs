@@ -17,11 +17,13 @@
 //! the angle of `Rot` and the displacement `t` of the centroid.
 //!
 //! **Parallelism and determinism.** [`Prepared`] derives the schedule and builds the fields of
-//! every stage once (through a [`Backend`]); the starts then run in parallel with rayon, each
-//! registration on one thread ([`crate::cpu::linearize::linearize_serial`], whose chunked
-//! summation is bit-identical to the parallel CPU backend's). Results are gathered in start
-//! order, and the random starts are drawn on one thread from a ChaCha8 stream of the seed, so
-//! the same inputs and seed give bit-identical results whatever the thread count.
+//! every stage once (through a [`Backend`]). On the CPU the starts then run in parallel with
+//! rayon, each registration on one thread ([`crate::cpu::linearize::linearize_serial`], whose
+//! chunked summation is bit-identical to the parallel CPU backend's). On the GPU backend they
+//! run in lockstep ([`Prepared::register_batch`]): each iteration evaluates every unfinished
+//! start in one batched-hypotheses dispatch. Results are gathered in start order, and the random
+//! starts are drawn on one thread from a ChaCha8 stream of the seed, so the same inputs and seed
+//! give bit-identical results whatever the thread count (on the GPU: against itself).
 
 use std::path::Path;
 use std::time::Instant;
@@ -39,8 +41,10 @@ use crate::cpu::linearize::{linearize_serial, residual_norms, LinearSystem, Line
 use crate::error::Error;
 use crate::field::{FieldOptions, SquaredDistanceField};
 use crate::metric::Metric;
+use crate::metric::{robust_weight_cost, RobustKernel};
 use crate::registration::{
-    prepare_target, run_schedule, setup, Registration, RegistrationOptions, Setup, StageSource,
+    mad_scale, prepare_target, run_schedule, setup, stage_tolerance, IterationRecord, Outcome,
+    Registration, RegistrationOptions, Setup, StageReport, StageRules, StageRun, StageSource,
     StopReason, Timings,
 };
 use crate::se3;
@@ -129,6 +133,157 @@ impl Prepared {
         let mut o = run_schedule(&su, &self.opts, Timings::default(), &mut src)?;
         o.timings.total = t.elapsed().as_secs_f64() * 1e3;
         Ok(su.finish(o, &self.opts, self.backend.clone()))
+    }
+}
+
+impl Prepared {
+    /// Registers from every pose of `initials` in lockstep: each iteration evaluates the
+    /// proposals of all unfinished starts in one [`Backend::linearize_batch`] call, which on the
+    /// GPU backend is one dispatch with one accumulator per start (the batched hypotheses). The
+    /// steps, acceptance rule and stopping rules are those of [`Prepared::register`]; on the CPU
+    /// backend the results are bit-identical to it. `backend` must be the one the fields were
+    /// built with (so that a GPU backend finds them on the device).
+    ///
+    /// Robust kernels without a given scale need one residual pass per start and stage; that
+    /// pass runs per start.
+    pub fn register_batch(
+        &self,
+        backend: &mut dyn Backend,
+        initials: &[Isometry3<f64>],
+    ) -> Result<Vec<Registration>, Error> {
+        let t = Instant::now();
+        let su = &self.setup;
+        let opts = &self.opts;
+        let n = su.data.len() as u64;
+        backend.set_data(&su.data)?;
+        let k = initials.len();
+        let mut poses: Vec<Isometry3<f64>> = initials
+            .iter()
+            .map(|i| self.world_of_field.inverse() * i * self.world_of_data)
+            .collect();
+        let mut history: Vec<Vec<IterationRecord>> = vec![Vec::new(); k];
+        let mut reports: Vec<Vec<StageReport>> = vec![Vec::new(); k];
+        let mut last: Vec<Option<(LinearSystem, StopReason)>> = vec![None; k];
+        let mut active: Vec<bool> = vec![true; k];
+        for (si, &dmax) in su.stages.iter().enumerate() {
+            let field = &self.fields[self.stage_field[si]];
+            let is_last = si + 1 == su.stages.len();
+            let ids: Vec<usize> = (0..k).filter(|&i| active[i]).collect();
+            if ids.is_empty() {
+                break;
+            }
+            let mut scales = vec![1.0f32; k];
+            if opts.kernel != RobustKernel::None {
+                for &i in &ids {
+                    scales[i] = match opts.kernel_scale {
+                        Some(s) => s as f32,
+                        None => {
+                            let p = LinearizeParams::new(
+                                &poses[i],
+                                dmax as f32,
+                                opts.metric.code(),
+                                0,
+                                1.0,
+                                n as u32,
+                            );
+                            mad_scale(&backend.residual_norms(field, &p)?).unwrap_or(dmax / 3.0)
+                                as f32
+                        }
+                    };
+                }
+            }
+            let params = |t: &Isometry3<f64>, i: usize| {
+                LinearizeParams::new(
+                    t,
+                    dmax as f32,
+                    opts.metric.code(),
+                    opts.kernel.code(),
+                    scales[i],
+                    n as u32,
+                )
+            };
+            let tol = stage_tolerance(opts, su.extent, dmax, is_last);
+            let first: Vec<LinearizeParams> = ids.iter().map(|&i| params(&poses[i], i)).collect();
+            let systems = backend.linearize_batch(field, &first)?;
+            let mut runs: Vec<(usize, StageRun)> = ids
+                .iter()
+                .zip(systems)
+                .map(|(&i, sys)| {
+                    let outlier_cost =
+                        robust_weight_cost(opts.kernel.code(), dmax as f32, scales[i]).1 as f64;
+                    (
+                        i,
+                        StageRun::new(
+                            poses[i],
+                            sys,
+                            StageRules {
+                                stage: si,
+                                n,
+                                outlier_cost,
+                                tol,
+                            },
+                        ),
+                    )
+                })
+                .collect();
+            loop {
+                let mut who = Vec::new();
+                let mut batch = Vec::new();
+                for (slot, (i, run)) in runs.iter_mut().enumerate() {
+                    if let Some(c) = run.propose(opts) {
+                        who.push(slot);
+                        batch.push(params(&c, *i));
+                    }
+                }
+                if batch.is_empty() {
+                    break;
+                }
+                let next = backend.linearize_batch(field, &batch)?;
+                for (slot, sys) in who.into_iter().zip(next) {
+                    let (i, run) = &mut runs[slot];
+                    run.update(sys, opts, &mut history[*i]);
+                }
+            }
+            for (i, run) in runs {
+                let reason = run.reason.unwrap_or(StopReason::IterationCap);
+                poses[i] = run.pose;
+                reports[i].push(StageReport {
+                    max_distance: dmax,
+                    cell: su.stage_cell(si),
+                    field_bytes: field.memory_bytes(),
+                    iterations: run.iters,
+                    reason,
+                });
+                last[i] = Some((run.sys, reason));
+                if reason == StopReason::NoCorrespondences {
+                    active[i] = false;
+                }
+            }
+        }
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        let mut out = Vec::with_capacity(k);
+        for i in 0..k {
+            let (sys, reason) =
+                last[i].ok_or_else(|| Error::InvalidInput("empty schedule".into()))?;
+            let o = Outcome {
+                pose: poses[i],
+                sys,
+                reason,
+                hit_cap: reports[i]
+                    .iter()
+                    .any(|r| r.reason == StopReason::IterationCap),
+                history: std::mem::take(&mut history[i]),
+                stages: std::mem::take(&mut reports[i]),
+                // The batch is timed as a whole; each start reports its share.
+                timings: Timings {
+                    register: ms / k as f64,
+                    total: ms / k as f64,
+                    ..Default::default()
+                },
+            };
+            out.push(su.finish(o, opts, backend.report()));
+        }
+        Ok(out)
     }
 }
 
@@ -438,7 +593,8 @@ pub fn random_motion(rng: &mut impl Rng, r: f64) -> nalgebra::Isometry3<f64> {
 
 /// Runs the funnel of `source` onto `target` around `truth` (`T_target_source`). Target normals
 /// and curvatures are estimated (on a copy) when a metric needs them and the target lacks them.
-/// `backend` builds the fields; the starts run on the CPU (see the module docs).
+/// `backend` builds the fields; the starts run in parallel on the CPU, or in lockstep batches on
+/// a GPU backend (see the module docs).
 ///
 /// # Errors
 /// Invalid sweeps or tolerances, and whatever [`crate::register_with`] refuses.
@@ -483,30 +639,37 @@ pub fn run_funnel(
         };
         let prepared = Prepared::new(backend, source, &target, &ropts)?;
         let t = Instant::now();
-        let run = || -> Result<Vec<StartResult>, Error> {
-            starts
-                .par_iter()
-                .enumerate()
-                .map(|(k, s)| {
-                    let r = prepared.register(&s.initial)?;
-                    let (dr, dt) = se3::distance(&r.transform, truth);
-                    let rot = dr.to_degrees();
-                    Ok(StartResult {
-                        start: k,
-                        converged: r.converged,
-                        success: rot < opts.rotation_tolerance_deg
-                            && dt < opts.translation_tolerance,
-                        rotation_error_deg: rot,
-                        translation_error: dt,
-                        iterations: r.iterations,
-                        reason: r.reason,
-                    })
-                })
-                .collect()
+        let judge = |k: usize, r: &Registration| {
+            let (dr, dt) = se3::distance(&r.transform, truth);
+            let rot = dr.to_degrees();
+            StartResult {
+                start: k,
+                converged: r.converged,
+                success: rot < opts.rotation_tolerance_deg && dt < opts.translation_tolerance,
+                rotation_error_deg: rot,
+                translation_error: dt,
+                iterations: r.iterations,
+                reason: r.reason,
+            }
         };
-        let results = match &pool {
-            Some(p) => p.install(run)?,
-            None => run()?,
+        let results: Vec<StartResult> = if backend.report().kind == "gpu" {
+            // On the GPU all starts step in lockstep: one batched dispatch per iteration.
+            let initials: Vec<Isometry3<f64>> = starts.iter().map(|s| s.initial).collect();
+            let regs = prepared.register_batch(backend, &initials)?;
+            regs.iter().enumerate().map(|(k, r)| judge(k, r)).collect()
+        } else {
+            // On the CPU one single-threaded registration per start, in parallel.
+            let run = || -> Result<Vec<StartResult>, Error> {
+                starts
+                    .par_iter()
+                    .enumerate()
+                    .map(|(k, s)| Ok(judge(k, &prepared.register(&s.initial)?)))
+                    .collect()
+            };
+            match &pool {
+                Some(p) => p.install(run)?,
+                None => run()?,
+            }
         };
         let seconds = t.elapsed().as_secs_f64();
         metrics.push(summarize(metric, &opts.sweep, &starts, results, seconds));

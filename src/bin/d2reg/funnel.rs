@@ -2,7 +2,6 @@
 
 use std::path::PathBuf;
 
-use d2reg::cpu::CpuBackend;
 use d2reg::funnel::{bunny_conf_truth, render_png, run_funnel, FunnelOptions, Sweep};
 use d2reg::io;
 use d2reg::preprocess::{remove_zeros, voxel_downsample};
@@ -61,6 +60,9 @@ pub struct FunnelArgs {
     /// Threads over starts (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Backend: cpu (starts in parallel), gpu (starts in lockstep batches) or auto.
+    #[arg(long, default_value = "cpu")]
+    pub backend: d2reg::BackendChoice,
 }
 
 fn file_name(p: &std::path::Path) -> Result<String, Error> {
@@ -145,8 +147,8 @@ pub fn run(args: &FunnelArgs) -> Result<(), Error> {
         registration: RegistrationOptions::default(),
         threads: args.threads,
     };
-    let mut backend = CpuBackend::new(args.threads)?;
-    let result = run_funnel(&mut backend, &source, &target, &truth, &opts)?;
+    let mut backend = d2reg::make_backend(args.backend, args.threads)?;
+    let result = run_funnel(backend.as_mut(), &source, &target, &truth, &opts)?;
     if let Some(png) = &args.png {
         render_png(&result, png)?;
     }
