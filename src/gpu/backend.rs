@@ -384,15 +384,13 @@ impl GpuBackend {
             }));
             ctx.queue()
                 .write_buffer(&c.params, 0, bytemuck::cast_slice(&upload));
-            {
-                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                    label: Some("linearize"),
-                    timestamp_writes: None,
-                });
-                pass.set_pipeline(&pipeline);
-                pass.set_bind_group(0, &c.bind_group, &[]);
-                pass.dispatch_workgroups(c.dispatch.groups, k, 1);
-            }
+            super::buffers::record_dispatch(
+                &mut encoder,
+                "linearize",
+                &pipeline,
+                &c.bind_group,
+                [c.dispatch.groups, k, 1],
+            );
             if !gpu_reduced(c, k, self.gpu_reduce_above) {
                 encoder.copy_buffer_to_buffer(&c.partials, 0, &c.staging, 0, c.partials.size());
             }
@@ -527,15 +525,13 @@ impl GpuBackend {
                         .create_command_encoder(&wgpu::CommandEncoderDescriptor {
                             label: Some("field_build"),
                         });
-                {
-                    let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                        label: Some("field_build"),
-                        timestamp_writes: None,
-                    });
-                    pass.set_pipeline(&pipeline);
-                    pass.set_bind_group(0, &bind_group, &[]);
-                    pass.dispatch_workgroups(groups, rows, 1);
-                }
+                super::buffers::record_dispatch(
+                    &mut encoder,
+                    "field_build",
+                    &pipeline,
+                    &bind_group,
+                    [groups, rows, 1],
+                );
                 encoder
             })?;
             ctx.submit_and_wait(module.name(), encoder)?;
@@ -620,15 +616,13 @@ impl GpuBackend {
                         .create_command_encoder(&wgpu::CommandEncoderDescriptor {
                             label: Some("residual_norms"),
                         });
-                {
-                    let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                        label: Some("residual_norms"),
-                        timestamp_writes: None,
-                    });
-                    pass.set_pipeline(&pipeline);
-                    pass.set_bind_group(0, &bind_group, &[]);
-                    pass.dispatch_workgroups(groups, rows, 1);
-                }
+                super::buffers::record_dispatch(
+                    &mut encoder,
+                    "residual_norms",
+                    &pipeline,
+                    &bind_group,
+                    [groups, rows, 1],
+                );
                 encoder
             })?;
             ctx.submit_and_wait(module.name(), encoder)?;

@@ -246,6 +246,24 @@ pub fn chunk_ranges(
     Ok(out)
 }
 
+/// Records one compute pass into `encoder`: `pipeline` with `bind_group` 0 over `groups`
+/// workgroups. Every dispatch of the backend goes through here.
+pub fn record_dispatch(
+    encoder: &mut wgpu::CommandEncoder,
+    label: &str,
+    pipeline: &wgpu::ComputePipeline,
+    bind_group: &wgpu::BindGroup,
+    groups: [u32; 3],
+) {
+    let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+        label: Some(label),
+        timestamp_writes: None,
+    });
+    pass.set_pipeline(pipeline);
+    pass.set_bind_group(0, bind_group, &[]);
+    pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

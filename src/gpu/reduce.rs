@@ -131,15 +131,13 @@ pub(crate) fn column_sums_of_buffer(
             .create_command_encoder(&wgpu::CommandEncoderDescriptor {
                 label: Some("reduce"),
             });
-        {
-            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some("reduce"),
-                timestamp_writes: None,
-            });
-            pass.set_pipeline(&pipeline);
-            pass.set_bind_group(0, &bind_group, &[]);
-            pass.dispatch_workgroups(groups, 1, 1);
-        }
+        super::buffers::record_dispatch(
+            &mut encoder,
+            "reduce",
+            &pipeline,
+            &bind_group,
+            [groups, 1, 1],
+        );
         encoder
     })?;
     ctx.submit_and_wait(name, encoder)?;
