@@ -186,8 +186,13 @@ pub fn field_bytes(grid: &GridParams, bricks: usize) -> u64 {
     (top + bricks as u64 * BRICK_CELLS as u64) * 4
 }
 
-/// Builds the whole field on the CPU.
-pub fn build(model: Arc<Model>, opts: &FieldOptions) -> Result<SquaredDistanceField, Error> {
+/// The host-side part of a build shared by both backends: plans the grid, bins the model points,
+/// refuses a field larger than `opts.max_bytes` (naming its dimensions and size), and lays out
+/// the top grid (band brick `i` gets slot `i`).
+pub fn plan_and_bin(
+    model: &Model,
+    opts: &FieldOptions,
+) -> Result<(GridParams, Binning, Vec<u32>), Error> {
     let grid = GridParams::plan(model.bounds(), opts)?;
     let bins = bin_points(&grid, &model.points);
     let bytes = field_bytes(&grid, bins.band_bricks.len());
@@ -203,6 +208,12 @@ pub fn build(model: Arc<Model>, opts: &FieldOptions) -> Result<SquaredDistanceFi
     for (slot, &b) in bins.band_bricks.iter().enumerate() {
         top[b as usize] = slot as u32;
     }
+    Ok((grid, bins, top))
+}
+
+/// Builds the whole field on the CPU.
+pub fn build(model: Arc<Model>, opts: &FieldOptions) -> Result<SquaredDistanceField, Error> {
+    let (grid, bins, top) = plan_and_bin(&model, opts)?;
     let mut cells = vec![EMPTY; bins.band_bricks.len() * BRICK_CELLS as usize];
     // The CPU answers the same per-cell question as `field_build_brick` (the shader's twin,
     // which the tests hold it to) through a k-d tree, and only for the cells that can be within

@@ -31,12 +31,10 @@ use super::reduce::column_sums_of_buffer;
 use super::shaders::ShaderModuleId;
 use super::{GpuContext, GpuError};
 use crate::backend::{Backend, BackendReport};
-use crate::cpu::field_build::{bin_points, field_bytes};
+use crate::cpu::field_build::plan_and_bin;
 use crate::cpu::linearize::{LinearSystem, LinearizeParams, PARTIAL_LEN};
 use crate::error::Error;
-use crate::field::{
-    next_field_id, FieldOptions, GridParams, Model, SquaredDistanceField, BRICK_CELLS, EMPTY,
-};
+use crate::field::{next_field_id, FieldOptions, Model, SquaredDistanceField, BRICK_CELLS};
 
 /// Invocations per workgroup of every d2reg shader.
 const WG: u32 = 256;
@@ -452,21 +450,7 @@ impl GpuBackend {
         model: Arc<Model>,
         opts: &FieldOptions,
     ) -> Result<SquaredDistanceField, Error> {
-        let grid = GridParams::plan(model.bounds(), opts)?;
-        let bins = bin_points(&grid, &model.points);
-        let bytes = field_bytes(&grid, bins.band_bricks.len());
-        if bytes > opts.max_bytes {
-            return Err(Error::GridTooLarge {
-                dims: grid.dims.map(u64::from),
-                voxel: opts.cell as f64,
-                bytes,
-                limit: opts.max_bytes,
-            });
-        }
-        let mut top = vec![EMPTY; bins.occ_top.len()];
-        for (slot, &b) in bins.band_bricks.iter().enumerate() {
-            top[b as usize] = slot as u32;
-        }
+        let (grid, bins, top) = plan_and_bin(&model, opts)?;
         let n_bricks = bins.band_bricks.len() as u32;
         let n_cells = bins.band_bricks.len() * BRICK_CELLS as usize;
         let ctx = &self.ctx;
