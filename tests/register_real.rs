@@ -62,13 +62,17 @@ fn perturbed_starts(truth: &Isometry3<f64>, angle_deg: f64, trans: f64) -> Vec<I
     .collect()
 }
 
-fn check_bunny(source: &str) {
-    let src = load(&format!("stanford_bunny/{source}"));
-    let mut tgt = load("stanford_bunny/bun000.ply");
-    prepare_target(&mut tgt, Metric::Quadric).unwrap();
-    let truth = bunny_truth(source);
-    let mut starts = vec![Isometry3::identity()];
-    starts.extend(perturbed_starts(&truth, 5.0, 0.005));
+/// Registers `src` to `tgt` with the plane and quadric metrics from every start and asserts
+/// each lands within `max_deg` and `max_trans` of `truth` (and, if asked, converged).
+fn check_from_starts(
+    name: &str,
+    src: &PointCloud,
+    tgt: &PointCloud,
+    truth: &Isometry3<f64>,
+    starts: &[Isometry3<f64>],
+    (max_deg, max_trans): (f64, f64),
+    require_converged: bool,
+) {
     for metric in [Metric::Plane, Metric::Quadric] {
         for (k, init) in starts.iter().enumerate() {
             let mut be = CpuBackend::new(None).unwrap();
@@ -77,23 +81,37 @@ fn check_bunny(source: &str) {
                 initial: *init,
                 ..Default::default()
             };
-            let r = register_with(&mut be, &src, &tgt, &opts).unwrap();
-            let (dr, dt) = se3::distance(&r.transform, &truth);
+            let r = register_with(&mut be, src, tgt, &opts).unwrap();
+            let (dr, dt) = se3::distance(&r.transform, truth);
             eprintln!(
-                "{source} {metric} start {k}: {:.3}° {:.3} mm, {} iterations",
+                "{name} {metric} start {k}: {:.3}° {:.5}, {} iterations",
                 dr.to_degrees(),
-                dt * 1e3,
+                dt,
                 r.iterations
             );
-            assert!(r.converged, "{source} {metric} start {k}: {:?}", r.reason);
             assert!(
-                dr.to_degrees() < 0.25 && dt < 0.5e-3,
-                "{source} {metric} start {k}: {:.3}° {:.3} mm",
+                !require_converged || r.converged,
+                "{name} {metric} start {k}: {:?}",
+                r.reason
+            );
+            assert!(
+                dr.to_degrees() < max_deg && dt < max_trans,
+                "{name} {metric} start {k}: {:.3}° {:.5}",
                 dr.to_degrees(),
-                dt * 1e3
+                dt
             );
         }
     }
+}
+
+fn check_bunny(source: &str) {
+    let src = load(&format!("stanford_bunny/{source}"));
+    let mut tgt = load("stanford_bunny/bun000.ply");
+    prepare_target(&mut tgt, Metric::Quadric).unwrap();
+    let truth = bunny_truth(source);
+    let mut starts = vec![Isometry3::identity()];
+    starts.extend(perturbed_starts(&truth, 5.0, 0.005));
+    check_from_starts(source, &src, &tgt, &truth, &starts, (0.25, 0.5e-3), true);
 }
 
 #[test]
@@ -122,30 +140,7 @@ fn lidar_pair_lands_within_0_3_degrees_and_5_cm() {
     let truth = lidar_truth();
     let mut starts = vec![Isometry3::identity()];
     starts.extend(perturbed_starts(&truth, 2.0, 0.2));
-    for metric in [Metric::Plane, Metric::Quadric] {
-        for (k, init) in starts.iter().enumerate() {
-            let mut be = CpuBackend::new(None).unwrap();
-            let opts = RegistrationOptions {
-                metric,
-                initial: *init,
-                ..Default::default()
-            };
-            let r = register_with(&mut be, &src, &tgt, &opts).unwrap();
-            let (dr, dt) = se3::distance(&r.transform, &truth);
-            eprintln!(
-                "lidar {metric} start {k}: {:.3}° {:.3} m, {} iterations",
-                dr.to_degrees(),
-                dt,
-                r.iterations
-            );
-            assert!(
-                dr.to_degrees() < 0.3 && dt < 0.05,
-                "lidar {metric} start {k}: {:.3}° {:.3} m",
-                dr.to_degrees(),
-                dt
-            );
-        }
-    }
+    check_from_starts("lidar", &src, &tgt, &truth, &starts, (0.3, 0.05), false);
 }
 
 #[test]
