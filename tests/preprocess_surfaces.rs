@@ -409,8 +409,21 @@ fn separate_and_combined_passes_agree() {
     let mut b = base.clone();
     estimate_normals(&mut b, &nopts).unwrap();
     estimate_curvatures(&mut b, &copts).unwrap();
-    assert_eq!(a.normals(), b.normals());
-    assert_eq!(a.curvatures(), b.curvatures());
+    // The same neighbours and the same fits; only the order in which the neighbours are summed
+    // may differ (the passes select rather than sort them), so agreement is to f32 rounding.
+    let (na, nb) = (a.normals().unwrap(), b.normals().unwrap());
+    for (x, y) in na.iter().zip(nb) {
+        assert!((*x - *y).length() < 1e-5, "normals {x} vs {y}");
+    }
+    let (ca, cb) = (a.curvatures().unwrap(), b.curvatures().unwrap());
+    for (x, y) in ca.iter().zip(cb) {
+        for (u, v) in [(x.k1, y.k1), (x.k2, y.k2)] {
+            assert!(
+                (u - v).abs() <= 1e-4 * u.abs().max(1.0),
+                "curvatures {x:?} vs {y:?}"
+            );
+        }
+    }
 }
 
 #[test]

@@ -6,7 +6,7 @@
 //! normal points to. A sphere of radius r with normals toward its centre has k1 = k2 = +1/r;
 //! with outward normals, -1/r.
 
-use glam::{DVec3, Vec3};
+use glam::{DVec3, Vec3, Vec4};
 use rayon::prelude::*;
 
 use crate::cloud::{Curvature, PointCloud};
@@ -107,7 +107,7 @@ pub fn estimate_curvatures(
         curvatures: Some(nb),
     };
     let out = surface_pass(cloud.positions(), &tree, &spec, Some(normals));
-    let report = out.curvature_report(cloud.positions(), &tree, nb);
+    let report = out.curvature_report(cloud.positions(), nb);
     cloud.set_curvatures(Some(out.curvatures))?;
     Ok(report)
 }
@@ -138,7 +138,7 @@ pub fn estimate_normals_and_curvatures(
     };
     let out = surface_pass(cloud.positions(), &tree, &spec, None);
     let nrep = out.normal_report(nn);
-    let crep = out.curvature_report(cloud.positions(), &tree, nc);
+    let crep = out.curvature_report(cloud.positions(), nc);
     cloud.set_normals(Some(out.normals))?;
     cloud.set_curvatures(Some(out.curvatures))?;
     Ok((nrep, crep))
@@ -162,6 +162,9 @@ pub(crate) struct PassOut {
     curv_radius: Vec<f32>,
     residual: Vec<f32>,
     curv_ok: Vec<bool>,
+    /// The curvature neighbourhoods of an evenly strided sample of points (point, neighbours),
+    /// kept for [`CurvatureReport::stability`] so that the report needs no second search.
+    samples: Vec<(usize, Vec<u32>)>,
 }
 
 #[derive(Clone, Copy, Default)]
@@ -189,7 +192,9 @@ fn query_into(tree: &KdTree, p: Vec3, nb: ResolvedNeighborhood, out: &mut Vec<Ne
     }
 }
 
-/// The part of a nearest-first neighbour list that `nb` selects.
+/// The part of a neighbour list that `nb` selects. For counts the list needs only its first
+/// `k` entries to be the `k` nearest (as [`KdTree::self_knn_map_prefix`] arranges); for radii
+/// it must be nearest first.
 fn prefix(all: &[Neighbor], nb: ResolvedNeighborhood) -> &[Neighbor] {
     match nb {
         ResolvedNeighborhood::Knn(k) => &all[..k.min(all.len())],
@@ -225,9 +230,11 @@ pub(crate) fn surface_pass(
         (None, Some(b)) => Some(b),
         (None, None) => None,
     };
-    let work = |i: usize, all: Option<&[Neighbor]>| -> PointOut {
+    let stride = n.div_ceil(STABILITY_SAMPLES).max(1);
+    let work = |i: usize, all: Option<&[Neighbor]>| -> (PointOut, Option<Vec<u32>>) {
         let p = pts[i];
         let mut o = PointOut::default();
+        let mut sample = None;
         let mut normal = given.map(|g| g[i].as_dvec3());
         if let Some((nn, orient)) = spec.normals {
             let own;
@@ -246,7 +253,7 @@ pub(crate) fn surface_pass(
                     o.variation = var as f32;
                     o.normal_ok = true;
                     // Curvatures use the stored (f32) normal, so that this combined pass
-                    // and two separate passes give identical results.
+                    // and two separate passes agree (to the order of summation).
                     normal = Some(o.normal.as_dvec3());
                 }
                 None => {
@@ -265,6 +272,9 @@ pub(crate) fn surface_pass(
                 }
             };
             o.curv_radius = nb.last().map_or(0.0, |b| b.dist2.sqrt());
+            if i % stride == 0 {
+                sample = Some(nb.iter().map(|b| b.index as u32).collect());
+            }
             let nrm = normal.and_then(|v| v.try_normalize());
             match nrm.and_then(|nrm| fit_quadric(pts, p, nrm, nb)) {
                 Some((c, res)) => {
@@ -275,11 +285,20 @@ pub(crate) fn surface_pass(
                 None => o.curv = flat_frame(nrm.unwrap_or(DVec3::Z)),
             }
         }
-        o
+        (o, sample)
     };
-    let results: Vec<PointOut> = match common {
+    let results: Vec<(PointOut, Option<Vec<u32>>)> = match common {
         // The common case (counts): all-points k-NN, batched per tree leaf.
-        Some(ResolvedNeighborhood::Knn(k)) => tree.self_knn_map(k, |i, nb| work(i, Some(nb))),
+        Some(ResolvedNeighborhood::Knn(k)) => {
+            // Only the nearest-`prefix` split matters to the fits (see `prefix`), not the order.
+            let first = match (spec.normals, spec.curvatures) {
+                (Some((ResolvedNeighborhood::Knn(a), _)), Some(ResolvedNeighborhood::Knn(b))) => {
+                    a.min(b)
+                }
+                _ => k,
+            };
+            tree.self_knn_map_prefix(k, first, |i, nb| work(i, Some(nb)))
+        }
         _ => order
             .par_iter()
             .with_min_len(256)
@@ -293,9 +312,14 @@ pub(crate) fn surface_pass(
             .collect(),
     };
     let mut full = vec![PointOut::default(); n];
-    for (j, &i) in order.iter().enumerate() {
-        full[i] = results[j];
+    let mut samples = Vec::new();
+    for (&i, (o, sample)) in order.iter().zip(results) {
+        full[i] = o;
+        if let Some(nb) = sample {
+            samples.push((i, nb));
+        }
     }
+    samples.sort_unstable_by_key(|s| s.0);
     PassOut {
         normals: full.iter().map(|o| o.normal).collect(),
         normal_radius: full.iter().map(|o| o.normal_radius).collect(),
@@ -305,6 +329,7 @@ pub(crate) fn surface_pass(
         curv_radius: full.iter().map(|o| o.curv_radius).collect(),
         residual: full.iter().map(|o| o.residual).collect(),
         curv_ok: full.iter().map(|o| o.curv_ok).collect(),
+        samples,
     }
 }
 
@@ -351,7 +376,6 @@ impl PassOut {
     pub(crate) fn curvature_report(
         &self,
         pts: &[Vec3],
-        tree: &KdTree,
         nb: ResolvedNeighborhood,
     ) -> CurvatureReport {
         let ok = &self.curv_ok;
@@ -359,17 +383,17 @@ impl PassOut {
         let abs2: Vec<f32> = self.curvatures.iter().map(|c| c.k2.abs()).collect();
         let (m1, m2) = (median_where(&abs1, ok), median_where(&abs2, ok));
         let all = vec![true; ok.len()];
-        let stride = pts.len().div_ceil(STABILITY_SAMPLES).max(1);
-        let mut dev: Vec<f32> = (0..pts.len())
-            .into_par_iter()
-            .step_by(stride)
-            .filter(|&i| ok[i])
-            .filter_map(|i| {
-                let nbrs = query(tree, pts[i], nb);
+        let mut dev: Vec<f32> = self
+            .samples
+            .par_iter()
+            .filter(|(i, _)| ok[*i])
+            .filter_map(|(i, nbrs)| {
+                let i = *i;
                 let (mut a, mut b): (Vec<f32>, Vec<f32>) = nbrs
                     .iter()
-                    .filter(|x| x.index != i && ok[x.index])
-                    .map(|x| (self.curvatures[x.index].k1, self.curvatures[x.index].k2))
+                    .map(|&x| x as usize)
+                    .filter(|&x| x != i && ok[x])
+                    .map(|x| (self.curvatures[x].k1, self.curvatures[x].k2))
                     .unzip();
                 if a.len() < 2 {
                     return None;
@@ -431,38 +455,59 @@ fn fit_quadric(pts: &[Vec3], p: Vec3, n: DVec3, nb: &[Neighbor]) -> Option<(Curv
     let (t1, t2) = tangent_frame(n);
     // One pass over the neighbours: the normal equations need only the moments of (u, v) up to
     // degree 4 and of h times the basis; the residual follows from them at the solution
-    // (|r|² = Σh² - xᵀAᵀh), which is accurate in f64 for the scaled coordinates.
-    let (mut u4, mut u3v, mut u2v2, mut uv3, mut v4) = (0.0f64, 0.0, 0.0, 0.0, 0.0);
-    let (mut u3, mut u2v, mut uv2, mut v3) = (0.0f64, 0.0, 0.0, 0.0);
-    let (mut u2, mut uv, mut v2, mut su, mut sv) = (0.0f64, 0.0, 0.0, 0.0, 0.0);
-    let mut atb = [0.0f64; 6];
-    let mut hh = 0.0f64;
-    for b in nb {
-        let d = (pts[b.index] - p).as_dvec3() * s;
-        let (u, v, h) = (d.dot(t1), d.dot(t2), d.dot(n));
+    // (|r|² = Σh² - xᵀAᵀh). Four neighbours at a time, one per lane of a `Vec4` (SIMD on every
+    // target glam vectorises): the 21 running moments of a scalar loop spilled out of the
+    // registers and took about three times the instructions. The lanes hold f32 sums of at
+    // most a quarter of the neighbours each, in coordinates scaled by 1/ρ (entries of order
+    // one); they are added in f64, and the solve is f64.
+    let (t1f, t2f, nf) = ((t1 * s).as_vec3(), (t2 * s).as_vec3(), (n * s).as_vec3());
+    let mut acc = [Vec4::ZERO; 21];
+    for chunk in nb.chunks(4) {
+        let mut dx = [0.0f32; 4];
+        let mut dy = [0.0f32; 4];
+        let mut dz = [0.0f32; 4];
+        for (l, b) in chunk.iter().enumerate() {
+            let d = pts[b.index] - p;
+            (dx[l], dy[l], dz[l]) = (d.x, d.y, d.z);
+        }
+        let (dx, dy, dz) = (Vec4::from(dx), Vec4::from(dy), Vec4::from(dz));
+        let u = dx * t1f.x + dy * t1f.y + dz * t1f.z;
+        let v = dx * t2f.x + dy * t2f.y + dz * t2f.z;
+        let h = dx * nf.x + dy * nf.y + dz * nf.z;
         let (uu, vv, w) = (u * u, v * v, u * v);
-        u4 += uu * uu;
-        u3v += uu * w;
-        u2v2 += uu * vv;
-        uv3 += w * vv;
-        v4 += vv * vv;
-        u3 += uu * u;
-        u2v += uu * v;
-        uv2 += u * vv;
-        v3 += vv * v;
-        u2 += uu;
-        uv += w;
-        v2 += vv;
-        su += u;
-        sv += v;
-        atb[0] += uu * h;
-        atb[1] += w * h;
-        atb[2] += vv * h;
-        atb[3] += u * h;
-        atb[4] += v * h;
-        atb[5] += h;
-        hh += h * h;
+        for (a, x) in acc.iter_mut().zip([
+            uu * uu,
+            uu * w,
+            uu * vv,
+            w * vv,
+            vv * vv,
+            uu * u,
+            uu * v,
+            u * vv,
+            vv * v,
+            uu,
+            w,
+            vv,
+            u,
+            v,
+            uu * h,
+            w * h,
+            vv * h,
+            u * h,
+            v * h,
+            h,
+            h * h,
+        ]) {
+            *a += x;
+        }
     }
+    let mo = acc.map(|a| {
+        let a = a.as_dvec4();
+        (a.x + a.y) + (a.z + a.w)
+    });
+    let [u4, u3v, u2v2, uv3, v4, u3, u2v, uv2, v3, u2, uv, v2, su, sv, ..] = mo;
+    let atb = [mo[14], mo[15], mo[16], mo[17], mo[18], mo[19]];
+    let hh = mo[20];
     // Basis (u², uv, v², u, v, 1): upper triangle of AᵀA.
     let mf = m as f64;
     let ata = [

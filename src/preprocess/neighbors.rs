@@ -1,12 +1,14 @@
 //! k-nearest and radius neighbours through a k-d tree.
 //!
-//! A small purpose-built tree rather than a general crate: the surface estimation runs one k-NN
-//! query per point of the cloud, so the query is the hot loop. Measured on the 64k-point LiDAR
-//! scan (all 20-NN, one thread, CPU time on the 2-core VM): kiddo 5's `nearest_n` 133 ms, this
-//! tree's per-point [`KdTree::knn`] 81 ms, its batched [`KdTree::self_knn_map`] 70 ms (both
-//! including the 6 ms build). It keeps the k best in a short sorted array, prunes on the full
-//! distance to each cell, stores leaf points contiguously (and as separate coordinate arrays
-//! for a vectorised scan), and lets callers reuse the result buffer.
+//! A small purpose-built tree rather than a general crate: the surface estimation needs the k
+//! nearest neighbours of every point of the cloud, so that all-points query is the hot loop,
+//! and no crate offers a batched one. Measured on the 64k-point LiDAR scan (all 20-NN, one
+//! thread, CPU time on the 2-core VM): kiddo 5's `nearest_n` 133 ms, this tree's per-point
+//! [`KdTree::knn`] 81 ms. The batched [`KdTree::self_knn_map`] (one radius search per group of
+//! nearby points, then a vectorised distance pass and a selection per point, see there) needs
+//! about half the instructions of per-point searches (k = 30: 400 M against 810 M, callgrind).
+//! Leaves store their points contiguously and as separate coordinate arrays for vectorised
+//! scans; the median splits select on integer keys.
 
 use glam::Vec3;
 use rayon::prelude::*;
@@ -59,7 +61,13 @@ impl KdTree {
         let mut ids: Vec<u32> = (0..points.len() as u32).collect();
         let mut nodes = Vec::with_capacity(2 * points.len().div_ceil(LEAF) + 1);
         if !points.is_empty() {
-            build(points, &mut ids, 0, &mut nodes);
+            build(
+                points,
+                &mut ids,
+                0,
+                &mut nodes,
+                &mut Vec::with_capacity(points.len()),
+            );
         }
         let pts: Vec<Vec3> = ids.iter().map(|&i| points[i as usize]).collect();
         let (xs, ys, zs) = (
@@ -177,9 +185,12 @@ impl KdTree {
         }
         let mut best = Best::new(k);
         self.knn_recurse(0, q, &mut best, 0.0, &mut [0.0; 3]);
-        out.extend(best.d.iter().zip(&best.t).map(|(&d, &t)| Neighbor {
-            index: self.ids[t as usize] as usize,
-            dist2: d,
+        out.extend(best.keys.iter().map(|&key| {
+            let (dist2, t) = unkey(key);
+            Neighbor {
+                index: self.ids[t] as usize,
+                dist2,
+            }
         }));
     }
 
@@ -200,8 +211,9 @@ impl KdTree {
                     d[j] = dx * dx + dy * dy + dz * dz;
                 }
                 for (j, &dj) in d[..e - s].iter().enumerate() {
-                    if dj < best.worst {
-                        best.insert(dj, start + j as u32);
+                    let kj = key(dj, start + j as u32);
+                    if kj < best.worst {
+                        best.insert(kj);
                     }
                 }
             }
@@ -221,7 +233,8 @@ impl KdTree {
                 self.knn_recurse(near as usize, q, best, rd, off);
                 let old = off[dim];
                 let far_rd = rd - old * old + diff * diff;
-                if far_rd < best.worst {
+                // `<=`: a cell at exactly the k-th distance may hold a tie that sorts first.
+                if far_rd <= best.worst_d {
                     off[dim] = diff;
                     self.knn_recurse(far as usize, q, best, far_rd, off);
                     off[dim] = old;
@@ -230,74 +243,229 @@ impl KdTree {
         }
     }
 
-    /// The `k` nearest neighbours of every point of the tree (itself included, nearest first),
-    /// mapped through `f(point_index, neighbours)`; results in [`leaf_order`](Self::leaf_order).
-    /// Parallel over leaves, deterministic.
+    /// Appends every point within squared distance `r2` of `q` to `sc`'s candidate list
+    /// (cell-distance pruning as in [`Self::knn_recurse`]).
+    fn gather_recurse(
+        &self,
+        node: usize,
+        q: Vec3,
+        r2: f32,
+        rd: f32,
+        off: &mut [f32; 3],
+        sc: &mut GroupScratch,
+    ) {
+        match self.nodes[node] {
+            Node::Leaf { start, end } => {
+                let (s, e) = (start as usize, end as usize);
+                let (xs, ys, zs) = (&self.xs[s..e], &self.ys[s..e], &self.zs[s..e]);
+                for j in 0..e - s {
+                    let (dx, dy, dz) = (xs[j] - q.x, ys[j] - q.y, zs[j] - q.z);
+                    if dx * dx + dy * dy + dz * dz <= r2 {
+                        sc.xs.push(xs[j]);
+                        sc.ys.push(ys[j]);
+                        sc.zs.push(zs[j]);
+                        sc.ts.push((s + j) as u32);
+                    }
+                }
+            }
+            Node::Split {
+                dim,
+                value,
+                left,
+                right,
+            } => {
+                let dim = dim as usize;
+                let diff = q[dim] - value;
+                let (near, far) = if diff < 0.0 {
+                    (left, right)
+                } else {
+                    (right, left)
+                };
+                self.gather_recurse(near as usize, q, r2, rd, off, sc);
+                let old = off[dim];
+                let far_rd = rd - old * old + diff * diff;
+                if far_rd <= r2 {
+                    off[dim] = diff;
+                    self.gather_recurse(far as usize, q, r2, far_rd, off, sc);
+                    off[dim] = old;
+                }
+            }
+        }
+    }
+
+    /// The `k` nearest neighbours of every point of the tree (itself included, nearest first,
+    /// ties by tree position), mapped through `f(point_index, neighbours)`; results in
+    /// [`leaf_order`](Self::leaf_order). Parallel, deterministic, exact: the neighbour sets
+    /// are those of [`knn`](Self::knn) up to the order of equidistant points.
     ///
-    /// Why not one plain [`knn`](Self::knn) per point: a plain search knows no bound on the
-    /// k-th distance until it has seen k points, so it explores widely first. Consecutive
-    /// points of a leaf are close, and the k neighbours of the previous point p (k-th distance
-    /// R) all lie within R + |q - p| of the next point q (triangle inequality), so the search
-    /// for q starts with that bound and prunes from its first node. Exact.
+    /// Why not one [`knn`](Self::knn) per point: each such search walks the tree from the root
+    /// and inserts candidates one at a time, about 12,000 instructions per point for k = 30 on
+    /// the LiDAR scan. Here the points are taken in groups of up to [`GROUP`] that share a
+    /// subtree (so they are close together), and one radius search per group gathers every
+    /// point within `R` of the group's centre c into a flat candidate list. For a member q,
+    /// every point outside that list is farther than `R - |q - c|` from q, so if q has k
+    /// candidates within that distance they are its exact k nearest; they are then found by one
+    /// vectorisable distance loop over the list and a selection. `R` is set from the k-th
+    /// distances of the previous group (density changes slowly along the tree order), and a
+    /// member that the list cannot certify gets its own exact search instead.
     pub fn self_knn_map<T: Send>(
         &self,
         k: usize,
         f: impl Fn(usize, &[Neighbor]) -> T + Sync,
     ) -> Vec<T> {
+        self.self_knn_map_with(k, Order::Sorted, f)
+    }
+
+    /// [`self_knn_map`](Self::self_knn_map) without the full sort, for callers that need only
+    /// sets: each neighbour list holds the same `k` neighbours, arranged so that its first
+    /// `prefix` entries are the `prefix` nearest, entry `prefix - 1` is the `prefix`-th
+    /// nearest and the last entry the k-th nearest; otherwise in no particular (but
+    /// deterministic) order. Two selections instead of a sort: the surface estimation fits
+    /// normals to the nearest 20 and curvatures to all 30, and neither depends on the order.
+    pub fn self_knn_map_prefix<T: Send>(
+        &self,
+        k: usize,
+        prefix: usize,
+        f: impl Fn(usize, &[Neighbor]) -> T + Sync,
+    ) -> Vec<T> {
+        self.self_knn_map_with(k, Order::Prefix(prefix.clamp(1, k.max(1))), f)
+    }
+
+    fn self_knn_map_with<T: Send>(
+        &self,
+        k: usize,
+        order: Order,
+        f: impl Fn(usize, &[Neighbor]) -> T + Sync,
+    ) -> Vec<T> {
         let k = k.min(self.len());
-        // Runs of consecutive points in tree order (spatially coherent), one task each.
-        const RUN: usize = 512;
-        let n = self.len();
-        let leaves: Vec<(u32, u32)> = (0..n.div_ceil(RUN))
-            .map(|r| ((r * RUN) as u32, ((r + 1) * RUN).min(n) as u32))
-            .collect();
-        let per_leaf: Vec<Vec<T>> = leaves
-            .par_iter()
-            .map_init(LeafScratch::default, |sc, &(start, end)| {
-                let mut res = Vec::with_capacity((end - start) as usize);
-                self.leaf_knn(start as usize, end as usize, k, sc, |t, nb| {
-                    res.push(f(self.ids[t] as usize, nb))
-                });
+        let mut groups = Vec::new();
+        if !self.nodes.is_empty() {
+            self.collect_groups(0, &mut groups);
+        }
+        // A few dozen groups per task, so that each task's first group, which has no previous
+        // group to take its radius from, is rare.
+        let per_task: Vec<Vec<T>> = groups
+            .par_chunks(32)
+            .map_init(GroupScratch::default, |sc, chunk| {
+                let mut res =
+                    Vec::with_capacity(chunk.iter().map(|g| g.1 - g.0).sum::<u32>() as usize);
+                sc.prev_kth = None;
+                for &(s, e) in chunk {
+                    self.group_knn(s as usize, e as usize, k, order, sc, |t, nb| {
+                        res.push(f(self.ids[t] as usize, nb))
+                    });
+                }
                 res
             })
             .collect();
-        per_leaf.into_iter().flatten().collect()
+        per_task.into_iter().flatten().collect()
     }
 
-    fn leaf_knn(
+    /// The tree-order range of the points under `node`.
+    fn node_range(&self, node: usize) -> (u32, u32) {
+        let (mut a, mut b) = (node, node);
+        let start = loop {
+            match self.nodes[a] {
+                Node::Leaf { start, .. } => break start,
+                Node::Split { left, .. } => a = left as usize,
+            }
+        };
+        let end = loop {
+            match self.nodes[b] {
+                Node::Leaf { end, .. } => break end,
+                Node::Split { right, .. } => b = right as usize,
+            }
+        };
+        (start, end)
+    }
+
+    /// The ranges of the largest subtrees of at most [`GROUP`] points, in tree order.
+    fn collect_groups(&self, node: usize, out: &mut Vec<(u32, u32)>) {
+        let (s, e) = self.node_range(node);
+        match self.nodes[node] {
+            Node::Split { left, right, .. } if (e - s) as usize > GROUP => {
+                self.collect_groups(left as usize, out);
+                self.collect_groups(right as usize, out);
+            }
+            _ => out.push((s, e)),
+        }
+    }
+
+    /// The k nearest of every point `start..end` (tree order), as in [`Self::self_knn_map`].
+    fn group_knn(
         &self,
         start: usize,
         end: usize,
         k: usize,
-        sc: &mut LeafScratch,
+        order: Order,
+        sc: &mut GroupScratch,
         mut emit: impl FnMut(usize, &[Neighbor]),
     ) {
+        if k == 0 {
+            for t in start..end {
+                emit(t, &[]);
+            }
+            return;
+        }
+        let members = &self.pts[start..end];
+        let (lo, hi) = members
+            .iter()
+            .fold((members[0], members[0]), |(lo, hi), p| {
+                (lo.min(*p), hi.max(*p))
+            });
+        let c = (lo + hi) * 0.5;
+        let rho = members
+            .iter()
+            .map(|p| p.distance_squared(c))
+            .fold(0.0f32, f32::max)
+            .sqrt();
+        let guess = match sc.prev_kth {
+            Some(r) => r,
+            None => {
+                let mut best = Best::new(k);
+                self.knn_recurse(0, members[0], &mut best, 0.0, &mut [0.0; 3]);
+                best.worst_d.sqrt()
+            }
+        };
+        // The margin trades candidates (the list grows with R²) against members left to their
+        // own search; 15% keeps those to a few per cent on the LiDAR scan.
+        let r = (guess * 1.15 + rho) * (1.0 + 1e-5) + f32::MIN_POSITIVE;
+        sc.gather(self, c, r);
+        let mut max_kth = 0.0f32;
         let mut prev: Option<(Vec3, f32)> = None;
         for t in start..end {
             let q = self.pts[t];
-            sc.out.clear();
-            if k > 0 {
+            // Points outside the list are farther than `cert` from q; shrunk slightly so that
+            // rounding in the distances cannot certify a wrong set.
+            let cert = (r * (1.0 - 1e-5) - q.distance(c) * (1.0 + 1e-5)).max(0.0);
+            // The previous member's k-th distance bounds this one's (triangle inequality), so
+            // only candidates within that bound need selecting from.
+            let bound = prev.map_or(f32::INFINITY, |(p, rk)| {
+                (rk + p.distance(q)) * (1.0 + 1e-5) + f32::MIN_POSITIVE
+            });
+            let t2 = cert.min(bound);
+            let found = sc.select(q, k, t2 * t2, order);
+            if !found {
+                // Not certified by the group's list: an exact search of its own (same keys,
+                // so the same neighbours a certified list would give).
                 let mut best = Best::new(k);
-                if let Some((p, r)) = prev {
-                    // Slightly enlarged so that f32 rounding cannot exclude a true neighbour.
-                    let u = (r + p.distance(q)) * (1.0 + 1e-5) + f32::MIN_POSITIVE;
-                    best.worst = u * u;
-                }
                 self.knn_recurse(0, q, &mut best, 0.0, &mut [0.0; 3]);
-                if best.d.len() < k {
-                    // Only if rounding defeated the bound: search again without it.
-                    best = Best::new(k);
-                    self.knn_recurse(0, q, &mut best, 0.0, &mut [0.0; 3]);
-                }
-                prev = best.d.last().map(|&d| (q, d.sqrt()));
-                sc.out
-                    .extend(best.d.iter().zip(&best.t).map(|(&d, &c)| Neighbor {
-                        index: self.ids[c as usize] as usize,
-                        dist2: d,
-                    }));
+                sc.sorted.clear();
+                sc.sorted.extend_from_slice(&best.keys);
             }
+            sc.out.clear();
+            sc.out.extend(sc.sorted[..k].iter().map(|&key| {
+                let (dist2, t) = unkey(key);
+                Neighbor {
+                    index: self.ids[t] as usize,
+                    dist2,
+                }
+            }));
+            max_kth = max_kth.max(sc.out[k - 1].dist2);
+            prev = Some((q, sc.out[k - 1].dist2.sqrt()));
             emit(t, &sc.out);
         }
+        sc.prev_kth = Some(max_kth.sqrt());
     }
 
     /// All points within `radius` of `q` (inclusive), nearest first (ties by index).
@@ -345,58 +513,237 @@ impl KdTree {
     }
 }
 
-/// Per-thread buffers of [`KdTree::self_knn_map`].
+/// Points per group of [`KdTree::self_knn_map`]: larger groups share one radius search among
+/// more points but give each member a longer candidate list (on the LiDAR scan, k = 30: 16 was
+/// faster than 8 and 32).
+const GROUP: usize = 8;
+
+/// Per-thread buffers of [`KdTree::self_knn_map`]: the candidate list as coordinate arrays
+/// (for the vectorised distance loop) and tree positions.
 #[derive(Default)]
-struct LeafScratch {
+struct GroupScratch {
+    xs: Vec<f32>,
+    ys: Vec<f32>,
+    zs: Vec<f32>,
+    ts: Vec<u32>,
+    dist: Vec<f32>,
+    /// Selected candidates as `(dist2 bits << 32) | tree position`: for non-negative floats the
+    /// bit pattern orders like the value, so one integer sort orders by distance, then position.
+    keys: Vec<u64>,
+    /// The selected keys in ascending order.
+    sorted: Vec<u64>,
     out: Vec<Neighbor>,
+    /// Largest k-th neighbour distance of the previous group of this task.
+    prev_kth: Option<f32>,
 }
 
-/// The k best candidates so far, sorted by distance. Insertion into a short sorted array beats
-/// a heap for the k of a few tens used here; `worst` is cached because every leaf point is
-/// tested against it.
+impl GroupScratch {
+    /// Replaces the candidate list by every point within `r` of `c`.
+    fn gather(&mut self, tree: &KdTree, c: Vec3, r: f32) {
+        self.xs.clear();
+        self.ys.clear();
+        self.zs.clear();
+        self.ts.clear();
+        tree.gather_recurse(0, c, r * r, 0.0, &mut [0.0; 3], self);
+    }
+
+    /// Puts the `k` candidates nearest to `q` (by distance, then tree position) in `sorted`,
+    /// arranged as `order` says, considering only those within squared distance `t2`; false
+    /// if fewer than `k` are.
+    fn select(&mut self, q: Vec3, k: usize, t2: f32, order: Order) -> bool {
+        let n = self.ts.len();
+        // Distances first, in a loop over the coordinate arrays that the compiler vectorises;
+        // then a branchless compaction (about half the candidates pass, so a branch would be
+        // mispredicted half the time). Buffers only grow: no clearing per query.
+        if self.dist.len() < n {
+            self.dist.resize(n, 0.0);
+            self.keys.resize(n + 1, 0);
+        }
+        let dist = &mut self.dist[..n];
+        let (xs, ys, zs, ts) = (&self.xs[..n], &self.ys[..n], &self.zs[..n], &self.ts[..n]);
+        for j in 0..n {
+            let (dx, dy, dz) = (xs[j] - q.x, ys[j] - q.y, zs[j] - q.z);
+            dist[j] = dx * dx + dy * dy + dz * dz;
+        }
+        let keys = &mut self.keys[..n + 1];
+        let mut m = 0;
+        for j in 0..n {
+            keys[m] = key(dist[j], ts[j]);
+            m += (dist[j] <= t2) as usize;
+        }
+        if m < k {
+            return false;
+        }
+        if let Order::Prefix(p) = order {
+            // Even when m == k: the k-th must end up last.
+            let sel = &mut self.keys[..m];
+            select_nth(sel, k - 1);
+            if p < k {
+                select_nth(&mut sel[..k - 1], p - 1);
+            }
+            self.sorted.clear();
+            self.sorted.extend_from_slice(&sel[..k]);
+            return true;
+        }
+        // The survivors' squared distances are spread roughly evenly over [0, t2] (on a
+        // surface, the number of points within a distance grows with its square), so a bucket
+        // pass on the squared distance leaves them nearly sorted, and one insertion sort
+        // finishes cheaply: O(m) in all, where std's selection plus sort took about three times
+        // the instructions on these few dozen keys.
+        const BUCKETS: usize = 32;
+        let scale = if t2 > 0.0 { BUCKETS as f32 / t2 } else { 0.0 };
+        // d2 * scale lies in [0, BUCKETS]; adding 2^23 puts its rounded value in the low
+        // mantissa bits, cheaper than a saturating float-to-int cast.
+        let bucket = |key: u64| {
+            let x = unkey(key).0 * scale + 8_388_608.0;
+            (x.to_bits() & 0x7f_ffff).min(BUCKETS as u32) as usize
+        };
+        let mut start = [0u32; BUCKETS + 2];
+        for &key in &self.keys[..m] {
+            start[bucket(key) + 1] += 1;
+        }
+        for b in 0..=BUCKETS {
+            start[b + 1] += start[b];
+        }
+        self.sorted.resize(m, 0);
+        for &key in &self.keys[..m] {
+            let b = bucket(key);
+            self.sorted[start[b] as usize] = key;
+            start[b] += 1;
+        }
+        insertion_sort(&mut self.sorted);
+        true
+    }
+}
+
+/// How [`KdTree::self_knn_map_with`] arranges each neighbour list.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Order {
+    /// Nearest first.
+    Sorted,
+    /// The given number of nearest first, the k-th last.
+    Prefix(usize),
+}
+
+/// Rearranges `v` (distinct keys) so that `v[n]` is its `n`-th smallest, with the smaller keys
+/// before it and the larger after: Wirth's selection. On the few dozen keys per query here it
+/// took about a quarter of the instructions of `select_nth_unstable`, whose set-up dominates
+/// at this size; its worst case (quadratic) is bounded by the short lists.
+fn select_nth(v: &mut [u64], n: usize) {
+    let (mut lo, mut hi) = (0usize, v.len() - 1);
+    while lo < hi {
+        let x = v[n];
+        let (mut i, mut j) = (lo, hi);
+        loop {
+            while v[i] < x {
+                i += 1;
+            }
+            while x < v[j] {
+                j -= 1;
+            }
+            if i <= j {
+                v.swap(i, j);
+                i += 1;
+                if j == 0 {
+                    break;
+                }
+                j -= 1;
+            }
+            if i > j {
+                break;
+            }
+        }
+        if j < n {
+            lo = i;
+        }
+        if n < i {
+            hi = j;
+        }
+    }
+}
+
+/// Sorts a nearly sorted short slice in place.
+fn insertion_sort(v: &mut [u64]) {
+    for i in 1..v.len() {
+        let x = v[i];
+        let mut j = i;
+        while j > 0 && v[j - 1] > x {
+            v[j] = v[j - 1];
+            j -= 1;
+        }
+        v[j] = x;
+    }
+}
+
+/// The k best candidates so far, as ascending [`key`]s (distance, then tree position, so that
+/// ties are resolved the same way whatever order the search visits them in). Insertion into a
+/// short sorted array beats a heap for the k of a few tens used here; `worst` is cached because
+/// every leaf point is tested against it.
 struct Best {
-    d: Vec<f32>,
-    t: Vec<u32>,
+    keys: Vec<u64>,
     k: usize,
-    worst: f32,
+    /// The k-th key once there are k, else `u64::MAX`.
+    worst: u64,
+    /// Its squared distance (infinite until there are k), for pruning cells.
+    worst_d: f32,
+}
+
+/// The sort key of a candidate at squared distance `d2` (non-negative, so its bit pattern
+/// orders like its value) and tree position `t`.
+#[inline]
+fn key(d2: f32, t: u32) -> u64 {
+    ((d2.to_bits() as u64) << 32) | t as u64
+}
+
+/// The squared distance and tree position of a [`key`].
+#[inline]
+fn unkey(key: u64) -> (f32, usize) {
+    (
+        f32::from_bits((key >> 32) as u32),
+        (key & 0xffff_ffff) as usize,
+    )
 }
 
 impl Best {
     fn new(k: usize) -> Self {
         Self {
-            d: Vec::with_capacity(k),
-            t: Vec::with_capacity(k),
+            keys: Vec::with_capacity(k),
             k,
-            worst: f32::INFINITY,
+            worst: u64::MAX,
+            worst_d: f32::INFINITY,
         }
     }
 
-    /// Inserts a candidate closer than `worst`.
+    /// Inserts a candidate smaller than `worst`.
     #[inline]
-    fn insert(&mut self, d: f32, t: u32) {
-        let mut i = self.d.len();
+    fn insert(&mut self, key: u64) {
+        let mut i = self.keys.len();
         if i < self.k {
-            self.d.push(d);
-            self.t.push(t);
+            self.keys.push(key);
         } else {
             i -= 1;
         }
-        while i > 0 && self.d[i - 1] > d {
-            self.d[i] = self.d[i - 1];
-            self.t[i] = self.t[i - 1];
+        while i > 0 && self.keys[i - 1] > key {
+            self.keys[i] = self.keys[i - 1];
             i -= 1;
         }
-        self.d[i] = d;
-        self.t[i] = t;
-        if self.d.len() == self.k {
-            self.worst = self.d[self.k - 1];
+        self.keys[i] = key;
+        if self.keys.len() == self.k {
+            self.worst = self.keys[self.k - 1];
+            self.worst_d = unkey(self.worst).0;
         }
     }
 }
 
 /// Builds the subtree over `ids` (a sub-slice starting at tree position `offset`) and returns
-/// its node index.
-fn build(points: &[Vec3], ids: &mut [u32], offset: usize, nodes: &mut Vec<Node>) -> u32 {
+/// its node index. `scratch` is reused by every level.
+fn build(
+    points: &[Vec3],
+    ids: &mut [u32],
+    offset: usize,
+    nodes: &mut Vec<Node>,
+    scratch: &mut Vec<u64>,
+) -> u32 {
     let me = nodes.len() as u32;
     if ids.len() <= LEAF {
         nodes.push(Node::Leaf {
@@ -419,17 +766,23 @@ fn build(points: &[Vec3], ids: &mut [u32], offset: usize, nodes: &mut Vec<Node>)
         2
     };
     let mid = ids.len() / 2;
-    // Ties broken by index so that the tree does not depend on the selection's internals.
-    ids.select_nth_unstable_by(mid, |&a, &b| {
-        points[a as usize][dim]
-            .total_cmp(&points[b as usize][dim])
-            .then(a.cmp(&b))
-    });
+    // The median by one integer selection on (coordinate, index) keys: ties broken by index, so
+    // that the tree does not depend on the selection's internals, and about four times fewer
+    // instructions than selecting indices with a comparator that looks the points up.
+    scratch.clear();
+    scratch.extend(
+        ids.iter()
+            .map(|&i| ((ordered_bits(points[i as usize][dim]) as u64) << 32) | i as u64),
+    );
+    scratch.select_nth_unstable(mid);
+    for (id, &k) in ids.iter_mut().zip(scratch.iter()) {
+        *id = k as u32;
+    }
     let value = points[ids[mid] as usize][dim];
     nodes.push(Node::Leaf { start: 0, end: 0 }); // placeholder, replaced below
     let (l, r) = ids.split_at_mut(mid);
-    let left = build(points, l, offset, nodes);
-    let right = build(points, r, offset + mid, nodes);
+    let left = build(points, l, offset, nodes, scratch);
+    let right = build(points, r, offset + mid, nodes, scratch);
     nodes[me as usize] = Node::Split {
         dim: dim as u8,
         value,
@@ -437,6 +790,16 @@ fn build(points: &[Vec3], ids: &mut [u32], offset: usize, nodes: &mut Vec<Node>)
         right,
     };
     me
+}
+
+/// The bits of `x` as an unsigned integer that orders like [`f32::total_cmp`].
+fn ordered_bits(x: f32) -> u32 {
+    let b = x.to_bits();
+    if b & 0x8000_0000 != 0 {
+        !b
+    } else {
+        b | 0x8000_0000
+    }
 }
 
 /// Median distance from a point to its nearest other point: the cloud's point spacing.
@@ -554,6 +917,119 @@ mod tests {
                 for (a, b) in nb.iter().zip(&want) {
                     assert_eq!(a.dist2, b.dist2, "point {i} k {k}");
                 }
+            }
+        }
+    }
+
+    /// Checks `self_knn_map` against brute force: the distances are exactly the k smallest,
+    /// nearest first, and every index is distinct and at its stated distance.
+    fn check_self_knn_exact(pts: &[Vec3], ks: &[usize]) {
+        let tree = KdTree::new(pts);
+        for &k in ks {
+            let got = tree.self_knn_map(k, |i, nb| (i, nb.to_vec()));
+            assert_eq!(got.len(), pts.len());
+            for (i, nb) in &got {
+                let q = pts[*i];
+                let mut brute: Vec<f32> = pts.iter().map(|p| p.distance_squared(q)).collect();
+                brute.sort_by(f32::total_cmp);
+                assert_eq!(nb.len(), k.min(pts.len()), "point {i} k {k}");
+                let mut seen = std::collections::HashSet::new();
+                for (j, b) in nb.iter().enumerate() {
+                    assert_eq!(b.dist2, brute[j], "point {i} k {k} rank {j}");
+                    assert_eq!(pts[b.index].distance_squared(q), b.dist2);
+                    assert!(seen.insert(b.index), "point {i}: index {} twice", b.index);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn self_knn_is_exact_on_ties_duplicates_and_density_changes() {
+        // An integer lattice: every distance is tied many times over.
+        let lattice: Vec<Vec3> = (0..12)
+            .flat_map(|i| {
+                (0..12)
+                    .flat_map(move |j| (0..3).map(move |l| Vec3::new(i as f32, j as f32, l as f32)))
+            })
+            .collect();
+        check_self_knn_exact(&lattice, &[1, 6, 19, 27, 60]);
+        // Clusters of exact duplicates (k-th distance 0 for small k) among scattered points.
+        let mut dup: Vec<Vec3> = (0..40)
+            .flat_map(|c| {
+                let p = Vec3::new(
+                    (c as f32 * 0.7).sin() * 3.0,
+                    (c as f32 * 1.3).cos() * 3.0,
+                    0.0,
+                );
+                std::iter::repeat_n(p, 1 + c % 9)
+            })
+            .collect();
+        dup.extend((0..300).map(|i| {
+            let t = i as f32 * 0.37;
+            Vec3::new(t.sin() * 4.0, (t * 0.9).cos() * 4.0, (t * 2.1).sin() * 0.1)
+        }));
+        check_self_knn_exact(&dup, &[1, 4, 9, 30]);
+        // A scan-like density that falls with the square of the range from a sensor, so that
+        // neighbouring groups differ in density and some members need their own search.
+        let scan: Vec<Vec3> = (0..4000)
+            .map(|i| {
+                let a = i as f32 * 2.399_963; // golden angle
+                let r = 0.5 + 20.0 * (i as f32 / 4000.0).powi(2);
+                Vec3::new(r * a.cos(), r * a.sin(), 0.05 * (r * 0.3).sin())
+            })
+            .collect();
+        check_self_knn_exact(&scan, &[20, 30]);
+        // Fewer points than k.
+        check_self_knn_exact(&scan[..5], &[3, 5, 8]);
+    }
+
+    #[test]
+    fn select_nth_places_the_nth_smallest_with_smaller_before_and_larger_after() {
+        let mut state = 12345u64;
+        for len in 1..70usize {
+            for n in 0..len {
+                let mut v: Vec<u64> = (0..len)
+                    .map(|i| {
+                        state = state
+                            .wrapping_mul(6364136223846793005)
+                            .wrapping_add(1442695040888963407);
+                        ((state >> 40) << 8) | i as u64 // distinct
+                    })
+                    .collect();
+                let mut sorted = v.clone();
+                sorted.sort_unstable();
+                select_nth(&mut v, n);
+                assert_eq!(v[n], sorted[n], "len {len} n {n}");
+                assert!(v[..n].iter().all(|&x| x < v[n]) && v[n + 1..].iter().all(|&x| x > v[n]));
+                v.sort_unstable();
+                assert_eq!(v, sorted);
+            }
+        }
+    }
+
+    #[test]
+    fn prefix_lists_hold_the_nearest_first_and_the_kth_last() {
+        let pts: Vec<Vec3> = (0..3000)
+            .map(|i| {
+                let a = i as f32 * 2.399_963;
+                let r = 0.5 + 10.0 * (i as f32 / 3000.0).powi(2);
+                Vec3::new(r * a.cos(), r * a.sin(), 0.02 * (r * 0.7).sin())
+            })
+            .collect();
+        let tree = KdTree::new(&pts);
+        for (k, p) in [(30, 20), (12, 1), (9, 9)] {
+            let sets = tree.self_knn_map_prefix(k, p, |i, nb| (i, nb.to_vec()));
+            let sorted = tree.self_knn_map(k, |_, nb| nb.to_vec());
+            for ((i, got), want) in sets.iter().zip(&sorted) {
+                let d = |v: &[Neighbor]| {
+                    let mut d: Vec<f32> = v.iter().map(|b| b.dist2).collect();
+                    d.sort_by(f32::total_cmp);
+                    d
+                };
+                assert_eq!(d(got), d(want), "point {i}");
+                assert_eq!(d(&got[..p]), d(&want[..p]), "point {i}: prefix {p}");
+                assert_eq!(got[p - 1].dist2, want[p - 1].dist2);
+                assert_eq!(got[k - 1].dist2, want[k - 1].dist2);
             }
         }
     }

@@ -1,6 +1,6 @@
 //! Normals by principal component analysis of each point's neighbourhood.
 
-use glam::{DVec3, Vec3};
+use glam::{DVec3, Vec3, Vec4};
 
 use crate::cloud::PointCloud;
 use crate::error::Error;
@@ -218,19 +218,39 @@ pub(crate) fn pca_normal(pts: &[Vec3], p: Vec3, nb: &[Neighbor]) -> Option<(DVec
     if m < 3 {
         return None;
     }
-    // Offsets from the query point keep the f64 sums small; the covariance is then centred
-    // exactly (cov = E[d dᵀ] - E[d] E[d]ᵀ) without a second pass.
-    let (mut s, mut c) = (DVec3::ZERO, [0.0f64; 6]);
-    for b in nb {
-        let d = (pts[b.index] - p).as_dvec3();
-        s += d;
-        c[0] += d.x * d.x;
-        c[1] += d.x * d.y;
-        c[2] += d.x * d.z;
-        c[3] += d.y * d.y;
-        c[4] += d.y * d.z;
-        c[5] += d.z * d.z;
+    // Offsets from the query point keep the sums small; the covariance is then centred
+    // exactly (cov = E[d dᵀ] - E[d] E[d]ᵀ) without a second pass. Four neighbours at a time,
+    // one per lane of a `Vec4` (SIMD), in f32: each lane sums a quarter of the neighbours of
+    // a neighbourhood a few spacings wide, far inside f32's range and precision for the normal
+    // (the lanes are added, and the eigenproblem solved, in f64).
+    let mut acc = [Vec4::ZERO; 9];
+    for chunk in nb.chunks(4) {
+        let (mut dx, mut dy, mut dz) = ([0.0f32; 4], [0.0f32; 4], [0.0f32; 4]);
+        for (l, b) in chunk.iter().enumerate() {
+            let d = pts[b.index] - p;
+            (dx[l], dy[l], dz[l]) = (d.x, d.y, d.z);
+        }
+        let (dx, dy, dz) = (Vec4::from(dx), Vec4::from(dy), Vec4::from(dz));
+        for (a, x) in acc.iter_mut().zip([
+            dx,
+            dy,
+            dz,
+            dx * dx,
+            dx * dy,
+            dx * dz,
+            dy * dy,
+            dy * dz,
+            dz * dz,
+        ]) {
+            *a += x;
+        }
     }
+    let mo = acc.map(|a| {
+        let a = a.as_dvec4();
+        (a.x + a.y) + (a.z + a.w)
+    });
+    let s = DVec3::new(mo[0], mo[1], mo[2]);
+    let c = [mo[3], mo[4], mo[5], mo[6], mo[7], mo[8]];
     let inv = 1.0 / m as f64;
     let mu = s * inv;
     let cov = [
