@@ -2,8 +2,8 @@
 //! values are known in closed form, so the tolerances below test the estimator, not itself.
 
 use d2reg::preprocess::{
-    estimate_curvatures, estimate_normals, estimate_normals_and_curvatures, CurvatureOptions,
-    Neighborhood, NormalOptions, Orientation,
+    estimate_curvatures, estimate_normals, estimate_normals_and_curvatures, point_spacing,
+    CurvatureOptions, Neighborhood, NormalOptions, Orientation,
 };
 use d2reg::{Curvature, Error, PointCloud};
 use glam::{DVec3, Vec3};
@@ -154,8 +154,8 @@ fn noisy_sphere_within_ten_percent_with_a_neighbourhood_sized_for_the_noise() {
     };
     let (_, clean_rep) =
         estimate_normals_and_curvatures(&mut clean, &nopts, &CurvatureOptions::default()).unwrap();
-    // The automatic 30 neighbours reach about 3 spacings (0.075 r here). Curvature noise grows
-    // like sigma / rho^2, so with noise of 20% of the spacing those neighbourhoods see mostly
+    // The automatic 30 neighbours reach about 0.075 r here. Curvature noise grows like
+    // sigma / rho^2, so with noise of 40% of the median spacing those neighbourhoods see mostly
     // noise, and the report must say so.
     let mut auto = base.clone();
     let (_, auto_rep) =
@@ -167,16 +167,23 @@ fn noisy_sphere_within_ten_percent_with_a_neighbourhood_sized_for_the_noise() {
         auto_rep.stability,
         clean_rep.stability
     );
-    // A radius of 0.2 r (8 spacings, about 200 points) averages the noise down.
+    // A radius chosen from the point spacing, 15 spacings (the median nearest-neighbour
+    // distance of these random samples is about 0.0135 r, so about 0.2 r and 200 points),
+    // averages the noise down.
+    let spacing = point_spacing(base.positions()).unwrap();
+    assert!((spacing - 0.0135).abs() < 0.002, "spacing {spacing}");
     let mut noisy = base.clone();
     let copts = CurvatureOptions {
-        neighborhood: Neighborhood::Radius(0.2 * r as f32),
+        neighborhood: Neighborhood::Spacings(15.0),
     };
     let (_, rep) = estimate_normals_and_curvatures(&mut noisy, &nopts, &copts).unwrap();
     let curv = noisy.curvatures().unwrap();
     let k1 = median(curv.iter().map(|c| c.k1 as f64).collect());
     let k2 = median(curv.iter().map(|c| c.k2 as f64).collect());
-    eprintln!("noisy sphere, radius 0.2 r: median k1 {k1:.4} k2 {k2:.4} (truth 1); stability {} (auto {})", rep.stability, auto_rep.stability);
+    eprintln!(
+        "noisy sphere, 15 spacings: median k1 {k1:.4} k2 {k2:.4} (truth 1); stability {} (auto {})",
+        rep.stability, auto_rep.stability
+    );
     assert!(
         (k1 * r - 1.0).abs() < 0.10 && (k2 * r - 1.0).abs() < 0.10,
         "k1 {k1} k2 {k2}"
@@ -453,6 +460,28 @@ fn bad_options_are_typed_errors() {
     )
     .map(|_| ()));
     assert!(m.contains("-1"), "{m}");
+    for f in [0.0, -2.0, f32::NAN] {
+        let m = err(estimate_normals(
+            &mut cloud,
+            &NormalOptions {
+                neighborhood: Neighborhood::Spacings(f),
+                orientation: Orientation::None,
+            },
+        )
+        .map(|_| ()));
+        assert!(m.contains("Spacings("), "{m}");
+    }
+    // Two coincident points have no positive spacing to take a radius from.
+    let (mut twin, _, _) = PointCloud::from_world(&[[1.0, 2.0, 3.0], [1.0, 2.0, 3.0]]);
+    let m = err(estimate_normals(
+        &mut twin,
+        &NormalOptions {
+            neighborhood: Neighborhood::Spacings(4.0),
+            orientation: Orientation::None,
+        },
+    )
+    .map(|_| ()));
+    assert!(m.contains("spacing"), "{m}");
     let m = err(estimate_normals(
         &mut cloud,
         &NormalOptions {

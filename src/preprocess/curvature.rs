@@ -11,7 +11,7 @@ use rayon::prelude::*;
 
 use crate::cloud::{Curvature, PointCloud};
 use crate::error::Error;
-use crate::preprocess::neighbors::{KdTree, Neighbor};
+use crate::preprocess::neighbors::{point_spacing_with, KdTree, Neighbor};
 use crate::preprocess::normals::{
     pca_normal, resolve, resolve_orientation_for, Neighborhood, NormalOptions, NormalReport,
     Orient, ResolvedNeighborhood, AUTO_NORMAL_K,
@@ -94,7 +94,6 @@ pub fn estimate_curvatures(
     cloud: &mut PointCloud,
     opts: &CurvatureOptions,
 ) -> Result<CurvatureReport, Error> {
-    let nb = resolve(opts.neighborhood, AUTO_CURVATURE_K, 6, "curvature")?;
     let Some(normals) = cloud.normals() else {
         return Err(Error::InvalidInput(
             "curvature estimation needs normals: the cloud has none (call estimate_normals first)"
@@ -102,6 +101,9 @@ pub fn estimate_curvatures(
         ));
     };
     let tree = KdTree::new(cloud.positions());
+    let nb = resolve(opts.neighborhood, AUTO_CURVATURE_K, 6, "curvature", || {
+        point_spacing_with(&tree, cloud.positions())
+    })?;
     let spec = PassSpec {
         normals: None,
         curvatures: Some(nb),
@@ -123,15 +125,24 @@ pub fn estimate_normals_and_curvatures(
     normal_opts: &NormalOptions,
     curvature_opts: &CurvatureOptions,
 ) -> Result<(NormalReport, CurvatureReport), Error> {
-    let nn = resolve(normal_opts.neighborhood, AUTO_NORMAL_K, 3, "normal")?;
+    let orient = resolve_orientation_for(cloud, normal_opts.orientation)?;
+    let tree = KdTree::new(cloud.positions());
+    let spacing = std::cell::OnceCell::new();
+    let spacing_of = || *spacing.get_or_init(|| point_spacing_with(&tree, cloud.positions()));
+    let nn = resolve(
+        normal_opts.neighborhood,
+        AUTO_NORMAL_K,
+        3,
+        "normal",
+        spacing_of,
+    )?;
     let nc = resolve(
         curvature_opts.neighborhood,
         AUTO_CURVATURE_K,
         6,
         "curvature",
+        spacing_of,
     )?;
-    let orient = resolve_orientation_for(cloud, normal_opts.orientation)?;
-    let tree = KdTree::new(cloud.positions());
     let spec = PassSpec {
         normals: Some((nn, orient)),
         curvatures: Some(nc),

@@ -5,7 +5,7 @@ use glam::{DVec3, Vec3, Vec4};
 use crate::cloud::PointCloud;
 use crate::error::Error;
 use crate::preprocess::curvature::{surface_pass, PassSpec};
-use crate::preprocess::neighbors::{KdTree, Neighbor};
+use crate::preprocess::neighbors::{point_spacing_with, KdTree, Neighbor};
 
 /// Neighbours used for normals under [`Neighborhood::Auto`] (see there for why).
 pub const AUTO_NORMAL_K: usize = 20;
@@ -18,6 +18,13 @@ pub enum Neighborhood {
     Knn(usize),
     /// Every point within this distance (working units), the point itself included.
     Radius(f32),
+    /// Every point within this many point spacings of the cloud (the median nearest-neighbour
+    /// distance, [`crate::preprocess::point_spacing`]): a radius chosen from the spacing, for
+    /// evenly sampled clouds. Noisy curvature needs a larger neighbourhood than
+    /// [`Neighborhood::Auto`]'s: the error of the fit falls like σ / ρ³ with ρ its radius
+    /// (see the curvature tests: 15 spacings bring a randomly sampled sphere with noise of 0.5%
+    /// of its radius, 40% of the spacing, to within 10%).
+    Spacings(f32),
     /// Chosen by d2reg: the `k` nearest points with `k` = [`AUTO_NORMAL_K`] (20) for normals
     /// and [`crate::preprocess::AUTO_CURVATURE_K`] (30) for curvatures.
     ///
@@ -111,9 +118,11 @@ pub fn estimate_normals(
     cloud: &mut PointCloud,
     opts: &NormalOptions,
 ) -> Result<NormalReport, Error> {
-    let nb = resolve(opts.neighborhood, AUTO_NORMAL_K, 3, "normal")?;
     let orient = resolve_orientation_for(cloud, opts.orientation)?;
     let tree = KdTree::new(cloud.positions());
+    let nb = resolve(opts.neighborhood, AUTO_NORMAL_K, 3, "normal", || {
+        point_spacing_with(&tree, cloud.positions())
+    })?;
     let spec = PassSpec {
         normals: Some((nb, orient)),
         curvatures: None,
@@ -125,14 +134,28 @@ pub fn estimate_normals(
     Ok(report)
 }
 
-/// Checks a neighbourhood and resolves [`Neighborhood::Auto`] to `Knn(auto_k)`.
+/// Checks a neighbourhood and resolves [`Neighborhood::Auto`] to `Knn(auto_k)` and
+/// [`Neighborhood::Spacings`] to a radius (`spacing` is only called then).
 pub(crate) fn resolve(
     nb: Neighborhood,
     auto_k: usize,
     min_k: usize,
     what: &str,
+    spacing: impl FnOnce() -> Option<f32>,
 ) -> Result<ResolvedNeighborhood, Error> {
     match nb {
+        Neighborhood::Spacings(f) if !(f.is_finite() && f > 0.0) => {
+            Err(Error::InvalidInput(format!(
+                "{what} estimation needs a finite, positive number of spacings, got Spacings({f})"
+            )))
+        }
+        Neighborhood::Spacings(f) => match spacing() {
+            Some(h) if h > 0.0 => Ok(ResolvedNeighborhood::Radius(f * h)),
+            _ => Err(Error::InvalidInput(format!(
+                "{what} estimation by Spacings({f}): the cloud has no positive point spacing \
+                 (fewer than two distinct points)"
+            ))),
+        },
         Neighborhood::Knn(k) if k < min_k => Err(Error::InvalidInput(format!(
             "{what} estimation needs at least {min_k} neighbours, got Knn({k})"
         ))),
