@@ -151,26 +151,24 @@ impl Model {
     }
 }
 
-/// The [`MODEL_NEIGHBORS`]-nearest-neighbour graph of a point set (k-d tree, parallel).
+/// The [`MODEL_NEIGHBORS`]-nearest-neighbour graph of a point set (the k-d tree's batched
+/// all-points search, parallel): row i lists point i's nearest others, nearest first.
 fn neighbor_graph(points: &[Vec3]) -> Vec<u32> {
-    use rayon::prelude::*;
     let tree = crate::preprocess::KdTree::new(points);
-    points
-        .par_iter()
-        .enumerate()
-        .flat_map_iter(|(i, p)| {
-            let mut row = [i as u32; MODEL_NEIGHBORS];
-            let found = tree.knn(*p, MODEL_NEIGHBORS + 1);
-            let mut k = 0;
-            for n in found {
-                if n.index != i && k < MODEL_NEIGHBORS {
-                    row[k] = n.index as u32;
-                    k += 1;
-                }
-            }
-            row
-        })
-        .collect()
+    let rows = tree.self_knn_map(MODEL_NEIGHBORS + 1, |i, found| {
+        // Rows of fewer points than MODEL_NEIGHBORS + 1 are padded with the point itself,
+        // which the descent never prefers to its current sample.
+        let mut row = [i as u32; MODEL_NEIGHBORS];
+        for (slot, n) in row.iter_mut().zip(found.iter().filter(|n| n.index != i)) {
+            *slot = n.index as u32;
+        }
+        (i, row)
+    });
+    let mut out = vec![0u32; points.len() * MODEL_NEIGHBORS];
+    for (i, row) in rows {
+        out[i * MODEL_NEIGHBORS..(i + 1) * MODEL_NEIGHBORS].copy_from_slice(&row);
+    }
+    out
 }
 
 /// From model point `start`, walks the neighbour graph to the sample nearest to `x` (a local

@@ -514,8 +514,8 @@ impl KdTree {
 }
 
 /// Points per group of [`KdTree::self_knn_map`]: larger groups share one radius search among
-/// more points but give each member a longer candidate list (on the LiDAR scan, k = 30: 16 was
-/// faster than 8 and 32).
+/// more points but give each member a longer candidate list (on the LiDAR scan, k = 30: 8 took
+/// 4% fewer instructions than 16 and 18% fewer than 32, with about 100 candidates per member).
 const GROUP: usize = 8;
 
 /// Per-thread buffers of [`KdTree::self_knn_map`]: the candidate list as coordinate arrays
