@@ -1,6 +1,7 @@
-// The linearize stage: WGSL twin of src/cpu/linearize.rs. Needs field.wgsl and metric.wgsl
-// before it and one of linearize_reduce_subgroup.wgsl / linearize_reduce_tree.wgsl (which
-// define `workgroup_reduce`) after it.
+// The linearize stage: WGSL twin of src/cpu/linearize.rs. Needs field.wgsl, one of
+// field_access.wgsl / field_access_split.wgsl (the field's bindings and accessors) and
+// metric.wgsl before it and one of linearize_reduce_subgroup.wgsl / linearize_reduce_tree.wgsl
+// (which define `workgroup_reduce`) after it.
 //
 // For every data point q: x = R q + t (field frame), look up the model point stored for x's
 // cell and descend the model's neighbour graph to the sample f nearest to x, reject
@@ -44,10 +45,9 @@ struct LinearizeDispatch {
 
 @group(0) @binding(0) var<storage, read> params: array<LinearizeParams>;
 @group(0) @binding(1) var<uniform> grid: GridParams;
-@group(0) @binding(2) var<storage, read> top: array<u32>;
-@group(0) @binding(3) var<storage, read> cells: array<u32>;
-@group(0) @binding(4) var<storage, read> model: array<ModelPoint>;
-@group(0) @binding(5) var<storage, read> neighbors: array<u32>;
+// Bindings 2-5 (the field's top grid, cells, model points and neighbour graph) and their
+// accessors top_at, cell_at, model_at, model_p, model_r2, neighbor_at are in
+// field_access.wgsl, or field_access_split.wgsl for fields larger than one storage binding.
 @group(0) @binding(6) var<storage, read> points: array<vec4<f32>>;
 @group(0) @binding(7) var<storage, read_write> partials: array<f32>;
 @group(0) @binding(8) var<uniform> dispatch: LinearizeDispatch;
@@ -67,18 +67,18 @@ fn transform(p: LinearizeParams, q: vec3<f32>) -> vec3<f32> {
 }
 
 // The nearest model point index stored for the cell containing x, or EMPTY (twin of
-// crate::field::lookup; grid, top and cells are this module's bindings).
+// crate::field::lookup; the top grid and cells are read through top_at and cell_at).
 fn lookup(x: vec3<f32>) -> u32 {
     let co = cell_of(grid, x);
     if (!co.ok) {
         return EMPTY;
     }
     let c = co.c;
-    let slot = top[brick_index(grid, c / BRICK)];
+    let slot = top_at(brick_index(grid, c / BRICK));
     if (slot == EMPTY) {
         return EMPTY;
     }
-    return cells[slot * BRICK_CELLS + local_index(c)];
+    return cell_at(slot * BRICK_CELLS + local_index(c));
 }
 
 // The result of `descend`: a model point index and its squared distance to the query.
@@ -88,24 +88,25 @@ struct Nearest {
 }
 
 fn dist2_to(i: u32, x: vec3<f32>) -> f32 {
-    let v = model[i].p - x;
+    let v = model_p(i) - x;
     return v.x * v.x + v.y * v.y + v.z * v.z;
 }
 
 // From model point `start`, walks the neighbour graph to the sample nearest to x (twin of
-// crate::field::descend; model and neighbors are this module's bindings).
+// crate::field::descend; model points and neighbours are read through model_p, model_r2 and
+// neighbor_at).
 fn descend(x: vec3<f32>, start: u32) -> Nearest {
     var best = start;
     var bd = dist2_to(start, x);
     for (var step = 0u; step < MAX_DESCENT; step = step + 1u) {
         // Inside the current sample's certain-nearest ball: no neighbour can be closer.
-        if (bd < model[best].r2) {
+        if (bd < model_r2(best)) {
             break;
         }
         var next = best;
         let base = best * MODEL_NEIGHBORS;
         for (var k = 0u; k < MODEL_NEIGHBORS; k = k + 1u) {
-            let j = neighbors[base + k];
+            let j = neighbor_at(base + k);
             let d = dist2_to(j, x);
             // Strictly closer, ties to the lower index, as on the CPU.
             if (d < bd || (d == bd && j < next)) {
@@ -184,7 +185,7 @@ fn linearize_point(p: LinearizeParams, q: vec3<f32>, acc: ptr<function, Acc>) ->
     if (near.d2 > p.max_dist2) {
         return false;
     }
-    accumulate(p, x, model[near.idx], near.d2, acc);
+    accumulate(p, x, model_at(near.idx), near.d2, acc);
     return true;
 }
 
@@ -271,7 +272,7 @@ fn residual_norms(@builtin(workgroup_id) wg: vec3<u32>,
         norms[i] = -1.0;
         return;
     }
-    let m = model[descend(x, start).idx];
+    let m = model_at(descend(x, start).idx);
     let d = x - m.p;
     if (dot(d, d) > p.max_dist2) {
         norms[i] = -1.0;

@@ -108,10 +108,14 @@ pub fn make_backend(
 }
 
 /// True for GPU failures that the CPU can recover from by running the same registration:
-/// out of memory and device loss (not validation errors, which are bugs to report).
+/// out of memory, device loss, and inputs beyond the device's buffer limits even when split
+/// over several bindings (not validation errors, which are bugs to report).
 pub fn recoverable_on_cpu(e: &Error) -> bool {
+    use crate::gpu::GpuError;
     matches!(
         e,
-        Error::Gpu(crate::gpu::GpuError::OutOfMemory { .. } | crate::gpu::GpuError::DeviceLost(_))
+        Error::Gpu(
+            GpuError::OutOfMemory { .. } | GpuError::DeviceLost(_) | GpuError::TooLarge { .. }
+        )
     )
 }

@@ -802,8 +802,9 @@ pub fn register(
 }
 
 /// [`register`] for a target that already carries what the metric needs. Under
-/// `BackendChoice::Auto`, a GPU that runs out of memory or is lost mid-registration is replaced
-/// by the CPU, which reruns the registration; the result says so in `backend.fallback`.
+/// `BackendChoice::Auto`, a GPU that runs out of memory, is lost, or cannot hold the inputs
+/// mid-registration is replaced by the CPU, which reruns the registration; the result says so
+/// in `backend.fallback` ([`crate::backend::recoverable_on_cpu`]).
 pub fn register_prepared(
     source: &PointCloud,
     target: &PointCloud,

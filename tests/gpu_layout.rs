@@ -51,12 +51,16 @@ fn reduce_params_match() {
     );
 }
 
+const LINEARIZE_MODULES: [ShaderModuleId; 4] = [
+    ShaderModuleId::LinearizeSubgroup,
+    ShaderModuleId::LinearizeTree,
+    ShaderModuleId::LinearizeSubgroupSplit,
+    ShaderModuleId::LinearizeTreeSplit,
+];
+
 #[test]
 fn linearize_structs_match() {
-    for id in [
-        ShaderModuleId::LinearizeSubgroup,
-        ShaderModuleId::LinearizeTree,
-    ] {
+    for id in LINEARIZE_MODULES {
         assert_layout!(
             id,
             "LinearizeParams",
@@ -82,6 +86,108 @@ fn linearize_structs_match() {
             [p, k1, n, k2, e1, r2]
         );
     }
+}
+
+#[test]
+fn field_split_matches() {
+    for id in [
+        ShaderModuleId::LinearizeSubgroupSplit,
+        ShaderModuleId::LinearizeTreeSplit,
+    ] {
+        assert_layout!(
+            id,
+            "FieldSplit",
+            d2reg::gpu::backend::FieldSplit,
+            [top, cells, model, neighbors]
+        );
+    }
+}
+
+/// Binding numbers of the module-scope variables named `names` in module `id`.
+fn wgsl_bindings(id: ShaderModuleId, names: &[String]) -> Vec<u32> {
+    let source = id.source();
+    let module = naga::front::wgsl::parse_str(&source).unwrap();
+    names
+        .iter()
+        .map(|n| {
+            let (_, v) = module
+                .global_variables
+                .iter()
+                .find(|(_, v)| v.name.as_deref() == Some(n.as_str()))
+                .unwrap_or_else(|| panic!("{n} not in {}", id.name()));
+            v.binding.as_ref().expect("a binding").binding
+        })
+        .collect()
+}
+
+#[test]
+fn split_bindings_are_where_the_host_binds_them() {
+    // DeviceField::entries binds part k > 0 of array i (top, cells, model, neighbors) at
+    // 11 + 3 i + (k - 1), part 0 where the one-binding module has the whole array, and the
+    // FieldSplit uniform at 10.
+    let parts = d2reg::gpu::backend::MAX_FIELD_PARTS;
+    for id in [
+        ShaderModuleId::LinearizeSubgroupSplit,
+        ShaderModuleId::LinearizeTreeSplit,
+    ] {
+        for (i, (name, whole)) in [("top", 2), ("cells", 3), ("model", 4), ("neighbors", 5)]
+            .into_iter()
+            .enumerate()
+        {
+            let names: Vec<String> = (0..parts).map(|k| format!("{name}_{k}")).collect();
+            let expect: Vec<u32> = std::iter::once(whole)
+                .chain((1..parts).map(|k| (11 + i * (parts - 1) + k - 1) as u32))
+                .collect();
+            assert_eq!(wgsl_bindings(id, &names), expect, "{name} in {}", id.name());
+            let single = if id.needs_subgroups() {
+                ShaderModuleId::LinearizeSubgroup
+            } else {
+                ShaderModuleId::LinearizeTree
+            };
+            assert_eq!(wgsl_bindings(single, &[name.to_string()]), vec![whole]);
+        }
+        assert_eq!(wgsl_bindings(id, &["split".to_string()]), vec![10]);
+    }
+    // The storage buffers each entry point of the split module uses: what the backend checks
+    // the device for (SPLIT_STORAGE_BUFFERS), and 7 for the one-binding module (what
+    // GpuContext requires of every device).
+    for entry in ["linearize", "residual_norms"] {
+        assert_eq!(
+            storage_buffers_used(ShaderModuleId::LinearizeTreeSplit, entry),
+            d2reg::gpu::backend::SPLIT_STORAGE_BUFFERS as usize,
+            "{entry}"
+        );
+        assert_eq!(
+            storage_buffers_used(ShaderModuleId::LinearizeTree, entry),
+            7,
+            "{entry}"
+        );
+    }
+}
+
+/// Storage buffers that entry point `entry` of module `id` (one without subgroups) uses.
+fn storage_buffers_used(id: ShaderModuleId, entry: &str) -> usize {
+    let source = id.source();
+    let module = naga::front::wgsl::parse_str(&source).unwrap();
+    let info = naga::valid::Validator::new(
+        naga::valid::ValidationFlags::all(),
+        naga::valid::Capabilities::empty(),
+    )
+    .validate(&module)
+    .expect("valid");
+    let index = module
+        .entry_points
+        .iter()
+        .position(|e| e.name == entry)
+        .unwrap_or_else(|| panic!("no entry point {entry}"));
+    let uses = info.get_entry_point(index);
+    module
+        .global_variables
+        .iter()
+        .filter(|(h, v)| {
+            matches!(v.space, naga::AddressSpace::Storage { .. }) && !uses[*h].is_empty()
+        })
+        .count()
 }
 
 #[test]
@@ -125,10 +231,7 @@ fn wgsl_u32_const(id: ShaderModuleId, name: &str) -> u32 {
 #[test]
 fn shared_constants_match() {
     use d2reg::field;
-    for id in [
-        ShaderModuleId::LinearizeSubgroup,
-        ShaderModuleId::LinearizeTree,
-    ] {
+    for id in LINEARIZE_MODULES {
         let c = |n| wgsl_u32_const(id, n) as usize;
         assert_eq!(c("PARTIAL_LEN"), d2reg::cpu::linearize::PARTIAL_LEN);
         assert_eq!(c("MODEL_NEIGHBORS"), field::MODEL_NEIGHBORS);

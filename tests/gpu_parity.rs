@@ -724,3 +724,284 @@ fn quadric_stages_and_registration_match_cpu_on_the_real_pair() {
         "gpu result far from reference: {r_err} rad {t_err} m"
     );
 }
+
+/// A sparse model: 400 points scattered in a unit cube with random normals and curvature
+/// frames. Its fine field has a large dense top grid and few bricks.
+fn scattered_model(seed: u64) -> Arc<Model> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut pts = Vec::new();
+    let mut normals = Vec::new();
+    let mut curv = Vec::new();
+    for _ in 0..400 {
+        pts.push(Vec3::new(
+            rng.random_range(0.0f32..1.0),
+            rng.random_range(0.0f32..1.0),
+            rng.random_range(0.0f32..1.0),
+        ));
+        let n = Vec3::new(
+            rng.random_range(-1.0f32..1.0),
+            rng.random_range(-1.0f32..1.0),
+            rng.random_range(-1.0f32..1.0),
+        )
+        .normalize();
+        normals.push(n);
+        let t = n.any_orthonormal_vector();
+        curv.push(Curvature {
+            k1: rng.random_range(-50.0..50.0),
+            k2: rng.random_range(-50.0..50.0),
+            e1: t.to_array(),
+            e2: n.cross(t).to_array(),
+        });
+    }
+    let mut c = PointCloud::new(DVec3::ZERO, pts).unwrap();
+    c.set_normals(Some(normals)).unwrap();
+    c.set_curvatures(Some(curv)).unwrap();
+    Arc::new(Model::from_cloud(&c).unwrap())
+}
+
+/// Bytes and element size of the four field arrays the linearize stage binds: top grid,
+/// cells, model points, neighbour graph.
+fn field_arrays(field: &SquaredDistanceField) -> [(usize, usize); 4] {
+    [
+        (field.top.len(), 4),
+        (field.cells.len(), 4),
+        (field.model.points.len(), 48),
+        (field.model.neighbors.len(), 4),
+    ]
+}
+
+#[test]
+fn fields_larger_than_one_binding_are_split_and_match_cpu() {
+    // The binding limit is lowered (the device is unchanged) so that each of the four field
+    // arrays is split over several storage bindings in at least one case, and every stage is
+    // compared with the CPU twin on the unsplit field.
+    let Some(ctx) = gpu_common::gpu("split_fields") else {
+        return;
+    };
+    let cases = [
+        (
+            "wavy, 2 cm cells (cells dominate)",
+            wavy_model(22),
+            0.02,
+            0.1,
+            0.02,
+        ),
+        (
+            "wavy, 5 cm cells (model points dominate)",
+            wavy_model(23),
+            0.05,
+            0.1,
+            0.02,
+        ),
+        (
+            "scattered, 2 mm cells (top grid dominates)",
+            scattered_model(24),
+            0.002,
+            0.002,
+            0.002,
+        ),
+    ];
+    let mut split_seen = [false; 4];
+    for (name, model, cell, band, noise) in cases {
+        let opts = FieldOptions {
+            cell,
+            band,
+            max_bytes: 1 << 30,
+        };
+        let field = SquaredDistanceField::build(model.clone(), &opts).unwrap();
+        let arrays = field_arrays(&field);
+        // Three bindings' worth for the largest array, 16-byte aligned, at least one data
+        // workgroup (256 points of 16 bytes).
+        let largest = arrays.iter().map(|(n, e)| n * e).max().unwrap();
+        let limit = (largest.div_ceil(3).next_multiple_of(16)).max(4096) as u64;
+        let expected: Vec<usize> = arrays
+            .iter()
+            .map(|&(n, e)| n.div_ceil(limit as usize / e).max(1))
+            .collect();
+        assert!(expected.iter().all(|&p| p <= 4), "{name}: {expected:?}");
+        let data = data_near(&model, 20_000, noise, 25);
+        let mut gpu = GpuBackend::new(ctx.with_storage_binding_limit(limit));
+        gpu.set_data(&data).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(26);
+        for metric in Metric::ALL {
+            for kernel in [RobustKernel::None, RobustKernel::Huber, RobustKernel::Tukey] {
+                let pose = random_pose(&mut rng, 0.002, 0.2 * noise as f64);
+                let p = LinearizeParams::new(
+                    &pose,
+                    4.0 * noise,
+                    metric.code(),
+                    kernel.code(),
+                    noise,
+                    data.len() as u32,
+                );
+                let cpu = linearize::linearize(&field, &data, &p);
+                assert!(
+                    cpu.inliers > 5_000,
+                    "{name} {metric} {kernel:?}: {} inliers",
+                    cpu.inliers
+                );
+                let g = gpu.linearize(&field, &p).unwrap();
+                assert_systems_close(&g, &cpu, &format!("{name}: {metric} {kernel:?}"));
+            }
+        }
+        let parts = gpu.device_field_parts();
+        assert_eq!(
+            parts,
+            vec![(field.id, expected.clone().try_into().unwrap())]
+        );
+        for (seen, &p) in split_seen.iter_mut().zip(&expected) {
+            *seen |= p > 1;
+        }
+        let p = LinearizeParams::new(
+            &Isometry3::identity(),
+            2.0 * noise,
+            Metric::Quadric.code(),
+            0,
+            1.0,
+            data.len() as u32,
+        );
+        assert_norms_close(
+            &gpu.residual_norms(&field, &p).unwrap(),
+            &linearize::residual_norms(&field, &data, &p),
+        );
+        let poses: Vec<LinearizeParams> = (0..5)
+            .map(|_| {
+                let t = random_pose(&mut rng, 0.002, 0.2 * noise as f64);
+                LinearizeParams::new(&t, 4.0 * noise, 2, 1, noise, data.len() as u32)
+            })
+            .collect();
+        for (i, (g, p)) in gpu
+            .linearize_hypotheses(&field, &poses)
+            .unwrap()
+            .iter()
+            .zip(&poses)
+            .enumerate()
+        {
+            let cpu = linearize::linearize(&field, &data, p);
+            assert_systems_close(g, &cpu, &format!("{name}: hypothesis {i}"));
+        }
+        // The GPU field build binds its arrays whole: above the limit it hands the build to
+        // the CPU twin, whose cells are the CPU backend's.
+        gpu.set_field_build_on_gpu(true);
+        let built = gpu.build_field(model.clone(), &opts).unwrap();
+        assert_eq!(built.top, field.top, "{name}");
+        assert_eq!(built.cells, field.cells, "{name}");
+    }
+    assert_eq!(split_seen, [true; 4], "every array split in some case");
+}
+
+#[test]
+fn registration_on_split_fields_matches_cpu() {
+    let Some(ctx) = gpu_common::gpu("split_registration") else {
+        return;
+    };
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(27);
+    let motion = random_pose(&mut rng, 0.04, 0.05);
+    let (source, target) = moved_surface(&motion);
+    let opts = d2reg::RegistrationOptions {
+        metric: Metric::Plane,
+        ..Default::default()
+    };
+    let mut cpu_backend = CpuBackend::new(None).unwrap();
+    let cpu = d2reg::register_with(&mut cpu_backend, &source, &target, &opts).unwrap();
+    // 14,400 model points (691 KB) in 256 KiB bindings: 3 parts, the neighbour graph 2.
+    let mut gpu_backend = GpuBackend::new(ctx.with_storage_binding_limit(256 << 10));
+    let gpu = d2reg::register_with(&mut gpu_backend, &source, &target, &opts).unwrap();
+    let parts = gpu_backend.device_field_parts();
+    assert!(!parts.is_empty());
+    for (_, p) in &parts {
+        assert_eq!(p[2..], [3, 2], "model points and graph split: {parts:?}");
+    }
+    eprintln!("split registration: field parts {parts:?}");
+    let (rot, tr) = se3::magnitude(&(gpu.transform.inverse() * cpu.transform));
+    assert!(rot <= 1e-4 && tr <= 1e-4, "gpu vs cpu: {rot} rad, {tr}");
+    let (rot, tr) = se3::magnitude(&(motion.inverse() * gpu.transform));
+    assert!(
+        rot < 1e-4 && tr < 1e-4,
+        "missed the motion by {rot} rad, {tr}"
+    );
+}
+
+#[test]
+fn a_field_beyond_four_bindings_is_a_typed_error_naming_the_array() {
+    let Some(ctx) = gpu_common::gpu("split_too_large") else {
+        return;
+    };
+    let model = wavy_model(28);
+    let field = SquaredDistanceField::build(
+        model.clone(),
+        &FieldOptions {
+            cell: 0.05,
+            band: 0.1,
+            max_bytes: 1 << 30,
+        },
+    )
+    .unwrap();
+    let data = data_near(&model, 1000, 0.02, 29);
+    let p = LinearizeParams::new(
+        &Isometry3::identity(),
+        0.08,
+        Metric::Point.code(),
+        0,
+        1.0,
+        data.len() as u32,
+    );
+    let names = [
+        "field top grid",
+        "field cells",
+        "model points",
+        "model neighbour graph",
+    ];
+    let bytes: Vec<u64> = field_arrays(&field)
+        .iter()
+        .map(|(n, e)| (n * e) as u64)
+        .collect();
+    // The 6000 model points are 288,000 bytes, the largest array: more than four bindings of a
+    // fifth of that.
+    assert_eq!(bytes[2], 288_000);
+    assert!(bytes.iter().all(|&b| b <= bytes[2]), "{bytes:?}");
+    let limit = 288_000 / 5 / 48 * 48;
+    let first_over = |cap: u64| (0..4).find(|&i| bytes[i] > cap).unwrap();
+    let mut gpu = GpuBackend::new(ctx.with_storage_binding_limit(limit));
+    gpu.set_data(&data).unwrap();
+    let e = gpu.linearize(&field, &p).unwrap_err();
+    let i = first_over(4 * limit);
+    match &e {
+        d2reg::Error::Gpu(d2reg::gpu::GpuError::TooLarge {
+            what,
+            bytes: b,
+            limit: l,
+        }) => {
+            assert!(what.starts_with(names[i]), "{e}");
+            assert_eq!(*b, bytes[i]);
+            assert_eq!(*l, 4 * limit);
+        }
+        _ => panic!("expected TooLarge, got {e}"),
+    }
+    assert!(d2reg::backend::recoverable_on_cpu(&e));
+    eprintln!("{e}");
+    // A device with too few storage buffers per stage to split at all: also named.
+    let limit = 288_000 / 3;
+    let mut gpu = GpuBackend::new(
+        ctx.with_storage_binding_limit(limit)
+            .with_storage_buffers_per_stage(8),
+    );
+    gpu.set_data(&data).unwrap();
+    let e = gpu.linearize(&field, &p).unwrap_err();
+    let i = first_over(limit);
+    assert!(
+        matches!(&e, d2reg::Error::Gpu(d2reg::gpu::GpuError::TooLarge { what, bytes: b, .. })
+            if what.starts_with(names[i]) && what.contains("allows 8") && *b == bytes[i]),
+        "{e}"
+    );
+    eprintln!("{e}");
+    // Within the limits the same field and data work.
+    let mut gpu = GpuBackend::new(ctx.with_storage_binding_limit(limit));
+    gpu.set_data(&data).unwrap();
+    let cpu = linearize::linearize(&field, &data, &p);
+    assert_systems_close(
+        &gpu.linearize(&field, &p).unwrap(),
+        &cpu,
+        "128 KiB bindings",
+    );
+}

@@ -18,9 +18,26 @@
 //! A field's device copy is found by [`SquaredDistanceField::id`]: build a new field rather than
 //! editing one in place, or the device keeps the old contents.
 //!
-//! Limits: every buffer must fit one storage binding (`max_storage_buffer_binding_size`, 128 MiB
-//! on lavapipe, usually 2-4 GiB on real GPUs). Data points are split into chunks automatically;
-//! a field whose dense top grid or cell array is larger gives [`GpuError::TooLarge`] naming it.
+//! Limits: a storage binding holds at most `max_storage_buffer_binding_size` bytes (128 MiB on
+//! lavapipe, usually 2-4 GiB on real GPUs). Larger inputs are split:
+//! - Data points: into chunks of at most one binding each, one dispatch per chunk; the host adds
+//!   the chunks' partial sums.
+//! - Field arrays (top grid, cells, model points at 48 bytes each, neighbour graph): an array
+//!   larger than one binding is uploaded as up to [`MAX_FIELD_PARTS`] buffers of equal length,
+//!   and such a field is linearized by the `*Split` shader modules, whose accessors
+//!   (`shaders/field_access_split.wgsl`) pick the binding by index range; `lookup` and `descend`
+//!   read the same elements as with one binding (`shaders/field_access.wgsl`), so the results
+//!   are those of the CPU twin either way. On lavapipe that is up to 512 MiB per array: about
+//!   11M model points. The split modules bind [`SPLIT_STORAGE_BUFFERS`] storage buffers per
+//!   shader stage.
+//! - The GPU field build binds its arrays whole; a field too large for that is built by the CPU
+//!   twin and split for the linearize stage.
+//!
+//! An array that even [`MAX_FIELD_PARTS`] bindings cannot hold, or that needs splitting on a
+//! device with fewer than [`SPLIT_STORAGE_BUFFERS`] storage buffers per stage, gives
+//! [`GpuError::TooLarge`] naming the array, its bytes and the limit; so does any single buffer
+//! above `max_buffer_size`. Tests lower the binding limit with
+//! `GpuContext::with_storage_binding_limit` to run the split paths on small inputs.
 
 use std::sync::Arc;
 
@@ -43,6 +60,29 @@ const WG: u32 = 256;
 const GPU_REDUCE_ABOVE: u32 = 4096;
 /// Fields kept on the device (a registration uses one per stage of its schedule).
 const FIELD_CACHE: usize = 6;
+/// Most storage bindings one field array is split over (`shaders/field_access_split.wgsl`
+/// declares this many per array).
+pub const MAX_FIELD_PARTS: usize = 4;
+/// Storage buffers per shader stage that the split linearize modules bind: the poses, the data
+/// points, the partial sums (or the norms) and [`MAX_FIELD_PARTS`] parts of each of the four
+/// field arrays.
+pub const SPLIT_STORAGE_BUFFERS: u32 = 3 + 4 * MAX_FIELD_PARTS as u32;
+
+/// Elements per storage binding of each field array of a split field (WGSL `FieldSplit`,
+/// `shaders/field_access_split.wgsl`): part `k` of an array holds its elements
+/// `k * n .. (k + 1) * n`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct FieldSplit {
+    /// Top-grid entries per binding.
+    pub top: u32,
+    /// Cells per binding.
+    pub cells: u32,
+    /// Model points per binding.
+    pub model: u32,
+    /// Neighbour-graph entries per binding.
+    pub neighbors: u32,
+}
 
 /// Per-dispatch constants of `linearize.wgsl` (WGSL `LinearizeDispatch`).
 #[repr(C)]
@@ -72,14 +112,183 @@ pub struct FieldBuildDispatch {
     pub pad1: u32,
 }
 
+/// One field array on the device: one buffer per storage binding, in order, all but the last
+/// holding the same number of elements (the array's entry of [`FieldSplit`]).
+struct Parts {
+    buffers: Vec<wgpu::Buffer>,
+}
+
+impl Parts {
+    /// One buffer holding the whole array.
+    fn single(buffer: wgpu::Buffer) -> Self {
+        Self {
+            buffers: vec![buffer],
+        }
+    }
+
+    /// Part `k`, or part 0 in place of one the array does not have (never read by the shader,
+    /// since every index is below the array's length).
+    fn part(&self, k: usize) -> &wgpu::Buffer {
+        self.buffers.get(k).unwrap_or(&self.buffers[0])
+    }
+}
+
+/// How one array of `len` elements of `elem` bytes is split over storage bindings: the number
+/// of parts and the elements per part.
+///
+/// # Errors
+/// [`GpuError::TooLarge`] naming the array, its bytes and the limit, when even
+/// [`MAX_FIELD_PARTS`] bindings cannot hold it.
+fn plan_parts(
+    ctx: &GpuContext,
+    what: &str,
+    len: usize,
+    elem: usize,
+) -> Result<(usize, usize), GpuError> {
+    let limits = ctx.limits();
+    // A binding never exceeds the buffer behind it.
+    let binding = limits
+        .max_storage_buffer_binding_size
+        .min(limits.max_buffer_size);
+    let bytes = len as u64 * elem as u64;
+    let per_binding = binding / elem as u64;
+    let parts = if per_binding == 0 {
+        usize::MAX
+    } else {
+        (len as u64).div_ceil(per_binding).max(1) as usize
+    };
+    // u32 indices, and `3 * n` in the shader's range selection must not wrap.
+    if parts > MAX_FIELD_PARTS || len > (u32::MAX - 4) as usize {
+        return Err(GpuError::TooLarge {
+            what: format!(
+                "{what} (split over at most {MAX_FIELD_PARTS} storage bindings of {binding} bytes)"
+            ),
+            bytes,
+            limit: MAX_FIELD_PARTS as u64 * binding,
+        });
+    }
+    Ok((parts, len.div_ceil(parts).max(1)))
+}
+
+/// Uploads `data` as `parts` buffers of `per_part` elements (the last one shorter).
+fn upload_parts<T: bytemuck::Pod>(
+    ctx: &GpuContext,
+    what: &str,
+    data: &[T],
+    (parts, per_part): (usize, usize),
+) -> Result<Parts, GpuError> {
+    if parts <= 1 {
+        return Ok(Parts::single(upload_storage(ctx, what, data, none())?));
+    }
+    let buffers = data
+        .chunks(per_part)
+        .enumerate()
+        .map(|(k, chunk)| {
+            upload_storage(ctx, &format!("{what} [part {k} of {parts}]"), chunk, none())
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(Parts { buffers })
+}
+
 /// A field's device copy.
 struct DeviceField {
     id: u64,
     grid: wgpu::Buffer,
-    top: wgpu::Buffer,
-    cells: wgpu::Buffer,
-    model: wgpu::Buffer,
-    neighbors: wgpu::Buffer,
+    /// The [`FieldSplit`] uniform, for a field whose arrays are split over several bindings
+    /// (linearized by the `*Split` shader modules); `None` when each array fits one binding.
+    split: Option<wgpu::Buffer>,
+    top: Parts,
+    cells: Parts,
+    model: Parts,
+    neighbors: Parts,
+}
+
+impl DeviceField {
+    fn is_split(&self) -> bool {
+        self.split.is_some()
+    }
+
+    /// Uploads the arrays of `field`, splitting those larger than one storage binding.
+    ///
+    /// # Errors
+    /// [`GpuError::TooLarge`] naming the array when it does not fit [`MAX_FIELD_PARTS`]
+    /// bindings, or when it needs splitting and the device has fewer than
+    /// [`SPLIT_STORAGE_BUFFERS`] storage buffers per shader stage; allocation errors.
+    fn upload(ctx: &GpuContext, field: &SquaredDistanceField) -> Result<Self, GpuError> {
+        let model = &field.model;
+        let plans = [
+            ("field top grid", field.top.len(), 4),
+            ("field cells", field.cells.len(), 4),
+            (
+                "model points",
+                model.points.len(),
+                std::mem::size_of::<crate::field::ModelPoint>(),
+            ),
+            ("model neighbour graph", model.neighbors.len(), 4),
+        ]
+        .map(|(what, len, elem)| plan_parts(ctx, what, len, elem).map(|p| (what, len * elem, p)));
+        let mut split = FieldSplit::default();
+        let mut plan = [(0, 0); 4];
+        for (i, r) in plans.into_iter().enumerate() {
+            let (what, bytes, p) = r?;
+            if p.0 > 1 {
+                let have = ctx.limits().max_storage_buffers_per_shader_stage;
+                if have < SPLIT_STORAGE_BUFFERS {
+                    return Err(GpuError::TooLarge {
+                        what: format!(
+                            "{what} (larger than one storage binding; splitting it needs \
+                             {SPLIT_STORAGE_BUFFERS} storage buffers per shader stage, the \
+                             device allows {have})"
+                        ),
+                        bytes: bytes as u64,
+                        limit: ctx.limits().max_storage_buffer_binding_size,
+                    });
+                }
+            }
+            plan[i] = p;
+        }
+        [split.top, split.cells, split.model, split.neighbors] = plan.map(|p| p.1 as u32);
+        let is_split = plan.iter().any(|p| p.0 > 1);
+        Ok(Self {
+            id: field.id,
+            grid: upload_uniform(ctx, "field grid", &field.grid)?,
+            split: if is_split {
+                Some(upload_uniform(ctx, "field split", &split)?)
+            } else {
+                None
+            },
+            top: upload_parts(ctx, "field top grid", &field.top, plan[0])?,
+            cells: upload_parts(ctx, "field cells", &field.cells, plan[1])?,
+            model: upload_parts(ctx, "model points", &model.points, plan[2])?,
+            neighbors: upload_parts(ctx, "model neighbour graph", &model.neighbors, plan[3])?,
+        })
+    }
+
+    /// Storage bindings per array: top grid, cells, model points, neighbour graph.
+    fn parts(&self) -> [usize; 4] {
+        [&self.top, &self.cells, &self.model, &self.neighbors].map(|p| p.buffers.len())
+    }
+
+    /// The bind group entries of the field: bindings 1-5, and for a split field the
+    /// [`FieldSplit`] uniform (10) and parts 1 to 3 of each array (11-22), as declared in
+    /// `shaders/field_access.wgsl` and `shaders/field_access_split.wgsl`.
+    fn entries(&self) -> Vec<wgpu::BindGroupEntry<'_>> {
+        let arrays = [&self.top, &self.cells, &self.model, &self.neighbors];
+        let mut out = vec![entry(1, &self.grid)];
+        for (i, a) in arrays.iter().enumerate() {
+            out.push(entry(2 + i as u32, a.part(0)));
+        }
+        if let Some(split) = &self.split {
+            out.push(entry(10, split));
+            for (i, a) in arrays.iter().enumerate() {
+                for k in 1..MAX_FIELD_PARTS {
+                    let binding = 11 + (i * (MAX_FIELD_PARTS - 1) + k - 1) as u32;
+                    out.push(entry(binding, a.part(k)));
+                }
+            }
+        }
+        out
+    }
 }
 
 /// The data points on the device, in chunks that each fit one storage binding.
@@ -207,12 +416,22 @@ impl GpuBackend {
         n.div_ceil(WG * target_groups).clamp(1, 64)
     }
 
-    fn linearize_module(&self) -> ShaderModuleId {
-        if self.ctx.has_subgroups() {
-            ShaderModuleId::LinearizeSubgroup
-        } else {
-            ShaderModuleId::LinearizeTree
+    /// The linearize module for a field whose arrays are split over several bindings (`split`)
+    /// or fit one each.
+    fn linearize_module(&self, split: bool) -> ShaderModuleId {
+        match (self.ctx.has_subgroups(), split) {
+            (true, false) => ShaderModuleId::LinearizeSubgroup,
+            (false, false) => ShaderModuleId::LinearizeTree,
+            (true, true) => ShaderModuleId::LinearizeSubgroupSplit,
+            (false, true) => ShaderModuleId::LinearizeTreeSplit,
         }
+    }
+
+    /// Storage bindings per array (top grid, cells, model points, neighbour graph) of every
+    /// field on the device, most recently used last; for tests of the split path.
+    #[doc(hidden)]
+    pub fn device_field_parts(&self) -> Vec<(u64, [usize; 4])> {
+        self.fields.iter().map(|f| (f.id, f.parts())).collect()
     }
 
     /// Uploads (or finds) the device copy of `field`, most recently used last.
@@ -222,40 +441,8 @@ impl GpuBackend {
             self.fields.push(f);
             return Ok(self.fields.len() - 1);
         }
-        let ctx = &self.ctx;
-        let grid = upload_uniform(ctx, "field grid", &field.grid)?;
-        let top = upload_storage(
-            ctx,
-            "field top grid",
-            &field.top,
-            wgpu::BufferUsages::empty(),
-        )?;
-        let cells = upload_storage(
-            ctx,
-            "field cells",
-            &field.cells,
-            wgpu::BufferUsages::empty(),
-        )?;
-        let model = upload_storage(
-            ctx,
-            "model points",
-            &field.model.points,
-            wgpu::BufferUsages::empty(),
-        )?;
-        let neighbors = upload_storage(
-            ctx,
-            "model neighbour graph",
-            &field.model.neighbors,
-            wgpu::BufferUsages::empty(),
-        )?;
-        self.push_field(DeviceField {
-            id: field.id,
-            grid,
-            top,
-            cells,
-            model,
-            neighbors,
-        });
+        let f = DeviceField::upload(&self.ctx, field)?;
+        self.push_field(f);
         Ok(self.fields.len() - 1)
     }
 
@@ -280,11 +467,11 @@ impl GpuBackend {
                 return Ok(());
             }
         }
-        let module = self.linearize_module();
+        let f = &self.fields[field_slot];
+        let module = self.linearize_module(f.is_split());
         let pipeline = self.ctx.pipeline(module, "linearize")?;
         let layout = pipeline.get_bind_group_layout(0);
         let data = self.data()?;
-        let f = &self.fields[field_slot];
         let mut chunks = Vec::new();
         for (points, n) in &data.chunks {
             let ppt = self.choose_ppt(*n);
@@ -316,21 +503,18 @@ impl GpuBackend {
                 wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             )?;
             let dispatch_buf = upload_uniform(ctx, "linearize dispatch", &dispatch)?;
+            let mut entries = f.entries();
+            entries.extend([
+                entry(0, &params),
+                entry(6, points),
+                entry(7, &partials),
+                entry(8, &dispatch_buf),
+            ]);
             let bind_group = ctx.scoped(module.name(), 0, || {
                 ctx.device().create_bind_group(&wgpu::BindGroupDescriptor {
                     label: Some("linearize"),
                     layout: &layout,
-                    entries: &[
-                        entry(0, &params),
-                        entry(1, &f.grid),
-                        entry(2, &f.top),
-                        entry(3, &f.cells),
-                        entry(4, &f.model),
-                        entry(5, &f.neighbors),
-                        entry(6, points),
-                        entry(7, &partials),
-                        entry(8, &dispatch_buf),
-                    ],
+                    entries: &entries,
                 })
             })?;
             chunks.push(ChunkScratch {
@@ -360,7 +544,7 @@ impl GpuBackend {
         let slot = self.device_field(field)?;
         let k = poses.len() as u32;
         self.scratch(slot, k)?;
-        let module = self.linearize_module();
+        let module = self.linearize_module(self.fields[slot].is_split());
         let pipeline = self.ctx.pipeline(module, "linearize")?;
         let ctx = &self.ctx;
         let scratch = self
@@ -445,6 +629,10 @@ impl GpuBackend {
 
     /// Builds the field of `model` with `shaders/field_build.wgsl` (binning on the host, as for
     /// the CPU backend) and keeps its device copy for the linearize stage.
+    ///
+    /// The build shader binds each of its arrays (model points, binning, cells) whole; when one
+    /// of them is larger than a storage binding the field is built by the CPU twin instead (the
+    /// same cells) and split over several bindings for the linearize stage at its first use.
     pub fn build_field_gpu(
         &mut self,
         model: Arc<Model>,
@@ -454,6 +642,25 @@ impl GpuBackend {
         let n_bricks = bins.band_bricks.len() as u32;
         let n_cells = bins.band_bricks.len() * BRICK_CELLS as usize;
         let ctx = &self.ctx;
+        let binding = ctx.limits().max_storage_buffer_binding_size;
+        let arrays = [
+            ("model points", std::mem::size_of_val(&model.points[..])),
+            ("binning top grid", bins.occ_top.len() * 4),
+            ("binning cells", bins.occ_cells.len() * 4),
+            ("binning runs", bins.run_start.len() * 4),
+            ("binning order", bins.sorted.len() * 4),
+            ("band bricks", bins.band_bricks.len() * 4),
+            ("field cells", n_cells * 4),
+            ("model neighbour graph", model.neighbors.len() * 4),
+        ];
+        if let Some((what, bytes)) = arrays.iter().find(|(_, b)| *b as u64 > binding) {
+            log::info!(
+                "{what} ({bytes} bytes) exceed one storage binding ({binding} bytes): building \
+                 the field with the CPU twin"
+            );
+            drop(bins);
+            return SquaredDistanceField::build(model, opts);
+        }
         let grid_buf = upload_uniform(ctx, "field grid", &grid)?;
         let model_buf = upload_storage(
             ctx,
@@ -527,10 +734,11 @@ impl GpuBackend {
         self.push_field(DeviceField {
             id,
             grid: grid_buf,
-            top: top_buf,
-            cells: cells_buf,
-            model: model_buf,
-            neighbors,
+            split: None,
+            top: Parts::single(top_buf),
+            cells: Parts::single(cells_buf),
+            model: Parts::single(model_buf),
+            neighbors: Parts::single(neighbors),
         });
         Ok(SquaredDistanceField {
             id,
@@ -549,12 +757,12 @@ impl GpuBackend {
         params: &LinearizeParams,
     ) -> Result<Vec<f32>, GpuError> {
         let slot = self.device_field(field)?;
-        let module = self.linearize_module();
+        let f = &self.fields[slot];
+        let module = self.linearize_module(f.is_split());
         let pipeline = self.ctx.pipeline(module, "residual_norms")?;
         let layout = pipeline.get_bind_group_layout(0);
         let ctx = &self.ctx;
         let data = self.data()?;
-        let f = &self.fields[slot];
         let mut sorted_norms = Vec::with_capacity(data.order.len());
         for (points, n) in &data.chunks {
             let blocks = n.div_ceil(WG).max(1);
@@ -579,21 +787,18 @@ impl GpuBackend {
                 *n as u64 * 4,
                 wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
             )?;
+            let mut entries = f.entries();
+            entries.extend([
+                entry(0, &params_buf),
+                entry(6, points),
+                entry(8, &dispatch_buf),
+                entry(9, &norms),
+            ]);
             let encoder = ctx.scoped(module.name(), 0, || {
                 let bind_group = ctx.device().create_bind_group(&wgpu::BindGroupDescriptor {
                     label: Some("residual_norms"),
                     layout: &layout,
-                    entries: &[
-                        entry(0, &params_buf),
-                        entry(1, &f.grid),
-                        entry(2, &f.top),
-                        entry(3, &f.cells),
-                        entry(4, &f.model),
-                        entry(5, &f.neighbors),
-                        entry(6, points),
-                        entry(8, &dispatch_buf),
-                        entry(9, &norms),
-                    ],
+                    entries: &entries,
                 });
                 let mut encoder =
                     ctx.device()

@@ -334,14 +334,44 @@ impl GpuContext {
     /// The same device with subgroup operations hidden, so the workgroup-memory reductions run
     /// (for tests and benchmarks that compare the two reductions on one device).
     pub fn without_subgroups(&self) -> Self {
+        self.derived(
+            self.inner.limits.clone(),
+            self.inner.features - wgpu::Features::SUBGROUP,
+        )
+    }
+
+    /// The same device, with `max_storage_buffer_binding_size` lowered to `bytes` (never raised)
+    /// in everything d2reg plans: data chunks, field arrays split over several bindings, and
+    /// the size checks of [`super::buffers`]. Lets tests run the multi-binding paths on small
+    /// inputs; the device itself is unchanged.
+    #[doc(hidden)]
+    pub fn with_storage_binding_limit(&self, bytes: u64) -> Self {
+        let mut limits = self.inner.limits.clone();
+        limits.max_storage_buffer_binding_size = limits.max_storage_buffer_binding_size.min(bytes);
+        self.derived(limits, self.inner.features)
+    }
+
+    /// The same device, with `max_storage_buffers_per_shader_stage` lowered to `n` (never
+    /// raised), so that tests can check what d2reg does on a device with few storage bindings.
+    #[doc(hidden)]
+    pub fn with_storage_buffers_per_stage(&self, n: u32) -> Self {
+        let mut limits = self.inner.limits.clone();
+        limits.max_storage_buffers_per_shader_stage =
+            limits.max_storage_buffers_per_shader_stage.min(n);
+        self.derived(limits, self.inner.features)
+    }
+
+    /// A context on the same device and queue with other limits or features (its own pipeline
+    /// cache, the same device-lost state).
+    fn derived(&self, limits: wgpu::Limits, features: wgpu::Features) -> Self {
         let i = &self.inner;
         Self {
             inner: Arc::new(Inner {
                 device: i.device.clone(),
                 queue: i.queue.clone(),
                 info: i.info.clone(),
-                limits: i.limits.clone(),
-                features: i.features - wgpu::Features::SUBGROUP,
+                limits,
+                features,
                 skipped: i.skipped.clone(),
                 host_device: i.host_device,
                 lost: Arc::clone(&i.lost),

@@ -26,6 +26,8 @@ macro_rules! shader_file {
 /// Every file in `shaders/`.
 pub const FILES: &[ShaderFile] = &[
     shader_file!("field.wgsl"),
+    shader_file!("field_access.wgsl"),
+    shader_file!("field_access_split.wgsl"),
     shader_file!("metric.wgsl"),
     shader_file!("field_build.wgsl"),
     shader_file!("linearize.wgsl"),
@@ -43,6 +45,12 @@ pub enum ShaderModuleId {
     LinearizeSubgroup,
     /// Linearize with a workgroup-memory tree reduction (any device).
     LinearizeTree,
+    /// [`Self::LinearizeSubgroup`] on a field whose arrays are split over several storage
+    /// bindings each (`field_access_split.wgsl`; needs
+    /// [`crate::gpu::backend::SPLIT_STORAGE_BUFFERS`] storage buffers per shader stage).
+    LinearizeSubgroupSplit,
+    /// [`Self::LinearizeTree`] on a split field.
+    LinearizeTreeSplit,
     /// Column sums of a row-major matrix (`reduce.wgsl`).
     Reduce,
 }
@@ -53,6 +61,8 @@ impl ShaderModuleId {
         ShaderModuleId::FieldBuild,
         ShaderModuleId::LinearizeSubgroup,
         ShaderModuleId::LinearizeTree,
+        ShaderModuleId::LinearizeSubgroupSplit,
+        ShaderModuleId::LinearizeTreeSplit,
         ShaderModuleId::Reduce,
     ];
 
@@ -62,6 +72,12 @@ impl ShaderModuleId {
             ShaderModuleId::FieldBuild => "field_build",
             ShaderModuleId::LinearizeSubgroup => "linearize (subgroup reduction)",
             ShaderModuleId::LinearizeTree => "linearize (tree reduction)",
+            ShaderModuleId::LinearizeSubgroupSplit => {
+                "linearize (subgroup reduction, split field bindings)"
+            }
+            ShaderModuleId::LinearizeTreeSplit => {
+                "linearize (tree reduction, split field bindings)"
+            }
             ShaderModuleId::Reduce => "reduce",
         }
     }
@@ -72,12 +88,28 @@ impl ShaderModuleId {
             ShaderModuleId::FieldBuild => &["field.wgsl", "field_build.wgsl"],
             ShaderModuleId::LinearizeSubgroup => &[
                 "field.wgsl",
+                "field_access.wgsl",
                 "metric.wgsl",
                 "linearize.wgsl",
                 "linearize_reduce_subgroup.wgsl",
             ],
             ShaderModuleId::LinearizeTree => &[
                 "field.wgsl",
+                "field_access.wgsl",
+                "metric.wgsl",
+                "linearize.wgsl",
+                "linearize_reduce_tree.wgsl",
+            ],
+            ShaderModuleId::LinearizeSubgroupSplit => &[
+                "field.wgsl",
+                "field_access_split.wgsl",
+                "metric.wgsl",
+                "linearize.wgsl",
+                "linearize_reduce_subgroup.wgsl",
+            ],
+            ShaderModuleId::LinearizeTreeSplit => &[
+                "field.wgsl",
+                "field_access_split.wgsl",
                 "metric.wgsl",
                 "linearize.wgsl",
                 "linearize_reduce_tree.wgsl",
@@ -88,7 +120,10 @@ impl ShaderModuleId {
 
     /// Whether it uses subgroup operations (needs [`wgpu::Features::SUBGROUP`]).
     pub fn needs_subgroups(self) -> bool {
-        matches!(self, ShaderModuleId::LinearizeSubgroup)
+        matches!(
+            self,
+            ShaderModuleId::LinearizeSubgroup | ShaderModuleId::LinearizeSubgroupSplit
+        )
     }
     /// The module's WGSL text.
     pub fn source(self) -> String {
