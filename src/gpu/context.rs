@@ -462,6 +462,18 @@ impl GpuContext {
         bytes: u64,
         f: impl FnOnce() -> T,
     ) -> Result<T, GpuError> {
+        self.scoped_inner(what, bytes, false, f)
+    }
+
+    /// [`Self::scoped`]; with `injected_oom` (the test hook [`super::testing::inject_fault`])
+    /// the out-of-memory scope reports an error even if wgpu's did not.
+    fn scoped_inner<T>(
+        &self,
+        what: &str,
+        bytes: u64,
+        injected_oom: bool,
+        f: impl FnOnce() -> T,
+    ) -> Result<T, GpuError> {
         self.check_lost()?;
         let device = &self.inner.device;
         // Scopes are a per-thread stack: pushed and popped in reverse order on this thread.
@@ -469,13 +481,20 @@ impl GpuContext {
         let oom = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
         let validation = device.push_error_scope(wgpu::ErrorFilter::Validation);
         let value = f();
-        let errors = pollster::block_on(async {
+        let mut errors = pollster::block_on(async {
             [
                 validation.pop().await,
                 oom.pop().await,
                 internal.pop().await,
             ]
         });
+        if injected_oom && errors[1].is_none() {
+            errors[1] = Some(wgpu::Error::OutOfMemory {
+                source: Box::new(std::io::Error::other(
+                    "out-of-memory fault injected by d2reg::gpu::testing",
+                )),
+            });
+        }
         if let Some(e) = errors.into_iter().flatten().next() {
             // A lost device shows up first as validation errors on its objects; a non-blocking
             // poll delivers the device-lost callback so the error can say what happened.
@@ -563,7 +582,15 @@ impl GpuContext {
         what: &str,
         encoder: wgpu::CommandEncoder,
     ) -> Result<(), GpuError> {
-        let index = self.scoped(what, 0, || self.inner.queue.submit([encoder.finish()]))?;
+        let fault = super::testing::take_due_fault();
+        if fault == Some(super::testing::Fault::DeviceLost) {
+            log::warn!("test fault injection: destroying the device before {what}");
+            self.inner.device.destroy();
+        }
+        let injected_oom = fault == Some(super::testing::Fault::OutOfMemory);
+        let index = self.scoped_inner(what, 0, injected_oom, || {
+            self.inner.queue.submit([encoder.finish()])
+        })?;
         self.wait_for(what, index)
     }
 
@@ -580,6 +607,10 @@ impl GpuContext {
                 timeout: None,
             })
             .map_err(|e| {
+                // A submission to a lost device fails without a scoped error, and the wait then
+                // names a submission index that never existed; wgpu delivers the device-lost
+                // callback at its next maintenance, which a non-blocking poll runs.
+                let _ = self.inner.device.poll(wgpu::PollType::Poll);
                 self.check_lost()
                     .err()
                     .unwrap_or_else(|| GpuError::Map(format!("waiting for {what}: {e}")))
@@ -634,6 +665,54 @@ mod tests {
         assert!(ctx
             .scoped("ok", 0, || ctx.device().limits().max_buffer_size)
             .is_ok());
+    }
+
+    #[test]
+    fn a_buffer_above_max_buffer_size_is_a_validation_error_not_out_of_memory() {
+        // What wgpu itself says about a buffer the device cannot have by its limits (the
+        // buffer helpers refuse it earlier as TooLarge): a validation error, which the CPU
+        // fallback must not hide.
+        let Some(ctx) = ctx() else { return };
+        let size = ctx.limits().max_buffer_size + 4;
+        let e = ctx
+            .scoped("oversized test buffer", size, || {
+                ctx.device().create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("oversized test buffer"),
+                    size,
+                    usage: wgpu::BufferUsages::COPY_DST,
+                    mapped_at_creation: false,
+                })
+            })
+            .unwrap_err();
+        assert!(
+            matches!(e, GpuError::Validation { ref shader, .. } if shader == "oversized test buffer"),
+            "{e}"
+        );
+        assert!(!crate::backend::recoverable_on_cpu(&crate::Error::Gpu(e)));
+        assert!(ctx.scoped("ok", 0, || ()).is_ok());
+    }
+
+    #[test]
+    fn an_injected_out_of_memory_fault_fires_once_on_this_thread() {
+        use crate::gpu::testing::{clear_fault, faults_fired, inject_fault, Fault};
+        let Some(ctx) = ctx() else { return };
+        let run = || {
+            let encoder = ctx
+                .device()
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+            ctx.submit_and_wait("empty test submission", encoder)
+        };
+        let fired = faults_fired();
+        inject_fault(Fault::OutOfMemory, 1);
+        assert!(run().is_ok(), "one submission passes first");
+        let e = run().unwrap_err();
+        assert!(
+            matches!(e, GpuError::OutOfMemory { ref what, .. } if what == "empty test submission"),
+            "{e}"
+        );
+        assert!(run().is_ok(), "fires once");
+        assert_eq!(faults_fired(), fired + 1);
+        assert_eq!(clear_fault(), None);
     }
 
     #[test]

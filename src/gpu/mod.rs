@@ -63,12 +63,13 @@ pub enum GpuError {
     /// The device lacks a limit or feature that d2reg's shaders need.
     #[error("the GPU device is unsupported: {0}")]
     Unsupported(String),
-    /// A buffer (or other allocation) did not fit in GPU memory.
-    #[error("out of GPU memory allocating {what} ({bytes} bytes)")]
+    /// A buffer (or other allocation) did not fit in GPU memory: wgpu's out-of-memory error
+    /// scope caught an error around the allocation or submission.
+    #[error("out of GPU memory in {what}{}", byte_note(*.bytes))]
     OutOfMemory {
-        /// What was being allocated.
+        /// What was being allocated (a buffer's label) or submitted (a shader's name).
         what: String,
-        /// How many bytes were asked for.
+        /// How many bytes were asked for (0 for a submission).
         bytes: u64,
     },
     /// The device was lost (driver reset, device destroyed, ...).
@@ -106,4 +107,12 @@ pub enum GpuError {
     /// An argument is unusable (empty input, mismatched lengths, ...).
     #[error("invalid GPU input: {0}")]
     InvalidInput(String),
+}
+
+fn byte_note(bytes: u64) -> String {
+    if bytes == 0 {
+        String::new()
+    } else {
+        format!(" ({bytes} bytes)")
+    }
 }

@@ -1,0 +1,122 @@
+//! Out-of-memory and device loss on the GPU are typed errors, and under `BackendChoice::Auto` a
+//! registration that meets one reruns on the CPU and says so in its backend report.
+//!
+//! The failures are injected with `d2reg::gpu::testing::inject_fault` (armed per thread, off by
+//! default): out-of-memory through the submission's own error-scope mapping, device loss by
+//! destroying the (private) device so that wgpu loses it for real. `tests/gpu_oom.rs` has an
+//! allocation that the driver itself refuses.
+
+mod gpu_common;
+
+use d2reg::gpu::testing::{clear_fault, faults_fired, inject_fault, Fault};
+use d2reg::gpu::GpuError;
+use d2reg::{se3, synthetic, BackendChoice, Error, Metric, PointCloud, RegistrationOptions};
+
+/// The synthetic surface and a moved scan of it (as in `register`'s example).
+fn problem() -> (PointCloud, PointCloud) {
+    let target = synthetic::model(60);
+    let motion = se3::exp(&nalgebra::Vector6::new(0.05, 0.0, 0.02, 0.03, 0.0, 0.0));
+    let source = synthetic::scan(3000, -0.5, 0.0, &motion, 1);
+    (source, target)
+}
+
+fn opts(backend: BackendChoice) -> RegistrationOptions {
+    RegistrationOptions {
+        metric: Metric::Plane,
+        backend,
+        ..Default::default()
+    }
+}
+
+/// Registers with `fault` armed after `after` submissions; returns the result and whether the
+/// fault fired.
+fn register_with_fault(
+    choice: BackendChoice,
+    fault: Fault,
+    after: u32,
+) -> (Result<d2reg::Registration, Error>, bool) {
+    let (source, target) = problem();
+    let fired = faults_fired();
+    inject_fault(fault, after);
+    let r = d2reg::register(&source, &target, &opts(choice));
+    let left = clear_fault();
+    (r, left.is_none() && faults_fired() == fired + 1)
+}
+
+fn check_auto_falls_back(fault: Fault, message: &str) {
+    let (source, target) = problem();
+    let cpu = d2reg::register(&source, &target, &opts(BackendChoice::Cpu)).unwrap();
+    // Without a fault, Auto runs on the GPU here (a GPU test: an adapter exists).
+    let gpu = d2reg::register(&source, &target, &opts(BackendChoice::Auto)).unwrap();
+    assert_eq!(gpu.backend.kind, "gpu");
+    assert!(gpu.iterations >= 3, "{} iterations", gpu.iterations);
+    // Mid-registration: after two submissions.
+    let (r, fired) = register_with_fault(BackendChoice::Auto, fault, 2);
+    assert!(fired, "the {fault:?} fault did not fire");
+    let r = r.unwrap_or_else(|e| panic!("auto must fall back to the CPU, got {e}"));
+    assert_eq!(r.backend.kind, "cpu", "{:?}", r.backend);
+    let why = r.backend.fallback.as_deref().unwrap_or_default();
+    assert!(
+        why.starts_with("the GPU failed: ") && why.contains(message),
+        "fallback reason: {why:?}"
+    );
+    eprintln!("{fault:?}: fallback reason {why:?}");
+    // The CPU rerun is the CPU backend's registration, bit for bit.
+    assert_eq!(r.transform, cpu.transform);
+    assert_eq!(r.iterations, cpu.iterations);
+    assert_eq!(r.fitness, cpu.fitness);
+}
+
+#[test]
+fn auto_falls_back_to_the_cpu_when_the_gpu_runs_out_of_memory() {
+    if gpu_common::gpu("fault_oom_auto").is_none() {
+        return;
+    }
+    check_auto_falls_back(Fault::OutOfMemory, "out of GPU memory");
+}
+
+#[test]
+fn auto_falls_back_to_the_cpu_when_the_device_is_lost() {
+    if gpu_common::gpu("fault_lost_auto").is_none() {
+        return;
+    }
+    check_auto_falls_back(Fault::DeviceLost, "GPU device lost");
+}
+
+#[test]
+fn the_gpu_backend_returns_the_typed_error_instead() {
+    if gpu_common::gpu("fault_gpu_choice").is_none() {
+        return;
+    }
+    let (r, fired) = register_with_fault(BackendChoice::Gpu, Fault::OutOfMemory, 2);
+    assert!(fired);
+    match r {
+        Err(Error::Gpu(GpuError::OutOfMemory { what, .. })) => {
+            assert!(what.starts_with("linearize"), "{what}");
+        }
+        other => panic!("expected OutOfMemory, got {:?}", other.map(|r| r.backend)),
+    }
+    let (r, fired) = register_with_fault(BackendChoice::Gpu, Fault::DeviceLost, 2);
+    assert!(fired);
+    assert!(
+        matches!(r, Err(Error::Gpu(GpuError::DeviceLost(_)))),
+        "expected DeviceLost, got {:?}",
+        r.map(|r| r.backend)
+    );
+}
+
+#[test]
+fn a_fault_armed_on_one_thread_does_not_reach_another() {
+    if gpu_common::gpu("fault_thread_local").is_none() {
+        return;
+    }
+    inject_fault(Fault::OutOfMemory, 0);
+    let other = std::thread::spawn(|| {
+        let (source, target) = problem();
+        d2reg::register(&source, &target, &opts(BackendChoice::Gpu)).map(|r| r.backend.kind)
+    })
+    .join()
+    .expect("thread");
+    assert_eq!(other.unwrap(), "gpu");
+    assert_eq!(clear_fault(), Some(Fault::OutOfMemory), "still armed here");
+}
