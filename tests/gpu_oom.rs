@@ -1,13 +1,17 @@
 //! An allocation the device really refuses is [`GpuError::OutOfMemory`] naming the buffer, from
 //! wgpu's out-of-memory error scope, and never a panic; the device stays usable.
 //!
-//! lavapipe allocates device memory from the process's own address space, so lowering
-//! `RLIMIT_AS` a little above what the process already maps makes the driver fail a 1 GiB
-//! allocation with `VK_ERROR_OUT_OF_DEVICE_MEMORY`, which wgpu reports to the out-of-memory
-//! scope. (A buffer above `max_buffer_size` would be a validation error instead, and d2reg
-//! refuses it as `TooLarge` before wgpu sees it.) The limit is process-wide, so this file holds
-//! this one test. On a real GPU the address space does not bound device memory, and the test
-//! says so and returns.
+//! lavapipe allocates device memory from the process's own address space. Mesa 22.3.6's (the
+//! one CI installs) maps it when the memory is allocated, so lowering `RLIMIT_AS` a little above
+//! what the process already maps makes the driver fail a 1 GiB allocation with
+//! `VK_ERROR_OUT_OF_DEVICE_MEMORY`, which wgpu reports to the out-of-memory scope. (A buffer
+//! above `max_buffer_size` would be a validation error instead, and d2reg refuses it as
+//! `TooLarge` before wgpu sees it.) The limit is process-wide, so this file holds this one test.
+//!
+//! Mesa 25.0.7's lavapipe maps the memory only when it is first used, so the allocation succeeds
+//! (and using it under the limit crashes the driver with SIGSEGV instead of reporting an
+//! error); there, and on real GPUs, whose memory the address space does not bound, the test says
+//! so and returns without using the buffer. On Mesa 22 it must see the refusal.
 
 mod gpu_common;
 
@@ -82,7 +86,17 @@ fn an_allocation_the_driver_refuses_is_an_out_of_memory_error_naming_the_buffer(
             assert_eq!(b, bytes);
         }
         Err(e) => panic!("expected OutOfMemory, got {e}"),
-        Ok(_) => panic!("the driver accepted {bytes} bytes with 256 MiB of address space left"),
+        Ok(_) if report.driver_info.starts_with("Mesa 22.") => {
+            panic!("the driver accepted {bytes} bytes with 256 MiB of address space left")
+        }
+        Ok(_) => {
+            eprintln!(
+                "===== SKIPPED real_oom: {} ({}) accepted {bytes} bytes with 256 MiB of address \
+                 space left (it maps device memory lazily); nothing refused =====",
+                report.name, report.driver_info
+            );
+            return;
+        }
     }
     assert!(d2reg::backend::recoverable_on_cpu(&d2reg::Error::Gpu(
         r.unwrap_err()
