@@ -486,31 +486,28 @@ fn fit_quadric(pts: &[Vec3], p: Vec3, n: DVec3, nb: &[Neighbor]) -> Option<(Curv
         let v = dx * t2f.x + dy * t2f.y + dz * t2f.z;
         let h = dx * nf.x + dy * nf.y + dz * nf.z;
         let (uu, vv, w) = (u * u, v * v, u * v);
-        for (a, x) in acc.iter_mut().zip([
-            uu * uu,
-            uu * w,
-            uu * vv,
-            w * vv,
-            vv * vv,
-            uu * u,
-            uu * v,
-            u * vv,
-            vv * v,
-            uu,
-            w,
-            vv,
-            u,
-            v,
-            uu * h,
-            w * h,
-            vv * h,
-            u * h,
-            v * h,
-            h,
-            h * h,
-        ]) {
-            *a += x;
-        }
+        // Written out: an iterator over a temporary array of the 21 terms cost as much again.
+        acc[0] += uu * uu;
+        acc[1] += uu * w;
+        acc[2] += uu * vv;
+        acc[3] += w * vv;
+        acc[4] += vv * vv;
+        acc[5] += uu * u;
+        acc[6] += uu * v;
+        acc[7] += u * vv;
+        acc[8] += vv * v;
+        acc[9] += uu;
+        acc[10] += w;
+        acc[11] += vv;
+        acc[12] += u;
+        acc[13] += v;
+        acc[14] += uu * h;
+        acc[15] += w * h;
+        acc[16] += vv * h;
+        acc[17] += u * h;
+        acc[18] += v * h;
+        acc[19] += h;
+        acc[20] += h * h;
     }
     let mo = acc.map(|a| {
         let a = a.as_dvec4();

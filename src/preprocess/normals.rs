@@ -254,19 +254,15 @@ pub(crate) fn pca_normal(pts: &[Vec3], p: Vec3, nb: &[Neighbor]) -> Option<(DVec
             (dx[l], dy[l], dz[l]) = (d.x, d.y, d.z);
         }
         let (dx, dy, dz) = (Vec4::from(dx), Vec4::from(dy), Vec4::from(dz));
-        for (a, x) in acc.iter_mut().zip([
-            dx,
-            dy,
-            dz,
-            dx * dx,
-            dx * dy,
-            dx * dz,
-            dy * dy,
-            dy * dz,
-            dz * dz,
-        ]) {
-            *a += x;
-        }
+        acc[0] += dx;
+        acc[1] += dy;
+        acc[2] += dz;
+        acc[3] += dx * dx;
+        acc[4] += dx * dy;
+        acc[5] += dx * dz;
+        acc[6] += dy * dy;
+        acc[7] += dy * dz;
+        acc[8] += dz * dz;
     }
     let mo = acc.map(|a| {
         let a = a.as_dvec4();
