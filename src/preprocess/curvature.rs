@@ -13,8 +13,8 @@ use crate::cloud::{Curvature, PointCloud};
 use crate::error::Error;
 use crate::preprocess::neighbors::{point_spacing_with, KdTree, Neighbor};
 use crate::preprocess::normals::{
-    pca_normal, resolve, resolve_orientation_for, Neighborhood, NormalOptions, NormalReport,
-    Orient, ResolvedNeighborhood, AUTO_NORMAL_K,
+    lane_sum, offset_lanes, pca_normal, resolve, resolve_orientation_for, Neighborhood,
+    NormalOptions, NormalReport, Orient, ResolvedNeighborhood, AUTO_NORMAL_K,
 };
 
 /// Neighbours used for curvatures under [`Neighborhood::Auto`] (see there for why).
@@ -474,14 +474,7 @@ fn fit_quadric(pts: &[Vec3], p: Vec3, n: DVec3, nb: &[Neighbor]) -> Option<(Curv
     let (t1f, t2f, nf) = ((t1 * s).as_vec3(), (t2 * s).as_vec3(), (n * s).as_vec3());
     let mut acc = [Vec4::ZERO; 21];
     for chunk in nb.chunks(4) {
-        let mut dx = [0.0f32; 4];
-        let mut dy = [0.0f32; 4];
-        let mut dz = [0.0f32; 4];
-        for (l, b) in chunk.iter().enumerate() {
-            let d = pts[b.index] - p;
-            (dx[l], dy[l], dz[l]) = (d.x, d.y, d.z);
-        }
-        let (dx, dy, dz) = (Vec4::from(dx), Vec4::from(dy), Vec4::from(dz));
+        let [dx, dy, dz] = offset_lanes(pts, p, chunk);
         let u = dx * t1f.x + dy * t1f.y + dz * t1f.z;
         let v = dx * t2f.x + dy * t2f.y + dz * t2f.z;
         let h = dx * nf.x + dy * nf.y + dz * nf.z;
@@ -509,10 +502,7 @@ fn fit_quadric(pts: &[Vec3], p: Vec3, n: DVec3, nb: &[Neighbor]) -> Option<(Curv
         acc[19] += h;
         acc[20] += h * h;
     }
-    let mo = acc.map(|a| {
-        let a = a.as_dvec4();
-        (a.x + a.y) + (a.z + a.w)
-    });
+    let mo = acc.map(lane_sum);
     let [u4, u3v, u2v2, uv3, v4, u3, u2v, uv2, v3, u2, uv, v2, su, sv, ..] = mo;
     let atb = [mo[14], mo[15], mo[16], mo[17], mo[18], mo[19]];
     let hh = mo[20];

@@ -248,12 +248,7 @@ pub(crate) fn pca_normal(pts: &[Vec3], p: Vec3, nb: &[Neighbor]) -> Option<(DVec
     // (the lanes are added, and the eigenproblem solved, in f64).
     let mut acc = [Vec4::ZERO; 9];
     for chunk in nb.chunks(4) {
-        let (mut dx, mut dy, mut dz) = ([0.0f32; 4], [0.0f32; 4], [0.0f32; 4]);
-        for (l, b) in chunk.iter().enumerate() {
-            let d = pts[b.index] - p;
-            (dx[l], dy[l], dz[l]) = (d.x, d.y, d.z);
-        }
-        let (dx, dy, dz) = (Vec4::from(dx), Vec4::from(dy), Vec4::from(dz));
+        let [dx, dy, dz] = offset_lanes(pts, p, chunk);
         acc[0] += dx;
         acc[1] += dy;
         acc[2] += dz;
@@ -264,10 +259,7 @@ pub(crate) fn pca_normal(pts: &[Vec3], p: Vec3, nb: &[Neighbor]) -> Option<(DVec
         acc[7] += dy * dz;
         acc[8] += dz * dz;
     }
-    let mo = acc.map(|a| {
-        let a = a.as_dvec4();
-        (a.x + a.y) + (a.z + a.w)
-    });
+    let mo = acc.map(lane_sum);
     let s = DVec3::new(mo[0], mo[1], mo[2]);
     let c = [mo[3], mo[4], mo[5], mo[6], mo[7], mo[8]];
     let inv = 1.0 / m as f64;
@@ -283,6 +275,26 @@ pub(crate) fn pca_normal(pts: &[Vec3], p: Vec3, nb: &[Neighbor]) -> Option<(DVec
     let (n, ev) = smallest_eigenvector(cov)?;
     let tr = ev[0] + ev[1] + ev[2];
     Some((n, if tr > 0.0 { ev[0].max(0.0) / tr } else { 0.0 }))
+}
+
+/// The offsets `pts[b.index] - p` of up to four neighbours as x, y and z lanes (missing
+/// neighbours are zero, which adds nothing to any moment): the input of the lane-wise sums of
+/// [`pca_normal`] and the curvature fit.
+#[inline(always)]
+pub(crate) fn offset_lanes(pts: &[Vec3], p: Vec3, chunk: &[Neighbor]) -> [Vec4; 3] {
+    let (mut dx, mut dy, mut dz) = ([0.0f32; 4], [0.0f32; 4], [0.0f32; 4]);
+    for (l, b) in chunk.iter().enumerate() {
+        let d = pts[b.index] - p;
+        (dx[l], dy[l], dz[l]) = (d.x, d.y, d.z);
+    }
+    [Vec4::from(dx), Vec4::from(dy), Vec4::from(dz)]
+}
+
+/// The sum of a lane-wise partial sum, in f64.
+#[inline(always)]
+pub(crate) fn lane_sum(a: Vec4) -> f64 {
+    let a = a.as_dvec4();
+    (a.x + a.y) + (a.z + a.w)
 }
 
 /// Eigenvector of the smallest eigenvalue of the symmetric matrix `a` = (xx, xy, xz, yy, yz,
