@@ -217,30 +217,36 @@ pub fn build(model: Arc<Model>, opts: &FieldOptions) -> Result<SquaredDistanceFi
     let mut cells = vec![EMPTY; bins.band_bricks.len() * BRICK_CELLS as usize];
     // The CPU answers the same per-cell question as `field_build_brick` (the shader's twin,
     // which the tests hold it to) through a k-d tree, and only for the cells that can be within
-    // the band: those within `b` cells (Chebyshev) of an occupied cell, marked by scattering
-    // from the occupied cells. Most cells of an allocated brick lie beyond the band, and
+    // the band: those near enough to an occupied cell (below), marked by scattering from the
+    // occupied cells. Most cells of an allocated brick lie beyond the band, and
     // skipping them makes the build about ten times faster than querying every cell.
     const CANDIDATE: u32 = EMPTY - 1;
     let b = grid.band_cells as i64;
+    // Of the (2b+1)³ window only the offsets whose cell centre lies within the band of some
+    // point of the occupied cell: the box distance from the centre to that cell,
+    // |max(|d| − ½, 0)| in cell units, is at most b (81 of 125 offsets for b = 2).
+    let reach: Vec<[i64; 3]> = (-b..=b)
+        .flat_map(|dz| (-b..=b).flat_map(move |dy| (-b..=b).map(move |dx| [dx, dy, dz])))
+        .filter(|d| {
+            let gap = d.map(|v| (v.abs() as f64 - 0.5).max(0.0));
+            gap.iter().map(|g| g * g).sum::<f64>() <= (b * b) as f64
+        })
+        .collect();
     for run in 0..bins.run_start.len() - 1 {
         let c = key_cell(&grid, bins.run_keys[run]);
-        for dz in -b..=b {
-            for dy in -b..=b {
-                for dx in -b..=b {
-                    let n = [c[0] as i64 + dx, c[1] as i64 + dy, c[2] as i64 + dz];
-                    if n.iter()
-                        .zip(grid.dims)
-                        .any(|(&v, d)| v < 0 || v >= d as i64)
-                    {
-                        continue;
-                    }
-                    let n = n.map(|v| v as u32);
-                    let slot = top[grid.brick_index([n[0] / BRICK, n[1] / BRICK, n[2] / BRICK])];
-                    if slot != EMPTY {
-                        cells[slot as usize * BRICK_CELLS as usize + GridParams::local_index(n)] =
-                            CANDIDATE;
-                    }
-                }
+        for [dx, dy, dz] in &reach {
+            let n = [c[0] as i64 + dx, c[1] as i64 + dy, c[2] as i64 + dz];
+            if n.iter()
+                .zip(grid.dims)
+                .any(|(&v, d)| v < 0 || v >= d as i64)
+            {
+                continue;
+            }
+            let n = n.map(|v| v as u32);
+            let slot = top[grid.brick_index([n[0] / BRICK, n[1] / BRICK, n[2] / BRICK])];
+            if slot != EMPTY {
+                cells[slot as usize * BRICK_CELLS as usize + GridParams::local_index(n)] =
+                    CANDIDATE;
             }
         }
     }
