@@ -300,7 +300,7 @@ impl KdTree {
     ///
     /// Why not one [`knn`](Self::knn) per point: each such search walks the tree from the root
     /// and inserts candidates one at a time, about 12,000 instructions per point for k = 30 on
-    /// the LiDAR scan. Here the points are taken in groups of up to [`GROUP`] that share a
+    /// the LiDAR scan. Here the points are taken in groups of up to 8 (`GROUP`) that share a
     /// subtree (so they are close together), and one radius search per group gathers every
     /// point within `R` of the group's centre c into a flat candidate list. For a member q,
     /// every point outside that list is farther than `R - |q - c|` from q, so if q has k
