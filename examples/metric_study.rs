@@ -3,37 +3,14 @@
 //!
 //!     cargo run --release --example metric_study [-- --voxel 0.001]
 
-use std::path::PathBuf;
-
 use d2reg::cpu::CpuBackend;
 use d2reg::preprocess::voxel_downsample;
 use d2reg::registration::prepare_target;
 use d2reg::{io, register_with, se3, Metric, PointCloud, RegistrationOptions};
-use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3, Vector6};
-use rand::{Rng, SeedableRng};
 
-fn data(rel: &str) -> PathBuf {
-    PathBuf::from(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../shared/data/stanford_bunny"
-    ))
-    .join(rel)
-}
-
-fn pose(name: &str) -> Isometry3<f64> {
-    let conf = std::fs::read_to_string(data("bun.conf")).expect("bun.conf");
-    let line = conf
-        .lines()
-        .find(|l| l.starts_with("bmesh") && l.contains(name))
-        .expect("pose line");
-    let v: Vec<f64> = line
-        .split_whitespace()
-        .skip(2)
-        .map(|t| t.parse().expect("number"))
-        .collect();
-    let q = UnitQuaternion::from_quaternion(Quaternion::new(v[6], -v[3], -v[4], -v[5]));
-    Isometry3::from_parts(Translation3::new(v[0], v[1], v[2]), q)
-}
+#[path = "common/bunny.rs"]
+mod bunny;
+use bunny::{data, pose, starts};
 
 fn main() -> Result<(), d2reg::Error> {
     let voxel: Option<f64> = std::env::args()
@@ -57,24 +34,7 @@ fn main() -> Result<(), d2reg::Error> {
         let source = load(src_name)?;
         let truth = pose("bun000.ply").inverse() * pose(src_name);
         for &deg in &angles {
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(deg as u64);
-            let starts: Vec<Isometry3<f64>> = (0..starts_per_angle)
-                .map(|_| {
-                    let axis = Vector3::new(
-                        rng.random_range(-1.0..1.0),
-                        rng.random_range(-1.0..1.0),
-                        rng.random_range(-1.0..1.0),
-                    )
-                    .normalize();
-                    let w = axis * f64::to_radians(deg);
-                    // Rotate about the target's centroid so that the start angle is the only error.
-                    let c = target.centroid().unwrap_or_default().as_dvec3() + target.origin();
-                    let c = Vector3::new(c.x, c.y, c.z);
-                    let r = se3::exp(&Vector6::new(w.x, w.y, w.z, 0.0, 0.0, 0.0));
-                    let about_c = Translation3::from(c) * r * Translation3::from(-c);
-                    about_c * truth
-                })
-                .collect();
+            let starts = starts(&target, &truth, deg, starts_per_angle);
             for metric in Metric::ALL {
                 let (mut ok, mut cap, mut its) = (0, 0, Vec::new());
                 for init in &starts {

@@ -24,6 +24,25 @@ const KERNELS: [RobustKernel; 5] = [
     RobustKernel::GemanMcClure,
 ];
 
+/// Curvatures `k1`, `k2` in some tangent frame of the unit normal `n`.
+fn frame(n: Vec3, k1: f32, k2: f32) -> Curvature {
+    let t = n.any_orthonormal_vector();
+    Curvature {
+        k1,
+        k2,
+        e1: t.to_array(),
+        e2: n.cross(t).to_array(),
+    }
+}
+
+/// The model of points with these normals and curvature frames.
+fn model_of(pts: Vec<Vec3>, normals: Vec<Vec3>, curv: Vec<Curvature>) -> Arc<Model> {
+    let mut c = PointCloud::new(DVec3::ZERO, pts).unwrap();
+    c.set_normals(Some(normals)).unwrap();
+    c.set_curvatures(Some(curv)).unwrap();
+    Arc::new(Model::from_cloud(&c).unwrap())
+}
+
 /// A wavy surface z = 0.1 sin(3x) cos(2y) with analytic normals and random curvature frames,
 /// plus a few points off the surface.
 fn wavy_model(seed: u64) -> Arc<Model> {
@@ -42,18 +61,13 @@ fn wavy_model(seed: u64) -> Arc<Model> {
         let n = Vec3::new(-zx, -zy, 1.0).normalize();
         pts.push(Vec3::new(x, y, z));
         normals.push(n);
-        let t = n.any_orthonormal_vector();
-        curv.push(Curvature {
-            k1: rng.random_range(-5.0..5.0),
-            k2: rng.random_range(-5.0..5.0),
-            e1: t.to_array(),
-            e2: n.cross(t).to_array(),
-        });
+        curv.push(frame(
+            n,
+            rng.random_range(-5.0..5.0),
+            rng.random_range(-5.0..5.0),
+        ));
     }
-    let mut c = PointCloud::new(DVec3::ZERO, pts).unwrap();
-    c.set_normals(Some(normals)).unwrap();
-    c.set_curvatures(Some(curv)).unwrap();
-    Arc::new(Model::from_cloud(&c).unwrap())
+    model_of(pts, normals, curv)
 }
 
 fn data_near(model: &Model, n: usize, noise: f32, seed: u64) -> Vec<Vec3> {
@@ -745,18 +759,13 @@ fn scattered_model(seed: u64) -> Arc<Model> {
         )
         .normalize();
         normals.push(n);
-        let t = n.any_orthonormal_vector();
-        curv.push(Curvature {
-            k1: rng.random_range(-50.0..50.0),
-            k2: rng.random_range(-50.0..50.0),
-            e1: t.to_array(),
-            e2: n.cross(t).to_array(),
-        });
+        curv.push(frame(
+            n,
+            rng.random_range(-50.0..50.0),
+            rng.random_range(-50.0..50.0),
+        ));
     }
-    let mut c = PointCloud::new(DVec3::ZERO, pts).unwrap();
-    c.set_normals(Some(normals)).unwrap();
-    c.set_curvatures(Some(curv)).unwrap();
-    Arc::new(Model::from_cloud(&c).unwrap())
+    model_of(pts, normals, curv)
 }
 
 /// Bytes and element size of the four field arrays the linearize stage binds: top grid,
