@@ -65,7 +65,7 @@ impl ProjectedFoot {
     ) -> Option<(Vec3, ModelPoint, f32)> {
         let x = transform(p, q);
         let start = lookup(&field.grid, &field.top, &field.cells, x)?;
-        let (idx, dist2) = descend(&field.model.points, &field.model.neighbors, x, start);
+        let (idx, dist2) = descend(&field.model, x, start);
         (dist2 <= p.max_dist2).then(|| (x, projected(&field.model.points[idx as usize], x), dist2))
     }
 }

@@ -37,10 +37,24 @@ fn main() {
         1.0,
         pts.len() as u32,
     );
-    let t0 = std::time::Instant::now();
+    // Passes: 3 by default (enough for callgrind), more for timing (median reported).
+    let passes: usize = std::env::args()
+        .nth(2)
+        .and_then(|a| a.parse().ok())
+        .unwrap_or(3);
     let mut c = 0.0;
-    for _ in 0..3 {
+    let mut times = Vec::new();
+    for _ in 0..passes {
+        let t0 = std::time::Instant::now();
         c += d2reg::cpu::linearize::linearize_serial(&f, &pts, &p).cost;
+        times.push(t0.elapsed().as_secs_f64());
     }
-    eprintln!("{c} {:?} per pass", t0.elapsed() / 3);
+    times.sort_by(f64::total_cmp);
+    let med = times[times.len() / 2];
+    eprintln!(
+        "cost {c:.6e}; median {:.2} ms per pass of {} points ({:.1} M points/s, 1 thread)",
+        med * 1e3,
+        pts.len(),
+        pts.len() as f64 / med * 1e-6
+    );
 }

@@ -24,6 +24,7 @@ use bytemuck::{Pod, Zeroable};
 use glam::{DVec3, Vec3};
 
 use crate::cloud::PointCloud;
+use crate::cpu::lanes::{Lane, F8};
 use crate::error::Error;
 use crate::metric::{quadric_lambda, Metric};
 
@@ -76,6 +77,9 @@ pub struct Model {
     /// nearest to its centre; a lookup then descends this graph to the sample nearest to the
     /// query itself, so that the foot point does not depend on where `x` lies in its cell.
     pub neighbors: Vec<u32>,
+    /// The same graph for the CPU descent, with the neighbours' positions inline
+    /// ([`NeighborRow`]; `neighbors` stays the layout the GPU reads).
+    pub rows: Vec<NeighborRow>,
     /// Field frame origin in the target cloud's working coordinates.
     pub center: Vec3,
     /// The target cloud's f64 origin.
@@ -130,14 +134,34 @@ impl Model {
             // A duplicate sample (distance 0) gives radius 0: always descend from it.
             m.r2 = if nn2.is_finite() { nn2 / 4.0 } else { 0.0 };
         }
+        let rows = neighbors
+            .chunks_exact(MODEL_NEIGHBORS)
+            .map(|nb| {
+                let c = |k: usize| std::array::from_fn(|l| points[nb[l] as usize].p[k]);
+                NeighborRow {
+                    x: c(0),
+                    y: c(1),
+                    z: c(2),
+                    idx: std::array::from_fn(|l| nb[l]),
+                }
+            })
+            .collect();
         Ok(Self {
             points,
             neighbors,
+            rows,
             center,
             origin: cloud.origin(),
             has_normals: normals.is_some(),
             has_curvature: curv.is_some(),
         })
+    }
+
+    /// Memory held by the points and both copies of the neighbour graph, in bytes.
+    pub fn memory_bytes(&self) -> usize {
+        self.points.len() * std::mem::size_of::<ModelPoint>()
+            + self.neighbors.len() * 4
+            + self.rows.len() * std::mem::size_of::<NeighborRow>()
     }
 
     /// Bounds of the model points in the field frame.
@@ -171,11 +195,36 @@ fn neighbor_graph(points: &[Vec3]) -> Vec<u32> {
     out
 }
 
+/// One row of the neighbour graph for the CPU descent: point i's [`MODEL_NEIGHBORS`] nearest
+/// others with their positions inline, coordinate by coordinate (128 bytes, two cache lines).
+///
+/// The GPU reads `Model::neighbors` and the points' positions; on the CPU one descent step then
+/// costs eight dependent scattered loads, so the rows carry the positions and a step is three
+/// contiguous eight-lane loads and one vector distance evaluation.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[repr(C, align(64))]
+pub struct NeighborRow {
+    /// x of each neighbour.
+    pub x: [f32; MODEL_NEIGHBORS],
+    /// y of each neighbour.
+    pub y: [f32; MODEL_NEIGHBORS],
+    /// z of each neighbour.
+    pub z: [f32; MODEL_NEIGHBORS],
+    /// Index of each neighbour (as in `Model::neighbors`).
+    pub idx: [u32; MODEL_NEIGHBORS],
+}
+
 /// From model point `start`, walks the neighbour graph to the sample nearest to `x` (a local
 /// minimum of the distance, the global one on any reasonably sampled surface). Twin of
 /// `descend` in `shaders/linearize.wgsl`. Returns the index and its squared distance.
-#[inline]
-pub fn descend(points: &[ModelPoint], neighbors: &[u32], x: Vec3, start: u32) -> (u32, f32) {
+///
+/// Each step moves to the neighbour that is strictly closer, ties to the lower index (so both
+/// backends choose the same sample), and the walk stops inside the current sample's
+/// certain-nearest ball. A step is the lexicographic minimum of (distance, index) over the
+/// current sample and its neighbours, evaluated eight lanes at a time from [`Model::rows`].
+#[inline(always)]
+pub fn descend(model: &Model, x: Vec3, start: u32) -> (u32, f32) {
+    let points = &model.points;
     let mut best = start;
     let mut bd = Vec3::from(points[start as usize].p).distance_squared(x);
     for _ in 0..MAX_DESCENT {
@@ -183,20 +232,23 @@ pub fn descend(points: &[ModelPoint], neighbors: &[u32], x: Vec3, start: u32) ->
         if bd < points[best as usize].r2 {
             break;
         }
-        let mut next = best;
-        let base = best as usize * MODEL_NEIGHBORS;
-        for &j in &neighbors[base..base + MODEL_NEIGHBORS] {
-            let d = Vec3::from(points[j as usize].p).distance_squared(x);
-            // Strictly closer, ties to the lower index: deterministic on both backends.
-            if d < bd || (d == bd && j < next) {
-                bd = d;
-                next = j;
-            }
+        let r = &model.rows[best as usize];
+        let (dx, dy, dz) = (
+            F8(r.x) - F8::splat(x.x),
+            F8(r.y) - F8::splat(x.y),
+            F8(r.z) - F8::splat(x.z),
+        );
+        let d = dx * dx + dy * dy + dz * dz;
+        let m = d.min_lane();
+        if !(m <= bd) {
+            break;
         }
-        if next == best {
+        let next = d.min_where_eq(m, r.idx);
+        if !(m < bd || next < best) {
             break;
         }
         best = next;
+        bd = m;
     }
     (best, bd)
 }
@@ -361,7 +413,7 @@ impl SquaredDistanceField {
     /// [`descend`]; `None` if `x` is outside the band.
     pub fn nearest(&self, x: Vec3) -> Option<u32> {
         let start = lookup(&self.grid, &self.top, &self.cells, x)?;
-        Some(descend(&self.model.points, &self.model.neighbors, x, start).0)
+        Some(descend(&self.model, x, start).0)
     }
 
     /// The approximation of the squared distance `F` at `x` (field frame) under `metric`, or
@@ -389,13 +441,85 @@ impl SquaredDistanceField {
         (self.top.len() + self.cells.len()) * 4
     }
 
-    /// Memory held by the grid and the model, in bytes.
+    /// Memory held by the grid and the model (points and neighbour graph), in bytes.
     pub fn memory_bytes(&self) -> usize {
-        self.grid_bytes() + self.model.points.len() * std::mem::size_of::<ModelPoint>()
+        self.grid_bytes() + self.model.memory_bytes()
     }
 
     /// Number of allocated bricks.
     pub fn allocated_bricks(&self) -> usize {
         self.cells.len() / BRICK_CELLS as usize
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// The descent as the WGSL shader writes it: neighbours scanned in order from
+    /// `Model::neighbors`, strictly closer or equally close with a lower index.
+    fn sequential_descend(model: &Model, x: Vec3, start: u32) -> (u32, f32) {
+        let points = &model.points;
+        let mut best = start;
+        let mut bd = Vec3::from(points[start as usize].p).distance_squared(x);
+        for _ in 0..MAX_DESCENT {
+            if bd < points[best as usize].r2 {
+                break;
+            }
+            let mut next = best;
+            let base = best as usize * MODEL_NEIGHBORS;
+            for &j in &model.neighbors[base..base + MODEL_NEIGHBORS] {
+                let d = Vec3::from(points[j as usize].p).distance_squared(x);
+                if d < bd || (d == bd && j < next) {
+                    bd = d;
+                    next = j;
+                }
+            }
+            if next == best {
+                break;
+            }
+            best = next;
+        }
+        (best, bd)
+    }
+
+    #[test]
+    fn lane_descent_equals_the_sequential_walk() {
+        // An integer lattice (every query on a half-integer point is equidistant from several
+        // samples, so the tie rule decides) and a random cloud; queries on and off the ties.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let lattice: Vec<Vec3> = (0..12 * 12 * 3)
+            .map(|i| Vec3::new((i % 12) as f32, ((i / 12) % 12) as f32, (i / 144) as f32))
+            .collect();
+        let random: Vec<Vec3> = (0..3000)
+            .map(|_| Vec3::new(rng.random(), rng.random(), rng.random::<f32>() * 0.2) * 10.0)
+            .collect();
+        for pts in [lattice, random] {
+            let model = Model::from_cloud(&PointCloud::new(DVec3::ZERO, pts).unwrap()).unwrap();
+            let n = model.points.len() as u32;
+            let mut moved = 0;
+            for k in 0..4000 {
+                let start = rng.random_range(0..n);
+                let p = Vec3::from(model.points[rng.random_range(0..n) as usize].p);
+                let off = if k % 2 == 0 {
+                    // Half-integer offsets: ties on the lattice.
+                    Vec3::new(
+                        rng.random_range(-2..=2) as f32,
+                        rng.random_range(-2..=2) as f32,
+                        rng.random_range(-1..=1) as f32,
+                    ) * 0.5
+                } else {
+                    Vec3::new(rng.random(), rng.random(), rng.random()) - 0.5
+                };
+                let x = p + off;
+                let got = descend(&model, x, start);
+                let want = sequential_descend(&model, x, start);
+                assert_eq!(got.0, want.0, "query {x} from {start}");
+                assert_eq!(got.1.to_bits(), want.1.to_bits());
+                moved += (got.0 != start) as u32;
+            }
+            assert!(moved > 1000, "the walks should move: {moved}");
+        }
     }
 }

@@ -5,6 +5,7 @@
 //! point-to-plane (`a = n`, `λ = 1`) and the curvature-aware quadric (`a = e1, e2, n` with
 //! `λ_j = |dκ_j| / (1 + |dκ_j|)` where `dκ_j ≤ 0`, else 0, and `λ_n = 1`).
 
+use crate::cpu::lanes::Lane;
 use serde::Serialize;
 
 /// Which approximation of the squared distance field `F` to minimise.
@@ -111,45 +112,56 @@ impl std::str::FromStr for RobustKernel {
 /// Pottmann–Hofer weight written with κ so that it stays finite on flat regions).
 #[inline]
 pub fn quadric_lambda(d: f32, kappa: f32) -> f32 {
+    quadric_lambda_lanes(d, kappa)
+}
+
+/// [`quadric_lambda`] in lanes (one definition for the scalar and the 8-lane CPU paths).
+#[inline(always)]
+pub(crate) fn quadric_lambda_lanes<T: Lane>(d: T, kappa: T) -> T {
     let dk = d * kappa;
-    if dk <= 0.0 {
-        let a = -dk;
-        a / (1.0 + a)
-    } else {
-        0.0
-    }
+    let a = -dk;
+    T::select(dk.le(T::splat(0.0)), a / (T::splat(1.0) + a), T::splat(0.0))
 }
 
 /// IRLS weight `w(e)` and cost `ρ(e)` of a residual norm `e ≥ 0` under `kernel` with scale `s`.
 #[inline]
 pub fn robust_weight_cost(kernel: u32, e: f32, s: f32) -> (f32, f32) {
+    robust_weight_cost_lanes(kernel, e, s)
+}
+
+/// [`robust_weight_cost`] in lanes. Both branches of a kernel are evaluated and one is selected,
+/// so a lane's result is the scalar one bit for bit.
+#[inline(always)]
+pub(crate) fn robust_weight_cost_lanes<T: Lane>(kernel: u32, e: T, s: T) -> (T, T) {
     let e2 = e * e;
     let s2 = s * s;
+    let one = T::splat(1.0);
     match kernel {
         1 => {
-            if e <= s {
-                (1.0, e2)
-            } else {
-                (s / e, 2.0 * s * e - s2)
-            }
+            let inner = e.le(s);
+            (
+                T::select(inner, one, s / e),
+                T::select(inner, e2, T::splat(2.0) * s * e - s2),
+            )
         }
         2 => {
-            if e <= s {
-                let u = 1.0 - e2 / s2;
-                (u * u, s2 / 3.0 * (1.0 - u * u * u))
-            } else {
-                (0.0, s2 / 3.0)
-            }
+            let inner = e.le(s);
+            let u = one - e2 / s2;
+            let s23 = s2 / T::splat(3.0);
+            (
+                T::select(inner, u * u, T::splat(0.0)),
+                T::select(inner, s23 * (one - u * u * u), s23),
+            )
         }
         3 => {
             let u = e2 / s2;
-            (1.0 / (1.0 + u), s2 * (1.0 + u).ln())
+            (one / (one + u), s2 * (one + u).ln())
         }
         4 => {
             let d = s2 + e2;
             (s2 * s2 / (d * d), s2 * e2 / d)
         }
-        _ => (1.0, e2),
+        _ => (one, e2),
     }
 }
 

@@ -16,8 +16,9 @@ use glam::Vec3;
 use nalgebra::{Isometry3, Matrix6, Vector6};
 use rayon::prelude::*;
 
-use crate::field::{descend, lookup, GridParams, ModelPoint, SquaredDistanceField};
-use crate::metric::{quadric_lambda, robust_weight_cost};
+use crate::cpu::lanes::{Lane, F8, LANES, V3};
+use crate::field::{descend, lookup, ModelPoint, SquaredDistanceField};
+use crate::metric::{quadric_lambda, quadric_lambda_lanes, robust_weight_cost_lanes};
 
 /// Data points per CPU work item.
 pub const CHUNK: usize = 4096;
@@ -153,28 +154,34 @@ pub fn metric_rows(metric: u32, m: &ModelPoint, d: Vec3, rows: &mut [(Vec3, f32)
     }
 }
 
+/// The correspondence of data point `q`: its transform `x`, the model sample nearest to `x`
+/// (the cell's sample refined by [`descend`]) and their squared distance, or `None` outside the
+/// band or beyond the maximum distance. The first half of `linearize_point` in WGSL.
+#[inline(always)]
+pub fn correspond(
+    p: &LinearizeParams,
+    field: &SquaredDistanceField,
+    q: Vec3,
+) -> Option<(Vec3, u32, f32)> {
+    let x = transform(p, q);
+    let start = lookup(&field.grid, &field.top, &field.cells, x)?;
+    let (idx, dist2) = descend(&field.model, x, start);
+    (dist2 <= p.max_dist2).then_some((x, idx, dist2))
+}
+
 /// Linearizes one data point and adds it to `acc` (twin of `linearize_point` in WGSL).
 /// Returns false if the point has no correspondence.
-#[inline(always)]
+#[inline]
 pub fn linearize_point(
     p: &LinearizeParams,
-    grid: &GridParams,
-    top: &[u32],
-    cells: &[u32],
-    model: &[ModelPoint],
-    neighbors: &[u32],
+    field: &SquaredDistanceField,
     q: Vec3,
     acc: &mut [f64; PARTIAL_LEN],
 ) -> bool {
-    let x = transform(p, q);
-    let Some(start) = lookup(grid, top, cells, x) else {
+    let Some((x, idx, dist2)) = correspond(p, field, q) else {
         return false;
     };
-    let (idx, dist2) = descend(model, neighbors, x, start);
-    if dist2 > p.max_dist2 {
-        return false;
-    }
-    accumulate(p, x, &model[idx as usize], dist2, acc);
+    accumulate(p, x, &field.model.points[idx as usize], dist2, acc);
     true
 }
 
@@ -189,44 +196,99 @@ pub fn accumulate(
     dist2: f32,
     acc: &mut [f64; PARTIAL_LEN],
 ) {
-    let d = x - Vec3::from(m.p);
-    let mut rows = [(Vec3::ZERO, 0.0f32); 3];
-    let nrows = metric_rows(p.metric, m, d, &mut rows);
+    let v = |a: [f32; 3]| V3::new(a[0], a[1], a[2]);
+    let c = Corr {
+        x: V3::new(x.x, x.y, x.z),
+        f: v(m.p),
+        n: v(m.n),
+        e1: v(m.e1),
+        k1: m.k1,
+        k2: m.k2,
+    };
+    let (h, cost) = point_terms(p, &c);
+    for t in 0..TERMS {
+        acc[t] += h[t] as f64;
+    }
+    acc[27] += cost as f64;
+    acc[28] += 1.0;
+    acc[29] += dist2 as f64;
+}
+
+/// Terms of `H` (upper triangle, 21) and `b` (6) that one correspondence adds.
+const TERMS: usize = 27;
+
+/// One correspondence as the per-point arithmetic reads it: the transformed data point and the
+/// model sample's position, normal, first principal direction and curvatures.
+struct Corr<T> {
+    x: V3<T>,
+    f: V3<T>,
+    n: V3<T>,
+    e1: V3<T>,
+    k1: T,
+    k2: T,
+}
+
+/// `l (a aᵀ)` as the upper triangle a00 a01 a02 a11 a12 a22.
+#[inline(always)]
+fn outer<T: Lane>(a: V3<T>, l: T) -> [T; 6] {
+    let (lx, ly) = (l * a.x, l * a.y);
+    [
+        lx * a.x,
+        lx * a.y,
+        lx * a.z,
+        ly * a.y,
+        ly * a.z,
+        (l * a.z) * a.z,
+    ]
+}
+
+/// The terms of `w JᵀJ` and `w Jᵀr` of one correspondence, and its robust cost: the per-point
+/// arithmetic of the linearize stage, written once for one point (`T = f32`) and for eight
+/// ([`F8`]).
+#[inline(always)]
+fn point_terms<T: Lane>(p: &LinearizeParams, c: &Corr<T>) -> ([T; TERMS], T) {
+    let d = c.x.minus(c.f);
+    let (zero, one) = (T::splat(0.0), T::splat(1.0));
     // The point's form as one symmetric 3x3 matrix A = Σ_k λ_k a_k a_kᵀ: its residual norm is
     // e² = dᵀ A d, and with G = [[x]×; I] (so that J_k = √λ_k G a_k) the point adds
     // H = G (wA) Gᵀ and b = G (wA) d. Forming H from the 3x3 blocks [x]×wA[x]×ᵀ, [x]×wA and wA
     // takes about half the arithmetic of summing up to three rank-one 6x6 updates.
-    let mut am = [0.0f32; 6]; // a00 a01 a02 a11 a12 a22
-    for &(a, sk) in &rows[..nrows] {
-        let l = sk * sk;
-        am[0] += l * a.x * a.x;
-        am[1] += l * a.x * a.y;
-        am[2] += l * a.x * a.z;
-        am[3] += l * a.y * a.y;
-        am[4] += l * a.y * a.z;
-        am[5] += l * a.z * a.z;
-    }
-    let ad = Vec3::new(
+    let am: [T; 6] = match p.metric {
+        0 => [one, zero, zero, one, zero, one],
+        1 => outer(c.n, one),
+        _ => {
+            let e2 = c.n.cross(c.e1);
+            let dn = d.dot(c.n);
+            // λ_k as the square of the row scale √λ_k that the residual rows use
+            // (`metric_rows`), so that both give the same form.
+            let s1 = quadric_lambda_lanes(dn, c.k1).sqrt();
+            let s2 = quadric_lambda_lanes(dn, c.k2).sqrt();
+            let (a0, a1, a2) = (outer(c.n, one), outer(c.e1, s1 * s1), outer(e2, s2 * s2));
+            std::array::from_fn(|i| a0[i] + a1[i] + a2[i])
+        }
+    };
+    let ad = V3::new(
         am[0] * d.x + am[1] * d.y + am[2] * d.z,
         am[1] * d.x + am[3] * d.y + am[4] * d.z,
         am[2] * d.x + am[4] * d.y + am[5] * d.z,
     );
-    let e2 = d.dot(ad).max(0.0);
-    let (w, cost) = robust_weight_cost(p.kernel, e2.sqrt(), p.scale);
+    let e2 = d.dot(ad).max(zero);
+    let (w, cost) = robust_weight_cost_lanes(p.kernel, e2.sqrt(), T::splat(p.scale));
     let aw = am.map(|v| v * w);
-    let r0 = Vec3::new(aw[0], aw[1], aw[2]);
-    let r1 = Vec3::new(aw[1], aw[3], aw[4]);
-    let r2 = Vec3::new(aw[2], aw[4], aw[5]);
-    let v = ad * w;
+    let r0 = V3::new(aw[0], aw[1], aw[2]);
+    let r1 = V3::new(aw[1], aw[3], aw[4]);
+    let r2 = V3::new(aw[2], aw[4], aw[5]);
+    let v = ad.scale(w);
+    let x = c.x;
     // B = [x]× wA, row by row; then H_tl = B [x]×ᵀ, whose (i, j) entry is B_i · ([x]× row j).
-    let b0 = r2 * x.y - r1 * x.z;
-    let b1 = r0 * x.z - r2 * x.x;
-    let b2 = r1 * x.x - r0 * x.y;
-    let k0 = Vec3::new(0.0, -x.z, x.y);
-    let k1 = Vec3::new(x.z, 0.0, -x.x);
-    let k2 = Vec3::new(-x.y, x.x, 0.0);
+    let b0 = r2.scale(x.y).minus(r1.scale(x.z));
+    let b1 = r0.scale(x.z).minus(r2.scale(x.x));
+    let b2 = r1.scale(x.x).minus(r0.scale(x.y));
+    let k0 = V3::new(zero, -x.z, x.y);
+    let k1 = V3::new(x.z, zero, -x.x);
+    let k2 = V3::new(-x.y, x.x, zero);
     let bt = x.cross(v);
-    let h: [f32; 27] = [
+    let h = [
         b0.dot(k0),
         b0.dot(k1),
         b0.dot(k2),
@@ -255,32 +317,113 @@ pub fn accumulate(
         v.y,
         v.z,
     ];
-    for t in 0..27 {
-        acc[t] += h[t] as f64;
+    (h, cost)
+}
+
+/// Correspondences found but not yet accumulated: up to [`LANES`] of them.
+struct Pending {
+    x: [[f32; LANES]; 3],
+    idx: [u32; LANES],
+    dist2: [f32; LANES],
+    len: usize,
+}
+
+/// Per-lane f64 sums of the [`PARTIAL_LEN`] layout's first 30 entries.
+type LaneSums = [[f64; LANES]; 30];
+
+/// Accumulates [`LANES`] pending correspondences at once (the same arithmetic as
+/// [`accumulate`], lane by lane).
+#[inline(always)]
+fn accumulate_lanes(p: &LinearizeParams, model: &[ModelPoint], b: &Pending, sums: &mut LaneSums) {
+    let m: [&ModelPoint; LANES] = std::array::from_fn(|l| &model[b.idx[l] as usize]);
+    let g = |f: &dyn Fn(&ModelPoint) -> f32| F8(std::array::from_fn(|l| f(m[l])));
+    let c = Corr {
+        x: V3::new(F8(b.x[0]), F8(b.x[1]), F8(b.x[2])),
+        f: V3::new(g(&|m| m.p[0]), g(&|m| m.p[1]), g(&|m| m.p[2])),
+        n: V3::new(g(&|m| m.n[0]), g(&|m| m.n[1]), g(&|m| m.n[2])),
+        e1: V3::new(g(&|m| m.e1[0]), g(&|m| m.e1[1]), g(&|m| m.e1[2])),
+        k1: g(&|m| m.k1),
+        k2: g(&|m| m.k2),
+    };
+    let (h, cost) = point_terms(p, &c);
+    for (t, v) in h.iter().enumerate() {
+        v.add_to(&mut sums[t]);
     }
-    acc[27] += cost as f64;
-    acc[28] += 1.0;
-    acc[29] += dist2 as f64;
+    cost.add_to(&mut sums[27]);
+    for s in &mut sums[28] {
+        *s += 1.0;
+    }
+    F8(b.dist2).add_to(&mut sums[29]);
 }
 
 /// The partial sums of one chunk of data points (the unit of work of both CPU paths).
+///
+/// Each point's lookup and descent run one at a time (their lengths vary); the correspondences
+/// they find are accumulated eight at a time, and the last few of a chunk one by one, with the
+/// same per-point arithmetic. The chunk's sum is the lanes' sums, in lane order, then the rest.
 fn chunk_partial(
     field: &SquaredDistanceField,
     chunk: &[Vec3],
     p: &LinearizeParams,
 ) -> [f64; PARTIAL_LEN] {
-    let mut acc = [0.0f64; PARTIAL_LEN];
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, the only feature `chunk_partial_avx2` is compiled with.
+        return unsafe { chunk_partial_avx2(field, chunk, p) };
+    }
+    chunk_partial_lanes(field, chunk, p)
+}
+
+/// [`chunk_partial_lanes`] compiled with AVX2, so that an [`F8`] operation is one 8-wide
+/// instruction rather than two 4-wide ones. (IEEE arithmetic: the result is bit-identical to the
+/// baseline build; Rust does not contract multiplies and adds into FMAs.)
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn chunk_partial_avx2(
+    field: &SquaredDistanceField,
+    chunk: &[Vec3],
+    p: &LinearizeParams,
+) -> [f64; PARTIAL_LEN] {
+    chunk_partial_lanes(field, chunk, p)
+}
+
+#[inline(always)]
+fn chunk_partial_lanes(
+    field: &SquaredDistanceField,
+    chunk: &[Vec3],
+    p: &LinearizeParams,
+) -> [f64; PARTIAL_LEN] {
+    let model = &field.model.points[..];
+    let mut sums: LaneSums = [[0.0; LANES]; 30];
+    let mut b = Pending {
+        x: [[0.0; LANES]; 3],
+        idx: [0; LANES],
+        dist2: [0.0; LANES],
+        len: 0,
+    };
     for &q in chunk {
-        linearize_point(
-            p,
-            &field.grid,
-            &field.top,
-            &field.cells,
-            &field.model.points,
-            &field.model.neighbors,
-            q,
-            &mut acc,
-        );
+        let Some((x, idx, dist2)) = correspond(p, field, q) else {
+            continue;
+        };
+        let l = b.len;
+        b.x[0][l] = x.x;
+        b.x[1][l] = x.y;
+        b.x[2][l] = x.z;
+        b.idx[l] = idx;
+        b.dist2[l] = dist2;
+        b.len += 1;
+        if b.len == LANES {
+            accumulate_lanes(p, model, &b, &mut sums);
+            b.len = 0;
+        }
+    }
+    let mut acc = [0.0f64; PARTIAL_LEN];
+    for (a, s) in acc.iter_mut().zip(&sums) {
+        *a = s.iter().sum();
+    }
+    for l in 0..b.len {
+        let x = Vec3::new(b.x[0][l], b.x[1][l], b.x[2][l]);
+        accumulate(p, x, &model[b.idx[l] as usize], b.dist2[l], &mut acc);
     }
     acc
 }
@@ -360,6 +503,7 @@ pub fn residual_norms(
 mod tests {
     use super::*;
     use crate::field::{FieldOptions, Model};
+    use crate::metric::robust_weight_cost;
     use crate::metric::Metric;
     use crate::se3;
     use crate::PointCloud;
@@ -574,5 +718,95 @@ mod tests {
             .sum();
         assert!((s - sys.sq_dist).abs() < 1e-5 * sys.sq_dist);
         assert!((s - sys.cost).abs() < 1e-5 * sys.cost);
+    }
+
+    #[test]
+    fn eight_lane_terms_equal_one_point_terms_bit_for_bit() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut v = || {
+            let a = Vec3::new(
+                rng.random::<f32>() - 0.5,
+                rng.random::<f32>() - 0.5,
+                rng.random::<f32>() - 0.5,
+            );
+            a.normalize_or(Vec3::Z)
+        };
+        for round in 0..50 {
+            // Eight correspondences with both signs of d·κ and residuals on both sides of the
+            // kernel scale.
+            let lanes: Vec<Corr<f32>> = (0..LANES)
+                .map(|l| {
+                    let n = v();
+                    let e1 = n.any_orthonormal_vector();
+                    let f = v() * 2.0;
+                    let x = f + v() * (0.002 + 0.01 * l as f32);
+                    let k = |s: f32| s * (1.0 + round as f32);
+                    Corr {
+                        x: V3::new(x.x, x.y, x.z),
+                        f: V3::new(f.x, f.y, f.z),
+                        n: V3::new(n.x, n.y, n.z),
+                        e1: V3::new(e1.x, e1.y, e1.z),
+                        k1: k(if l % 2 == 0 { 3.0 } else { -2.0 }),
+                        k2: k(if l % 3 == 0 { -5.0 } else { 0.5 }),
+                    }
+                })
+                .collect();
+            let g = |f: &dyn Fn(&Corr<f32>) -> f32| F8(std::array::from_fn(|l| f(&lanes[l])));
+            let c8 = Corr {
+                x: V3::new(g(&|c| c.x.x), g(&|c| c.x.y), g(&|c| c.x.z)),
+                f: V3::new(g(&|c| c.f.x), g(&|c| c.f.y), g(&|c| c.f.z)),
+                n: V3::new(g(&|c| c.n.x), g(&|c| c.n.y), g(&|c| c.n.z)),
+                e1: V3::new(g(&|c| c.e1.x), g(&|c| c.e1.y), g(&|c| c.e1.z)),
+                k1: g(&|c| c.k1),
+                k2: g(&|c| c.k2),
+            };
+            for metric in 0..3 {
+                for kernel in 0..5 {
+                    let p =
+                        LinearizeParams::new(&Isometry3::identity(), 1.0, metric, kernel, 0.01, 8);
+                    let (h8, c8v) = point_terms(&p, &c8);
+                    for (l, c) in lanes.iter().enumerate() {
+                        let (h, cost) = point_terms(&p, c);
+                        for t in 0..TERMS {
+                            assert_eq!(
+                                h8[t].0[l].to_bits(),
+                                h[t].to_bits(),
+                                "metric {metric} kernel {kernel} lane {l} term {t}"
+                            );
+                        }
+                        assert_eq!(c8v.0[l].to_bits(), cost.to_bits());
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn chunk_sums_equal_the_per_point_sums() {
+        // The eight-lane accumulation against linearize_point (one point at a time, one f64
+        // sum), on a count that leaves a remainder in both the chunks and the lanes.
+        let f = field();
+        let pts: Vec<Vec3> = (f.model.points.iter())
+            .map(|m| Vec3::from(m.p) + Vec3::new(0.004, -0.003, 0.006))
+            .take(CHUNK + 1237)
+            .collect();
+        let t0 = se3::exp(&Vector6::new(0.01, -0.02, 0.015, 0.003, 0.002, -0.004));
+        for metric in Metric::ALL {
+            let p = LinearizeParams::new(&t0, 0.1, metric.code(), 1, 0.01, pts.len() as u32);
+            let sys = linearize(&f, &pts, &p);
+            let mut acc = [0.0f64; PARTIAL_LEN];
+            let mut matched = 0;
+            for &q in &pts {
+                matched += linearize_point(&p, &f, q, &mut acc) as u64;
+            }
+            let want = LinearSystem::from_partial(&acc);
+            assert_eq!(sys.inliers, matched);
+            assert!(matched > 4000, "{metric}: {matched}");
+            assert!((sys.h - want.h).abs().max() <= 1e-12 * want.h.abs().max());
+            assert!((sys.b - want.b).abs().max() <= 1e-12 * want.b.abs().max());
+            assert!((sys.cost - want.cost).abs() <= 1e-12 * want.cost);
+            assert!((sys.sq_dist - want.sq_dist).abs() <= 1e-12 * want.sq_dist);
+        }
     }
 }

@@ -4,6 +4,7 @@
 
 pub mod backend;
 pub mod field_build;
+pub mod lanes;
 pub mod linearize;
 
 pub use backend::{thread_pool, CpuBackend};
