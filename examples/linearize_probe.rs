@@ -1,5 +1,12 @@
-//! Instruction-count probe of the CPU linearize stage (run under callgrind).
+//! Probe of the CPU linearize stage on bun000 (cell 2 × spacing, 200k data points near the
+//! model), one thread: instruction counts under callgrind, or timings.
+//!
+//! `linearize_probe [MODE] [PASSES]`. MODE 0, 1, 2: the whole stage under the point, plane or
+//! quadric metric (default 2); 8: transform and cell lookup only; 9: lookup and descent (the
+//! correspondence search) only. PASSES: 3 by default (enough for callgrind); the median and the
+//! fastest pass are printed.
 use std::sync::Arc;
+
 fn main() {
     let mut t = d2reg::io::read(std::path::Path::new(concat!(
         env!("CARGO_MANIFEST_DIR"),
@@ -25,35 +32,53 @@ fn main() {
                 + glam::Vec3::splat(((i % 5) as f32 - 2.0) * 0.2 * s)
         })
         .collect();
-    let metric: u32 = std::env::args()
-        .nth(1)
-        .and_then(|a| a.parse().ok())
-        .unwrap_or(2);
+    let arg = |k: usize, default: usize| {
+        std::env::args()
+            .nth(k)
+            .and_then(|a| a.parse().ok())
+            .unwrap_or(default)
+    };
+    let mode = arg(1, 2) as u32;
+    let passes = arg(2, 3).max(1);
     let p = d2reg::cpu::linearize::LinearizeParams::new(
         &nalgebra::Isometry3::identity(),
         3.0 * s,
-        metric,
+        mode.min(2),
         0,
         1.0,
         pts.len() as u32,
     );
-    // Passes: 3 by default (enough for callgrind), more for timing (median reported).
-    let passes: usize = std::env::args()
-        .nth(2)
-        .and_then(|a| a.parse().ok())
-        .unwrap_or(3);
     let mut c = 0.0;
     let mut times = Vec::new();
     for _ in 0..passes {
         let t0 = std::time::Instant::now();
-        c += d2reg::cpu::linearize::linearize_serial(&f, &pts, &p).cost;
+        match mode {
+            8 => {
+                for &q in &pts {
+                    let x = d2reg::cpu::linearize::transform(&p, q);
+                    if let Some(i) = d2reg::field::lookup(&f.grid, &f.top, &f.cells, x) {
+                        c += i as f64;
+                    }
+                }
+            }
+            9 => {
+                for &q in &pts {
+                    if let Some((_, i, d)) = d2reg::cpu::linearize::correspond(&p, &f, q) {
+                        c += d as f64 + i as f64;
+                    }
+                }
+            }
+            _ => c += d2reg::cpu::linearize::linearize_serial(&f, &pts, &p).cost,
+        }
         times.push(t0.elapsed().as_secs_f64());
     }
     times.sort_by(f64::total_cmp);
     let med = times[times.len() / 2];
     eprintln!(
-        "cost {c:.6e}; median {:.2} ms per pass of {} points ({:.1} M points/s, 1 thread)",
+        "mode {mode}: checksum {c:.6e}; median {:.2} ms, fastest {:.2} ms per pass of {} points \
+         ({:.1} M points/s at the median, 1 thread)",
         med * 1e3,
+        times[0] * 1e3,
         pts.len(),
         pts.len() as f64 / med * 1e-6
     );

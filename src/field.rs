@@ -24,7 +24,7 @@ use bytemuck::{Pod, Zeroable};
 use glam::{DVec3, Vec3};
 
 use crate::cloud::PointCloud;
-use crate::cpu::lanes::{Lane, F8};
+use crate::cpu::lanes::{Lane, F8, LANES};
 use crate::error::Error;
 use crate::metric::{quadric_lambda, Metric};
 
@@ -220,37 +220,50 @@ pub struct NeighborRow {
 ///
 /// Each step moves to the neighbour that is strictly closer, ties to the lower index (so both
 /// backends choose the same sample), and the walk stops inside the current sample's
-/// certain-nearest ball. A step is the lexicographic minimum of (distance, index) over the
-/// current sample and its neighbours, evaluated eight lanes at a time from [`Model::rows`].
+/// certain-nearest ball or after [`MAX_DESCENT`] steps. See [`descend_step`].
 #[inline(always)]
 pub fn descend(model: &Model, x: Vec3, start: u32) -> (u32, f32) {
-    let points = &model.points;
     let mut best = start;
-    let mut bd = Vec3::from(points[start as usize].p).distance_squared(x);
+    let mut bd = Vec3::from(model.points[start as usize].p).distance_squared(x);
     for _ in 0..MAX_DESCENT {
-        // Inside the current sample's certain-nearest ball: no neighbour can be closer.
-        if bd < points[best as usize].r2 {
+        if !descend_step(model, x, &mut best, &mut bd) {
             break;
         }
-        let r = &model.rows[best as usize];
-        let (dx, dy, dz) = (
-            F8(r.x) - F8::splat(x.x),
-            F8(r.y) - F8::splat(x.y),
-            F8(r.z) - F8::splat(x.z),
-        );
-        let d = dx * dx + dy * dy + dz * dz;
-        let m = d.min_lane();
-        if !(m <= bd) {
-            break;
-        }
-        let next = d.min_where_eq(m, r.idx);
-        if !(m < bd || next < best) {
-            break;
-        }
-        best = next;
-        bd = m;
     }
     (best, bd)
+}
+
+/// One step of the walk to the sample nearest to `x`: from `best` at squared distance `bd`, to
+/// the lexicographic minimum of (distance, index) over `best` and its neighbours, unless `x` is
+/// inside `best`'s certain-nearest ball (no neighbour can be closer). Returns whether it moved.
+/// The neighbours' distances are evaluated eight lanes at a time from [`Model::rows`].
+///
+/// (A branch-free step, run in lockstep over eight queries, measured slower: two thirds of the
+/// walks stop at the first ball test, which the branch predictor learns well enough.)
+#[inline(always)]
+pub fn descend_step(model: &Model, x: Vec3, best: &mut u32, bd: &mut f32) -> bool {
+    let b = *best as usize;
+    if *bd < model.points[b].r2 {
+        return false;
+    }
+    let r = &model.rows[b];
+    let (dx, dy, dz) = (
+        F8(r.x) - F8::splat(x.x),
+        F8(r.y) - F8::splat(x.y),
+        F8(r.z) - F8::splat(x.z),
+    );
+    let d = dx * dx + dy * dy + dz * dz;
+    let m = d.min_lane();
+    if !(m <= *bd) {
+        return false;
+    }
+    let next = d.min_where_eq(m, r.idx);
+    if !(m < *bd || next < *best) {
+        return false;
+    }
+    *best = next;
+    *bd = m;
+    true
 }
 
 /// The grid's geometry (48 bytes; WGSL `GridParams`).
@@ -403,6 +416,50 @@ pub fn lookup(grid: &GridParams, top: &[u32], cells: &[u32], x: Vec3) -> Option<
     (idx != EMPTY).then_some(idx)
 }
 
+/// [`lookup`] for up to [`LANES`] points at once (`x`, lane by lane; lanes at or beyond `n` are
+/// ignored): writes each found cell's point index to `start` and returns the mask of lanes that
+/// found one. The cell coordinates and the bounds test are computed eight lanes at a time, the
+/// two loads per lane one by one; the result is [`lookup`]'s for every lane.
+#[inline(always)]
+pub fn lookup_lanes(
+    grid: &GridParams,
+    top: &[u32],
+    cells: &[u32],
+    x: [F8; 3],
+    n: usize,
+    start: &mut [u32; LANES],
+) -> u32 {
+    // Truncation of the scaled offset, as in `cell_of`. Lanes below 0 or NaN fail the sign
+    // test; the clamp to [0, 2³⁰] only keeps the conversion in range (a clamped lane above
+    // the grid still fails the bounds test, since dims < 2³⁰ ≤ the clamp).
+    let c: [F8; 3] =
+        std::array::from_fn(|k| (x[k] - F8::splat(grid.lo[k])) * F8::splat(grid.inv_cell));
+    let ci: [[i32; LANES]; 3] = c.map(|v| {
+        let v = v.max(F8::splat(0.0)).min(F8::splat(1073741824.0));
+        // SAFETY: every lane is finite and in [0, 2³⁰] after the clamp (`max` maps NaN to
+        // 0), so the truncation fits an i32.
+        std::array::from_fn(|l| unsafe { v.0[l].to_int_unchecked::<i32>() })
+    });
+    let mut found = 0u32;
+    for l in 0..n.min(LANES) {
+        let inside = (0..3).all(|k| c[k].0[l] >= 0.0 && (ci[k][l] as u32) < grid.dims[k]);
+        if !inside {
+            continue;
+        }
+        let cc = [ci[0][l] as u32, ci[1][l] as u32, ci[2][l] as u32];
+        let slot = top[grid.brick_index([cc[0] / BRICK, cc[1] / BRICK, cc[2] / BRICK])];
+        if slot == EMPTY {
+            continue;
+        }
+        let idx = cells[slot as usize * BRICK_CELLS as usize + GridParams::local_index(cc)];
+        if idx != EMPTY {
+            start[l] = idx;
+            found |= 1 << l;
+        }
+    }
+    found
+}
+
 impl SquaredDistanceField {
     /// Builds the field of `model` on the CPU (see [`crate::cpu::field_build`]).
     pub fn build(model: Arc<Model>, opts: &FieldOptions) -> Result<Self, Error> {
@@ -521,5 +578,62 @@ mod tests {
             }
             assert!(moved > 1000, "the walks should move: {moved}");
         }
+    }
+
+    #[test]
+    fn lane_lookup_equals_lookup() {
+        // Points inside the band, in far cells, outside the grid on every side, NaN and huge
+        // coordinates; groups of every length up to eight.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let pts: Vec<Vec3> = (0..2000)
+            .map(|_| Vec3::new(rng.random(), rng.random(), rng.random::<f32>() * 0.1))
+            .collect();
+        let model =
+            Arc::new(Model::from_cloud(&PointCloud::new(DVec3::ZERO, pts).unwrap()).unwrap());
+        let f = SquaredDistanceField::build(
+            model,
+            &FieldOptions {
+                cell: 0.02,
+                band: 0.05,
+                max_bytes: 1 << 30,
+            },
+        )
+        .unwrap();
+        let special = [f32::NAN, f32::INFINITY, -f32::INFINITY, 3e9, -3e9, 1e20];
+        let (mut hits, mut misses) = (0, 0);
+        for k in 0..3000 {
+            let n = 1 + k % LANES;
+            let q: Vec<Vec3> = (0..n)
+                .map(|_| {
+                    let mut v = Vec3::new(rng.random(), rng.random(), rng.random::<f32>() * 0.2)
+                        * 1.4
+                        - Vec3::new(0.2, 0.2, 0.07);
+                    if rng.random::<f32>() < 0.05 {
+                        v[rng.random_range(0..3)] = special[rng.random_range(0..special.len())];
+                    }
+                    v
+                })
+                .collect();
+            let x: [F8; 3] = std::array::from_fn(|c| {
+                F8(std::array::from_fn(
+                    |l| if l < n { q[l][c] } else { f32::NAN },
+                ))
+            });
+            let mut start = [u32::MAX; LANES];
+            let found = lookup_lanes(&f.grid, &f.top, &f.cells, x, n, &mut start);
+            for l in 0..LANES {
+                let want = (l < n)
+                    .then(|| lookup(&f.grid, &f.top, &f.cells, q[l]))
+                    .flatten();
+                let got = (found >> l & 1 == 1).then_some(start[l]);
+                assert_eq!(got, want, "lane {l} of {n}: {:?}", q.get(l));
+                if want.is_some() {
+                    hits += 1;
+                } else {
+                    misses += 1;
+                }
+            }
+        }
+        assert!(hits > 1000 && misses > 1000, "{hits} hits, {misses} misses");
     }
 }

@@ -36,6 +36,8 @@ pub trait Lane:
     fn ln(self) -> Self;
     /// Larger of `self` and `o` (`o` where `self` is NaN, like `f32::max`).
     fn max(self, o: Self) -> Self;
+    /// Smaller of `self` and `o` (`o` where `self` is NaN, like `f32::min`).
+    fn min(self, o: Self) -> Self;
     /// `self <= o`.
     fn le(self, o: Self) -> Self::Mask;
     /// `a` where `m` holds, else `b`.
@@ -59,6 +61,10 @@ impl Lane for f32 {
     #[inline(always)]
     fn max(self, o: Self) -> Self {
         f32::max(self, o)
+    }
+    #[inline(always)]
+    fn min(self, o: Self) -> Self {
+        f32::min(self, o)
     }
     #[inline(always)]
     fn le(self, o: Self) -> bool {
@@ -165,6 +171,10 @@ impl Lane for F8 {
         self.zip(o, f32::max)
     }
     #[inline(always)]
+    fn min(self, o: Self) -> Self {
+        self.zip(o, f32::min)
+    }
+    #[inline(always)]
     fn le(self, o: Self) -> [bool; LANES] {
         std::array::from_fn(|l| self.0[l] <= o.0[l])
     }
@@ -227,12 +237,13 @@ mod tests {
         let a = F8([0.5, -2.0, 3.25, 0.0, -0.0, 1e-30, 7.0, f32::NAN]);
         let b = F8([1.5, 4.0, -3.25, 2.0, 1.0, 3e-30, -0.5, 1.0]);
         type Pair = (fn(F8, F8) -> F8, fn(f32, f32) -> f32);
-        let ops: [Pair; 7] = [
+        let ops: [Pair; 8] = [
             (|a, b| a + b, |a, b| a + b),
             (|a, b| a - b, |a, b| a - b),
             (|a, b| a * b, |a, b| a * b),
             (|a, b| a / b, |a, b| a / b),
             (|a, b| a.max(b), |a, b| a.max(b)),
+            (|a, b| a.min(b), |a, b| a.min(b)),
             (|a, _| -a, |a, _| -a),
             (
                 |a, b| F8::select(a.le(b), a, b),

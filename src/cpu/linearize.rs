@@ -17,7 +17,9 @@ use nalgebra::{Isometry3, Matrix6, Vector6};
 use rayon::prelude::*;
 
 use crate::cpu::lanes::{Lane, F8, LANES, V3};
-use crate::field::{descend, lookup, ModelPoint, SquaredDistanceField};
+use crate::field::{
+    descend, descend_step, lookup, lookup_lanes, ModelPoint, SquaredDistanceField, MAX_DESCENT,
+};
 use crate::metric::{quadric_lambda, quadric_lambda_lanes, robust_weight_cost_lanes};
 
 /// Data points per CPU work item.
@@ -205,7 +207,7 @@ pub fn accumulate(
         k1: m.k1,
         k2: m.k2,
     };
-    let (h, cost) = point_terms(p, &c);
+    let (h, cost) = point_terms(p.metric, p, &c);
     for t in 0..TERMS {
         acc[t] += h[t] as f64;
     }
@@ -246,14 +248,14 @@ fn outer<T: Lane>(a: V3<T>, l: T) -> [T; 6] {
 /// arithmetic of the linearize stage, written once for one point (`T = f32`) and for eight
 /// ([`F8`]).
 #[inline(always)]
-fn point_terms<T: Lane>(p: &LinearizeParams, c: &Corr<T>) -> ([T; TERMS], T) {
+fn point_terms<T: Lane>(metric: u32, p: &LinearizeParams, c: &Corr<T>) -> ([T; TERMS], T) {
     let d = c.x.minus(c.f);
     let (zero, one) = (T::splat(0.0), T::splat(1.0));
     // The point's form as one symmetric 3x3 matrix A = Σ_k λ_k a_k a_kᵀ: its residual norm is
     // e² = dᵀ A d, and with G = [[x]×; I] (so that J_k = √λ_k G a_k) the point adds
     // H = G (wA) Gᵀ and b = G (wA) d. Forming H from the 3x3 blocks [x]×wA[x]×ᵀ, [x]×wA and wA
     // takes about half the arithmetic of summing up to three rank-one 6x6 updates.
-    let am: [T; 6] = match p.metric {
+    let am: [T; 6] = match metric {
         0 => [one, zero, zero, one, zero, one],
         1 => outer(c.n, one),
         _ => {
@@ -332,20 +334,42 @@ struct Pending {
 type LaneSums = [[f64; LANES]; 30];
 
 /// Accumulates [`LANES`] pending correspondences at once (the same arithmetic as
-/// [`accumulate`], lane by lane).
+/// [`accumulate`], lane by lane) under metric `M`: the constant lets the point metric skip the
+/// normals and the plane metric the curvature frames.
 #[inline(always)]
-fn accumulate_lanes(p: &LinearizeParams, model: &[ModelPoint], b: &Pending, sums: &mut LaneSums) {
+fn accumulate_lanes<const M: u32>(
+    p: &LinearizeParams,
+    model: &[ModelPoint],
+    b: &Pending,
+    sums: &mut LaneSums,
+) {
     let m: [&ModelPoint; LANES] = std::array::from_fn(|l| &model[b.idx[l] as usize]);
     let g = |f: &dyn Fn(&ModelPoint) -> f32| F8(std::array::from_fn(|l| f(m[l])));
+    let z = F8::splat(0.0);
+    let (n, e1, k1, k2) = match M {
+        0 => (V3::new(z, z, z), V3::new(z, z, z), z, z),
+        1 => (
+            V3::new(g(&|m| m.n[0]), g(&|m| m.n[1]), g(&|m| m.n[2])),
+            V3::new(z, z, z),
+            z,
+            z,
+        ),
+        _ => (
+            V3::new(g(&|m| m.n[0]), g(&|m| m.n[1]), g(&|m| m.n[2])),
+            V3::new(g(&|m| m.e1[0]), g(&|m| m.e1[1]), g(&|m| m.e1[2])),
+            g(&|m| m.k1),
+            g(&|m| m.k2),
+        ),
+    };
     let c = Corr {
         x: V3::new(F8(b.x[0]), F8(b.x[1]), F8(b.x[2])),
         f: V3::new(g(&|m| m.p[0]), g(&|m| m.p[1]), g(&|m| m.p[2])),
-        n: V3::new(g(&|m| m.n[0]), g(&|m| m.n[1]), g(&|m| m.n[2])),
-        e1: V3::new(g(&|m| m.e1[0]), g(&|m| m.e1[1]), g(&|m| m.e1[2])),
-        k1: g(&|m| m.k1),
-        k2: g(&|m| m.k2),
+        n,
+        e1,
+        k1,
+        k2,
     };
-    let (h, cost) = point_terms(p, &c);
+    let (h, cost) = point_terms(M, p, &c);
     for (t, v) in h.iter().enumerate() {
         v.add_to(&mut sums[t]);
     }
@@ -387,8 +411,23 @@ unsafe fn chunk_partial_avx2(
     chunk_partial_lanes(field, chunk, p)
 }
 
+/// [`chunk_metric`] for the parameters' metric.
 #[inline(always)]
 fn chunk_partial_lanes(
+    field: &SquaredDistanceField,
+    chunk: &[Vec3],
+    p: &LinearizeParams,
+) -> [f64; PARTIAL_LEN] {
+    match p.metric {
+        0 => chunk_metric::<0>(field, chunk, p),
+        1 => chunk_metric::<1>(field, chunk, p),
+        _ => chunk_metric::<2>(field, chunk, p),
+    }
+}
+
+/// The partial sums of one chunk under metric `M` (`p.metric`).
+#[inline(always)]
+fn chunk_metric<const M: u32>(
     field: &SquaredDistanceField,
     chunk: &[Vec3],
     p: &LinearizeParams,
@@ -401,20 +440,52 @@ fn chunk_partial_lanes(
         dist2: [0.0; LANES],
         len: 0,
     };
-    for &q in chunk {
-        let Some((x, idx, dist2)) = correspond(p, field, q) else {
-            continue;
+    for group in chunk.chunks(LANES) {
+        // Transform and look up the group eight lanes at a time, then walk each descent and
+        // queue the correspondences within the maximum distance. (Looking up a whole group
+        // before walking overlaps the group's scattered loads.)
+        let n = group.len();
+        let q = |k: usize| {
+            F8(std::array::from_fn(
+                |l| if l < n { group[l][k] } else { 0.0 },
+            ))
         };
-        let l = b.len;
-        b.x[0][l] = x.x;
-        b.x[1][l] = x.y;
-        b.x[2][l] = x.z;
-        b.idx[l] = idx;
-        b.dist2[l] = dist2;
-        b.len += 1;
-        if b.len == LANES {
-            accumulate_lanes(p, model, &b, &mut sums);
-            b.len = 0;
+        let (qx, qy, qz) = (q(0), q(1), q(2));
+        let r = &p.rows;
+        let xs: [F8; 3] = std::array::from_fn(|i| {
+            let s = |j: usize| F8::splat(r[i][j]);
+            s(0) * qx + s(1) * qy + s(2) * qz + s(3)
+        });
+        let mut best = [0u32; LANES];
+        let found = lookup_lanes(&field.grid, &field.top, &field.cells, xs, n, &mut best);
+        let x: [Vec3; LANES] =
+            std::array::from_fn(|l| Vec3::new(xs[0].0[l], xs[1].0[l], xs[2].0[l]));
+        let bd: [f32; LANES] =
+            std::array::from_fn(|l| Vec3::from(model[best[l] as usize].p).distance_squared(x[l]));
+        let mut bd = bd;
+        let mut m = found;
+        while m != 0 {
+            let l = m.trailing_zeros() as usize;
+            m &= m - 1;
+            for _ in 0..MAX_DESCENT {
+                if !descend_step(&field.model, x[l], &mut best[l], &mut bd[l]) {
+                    break;
+                }
+            }
+            if bd[l] > p.max_dist2 {
+                continue;
+            }
+            let k = b.len;
+            b.x[0][k] = x[l].x;
+            b.x[1][k] = x[l].y;
+            b.x[2][k] = x[l].z;
+            b.idx[k] = best[l];
+            b.dist2[k] = bd[l];
+            b.len += 1;
+            if b.len == LANES {
+                accumulate_lanes::<M>(p, model, &b, &mut sums);
+                b.len = 0;
+            }
         }
     }
     let mut acc = [0.0f64; PARTIAL_LEN];
@@ -765,9 +836,9 @@ mod tests {
                 for kernel in 0..5 {
                     let p =
                         LinearizeParams::new(&Isometry3::identity(), 1.0, metric, kernel, 0.01, 8);
-                    let (h8, c8v) = point_terms(&p, &c8);
+                    let (h8, c8v) = point_terms(metric, &p, &c8);
                     for (l, c) in lanes.iter().enumerate() {
-                        let (h, cost) = point_terms(&p, c);
+                        let (h, cost) = point_terms(metric, &p, c);
                         for t in 0..TERMS {
                             assert_eq!(
                                 h8[t].0[l].to_bits(),
