@@ -12,6 +12,7 @@ use std::sync::Arc;
 use glam::Vec3;
 use rayon::prelude::*;
 
+use crate::cpu::lanes::{Lane, F8, LANES};
 use crate::error::Error;
 use crate::field::{
     FieldOptions, GridParams, Model, ModelPoint, SquaredDistanceField, BRICK, BRICK_CELLS, EMPTY,
@@ -212,72 +213,25 @@ pub fn plan_and_bin(
 }
 
 /// Builds the whole field on the CPU.
+///
+/// The CPU answers the same per-cell question as [`field_build_brick`] (the shader's twin, which
+/// the tests hold it to bit for bit) the other way round: rather than every cell scanning the
+/// points near it, every point visits the cells whose centres lie within the band of it. A cell's
+/// nearest point within the band is within the band of the cell's centre, so it visits that
+/// cell; each cell keeps the least (squared distance, index) pair it is offered, computed with
+/// the twin's arithmetic, so the result is the twin's whatever the visiting order. The work is
+/// the band's volume around each point (about 4/3 π b³ cells) instead of a window scan or a tree
+/// query per cell, which made this build several times faster than a k-d tree query per
+/// candidate cell. Bricks are filled in parallel, each from the points of its 27 neighbouring
+/// bricks (the band is narrower than a brick).
 pub fn build(model: Arc<Model>, opts: &FieldOptions) -> Result<SquaredDistanceField, Error> {
     let (grid, bins, top) = plan_and_bin(&model, opts)?;
     let mut cells = vec![EMPTY; bins.band_bricks.len() * BRICK_CELLS as usize];
-    // The CPU answers the same per-cell question as `field_build_brick` (the shader's twin,
-    // which the tests hold it to) through a k-d tree, and only for the cells that can be within
-    // the band: those near enough to an occupied cell (below), marked by scattering from the
-    // occupied cells. Most cells of an allocated brick lie beyond the band, and
-    // skipping them makes the build about ten times faster than querying every cell.
-    const CANDIDATE: u32 = EMPTY - 1;
-    let b = grid.band_cells as i64;
-    // Of the (2b+1)³ window only the offsets whose cell centre lies within the band of some
-    // point of the occupied cell: the box distance from the centre to that cell,
-    // |max(|d| − ½, 0)| in cell units, is at most b (81 of 125 offsets for b = 2).
-    let reach: Vec<[i64; 3]> = (-b..=b)
-        .flat_map(|dz| (-b..=b).flat_map(move |dy| (-b..=b).map(move |dx| [dx, dy, dz])))
-        .filter(|d| {
-            let gap = d.map(|v| (v.abs() as f64 - 0.5).max(0.0));
-            gap.iter().map(|g| g * g).sum::<f64>() <= (b * b) as f64
-        })
-        .collect();
-    for run in 0..bins.run_start.len() - 1 {
-        let c = key_cell(&grid, bins.run_keys[run]);
-        for [dx, dy, dz] in &reach {
-            let n = [c[0] as i64 + dx, c[1] as i64 + dy, c[2] as i64 + dz];
-            if n.iter()
-                .zip(grid.dims)
-                .any(|(&v, d)| v < 0 || v >= d as i64)
-            {
-                continue;
-            }
-            let n = n.map(|v| v as u32);
-            let slot = top[grid.brick_index([n[0] / BRICK, n[1] / BRICK, n[2] / BRICK])];
-            if slot != EMPTY {
-                cells[slot as usize * BRICK_CELLS as usize + GridParams::local_index(n)] =
-                    CANDIDATE;
-            }
-        }
-    }
-    let pts: Vec<Vec3> = model.points.iter().map(|m| Vec3::from(m.p)).collect();
-    let tree = crate::preprocess::KdTree::new(&pts);
-    let band2 = grid.band() * grid.band();
+    let by_brick = BrickPoints::new(&grid, &model.points);
     cells
         .par_chunks_mut(BRICK_CELLS as usize)
         .zip(bins.band_bricks.par_iter())
-        .for_each(|(out, &brick)| {
-            let bc = [
-                brick % grid.bricks[0],
-                (brick / grid.bricks[0]) % grid.bricks[1],
-                brick / (grid.bricks[0] * grid.bricks[1]),
-            ];
-            for (local, slot) in out.iter_mut().enumerate() {
-                if *slot != CANDIDATE {
-                    continue;
-                }
-                *slot = EMPTY;
-                let l = local as u32;
-                let c = [
-                    bc[0] * BRICK + l % BRICK,
-                    bc[1] * BRICK + (l / BRICK) % BRICK,
-                    bc[2] * BRICK + l / (BRICK * BRICK),
-                ];
-                if let Some(n) = tree.nearest_within(grid.cell_center(c), band2) {
-                    *slot = n.index as u32;
-                }
-            }
-        });
+        .for_each(|(out, &brick)| scatter_brick(&grid, &model.points, &by_brick, brick, out));
     Ok(SquaredDistanceField {
         id: crate::field::next_field_id(),
         grid,
@@ -285,6 +239,126 @@ pub fn build(model: Arc<Model>, opts: &FieldOptions) -> Result<SquaredDistanceFi
         cells,
         model,
     })
+}
+
+/// Model points grouped by brick (a counting sort over the dense brick grid).
+struct BrickPoints {
+    /// Start of each brick's run in `points` (one extra entry at the end).
+    start: Vec<u32>,
+    /// Point indices, brick by brick, ascending within a brick.
+    points: Vec<u32>,
+}
+
+impl BrickPoints {
+    fn new(grid: &GridParams, points: &[ModelPoint]) -> Self {
+        let nb = grid.bricks.iter().map(|&b| b as usize).product::<usize>();
+        let brick_of = |m: &ModelPoint| {
+            // Every model point lies inside the grid by construction (bounds plus margin).
+            let c = grid.cell_of(Vec3::from(m.p)).unwrap_or([0, 0, 0]);
+            grid.brick_index([c[0] / BRICK, c[1] / BRICK, c[2] / BRICK])
+        };
+        let keys: Vec<u32> = points.iter().map(|m| brick_of(m) as u32).collect();
+        let mut start = vec![0u32; nb + 1];
+        for &k in &keys {
+            start[k as usize + 1] += 1;
+        }
+        for i in 0..nb {
+            start[i + 1] += start[i];
+        }
+        let mut fill = start.clone();
+        let mut sorted = vec![0u32; points.len()];
+        for (i, &k) in keys.iter().enumerate() {
+            sorted[fill[k as usize] as usize] = i as u32;
+            fill[k as usize] += 1;
+        }
+        Self {
+            start,
+            points: sorted,
+        }
+    }
+
+    fn of(&self, brick: usize) -> &[u32] {
+        &self.points[self.start[brick] as usize..self.start[brick + 1] as usize]
+    }
+}
+
+/// Fills one band brick by scattering the points of its 27 neighbouring bricks into the cells
+/// within the band of each (see [`build`]).
+///
+/// The squared distance from `p` to a cell centre is `((px − cx)² + (py − cy)²) + (pz − cz)²`,
+/// the twin's expression; the three per-axis squares are computed once per point for the
+/// brick's eight centres on each axis, and a row of eight cells is then offered to the point
+/// with one eight-lane sum and comparison.
+fn scatter_brick(
+    grid: &GridParams,
+    points: &[ModelPoint],
+    by_brick: &BrickPoints,
+    brick: u32,
+    out: &mut [u32],
+) {
+    let bc = [
+        brick % grid.bricks[0],
+        (brick / grid.bricks[0]) % grid.bricks[1],
+        brick / (grid.bricks[0] * grid.bricks[1]),
+    ];
+    let band = grid.band();
+    let band2 = band * band;
+    // The centres of the brick's cells on each axis, as `GridParams::cell_center` computes them.
+    let centre: [F8; 3] = std::array::from_fn(|a| {
+        F8(std::array::from_fn(|i| {
+            grid.lo[a] + ((bc[a] * BRICK + i as u32) as f32 + 0.5) * grid.cell
+        }))
+    });
+    let (first, last) = (
+        Vec3::new(centre[0].0[0], centre[1].0[0], centre[2].0[0]),
+        Vec3::new(centre[0].0[7], centre[1].0[7], centre[2].0[7]),
+    );
+    let rows = (BRICK * BRICK) as usize;
+    let mut best_d = vec![F8::splat(f32::INFINITY); rows];
+    let mut best_i = vec![[EMPTY; LANES]; rows];
+    for bz in bc[2].saturating_sub(1)..=(bc[2] + 1).min(grid.bricks[2] - 1) {
+        for by in bc[1].saturating_sub(1)..=(bc[1] + 1).min(grid.bricks[1] - 1) {
+            for bx in bc[0].saturating_sub(1)..=(bc[0] + 1).min(grid.bricks[0] - 1) {
+                for &pi in by_brick.of(grid.brick_index([bx, by, bz])) {
+                    let p = Vec3::from(points[pi as usize].p);
+                    // Distance from p to the box of this brick's cell centres.
+                    let gap = (first - p).max(p - last).max(Vec3::ZERO);
+                    if gap.length_squared() > band2 {
+                        continue;
+                    }
+                    let sq = |a: usize| {
+                        let d = F8::splat(p[a]) - centre[a];
+                        d * d
+                    };
+                    let (dx2, dy2, dz2) = (sq(0), sq(1), sq(2));
+                    for z in 0..BRICK as usize {
+                        if dz2.0[z] > band2 {
+                            continue;
+                        }
+                        for y in 0..BRICK as usize {
+                            if dy2.0[y] + dz2.0[z] > band2 {
+                                continue;
+                            }
+                            let row = z * BRICK as usize + y;
+                            let d2 = dx2 + F8::splat(dy2.0[y]) + F8::splat(dz2.0[z]);
+                            let (bd, bi) = (&mut best_d[row], &mut best_i[row]);
+                            for l in 0..LANES {
+                                // Least (distance, index), as in the twin.
+                                let take = d2.0[l] < bd.0[l] || (d2.0[l] == bd.0[l] && pi < bi[l]);
+                                bd.0[l] = if take { d2.0[l] } else { bd.0[l] };
+                                bi[l] = if take { pi } else { bi[l] };
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+    for (row, (bd, bi)) in best_d.iter().zip(&best_i).enumerate() {
+        for l in 0..LANES {
+            out[row * LANES + l] = if bd.0[l] <= band2 { bi[l] } else { EMPTY };
+        }
+    }
 }
 
 #[cfg(test)]
@@ -363,8 +437,20 @@ mod tests {
     }
 
     #[test]
-    fn kd_tree_build_matches_the_shader_twin() {
-        let model = sphere_model(4000, 1.0);
+    fn scatter_build_equals_the_shader_twin() {
+        // A sphere, and a lattice at the cell pitch whose cell centres are equidistant from
+        // several points (so the tie rule decides).
+        let lattice: Vec<Vec3> = (0..40 * 40 * 2)
+            .map(|i| Vec3::new((i % 40) as f32, ((i / 40) % 40) as f32, (i / 1600) as f32) * 0.04)
+            .collect();
+        let lattice =
+            Arc::new(Model::from_cloud(&PointCloud::new(DVec3::ZERO, lattice).unwrap()).unwrap());
+        for model in [sphere_model(4000, 1.0), lattice] {
+            scatter_build_equals_the_shader_twin_on(model);
+        }
+    }
+
+    fn scatter_build_equals_the_shader_twin_on(model: Arc<Model>) {
         let opts = FieldOptions {
             cell: 0.04,
             band: 0.12,
@@ -377,28 +463,10 @@ mod tests {
         for (slot, &b) in bins.band_bricks.iter().enumerate() {
             field_build_brick(&f.grid, &model.points, &bins, b, &mut out);
             let cpu = &f.cells[slot * BRICK_CELLS as usize..(slot + 1) * BRICK_CELLS as usize];
-            for (l, (&a, &t)) in cpu.iter().zip(&out).enumerate() {
-                // Same point, or an equally near one (ties may resolve differently).
-                if a != t {
-                    assert!(a != EMPTY && t != EMPTY, "brick {b} cell {l}: {a} vs {t}");
-                    let bc = [
-                        b % f.grid.bricks[0],
-                        (b / f.grid.bricks[0]) % f.grid.bricks[1],
-                        b / (f.grid.bricks[0] * f.grid.bricks[1]),
-                    ];
-                    let l = l as u32;
-                    let c = [
-                        bc[0] * BRICK + l % BRICK,
-                        bc[1] * BRICK + (l / BRICK) % BRICK,
-                        bc[2] * BRICK + l / (BRICK * BRICK),
-                    ];
-                    let x = f.grid.cell_center(c);
-                    let da = Vec3::from(model.points[a as usize].p).distance(x);
-                    let dt = Vec3::from(model.points[t as usize].p).distance(x);
-                    assert!((da - dt).abs() < 1e-6, "{da} vs {dt}");
-                }
-                compared += 1;
-            }
+            // The scatter build offers each cell the same candidates with the same arithmetic
+            // and tie rule as the twin: the same index, bit for bit.
+            assert_eq!(cpu, &out[..], "brick {b}");
+            compared += out.iter().filter(|&&v| v != EMPTY).count();
         }
         assert!(compared > 10_000);
     }
