@@ -157,6 +157,19 @@ impl Model {
         })
     }
 
+    /// The median distance from a point to its nearest other point (the definition of
+    /// [`crate::preprocess::point_spacing`], over every point), from the certain-nearest radii
+    /// the packing already computed; `None` for fewer than two points.
+    pub fn spacing(&self) -> Option<f32> {
+        if self.points.len() < 2 {
+            return None;
+        }
+        // r2 = (d_nn / 2)², so d_nn = 2 √r2 exactly.
+        let mut d: Vec<f32> = self.points.iter().map(|m| 2.0 * m.r2.sqrt()).collect();
+        let mid = d.len() / 2;
+        Some(*d.select_nth_unstable_by(mid, f32::total_cmp).1)
+    }
+
     /// Memory held by the points and both copies of the neighbour graph, in bytes.
     pub fn memory_bytes(&self) -> usize {
         self.points.len() * std::mem::size_of::<ModelPoint>()

@@ -316,8 +316,10 @@ pub(crate) fn setup(
     let model = Arc::new(Model::from_cloud(target)?);
     let (lo, hi) = target.bounds().unwrap_or_default();
     let extent = (hi - lo).length() as f64;
-    let spacing =
-        crate::preprocess::point_spacing(target.positions()).unwrap_or(extent as f32 * 1e-3) as f64;
+    let spacing = model
+        .spacing()
+        .filter(|s| *s > 0.0)
+        .unwrap_or(extent as f32 * 1e-3) as f64;
     let last = opts.max_distance.unwrap_or(3.0 * spacing);
     let first = opts
         .initial_max_distance

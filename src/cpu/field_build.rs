@@ -76,7 +76,9 @@ pub fn bin_points(grid: &GridParams, points: &[ModelPoint]) -> Binning {
     let mut occ_top = vec![EMPTY; nb];
     let mut occ_cells: Vec<u32> = Vec::new();
     let b = grid.band_cells;
-    let mut band = Vec::new();
+    // Bricks touched by the band window of an occupied cell, marked in a dense map (the margin
+    // keeps every window inside the grid) and listed in index order.
+    let mut in_band = vec![false; nb];
     for (run, &k) in run_keys.iter().enumerate() {
         let c = key_cell(grid, k);
         let bi = grid.brick_index([c[0] / BRICK, c[1] / BRICK, c[2] / BRICK]);
@@ -86,21 +88,17 @@ pub fn bin_points(grid: &GridParams, points: &[ModelPoint]) -> Binning {
         }
         occ_cells[occ_top[bi] as usize * BRICK_CELLS as usize + GridParams::local_index(c)] =
             run as u32;
-        // Bricks touched by the band window of this cell (the margin keeps it inside the grid).
         let lo = c.map(|v| v.saturating_sub(b) / BRICK);
-        let hi: Vec<u32> = (0..3)
-            .map(|a| ((c[a] + b) / BRICK).min(grid.bricks[a] - 1))
-            .collect();
+        let hi: [u32; 3] = std::array::from_fn(|a| ((c[a] + b) / BRICK).min(grid.bricks[a] - 1));
         for z in lo[2]..=hi[2] {
             for y in lo[1]..=hi[1] {
                 for x in lo[0]..=hi[0] {
-                    band.push(grid.brick_index([x, y, z]) as u32);
+                    in_band[grid.brick_index([x, y, z])] = true;
                 }
             }
         }
     }
-    band.par_sort_unstable();
-    band.dedup();
+    let band: Vec<u32> = (0..nb as u32).filter(|&i| in_band[i as usize]).collect();
     Binning {
         occ_top,
         occ_cells,
@@ -296,6 +294,35 @@ fn scatter_brick(
     brick: u32,
     out: &mut [u32],
 ) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, the only feature `scatter_brick_avx2` is compiled with.
+        return unsafe { scatter_brick_avx2(grid, points, by_brick, brick, out) };
+    }
+    scatter_brick_lanes(grid, points, by_brick, brick, out)
+}
+
+/// [`scatter_brick_lanes`] compiled with AVX2 (8-wide lanes; the same IEEE results).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn scatter_brick_avx2(
+    grid: &GridParams,
+    points: &[ModelPoint],
+    by_brick: &BrickPoints,
+    brick: u32,
+    out: &mut [u32],
+) {
+    scatter_brick_lanes(grid, points, by_brick, brick, out)
+}
+
+#[inline(always)]
+fn scatter_brick_lanes(
+    grid: &GridParams,
+    points: &[ModelPoint],
+    by_brick: &BrickPoints,
+    brick: u32,
+    out: &mut [u32],
+) {
     let bc = [
         brick % grid.bricks[0],
         (brick / grid.bricks[0]) % grid.bricks[1],
@@ -313,9 +340,9 @@ fn scatter_brick(
         Vec3::new(centre[0].0[0], centre[1].0[0], centre[2].0[0]),
         Vec3::new(centre[0].0[7], centre[1].0[7], centre[2].0[7]),
     );
-    let rows = (BRICK * BRICK) as usize;
-    let mut best_d = vec![F8::splat(f32::INFINITY); rows];
-    let mut best_i = vec![[EMPTY; LANES]; rows];
+    const ROWS: usize = (BRICK * BRICK) as usize;
+    let mut best_d = [F8::splat(f32::INFINITY); ROWS];
+    let mut best_i = [[EMPTY; LANES]; ROWS];
     for bz in bc[2].saturating_sub(1)..=(bc[2] + 1).min(grid.bricks[2] - 1) {
         for by in bc[1].saturating_sub(1)..=(bc[1] + 1).min(grid.bricks[1] - 1) {
             for bx in bc[0].saturating_sub(1)..=(bc[0] + 1).min(grid.bricks[0] - 1) {
@@ -344,7 +371,9 @@ fn scatter_brick(
                             let (bd, bi) = (&mut best_d[row], &mut best_i[row]);
                             for l in 0..LANES {
                                 // Least (distance, index), as in the twin.
-                                let take = d2.0[l] < bd.0[l] || (d2.0[l] == bd.0[l] && pi < bi[l]);
+                                // (Bitwise, not short-circuit: a select per lane.)
+                                let take =
+                                    (d2.0[l] < bd.0[l]) | ((d2.0[l] == bd.0[l]) & (pi < bi[l]));
                                 bd.0[l] = if take { d2.0[l] } else { bd.0[l] };
                                 bi[l] = if take { pi } else { bi[l] };
                             }

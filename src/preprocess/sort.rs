@@ -8,7 +8,6 @@ use rayon::prelude::*;
 
 use crate::cloud::PointCloud;
 use crate::error::Error;
-use crate::preprocess::neighbors::point_spacing;
 
 /// Bits per axis of a Morton code (3 x 21 = 63 bits fit in a `u64`).
 const MORTON_BITS: u32 = 21;
@@ -60,16 +59,18 @@ pub(crate) fn morton_order(points: &[Vec3], cell: f32) -> Vec<usize> {
     keyed.into_iter().map(|(_, i)| i as usize).collect()
 }
 
-/// Sorts a cloud along the Z-order curve of voxels about one point spacing wide.
+/// Sorts a cloud along the Z-order curve, at the finest resolution a 63-bit code allows over
+/// the cloud's extent (2^21 cells per axis).
 ///
 /// Returns the sorted cloud (every attribute carried along) and the permutation `perm`, with
 /// `sorted.positions()[i] == cloud.positions()[perm[i]]`. A cloud of fewer than two points is
 /// returned unchanged.
+///
+/// (Cells of one point spacing gave the same locality, but estimating the spacing took a k-d
+/// tree and a nearest-neighbour query per point: more than the sort itself.)
 pub fn spatial_sort(cloud: &PointCloud) -> (PointCloud, Vec<usize>) {
-    let cell = point_spacing(cloud.positions()).unwrap_or(1.0);
-    // The spacing is positive for any two distinct points; identical points give 0, which
-    // `morton_order` replaces by the smallest cell that covers the extent.
-    let perm = morton_order(cloud.positions(), cell);
+    // A zero cell is replaced by the smallest cell that covers the extent.
+    let perm = morton_order(cloud.positions(), 0.0);
     (cloud.select(&perm), perm)
 }
 
