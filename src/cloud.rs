@@ -6,6 +6,8 @@
 //! on coordinates relative to `origin`, which keeps sub-millimetre precision for clouds up to a
 //! few kilometres across; poses and reductions are kept in f64.
 
+use std::sync::Arc;
+
 use bytemuck::{Pod, Zeroable};
 use glam::{DVec3, Vec3};
 
@@ -50,6 +52,31 @@ pub struct PointCloud {
     curvatures: Option<Vec<Curvature>>,
     attributes: Vec<Attribute>,
     viewpoint: Option<DVec3>,
+    /// The nearest-neighbour graph a surface pass found on these positions, kept for the
+    /// registration's model (see [`NeighborCache`]).
+    pub(crate) neighbors: NeighborCache,
+}
+
+/// For every point, its [`crate::field::MODEL_NEIGHBORS`] nearest other points, as the normal
+/// estimation found them: the registration's model needs exactly that graph, and finding it again
+/// cost as much as the rest of the model's packing. Derived data: it takes no part in equality,
+/// and anything that moves or reorders the positions drops it.
+#[derive(Clone, Default)]
+pub(crate) struct NeighborCache(pub Option<Arc<Vec<[u32; crate::field::MODEL_NEIGHBORS]>>>);
+
+impl PartialEq for NeighborCache {
+    fn eq(&self, _: &Self) -> bool {
+        true
+    }
+}
+
+impl std::fmt::Debug for NeighborCache {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match &self.0 {
+            Some(rows) => write!(f, "NeighborCache({} rows)", rows.len()),
+            None => write!(f, "NeighborCache(none)"),
+        }
+    }
 }
 
 /// How many points a constructor dropped because a coordinate was NaN or infinite.
@@ -154,6 +181,7 @@ impl PointCloud {
 
     /// Mutable working coordinates. Callers must keep them finite.
     pub fn positions_mut(&mut self) -> &mut [Vec3] {
+        self.neighbors = NeighborCache::default();
         &mut self.positions
     }
 
@@ -252,6 +280,7 @@ impl PointCloud {
                 })
                 .collect(),
             viewpoint: self.viewpoint,
+            neighbors: NeighborCache::default(),
         }
     }
 
@@ -267,6 +296,7 @@ impl PointCloud {
             *p = (p.as_dvec3() + delta).as_vec3();
         }
         self.origin = origin;
+        self.neighbors = NeighborCache::default();
     }
 
     /// The cloud moved by a rigid motion `t` of world coordinates (`x ↦ t x`), normals and
@@ -316,6 +346,7 @@ impl PointCloud {
                 let m = t * nalgebra::Point3::new(v.x, v.y, v.z);
                 DVec3::new(m.x, m.y, m.z)
             }),
+            neighbors: NeighborCache::default(),
         }
     }
 

@@ -102,7 +102,20 @@ impl Model {
                 "the model (target) cloud is empty".into(),
             ));
         }
-        let (sorted, _) = crate::preprocess::spatial_sort(cloud);
+        let (sorted, perm) = crate::preprocess::spatial_sort(cloud);
+        // The normal estimation's graph, renumbered into the sorted order, or a new search.
+        let neighbors = match &cloud.neighbors.0 {
+            Some(rows) if rows.len() == cloud.len() => {
+                let mut rank = vec![0u32; perm.len()];
+                for (s, &o) in perm.iter().enumerate() {
+                    rank[o] = s as u32;
+                }
+                perm.iter()
+                    .flat_map(|&o| rows[o].map(|j| rank[j as usize]))
+                    .collect()
+            }
+            _ => neighbor_graph(sorted.positions()),
+        };
         let cloud = &sorted;
         let center = cloud.centroid().unwrap_or(Vec3::ZERO);
         let normals = cloud.normals();
@@ -125,7 +138,6 @@ impl Model {
             })
             .collect::<Vec<ModelPoint>>();
         let mut points = points;
-        let neighbors = neighbor_graph(cloud.positions());
         for (i, m) in points.iter_mut().enumerate() {
             let nn2 = neighbors[i * MODEL_NEIGHBORS..(i + 1) * MODEL_NEIGHBORS]
                 .iter()
@@ -648,5 +660,51 @@ mod tests {
             }
         }
         assert!(hits > 1000 && misses > 1000, "{hits} hits, {misses} misses");
+    }
+
+    #[test]
+    fn normal_estimation_graph_equals_a_new_search() {
+        // The graph the normal estimation hands over, renumbered into the model's order, against
+        // the model's own search on the same cloud without it: the same neighbour distances row
+        // by row (the same sets but for equidistant points).
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let pts: Vec<Vec3> = (0..5000)
+            .map(|_| {
+                let (u, v): (f32, f32) = (rng.random(), rng.random());
+                Vec3::new(u, v, 0.2 * (6.0 * u).sin() * v)
+            })
+            .collect();
+        let mut cloud = PointCloud::new(DVec3::ZERO, pts).unwrap();
+        let opts = crate::preprocess::NormalOptions {
+            orientation: crate::preprocess::Orientation::None,
+            ..Default::default()
+        };
+        crate::preprocess::estimate_normals(&mut cloud, &opts).unwrap();
+        assert!(
+            cloud.neighbors.0.is_some(),
+            "the normal pass keeps its graph"
+        );
+        let handed = Model::from_cloud(&cloud).unwrap();
+        let mut fresh_cloud = cloud.clone();
+        fresh_cloud.positions_mut();
+        assert!(
+            fresh_cloud.neighbors.0.is_none(),
+            "moving positions drops the graph"
+        );
+        let fresh = Model::from_cloud(&fresh_cloud).unwrap();
+        assert_eq!(handed.points, fresh.points);
+        let dists = |m: &Model, i: usize| {
+            let p = Vec3::from(m.points[i].p);
+            let mut d: Vec<f32> = m.neighbors[i * MODEL_NEIGHBORS..(i + 1) * MODEL_NEIGHBORS]
+                .iter()
+                .map(|&j| Vec3::from(m.points[j as usize].p).distance_squared(p))
+                .collect();
+            d.sort_by(f32::total_cmp);
+            d
+        };
+        for i in 0..handed.points.len() {
+            assert_eq!(dists(&handed, i), dists(&fresh, i), "row {i}");
+        }
+        assert_eq!(handed.rows.len(), fresh.rows.len());
     }
 }

@@ -60,7 +60,8 @@ pub fn bin_points(grid: &GridParams, points: &[ModelPoint]) -> Binning {
             (cell_key(grid, c), i as u32)
         })
         .collect();
-    keyed.par_sort_unstable();
+    // Stable by key: the points of a cell stay in index order.
+    radsort::sort_by_key(&mut keyed, |k| k.0);
     let sorted: Vec<u32> = keyed.iter().map(|k| k.1).collect();
     let mut run_keys = Vec::new();
     let mut run_start = Vec::new();

@@ -6,11 +6,14 @@
 //! normal points to. A sphere of radius r with normals toward its centre has k1 = k2 = +1/r;
 //! with outward normals, -1/r.
 
+use std::sync::Arc;
+
 use glam::{DVec3, Vec3, Vec4};
 use rayon::prelude::*;
 
-use crate::cloud::{Curvature, PointCloud};
+use crate::cloud::{Curvature, NeighborCache, PointCloud};
 use crate::error::Error;
+use crate::field::MODEL_NEIGHBORS;
 use crate::preprocess::neighbors::{point_spacing_with, KdTree, Neighbor};
 use crate::preprocess::normals::{
     lane_sum, offset_lanes, pca_normal, resolve, resolve_orientation_for, Neighborhood,
@@ -105,6 +108,7 @@ pub fn estimate_curvatures(
         point_spacing_with(&tree, cloud.positions())
     })?;
     let spec = PassSpec {
+        graph: false,
         normals: None,
         curvatures: Some(nb),
     };
@@ -144,6 +148,7 @@ pub fn estimate_normals_and_curvatures(
         spacing_of,
     )?;
     let spec = PassSpec {
+        graph: true,
         normals: Some((nn, orient)),
         curvatures: Some(nc),
     };
@@ -152,6 +157,7 @@ pub fn estimate_normals_and_curvatures(
     let crep = out.curvature_report(cloud.positions(), nc);
     cloud.set_normals(Some(out.normals))?;
     cloud.set_curvatures(Some(out.curvatures))?;
+    cloud.neighbors = NeighborCache(out.graph.map(Arc::new));
     Ok((nrep, crep))
 }
 
@@ -161,6 +167,9 @@ pub(crate) struct PassSpec {
     pub normals: Option<(ResolvedNeighborhood, Orient)>,
     /// Fit curvatures on this neighbourhood (with the estimated normals, or the given ones).
     pub curvatures: Option<ResolvedNeighborhood>,
+    /// Also keep each point's [`MODEL_NEIGHBORS`] nearest others (when the neighbourhoods are
+    /// counts of at least that many), for the registration's model.
+    pub graph: bool,
 }
 
 /// Per-point results of a [`surface_pass`], in the cloud's order.
@@ -176,6 +185,32 @@ pub(crate) struct PassOut {
     /// The curvature neighbourhoods of an evenly strided sample of points (point, neighbours),
     /// kept for [`CurvatureReport::stability`] so that the report needs no second search.
     samples: Vec<(usize, Vec<u32>)>,
+    /// Each point's [`MODEL_NEIGHBORS`] nearest other points, nearest first, if
+    /// [`PassSpec::graph`] asked for them and the neighbourhoods held them.
+    pub graph: Option<Vec<[u32; MODEL_NEIGHBORS]>>,
+}
+
+/// The [`MODEL_NEIGHBORS`] nearest points other than `i` in `nb` (the nearest `nb.len()` points,
+/// in any order), nearest first with ties to the lower index; `None` if `nb` has too few.
+fn nearest_others(i: usize, nb: &[Neighbor]) -> Option<[u32; MODEL_NEIGHBORS]> {
+    // The least keys (distance bits, index) kept sorted by insertion; non-negative f32
+    // distances order as their bit patterns.
+    let mut top = [u64::MAX; MODEL_NEIGHBORS];
+    let mut n = 0;
+    for b in nb.iter().filter(|b| b.index != i) {
+        let key = (b.dist2.to_bits() as u64) << 32 | b.index as u64;
+        if key >= top[MODEL_NEIGHBORS - 1] {
+            continue;
+        }
+        let mut j = MODEL_NEIGHBORS - 1;
+        while j > 0 && top[j - 1] > key {
+            top[j] = top[j - 1];
+            j -= 1;
+        }
+        top[j] = key;
+        n += 1;
+    }
+    (n >= MODEL_NEIGHBORS).then(|| top.map(|k| k as u32))
 }
 
 #[derive(Clone, Copy, Default)]
@@ -188,6 +223,7 @@ struct PointOut {
     curv_radius: f32,
     residual: f32,
     curv_ok: bool,
+    graph: Option<[u32; MODEL_NEIGHBORS]>,
 }
 
 fn query(tree: &KdTree, p: Vec3, nb: ResolvedNeighborhood) -> Vec<Neighbor> {
@@ -257,6 +293,9 @@ pub(crate) fn surface_pass(
                 }
             };
             o.normal_radius = nb.last().map_or(0.0, |b| b.dist2.sqrt());
+            if spec.graph && matches!(nn, ResolvedNeighborhood::Knn(_)) {
+                o.graph = nearest_others(i, nb);
+            }
             match pca_normal(pts, p, nb) {
                 Some((nrm, var)) => {
                     let nrm = orient.apply(p, nrm);
@@ -341,6 +380,7 @@ pub(crate) fn surface_pass(
         residual: full.iter().map(|o| o.residual).collect(),
         curv_ok: full.iter().map(|o| o.curv_ok).collect(),
         samples,
+        graph: full.iter().map(|o| o.graph).collect(),
     }
 }
 

@@ -126,11 +126,13 @@ pub fn estimate_normals(
     let spec = PassSpec {
         normals: Some((nb, orient)),
         curvatures: None,
+        graph: true,
     };
     let out = surface_pass(cloud.positions(), &tree, &spec, None);
     let report = out.normal_report(nb);
     cloud.set_curvatures(None)?;
     cloud.set_normals(Some(out.normals))?;
+    cloud.neighbors = crate::cloud::NeighborCache(out.graph.map(std::sync::Arc::new));
     Ok(report)
 }
 

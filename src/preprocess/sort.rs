@@ -54,8 +54,8 @@ pub(crate) fn morton_order(points: &[Vec3], cell: f32) -> Vec<usize> {
             (morton3(c.x as u32, c.y as u32, c.z as u32), i as u32)
         })
         .collect();
-    // (key, index) pairs are unique, so an unstable sort is deterministic.
-    keyed.par_sort_unstable();
+    // Stable by key: points of one cell keep their original order.
+    radsort::sort_by_key(&mut keyed, |k| k.0);
     keyed.into_iter().map(|(_, i)| i as usize).collect()
 }
 

@@ -46,9 +46,9 @@ pub fn voxel_downsample(cloud: &PointCloud, voxel: f64) -> Result<PointCloud, Er
         .enumerate()
         .map(|(i, k)| (k, i as u32))
         .collect();
-    // (key, index) pairs are unique, so the unstable sort is deterministic; members of a voxel
-    // end up in original order, which fixes the summation order.
-    order.par_sort_unstable();
+    // A stable sort by key: members of a voxel stay in original order, which fixes the
+    // summation order.
+    radsort::sort_by_key(&mut order, |o| o.0);
     let mut runs: Vec<(usize, usize)> = Vec::new();
     let mut start = 0;
     for i in 1..=order.len() {
@@ -116,13 +116,31 @@ pub fn voxel_downsample(cloud: &PointCloud, voxel: f64) -> Result<PointCloud, Er
 }
 
 /// Linear voxel keys `ix + nx * (iy + ny * iz)` over the bounding grid of occupied indices.
+/// `x.floor()`, without a libm call on the x86-64 baseline (which has no rounding instruction):
+/// below 2^52 in magnitude the truncating conversion is exact; beyond, and for NaN, `f64::floor`.
+#[inline]
+fn floor(x: f64) -> f64 {
+    if x.abs() < 4.5e15 {
+        let t = x as i64 as f64;
+        if t > x {
+            t - 1.0
+        } else if t == x {
+            x
+        } else {
+            t
+        }
+    } else {
+        x.floor()
+    }
+}
+
 fn voxel_keys(cloud: &PointCloud, voxel: f64) -> Result<Vec<u64>, Error> {
     let origin = cloud.origin();
     let inv = 1.0 / voxel;
     let idx: Vec<DVec3> = cloud
         .positions()
         .par_iter()
-        .map(|p| ((origin + p.as_dvec3()) * inv).floor())
+        .map(|p| ((origin + p.as_dvec3()) * inv).to_array().map(floor).into())
         .collect();
     let (lo, hi) = idx
         .iter()
@@ -152,4 +170,38 @@ fn voxel_keys(cloud: &PointCloud, voxel: f64) -> Result<Vec<u64>, Error> {
             d.x as u64 + nx * (d.y as u64 + ny * d.z as u64)
         })
         .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fast_floor_equals_floor() {
+        for &x in &[
+            0.0,
+            -0.0,
+            0.5,
+            -0.5,
+            1.0,
+            -1.0,
+            2.999_999,
+            -2.000_001,
+            1e15 + 0.5,
+            -1e15 - 0.5,
+            4.6e15,
+            -9e18,
+            1e300,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+        ] {
+            assert_eq!(floor(x).to_bits(), x.floor().to_bits(), "{x}");
+        }
+        assert!(floor(f64::NAN).is_nan());
+        let mut v = 0.123_f64;
+        for _ in 0..10_000 {
+            v = (v * 7919.0 + 0.37) % 2e6 - 1e6;
+            assert_eq!(floor(v).to_bits(), v.floor().to_bits(), "{v}");
+        }
+    }
 }
