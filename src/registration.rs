@@ -728,14 +728,21 @@ impl StageRun {
                 return;
             }
         } else {
-            self.lambda *= 10.0;
+            // A rejected step is retried shorter: with Marquardt's scaling λ = 1 halves it along
+            // every direction. (Growing a near-zero λ tenfold would propose the same pose
+            // again: the previous rule spent three evaluations per stage on one rejected pose.)
+            self.lambda = (self.lambda * 10.0).max(1.0);
             self.rejections += 1;
         }
+        // A step within ten times the tolerance that fails is correspondence noise, not a
+        // basin still to descend: retrying it shorter only spends evaluations.
+        let near = rot < 10.0 * self.rules.tol.0 && tr < 10.0 * self.rules.tol.1;
         if settled {
             self.reason = Some(StopReason::SmallStep);
-        } else if self.rejections >= 3 {
+        } else if !accepted && (near || self.rejections >= 2) {
             // Nearest-point correspondences under a hard radius can alternate between two sets:
-            // the cost then stops decreasing. Stop on the best pose after a few failed steps.
+            // the cost then stops decreasing. Stop on the best pose once the full and the halved
+            // step both fail.
             self.reason = Some(StopReason::NoDecrease);
         }
     }
