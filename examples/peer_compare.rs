@@ -73,9 +73,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             for _ in 0..reps {
                 let t = Instant::now();
                 let r = pool.install(|| -> Result<_, d2reg::Error> {
-                    let src = voxel_downsample(&src0, 0.10)?;
-                    let mut tgt = voxel_downsample(&tgt0, 0.10)?;
-                    prepare_target(&mut tgt, metric)?;
+                    // As `d2reg register` does: the two clouds prepared side by side.
+                    let (src, tgt) = rayon::join(
+                        || voxel_downsample(&src0, 0.10),
+                        || -> Result<_, d2reg::Error> {
+                            let mut tgt = voxel_downsample(&tgt0, 0.10)?;
+                            prepare_target(&mut tgt, metric)?;
+                            Ok(tgt)
+                        },
+                    );
+                    let (src, tgt) = (src?, tgt?);
                     let mut be = d2reg::cpu::CpuBackend::new(None)?;
                     let opts = RegistrationOptions {
                         metric,

@@ -313,7 +313,13 @@ pub(crate) fn setup(
             opts.stage_ratio
         )));
     }
-    let model = Arc::new(Model::from_cloud(target)?);
+    // The model's packing and the source's Z-order sort are independent; each has serial
+    // parts (the key sorts), so running them side by side keeps a second thread busy.
+    let (model, (sorted, _)) = rayon::join(
+        || Model::from_cloud(target),
+        || crate::preprocess::spatial_sort(source),
+    );
+    let model = Arc::new(model?);
     let (lo, hi) = target.bounds().unwrap_or_default();
     let extent = (hi - lo).length() as f64;
     let spacing = model
@@ -327,7 +333,6 @@ pub(crate) fn setup(
     // Data frame: source working coordinates minus the source centroid, in Z-order so that
     // consecutive points look up neighbouring cells (the sums do not depend on the order).
     let cs = source.centroid().unwrap_or(Vec3::ZERO);
-    let (sorted, _) = crate::preprocess::spatial_sort(source);
     let data: Vec<Vec3> = sorted.positions().iter().map(|p| *p - cs).collect();
     let world_of_field = translation(target.origin() + model.center.as_dvec3());
     let world_of_data = translation(source.origin() + cs.as_dvec3());

@@ -119,26 +119,37 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
         let target = io::read(&args.target)?.cloud;
         let load = ms(t);
         let t = Instant::now();
-        let (mut source, mut target) = if args.keep_zeros {
-            (source_full.clone(), target)
-        } else {
-            (remove_zeros(&source_full).0, remove_zeros(&target).0)
-        };
-        if let Some(v) = args.voxel {
-            source = voxel_downsample(&source, v)?;
-            target = voxel_downsample(&target, v)?;
-        }
         eprintln!(
-            "preprocessing: {} source and {} target points; estimating target {}",
-            source.len(),
-            target.len(),
-            if args.metric == Metric::Point {
-                "nothing"
-            } else {
-                "normals and curvatures"
+            "preprocessing; estimating target {}",
+            match args.metric {
+                Metric::Point => "nothing",
+                Metric::Plane => "normals",
+                Metric::Quadric => "normals and curvatures",
             }
         );
-        prepare_target(&mut target, args.metric)?;
+        // The source's and the target's preparation are independent: side by side they keep a
+        // second thread busy through each other's serial parts.
+        let prepare = |cloud: &PointCloud, target: bool| -> Result<PointCloud, Error> {
+            let mut c = if args.keep_zeros {
+                cloud.clone()
+            } else {
+                remove_zeros(cloud).0
+            };
+            if let Some(v) = args.voxel {
+                c = voxel_downsample(&c, v)?;
+            }
+            if target {
+                prepare_target(&mut c, args.metric)?;
+            }
+            Ok(c)
+        };
+        let (source, target) = rayon::join(|| prepare(&source_full, false), || prepare(&target, true));
+        let (source, target) = (source?, target?);
+        eprintln!(
+            "preprocessed: {} source and {} target points",
+            source.len(),
+            target.len()
+        );
         let pre = ms(t);
         let opts = RegistrationOptions {
             metric: args.metric,
