@@ -382,9 +382,10 @@ fn accumulate_lanes<const M: u32>(
 
 /// The partial sums of one chunk of data points (the unit of work of both CPU paths).
 ///
-/// Each point's lookup and descent run one at a time (their lengths vary); the correspondences
-/// they find are accumulated eight at a time, and the last few of a chunk one by one, with the
-/// same per-point arithmetic. The chunk's sum is the lanes' sums, in lane order, then the rest.
+/// Data points are transformed and looked up eight at a time; their descents are walked one by
+/// one (their lengths vary); the correspondences they find are accumulated eight at a time, and
+/// the last few of a chunk one by one, with the same per-point arithmetic. The chunk's sum is
+/// the lanes' sums, in lane order, then the rest.
 fn chunk_partial(
     field: &SquaredDistanceField,
     chunk: &[Vec3],
@@ -460,9 +461,8 @@ fn chunk_metric<const M: u32>(
         let found = lookup_lanes(&field.grid, &field.top, &field.cells, xs, n, &mut best);
         let x: [Vec3; LANES] =
             std::array::from_fn(|l| Vec3::new(xs[0].0[l], xs[1].0[l], xs[2].0[l]));
-        let bd: [f32; LANES] =
+        let mut bd: [f32; LANES] =
             std::array::from_fn(|l| Vec3::from(model[best[l] as usize].p).distance_squared(x[l]));
-        let mut bd = bd;
         let mut m = found;
         while m != 0 {
             let l = m.trailing_zeros() as usize;
