@@ -891,4 +891,59 @@ mod tests {
             * t
             * (-x * x).exp()
     }
+
+    /// A normal-equation model along x: H = I, b_x = `overshoot` · t (so the Gauss–Newton step
+    /// is −overshoot · t), with the cost that `cost(t)` reports at the pose's translation t.
+    fn stage_on(
+        overshoot: f64,
+        cost: impl Fn(f64) -> f64,
+        tol: (f64, f64),
+    ) -> (StopReason, usize, Vec<IterationRecord>, f64) {
+        let sys = |t: f64| LinearSystem {
+            h: nalgebra::Matrix6::identity(),
+            b: nalgebra::Vector6::new(0.0, 0.0, 0.0, overshoot * t, 0.0, 0.0),
+            cost: cost(t),
+            inliers: 100,
+            sq_dist: 0.0,
+        };
+        let mut lin = |p: &Isometry3<f64>| Ok(sys(p.translation.vector.x));
+        let mut pose = Isometry3::translation(1.0, 0.0, 0.0);
+        let mut history = Vec::new();
+        let opts = RegistrationOptions::default();
+        let (reason, _, iters) =
+            run_stage(&mut lin, &mut pose, 0, 100, 0.0, tol, &opts, &mut history).unwrap();
+        (reason, iters, history, pose.translation.vector.x)
+    }
+
+    #[test]
+    fn a_rejected_step_is_retried_shorter_not_proposed_again() {
+        // The full step overshoots to t = −1.5 (cost 2.25 > 1) and is rejected; the retry must
+        // be a different, halved step (to t = −0.25), which is accepted.
+        let (_, _, h, _) = stage_on(2.5, |t| t * t, (1e-9, 1e-9));
+        assert!(!h[0].accepted);
+        assert!((h[0].translation_step - 2.5).abs() < 1e-4);
+        assert!(h[1].accepted, "the halved step is accepted");
+        assert!(
+            (h[1].translation_step - 1.25).abs() < 1e-4,
+            "retry step {} is not half of 2.5",
+            h[1].translation_step
+        );
+    }
+
+    #[test]
+    fn a_stage_whose_steps_all_fail_stops_after_two_evaluations() {
+        // Every move raises the cost (alternating correspondences): the full and the halved step
+        // both fail, and the stage stops on the starting pose.
+        let (reason, iters, h, t) =
+            stage_on(2.5, |t| if t == 1.0 { 1.0 } else { 5.0 }, (1e-9, 1e-9));
+        assert_eq!(reason, StopReason::NoDecrease);
+        assert_eq!(iters, 2);
+        assert!(h.iter().all(|r| !r.accepted));
+        assert_eq!(t, 1.0);
+        // A failed step already within ten times the tolerance ends the stage at once.
+        let (reason, iters, _, _) =
+            stage_on(2.5, |t| if t == 1.0 { 1.0 } else { 5.0 }, (1e-9, 1.0));
+        assert_eq!(reason, StopReason::NoDecrease);
+        assert_eq!(iters, 1);
+    }
 }
