@@ -1,5 +1,5 @@
 //! The crate-wide error type. Each area has its own error enum (reading files, the GPU), and
-//! [`Error`] wraps them so that one `?` works across areas.
+//! [`Error`](enum@Error) wraps them so that one `?` works across areas.
 
 use thiserror::Error;
 
