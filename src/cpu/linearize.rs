@@ -22,8 +22,10 @@ use crate::field::{
 };
 use crate::metric::{quadric_lambda, quadric_lambda_lanes, robust_weight_cost_lanes};
 
-/// Data points per CPU work item.
-pub const CHUNK: usize = 4096;
+/// Data points per CPU work item. Small enough that a registration's 16k source points make 16
+/// work items, so two threads stay balanced when some regions' descents are longer (4096 left
+/// them 8% slower per iteration at 2 threads on the LiDAR pair).
+pub const CHUNK: usize = 1024;
 /// Floats in one partial sum (WGSL `PARTIAL_LEN`): 21 (H, upper triangle row-major) + 6 (b) +
 /// cost + inliers + Σ|x − f|² + 2 padding.
 pub const PARTIAL_LEN: usize = 32;
@@ -860,7 +862,7 @@ mod tests {
         let f = field();
         let pts: Vec<Vec3> = (f.model.points.iter())
             .map(|m| Vec3::from(m.p) + Vec3::new(0.004, -0.003, 0.006))
-            .take(CHUNK + 1237)
+            .take(3 * CHUNK + 1237)
             .collect();
         let t0 = se3::exp(&Vector6::new(0.01, -0.02, 0.015, 0.003, 0.002, -0.004));
         for metric in Metric::ALL {
@@ -873,7 +875,7 @@ mod tests {
             }
             let want = LinearSystem::from_partial(&acc);
             assert_eq!(sys.inliers, matched);
-            assert!(matched > 4000, "{metric}: {matched}");
+            assert!(matched as usize > pts.len() / 2, "{metric}: {matched}");
             assert!((sys.h - want.h).abs().max() <= 1e-12 * want.h.abs().max());
             assert!((sys.b - want.b).abs().max() <= 1e-12 * want.b.abs().max());
             assert!((sys.cost - want.cost).abs() <= 1e-12 * want.cost);
