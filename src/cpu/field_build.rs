@@ -76,10 +76,7 @@ pub fn bin_points(grid: &GridParams, points: &[ModelPoint]) -> Binning {
     let nb = grid.bricks.iter().map(|&b| b as usize).product::<usize>();
     let mut occ_top = vec![EMPTY; nb];
     let mut occ_cells: Vec<u32> = Vec::new();
-    let b = grid.band_cells;
-    // Bricks touched by the band window of an occupied cell, marked in a dense map (the margin
-    // keeps every window inside the grid) and listed in index order.
-    let mut in_band = vec![false; nb];
+    let mut run_cells = Vec::with_capacity(run_keys.len());
     for (run, &k) in run_keys.iter().enumerate() {
         let c = key_cell(grid, k);
         let bi = grid.brick_index([c[0] / BRICK, c[1] / BRICK, c[2] / BRICK]);
@@ -89,17 +86,9 @@ pub fn bin_points(grid: &GridParams, points: &[ModelPoint]) -> Binning {
         }
         occ_cells[occ_top[bi] as usize * BRICK_CELLS as usize + GridParams::local_index(c)] =
             run as u32;
-        let lo = c.map(|v| v.saturating_sub(b) / BRICK);
-        let hi: [u32; 3] = std::array::from_fn(|a| ((c[a] + b) / BRICK).min(grid.bricks[a] - 1));
-        for z in lo[2]..=hi[2] {
-            for y in lo[1]..=hi[1] {
-                for x in lo[0]..=hi[0] {
-                    in_band[grid.brick_index([x, y, z])] = true;
-                }
-            }
-        }
+        run_cells.push(c);
     }
-    let band: Vec<u32> = (0..nb as u32).filter(|&i| in_band[i as usize]).collect();
+    let band = band_bricks(grid, &run_cells);
     Binning {
         occ_top,
         occ_cells,
@@ -195,7 +184,14 @@ pub fn plan_and_bin(
 ) -> Result<(GridParams, Binning, Vec<u32>), Error> {
     let grid = GridParams::plan(model.bounds(), opts)?;
     let bins = bin_points(&grid, &model.points);
-    let bytes = field_bytes(&grid, bins.band_bricks.len());
+    let top = lay_out(&grid, &bins.band_bricks, opts)?;
+    Ok((grid, bins, top))
+}
+
+/// Refuses a field larger than `opts.max_bytes` (naming its dimensions and size) and lays out
+/// the top grid: band brick `i` gets slot `i`.
+fn lay_out(grid: &GridParams, band_bricks: &[u32], opts: &FieldOptions) -> Result<Vec<u32>, Error> {
+    let bytes = field_bytes(grid, band_bricks.len());
     if bytes > opts.max_bytes {
         return Err(Error::GridTooLarge {
             dims: grid.dims.map(u64::from),
@@ -204,11 +200,12 @@ pub fn plan_and_bin(
             limit: opts.max_bytes,
         });
     }
-    let mut top = vec![EMPTY; bins.occ_top.len()];
-    for (slot, &b) in bins.band_bricks.iter().enumerate() {
+    let nb = grid.bricks.iter().map(|&b| b as usize).product::<usize>();
+    let mut top = vec![EMPTY; nb];
+    for (slot, &b) in band_bricks.iter().enumerate() {
         top[b as usize] = slot as u32;
     }
-    Ok((grid, bins, top))
+    Ok(top)
 }
 
 /// Builds the whole field on the CPU.
@@ -224,20 +221,50 @@ pub fn plan_and_bin(
 /// candidate cell. Bricks are filled in parallel, each from the points of its 27 neighbouring
 /// bricks (the band is narrower than a brick).
 pub fn build(model: Arc<Model>, opts: &FieldOptions) -> Result<SquaredDistanceField, Error> {
-    let (grid, bins, top) = plan_and_bin(&model, opts)?;
-    let mut cells = vec![EMPTY; bins.band_bricks.len() * BRICK_CELLS as usize];
-    let by_brick = BrickPoints::new(&grid, &model.points);
-    cells
-        .par_chunks_mut(BRICK_CELLS as usize)
-        .zip(bins.band_bricks.par_iter())
+    let grid = GridParams::plan(model.bounds(), opts)?;
+    // The scatter needs neither the cell runs nor the occupancy grid of `bin_points` (the
+    // shader twin's inputs): only each point's brick and the band bricks, the same set
+    // `bin_points` lists (every occupied cell's band window), marked point by point.
+    let cells: Vec<[u32; 3]> = model
+        .points
+        .par_iter()
+        // Every model point lies inside the grid by construction (bounds plus margin).
+        .map(|m| grid.cell_of(Vec3::from(m.p)).unwrap_or([0, 0, 0]))
+        .collect();
+    let band_bricks = band_bricks(&grid, &cells);
+    let top = lay_out(&grid, &band_bricks, opts)?;
+    let mut out = vec![EMPTY; band_bricks.len() * BRICK_CELLS as usize];
+    let by_brick = BrickPoints::new(&grid, &cells);
+    out.par_chunks_mut(BRICK_CELLS as usize)
+        .zip(band_bricks.par_iter())
         .for_each(|(out, &brick)| scatter_brick(&grid, &model.points, &by_brick, brick, out));
     Ok(SquaredDistanceField {
         id: crate::field::next_field_id(),
         grid,
         top,
-        cells,
+        cells: out,
         model,
     })
+}
+
+/// The bricks touched by the band window of any of `cells`, in index order (the margin keeps
+/// every window inside the grid).
+fn band_bricks(grid: &GridParams, cells: &[[u32; 3]]) -> Vec<u32> {
+    let nb = grid.bricks.iter().map(|&b| b as usize).product::<usize>();
+    let b = grid.band_cells;
+    let mut in_band = vec![false; nb];
+    for c in cells {
+        let lo = c.map(|v| v.saturating_sub(b) / BRICK);
+        let hi: [u32; 3] = std::array::from_fn(|a| ((c[a] + b) / BRICK).min(grid.bricks[a] - 1));
+        for z in lo[2]..=hi[2] {
+            for y in lo[1]..=hi[1] {
+                for x in lo[0]..=hi[0] {
+                    in_band[grid.brick_index([x, y, z])] = true;
+                }
+            }
+        }
+    }
+    (0..nb as u32).filter(|&i| in_band[i as usize]).collect()
 }
 
 /// Model points grouped by brick (a counting sort over the dense brick grid).
@@ -249,14 +276,13 @@ struct BrickPoints {
 }
 
 impl BrickPoints {
-    fn new(grid: &GridParams, points: &[ModelPoint]) -> Self {
+    /// Groups the points whose cells are `cells`.
+    fn new(grid: &GridParams, cells: &[[u32; 3]]) -> Self {
         let nb = grid.bricks.iter().map(|&b| b as usize).product::<usize>();
-        let brick_of = |m: &ModelPoint| {
-            // Every model point lies inside the grid by construction (bounds plus margin).
-            let c = grid.cell_of(Vec3::from(m.p)).unwrap_or([0, 0, 0]);
-            grid.brick_index([c[0] / BRICK, c[1] / BRICK, c[2] / BRICK])
-        };
-        let keys: Vec<u32> = points.iter().map(|m| brick_of(m) as u32).collect();
+        let keys: Vec<u32> = cells
+            .iter()
+            .map(|c| grid.brick_index([c[0] / BRICK, c[1] / BRICK, c[2] / BRICK]) as u32)
+            .collect();
         let mut start = vec![0u32; nb + 1];
         for &k in &keys {
             start[k as usize + 1] += 1;
@@ -265,7 +291,7 @@ impl BrickPoints {
             start[i + 1] += start[i];
         }
         let mut fill = start.clone();
-        let mut sorted = vec![0u32; points.len()];
+        let mut sorted = vec![0u32; cells.len()];
         for (i, &k) in keys.iter().enumerate() {
             sorted[fill[k as usize] as usize] = i as u32;
             fill[k as usize] += 1;
