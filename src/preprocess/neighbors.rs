@@ -17,7 +17,7 @@ use rayon::prelude::*;
 /// shallow (on the LiDAR scan, k = 20: 8 was 10% faster than 16 and 20% faster than 32).
 const LEAF: usize = 8;
 
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 enum Node {
     /// Split on axis `dim` at `value`: the `left` child holds points with coordinate <= value,
     /// the `right` child points with coordinate >= value.
@@ -61,13 +61,7 @@ impl KdTree {
         let mut ids: Vec<u32> = (0..points.len() as u32).collect();
         let mut nodes = Vec::with_capacity(2 * points.len().div_ceil(LEAF) + 1);
         if !points.is_empty() {
-            build(
-                points,
-                &mut ids,
-                0,
-                &mut nodes,
-                &mut Vec::with_capacity(points.len()),
-            );
+            build_parallel(points, &mut ids, 0, &mut nodes);
         }
         let pts: Vec<Vec3> = ids.iter().map(|&i| points[i as usize]).collect();
         let (xs, ys, zs) = (
@@ -735,23 +729,66 @@ impl Best {
     }
 }
 
-/// Builds the subtree over `ids` (a sub-slice starting at tree position `offset`) and returns
-/// its node index. `scratch` is reused by every level.
-fn build(
-    points: &[Vec3],
-    ids: &mut [u32],
-    offset: usize,
-    nodes: &mut Vec<Node>,
-    scratch: &mut Vec<u64>,
-) -> u32 {
-    let me = nodes.len() as u32;
-    if ids.len() <= LEAF {
-        nodes.push(Node::Leaf {
-            start: offset as u32,
-            end: (offset + ids.len()) as u32,
-        });
-        return me;
+/// Subtrees with more points than this are built with their two halves in parallel.
+const PARALLEL_BUILD: usize = 8192;
+
+/// [`build`], with the halves of large subtrees built side by side (`rayon::join`) into their
+/// own node lists and then appended in the serial build's preorder (the node, its left subtree,
+/// its right subtree), with child indices shifted: the tree is identical to the serial one.
+fn build_parallel(points: &[Vec3], ids: &mut [u32], offset: usize, nodes: &mut Vec<Node>) {
+    if ids.len() <= PARALLEL_BUILD {
+        build(
+            points,
+            ids,
+            offset,
+            nodes,
+            &mut Vec::with_capacity(ids.len()),
+        );
+        return;
     }
+    let (dim, value, mid) = split(points, ids, &mut Vec::with_capacity(ids.len()));
+    let (l, r) = ids.split_at_mut(mid);
+    let (left, right) = rayon::join(
+        || {
+            let mut v = Vec::new();
+            build_parallel(points, l, offset, &mut v);
+            v
+        },
+        || {
+            let mut v = Vec::new();
+            build_parallel(points, r, offset + mid, &mut v);
+            v
+        },
+    );
+    let me = nodes.len() as u32;
+    let (lb, rb) = (me + 1, me + 1 + left.len() as u32);
+    nodes.push(Node::Split {
+        dim,
+        value,
+        left: lb,
+        right: rb,
+    });
+    for (sub, base) in [(left, lb), (right, rb)] {
+        nodes.extend(sub.into_iter().map(|n| match n {
+            Node::Split {
+                dim,
+                value,
+                left,
+                right,
+            } => Node::Split {
+                dim,
+                value,
+                left: left + base,
+                right: right + base,
+            },
+            leaf => leaf,
+        }));
+    }
+}
+
+/// Splits `ids` at its median along the axis of largest extent: rearranges it so that the
+/// first `mid` are at or below the returned value on axis `dim` and the rest at or above.
+fn split(points: &[Vec3], ids: &mut [u32], scratch: &mut Vec<u64>) -> (u8, f32, usize) {
     let first = points[ids[0] as usize];
     let (lo, hi) = ids.iter().fold((first, first), |(lo, hi), &i| {
         let p = points[i as usize];
@@ -778,13 +815,33 @@ fn build(
     for (id, &k) in ids.iter_mut().zip(scratch.iter()) {
         *id = k as u32;
     }
-    let value = points[ids[mid] as usize][dim];
+    (dim as u8, points[ids[mid] as usize][dim], mid)
+}
+
+/// Builds the subtree over `ids` (a sub-slice starting at tree position `offset`) and returns
+/// its node index. `scratch` is reused by every level.
+fn build(
+    points: &[Vec3],
+    ids: &mut [u32],
+    offset: usize,
+    nodes: &mut Vec<Node>,
+    scratch: &mut Vec<u64>,
+) -> u32 {
+    let me = nodes.len() as u32;
+    if ids.len() <= LEAF {
+        nodes.push(Node::Leaf {
+            start: offset as u32,
+            end: (offset + ids.len()) as u32,
+        });
+        return me;
+    }
+    let (dim, value, mid) = split(points, ids, scratch);
     nodes.push(Node::Leaf { start: 0, end: 0 }); // placeholder, replaced below
     let (l, r) = ids.split_at_mut(mid);
     let left = build(points, l, offset, nodes, scratch);
     let right = build(points, r, offset + mid, nodes, scratch);
     nodes[me as usize] = Node::Split {
-        dim: dim as u8,
+        dim,
         value,
         left,
         right,
@@ -834,6 +891,30 @@ pub fn point_spacing_with(tree: &KdTree, points: &[Vec3]) -> Option<f32> {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+
+    #[test]
+    fn parallel_build_equals_the_serial_build() {
+        // Large enough for several parallel levels, with duplicate coordinates (ties).
+        let pts: Vec<Vec3> = (0..70_000)
+            .map(|i| {
+                let t = i as f32 * 0.37;
+                Vec3::new(
+                    (t.sin() * 50.0).round() * 0.1,
+                    (t * 0.13).cos() * 5.0,
+                    (i % 97) as f32,
+                )
+            })
+            .collect();
+        let tree = KdTree::new(&pts);
+        let mut ids: Vec<u32> = (0..pts.len() as u32).collect();
+        let mut nodes = Vec::new();
+        build(&pts, &mut ids, 0, &mut nodes, &mut Vec::new());
+        assert_eq!(tree.ids, ids);
+        assert_eq!(tree.nodes, nodes);
+        assert!(pts.len() > 4 * PARALLEL_BUILD);
+    }
+
     #[test]
     fn bounded_nearest_matches_brute_force_and_respects_the_bound() {
         let pts: Vec<Vec3> = (0..3000)
@@ -863,8 +944,6 @@ mod tests {
             assert!(tree.nearest_within(q, bd * 0.999).is_none());
         }
     }
-
-    use super::*;
 
     #[test]
     fn knn_matches_brute_force() {
