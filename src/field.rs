@@ -387,6 +387,16 @@ impl GridParams {
             + b[0] as usize
     }
 
+    /// Brick coordinates of a linear brick index (the inverse of [`Self::brick_index`]).
+    #[inline]
+    pub fn brick_coords(&self, brick: u32) -> [u32; 3] {
+        [
+            brick % self.bricks[0],
+            (brick / self.bricks[0]) % self.bricks[1],
+            brick / (self.bricks[0] * self.bricks[1]),
+        ]
+    }
+
     /// Index of a cell within its brick.
     #[inline]
     pub fn local_index(c: [u32; 3]) -> usize {

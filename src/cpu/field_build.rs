@@ -114,11 +114,7 @@ pub fn field_build_brick(
     brick: u32,
     out: &mut [u32],
 ) {
-    let bc = [
-        brick % grid.bricks[0],
-        (brick / grid.bricks[0]) % grid.bricks[1],
-        brick / (grid.bricks[0] * grid.bricks[1]),
-    ];
+    let bc = grid.brick_coords(brick);
     let b = grid.band_cells;
     let lo: [u32; 3] = std::array::from_fn(|a| (bc[a] * BRICK).saturating_sub(b));
     let hi: [u32; 3] =
@@ -350,11 +346,7 @@ fn scatter_brick_lanes(
     brick: u32,
     out: &mut [u32],
 ) {
-    let bc = [
-        brick % grid.bricks[0],
-        (brick / grid.bricks[0]) % grid.bricks[1],
-        brick / (grid.bricks[0] * grid.bricks[1]),
-    ];
+    let bc = grid.brick_coords(brick);
     let band = grid.band();
     let band2 = band * band;
     // The centres of the brick's cells on each axis, as `GridParams::cell_center` computes them.
