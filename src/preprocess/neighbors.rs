@@ -108,58 +108,15 @@ impl KdTree {
             return None;
         }
         // Ties go to the lower original index, as in the brute-force twins.
-        let mut best = (max_dist2, u32::MAX);
-        self.nearest_recurse(0, q, &mut best, 0.0, &mut [0.0; 3]);
+        let mut v = NearestVisit {
+            best: (max_dist2, u32::MAX),
+        };
+        self.visit(0, q, &mut v, 0.0, &mut [0.0; 3]);
+        let best = v.best;
         (best.1 != u32::MAX).then_some(Neighbor {
             index: best.1 as usize,
             dist2: best.0,
         })
-    }
-
-    fn nearest_recurse(
-        &self,
-        node: usize,
-        q: Vec3,
-        best: &mut (f32, u32),
-        rd: f32,
-        off: &mut [f32; 3],
-    ) {
-        match self.nodes[node] {
-            Node::Leaf { start, end } => {
-                let (s, e) = (start as usize, end as usize);
-                let (xs, ys, zs) = (&self.xs[s..e], &self.ys[s..e], &self.zs[s..e]);
-                for j in 0..e - s {
-                    let (dx, dy, dz) = (xs[j] - q.x, ys[j] - q.y, zs[j] - q.z);
-                    let d = dx * dx + dy * dy + dz * dz;
-                    let id = self.ids[s + j];
-                    if d < best.0 || (d == best.0 && id < best.1) {
-                        *best = (d, id);
-                    }
-                }
-            }
-            Node::Split {
-                dim,
-                value,
-                left,
-                right,
-            } => {
-                let dim = dim as usize;
-                let diff = q[dim] - value;
-                let (near, far) = if diff < 0.0 {
-                    (left, right)
-                } else {
-                    (right, left)
-                };
-                self.nearest_recurse(near as usize, q, best, rd, off);
-                let old = off[dim];
-                let far_rd = rd - old * old + diff * diff;
-                if far_rd <= best.0 {
-                    off[dim] = diff;
-                    self.nearest_recurse(far as usize, q, best, far_rd, off);
-                    off[dim] = old;
-                }
-            }
-        }
     }
 
     /// The `k` nearest points, nearest first (fewer if the tree is smaller).
@@ -178,7 +135,7 @@ impl KdTree {
             return;
         }
         let mut best = Best::new(k);
-        self.knn_recurse(0, q, &mut best, 0.0, &mut [0.0; 3]);
+        self.visit(0, q, &mut best, 0.0, &mut [0.0; 3]);
         out.extend(best.keys.iter().map(|&key| {
             let (dist2, t) = unkey(key);
             Neighbor {
@@ -188,80 +145,28 @@ impl KdTree {
         }));
     }
 
-    /// Descends nearer child first. `rd` is the squared distance from `q` to the node's cell
-    /// and `off[d]` the offset along axis d that contributes to it (nanoflann's incremental
-    /// bound): pruning on the whole cell distance, not only the split plane, visits far fewer
-    /// nodes on the uneven density of LiDAR scans.
-    fn knn_recurse(&self, node: usize, q: Vec3, best: &mut Best, rd: f32, off: &mut [f32; 3]) {
-        match self.nodes[node] {
-            Node::Leaf { start, end } => {
-                // Distances first (a loop over the structure-of-arrays copy that the compiler
-                // vectorises), then the few inserts.
-                let (s, e) = (start as usize, end as usize);
-                let mut d = [0.0f32; LEAF];
-                let (xs, ys, zs) = (&self.xs[s..e], &self.ys[s..e], &self.zs[s..e]);
-                for j in 0..e - s {
-                    let (dx, dy, dz) = (xs[j] - q.x, ys[j] - q.y, zs[j] - q.z);
-                    d[j] = dx * dx + dy * dy + dz * dz;
-                }
-                for (j, &dj) in d[..e - s].iter().enumerate() {
-                    let kj = key(dj, start + j as u32);
-                    if kj < best.worst {
-                        best.insert(kj);
-                    }
-                }
-            }
-            Node::Split {
-                dim,
-                value,
-                left,
-                right,
-            } => {
-                let dim = dim as usize;
-                let diff = q[dim] - value;
-                let (near, far) = if diff < 0.0 {
-                    (left, right)
-                } else {
-                    (right, left)
-                };
-                self.knn_recurse(near as usize, q, best, rd, off);
-                let old = off[dim];
-                let far_rd = rd - old * old + diff * diff;
-                // `<=`: a cell at exactly the k-th distance may hold a tie that sorts first.
-                if far_rd <= best.worst_d {
-                    off[dim] = diff;
-                    self.knn_recurse(far as usize, q, best, far_rd, off);
-                    off[dim] = old;
-                }
-            }
+    /// Squared distances from `q` to the points at tree positions `s..e` (one leaf, at most
+    /// [`LEAF`]): one loop over the structure-of-arrays copy, which the compiler vectorises.
+    #[inline(always)]
+    fn leaf_distances(&self, q: Vec3, s: usize, e: usize) -> [f32; LEAF] {
+        let mut d = [0.0f32; LEAF];
+        let (xs, ys, zs) = (&self.xs[s..e], &self.ys[s..e], &self.zs[s..e]);
+        for j in 0..e - s {
+            let (dx, dy, dz) = (xs[j] - q.x, ys[j] - q.y, zs[j] - q.z);
+            d[j] = dx * dx + dy * dy + dz * dz;
         }
+        d
     }
 
-    /// Appends every point within squared distance `r2` of `q` to `sc`'s candidate list
-    /// (cell-distance pruning as in [`Self::knn_recurse`]).
-    fn gather_recurse(
-        &self,
-        node: usize,
-        q: Vec3,
-        r2: f32,
-        rd: f32,
-        off: &mut [f32; 3],
-        sc: &mut GroupScratch,
-    ) {
+    /// Visits the tree for `v`, nearer child first, skipping subtrees beyond `v.bound()`. `rd`
+    /// is the squared distance from `q` to the node's cell and `off[d]` the offset along axis d
+    /// that contributes to it (nanoflann's incremental bound): pruning on the whole cell
+    /// distance, not only the split plane, visits far fewer nodes on the uneven density of
+    /// LiDAR scans. One traversal serves the k-NN, bounded-nearest and radius searches; each
+    /// visitor is monomorphised, so its leaf code is inlined as before.
+    fn visit<V: Visit>(&self, node: usize, q: Vec3, v: &mut V, rd: f32, off: &mut [f32; 3]) {
         match self.nodes[node] {
-            Node::Leaf { start, end } => {
-                let (s, e) = (start as usize, end as usize);
-                let (xs, ys, zs) = (&self.xs[s..e], &self.ys[s..e], &self.zs[s..e]);
-                for j in 0..e - s {
-                    let (dx, dy, dz) = (xs[j] - q.x, ys[j] - q.y, zs[j] - q.z);
-                    if dx * dx + dy * dy + dz * dz <= r2 {
-                        sc.xs.push(xs[j]);
-                        sc.ys.push(ys[j]);
-                        sc.zs.push(zs[j]);
-                        sc.ts.push((s + j) as u32);
-                    }
-                }
-            }
+            Node::Leaf { start, end } => v.leaf(self, q, start as usize, end as usize),
             Node::Split {
                 dim,
                 value,
@@ -275,12 +180,13 @@ impl KdTree {
                 } else {
                     (right, left)
                 };
-                self.gather_recurse(near as usize, q, r2, rd, off, sc);
+                self.visit(near as usize, q, v, rd, off);
                 let old = off[dim];
                 let far_rd = rd - old * old + diff * diff;
-                if far_rd <= r2 {
+                // `<=`: a cell at exactly the bound may hold a tie that sorts first.
+                if far_rd <= v.bound() {
                     off[dim] = diff;
-                    self.gather_recurse(far as usize, q, r2, far_rd, off, sc);
+                    self.visit(far as usize, q, v, far_rd, off);
                     off[dim] = old;
                 }
             }
@@ -417,7 +323,7 @@ impl KdTree {
             Some(r) => r,
             None => {
                 let mut best = Best::new(k);
-                self.knn_recurse(0, members[0], &mut best, 0.0, &mut [0.0; 3]);
+                self.visit(0, members[0], &mut best, 0.0, &mut [0.0; 3]);
                 best.worst_d.sqrt()
             }
         };
@@ -443,7 +349,7 @@ impl KdTree {
                 // Not certified by the group's list: an exact search of its own (same keys,
                 // so the same neighbours a certified list would give).
                 let mut best = Best::new(k);
-                self.knn_recurse(0, q, &mut best, 0.0, &mut [0.0; 3]);
+                self.visit(0, q, &mut best, 0.0, &mut [0.0; 3]);
                 sc.sorted.clear();
                 sc.sorted.extend_from_slice(&best.keys);
             }
@@ -468,42 +374,13 @@ impl KdTree {
         if self.is_empty() || radius.is_nan() || radius < 0.0 {
             return out;
         }
-        self.radius_recurse(0, q, radius * radius, &mut out);
+        let mut v = RadiusVisit {
+            r2: radius * radius,
+            out: &mut out,
+        };
+        self.visit(0, q, &mut v, 0.0, &mut [0.0; 3]);
         out.sort_unstable_by(|a, b| a.dist2.total_cmp(&b.dist2).then(a.index.cmp(&b.index)));
         out
-    }
-
-    fn radius_recurse(&self, node: usize, q: Vec3, r2: f32, out: &mut Vec<Neighbor>) {
-        match self.nodes[node] {
-            Node::Leaf { start, end } => {
-                for t in start..end {
-                    let d = self.pts[t as usize].distance_squared(q);
-                    if d <= r2 {
-                        out.push(Neighbor {
-                            index: self.ids[t as usize] as usize,
-                            dist2: d,
-                        });
-                    }
-                }
-            }
-            Node::Split {
-                dim,
-                value,
-                left,
-                right,
-            } => {
-                let diff = q[dim as usize] - value;
-                let (near, far) = if diff < 0.0 {
-                    (left, right)
-                } else {
-                    (right, left)
-                };
-                self.radius_recurse(near as usize, q, r2, out);
-                if diff * diff <= r2 {
-                    self.radius_recurse(far as usize, q, r2, out);
-                }
-            }
-        }
     }
 }
 
@@ -538,7 +415,16 @@ impl GroupScratch {
         self.ys.clear();
         self.zs.clear();
         self.ts.clear();
-        tree.gather_recurse(0, c, r * r, 0.0, &mut [0.0; 3], self);
+        tree.visit(
+            0,
+            c,
+            &mut GatherVisit {
+                r2: r * r,
+                sc: self,
+            },
+            0.0,
+            &mut [0.0; 3],
+        );
     }
 
     /// Puts the `k` candidates nearest to `q` (by distance, then tree position) in `sorted`,
@@ -607,6 +493,106 @@ impl GroupScratch {
         }
         insertion_sort(&mut self.sorted);
         true
+    }
+}
+
+/// What a traversal ([`KdTree::visit`]) does at the leaves, and how far it still looks.
+trait Visit {
+    /// Squared distance from the query beyond which a subtree is skipped.
+    fn bound(&self) -> f32;
+    /// Takes the points at tree positions `s..e`.
+    fn leaf(&mut self, tree: &KdTree, q: Vec3, s: usize, e: usize);
+}
+
+/// The nearest point within a bound; ties go to the lower original index, as in the
+/// brute-force twins.
+struct NearestVisit {
+    best: (f32, u32),
+}
+
+impl Visit for NearestVisit {
+    #[inline(always)]
+    fn bound(&self) -> f32 {
+        self.best.0
+    }
+    #[inline(always)]
+    fn leaf(&mut self, t: &KdTree, q: Vec3, s: usize, e: usize) {
+        for (j, &d) in t.leaf_distances(q, s, e)[..e - s].iter().enumerate() {
+            let id = t.ids[s + j];
+            if d < self.best.0 || (d == self.best.0 && id < self.best.1) {
+                self.best = (d, id);
+            }
+        }
+    }
+}
+
+/// The k nearest, by (distance, tree position).
+impl Visit for Best {
+    #[inline(always)]
+    fn bound(&self) -> f32 {
+        self.worst_d
+    }
+    #[inline(always)]
+    fn leaf(&mut self, t: &KdTree, q: Vec3, s: usize, e: usize) {
+        // Distances first, then the few inserts.
+        for (j, &dj) in t.leaf_distances(q, s, e)[..e - s].iter().enumerate() {
+            let kj = key(dj, (s + j) as u32);
+            if kj < self.worst {
+                self.insert(kj);
+            }
+        }
+    }
+}
+
+/// Every point within squared distance `r2`, appended to a group's candidate list.
+struct GatherVisit<'a> {
+    r2: f32,
+    sc: &'a mut GroupScratch,
+}
+
+impl Visit for GatherVisit<'_> {
+    #[inline(always)]
+    fn bound(&self) -> f32 {
+        self.r2
+    }
+    #[inline(always)]
+    fn leaf(&mut self, t: &KdTree, q: Vec3, s: usize, e: usize) {
+        // Not through `leaf_distances`: testing each distance as it is formed took 2% fewer
+        // instructions in the normal estimation, whose group gathers this is.
+        let (xs, ys, zs) = (&t.xs[s..e], &t.ys[s..e], &t.zs[s..e]);
+        for j in 0..e - s {
+            let (dx, dy, dz) = (xs[j] - q.x, ys[j] - q.y, zs[j] - q.z);
+            if dx * dx + dy * dy + dz * dz <= self.r2 {
+                self.sc.xs.push(xs[j]);
+                self.sc.ys.push(ys[j]);
+                self.sc.zs.push(zs[j]);
+                self.sc.ts.push((s + j) as u32);
+            }
+        }
+    }
+}
+
+/// Every point within squared distance `r2`, with its original index.
+struct RadiusVisit<'a> {
+    r2: f32,
+    out: &'a mut Vec<Neighbor>,
+}
+
+impl Visit for RadiusVisit<'_> {
+    #[inline(always)]
+    fn bound(&self) -> f32 {
+        self.r2
+    }
+    #[inline(always)]
+    fn leaf(&mut self, t: &KdTree, q: Vec3, s: usize, e: usize) {
+        for (j, &d) in t.leaf_distances(q, s, e)[..e - s].iter().enumerate() {
+            if d <= self.r2 {
+                self.out.push(Neighbor {
+                    index: t.ids[s + j] as usize,
+                    dist2: d,
+                });
+            }
+        }
     }
 }
 
