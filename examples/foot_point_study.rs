@@ -19,16 +19,15 @@ use d2reg::cpu::linearize::{
 };
 use d2reg::cpu::CpuBackend;
 use d2reg::field::{descend, lookup, FieldOptions, Model, ModelPoint};
-use d2reg::preprocess::voxel_downsample;
 use d2reg::registration::prepare_target;
 use d2reg::SquaredDistanceField;
-use d2reg::{io, register_with, se3, Error, Metric, PointCloud, RegistrationOptions};
+use d2reg::{register_with, Error, Metric, RegistrationOptions};
 use glam::Vec3;
 use rayon::prelude::*;
 
 #[path = "common/bunny.rs"]
 mod bunny;
-use bunny::{data, pose, starts};
+use bunny::{load, pose, starts, voxel_arg, Tally};
 
 /// The sample `m` moved to the point of its local quadric surface above (or below) `x`, with
 /// the surface's normal there. Tangential offsets are clamped to the sample's own spacing
@@ -135,29 +134,19 @@ fn main() -> Result<(), Error> {
     let angles = [5.0, 15.0, 30.0, 45.0];
     // Both clouds voxel-downsampled when asked: a sparser model moves the nearest sample
     // farther from the true foot point, where projecting it should matter more.
-    let voxel: Option<f64> = std::env::args()
-        .skip_while(|a| a != "--voxel")
-        .nth(1)
-        .and_then(|v| v.parse().ok());
-    let load = |n: &str| -> Result<PointCloud, Error> {
-        let c = io::read(&data(n))?.cloud;
-        Ok(match voxel {
-            Some(v) => voxel_downsample(&c, v)?,
-            None => c,
-        })
-    };
-    let mut target = load("bun000.ply")?;
+    let voxel = voxel_arg();
+    let mut target = load("bun000.ply", voxel)?;
     prepare_target(&mut target, Metric::Quadric)?;
     println!("| pair | start angle | metric | foot point | success | median iterations (successes) | cap hit |");
     println!("|---|---|---|---|---|---|---|");
     for src_name in ["bun045.ply", "bun315.ply"] {
-        let source = load(src_name)?;
+        let source = load(src_name, voxel)?;
         let truth = pose("bun000.ply").inverse() * pose(src_name);
         for &deg in &angles {
             let starts = starts(&target, &truth, deg, starts_per_angle);
             for metric in [Metric::Plane, Metric::Quadric] {
                 for projected_foot in [false, true] {
-                    let (mut ok, mut cap, mut its) = (0, 0, Vec::new());
+                    let mut t = Tally::default();
                     for init in &starts {
                         let opts = RegistrationOptions {
                             metric,
@@ -174,17 +163,9 @@ fn main() -> Result<(), Error> {
                         } else {
                             register_with(&mut CpuBackend::new(None)?, &source, &target, &opts)?
                         };
-                        let (dr, dt) = se3::distance(&r.transform, &truth);
-                        cap += r.hit_iteration_cap as usize;
-                        if dr.to_degrees() < 1.0 && dt < 2e-3 {
-                            ok += 1;
-                            its.push(r.iterations);
-                        }
+                        t.add(&r, &truth);
                     }
-                    its.sort_unstable();
-                    let med = its
-                        .get(its.len() / 2)
-                        .map_or("–".to_string(), |v| v.to_string());
+                    let (ok, cap, med) = (t.ok, t.cap, t.median());
                     let foot = if projected_foot {
                         "on the local quadric"
                     } else {

@@ -4,39 +4,28 @@
 //!     cargo run --release --example metric_study [-- --voxel 0.001]
 
 use d2reg::cpu::CpuBackend;
-use d2reg::preprocess::voxel_downsample;
 use d2reg::registration::prepare_target;
-use d2reg::{io, register_with, se3, Metric, PointCloud, RegistrationOptions};
+use d2reg::{register_with, Metric, RegistrationOptions};
 
 #[path = "common/bunny.rs"]
 mod bunny;
-use bunny::{data, pose, starts};
+use bunny::{load, pose, starts, voxel_arg, Tally};
 
 fn main() -> Result<(), d2reg::Error> {
-    let voxel: Option<f64> = std::env::args()
-        .skip_while(|a| a != "--voxel")
-        .nth(1)
-        .and_then(|v| v.parse().ok());
+    let voxel = voxel_arg();
     let starts_per_angle = 8;
     let angles = [5.0, 15.0, 30.0, 45.0];
-    let load = |n: &str| -> Result<PointCloud, d2reg::Error> {
-        let c = io::read(&data(n))?.cloud;
-        Ok(match voxel {
-            Some(v) => voxel_downsample(&c, v)?,
-            None => c,
-        })
-    };
-    let mut target = load("bun000.ply")?;
+    let mut target = load("bun000.ply", voxel)?;
     prepare_target(&mut target, Metric::Quadric)?;
     println!("| pair | start angle | metric | success | median iterations (successes) | cap hit |");
     println!("|---|---|---|---|---|---|");
     for src_name in ["bun045.ply", "bun315.ply"] {
-        let source = load(src_name)?;
+        let source = load(src_name, voxel)?;
         let truth = pose("bun000.ply").inverse() * pose(src_name);
         for &deg in &angles {
             let starts = starts(&target, &truth, deg, starts_per_angle);
             for metric in Metric::ALL {
-                let (mut ok, mut cap, mut its) = (0, 0, Vec::new());
+                let mut t = Tally::default();
                 for init in &starts {
                     let mut be = CpuBackend::new(None)?;
                     let opts = RegistrationOptions {
@@ -45,18 +34,9 @@ fn main() -> Result<(), d2reg::Error> {
                         max_iterations: 100,
                         ..Default::default()
                     };
-                    let r = register_with(&mut be, &source, &target, &opts)?;
-                    let (dr, dt) = se3::distance(&r.transform, &truth);
-                    cap += r.hit_iteration_cap as usize;
-                    if dr.to_degrees() < 1.0 && dt < 2e-3 {
-                        ok += 1;
-                        its.push(r.iterations);
-                    }
+                    t.add(&register_with(&mut be, &source, &target, &opts)?, &truth);
                 }
-                its.sort_unstable();
-                let med = its
-                    .get(its.len() / 2)
-                    .map_or("–".to_string(), |v| v.to_string());
+                let (ok, cap, med) = (t.ok, t.cap, t.median());
                 println!("| {src_name} → bun000 | {deg}° | {metric} | {ok}/{starts_per_angle} | {med} | {cap} |");
             }
         }

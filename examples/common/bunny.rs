@@ -57,3 +57,51 @@ pub fn starts(
         })
         .collect()
 }
+
+/// The `--voxel SIZE` argument of the studies, if given: both clouds are downsampled to it.
+pub fn voxel_arg() -> Option<f64> {
+    std::env::args()
+        .skip_while(|a| a != "--voxel")
+        .nth(1)
+        .and_then(|v| v.parse().ok())
+}
+
+/// A bunny scan, downsampled to `voxel` when given.
+pub fn load(name: &str, voxel: Option<f64>) -> Result<PointCloud, d2reg::Error> {
+    let c = d2reg::io::read(&data(name))?.cloud;
+    Ok(match voxel {
+        Some(v) => d2reg::preprocess::voxel_downsample(&c, v)?,
+        None => c,
+    })
+}
+
+/// Success (within 1° and 2 mm of the truth), iterations of the successes and cap hits over a
+/// cell's starts.
+#[derive(Default)]
+pub struct Tally {
+    /// Starts that succeeded.
+    pub ok: usize,
+    /// Starts that hit the iteration cap.
+    pub cap: usize,
+    iterations: Vec<usize>,
+}
+
+impl Tally {
+    /// Counts one registration against the truth.
+    pub fn add(&mut self, r: &d2reg::Registration, truth: &Isometry3<f64>) {
+        let (dr, dt) = se3::distance(&r.transform, truth);
+        self.cap += r.hit_iteration_cap as usize;
+        if dr.to_degrees() < 1.0 && dt < 2e-3 {
+            self.ok += 1;
+            self.iterations.push(r.iterations);
+        }
+    }
+
+    /// The median iterations of the successes, or "–".
+    pub fn median(&mut self) -> String {
+        self.iterations.sort_unstable();
+        self.iterations
+            .get(self.iterations.len() / 2)
+            .map_or("–".to_string(), |v| v.to_string())
+    }
+}
