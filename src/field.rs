@@ -689,7 +689,13 @@ mod tests {
             orientation: crate::preprocess::Orientation::None,
             ..Default::default()
         };
-        crate::preprocess::estimate_normals(&mut cloud, &opts).unwrap();
+        let mut plain = cloud.clone();
+        crate::preprocess::estimate_normals(&mut plain, &opts).unwrap();
+        assert!(
+            plain.neighbors.0.is_none(),
+            "only the registration's preparation keeps it"
+        );
+        crate::preprocess::normals::estimate_normals_keeping(&mut cloud, &opts, true).unwrap();
         assert!(
             cloud.neighbors.0.is_some(),
             "the normal pass keeps its graph"

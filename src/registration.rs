@@ -757,10 +757,7 @@ impl StageRun {
 /// cloud's recorded viewpoint when it has one; the quadric form does not depend on their sign)
 /// and principal curvatures. Returns the milliseconds spent.
 pub fn prepare_target(target: &mut PointCloud, metric: Metric) -> Result<f64, Error> {
-    use crate::preprocess::{
-        estimate_curvatures, estimate_normals_and_curvatures, CurvatureOptions, NormalOptions,
-        Orientation,
-    };
+    use crate::preprocess::{estimate_curvatures, CurvatureOptions, NormalOptions, Orientation};
     let t = Instant::now();
     let normals = NormalOptions {
         orientation: if target.viewpoint().is_some() {
@@ -772,11 +769,17 @@ pub fn prepare_target(target: &mut PointCloud, metric: Metric) -> Result<f64, Er
     };
     match metric {
         Metric::Point => {}
+        // The passes keep their neighbour graph for the model `setup` packs next.
         Metric::Plane if target.normals().is_none() => {
-            crate::preprocess::estimate_normals(target, &normals)?;
+            crate::preprocess::normals::estimate_normals_keeping(target, &normals, true)?;
         }
         Metric::Quadric if target.normals().is_none() => {
-            estimate_normals_and_curvatures(target, &normals, &CurvatureOptions::default())?;
+            crate::preprocess::curvature::estimate_normals_and_curvatures_keeping(
+                target,
+                &normals,
+                &CurvatureOptions::default(),
+                true,
+            )?;
         }
         Metric::Quadric if target.curvatures().is_none() => {
             estimate_curvatures(target, &CurvatureOptions::default())?;

@@ -129,6 +129,17 @@ pub fn estimate_normals_and_curvatures(
     normal_opts: &NormalOptions,
     curvature_opts: &CurvatureOptions,
 ) -> Result<(NormalReport, CurvatureReport), Error> {
+    estimate_normals_and_curvatures_keeping(cloud, normal_opts, curvature_opts, false)
+}
+
+/// [`estimate_normals_and_curvatures`], also keeping the neighbour graph on the cloud when
+/// `graph` (see `normals::estimate_normals_keeping`).
+pub(crate) fn estimate_normals_and_curvatures_keeping(
+    cloud: &mut PointCloud,
+    normal_opts: &NormalOptions,
+    curvature_opts: &CurvatureOptions,
+    graph: bool,
+) -> Result<(NormalReport, CurvatureReport), Error> {
     let orient = resolve_orientation_for(cloud, normal_opts.orientation)?;
     let tree = KdTree::new(cloud.positions());
     let spacing = std::cell::OnceCell::new();
@@ -148,7 +159,7 @@ pub fn estimate_normals_and_curvatures(
         spacing_of,
     )?;
     let spec = PassSpec {
-        graph: true,
+        graph,
         normals: Some((nn, orient)),
         curvatures: Some(nc),
     };

@@ -118,6 +118,17 @@ pub fn estimate_normals(
     cloud: &mut PointCloud,
     opts: &NormalOptions,
 ) -> Result<NormalReport, Error> {
+    estimate_normals_keeping(cloud, opts, false)
+}
+
+/// [`estimate_normals`], also keeping each point's 8 nearest others on the cloud when `graph`
+/// (for a registration model built next; it costs about 9% of the pass, so only the
+/// registration's own preparation asks for it).
+pub(crate) fn estimate_normals_keeping(
+    cloud: &mut PointCloud,
+    opts: &NormalOptions,
+    graph: bool,
+) -> Result<NormalReport, Error> {
     let orient = resolve_orientation_for(cloud, opts.orientation)?;
     let tree = KdTree::new(cloud.positions());
     let nb = resolve(opts.neighborhood, AUTO_NORMAL_K, 3, "normal", || {
@@ -126,7 +137,7 @@ pub fn estimate_normals(
     let spec = PassSpec {
         normals: Some((nb, orient)),
         curvatures: None,
-        graph: true,
+        graph,
     };
     let out = surface_pass(cloud.positions(), &tree, &spec, None);
     let report = out.normal_report(nb);
