@@ -622,5 +622,23 @@ mod tests {
         )
         .unwrap_err();
         assert!(e.to_string().contains("-1"), "{e}");
+        // A top grid within the limit whose band bricks are not: refused after the band is
+        // known, with the bytes the bricks would need.
+        let e = SquaredDistanceField::build(
+            sphere_model(3000, 1.0),
+            &FieldOptions {
+                cell: 0.02,
+                band: 0.06,
+                max_bytes: 100_000,
+            },
+        )
+        .unwrap_err();
+        match e {
+            Error::GridTooLarge { bytes, limit, .. } => {
+                assert_eq!(limit, 100_000);
+                assert!(bytes > 200_000, "{bytes}");
+            }
+            other => panic!("{other}"),
+        }
     }
 }
