@@ -72,7 +72,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "model: {} points, {model_bytes} bytes of model points, {} bytes of neighbour graph \
          ({:.1} s)",
         model.points.len(),
-        model.neighbors.len() * 4,
+        model.rows.len() * d2reg::field::MODEL_NEIGHBORS * 4,
         t.elapsed().as_secs_f64()
     );
 

@@ -72,13 +72,11 @@ pub const MAX_DESCENT: u32 = 8;
 pub struct Model {
     /// Points in the field frame.
     pub points: Vec<ModelPoint>,
-    /// For point `i`, its [`MODEL_NEIGHBORS`] nearest other points at
-    /// `neighbors[i * MODEL_NEIGHBORS..]` (padded with `i` itself). A cell stores the point
-    /// nearest to its centre; a lookup then descends this graph to the sample nearest to the
-    /// query itself, so that the foot point does not depend on where `x` lies in its cell.
-    pub neighbors: Vec<u32>,
-    /// The same graph for the CPU descent, with the neighbours' positions inline
-    /// ([`NeighborRow`]; `neighbors` stays the layout the GPU reads).
+    /// For point `i`, its [`MODEL_NEIGHBORS`] nearest other points (padded with `i` itself),
+    /// with their positions inline for the CPU descent ([`NeighborRow`]). A cell stores the
+    /// point nearest to its centre; a lookup then descends this graph to the sample nearest to
+    /// the query itself, so that the foot point does not depend on where `x` lies in its cell.
+    /// The GPU reads the indices alone, flattened by [`Model::neighbor_indices`].
     pub rows: Vec<NeighborRow>,
     /// Field frame origin in the target cloud's working coordinates.
     pub center: Vec3,
@@ -160,7 +158,6 @@ impl Model {
             .collect();
         Ok(Self {
             points,
-            neighbors,
             rows,
             center,
             origin: cloud.origin(),
@@ -182,11 +179,16 @@ impl Model {
         Some(*d.select_nth_unstable_by(mid, f32::total_cmp).1)
     }
 
-    /// Memory held by the points and both copies of the neighbour graph, in bytes.
+    /// Memory held by the points and the neighbour graph, in bytes.
     pub fn memory_bytes(&self) -> usize {
         self.points.len() * std::mem::size_of::<ModelPoint>()
-            + self.neighbors.len() * 4
             + self.rows.len() * std::mem::size_of::<NeighborRow>()
+    }
+
+    /// The neighbour graph's indices, row by row ([`MODEL_NEIGHBORS`] per point): the layout the
+    /// GPU reads, built when a field is uploaded.
+    pub fn neighbor_indices(&self) -> Vec<u32> {
+        self.rows.iter().flat_map(|r| r.idx).collect()
     }
 
     /// Bounds of the model points in the field frame.
@@ -223,7 +225,7 @@ fn neighbor_graph(points: &[Vec3]) -> Vec<u32> {
 /// One row of the neighbour graph for the CPU descent: point i's [`MODEL_NEIGHBORS`] nearest
 /// others with their positions inline, coordinate by coordinate (128 bytes, two cache lines).
 ///
-/// The GPU reads `Model::neighbors` and the points' positions; on the CPU one descent step then
+/// The GPU reads the indices and the points' positions; on the CPU one descent step then
 /// costs eight dependent scattered loads, so the rows carry the positions and a step is three
 /// contiguous eight-lane loads and one vector distance evaluation.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -235,7 +237,7 @@ pub struct NeighborRow {
     pub y: [f32; MODEL_NEIGHBORS],
     /// z of each neighbour.
     pub z: [f32; MODEL_NEIGHBORS],
-    /// Index of each neighbour (as in `Model::neighbors`).
+    /// Index of each neighbour.
     pub idx: [u32; MODEL_NEIGHBORS],
 }
 
@@ -560,8 +562,7 @@ mod tests {
                 break;
             }
             let mut next = best;
-            let base = best as usize * MODEL_NEIGHBORS;
-            for &j in &model.neighbors[base..base + MODEL_NEIGHBORS] {
+            for &j in &model.rows[best as usize].idx {
                 let d = Vec3::from(points[j as usize].p).distance_squared(x);
                 if d < bd || (d == bd && j < next) {
                     bd = d;
@@ -711,7 +712,8 @@ mod tests {
         assert_eq!(handed.points, fresh.points);
         let dists = |m: &Model, i: usize| {
             let p = Vec3::from(m.points[i].p);
-            let mut d: Vec<f32> = m.neighbors[i * MODEL_NEIGHBORS..(i + 1) * MODEL_NEIGHBORS]
+            let mut d: Vec<f32> = m.rows[i]
+                .idx
                 .iter()
                 .map(|&j| Vec3::from(m.points[j as usize].p).distance_squared(p))
                 .collect();

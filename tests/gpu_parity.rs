@@ -775,7 +775,7 @@ fn field_arrays(field: &SquaredDistanceField) -> [(usize, usize); 4] {
         (field.top.len(), 4),
         (field.cells.len(), 4),
         (field.model.points.len(), 48),
-        (field.model.neighbors.len(), 4),
+        (field.model.rows.len() * d2reg::field::MODEL_NEIGHBORS, 4),
     ]
 }
 

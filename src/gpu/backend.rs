@@ -51,7 +51,9 @@ use crate::backend::{Backend, BackendReport};
 use crate::cpu::field_build::plan_and_bin;
 use crate::cpu::linearize::{LinearSystem, LinearizeParams, PARTIAL_LEN};
 use crate::error::Error;
-use crate::field::{next_field_id, FieldOptions, Model, SquaredDistanceField, BRICK_CELLS};
+use crate::field::{
+    next_field_id, FieldOptions, Model, SquaredDistanceField, BRICK_CELLS, MODEL_NEIGHBORS,
+};
 
 /// Invocations per workgroup of every d2reg shader.
 const WG: u32 = 256;
@@ -224,7 +226,11 @@ impl DeviceField {
                 model.points.len(),
                 std::mem::size_of::<crate::field::ModelPoint>(),
             ),
-            ("model neighbour graph", model.neighbors.len(), 4),
+            (
+                "model neighbour graph",
+                model.rows.len() * MODEL_NEIGHBORS,
+                4,
+            ),
         ]
         .map(|(what, len, elem)| plan_parts(ctx, what, len, elem).map(|p| (what, len * elem, p)));
         let mut split = FieldSplit::default();
@@ -260,7 +266,12 @@ impl DeviceField {
             top: upload_parts(ctx, "field top grid", &field.top, plan[0])?,
             cells: upload_parts(ctx, "field cells", &field.cells, plan[1])?,
             model: upload_parts(ctx, "model points", &model.points, plan[2])?,
-            neighbors: upload_parts(ctx, "model neighbour graph", &model.neighbors, plan[3])?,
+            neighbors: upload_parts(
+                ctx,
+                "model neighbour graph",
+                &model.neighbor_indices(),
+                plan[3],
+            )?,
         })
     }
 
@@ -651,7 +662,10 @@ impl GpuBackend {
             ("binning order", bins.sorted.len() * 4),
             ("band bricks", bins.band_bricks.len() * 4),
             ("field cells", n_cells * 4),
-            ("model neighbour graph", model.neighbors.len() * 4),
+            (
+                "model neighbour graph",
+                model.rows.len() * MODEL_NEIGHBORS * 4,
+            ),
         ];
         if let Some((what, bytes)) = arrays.iter().find(|(_, b)| *b as u64 > binding) {
             log::info!(
@@ -729,7 +743,12 @@ impl GpuBackend {
             super::buffers::read_back::<u32>(ctx, &cells_buf, 0, n_cells)?
         };
         let top_buf = upload_storage(ctx, "field top grid", &top, none)?;
-        let neighbors = upload_storage(ctx, "model neighbour graph", &model.neighbors, none)?;
+        let neighbors = upload_storage(
+            ctx,
+            "model neighbour graph",
+            &model.neighbor_indices(),
+            none,
+        )?;
         let id = next_field_id();
         self.push_field(DeviceField {
             id,
