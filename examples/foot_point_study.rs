@@ -80,17 +80,17 @@ impl Backend for ProjectedFoot {
     ) -> Result<SquaredDistanceField, Error> {
         self.cpu.build_field(model, opts)
     }
-    fn set_data(&mut self, points: &[Vec3]) -> Result<(), Error> {
+    fn set_data_with_subset(&mut self, points: &[Vec3], subset: usize) -> Result<(), Error> {
         self.data = points.to_vec();
-        self.cpu.set_data(points)
+        self.cpu.set_data_with_subset(points, subset)
     }
     fn linearize(
         &mut self,
         field: &SquaredDistanceField,
         p: &LinearizeParams,
     ) -> Result<LinearSystem, Error> {
-        let partials: Vec<[f64; PARTIAL_LEN]> = self
-            .data
+        // The coarse stages ask for the leading subset of the data.
+        let partials: Vec<[f64; PARTIAL_LEN]> = self.data[..p.n_points as usize]
             .par_chunks(4096)
             .map(|chunk| {
                 let mut acc = [0.0f64; PARTIAL_LEN];
@@ -109,8 +109,7 @@ impl Backend for ProjectedFoot {
         field: &SquaredDistanceField,
         p: &LinearizeParams,
     ) -> Result<Vec<f32>, Error> {
-        Ok(self
-            .data
+        Ok(self.data[..p.n_points as usize]
             .par_iter()
             .map(|&q| match Self::foot(field, p, q) {
                 None => -1.0,

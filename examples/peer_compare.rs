@@ -3,12 +3,14 @@
 //!
 //!     ~/peers/bin/python -c "import sys, json; sys.path.insert(0, '../shared/bench'); import peers; \
 //!         print(json.dumps([[l, None if d is None else d.tolist()] for l, d in peers.make_perturbations(False)]))" > /tmp/inits_lidar.json
-//!     cargo run --release --example peer_compare -- /tmp/inits_lidar.json [threads] [reps]
+//!     cargo run --release --example peer_compare -- /tmp/inits_lidar.json [threads] [reps] [stride]
 //!
 //! Pair: fast_gicp 251371071 → 251370668 at a 0.10 m voxel (points with |p|² < 1e-3 dropped,
 //! as peers.py does), reference `fast_gicp/relative.txt`, start = T_ref · ΔT. Timed: everything
 //! but loading (voxel downsampling of both clouds, target normals and curvatures, fields,
 //! iterations), median of `reps` runs; success as in peers.py: within 2.5° and 0.2 m.
+//! `stride` sets `RegistrationOptions::coarse_stride` (default: automatic; 1 = every point in
+//! every stage, as before the coarse subset).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -38,6 +40,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         )?)?;
     let threads: usize = args.get(2).and_then(|v| v.parse().ok()).unwrap_or(1);
     let reps: usize = args.get(3).and_then(|v| v.parse().ok()).unwrap_or(5);
+    let coarse_stride: Option<usize> = args.get(4).and_then(|v| v.parse().ok());
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()?;
@@ -87,6 +90,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                     let opts = RegistrationOptions {
                         metric,
                         initial: init,
+                        coarse_stride,
                         ..Default::default()
                     };
                     register_with(&mut be, &src, &tgt, &opts)

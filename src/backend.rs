@@ -59,8 +59,16 @@ pub trait Backend {
         opts: &FieldOptions,
     ) -> Result<SquaredDistanceField, Error>;
     /// Sets the data points (data frame) for the following calls; called once per registration.
-    fn set_data(&mut self, points: &[Vec3]) -> Result<(), Error>;
-    /// Linearizes every data point at the pose in `params` and reduces to normal equations.
+    /// Every point is used: calls must pass `n_points = points.len()`.
+    fn set_data(&mut self, points: &[Vec3]) -> Result<(), Error> {
+        self.set_data_with_subset(points, points.len())
+    }
+    /// [`set_data`](Self::set_data) where the first `subset` points also serve on their own
+    /// (the coarse stages' sample): a call then passes `n_points` = `subset` for them, or
+    /// `points.len()` for all. Any other `n_points` is an [`Error::InvalidInput`].
+    fn set_data_with_subset(&mut self, points: &[Vec3], subset: usize) -> Result<(), Error>;
+    /// Linearizes the first `params.n_points` data points (all, or the subset) at the pose in
+    /// `params` and reduces them to normal equations.
     fn linearize(
         &mut self,
         field: &SquaredDistanceField,

@@ -154,8 +154,7 @@ impl Prepared {
         let t = Instant::now();
         let su = &self.setup;
         let opts = &self.opts;
-        let n = su.data.len() as u64;
-        backend.set_data(&su.data)?;
+        backend.set_data_with_subset(&su.data, su.coarse)?;
         let k = initials.len();
         let mut poses: Vec<Isometry3<f64>> = initials
             .iter()
@@ -163,11 +162,12 @@ impl Prepared {
             .collect();
         let mut history: Vec<Vec<IterationRecord>> = vec![Vec::new(); k];
         let mut reports: Vec<Vec<StageReport>> = vec![Vec::new(); k];
-        let mut last: Vec<Option<(LinearSystem, StopReason)>> = vec![None; k];
+        let mut last: Vec<Option<(LinearSystem, StopReason, usize)>> = vec![None; k];
         let mut active: Vec<bool> = vec![true; k];
         for (si, &dmax) in su.stages.iter().enumerate() {
             let field = &self.fields[self.stage_field[si]];
             let is_last = si + 1 == su.stages.len();
+            let n = su.stage_points(si) as u64;
             let ids: Vec<usize> = (0..k).filter(|&i| active[i]).collect();
             if ids.is_empty() {
                 break;
@@ -254,7 +254,7 @@ impl Prepared {
                     iterations: run.iters,
                     reason,
                 });
-                last[i] = Some((run.sys, reason));
+                last[i] = Some((run.sys, reason, n as usize));
                 if reason == StopReason::NoCorrespondences {
                     active[i] = false;
                 }
@@ -263,7 +263,7 @@ impl Prepared {
         let ms = t.elapsed().as_secs_f64() * 1e3;
         let mut out = Vec::with_capacity(k);
         for i in 0..k {
-            let (sys, reason) =
+            let (sys, reason, points) =
                 last[i].ok_or_else(|| Error::InvalidInput("empty schedule".into()))?;
             let o = Outcome {
                 pose: poses[i],
@@ -280,6 +280,7 @@ impl Prepared {
                     total: ms / k as f64,
                     ..Default::default()
                 },
+                points,
             };
             out.push(su.finish(o, opts, backend.report()));
         }
@@ -307,10 +308,14 @@ impl StageSource for SharedFields<'_> {
         Ok(self.field().memory_bytes())
     }
     fn linearize(&mut self, p: &LinearizeParams) -> Result<LinearSystem, Error> {
-        Ok(linearize_serial(self.field(), &self.prepared.setup.data, p))
+        let all = &self.prepared.setup.data;
+        let data = &all[..(p.n_points as usize).min(all.len())];
+        Ok(linearize_serial(self.field(), data, p))
     }
     fn residual_norms(&mut self, p: &LinearizeParams) -> Result<Vec<f32>, Error> {
-        Ok(residual_norms(self.field(), &self.prepared.setup.data, p))
+        let all = &self.prepared.setup.data;
+        let data = &all[..(p.n_points as usize).min(all.len())];
+        Ok(residual_norms(self.field(), data, p))
     }
 }
 

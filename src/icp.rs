@@ -39,8 +39,8 @@ impl StageSource for TreeSource<'_> {
     }
 
     fn linearize(&mut self, p: &LinearizeParams) -> Result<LinearSystem, Error> {
-        let partials: Vec<[f64; PARTIAL_LEN]> = self
-            .data
+        let partials: Vec<[f64; PARTIAL_LEN]> = self.data
+            [..(p.n_points as usize).min(self.data.len())]
             .par_chunks(CHUNK)
             .map(|chunk| {
                 let mut acc = [0.0f64; PARTIAL_LEN];
@@ -57,8 +57,7 @@ impl StageSource for TreeSource<'_> {
     }
 
     fn residual_norms(&mut self, p: &LinearizeParams) -> Result<Vec<f32>, Error> {
-        Ok(self
-            .data
+        Ok(self.data[..(p.n_points as usize).min(self.data.len())]
             .par_iter()
             .map(|&q| {
                 let x = transform(p, q);

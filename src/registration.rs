@@ -68,6 +68,26 @@ pub struct RegistrationOptions {
     pub backend: BackendChoice,
     /// CPU threads for the CPU backend (`None`: all cores).
     pub threads: Option<usize>,
+    /// The coarse stages linearize every `coarse_stride`-th source point in Z-order, the last
+    /// stage all of them. `None`: [`auto_coarse_stride`] (1 to 4 by the source's size);
+    /// `Some(1)`: every point in every stage.
+    pub coarse_stride: Option<usize>,
+}
+
+/// Fewest source points [`auto_coarse_stride`] leaves to a coarse stage.
+pub const COARSE_MIN_POINTS: usize = 4096;
+
+/// The default coarse stride for `n` source points: `n / 4096`, between 1 and 4.
+///
+/// Why: a coarse stage only has to bring the pose into the next stage's basin, and its field's
+/// cells (a third of its distance, 0.75 m on the LiDAR pair) are several source spacings
+/// wide: neighbouring points in Z-order land in the same cell and descend to nearly the same
+/// foot points, so they add little to H but their full cost. Every 4th point of a 16k-point
+/// scan cut the LiDAR pair's end-to-end time by about a sixth; a few thousand points still
+/// determine the six degrees of freedom many times over, and the last stage, which fixes the
+/// result's accuracy, always sees every point.
+pub fn auto_coarse_stride(n: usize) -> usize {
+    (n / COARSE_MIN_POINTS).clamp(1, 4)
 }
 
 impl Default for RegistrationOptions {
@@ -89,6 +109,7 @@ impl Default for RegistrationOptions {
             max_field_bytes: 2 << 30,
             backend: BackendChoice::Auto,
             threads: None,
+            coarse_stride: None,
         }
     }
 }
@@ -266,8 +287,11 @@ pub(crate) struct Setup {
     pub fine_cell: f64,
     /// Maximum correspondence distance per stage, coarse to fine.
     pub stages: Vec<f64>,
-    /// Source points in the data frame.
+    /// Source points in the data frame, in two runs each in Z-order: first the coarse stages'
+    /// subset (every `stride`-th point of the Z-order), then the others.
     pub data: Vec<Vec3>,
+    /// How many leading points of `data` the coarse stages linearize.
+    pub coarse: usize,
     world_of_field: Isometry3<f64>,
     world_of_data: Isometry3<f64>,
     /// Initial pose, field frame ← data frame.
@@ -307,6 +331,11 @@ pub(crate) fn setup(
             }
         }
     }
+    if opts.coarse_stride == Some(0) {
+        return Err(Error::InvalidInput(
+            "coarse stride must be at least 1, got 0".into(),
+        ));
+    }
     if !(opts.stage_ratio > 1.0) {
         return Err(Error::InvalidInput(format!(
             "stage ratio must exceed 1, got {}",
@@ -333,7 +362,10 @@ pub(crate) fn setup(
     // Data frame: source working coordinates minus the source centroid, in Z-order so that
     // consecutive points look up neighbouring cells (the sums do not depend on the order).
     let cs = source.centroid().unwrap_or(Vec3::ZERO);
-    let data: Vec<Vec3> = sorted.positions().iter().map(|p| *p - cs).collect();
+    let stride = opts
+        .coarse_stride
+        .unwrap_or_else(|| auto_coarse_stride(sorted.len()));
+    let (data, coarse) = coarse_first(sorted.positions(), cs, stride);
     let world_of_field = translation(target.origin() + model.center.as_dvec3());
     let world_of_data = translation(source.origin() + cs.as_dvec3());
     let pose = world_of_field.inverse() * opts.initial * world_of_data;
@@ -347,10 +379,25 @@ pub(crate) fn setup(
         fine_cell: opts.cell.unwrap_or((2.0 * spacing).max(extent / 1000.0)),
         stages: schedule(first, last, opts.stage_ratio),
         data,
+        coarse,
         world_of_field,
         world_of_data,
         pose,
     })
+}
+
+/// `pts − c` reordered as every `stride`-th point (the coarse subset, a strided sample of the
+/// Z-order, so it spreads over the whole cloud), then the others, each run in its original
+/// order; and the subset's size.
+fn coarse_first(pts: &[Vec3], c: Vec3, stride: usize) -> (Vec<Vec3>, usize) {
+    let stride = stride.max(1);
+    let mut out: Vec<Vec3> = pts.iter().step_by(stride).map(|p| *p - c).collect();
+    let coarse = out.len();
+    out.reserve(pts.len() - coarse);
+    for chunk in pts.chunks(stride) {
+        out.extend(chunk[1..].iter().map(|p| *p - c));
+    }
+    (out, coarse)
 }
 
 /// What the stages produced, turned into a [`Registration`].
@@ -362,9 +409,20 @@ pub(crate) struct Outcome {
     pub history: Vec<IterationRecord>,
     pub stages: Vec<StageReport>,
     pub timings: Timings,
+    /// Data points behind `sys` (the last stage run's).
+    pub points: usize,
 }
 
 impl Setup {
+    /// How many leading data points stage `si` linearizes: the coarse subset, all in the last.
+    pub(crate) fn stage_points(&self, si: usize) -> usize {
+        if si + 1 == self.stages.len() {
+            self.data.len()
+        } else {
+            self.coarse
+        }
+    }
+
     /// Cell size of stage `si`'s field. All coarse stages share one field: cells of a third of
     /// the first stage's distance (a band of 3 cells), reused with a shorter maximum distance by
     /// the later coarse stages (the descent from a cell's sample to the nearest one does the
@@ -385,7 +443,7 @@ impl Setup {
         opts: &RegistrationOptions,
         backend: BackendReport,
     ) -> Registration {
-        let n = self.data.len() as f64;
+        let n = o.points.max(1) as f64;
         let sys = o.sys;
         Registration {
             transform: self.world_of_field * o.pose * self.world_of_data.inverse(),
@@ -420,7 +478,8 @@ pub(crate) trait StageSource {
         cell: f64,
         timings: &mut Timings,
     ) -> Result<usize, Error>;
-    /// Normal equations at the pose in `p`.
+    /// Normal equations at the pose in `p`, over the first `p.n_points` data points (all, or
+    /// the coarse subset [`Setup::coarse`]).
     fn linearize(&mut self, p: &LinearizeParams) -> Result<LinearSystem, Error>;
     /// Residual norms at the pose in `p` (negative: no correspondence).
     fn residual_norms(&mut self, p: &LinearizeParams) -> Result<Vec<f32>, Error>;
@@ -433,15 +492,16 @@ pub(crate) fn run_schedule(
     mut timings: Timings,
     src: &mut dyn StageSource,
 ) -> Result<Outcome, Error> {
-    let n = su.data.len() as u64;
     let mut pose = su.pose;
     let mut history = Vec::new();
     let mut reports = Vec::new();
     let mut last: Option<LinearSystem> = None;
     let mut hit_cap = false;
     let mut reason = StopReason::NoCorrespondences;
+    let mut points = su.data.len();
     for (si, &dmax) in su.stages.iter().enumerate() {
         let is_last = si + 1 == su.stages.len();
+        let n = su.stage_points(si) as u64;
         let cell = su.stage_cell(si);
         let bytes = src.begin_stage(dmax, cell, &mut timings)?;
         let t_reg = Instant::now();
@@ -488,6 +548,7 @@ pub(crate) fn run_schedule(
             reason,
         });
         last = Some(sys);
+        points = n as usize;
         if reason == StopReason::NoCorrespondences {
             break;
         }
@@ -501,6 +562,7 @@ pub(crate) fn run_schedule(
         history,
         stages: reports,
         timings,
+        points,
     })
 }
 
@@ -563,7 +625,7 @@ pub fn register_with(
 ) -> Result<Registration, Error> {
     let t_start = Instant::now();
     let su = setup(source, target, opts)?;
-    backend.set_data(&su.data)?;
+    backend.set_data_with_subset(&su.data, su.coarse)?;
     let report = backend.report();
     let mut src = FieldSource {
         backend,
@@ -948,5 +1010,68 @@ mod tests {
             stage_on(2.5, |t| if t == 1.0 { 1.0 } else { 5.0 }, (1e-9, 1.0));
         assert_eq!(reason, StopReason::NoDecrease);
         assert_eq!(iters, 1);
+    }
+
+    #[test]
+    fn the_coarse_subset_leads_the_data_and_the_rest_follows_in_order() {
+        let pts: Vec<Vec3> = (0..11).map(|i| Vec3::new(i as f32, 0.0, 0.0)).collect();
+        let (d, n) = coarse_first(&pts, Vec3::new(1.0, 0.0, 0.0), 4);
+        let x: Vec<f32> = d.iter().map(|p| p.x + 1.0).collect();
+        assert_eq!(n, 3);
+        assert_eq!(x, [0., 4., 8., 1., 2., 3., 5., 6., 7., 9., 10.]);
+        let (d1, n1) = coarse_first(&pts, Vec3::ZERO, 1);
+        assert_eq!((d1, n1), (pts.clone(), 11));
+        assert_eq!(auto_coarse_stride(4095), 1);
+        assert_eq!(auto_coarse_stride(3 * COARSE_MIN_POINTS), 3);
+        assert_eq!(auto_coarse_stride(100 * COARSE_MIN_POINTS), 4);
+    }
+
+    #[test]
+    fn coarse_stages_linearize_the_subset_and_the_last_stage_every_point() {
+        use crate::cpu::CpuBackend;
+        let target = crate::synthetic::model(120);
+        let motion = se3::exp(&nalgebra::Vector6::new(
+            0.05, -0.03, 0.02, 0.03, 0.01, -0.02,
+        ));
+        let source = crate::synthetic::scan(20_000, -0.6, 0.0, &motion, 3);
+        let run = |stride: Option<usize>| {
+            let opts = RegistrationOptions {
+                metric: Metric::Plane,
+                coarse_stride: stride,
+                ..Default::default()
+            };
+            register_with(&mut CpuBackend::new(None).unwrap(), &source, &target, &opts).unwrap()
+        };
+        let auto = run(None);
+        let every = run(Some(1));
+        let last = auto.stages.len() - 1;
+        assert!(last > 0, "the schedule has coarse stages");
+        for h in &auto.history {
+            if h.stage < last {
+                assert!(
+                    h.inliers <= 5_000,
+                    "coarse stage matched {} points",
+                    h.inliers
+                );
+            } else {
+                assert!(
+                    h.inliers > 15_000,
+                    "last stage matched {} points",
+                    h.inliers
+                );
+            }
+        }
+        assert!(every.history[0].inliers > 15_000);
+        for r in [&auto, &every] {
+            let (rot, tr) = se3::distance(&r.transform, &motion.inverse());
+            assert!(r.converged && rot < 1e-4 && tr < 1e-4, "{rot} {tr}");
+            assert!(r.fitness > 0.9, "fitness {}", r.fitness);
+        }
+        let bad = RegistrationOptions {
+            coarse_stride: Some(0),
+            ..Default::default()
+        };
+        let e = register_with(&mut CpuBackend::new(None).unwrap(), &source, &target, &bad);
+        assert!(matches!(e, Err(Error::InvalidInput(m)) if m.contains("coarse stride")));
     }
 }

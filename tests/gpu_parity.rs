@@ -244,6 +244,44 @@ fn chunked_data_matches_unchunked() {
 }
 
 #[test]
+fn a_data_subset_matches_cpu_on_the_same_prefix() {
+    // The coarse stages linearize the leading subset of the data: the GPU sorts and chunks the
+    // subset and the rest separately, so both point counts must match the CPU twin on the same
+    // points, in several chunks each, and any other count is refused.
+    let Some(ctx) = gpu_common::gpu("subset") else {
+        return;
+    };
+    let model = wavy_model(21);
+    let field = wavy_field(model.clone());
+    let data = data_near(&model, 10_001, 0.02, 22);
+    let subset = 3_337;
+    let mut gpu = GpuBackend::new(ctx);
+    gpu.set_max_chunk_points(Some(1500));
+    gpu.set_data_with_subset(&data, subset).unwrap();
+    let pose = Isometry3::from_parts(
+        nalgebra::Translation3::new(0.01, -0.005, 0.002),
+        nalgebra::UnitQuaternion::from_euler_angles(0.01, 0.0, -0.01),
+    );
+    for n in [subset, data.len()] {
+        let p = LinearizeParams::new(&pose, 0.08, Metric::Plane.code(), 0, 1.0, n as u32);
+        let cpu = linearize::linearize(&field, &data[..n], &p);
+        assert!(
+            cpu.inliers as usize > n / 2,
+            "{} of {n} matched",
+            cpu.inliers
+        );
+        assert_systems_close(&gpu.linearize(&field, &p).unwrap(), &cpu, "subset");
+        let norms = gpu.residual_norms(&field, &p).unwrap();
+        assert_norms_close(&norms, &linearize::residual_norms(&field, &data[..n], &p));
+        let batch = gpu.linearize_batch(&field, &[p, p]).unwrap();
+        assert_systems_close(&batch[1], &cpu, "subset, batched");
+    }
+    let p = LinearizeParams::new(&pose, 0.08, Metric::Plane.code(), 0, 1.0, 5_000);
+    assert!(gpu.linearize(&field, &p).is_err());
+    assert!(gpu.set_data_with_subset(&data, data.len() + 1).is_err());
+}
+
+#[test]
 fn second_level_gpu_reduction_matches_cpu() {
     // Many workgroups per pose: the partial rows are summed by reduce.wgsl before read-back.
     let Some(ctx) = gpu_common::gpu("gpu_reduce") else {

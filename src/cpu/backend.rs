@@ -26,9 +26,29 @@ pub fn thread_pool(threads: Option<usize>) -> Result<Option<rayon::ThreadPool>, 
     }
 }
 
+/// `subset` if it is at most `n` (the backends' shared check of
+/// [`Backend::set_data_with_subset`]).
+pub(crate) fn check_subset(n: usize, subset: usize) -> Result<usize, Error> {
+    if subset > n {
+        return Err(Error::InvalidInput(format!(
+            "data subset of {subset} points exceeds the {n} data points"
+        )));
+    }
+    Ok(subset)
+}
+
+/// The error for an `n_points` that is neither all the data points nor the subset.
+pub(crate) fn bad_count(n_points: usize, all: usize, subset: usize) -> Error {
+    Error::InvalidInput(format!(
+        "linearize asked for {n_points} data points; the data has {all} (subset {subset})"
+    ))
+}
+
 /// Runs every stage on the CPU. Needs no GPU device at all.
 pub struct CpuBackend {
     points: Vec<Vec3>,
+    /// The prefix of `points` that may also be linearized on its own.
+    subset: usize,
     pool: Option<Arc<rayon::ThreadPool>>,
     fallback: Option<String>,
 }
@@ -38,6 +58,7 @@ impl CpuBackend {
     pub fn new(threads: Option<usize>) -> Result<Self, Error> {
         Ok(Self {
             points: Vec::new(),
+            subset: 0,
             pool: thread_pool(threads)?.map(Arc::new),
             fallback: None,
         })
@@ -53,6 +74,16 @@ impl CpuBackend {
         match &self.pool {
             Some(p) => p.install(f),
             None => f(),
+        }
+    }
+
+    /// The points a call with `p.n_points` covers: all of them or the subset.
+    fn points_for(&self, p: &LinearizeParams) -> Result<&[Vec3], Error> {
+        let n = p.n_points as usize;
+        if n == self.points.len() || n == self.subset {
+            Ok(&self.points[..n])
+        } else {
+            Err(bad_count(n, self.points.len(), self.subset))
         }
     }
 
@@ -82,7 +113,8 @@ impl Backend for CpuBackend {
         self.run(|| SquaredDistanceField::build(model, opts))
     }
 
-    fn set_data(&mut self, points: &[Vec3]) -> Result<(), Error> {
+    fn set_data_with_subset(&mut self, points: &[Vec3], subset: usize) -> Result<(), Error> {
+        self.subset = check_subset(points.len(), subset)?;
         self.points = points.to_vec();
         Ok(())
     }
@@ -92,7 +124,8 @@ impl Backend for CpuBackend {
         field: &SquaredDistanceField,
         params: &LinearizeParams,
     ) -> Result<LinearSystem, Error> {
-        Ok(self.run(|| linearize::linearize(field, &self.points, params)))
+        let pts = self.points_for(params)?;
+        Ok(self.run(|| linearize::linearize(field, pts, params)))
     }
 
     fn residual_norms(
@@ -100,7 +133,8 @@ impl Backend for CpuBackend {
         field: &SquaredDistanceField,
         params: &LinearizeParams,
     ) -> Result<Vec<f32>, Error> {
-        Ok(self.run(|| linearize::residual_norms(field, &self.points, params)))
+        let pts = self.points_for(params)?;
+        Ok(self.run(|| linearize::residual_norms(field, pts, params)))
     }
 
     fn linearize_batch(
@@ -109,12 +143,55 @@ impl Backend for CpuBackend {
         params: &[LinearizeParams],
     ) -> Result<Vec<LinearSystem>, Error> {
         // Parallel over hypotheses, each one sequential over its points: no nested splitting.
-        let pts = &self.points;
+        let pts: Vec<&[Vec3]> = params
+            .iter()
+            .map(|p| self.points_for(p))
+            .collect::<Result<_, _>>()?;
         Ok(self.run(|| {
             params
                 .par_iter()
-                .map(|p| linearize::linearize_serial(field, pts, p))
+                .zip(pts)
+                .map(|(p, pts)| linearize::linearize_serial(field, pts, p))
                 .collect()
         }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::field::FieldOptions;
+    use nalgebra::Isometry3;
+
+    #[test]
+    fn a_subset_call_linearizes_exactly_the_leading_points() {
+        let model = crate::cpu::linearize::tests::wavy_model();
+        let field = SquaredDistanceField::build(
+            model.clone(),
+            &FieldOptions {
+                cell: 0.05,
+                band: 0.1,
+                max_bytes: 1 << 30,
+            },
+        )
+        .unwrap();
+        let data: Vec<Vec3> = model
+            .points
+            .iter()
+            .map(|m| Vec3::from(m.p) + 0.01)
+            .collect();
+        let mut be = CpuBackend::new(Some(1)).unwrap();
+        be.set_data_with_subset(&data, 1000).unwrap();
+        let p = |n: usize| LinearizeParams::new(&Isometry3::identity(), 0.1, 1, 0, 1.0, n as u32);
+        for n in [1000, data.len()] {
+            let got = be.linearize(&field, &p(n)).unwrap();
+            let want = linearize::linearize(&field, &data[..n], &p(n));
+            assert_eq!(got.inliers, want.inliers);
+            assert_eq!(got.h, want.h);
+            assert!(got.inliers as usize > n / 2);
+            assert_eq!(be.residual_norms(&field, &p(n)).unwrap().len(), n);
+        }
+        assert!(be.linearize(&field, &p(999)).is_err());
+        assert!(be.set_data_with_subset(&data, data.len() + 1).is_err());
     }
 }

@@ -573,7 +573,7 @@ pub fn residual_norms(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::field::{FieldOptions, Model};
     use crate::metric::robust_weight_cost;

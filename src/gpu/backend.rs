@@ -307,6 +307,28 @@ struct DeviceData {
     chunks: Vec<(wgpu::Buffer, u32)>,
     /// `order[i]` is the caller's index of the i-th uploaded point.
     order: Vec<u32>,
+    /// Points of the subset ([`Backend::set_data_with_subset`]); the first `subset_chunks`
+    /// chunks hold exactly them (each run is sorted and chunked on its own).
+    subset: usize,
+    subset_chunks: usize,
+}
+
+impl DeviceData {
+    /// How many leading chunks a call with `n_points` covers: all, or the subset's.
+    fn chunks_for(&self, n_points: u32) -> Result<usize, GpuError> {
+        let n = n_points as usize;
+        if n == self.order.len() {
+            Ok(self.chunks.len())
+        } else if n == self.subset {
+            Ok(self.subset_chunks)
+        } else {
+            Err(GpuError::InvalidInput(format!(
+                "linearize asked for {n} data points; the data has {} (subset {})",
+                self.order.len(),
+                self.subset
+            )))
+        }
+    }
 }
 
 /// Buffers reused across iterations for one (field, chunk, number of poses).
@@ -562,6 +584,14 @@ impl GpuBackend {
             .scratch
             .as_ref()
             .ok_or_else(|| GpuError::InvalidInput("no scratch buffers".into()))?;
+        // The scratch chunks mirror the data chunks; one dispatch covers one point count.
+        let n_points = poses.first().map_or(0, |p| p.n_points);
+        if poses.iter().any(|p| p.n_points != n_points) {
+            return Err(GpuError::InvalidInput(
+                "the poses of one batch must cover the same data points".into(),
+            ));
+        }
+        let used = &scratch.chunks[..self.data()?.chunks_for(n_points)?];
         let mut totals = vec![[0.0f64; PARTIAL_LEN]; poses.len()];
         let mut upload = Vec::with_capacity(poses.len());
         let mut encoder = ctx
@@ -569,7 +599,7 @@ impl GpuBackend {
             .create_command_encoder(&wgpu::CommandEncoderDescriptor {
                 label: Some("linearize"),
             });
-        for c in &scratch.chunks {
+        for c in used {
             upload.clear();
             upload.extend(poses.iter().map(|p| LinearizeParams {
                 n_points: c.n_points,
@@ -589,7 +619,7 @@ impl GpuBackend {
             }
         }
         ctx.submit_and_wait(module.name(), encoder)?;
-        for c in &scratch.chunks {
+        for c in used {
             let rows = c.dispatch.groups as usize;
             if gpu_reduced(c, k, self.gpu_reduce_above) {
                 // Many workgroups and one pose: a second-level reduction on the GPU first.
@@ -782,8 +812,9 @@ impl GpuBackend {
         let layout = pipeline.get_bind_group_layout(0);
         let ctx = &self.ctx;
         let data = self.data()?;
-        let mut sorted_norms = Vec::with_capacity(data.order.len());
-        for (points, n) in &data.chunks {
+        let used = data.chunks_for(params.n_points)?;
+        let mut sorted_norms = Vec::with_capacity(params.n_points as usize);
+        for (points, n) in &data.chunks[..used] {
             let blocks = n.div_ceil(WG).max(1);
             let max_x = ctx.limits().max_compute_workgroups_per_dimension.max(1);
             let groups = blocks.min(max_x);
@@ -841,7 +872,8 @@ impl GpuBackend {
                 *n as usize,
             )?);
         }
-        let mut out = vec![-1.0f32; data.order.len()];
+        // The subset's chunks come first and hold exactly the caller's first points.
+        let mut out = vec![-1.0f32; params.n_points as usize];
         for (v, &i) in sorted_norms.iter().zip(&data.order) {
             out[i as usize] = *v;
         }
@@ -850,9 +882,26 @@ impl GpuBackend {
 
     /// Uploads the data points (see [`Backend::set_data`]).
     pub fn set_data_gpu(&mut self, points: &[Vec3]) -> Result<(), GpuError> {
+        self.set_data_gpu_with_subset(points, points.len())
+    }
+
+    /// Uploads the data points with a subset (see [`Backend::set_data_with_subset`]): the
+    /// subset `points[..subset]` and the rest are each sorted in Z-order and chunked on their
+    /// own, subset first, so that the subset is a run of whole chunks.
+    pub fn set_data_gpu_with_subset(
+        &mut self,
+        points: &[Vec3],
+        subset: usize,
+    ) -> Result<(), GpuError> {
         if points.len() > u32::MAX as usize {
             return Err(GpuError::InvalidInput(format!(
                 "{} data points exceed u32 indexing",
+                points.len()
+            )));
+        }
+        if subset > points.len() {
+            return Err(GpuError::InvalidInput(format!(
+                "data subset of {subset} points exceeds the {} data points",
                 points.len()
             )));
         }
@@ -862,14 +911,42 @@ impl GpuBackend {
                 (lo.min(p), hi.max(p))
             });
         let inv = Vec3::splat(1023.0) / (hi - lo).max(Vec3::splat(1e-20));
-        let mut keyed: Vec<(u32, u32)> = points
-            .iter()
-            .enumerate()
-            .map(|(i, &p)| (morton(p, lo, inv), i as u32))
-            .collect();
-        // Stable on ties through the index, so the upload is deterministic.
-        keyed.sort_unstable();
-        let order: Vec<u32> = keyed.iter().map(|k| k.1).collect();
+        let mut order: Vec<u32> = Vec::with_capacity(points.len());
+        let max = self.ctx.limits().max_storage_buffer_binding_size;
+        let mut ranges = Vec::new();
+        let mut subset_chunks = 0;
+        for run in [0..subset, subset..points.len()] {
+            let mut keyed: Vec<(u32, u32)> = run
+                .clone()
+                .map(|i| (morton(points[i], lo, inv), i as u32))
+                .collect();
+            // Stable on ties through the index, so the upload is deterministic.
+            keyed.sort_unstable();
+            order.extend(keyed.iter().map(|k| k.1));
+            let mut rs = super::buffers::chunk_ranges(run.len(), 16, WG as usize, max)?;
+            if let Some(cap) = self.max_chunk_points {
+                rs = rs
+                    .into_iter()
+                    .flat_map(|r| {
+                        let mut v = Vec::new();
+                        let mut s = r.start;
+                        while s < r.end {
+                            let e = (s + cap).min(r.end);
+                            v.push(s..e);
+                            s = e;
+                        }
+                        v
+                    })
+                    .collect();
+            }
+            ranges.extend(
+                rs.into_iter()
+                    .map(|r| r.start + run.start..r.end + run.start),
+            );
+            if run.start == 0 {
+                subset_chunks = ranges.len();
+            }
+        }
         let packed: Vec<[f32; 4]> = order
             .iter()
             .map(|&i| {
@@ -877,30 +954,18 @@ impl GpuBackend {
                 [p.x, p.y, p.z, 0.0]
             })
             .collect();
-        let max = self.ctx.limits().max_storage_buffer_binding_size;
-        let mut ranges = super::buffers::chunk_ranges(packed.len(), 16, WG as usize, max)?;
-        if let Some(cap) = self.max_chunk_points {
-            ranges = ranges
-                .into_iter()
-                .flat_map(|r| {
-                    let mut v = Vec::new();
-                    let mut s = r.start;
-                    while s < r.end {
-                        let e = (s + cap).min(r.end);
-                        v.push(s..e);
-                        s = e;
-                    }
-                    v
-                })
-                .collect();
-        }
         let mut chunks = Vec::with_capacity(ranges.len());
         for r in ranges {
             let n = r.len() as u32;
             let buf = upload_storage(&self.ctx, "data points", &packed[r], none())?;
             chunks.push((buf, n));
         }
-        self.data = Some(DeviceData { chunks, order });
+        self.data = Some(DeviceData {
+            chunks,
+            order,
+            subset,
+            subset_chunks,
+        });
         self.scratch = None;
         Ok(())
     }
@@ -948,8 +1013,8 @@ impl Backend for GpuBackend {
         }
     }
 
-    fn set_data(&mut self, points: &[Vec3]) -> Result<(), Error> {
-        Ok(self.set_data_gpu(points)?)
+    fn set_data_with_subset(&mut self, points: &[Vec3], subset: usize) -> Result<(), Error> {
+        Ok(self.set_data_gpu_with_subset(points, subset)?)
     }
 
     fn linearize(
