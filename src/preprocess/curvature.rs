@@ -202,13 +202,20 @@ pub(crate) struct PassOut {
 }
 
 /// The [`MODEL_NEIGHBORS`] nearest points other than `i` in `nb` (the nearest `nb.len()` points,
-/// in any order), nearest first with ties to the lower index; `None` if `nb` has too few.
+/// nearest first), nearest first with ties to the lower index; `None` if `nb` has too few.
 fn nearest_others(i: usize, nb: &[Neighbor]) -> Option<[u32; MODEL_NEIGHBORS]> {
     // The least keys (distance bits, index) kept sorted by insertion; non-negative f32
-    // distances order as their bit patterns.
+    // distances order as their bit patterns. `nb` is nearest first, so no point beyond the
+    // distance of its (MODEL_NEIGHBORS + 1)-th entry can be among the nearest others: the scan
+    // stops there (ties at that distance included, so the tie rule still decides).
+    let cutoff = nb.get(MODEL_NEIGHBORS).map_or(f32::INFINITY, |b| b.dist2);
     let mut top = [u64::MAX; MODEL_NEIGHBORS];
     let mut n = 0;
-    for b in nb.iter().filter(|b| b.index != i) {
+    for b in nb
+        .iter()
+        .take_while(|b| b.dist2 <= cutoff)
+        .filter(|b| b.index != i)
+    {
         let key = (b.dist2.to_bits() as u64) << 32 | b.index as u64;
         if key >= top[MODEL_NEIGHBORS - 1] {
             continue;
@@ -250,9 +257,7 @@ fn query_into(tree: &KdTree, p: Vec3, nb: ResolvedNeighborhood, out: &mut Vec<Ne
     }
 }
 
-/// The part of a neighbour list that `nb` selects. For counts the list needs only its first
-/// `k` entries to be the `k` nearest (as [`KdTree::self_knn_map_prefix`] arranges); for radii
-/// it must be nearest first.
+/// The part of a neighbour list (nearest first) that `nb` selects.
 fn prefix(all: &[Neighbor], nb: ResolvedNeighborhood) -> &[Neighbor] {
     match nb {
         ResolvedNeighborhood::Knn(k) => &all[..k.min(all.len())],
@@ -350,16 +355,7 @@ pub(crate) fn surface_pass(
     };
     let results: Vec<(PointOut, Option<Vec<u32>>)> = match common {
         // The common case (counts): all-points k-NN, batched per tree leaf.
-        Some(ResolvedNeighborhood::Knn(k)) => {
-            // Only the nearest-`prefix` split matters to the fits (see `prefix`), not the order.
-            let first = match (spec.normals, spec.curvatures) {
-                (Some((ResolvedNeighborhood::Knn(a), _)), Some(ResolvedNeighborhood::Knn(b))) => {
-                    a.min(b)
-                }
-                _ => k,
-            };
-            tree.self_knn_map_prefix(k, first, |i, nb| work(i, Some(nb)))
-        }
+        Some(ResolvedNeighborhood::Knn(k)) => tree.self_knn_map(k, |i, nb| work(i, Some(nb))),
         _ => order
             .par_iter()
             .with_min_len(256)

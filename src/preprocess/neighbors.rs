@@ -213,28 +213,12 @@ impl KdTree {
         k: usize,
         f: impl Fn(usize, &[Neighbor]) -> T + Sync,
     ) -> Vec<T> {
-        self.self_knn_map_with(k, Order::Sorted, f)
-    }
-
-    /// [`self_knn_map`](Self::self_knn_map) without the full sort, for callers that need only
-    /// sets: each neighbour list holds the same `k` neighbours, arranged so that its first
-    /// `prefix` entries are the `prefix` nearest, entry `prefix - 1` is the `prefix`-th
-    /// nearest and the last entry the k-th nearest; otherwise in no particular (but
-    /// deterministic) order. Two selections instead of a sort: the surface estimation fits
-    /// normals to the nearest 20 and curvatures to all 30, and neither depends on the order.
-    pub fn self_knn_map_prefix<T: Send>(
-        &self,
-        k: usize,
-        prefix: usize,
-        f: impl Fn(usize, &[Neighbor]) -> T + Sync,
-    ) -> Vec<T> {
-        self.self_knn_map_with(k, Order::Prefix(prefix.clamp(1, k.max(1))), f)
+        self.self_knn_map_with(k, f)
     }
 
     fn self_knn_map_with<T: Send>(
         &self,
         k: usize,
-        order: Order,
         f: impl Fn(usize, &[Neighbor]) -> T + Sync,
     ) -> Vec<T> {
         let k = k.min(self.len());
@@ -251,7 +235,7 @@ impl KdTree {
                     Vec::with_capacity(chunk.iter().map(|g| g.1 - g.0).sum::<u32>() as usize);
                 sc.prev_kth = None;
                 for &(s, e) in chunk {
-                    self.group_knn(s as usize, e as usize, k, order, sc, |t, nb| {
+                    self.group_knn(s as usize, e as usize, k, sc, |t, nb| {
                         res.push(f(self.ids[t] as usize, nb))
                     });
                 }
@@ -297,7 +281,6 @@ impl KdTree {
         start: usize,
         end: usize,
         k: usize,
-        order: Order,
         sc: &mut GroupScratch,
         mut emit: impl FnMut(usize, &[Neighbor]),
     ) {
@@ -344,7 +327,7 @@ impl KdTree {
                 (rk + p.distance(q)) * (1.0 + 1e-5) + f32::MIN_POSITIVE
             });
             let t2 = cert.min(bound);
-            let found = sc.select(q, k, t2 * t2, order);
+            let found = sc.select(q, k, t2 * t2);
             if !found {
                 // Not certified by the group's list: an exact search of its own (same keys,
                 // so the same neighbours a certified list would give).
@@ -427,10 +410,10 @@ impl GroupScratch {
         );
     }
 
-    /// Puts the `k` candidates nearest to `q` (by distance, then tree position) in `sorted`,
-    /// arranged as `order` says, considering only those within squared distance `t2`; false
-    /// if fewer than `k` are.
-    fn select(&mut self, q: Vec3, k: usize, t2: f32, order: Order) -> bool {
+    /// Puts the candidates nearest to `q` (by distance, then tree position) in `sorted`,
+    /// nearest first (the caller takes the first `k`), considering only those within squared distance `t2`;
+    /// false if fewer than `k` are.
+    fn select(&mut self, q: Vec3, k: usize, t2: f32) -> bool {
         let n = self.ts.len();
         // Distances first, in a loop over the coordinate arrays that the compiler vectorises;
         // then a branchless compaction (about half the candidates pass, so a branch would be
@@ -454,22 +437,14 @@ impl GroupScratch {
         if m < k {
             return false;
         }
-        if let Order::Prefix(p) = order {
-            // Even when m == k: the k-th must end up last.
-            let sel = &mut self.keys[..m];
-            select_nth(sel, k - 1);
-            if p < k {
-                select_nth(&mut sel[..k - 1], p - 1);
-            }
-            self.sorted.clear();
-            self.sorted.extend_from_slice(&sel[..k]);
-            return true;
-        }
         // The survivors' squared distances are spread roughly evenly over [0, t2] (on a
         // surface, the number of points within a distance grows with its square), so a bucket
         // pass on the squared distance leaves them nearly sorted, and one insertion sort
-        // finishes cheaply: O(m) in all, where std's selection plus sort took about three times
-        // the instructions on these few dozen keys.
+        // finishes cheaply. This is O(m) with few mispredicted branches: a quickselect
+        // (Wirth's) for the k-th took 7% more time for the normals on the LiDAR pair, for
+        // fewer instructions, and std's selection plus sort about three times the instructions
+        // on these few dozen keys. (Placing only the buckets up to the k-th's, without a
+        // branch, cost more than it saved.)
         const BUCKETS: usize = 32;
         let scale = if t2 > 0.0 { BUCKETS as f32 / t2 } else { 0.0 };
         // d2 * scale lies in [0, BUCKETS]; adding 2^23 puts its rounded value in the low
@@ -592,52 +567,6 @@ impl Visit for RadiusVisit<'_> {
                     dist2: d,
                 });
             }
-        }
-    }
-}
-
-/// How [`KdTree::self_knn_map_with`] arranges each neighbour list.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum Order {
-    /// Nearest first.
-    Sorted,
-    /// The given number of nearest first, the k-th last.
-    Prefix(usize),
-}
-
-/// Rearranges `v` (distinct keys) so that `v[n]` is its `n`-th smallest, with the smaller keys
-/// before it and the larger after: Wirth's selection. On the few dozen keys per query here it
-/// took about a quarter of the instructions of `select_nth_unstable`, whose set-up dominates
-/// at this size; its worst case (quadratic) is bounded by the short lists.
-fn select_nth(v: &mut [u64], n: usize) {
-    let (mut lo, mut hi) = (0usize, v.len() - 1);
-    while lo < hi {
-        let x = v[n];
-        let (mut i, mut j) = (lo, hi);
-        loop {
-            while v[i] < x {
-                i += 1;
-            }
-            while x < v[j] {
-                j -= 1;
-            }
-            if i <= j {
-                v.swap(i, j);
-                i += 1;
-                if j == 0 {
-                    break;
-                }
-                j -= 1;
-            }
-            if i > j {
-                break;
-            }
-        }
-        if j < n {
-            lo = i;
-        }
-        if n < i {
-            hi = j;
         }
     }
 }
@@ -1046,57 +975,6 @@ mod tests {
         check_self_knn_exact(&scan, &[20, 30]);
         // Fewer points than k.
         check_self_knn_exact(&scan[..5], &[3, 5, 8]);
-    }
-
-    #[test]
-    fn select_nth_places_the_nth_smallest_with_smaller_before_and_larger_after() {
-        let mut state = 12345u64;
-        for len in 1..70usize {
-            for n in 0..len {
-                let mut v: Vec<u64> = (0..len)
-                    .map(|i| {
-                        state = state
-                            .wrapping_mul(6364136223846793005)
-                            .wrapping_add(1442695040888963407);
-                        ((state >> 40) << 8) | i as u64 // distinct
-                    })
-                    .collect();
-                let mut sorted = v.clone();
-                sorted.sort_unstable();
-                select_nth(&mut v, n);
-                assert_eq!(v[n], sorted[n], "len {len} n {n}");
-                assert!(v[..n].iter().all(|&x| x < v[n]) && v[n + 1..].iter().all(|&x| x > v[n]));
-                v.sort_unstable();
-                assert_eq!(v, sorted);
-            }
-        }
-    }
-
-    #[test]
-    fn prefix_lists_hold_the_nearest_first_and_the_kth_last() {
-        let pts: Vec<Vec3> = (0..3000)
-            .map(|i| {
-                let a = i as f32 * 2.399_963;
-                let r = 0.5 + 10.0 * (i as f32 / 3000.0).powi(2);
-                Vec3::new(r * a.cos(), r * a.sin(), 0.02 * (r * 0.7).sin())
-            })
-            .collect();
-        let tree = KdTree::new(&pts);
-        for (k, p) in [(30, 20), (12, 1), (9, 9)] {
-            let sets = tree.self_knn_map_prefix(k, p, |i, nb| (i, nb.to_vec()));
-            let sorted = tree.self_knn_map(k, |_, nb| nb.to_vec());
-            for ((i, got), want) in sets.iter().zip(&sorted) {
-                let d = |v: &[Neighbor]| {
-                    let mut d: Vec<f32> = v.iter().map(|b| b.dist2).collect();
-                    d.sort_by(f32::total_cmp);
-                    d
-                };
-                assert_eq!(d(got), d(want), "point {i}");
-                assert_eq!(d(&got[..p]), d(&want[..p]), "point {i}: prefix {p}");
-                assert_eq!(got[p - 1].dist2, want[p - 1].dist2);
-                assert_eq!(got[k - 1].dist2, want[k - 1].dist2);
-            }
-        }
     }
 
     #[test]
