@@ -133,8 +133,15 @@ fn voxel_bad_sizes_are_errors_naming_the_value() {
 #[test]
 fn voxel_downsample_matches_a_brute_force_grouping_and_thread_counts_agree() {
     let c = random_cloud(20_000, 2);
-    let voxel = 0.25;
-    let d = voxel_downsample(&c, voxel).unwrap();
+    // 0.25: 768 voxels (keys sorted as u32); 0.001: 1.2e10 voxels in the bounding grid, more
+    // than 2^32 (keys sorted as u64).
+    for voxel in [0.25, 0.001] {
+        check_voxel_downsample(&c, voxel);
+    }
+}
+
+fn check_voxel_downsample(c: &PointCloud, voxel: f64) {
+    let d = voxel_downsample(c, voxel).unwrap();
     // Brute force: group by integer index triple in a BTreeMap.
     let mut groups = std::collections::BTreeMap::<(i64, i64, i64), Vec<usize>>::new();
     for i in 0..c.len() {
@@ -158,7 +165,7 @@ fn voxel_downsample_matches_a_brute_force_grouping_and_thread_counts_agree() {
         .num_threads(1)
         .build()
         .unwrap()
-        .install(|| voxel_downsample(&c, voxel).unwrap());
+        .install(|| voxel_downsample(c, voxel).unwrap());
     assert_eq!(one, d);
 }
 

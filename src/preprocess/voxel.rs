@@ -40,24 +40,16 @@ pub fn voxel_downsample(cloud: &PointCloud, voxel: f64) -> Result<PointCloud, Er
         out.set_curvatures(None)?;
         return Ok(out);
     }
-    let keys = voxel_keys(cloud, voxel)?;
-    let mut order: Vec<(u64, u32)> = keys
-        .into_iter()
-        .enumerate()
-        .map(|(i, k)| (k, i as u32))
-        .collect();
+    let (keys, cells) = voxel_keys(cloud, voxel)?;
     // A stable sort by key: members of a voxel stay in original order, which fixes the
-    // summation order.
-    radsort::sort_by_key(&mut order, |o| o.0);
-    let mut runs: Vec<(usize, usize)> = Vec::new();
-    let mut start = 0;
-    for i in 1..=order.len() {
-        if i == order.len() || order[i].0 != order[start].0 {
-            runs.push((start, i));
-            start = i;
-        }
-    }
-    let members = |r: &(usize, usize)| order[r.0..r.1].iter().map(|&(_, i)| i as usize);
+    // summation order. Keys of a grid of at most 2^32 voxels (a LiDAR sweep at 0.1 m has about
+    // 2^24) are sorted as u32: half the radix passes and half the bytes moved.
+    let (order, runs) = if cells <= 1 << 32 {
+        sorted_runs(keys.into_iter().map(|k| k as u32).collect())
+    } else {
+        sorted_runs(keys)
+    };
+    let members = |r: &(usize, usize)| order[r.0..r.1].iter().map(|&i| i as usize);
     let pts = cloud.positions();
     let positions: Vec<Vec3> = runs
         .par_iter()
@@ -115,7 +107,27 @@ pub fn voxel_downsample(cloud: &PointCloud, voxel: f64) -> Result<PointCloud, Er
     Ok(out)
 }
 
-/// Linear voxel keys `ix + nx * (iy + ny * iz)` over the bounding grid of occupied indices.
+/// The point indices ordered by key (stable), and the runs of equal keys in that order.
+fn sorted_runs<K: radsort::Key + Copy + Eq>(keys: Vec<K>) -> (Vec<u32>, Vec<(usize, usize)>) {
+    let mut order: Vec<(K, u32)> = keys
+        .into_iter()
+        .enumerate()
+        .map(|(i, k)| (k, i as u32))
+        .collect();
+    radsort::sort_by_key(&mut order, |o| o.0);
+    let mut runs: Vec<(usize, usize)> = Vec::new();
+    let mut start = 0;
+    for i in 1..=order.len() {
+        if i == order.len() || order[i].0 != order[start].0 {
+            runs.push((start, i));
+            start = i;
+        }
+    }
+    (order.into_iter().map(|o| o.1).collect(), runs)
+}
+
+/// Linear voxel keys `ix + nx * (iy + ny * iz)` over the bounding grid of occupied indices, and
+/// the number of voxels in that grid.
 /// `x.floor()`, without a libm call on the x86-64 baseline (which has no rounding instruction):
 /// below 2^52 in magnitude the truncating conversion is exact; beyond, and for NaN, `f64::floor`.
 #[inline]
@@ -134,7 +146,7 @@ fn floor(x: f64) -> f64 {
     }
 }
 
-fn voxel_keys(cloud: &PointCloud, voxel: f64) -> Result<Vec<u64>, Error> {
+fn voxel_keys(cloud: &PointCloud, voxel: f64) -> Result<(Vec<u64>, u64), Error> {
     let origin = cloud.origin();
     let inv = 1.0 / voxel;
     let idx: Vec<DVec3> = cloud
@@ -157,19 +169,20 @@ fn voxel_keys(cloud: &PointCloud, voxel: f64) -> Result<Vec<u64>, Error> {
     }
     let dims = (hi - lo) + DVec3::ONE;
     let (nx, ny, nz) = (dims.x as u64, dims.y as u64, dims.z as u64);
-    if nx.checked_mul(ny).and_then(|v| v.checked_mul(nz)).is_none() {
+    let Some(cells) = nx.checked_mul(ny).and_then(|v| v.checked_mul(nz)) else {
         return Err(Error::InvalidInput(format!(
             "voxel size {voxel:?} is too small: the grid of {nx}x{ny}x{nz} voxels overflows a 64-bit key"
         )));
-    }
+    };
     let ilo = lo.as_i64vec3();
-    Ok(idx
+    let keys = idx
         .par_iter()
         .map(|c| {
             let d = c.as_i64vec3() - ilo;
             d.x as u64 + nx * (d.y as u64 + ny * d.z as u64)
         })
-        .collect())
+        .collect();
+    Ok((keys, cells))
 }
 
 #[cfg(test)]
