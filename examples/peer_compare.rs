@@ -9,6 +9,8 @@
 //! as peers.py does), reference `fast_gicp/relative.txt`, start = T_ref · ΔT. Timed: everything
 //! but loading (voxel downsampling of both clouds, target normals and curvatures, fields,
 //! iterations), median of `reps` runs; success as in peers.py: within 2.5° and 0.2 m.
+//! Each start's block of runs waits for a quiet machine and is redone if other processes ran
+//! meanwhile, by peers.py's rule (its `QuietGate`), so both sides are timed alike.
 //! `stride` sets `RegistrationOptions::coarse_stride` (default: automatic; 1 = every point in
 //! every stage, as before the coarse subset).
 
@@ -29,6 +31,69 @@ fn drop_near_origin(c: &PointCloud) -> PointCloud {
         .filter(|&i| c.world(i).length_squared() >= 1e-3)
         .collect();
     c.select(&keep)
+}
+
+/// CPU ticks busy on the whole machine (user, nice, system, irq, softirq, steal) and used by
+/// this process (all threads), from `/proc` (zero where there is none: no gating then).
+struct Ticks {
+    busy: f64,
+    own: f64,
+}
+
+impl Ticks {
+    fn sample() -> Ticks {
+        let read = |p: &str| std::fs::read_to_string(p).unwrap_or_default();
+        let stat = read("/proc/stat");
+        let v: Vec<f64> = stat
+            .lines()
+            .next()
+            .unwrap_or("")
+            .split_whitespace()
+            .skip(1)
+            .filter_map(|x| x.parse().ok())
+            .collect();
+        let busy = [0, 1, 2, 5, 6, 7].iter().filter_map(|&i| v.get(i)).sum();
+        let own_stat = read("/proc/self/stat");
+        // Every field kept in place (the first, the state, is a letter).
+        let f: Vec<f64> = own_stat
+            .rsplit_once(')')
+            .map_or("", |x| x.1)
+            .split_whitespace()
+            .map(|x| x.parse().unwrap_or(0.0))
+            .collect();
+        // utime and stime: fields 14 and 15 of the line, 11 and 12 after the name.
+        let own = f.get(11).copied().unwrap_or(0.0) + f.get(12).copied().unwrap_or(0.0);
+        Ticks { busy, own }
+    }
+
+    /// Ticks other processes (and steal) took since `a`.
+    fn foreign_since(&self, a: &Ticks) -> f64 {
+        (self.busy - a.busy) - (self.own - a.own)
+    }
+}
+
+/// peers.py's quiet gate, with its rules and constants.
+struct Gate {
+    hz: f64,
+    ncpu: f64,
+    waited_s: f64,
+    retries: usize,
+    flagged: usize,
+}
+
+impl Gate {
+    /// Waits (at most 60 s) until other processes took at most one tick in 0.1 s.
+    fn wait_quiet(&mut self) {
+        let t0 = Instant::now();
+        while t0.elapsed().as_secs_f64() < 60.0 {
+            let a = Ticks::sample();
+            std::thread::sleep(std::time::Duration::from_millis(100));
+            if Ticks::sample().foreign_since(&a) <= 1.0 {
+                break;
+            }
+        }
+        self.waited_s += t0.elapsed().as_secs_f64();
+    }
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -58,6 +123,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         nalgebra::Translation3::new(m[0][3], m[1][3], m[2][3]),
         nalgebra::UnitQuaternion::from_matrix(&rot),
     );
+    let mut gate = Gate {
+        // USER_HZ, 100 on Linux.
+        hz: 100.0,
+        ncpu: std::thread::available_parallelism().map_or(1, |n| n.get()) as f64,
+        waited_s: 0.0,
+        retries: 0,
+        flagged: 0,
+    };
     println!("threads {threads}, reps {reps}; pair fast_gicp 251371071 -> 251370668 @0.10 m");
     println!("| metric | start | ms (median) | iterations | rot err ° | trans err m | success |");
     println!("|---|---|---|---|---|---|---|");
@@ -73,30 +146,48 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             };
             let mut times = Vec::new();
             let mut last = None;
-            for _ in 0..reps {
-                let t = Instant::now();
-                let r = pool.install(|| -> Result<_, d2reg::Error> {
-                    // As `d2reg register` does: the two clouds prepared side by side.
-                    let (src, tgt) = rayon::join(
-                        || voxel_downsample(&src0, 0.10),
-                        || -> Result<_, d2reg::Error> {
-                            let mut tgt = voxel_downsample(&tgt0, 0.10)?;
-                            prepare_target(&mut tgt, metric)?;
-                            Ok(tgt)
-                        },
-                    );
-                    let (src, tgt) = (src?, tgt?);
-                    let mut be = d2reg::cpu::CpuBackend::new(None)?;
-                    let opts = RegistrationOptions {
-                        metric,
-                        initial: init,
-                        coarse_stride,
-                        ..Default::default()
-                    };
-                    register_with(&mut be, &src, &tgt, &opts)
-                })?;
-                times.push(t.elapsed().as_secs_f64() * 1e3);
-                last = Some(r);
+            // The block of `reps` runs is gated as peers.py gates its blocks: wait for a quiet
+            // machine, and redo the block (up to 6 tries) if other processes took more than one
+            // tick or 5% of the capacity meanwhile.
+            for attempt in 0..6 {
+                gate.wait_quiet();
+                let a = Ticks::sample();
+                let t_block = Instant::now();
+                times.clear();
+                for _ in 0..reps {
+                    let t = Instant::now();
+                    let r = pool.install(|| -> Result<_, d2reg::Error> {
+                        // As `d2reg register` does: the two clouds prepared side by side.
+                        let (src, tgt) = rayon::join(
+                            || voxel_downsample(&src0, 0.10),
+                            || -> Result<_, d2reg::Error> {
+                                let mut tgt = voxel_downsample(&tgt0, 0.10)?;
+                                prepare_target(&mut tgt, metric)?;
+                                Ok(tgt)
+                            },
+                        );
+                        let (src, tgt) = (src?, tgt?);
+                        let mut be = d2reg::cpu::CpuBackend::new(None)?;
+                        let opts = RegistrationOptions {
+                            metric,
+                            initial: init,
+                            coarse_stride,
+                            ..Default::default()
+                        };
+                        register_with(&mut be, &src, &tgt, &opts)
+                    })?;
+                    times.push(t.elapsed().as_secs_f64() * 1e3);
+                    last = Some(r);
+                }
+                let foreign = Ticks::sample().foreign_since(&a);
+                let capacity = t_block.elapsed().as_secs_f64() * gate.hz * gate.ncpu;
+                if foreign <= (0.05 * capacity).max(1.0) {
+                    break;
+                }
+                gate.retries += 1;
+                if attempt == 5 {
+                    gate.flagged += 1;
+                }
             }
             times.sort_by(f64::total_cmp);
             let med = times[times.len() / 2];
@@ -120,5 +211,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             inits.len()
         );
     }
+    println!(
+        "quiet gate (as peers.py): waited {:.1} s, {} blocks retried, {} still disturbed",
+        gate.waited_s, gate.retries, gate.flagged
+    );
     Ok(())
 }

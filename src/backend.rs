@@ -58,6 +58,18 @@ pub trait Backend {
         model: Arc<Model>,
         opts: &FieldOptions,
     ) -> Result<SquaredDistanceField, Error>;
+    /// Builds the fields of `model` for several options, in order. The default builds them one
+    /// after another; the CPU backend builds them side by side, so that one build's serial
+    /// parts (binning, layout) overlap the other's parallel scatter.
+    fn build_fields(
+        &mut self,
+        model: Arc<Model>,
+        opts: &[FieldOptions],
+    ) -> Result<Vec<SquaredDistanceField>, Error> {
+        opts.iter()
+            .map(|o| self.build_field(model.clone(), o))
+            .collect()
+    }
     /// Sets the data points (data frame) for the following calls; called once per registration.
     /// Every point is used: calls must pass `n_points = points.len()`.
     fn set_data(&mut self, points: &[Vec3]) -> Result<(), Error> {

@@ -478,6 +478,11 @@ pub(crate) trait StageSource {
         cell: f64,
         timings: &mut Timings,
     ) -> Result<usize, Error>;
+    /// Called once before the first stage with every stage's (maximum distance, cell), so that
+    /// a source can prepare them all at once; the default does nothing.
+    fn prepare(&mut self, _stages: &[(f64, f64)], _timings: &mut Timings) -> Result<(), Error> {
+        Ok(())
+    }
     /// Normal equations at the pose in `p`, over the first `p.n_points` data points (all, or
     /// the coarse subset [`Setup::coarse`]).
     fn linearize(&mut self, p: &LinearizeParams) -> Result<LinearSystem, Error>;
@@ -499,6 +504,10 @@ pub(crate) fn run_schedule(
     let mut hit_cap = false;
     let mut reason = StopReason::NoCorrespondences;
     let mut points = su.data.len();
+    let plan: Vec<(f64, f64)> = (0..su.stages.len())
+        .map(|si| (su.stages[si], su.stage_cell(si)))
+        .collect();
+    src.prepare(&plan, &mut timings)?;
     for (si, &dmax) in su.stages.iter().enumerate() {
         let is_last = si + 1 == su.stages.len();
         let n = su.stage_points(si) as u64;
@@ -577,6 +586,29 @@ struct FieldSource<'a> {
 }
 
 impl StageSource for FieldSource<'_> {
+    /// Builds every field the schedule needs in one call (one per distinct cell, with the
+    /// widest band asked for it): the CPU backend then builds them side by side. (If a stage
+    /// stops the registration early, a later stage's field was built for nothing.)
+    fn prepare(&mut self, stages: &[(f64, f64)], timings: &mut Timings) -> Result<(), Error> {
+        let t = Instant::now();
+        let mut wanted: Vec<FieldOptions> = Vec::new();
+        for &(dmax, cell) in stages {
+            let (cell, band) = (cell as f32, dmax as f32);
+            match wanted.iter_mut().find(|o| o.cell == cell) {
+                Some(o) => o.band = o.band.max(band),
+                None => wanted.push(FieldOptions {
+                    cell,
+                    band,
+                    max_bytes: self.max_bytes,
+                }),
+            }
+        }
+        let built = self.backend.build_fields(self.model.clone(), &wanted)?;
+        self.fields.extend(built);
+        timings.field += t.elapsed().as_secs_f64() * 1e3;
+        Ok(())
+    }
+
     fn begin_stage(&mut self, dmax: f64, cell: f64, timings: &mut Timings) -> Result<usize, Error> {
         let t = Instant::now();
         let fopts = FieldOptions {

@@ -113,6 +113,18 @@ impl Backend for CpuBackend {
         self.run(|| SquaredDistanceField::build(model, opts))
     }
 
+    fn build_fields(
+        &mut self,
+        model: Arc<Model>,
+        opts: &[FieldOptions],
+    ) -> Result<Vec<SquaredDistanceField>, Error> {
+        self.run(|| {
+            opts.par_iter()
+                .map(|o| SquaredDistanceField::build(model.clone(), o))
+                .collect()
+        })
+    }
+
     fn set_data_with_subset(&mut self, points: &[Vec3], subset: usize) -> Result<(), Error> {
         self.subset = check_subset(points.len(), subset)?;
         self.points = points.to_vec();
@@ -193,5 +205,30 @@ mod tests {
         }
         assert!(be.linearize(&field, &p(999)).is_err());
         assert!(be.set_data_with_subset(&data, data.len() + 1).is_err());
+    }
+
+    #[test]
+    fn fields_built_together_equal_fields_built_alone() {
+        let model = crate::cpu::linearize::tests::wavy_model();
+        let opts = [(0.05, 0.1), (0.02, 0.03), (0.1, 0.3)].map(|(cell, band)| FieldOptions {
+            cell,
+            band,
+            max_bytes: 1 << 30,
+        });
+        let mut be = CpuBackend::new(Some(2)).unwrap();
+        let together = be.build_fields(model.clone(), &opts).unwrap();
+        assert_eq!(together.len(), 3);
+        for (f, o) in together.iter().zip(&opts) {
+            let alone = be.build_field(model.clone(), o).unwrap();
+            assert_eq!(f.grid, alone.grid);
+            assert_eq!(f.top, alone.top);
+            assert_eq!(f.cells, alone.cells);
+        }
+        let too_big = FieldOptions {
+            cell: 1e-5,
+            band: 1e-5,
+            max_bytes: 1 << 20,
+        };
+        assert!(be.build_fields(model, &[opts[0], too_big]).is_err());
     }
 }
