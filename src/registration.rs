@@ -82,8 +82,9 @@ pub const COARSE_MIN_POINTS: usize = 4096;
 /// Why: a coarse stage only has to bring the pose into the next stage's basin, and its field's
 /// cells (a third of its distance, 0.75 m on the LiDAR pair) are several source spacings
 /// wide: neighbouring points in Z-order land in the same cell and descend to nearly the same
-/// foot points, so they add little to H but their full cost. Every 4th point of a 16k-point
-/// scan cut the LiDAR pair's end-to-end time by about a sixth; a few thousand points still
+/// foot points, so they add little to H but their full cost. On the LiDAR pair (16k source
+/// points, so every 3rd) it cut the end-to-end time by about a seventh, 54.6 → 46.7 ms at one
+/// thread, with the same result; a few thousand points still
 /// determine the six degrees of freedom many times over, and the last stage, which fixes the
 /// result's accuracy, always sees every point.
 pub fn auto_coarse_stride(n: usize) -> usize {
