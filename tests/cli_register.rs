@@ -85,6 +85,7 @@ fn init_output_and_bad_arguments() {
         ["--voxel", "0"],
         ["--max-distance", "-1"],
         ["--threads", "0"],
+        ["--coarse-stride", "0"],
     ] {
         let out = bin()
             .arg("register")

@@ -38,6 +38,10 @@ pub struct RegisterArgs {
     /// CPU threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// The coarse stages use every N-th source point (Z-order), the last stage all of them
+    /// (default: by the source's size, 1 to 4; 1 = every point in every stage).
+    #[arg(long)]
+    pub coarse_stride: Option<usize>,
     /// Write the result as JSON to this file, or `-` for standard output.
     #[arg(long)]
     pub json: Option<String>,
@@ -91,6 +95,11 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
                 "--voxel must be positive, got {v}"
             )));
         }
+    }
+    if args.coarse_stride == Some(0) {
+        return Err(Error::InvalidInput(
+            "--coarse-stride must be at least 1, got 0".into(),
+        ));
     }
     if let Some(d) = args.max_distance {
         if !(d > 0.0 && d.is_finite()) {
@@ -158,6 +167,7 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
             max_iterations: args.max_iterations,
             backend: args.backend,
             threads: args.threads,
+            coarse_stride: args.coarse_stride,
             ..Default::default()
         };
         eprintln!("registering ({} metric)", args.metric);
