@@ -411,8 +411,8 @@ impl GroupScratch {
     }
 
     /// Puts the candidates nearest to `q` (by distance, then tree position) in `sorted`,
-    /// nearest first (the caller takes the first `k`), considering only those within squared distance `t2`;
-    /// false if fewer than `k` are.
+    /// nearest first (the caller takes the first `k`), considering only those within squared
+    /// distance `t2`; false if fewer than `k` are.
     fn select(&mut self, q: Vec3, k: usize, t2: f32) -> bool {
         let n = self.ts.len();
         // Distances first, in a loop over the coordinate arrays that the compiler vectorises;
