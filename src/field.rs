@@ -389,6 +389,12 @@ impl GridParams {
             + b[0] as usize
     }
 
+    /// Number of bricks in the grid (the top grid's length).
+    #[inline]
+    pub fn brick_count(&self) -> usize {
+        self.bricks.iter().map(|&b| b as usize).product()
+    }
+
     /// Brick coordinates of a linear brick index (the inverse of [`Self::brick_index`]).
     #[inline]
     pub fn brick_coords(&self, brick: u32) -> [u32; 3] {
@@ -551,8 +557,8 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
 
-    /// The descent as the WGSL shader writes it: neighbours scanned in order from
-    /// `Model::neighbors`, strictly closer or equally close with a lower index.
+    /// The descent as the WGSL shader writes it: neighbours scanned in order from the rows'
+    /// indices, strictly closer or equally close with a lower index.
     fn sequential_descend(model: &Model, x: Vec3, start: u32) -> (u32, f32) {
         let points = &model.points;
         let mut best = start;

@@ -39,13 +39,13 @@ use crate::backend::Backend;
 use crate::cloud::PointCloud;
 use crate::cpu::linearize::{linearize_serial, residual_norms, LinearSystem, LinearizeParams};
 use crate::error::Error;
-use crate::field::{FieldOptions, SquaredDistanceField};
+use crate::field::SquaredDistanceField;
 use crate::metric::Metric;
 use crate::metric::{robust_weight_cost, RobustKernel};
 use crate::registration::{
-    mad_scale, prepare_target, run_schedule, setup, stage_tolerance, IterationRecord, Outcome,
-    Registration, RegistrationOptions, Setup, StageReport, StageRules, StageRun, StageSource,
-    StopReason, Timings,
+    field_plan, mad_scale, prepare_target, run_schedule, setup, stage_plan, stage_tolerance,
+    IterationRecord, Outcome, Registration, RegistrationOptions, Setup, StageReport, StageRules,
+    StageRun, StageSource, StopReason, Timings,
 };
 use crate::se3;
 
@@ -77,28 +77,9 @@ impl Prepared {
         let mut opts = opts.clone();
         opts.initial = Isometry3::identity();
         let su = setup(source, target, &opts)?;
-        let mut fields: Vec<SquaredDistanceField> = Vec::new();
-        let mut stage_field = Vec::new();
-        for (si, &dmax) in su.stages.iter().enumerate() {
-            // The same cells and reuse rule as the field stage source of `register_with`.
-            let cell = su.stage_cell(si);
-            let fopts = FieldOptions {
-                cell: cell as f32,
-                band: dmax as f32,
-                max_bytes: opts.max_field_bytes,
-            };
-            let k = match fields
-                .iter()
-                .position(|f| f.grid.cell == fopts.cell && f.grid.band() >= fopts.band)
-            {
-                Some(k) => k,
-                None => {
-                    fields.push(backend.build_field(su.model.clone(), &fopts)?);
-                    fields.len() - 1
-                }
-            };
-            stage_field.push(k);
-        }
+        // The same fields as the field stage source of `register_with` builds.
+        let (wanted, stage_field) = field_plan(&stage_plan(&su), opts.max_field_bytes);
+        let fields = backend.build_fields(su.model.clone(), &wanted)?;
         let cs = source.centroid().unwrap_or(Vec3::ZERO).as_dvec3() + source.origin();
         let ct = target.origin() + su.model.center.as_dvec3();
         Ok(Self {

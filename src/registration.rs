@@ -505,10 +505,7 @@ pub(crate) fn run_schedule(
     let mut hit_cap = false;
     let mut reason = StopReason::NoCorrespondences;
     let mut points = su.data.len();
-    let plan: Vec<(f64, f64)> = (0..su.stages.len())
-        .map(|si| (su.stages[si], su.stage_cell(si)))
-        .collect();
-    src.prepare(&plan, &mut timings)?;
+    src.prepare(&stage_plan(su), &mut timings)?;
     for (si, &dmax) in su.stages.iter().enumerate() {
         let is_last = si + 1 == su.stages.len();
         let n = su.stage_points(si) as u64;
@@ -576,6 +573,39 @@ pub(crate) fn run_schedule(
     })
 }
 
+/// The fields a schedule of (maximum distance, cell) stages needs: one per distinct cell, with
+/// the widest band any stage asks of it, and the index of each stage's field among them.
+pub(crate) fn field_plan(stages: &[(f64, f64)], max_bytes: u64) -> (Vec<FieldOptions>, Vec<usize>) {
+    let mut wanted: Vec<FieldOptions> = Vec::new();
+    let mut stage_field = Vec::with_capacity(stages.len());
+    for &(dmax, cell) in stages {
+        let (cell, band) = (cell as f32, dmax as f32);
+        let k = match wanted.iter().position(|o| o.cell == cell) {
+            Some(k) => {
+                wanted[k].band = wanted[k].band.max(band);
+                k
+            }
+            None => {
+                wanted.push(FieldOptions {
+                    cell,
+                    band,
+                    max_bytes,
+                });
+                wanted.len() - 1
+            }
+        };
+        stage_field.push(k);
+    }
+    (wanted, stage_field)
+}
+
+/// The stages of `su` as (maximum distance, cell) pairs.
+pub(crate) fn stage_plan(su: &Setup) -> Vec<(f64, f64)> {
+    (0..su.stages.len())
+        .map(|si| (su.stages[si], su.stage_cell(si)))
+        .collect()
+}
+
 /// The field method: one field per stage, built and evaluated by a backend. Fields are kept and
 /// reused when a later stage asks for the same cell and no wider band.
 struct FieldSource<'a> {
@@ -592,18 +622,7 @@ impl StageSource for FieldSource<'_> {
     /// stops the registration early, a later stage's field was built for nothing.)
     fn prepare(&mut self, stages: &[(f64, f64)], timings: &mut Timings) -> Result<(), Error> {
         let t = Instant::now();
-        let mut wanted: Vec<FieldOptions> = Vec::new();
-        for &(dmax, cell) in stages {
-            let (cell, band) = (cell as f32, dmax as f32);
-            match wanted.iter_mut().find(|o| o.cell == cell) {
-                Some(o) => o.band = o.band.max(band),
-                None => wanted.push(FieldOptions {
-                    cell,
-                    band,
-                    max_bytes: self.max_bytes,
-                }),
-            }
-        }
+        let (wanted, _) = field_plan(stages, self.max_bytes);
         let built = self.backend.build_fields(self.model.clone(), &wanted)?;
         self.fields.extend(built);
         timings.field += t.elapsed().as_secs_f64() * 1e3;
@@ -1043,6 +1062,16 @@ mod tests {
             stage_on(2.5, |t| if t == 1.0 { 1.0 } else { 5.0 }, (1e-9, 1.0));
         assert_eq!(reason, StopReason::NoDecrease);
         assert_eq!(iters, 1);
+    }
+
+    #[test]
+    fn one_field_per_cell_with_the_widest_band() {
+        let (w, sf) = field_plan(&[(2.0, 0.5), (0.7, 0.5), (0.2, 0.1)], 99);
+        let got: Vec<(f32, f32, u64)> = w.iter().map(|o| (o.cell, o.band, o.max_bytes)).collect();
+        assert_eq!(got, [(0.5, 2.0, 99), (0.1, 0.2, 99)]);
+        assert_eq!(sf, [0, 0, 1]);
+        let (w, sf) = field_plan(&[(0.3, 0.1), (1.0, 0.1)], 1);
+        assert_eq!((w.len(), w[0].band, sf), (1, 1.0, vec![0, 0]));
     }
 
     #[test]

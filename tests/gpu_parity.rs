@@ -278,6 +278,11 @@ fn a_data_subset_matches_cpu_on_the_same_prefix() {
     }
     let p = LinearizeParams::new(&pose, 0.08, Metric::Plane.code(), 0, 1.0, 5_000);
     assert!(gpu.linearize(&field, &p).is_err());
+    assert!(gpu.residual_norms(&field, &p).is_err());
+    // One batch, two point counts: refused (one dispatch covers one set of chunks).
+    let all = LinearizeParams::new(&pose, 0.08, Metric::Plane.code(), 0, 1.0, 10_001);
+    let sub = LinearizeParams::new(&pose, 0.08, Metric::Plane.code(), 0, 1.0, subset as u32);
+    assert!(gpu.linearize_batch(&field, &[all, sub]).is_err());
     assert!(gpu.set_data_with_subset(&data, data.len() + 1).is_err());
 }
 

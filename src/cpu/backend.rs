@@ -204,6 +204,8 @@ mod tests {
             assert_eq!(be.residual_norms(&field, &p(n)).unwrap().len(), n);
         }
         assert!(be.linearize(&field, &p(999)).is_err());
+        assert!(be.residual_norms(&field, &p(999)).is_err());
+        assert!(be.linearize_batch(&field, &[p(1000), p(999)]).is_err());
         assert!(be.set_data_with_subset(&data, data.len() + 1).is_err());
     }
 

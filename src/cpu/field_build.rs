@@ -73,7 +73,7 @@ pub fn bin_points(grid: &GridParams, points: &[ModelPoint]) -> Binning {
     }
     run_start.push(keyed.len() as u32);
 
-    let nb = grid.bricks.iter().map(|&b| b as usize).product::<usize>();
+    let nb = grid.brick_count();
     let mut occ_top = vec![EMPTY; nb];
     let mut occ_cells: Vec<u32> = Vec::new();
     let mut run_cells = Vec::with_capacity(run_keys.len());
@@ -167,6 +167,7 @@ pub fn field_build_brick(
 
 /// Bytes the field of `grid` with `bricks` allocated bricks needs.
 pub fn field_bytes(grid: &GridParams, bricks: usize) -> u64 {
+    // In u64: this is the check that refuses grids too large to allocate.
     let top: u64 = grid.bricks.iter().map(|&b| b as u64).product();
     (top + bricks as u64 * BRICK_CELLS as u64) * 4
 }
@@ -196,7 +197,7 @@ fn lay_out(grid: &GridParams, band_bricks: &[u32], opts: &FieldOptions) -> Resul
             limit: opts.max_bytes,
         });
     }
-    let nb = grid.bricks.iter().map(|&b| b as usize).product::<usize>();
+    let nb = grid.brick_count();
     let mut top = vec![EMPTY; nb];
     for (slot, &b) in band_bricks.iter().enumerate() {
         top[b as usize] = slot as u32;
@@ -246,7 +247,7 @@ pub fn build(model: Arc<Model>, opts: &FieldOptions) -> Result<SquaredDistanceFi
 /// The bricks touched by the band window of any of `cells`, in index order (the margin keeps
 /// every window inside the grid).
 fn band_bricks(grid: &GridParams, cells: &[[u32; 3]]) -> Vec<u32> {
-    let nb = grid.bricks.iter().map(|&b| b as usize).product::<usize>();
+    let nb = grid.brick_count();
     let b = grid.band_cells;
     let mut in_band = vec![false; nb];
     for c in cells {
@@ -274,7 +275,7 @@ struct BrickPoints {
 impl BrickPoints {
     /// Groups the points whose cells are `cells`.
     fn new(grid: &GridParams, cells: &[[u32; 3]]) -> Self {
-        let nb = grid.bricks.iter().map(|&b| b as usize).product::<usize>();
+        let nb = grid.brick_count();
         let keys: Vec<u32> = cells
             .iter()
             .map(|c| grid.brick_index([c[0] / BRICK, c[1] / BRICK, c[2] / BRICK]) as u32)

@@ -552,15 +552,11 @@ pub fn residual_norms(
     points
         .par_iter()
         .map(|&q| {
-            let x = transform(p, q);
-            let Some(idx) = field.nearest(x) else {
+            let Some((x, idx, _)) = correspond(p, field, q) else {
                 return -1.0;
             };
             let m = &field.model.points[idx as usize];
             let d = x - Vec3::from(m.p);
-            if d.length_squared() > p.max_dist2 {
-                return -1.0;
-            }
             let mut rows = [(Vec3::ZERO, 0.0f32); 3];
             let n = metric_rows(p.metric, m, d, &mut rows);
             rows[..n]

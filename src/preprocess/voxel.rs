@@ -126,8 +126,6 @@ fn sorted_runs<K: radsort::Key + Copy + Eq>(keys: Vec<K>) -> (Vec<u32>, Vec<(usi
     (order.into_iter().map(|o| o.1).collect(), runs)
 }
 
-/// Linear voxel keys `ix + nx * (iy + ny * iz)` over the bounding grid of occupied indices, and
-/// the number of voxels in that grid.
 /// `x.floor()`, without a libm call on the x86-64 baseline (which has no rounding instruction):
 /// below 2^52 in magnitude the truncating conversion is exact; beyond, and for NaN, `f64::floor`.
 #[inline]
@@ -146,6 +144,8 @@ fn floor(x: f64) -> f64 {
     }
 }
 
+/// Linear voxel keys `ix + nx * (iy + ny * iz)` over the bounding grid of occupied indices, and
+/// the number of voxels in that grid.
 fn voxel_keys(cloud: &PointCloud, voxel: f64) -> Result<(Vec<u64>, u64), Error> {
     let origin = cloud.origin();
     let inv = 1.0 / voxel;
