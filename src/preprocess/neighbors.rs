@@ -441,8 +441,8 @@ impl GroupScratch {
         // surface, the number of points within a distance grows with its square), so a bucket
         // pass on the squared distance leaves them nearly sorted, and one insertion sort
         // finishes cheaply. This is O(m) with few mispredicted branches: a quickselect
-        // (Wirth's) for the k-th took 7% more time for the normals on the LiDAR pair, for
-        // fewer instructions, and std's selection plus sort about three times the instructions
+        // (Wirth's) for the k-th took about 10% more time for the normals on the LiDAR pair
+        // (19.2 against 17.3 ms), for fewer instructions, and std's selection plus sort about three times the instructions
         // on these few dozen keys. (Placing only the buckets up to the k-th's, without a
         // branch, cost more than it saved.)
         const BUCKETS: usize = 32;
