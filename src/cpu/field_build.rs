@@ -215,8 +215,8 @@ fn lay_out(grid: &GridParams, band_bricks: &[u32], opts: &FieldOptions) -> Resul
 /// the twin's arithmetic, so the result is the twin's whatever the visiting order. The work is
 /// the band's volume around each point (about 4/3 π b³ cells) instead of a window scan or a tree
 /// query per cell, which made this build several times faster than a k-d tree query per
-/// candidate cell. Bricks are filled in parallel, each from the points of its 27 neighbouring
-/// bricks (the band is narrower than a brick).
+/// candidate cell. Bricks are filled in parallel, each from the points whose band window
+/// reaches it ([`BandLists`]).
 pub fn build(model: Arc<Model>, opts: &FieldOptions) -> Result<SquaredDistanceField, Error> {
     let grid = GridParams::plan(model.bounds(), opts)?;
     // The scatter needs neither the cell runs nor the occupancy grid of `bin_points` (the
@@ -228,13 +228,12 @@ pub fn build(model: Arc<Model>, opts: &FieldOptions) -> Result<SquaredDistanceFi
         // Every model point lies inside the grid by construction (bounds plus margin).
         .map(|m| grid.cell_of(Vec3::from(m.p)).unwrap_or([0, 0, 0]))
         .collect();
-    let band_bricks = band_bricks(&grid, &cells);
-    let top = lay_out(&grid, &band_bricks, opts)?;
-    let mut out = vec![EMPTY; band_bricks.len() * BRICK_CELLS as usize];
-    let by_brick = BrickPoints::new(&grid, &cells);
+    let lists = BandLists::new(&grid, &cells);
+    let top = lay_out(&grid, &lists.bricks, opts)?;
+    let mut out = vec![EMPTY; lists.bricks.len() * BRICK_CELLS as usize];
     out.par_chunks_mut(BRICK_CELLS as usize)
-        .zip(band_bricks.par_iter())
-        .for_each(|(out, &brick)| scatter_brick(&grid, &model.points, &by_brick, brick, out));
+        .zip(lists.bricks.par_iter())
+        .for_each(|(out, &brick)| scatter_brick(&grid, &model.points, &lists, brick, out));
     Ok(SquaredDistanceField {
         id: crate::field::next_field_id(),
         grid,
@@ -248,54 +247,71 @@ pub fn build(model: Arc<Model>, opts: &FieldOptions) -> Result<SquaredDistanceFi
 /// every window inside the grid).
 fn band_bricks(grid: &GridParams, cells: &[[u32; 3]]) -> Vec<u32> {
     let nb = grid.brick_count();
-    let b = grid.band_cells;
     let mut in_band = vec![false; nb];
     for c in cells {
-        let lo = c.map(|v| v.saturating_sub(b) / BRICK);
-        let hi: [u32; 3] = std::array::from_fn(|a| ((c[a] + b) / BRICK).min(grid.bricks[a] - 1));
-        for z in lo[2]..=hi[2] {
-            for y in lo[1]..=hi[1] {
-                for x in lo[0]..=hi[0] {
-                    in_band[grid.brick_index([x, y, z])] = true;
-                }
-            }
-        }
+        window_bricks(grid, c, |k| in_band[k] = true);
     }
     (0..nb as u32).filter(|&i| in_band[i as usize]).collect()
 }
 
-/// Model points grouped by brick (a counting sort over the dense brick grid).
-struct BrickPoints {
-    /// Start of each brick's run in `points` (one extra entry at the end).
+/// Calls `f` with the index of every brick that the band window of cell `c` (`c` ± the band in
+/// cells on each axis) touches; the margin keeps every window inside the grid.
+fn window_bricks(grid: &GridParams, c: &[u32; 3], mut f: impl FnMut(usize)) {
+    let b = grid.band_cells;
+    let lo = c.map(|v| v.saturating_sub(b) / BRICK);
+    let hi: [u32; 3] = std::array::from_fn(|a| ((c[a] + b) / BRICK).min(grid.bricks[a] - 1));
+    for z in lo[2]..=hi[2] {
+        for y in lo[1]..=hi[1] {
+            for x in lo[0]..=hi[0] {
+                f(grid.brick_index([x, y, z]));
+            }
+        }
+    }
+}
+
+/// The band bricks, and under each the model points whose band window (their cell ± the band
+/// in cells, the window [`band_bricks`] marks and the shader twin scans) reaches it: a counting
+/// sort over the dense brick grid.
+///
+/// Why lists per brick rather than each brick testing the points of its 27 neighbours: with a
+/// band of 2 cells in bricks of 8, three quarters of a neighbour's points lie beyond the band on
+/// each axis, so that test rejected most of what it read (a quarter of the build's time on the
+/// LiDAR pair's fine field). A point's window reaches about (1 + 2b / 8)³ bricks, 3.4 for b = 2.
+struct BandLists {
+    /// The bricks some window reaches, in index order (the set [`band_bricks`] gives).
+    bricks: Vec<u32>,
+    /// Start of each brick's run in `points` (one extra entry at the end), over every brick.
     start: Vec<u32>,
     /// Point indices, brick by brick, ascending within a brick.
     points: Vec<u32>,
 }
 
-impl BrickPoints {
-    /// Groups the points whose cells are `cells`.
+impl BandLists {
+    /// Lists the points whose cells are `cells`.
     fn new(grid: &GridParams, cells: &[[u32; 3]]) -> Self {
         let nb = grid.brick_count();
-        let keys: Vec<u32> = cells
-            .iter()
-            .map(|c| grid.brick_index([c[0] / BRICK, c[1] / BRICK, c[2] / BRICK]) as u32)
-            .collect();
         let mut start = vec![0u32; nb + 1];
-        for &k in &keys {
-            start[k as usize + 1] += 1;
+        for c in cells {
+            window_bricks(grid, c, |k| start[k + 1] += 1);
         }
         for i in 0..nb {
             start[i + 1] += start[i];
         }
+        let bricks = (0..nb as u32)
+            .filter(|&i| start[i as usize + 1] > start[i as usize])
+            .collect();
         let mut fill = start.clone();
-        let mut sorted = vec![0u32; cells.len()];
-        for (i, &k) in keys.iter().enumerate() {
-            sorted[fill[k as usize] as usize] = i as u32;
-            fill[k as usize] += 1;
+        let mut points = vec![0u32; start[nb] as usize];
+        for (i, c) in cells.iter().enumerate() {
+            window_bricks(grid, c, |k| {
+                points[fill[k] as usize] = i as u32;
+                fill[k] += 1;
+            });
         }
         Self {
+            bricks,
             start,
-            points: sorted,
+            points,
         }
     }
 
@@ -314,16 +330,16 @@ impl BrickPoints {
 fn scatter_brick(
     grid: &GridParams,
     points: &[ModelPoint],
-    by_brick: &BrickPoints,
+    lists: &BandLists,
     brick: u32,
     out: &mut [u32],
 ) {
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU has AVX2, the only feature `scatter_brick_avx2` is compiled with.
-        return unsafe { scatter_brick_avx2(grid, points, by_brick, brick, out) };
+        return unsafe { scatter_brick_avx2(grid, points, lists, brick, out) };
     }
-    scatter_brick_lanes(grid, points, by_brick, brick, out)
+    scatter_brick_lanes(grid, points, lists, brick, out)
 }
 
 /// [`scatter_brick_lanes`] compiled with AVX2 (8-wide lanes; the same IEEE results).
@@ -332,18 +348,18 @@ fn scatter_brick(
 unsafe fn scatter_brick_avx2(
     grid: &GridParams,
     points: &[ModelPoint],
-    by_brick: &BrickPoints,
+    lists: &BandLists,
     brick: u32,
     out: &mut [u32],
 ) {
-    scatter_brick_lanes(grid, points, by_brick, brick, out)
+    scatter_brick_lanes(grid, points, lists, brick, out)
 }
 
 #[inline(always)]
 fn scatter_brick_lanes(
     grid: &GridParams,
     points: &[ModelPoint],
-    by_brick: &BrickPoints,
+    lists: &BandLists,
     brick: u32,
     out: &mut [u32],
 ) {
@@ -363,42 +379,35 @@ fn scatter_brick_lanes(
     const ROWS: usize = (BRICK * BRICK) as usize;
     let mut best_d = [F8::splat(f32::INFINITY); ROWS];
     let mut best_i = [[EMPTY; LANES]; ROWS];
-    for bz in bc[2].saturating_sub(1)..=(bc[2] + 1).min(grid.bricks[2] - 1) {
-        for by in bc[1].saturating_sub(1)..=(bc[1] + 1).min(grid.bricks[1] - 1) {
-            for bx in bc[0].saturating_sub(1)..=(bc[0] + 1).min(grid.bricks[0] - 1) {
-                for &pi in by_brick.of(grid.brick_index([bx, by, bz])) {
-                    let p = Vec3::from(points[pi as usize].p);
-                    // Distance from p to the box of this brick's cell centres.
-                    let gap = (first - p).max(p - last).max(Vec3::ZERO);
-                    if gap.length_squared() > band2 {
-                        continue;
-                    }
-                    let sq = |a: usize| {
-                        let d = F8::splat(p[a]) - centre[a];
-                        d * d
-                    };
-                    let (dx2, dy2, dz2) = (sq(0), sq(1), sq(2));
-                    for z in 0..BRICK as usize {
-                        if dz2.0[z] > band2 {
-                            continue;
-                        }
-                        for y in 0..BRICK as usize {
-                            if dy2.0[y] + dz2.0[z] > band2 {
-                                continue;
-                            }
-                            let row = z * BRICK as usize + y;
-                            let d2 = dx2 + F8::splat(dy2.0[y]) + F8::splat(dz2.0[z]);
-                            let (bd, bi) = (&mut best_d[row], &mut best_i[row]);
-                            for l in 0..LANES {
-                                // Least (distance, index), as in the twin.
-                                // (Bitwise, not short-circuit: a select per lane.)
-                                let take =
-                                    (d2.0[l] < bd.0[l]) | ((d2.0[l] == bd.0[l]) & (pi < bi[l]));
-                                bd.0[l] = if take { d2.0[l] } else { bd.0[l] };
-                                bi[l] = if take { pi } else { bi[l] };
-                            }
-                        }
-                    }
+    for &pi in lists.of(brick as usize) {
+        let p = Vec3::from(points[pi as usize].p);
+        // Distance from p to the box of this brick's cell centres.
+        let gap = (first - p).max(p - last).max(Vec3::ZERO);
+        if gap.length_squared() > band2 {
+            continue;
+        }
+        let sq = |a: usize| {
+            let d = F8::splat(p[a]) - centre[a];
+            d * d
+        };
+        let (dx2, dy2, dz2) = (sq(0), sq(1), sq(2));
+        for z in 0..BRICK as usize {
+            if dz2.0[z] > band2 {
+                continue;
+            }
+            for y in 0..BRICK as usize {
+                if dy2.0[y] + dz2.0[z] > band2 {
+                    continue;
+                }
+                let row = z * BRICK as usize + y;
+                let d2 = dx2 + F8::splat(dy2.0[y]) + F8::splat(dz2.0[z]);
+                let (bd, bi) = (&mut best_d[row], &mut best_i[row]);
+                for l in 0..LANES {
+                    // Least (distance, index), as in the twin.
+                    // (Bitwise, not short-circuit: a select per lane.)
+                    let take = (d2.0[l] < bd.0[l]) | ((d2.0[l] == bd.0[l]) & (pi < bi[l]));
+                    bd.0[l] = if take { d2.0[l] } else { bd.0[l] };
+                    bi[l] = if take { pi } else { bi[l] };
                 }
             }
         }
@@ -507,6 +516,9 @@ mod tests {
         };
         let f = SquaredDistanceField::build(model.clone(), &opts).unwrap();
         let bins = bin_points(&f.grid, &model.points);
+        // The same band bricks in the same slots (the scatter lists them point by point).
+        assert_eq!(f.cells.len(), bins.band_bricks.len() * BRICK_CELLS as usize);
+        assert_eq!(f.top, lay_out(&f.grid, &bins.band_bricks, &opts).unwrap());
         let mut out = vec![0u32; BRICK_CELLS as usize];
         let mut compared = 0;
         for (slot, &b) in bins.band_bricks.iter().enumerate() {
