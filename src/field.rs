@@ -349,7 +349,11 @@ impl GridParams {
         // The top grid is dense; each occupied brick adds 2 KiB. The brick count is bounded below
         // by the surface, so refusing on the top grid alone catches absurd cell sizes early.
         let top_bytes = top_entries * 4.0;
-        if top_bytes > opts.max_bytes as f64 || dims_u64.iter().any(|&d| d > u32::MAX as u64 / 2) {
+        // Brick indices are u32 (as in WGSL), so the top grid has fewer than 2³² entries.
+        if top_bytes > opts.max_bytes as f64
+            || top_entries >= u32::MAX as f64
+            || dims_u64.iter().any(|&d| d > u32::MAX as u64 / 2)
+        {
             return Err(Error::GridTooLarge {
                 dims: dims_u64,
                 voxel: opts.cell as f64,
@@ -483,18 +487,33 @@ pub fn lookup_lanes(
         // 0), so the truncation fits an i32.
         std::array::from_fn(|l| unsafe { v.0[l].to_int_unchecked::<i32>() })
     });
+    // The bounds test, the brick's index and the cell's index within it, lane-wise (in u32:
+    // `GridParams::plan` keeps the brick count below 2³², and the wrapping operations only
+    // matter in lanes the test rejects); then the two dependent loads, lane by lane. Testing
+    // and indexing one lane at a time took about a tenth of the stage's instructions.
+    let (mut inside, mut brick, mut local) = ([0u32; LANES], [0u32; LANES], [0u32; LANES]);
+    let [d0, d1, d2] = grid.dims;
+    let [b0, b1, _] = grid.bricks;
+    let m = BRICK - 1;
+    for l in 0..LANES {
+        let (x, y, z) = (ci[0][l] as u32, ci[1][l] as u32, ci[2][l] as u32);
+        let pos = (c[0].0[l] >= 0.0) & (c[1].0[l] >= 0.0) & (c[2].0[l] >= 0.0);
+        inside[l] = (pos & (x < d0) & (y < d1) & (z < d2)) as u32;
+        brick[l] = ((z / BRICK).wrapping_mul(b1).wrapping_add(y / BRICK))
+            .wrapping_mul(b0)
+            .wrapping_add(x / BRICK);
+        local[l] = ((z & m) * BRICK + (y & m)) * BRICK + (x & m);
+    }
     let mut found = 0u32;
     for l in 0..n.min(LANES) {
-        let inside = (0..3).all(|k| c[k].0[l] >= 0.0 && (ci[k][l] as u32) < grid.dims[k]);
-        if !inside {
+        if inside[l] == 0 {
             continue;
         }
-        let cc = [ci[0][l] as u32, ci[1][l] as u32, ci[2][l] as u32];
-        let slot = top[grid.brick_index([cc[0] / BRICK, cc[1] / BRICK, cc[2] / BRICK])];
+        let slot = top[brick[l] as usize];
         if slot == EMPTY {
             continue;
         }
-        let idx = cells[slot as usize * BRICK_CELLS as usize + GridParams::local_index(cc)];
+        let idx = cells[slot as usize * BRICK_CELLS as usize + local[l] as usize];
         if idx != EMPTY {
             start[l] = idx;
             found |= 1 << l;

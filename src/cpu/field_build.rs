@@ -626,7 +626,7 @@ mod tests {
         assert!(matches!(e, Error::GridTooLarge { .. }), "{msg}");
         assert!(msg.contains("bytes") && msg.contains('x'), "{msg}");
         let e = SquaredDistanceField::build(
-            model,
+            model.clone(),
             &FieldOptions {
                 cell: -1.0,
                 band: 1.0,
@@ -635,6 +635,27 @@ mod tests {
         )
         .unwrap_err();
         assert!(e.to_string().contains("-1"), "{e}");
+        // No byte limit, but more than 2³² bricks (2 × 1.1 / 1e-4 cells per axis, 2750 bricks):
+        // brick indices are u32, so refused rather than wrapped.
+        let e = GridParams::plan(
+            model.bounds(),
+            &FieldOptions {
+                cell: 1e-4,
+                band: 1e-4,
+                max_bytes: u64::MAX,
+            },
+        )
+        .unwrap_err();
+        assert!(matches!(e, Error::GridTooLarge { .. }), "{e}");
+        assert!(GridParams::plan(
+            model.bounds(),
+            &FieldOptions {
+                cell: 4e-4,
+                band: 4e-4,
+                max_bytes: u64::MAX,
+            },
+        )
+        .is_ok());
         // A top grid within the limit whose band bricks are not: refused after the band is
         // known, with the bytes the bricks would need.
         let e = SquaredDistanceField::build(
