@@ -9,11 +9,14 @@
 
 // Rust: crate::gpu::backend::FieldBuildDispatch (16 bytes).
 struct FieldBuildDispatch {
+    // Band bricks this dispatch fills.
     n_bricks: u32,
-    // Workgroups along x; the brick slot is wg.y * groups + wg.x.
+    // Workgroups along x; the brick slot is first + wg.y * groups + wg.x.
     groups: u32,
-    pad0: u32,
-    pad1: u32,
+    // Slot of this dispatch's first brick: cells larger than one storage binding are built one
+    // binding per dispatch, `out_cells` holding this dispatch's bricks from its offset 0.
+    first: u32,
+    pad: u32,
 }
 
 @group(0) @binding(0) var<uniform> grid: GridParams;
@@ -84,7 +87,7 @@ fn field_build(@builtin(workgroup_id) wg: vec3<u32>,
     if (slot >= build.n_bricks) {
         return;
     }
-    let brick = band_bricks[slot];
+    let brick = band_bricks[build.first + slot];
     for (var half = 0u; half < BRICK_CELLS; half = half + 256u) {
         out_cells[slot * BRICK_CELLS + half + lid] = field_build_cell(brick, half + lid);
     }

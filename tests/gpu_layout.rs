@@ -209,7 +209,7 @@ fn field_build_structs_match() {
         id,
         "FieldBuildDispatch",
         d2reg::gpu::backend::FieldBuildDispatch,
-        [n_bricks, groups, pad0, pad1]
+        [n_bricks, groups, first, pad]
     );
 }
 

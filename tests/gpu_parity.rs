@@ -830,6 +830,7 @@ fn fields_larger_than_one_binding_are_split_and_match_cpu() {
     let Some(ctx) = gpu_common::gpu("split_fields") else {
         return;
     };
+    // (name, model, cell, band, noise, bindings for the largest array)
     let cases = [
         (
             "wavy, 2 cm cells (cells dominate)",
@@ -837,6 +838,17 @@ fn fields_larger_than_one_binding_are_split_and_match_cpu() {
             0.02,
             0.1,
             0.02,
+            3,
+        ),
+        // Two bindings' worth of cells: the binning's occupied cells (about 40% of the band's
+        // here) still fit one, so the GPU builds the cells itself, in three runs of bricks.
+        (
+            "wavy, 2 cm cells, cells in 2 bindings",
+            wavy_model(22),
+            0.02,
+            0.1,
+            0.02,
+            2,
         ),
         (
             "wavy, 5 cm cells (model points dominate)",
@@ -844,6 +856,7 @@ fn fields_larger_than_one_binding_are_split_and_match_cpu() {
             0.05,
             0.1,
             0.02,
+            3,
         ),
         (
             "scattered, 2 mm cells (top grid dominates)",
@@ -851,10 +864,12 @@ fn fields_larger_than_one_binding_are_split_and_match_cpu() {
             0.002,
             0.002,
             0.002,
+            3,
         ),
     ];
     let mut split_seen = [false; 4];
-    for (name, model, cell, band, noise) in cases {
+    let mut built_on_gpu = false;
+    for (name, model, cell, band, noise, bindings) in cases {
         let opts = FieldOptions {
             cell,
             band,
@@ -862,10 +877,10 @@ fn fields_larger_than_one_binding_are_split_and_match_cpu() {
         };
         let field = SquaredDistanceField::build(model.clone(), &opts).unwrap();
         let arrays = field_arrays(&field);
-        // Three bindings' worth for the largest array, 16-byte aligned, at least one data
+        // `bindings` bindings' worth for the largest array, 16-byte aligned, at least one data
         // workgroup (256 points of 16 bytes).
         let largest = arrays.iter().map(|(n, e)| n * e).max().unwrap();
-        let limit = (largest.div_ceil(3).next_multiple_of(16)).max(4096) as u64;
+        let limit = (largest.div_ceil(bindings).next_multiple_of(16)).max(4096) as u64;
         let expected: Vec<usize> = arrays
             .iter()
             .map(|&(n, e)| n.div_ceil(limit as usize / e).max(1))
@@ -932,14 +947,32 @@ fn fields_larger_than_one_binding_are_split_and_match_cpu() {
             let cpu = linearize::linearize(&field, &data, p);
             assert_systems_close(g, &cpu, &format!("{name}: hypothesis {i}"));
         }
-        // The GPU field build binds its arrays whole: above the limit it hands the build to
-        // the CPU twin, whose cells are the CPU backend's.
+        // The GPU field build writes cells larger than one binding in runs of whole bricks,
+        // one buffer each, and hands a field whose inputs exceed one binding to the CPU twin:
+        // either way the cells are the CPU backend's, and the device copy it keeps linearizes
+        // like the CPU on the field built there.
         gpu.set_field_build_on_gpu(true);
+        let before = gpu.gpu_field_builds();
         let built = gpu.build_field(model.clone(), &opts).unwrap();
+        let on_gpu = gpu.gpu_field_builds() > before;
+        built_on_gpu |= on_gpu && expected[1] > 1;
+        eprintln!("{name}: parts {expected:?}, built on the GPU: {on_gpu}");
         assert_eq!(built.top, field.top, "{name}");
         assert_eq!(built.cells, field.cells, "{name}");
+        for metric in Metric::ALL {
+            let pose = random_pose(&mut rng, 0.002, 0.2 * noise as f64);
+            let n = data.len() as u32;
+            let p = LinearizeParams::new(&pose, 4.0 * noise, metric.code(), 1, noise, n);
+            let cpu = linearize::linearize(&field, &data, &p);
+            assert_systems_close(
+                &gpu.linearize(&built, &p).unwrap(),
+                &cpu,
+                &format!("{name}: field built on the GPU, {metric}"),
+            );
+        }
     }
     assert_eq!(split_seen, [true; 4], "every array split in some case");
+    assert!(built_on_gpu, "no case built split cells on the GPU");
 }
 
 #[test]

@@ -30,8 +30,10 @@
 //!   are those of the CPU twin either way. On lavapipe that is up to 512 MiB per array: about
 //!   11M model points. The split modules bind [`SPLIT_STORAGE_BUFFERS`] storage buffers per
 //!   shader stage.
-//! - The GPU field build binds its arrays whole; a field too large for that is built by the CPU
-//!   twin and split for the linearize stage.
+//! - The GPU field build binds its inputs (model points, binning) whole, and writes cells larger
+//!   than one binding in runs of whole bricks, one dispatch and buffer per binding (read by the
+//!   linearize stage as a split field); a field whose inputs are too large for one binding is
+//!   built by the CPU twin and split for the linearize stage.
 //!
 //! An array that even [`MAX_FIELD_PARTS`] bindings cannot hold, or that needs splitting on a
 //! device with fewer than [`SPLIT_STORAGE_BUFFERS`] storage buffers per stage, gives
@@ -104,14 +106,16 @@ pub struct LinearizeDispatch {
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct FieldBuildDispatch {
-    /// Band bricks to fill.
+    /// Band bricks to fill in this dispatch.
     pub n_bricks: u32,
-    /// Workgroups along x; the brick slot is `wg.y * groups + wg.x`.
+    /// Workgroups along x; the brick slot is `first + wg.y * groups + wg.x`.
     pub groups: u32,
+    /// Band-brick slot of this dispatch's first brick: a field whose cells span several
+    /// storage bindings is built one binding (one run of slots) per dispatch, each writing its
+    /// own buffer from its offset 0.
+    pub first: u32,
     /// Padding.
-    pub pad0: u32,
-    /// Padding.
-    pub pad1: u32,
+    pub pad: u32,
 }
 
 /// One field array on the device: one buffer per storage binding, in order, all but the last
@@ -192,6 +196,42 @@ fn upload_parts<T: bytemuck::Pod>(
     Ok(Parts { buffers })
 }
 
+/// The [`FieldSplit`] uniform for a field whose arrays (top grid, cells, model points,
+/// neighbour graph: `(name, bytes, (parts, per part))` in that order) are planned so, or `None`
+/// when each fits one binding.
+///
+/// # Errors
+/// [`GpuError::TooLarge`] naming the array when one needs splitting and the device has fewer
+/// than [`SPLIT_STORAGE_BUFFERS`] storage buffers per shader stage; allocation errors.
+fn check_split(
+    ctx: &GpuContext,
+    plans: &[(&str, usize, (usize, usize)); 4],
+) -> Result<Option<wgpu::Buffer>, GpuError> {
+    let have = ctx.limits().max_storage_buffers_per_shader_stage;
+    if let Some((what, bytes, _)) = plans.iter().find(|p| p.2 .0 > 1) {
+        if have < SPLIT_STORAGE_BUFFERS {
+            return Err(GpuError::TooLarge {
+                what: format!(
+                    "{what} (larger than one storage binding; splitting it needs \
+                     {SPLIT_STORAGE_BUFFERS} storage buffers per shader stage, the \
+                     device allows {have})"
+                ),
+                bytes: *bytes as u64,
+                limit: ctx.limits().max_storage_buffer_binding_size,
+            });
+        }
+        let per = plans.map(|p| p.2 .1 as u32);
+        let split = FieldSplit {
+            top: per[0],
+            cells: per[1],
+            model: per[2],
+            neighbors: per[3],
+        };
+        return Ok(Some(upload_uniform(ctx, "field split", &split)?));
+    }
+    Ok(None)
+}
+
 /// A field's device copy.
 struct DeviceField {
     id: u64,
@@ -233,36 +273,16 @@ impl DeviceField {
             ),
         ]
         .map(|(what, len, elem)| plan_parts(ctx, what, len, elem).map(|p| (what, len * elem, p)));
-        let mut split = FieldSplit::default();
-        let mut plan = [(0, 0); 4];
-        for (i, r) in plans.into_iter().enumerate() {
-            let (what, bytes, p) = r?;
-            if p.0 > 1 {
-                let have = ctx.limits().max_storage_buffers_per_shader_stage;
-                if have < SPLIT_STORAGE_BUFFERS {
-                    return Err(GpuError::TooLarge {
-                        what: format!(
-                            "{what} (larger than one storage binding; splitting it needs \
-                             {SPLIT_STORAGE_BUFFERS} storage buffers per shader stage, the \
-                             device allows {have})"
-                        ),
-                        bytes: bytes as u64,
-                        limit: ctx.limits().max_storage_buffer_binding_size,
-                    });
-                }
-            }
-            plan[i] = p;
+        let mut named = [("", 0, (0, 0)); 4];
+        for (slot, r) in named.iter_mut().zip(plans) {
+            *slot = r?;
         }
-        [split.top, split.cells, split.model, split.neighbors] = plan.map(|p| p.1 as u32);
-        let is_split = plan.iter().any(|p| p.0 > 1);
+        let split = check_split(ctx, &named)?;
+        let plan = named.map(|p| p.2);
         Ok(Self {
             id: field.id,
             grid: upload_uniform(ctx, "field grid", &field.grid)?,
-            split: if is_split {
-                Some(upload_uniform(ctx, "field split", &split)?)
-            } else {
-                None
-            },
+            split,
             top: upload_parts(ctx, "field top grid", &field.top, plan[0])?,
             cells: upload_parts(ctx, "field cells", &field.cells, plan[1])?,
             model: upload_parts(ctx, "model points", &model.points, plan[2])?,
@@ -358,6 +378,8 @@ pub struct GpuBackend {
     max_chunk_points: Option<usize>,
     field_on_gpu: bool,
     gpu_reduce_above: u32,
+    /// Fields `field_build.wgsl` has built (the others went to the CPU twin).
+    gpu_field_builds: usize,
 }
 
 impl std::fmt::Debug for GpuBackend {
@@ -393,6 +415,7 @@ impl GpuBackend {
             points_per_thread: None,
             max_chunk_points: None,
             gpu_reduce_above: GPU_REDUCE_ABOVE,
+            gpu_field_builds: 0,
             // On a CPU adapter (lavapipe) the field build's divergent window search runs about
             // 5x slower than the rayon twin on the same cores (13.7 s vs 2.5 s for the LiDAR
             // schedule), so Backend::build_field uses the CPU twin there.
@@ -407,6 +430,12 @@ impl GpuBackend {
     /// The default is true except on CPU adapters such as lavapipe.
     pub fn set_field_build_on_gpu(&mut self, on_gpu: bool) {
         self.field_on_gpu = on_gpu;
+    }
+
+    /// How many fields this backend has built with `field_build.wgsl`; the others (on a CPU
+    /// adapter by default, or with inputs larger than one storage binding) went to the CPU twin.
+    pub fn gpu_field_builds(&self) -> usize {
+        self.gpu_field_builds
     }
 
     /// The context this backend runs on.
@@ -671,123 +700,167 @@ impl GpuBackend {
     /// Builds the field of `model` with `shaders/field_build.wgsl` (binning on the host, as for
     /// the CPU backend) and keeps its device copy for the linearize stage.
     ///
-    /// The build shader binds each of its arrays (model points, binning, cells) whole; when one
-    /// of them is larger than a storage binding the field is built by the CPU twin instead (the
-    /// same cells) and split over several bindings for the linearize stage at its first use.
+    /// The build shader binds its inputs (model points, binning) whole; when one of them is
+    /// larger than a storage binding the field is built by the CPU twin instead (the same
+    /// cells) and split over several bindings for the linearize stage at its first use. Cells
+    /// larger than one binding (the usual way a field outgrows one) are built in runs of whole
+    /// bricks, one dispatch and one buffer per binding, which the linearize stage then reads
+    /// as a split field; the neighbour graph and the top grid are split on upload likewise.
     pub fn build_field_gpu(
         &mut self,
         model: Arc<Model>,
         opts: &FieldOptions,
     ) -> Result<SquaredDistanceField, Error> {
         let (grid, bins, top) = plan_and_bin(&model, opts)?;
-        let n_bricks = bins.band_bricks.len() as u32;
-        let n_cells = bins.band_bricks.len() * BRICK_CELLS as usize;
+        let n_bricks = bins.band_bricks.len();
         let ctx = &self.ctx;
-        let binding = ctx.limits().max_storage_buffer_binding_size;
-        let arrays = [
+        let limits = ctx.limits();
+        let binding = limits
+            .max_storage_buffer_binding_size
+            .min(limits.max_buffer_size);
+        let inputs = [
             ("model points", std::mem::size_of_val(&model.points[..])),
             ("binning top grid", bins.occ_top.len() * 4),
             ("binning cells", bins.occ_cells.len() * 4),
             ("binning runs", bins.run_start.len() * 4),
             ("binning order", bins.sorted.len() * 4),
-            ("band bricks", bins.band_bricks.len() * 4),
-            ("field cells", n_cells * 4),
-            (
-                "model neighbour graph",
-                model.rows.len() * MODEL_NEIGHBORS * 4,
-            ),
+            ("band bricks", n_bricks * 4),
         ];
-        if let Some((what, bytes)) = arrays.iter().find(|(_, b)| *b as u64 > binding) {
+        // Runs of whole bricks per cell buffer: the split accessors pick a cell's binding by
+        // its index over a fixed count per binding, so no brick may straddle two.
+        let brick_bytes = BRICK_CELLS as u64 * 4;
+        let per_part_bricks = if n_bricks as u64 * brick_bytes <= binding {
+            n_bricks.max(1)
+        } else {
+            (binding / brick_bytes) as usize
+        };
+        let parts = n_bricks.div_ceil(per_part_bricks.max(1)).max(1);
+        let too_large = inputs.iter().find(|(_, b)| *b as u64 > binding).copied();
+        let cells_fit = per_part_bricks > 0 && parts <= MAX_FIELD_PARTS;
+        if too_large.is_some() || !cells_fit {
+            let (what, bytes) =
+                too_large.unwrap_or(("field cells", n_bricks * BRICK_CELLS as usize * 4));
             log::info!(
-                "{what} ({bytes} bytes) exceed one storage binding ({binding} bytes): building \
-                 the field with the CPU twin"
+                "{what} ({bytes} bytes) exceed what the build shader binds ({binding} bytes per \
+                 binding): building the field with the CPU twin"
             );
             drop(bins);
             return SquaredDistanceField::build(model, opts);
         }
-        let grid_buf = upload_uniform(ctx, "field grid", &grid)?;
-        let model_buf = upload_storage(
+        let neighbor_graph = model.neighbor_indices();
+        let per_part_cells = per_part_bricks * BRICK_CELLS as usize;
+        let plans = [
+            ("field top grid", top.len(), 4),
+            ("model neighbour graph", neighbor_graph.len(), 4),
+        ]
+        .map(|(what, len, elem)| plan_parts(ctx, what, len, elem).map(|p| (what, len * elem, p)));
+        let [top_plan, neighbor_plan] = plans;
+        let (top_plan, neighbor_plan) = (top_plan?, neighbor_plan?);
+        let split = check_split(
             ctx,
-            "model points",
-            &model.points,
-            wgpu::BufferUsages::empty(),
+            &[
+                top_plan,
+                (
+                    "field cells",
+                    n_bricks * brick_bytes as usize,
+                    (parts, per_part_cells),
+                ),
+                ("model points", inputs[0].1, (1, model.points.len().max(1))),
+                neighbor_plan,
+            ],
         )?;
+        let grid_buf = upload_uniform(ctx, "field grid", &grid)?;
         let none = wgpu::BufferUsages::empty();
+        let model_buf = upload_storage(ctx, "model points", &model.points, none)?;
         let occ_top = upload_storage(ctx, "binning top grid", &bins.occ_top, none)?;
         let occ_cells = upload_storage(ctx, "binning cells", &bins.occ_cells, none)?;
         let run_start = upload_storage(ctx, "binning runs", &bins.run_start, none)?;
         let sorted = upload_storage(ctx, "binning order", &bins.sorted, none)?;
         let band = upload_storage(ctx, "band bricks", &bins.band_bricks, none)?;
-        let cells_buf = zeroed(
-            ctx,
-            "field cells",
-            n_cells as u64 * 4,
-            wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
-        )?;
-        let cells = if n_bricks == 0 {
-            Vec::new()
-        } else {
-            let max_x = ctx.limits().max_compute_workgroups_per_dimension.max(1);
-            let groups = n_bricks.min(max_x);
-            let rows = n_bricks.div_ceil(groups);
-            let dispatch = FieldBuildDispatch {
-                n_bricks,
-                groups,
-                pad0: 0,
-                pad1: 0,
+        let module = ShaderModuleId::FieldBuild;
+        let pipeline = ctx.pipeline(module, "field_build")?;
+        let max_x = limits.max_compute_workgroups_per_dimension.max(1);
+        let mut cells = Vec::with_capacity(n_bricks * BRICK_CELLS as usize);
+        let mut cell_buffers = Vec::with_capacity(parts);
+        for k in 0..parts {
+            let first = k * per_part_bricks;
+            let count = per_part_bricks.min(n_bricks - first);
+            let n_cells = count * BRICK_CELLS as usize;
+            let label = if parts > 1 {
+                format!("field cells [part {k} of {parts}]")
+            } else {
+                "field cells".to_string()
             };
-            let dispatch_buf = upload_uniform(ctx, "field build dispatch", &dispatch)?;
-            let module = ShaderModuleId::FieldBuild;
-            let pipeline = ctx.pipeline(module, "field_build")?;
-            let encoder = ctx.scoped(module.name(), 0, || {
-                let bind_group = ctx.device().create_bind_group(&wgpu::BindGroupDescriptor {
-                    label: Some("field_build"),
-                    layout: &pipeline.get_bind_group_layout(0),
-                    entries: &[
-                        entry(0, &grid_buf),
-                        entry(1, &model_buf),
-                        entry(2, &occ_top),
-                        entry(3, &occ_cells),
-                        entry(4, &run_start),
-                        entry(5, &sorted),
-                        entry(6, &band),
-                        entry(7, &cells_buf),
-                        entry(8, &dispatch_buf),
-                    ],
-                });
-                let mut encoder =
-                    ctx.device()
-                        .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                            label: Some("field_build"),
-                        });
-                super::buffers::record_dispatch(
-                    &mut encoder,
-                    "field_build",
-                    &pipeline,
-                    &bind_group,
-                    [groups, rows, 1],
-                );
-                encoder
-            })?;
-            ctx.submit_and_wait(module.name(), encoder)?;
-            super::buffers::read_back::<u32>(ctx, &cells_buf, 0, n_cells)?
-        };
-        let top_buf = upload_storage(ctx, "field top grid", &top, none)?;
-        let neighbors = upload_storage(
-            ctx,
-            "model neighbour graph",
-            &model.neighbor_indices(),
-            none,
-        )?;
+            let cells_buf = zeroed(
+                ctx,
+                &label,
+                n_cells as u64 * 4,
+                wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
+            )?;
+            if count > 0 {
+                let groups = (count as u32).min(max_x);
+                let rows = (count as u32).div_ceil(groups);
+                let dispatch = FieldBuildDispatch {
+                    n_bricks: count as u32,
+                    groups,
+                    first: first as u32,
+                    pad: 0,
+                };
+                let dispatch_buf = upload_uniform(ctx, "field build dispatch", &dispatch)?;
+                let encoder = ctx.scoped(module.name(), 0, || {
+                    let bind_group = ctx.device().create_bind_group(&wgpu::BindGroupDescriptor {
+                        label: Some("field_build"),
+                        layout: &pipeline.get_bind_group_layout(0),
+                        entries: &[
+                            entry(0, &grid_buf),
+                            entry(1, &model_buf),
+                            entry(2, &occ_top),
+                            entry(3, &occ_cells),
+                            entry(4, &run_start),
+                            entry(5, &sorted),
+                            entry(6, &band),
+                            entry(7, &cells_buf),
+                            entry(8, &dispatch_buf),
+                        ],
+                    });
+                    let mut encoder =
+                        ctx.device()
+                            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                                label: Some("field_build"),
+                            });
+                    super::buffers::record_dispatch(
+                        &mut encoder,
+                        "field_build",
+                        &pipeline,
+                        &bind_group,
+                        [groups, rows, 1],
+                    );
+                    encoder
+                })?;
+                ctx.submit_and_wait(module.name(), encoder)?;
+                cells.extend(super::buffers::read_back::<u32>(
+                    ctx, &cells_buf, 0, n_cells,
+                )?);
+            }
+            cell_buffers.push(cells_buf);
+        }
         let id = next_field_id();
+        self.gpu_field_builds += 1;
         self.push_field(DeviceField {
             id,
             grid: grid_buf,
-            split: None,
-            top: Parts::single(top_buf),
-            cells: Parts::single(cells_buf),
+            split,
+            top: upload_parts(ctx, "field top grid", &top, top_plan.2)?,
+            cells: Parts {
+                buffers: cell_buffers,
+            },
             model: Parts::single(model_buf),
-            neighbors: Parts::single(neighbors),
+            neighbors: upload_parts(
+                ctx,
+                "model neighbour graph",
+                &neighbor_graph,
+                neighbor_plan.2,
+            )?,
         });
         Ok(SquaredDistanceField {
             id,
