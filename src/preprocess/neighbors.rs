@@ -331,7 +331,10 @@ impl KdTree {
             if !found {
                 // Not certified by the group's list: an exact search of its own (same keys,
                 // so the same neighbours a certified list would give).
+                // Pruned from the start by the triangle-inequality bound (at least k points
+                // lie within it), instead of only once k candidates are in.
                 let mut best = Best::new(k);
+                best.worst_d = bound * bound;
                 self.visit(0, q, &mut best, 0.0, &mut [0.0; 3]);
                 sc.sorted.clear();
                 sc.sorted.extend_from_slice(&best.keys);
