@@ -228,7 +228,7 @@ pub fn build(model: Arc<Model>, opts: &FieldOptions) -> Result<SquaredDistanceFi
         // Every model point lies inside the grid by construction (bounds plus margin).
         .map(|m| grid.cell_of(Vec3::from(m.p)).unwrap_or([0, 0, 0]))
         .collect();
-    let lists = BandLists::new(&grid, &cells);
+    let lists = BandLists::new(&grid, &cells)?;
     let top = lay_out(&grid, &lists.bricks, opts)?;
     let mut out = vec![EMPTY; lists.bricks.len() * BRICK_CELLS as usize];
     out.par_chunks_mut(BRICK_CELLS as usize)
@@ -288,14 +288,24 @@ struct BandLists {
 
 impl BandLists {
     /// Lists the points whose cells are `cells`.
-    fn new(grid: &GridParams, cells: &[[u32; 3]]) -> Self {
+    ///
+    /// # Errors
+    /// [`Error::InvalidInput`] if the lists would hold 2³² entries or more (u32 offsets).
+    fn new(grid: &GridParams, cells: &[[u32; 3]]) -> Result<Self, Error> {
         let nb = grid.brick_count();
         let mut start = vec![0u32; nb + 1];
         for c in cells {
             window_bricks(grid, c, |k| start[k + 1] += 1);
         }
         for i in 0..nb {
-            start[i + 1] += start[i];
+            start[i + 1] = start[i + 1].checked_add(start[i]).ok_or_else(|| {
+                Error::InvalidInput(format!(
+                    "field build: the {} model points' band windows reach more than 2^32 \
+                     bricks in all (a band of {} cells); use a coarser cell or fewer points",
+                    cells.len(),
+                    grid.band_cells
+                ))
+            })?;
         }
         let bricks = (0..nb as u32)
             .filter(|&i| start[i as usize + 1] > start[i as usize])
@@ -308,11 +318,11 @@ impl BandLists {
                 fill[k] += 1;
             });
         }
-        Self {
+        Ok(Self {
             bricks,
             start,
             points,
-        }
+        })
     }
 
     fn of(&self, brick: usize) -> &[u32] {
