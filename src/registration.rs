@@ -56,8 +56,8 @@ pub struct RegistrationOptions {
     /// Stop when the rotation step is below this (radians) ... Default 1e-4 rad (0.006°), 17
     /// times finer than small_gicp's 0.1°: on the LiDAR pair of the benchmarks the fine stage's
     /// last two iterations under 1e-5 moved the pose by less than 1e-4 rad each, against a
-    /// rotation error of 0.14° from the reference, and stopping at 1e-4 left every result's
-    /// error unchanged to 0.001° while saving 2 to 4 iterations of 12 to 38.
+    /// rotation error of 0.14° from the reference; stopping at 1e-4 changed no start's error by
+    /// more than 0.002° and saved up to 4 of its 12 to 38 iterations (2 on the median start).
     pub rotation_tolerance: f64,
     /// ... and the translation step below this times the target's extent.
     pub translation_tolerance: f64,
