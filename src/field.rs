@@ -62,7 +62,7 @@ pub struct ModelPoint {
     pub r2: f32,
 }
 
-/// Neighbours per model point in [`Model::neighbors`].
+/// Neighbours per model point in [`Model::rows`].
 pub const MODEL_NEIGHBORS: usize = 8;
 /// Most descent steps a lookup takes on the neighbour graph.
 pub const MAX_DESCENT: u32 = 8;

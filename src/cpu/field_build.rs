@@ -216,7 +216,7 @@ fn lay_out(grid: &GridParams, band_bricks: &[u32], opts: &FieldOptions) -> Resul
 /// the band's volume around each point (about 4/3 π b³ cells) instead of a window scan or a tree
 /// query per cell, which made this build several times faster than a k-d tree query per
 /// candidate cell. Bricks are filled in parallel, each from the points whose band window
-/// reaches it ([`BandLists`]).
+/// reaches it (`BandLists`).
 pub fn build(model: Arc<Model>, opts: &FieldOptions) -> Result<SquaredDistanceField, Error> {
     let grid = GridParams::plan(model.bounds(), opts)?;
     // The scatter needs neither the cell runs nor the occupancy grid of `bin_points` (the
