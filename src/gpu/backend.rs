@@ -807,37 +807,24 @@ impl GpuBackend {
                     pad: 0,
                 };
                 let dispatch_buf = upload_uniform(ctx, "field build dispatch", &dispatch)?;
-                let encoder = ctx.scoped(module.name(), 0, || {
-                    let bind_group = ctx.device().create_bind_group(&wgpu::BindGroupDescriptor {
-                        label: Some("field_build"),
-                        layout: &pipeline.get_bind_group_layout(0),
-                        entries: &[
-                            entry(0, &grid_buf),
-                            entry(1, &model_buf),
-                            entry(2, &occ_top),
-                            entry(3, &occ_cells),
-                            entry(4, &run_start),
-                            entry(5, &sorted),
-                            entry(6, &band),
-                            entry(7, &cells_buf),
-                            entry(8, &dispatch_buf),
-                        ],
-                    });
-                    let mut encoder =
-                        ctx.device()
-                            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                                label: Some("field_build"),
-                            });
-                    super::buffers::record_dispatch(
-                        &mut encoder,
-                        "field_build",
-                        &pipeline,
-                        &bind_group,
-                        [groups, rows, 1],
-                    );
-                    encoder
-                })?;
-                ctx.submit_and_wait(module.name(), encoder)?;
+                super::buffers::dispatch_and_wait(
+                    ctx,
+                    module.name(),
+                    "field_build",
+                    &pipeline,
+                    &[
+                        entry(0, &grid_buf),
+                        entry(1, &model_buf),
+                        entry(2, &occ_top),
+                        entry(3, &occ_cells),
+                        entry(4, &run_start),
+                        entry(5, &sorted),
+                        entry(6, &band),
+                        entry(7, &cells_buf),
+                        entry(8, &dispatch_buf),
+                    ],
+                    [groups, rows, 1],
+                )?;
                 cells.extend(super::buffers::read_back::<u32>(
                     ctx, &cells_buf, 0, n_cells,
                 )?);
@@ -882,7 +869,6 @@ impl GpuBackend {
         let f = &self.fields[slot];
         let module = self.linearize_module(f.is_split());
         let pipeline = self.ctx.pipeline(module, "residual_norms")?;
-        let layout = pipeline.get_bind_group_layout(0);
         let ctx = &self.ctx;
         let data = self.data()?;
         let used = data.chunks_for(params.n_points)?;
@@ -917,27 +903,14 @@ impl GpuBackend {
                 entry(8, &dispatch_buf),
                 entry(9, &norms),
             ]);
-            let encoder = ctx.scoped(module.name(), 0, || {
-                let bind_group = ctx.device().create_bind_group(&wgpu::BindGroupDescriptor {
-                    label: Some("residual_norms"),
-                    layout: &layout,
-                    entries: &entries,
-                });
-                let mut encoder =
-                    ctx.device()
-                        .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                            label: Some("residual_norms"),
-                        });
-                super::buffers::record_dispatch(
-                    &mut encoder,
-                    "residual_norms",
-                    &pipeline,
-                    &bind_group,
-                    [groups, rows, 1],
-                );
-                encoder
-            })?;
-            ctx.submit_and_wait(module.name(), encoder)?;
+            super::buffers::dispatch_and_wait(
+                ctx,
+                module.name(),
+                "residual_norms",
+                &pipeline,
+                &entries,
+                [groups, rows, 1],
+            )?;
             sorted_norms.extend(super::buffers::read_back::<f32>(
                 ctx,
                 &norms,

@@ -246,6 +246,33 @@ pub fn chunk_ranges(
     Ok(out)
 }
 
+/// Runs one compute pass to completion: binds `entries` as group 0 of `pipeline`, records it
+/// over `groups` workgroups and waits for it, inside the context's error scopes under the name
+/// `module` (so a validation error names the shader). The single-dispatch stages (field build,
+/// residual norms, second-level reduction) go through here.
+pub(crate) fn dispatch_and_wait(
+    ctx: &GpuContext,
+    module: &str,
+    label: &str,
+    pipeline: &wgpu::ComputePipeline,
+    entries: &[wgpu::BindGroupEntry],
+    groups: [u32; 3],
+) -> Result<(), GpuError> {
+    let encoder = ctx.scoped(module, 0, || {
+        let bind_group = ctx.device().create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(label),
+            layout: &pipeline.get_bind_group_layout(0),
+            entries,
+        });
+        let mut encoder = ctx
+            .device()
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) });
+        record_dispatch(&mut encoder, label, pipeline, &bind_group, groups);
+        encoder
+    })?;
+    ctx.submit_and_wait(module, encoder)
+}
+
 /// Records one compute pass into `encoder`: `pipeline` with `bind_group` 0 over `groups`
 /// workgroups. Every dispatch of the backend goes through here.
 pub fn record_dispatch(

@@ -107,40 +107,27 @@ pub(crate) fn column_sums_of_buffer(
     let uniform = upload_uniform(ctx, "reduce params", &params)?;
     let pipeline = ctx.pipeline(ShaderModuleId::Reduce, "column_sums")?;
     let name = ShaderModuleId::Reduce.name();
-    let encoder = ctx.scoped(name, 0, || {
-        let bind_group = ctx.device().create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some("reduce"),
-            layout: &pipeline.get_bind_group_layout(0),
-            entries: &[
-                wgpu::BindGroupEntry {
-                    binding: 0,
-                    resource: input.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 1,
-                    resource: output.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 2,
-                    resource: uniform.as_entire_binding(),
-                },
-            ],
-        });
-        let mut encoder = ctx
-            .device()
-            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                label: Some("reduce"),
-            });
-        super::buffers::record_dispatch(
-            &mut encoder,
-            "reduce",
-            &pipeline,
-            &bind_group,
-            [groups, 1, 1],
-        );
-        encoder
-    })?;
-    ctx.submit_and_wait(name, encoder)?;
+    super::buffers::dispatch_and_wait(
+        ctx,
+        name,
+        "reduce",
+        &pipeline,
+        &[
+            wgpu::BindGroupEntry {
+                binding: 0,
+                resource: input.as_entire_binding(),
+            },
+            wgpu::BindGroupEntry {
+                binding: 1,
+                resource: output.as_entire_binding(),
+            },
+            wgpu::BindGroupEntry {
+                binding: 2,
+                resource: uniform.as_entire_binding(),
+            },
+        ],
+        [groups, 1, 1],
+    )?;
     let partials: Vec<f32> = read_back(ctx, &output, 0, out_len)?;
     let mut total = vec![0.0f64; width as usize];
     for row in partials.chunks_exact(width as usize) {
