@@ -29,7 +29,24 @@ enum Command {
     Funnel(funnel::FunnelArgs),
 }
 
+/// On a machine without a desktop session (no `XDG_RUNTIME_DIR`), Mesa's implicit Vulkan layer
+/// `VK_LAYER_MESA_device_select` tries to reach a Wayland compositor when the GPU context is
+/// made, and libwayland prints "error: XDG_RUNTIME_DIR is invalid or not set in the
+/// environment." twice: harmless, but it reads like a failure of d2reg. The layer only orders
+/// the devices for applications that take the first one; d2reg picks its adapter itself, so
+/// the CLI turns the layer off there with its documented switch (`NODEVICE_SELECT=1`), before
+/// any thread starts. A desktop session, or a user who set either variable, is left alone.
+fn quiet_mesa_device_select() {
+    if std::env::var_os("XDG_RUNTIME_DIR").is_none()
+        && std::env::var_os("NODEVICE_SELECT").is_none()
+    {
+        // Sound here: `main` has not started any thread yet.
+        std::env::set_var("NODEVICE_SELECT", "1");
+    }
+}
+
 fn main() -> ExitCode {
+    quiet_mesa_device_select();
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("warn")).init();
     let cli = Cli::parse();
     let result = match cli.command {
