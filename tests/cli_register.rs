@@ -187,3 +187,31 @@ fn gpu_without_an_adapter_is_a_clear_error_and_auto_falls_back_to_the_cpu() {
         v["backend"]
     );
 }
+
+#[test]
+fn a_headless_gpu_run_prints_no_spurious_wayland_errors() {
+    // Without a desktop session (no XDG_RUNTIME_DIR), Mesa's device-select layer would make
+    // libwayland print "error: XDG_RUNTIME_DIR is invalid ..." when the GPU context is created;
+    // the CLI turns that layer off. Only meaningful where an adapter exists (lavapipe in CI).
+    let out = bin()
+        .env_remove("XDG_RUNTIME_DIR")
+        .env_remove("NODEVICE_SELECT")
+        .args([
+            "register",
+            "--backend",
+            "auto",
+            "--voxel",
+            "0.25",
+            "--json",
+            "-",
+        ])
+        .arg(data("small_gicp/source.ply"))
+        .arg(data("small_gicp/target.ply"))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(!stderr.contains("XDG_RUNTIME_DIR"), "{stderr}");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    eprintln!("backend: {}", v["backend"]["kind"]);
+}
