@@ -10,6 +10,41 @@ use crate::cpu::linearize::{LinearSystem, LinearizeParams};
 use crate::error::Error;
 use crate::field::{FieldOptions, Model, SquaredDistanceField};
 
+/// Which data points a call with `n_points` covers under [`Backend::set_data_with_subset`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Covers {
+    /// Every data point.
+    All,
+    /// The leading subset.
+    Subset,
+}
+
+/// The subset contract of [`Backend::set_data_with_subset`], stated once for every backend:
+/// `Ok(subset)` if the subset fits in `all` points, else the message of the error each backend
+/// wraps in its own type.
+pub(crate) fn check_subset(all: usize, subset: usize) -> Result<usize, String> {
+    if subset > all {
+        return Err(format!(
+            "data subset of {subset} points exceeds the {all} data points"
+        ));
+    }
+    Ok(subset)
+}
+
+/// What a call with `n_points` covers (all the points first when the subset is all of them),
+/// or the message of the error for any other count.
+pub(crate) fn covers(n_points: usize, all: usize, subset: usize) -> Result<Covers, String> {
+    if n_points == all {
+        Ok(Covers::All)
+    } else if n_points == subset {
+        Ok(Covers::Subset)
+    } else {
+        Err(format!(
+            "linearize asked for {n_points} data points; the data has {all} (subset {subset})"
+        ))
+    }
+}
+
 /// Which backend to use.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "lowercase")]

@@ -37,7 +37,9 @@ use serde::Serialize;
 
 use crate::backend::Backend;
 use crate::cloud::PointCloud;
-use crate::cpu::linearize::{linearize_serial, residual_norms, LinearSystem, LinearizeParams};
+use crate::cpu::linearize::{
+    leading, linearize_serial, residual_norms, LinearSystem, LinearizeParams,
+};
 use crate::error::Error;
 use crate::field::SquaredDistanceField;
 use crate::metric::Metric;
@@ -289,13 +291,11 @@ impl StageSource for SharedFields<'_> {
         Ok(self.field().memory_bytes())
     }
     fn linearize(&mut self, p: &LinearizeParams) -> Result<LinearSystem, Error> {
-        let all = &self.prepared.setup.data;
-        let data = &all[..(p.n_points as usize).min(all.len())];
+        let data = leading(&self.prepared.setup.data, p);
         Ok(linearize_serial(self.field(), data, p))
     }
     fn residual_norms(&mut self, p: &LinearizeParams) -> Result<Vec<f32>, Error> {
-        let all = &self.prepared.setup.data;
-        let data = &all[..(p.n_points as usize).min(all.len())];
+        let data = leading(&self.prepared.setup.data, p);
         Ok(residual_norms(self.field(), data, p))
     }
 }

@@ -13,7 +13,7 @@ use rayon::prelude::*;
 use crate::backend::BackendReport;
 use crate::cloud::PointCloud;
 use crate::cpu::linearize::{
-    accumulate, sum_partials, transform, LinearSystem, LinearizeParams, CHUNK, PARTIAL_LEN,
+    accumulate, leading, sum_partials, transform, LinearSystem, LinearizeParams, CHUNK, PARTIAL_LEN,
 };
 use crate::error::Error;
 use crate::field::Model;
@@ -39,8 +39,7 @@ impl StageSource for TreeSource<'_> {
     }
 
     fn linearize(&mut self, p: &LinearizeParams) -> Result<LinearSystem, Error> {
-        let partials: Vec<[f64; PARTIAL_LEN]> = self.data
-            [..(p.n_points as usize).min(self.data.len())]
+        let partials: Vec<[f64; PARTIAL_LEN]> = leading(self.data, p)
             .par_chunks(CHUNK)
             .map(|chunk| {
                 let mut acc = [0.0f64; PARTIAL_LEN];
@@ -57,7 +56,7 @@ impl StageSource for TreeSource<'_> {
     }
 
     fn residual_norms(&mut self, p: &LinearizeParams) -> Result<Vec<f32>, Error> {
-        Ok(self.data[..(p.n_points as usize).min(self.data.len())]
+        Ok(leading(self.data, p)
             .par_iter()
             .map(|&q| {
                 let x = transform(p, q);

@@ -5,7 +5,7 @@ use std::sync::Arc;
 use glam::Vec3;
 use rayon::prelude::*;
 
-use crate::backend::{Backend, BackendReport};
+use crate::backend::{check_subset, covers, Backend, BackendReport};
 use crate::cpu::linearize::{self, LinearSystem, LinearizeParams};
 use crate::error::Error;
 use crate::field::{FieldOptions, Model, SquaredDistanceField};
@@ -24,24 +24,6 @@ pub fn thread_pool(threads: Option<usize>) -> Result<Option<rayon::ThreadPool>, 
             .map(Some)
             .map_err(|e| Error::InvalidInput(format!("cannot start {n} threads: {e}"))),
     }
-}
-
-/// `subset` if it is at most `n` (the backends' shared check of
-/// [`Backend::set_data_with_subset`]).
-pub(crate) fn check_subset(n: usize, subset: usize) -> Result<usize, Error> {
-    if subset > n {
-        return Err(Error::InvalidInput(format!(
-            "data subset of {subset} points exceeds the {n} data points"
-        )));
-    }
-    Ok(subset)
-}
-
-/// The error for an `n_points` that is neither all the data points nor the subset.
-pub(crate) fn bad_count(n_points: usize, all: usize, subset: usize) -> Error {
-    Error::InvalidInput(format!(
-        "linearize asked for {n_points} data points; the data has {all} (subset {subset})"
-    ))
 }
 
 /// Runs every stage on the CPU. Needs no GPU device at all.
@@ -80,11 +62,8 @@ impl CpuBackend {
     /// The points a call with `p.n_points` covers: all of them or the subset.
     fn points_for(&self, p: &LinearizeParams) -> Result<&[Vec3], Error> {
         let n = p.n_points as usize;
-        if n == self.points.len() || n == self.subset {
-            Ok(&self.points[..n])
-        } else {
-            Err(bad_count(n, self.points.len(), self.subset))
-        }
+        covers(n, self.points.len(), self.subset).map_err(Error::InvalidInput)?;
+        Ok(&self.points[..n])
     }
 
     /// Threads this backend uses.
@@ -126,7 +105,7 @@ impl Backend for CpuBackend {
     }
 
     fn set_data_with_subset(&mut self, points: &[Vec3], subset: usize) -> Result<(), Error> {
-        self.subset = check_subset(points.len(), subset)?;
+        self.subset = check_subset(points.len(), subset).map_err(Error::InvalidInput)?;
         self.points = points.to_vec();
         Ok(())
     }

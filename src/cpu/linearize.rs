@@ -515,6 +515,13 @@ pub fn sum_partials<'a>(
     total
 }
 
+/// The first `p.n_points` of `data` (all of it if `p` asks for more): the points a stage source
+/// that holds the data itself (classic ICP, the funnel's shared fields) evaluates, the coarse
+/// subset leading.
+pub(crate) fn leading<'a, T>(data: &'a [T], p: &LinearizeParams) -> &'a [T] {
+    &data[..(p.n_points as usize).min(data.len())]
+}
+
 /// Linearizes every data point (rayon over fixed chunks) and reduces to one [`LinearSystem`].
 pub fn linearize(
     field: &SquaredDistanceField,

@@ -49,7 +49,7 @@ use super::buffers::{map_and_copy, upload_storage, upload_uniform, zeroed};
 use super::reduce::column_sums_of_buffer;
 use super::shaders::ShaderModuleId;
 use super::{GpuContext, GpuError};
-use crate::backend::{Backend, BackendReport};
+use crate::backend::{check_subset, covers, Backend, BackendReport, Covers};
 use crate::cpu::field_build::plan_and_bin;
 use crate::cpu::linearize::{LinearSystem, LinearizeParams, PARTIAL_LEN};
 use crate::error::Error;
@@ -336,17 +336,11 @@ struct DeviceData {
 impl DeviceData {
     /// How many leading chunks a call with `n_points` covers: all, or the subset's.
     fn chunks_for(&self, n_points: u32) -> Result<usize, GpuError> {
-        let n = n_points as usize;
-        if n == self.order.len() {
-            Ok(self.chunks.len())
-        } else if n == self.subset {
-            Ok(self.subset_chunks)
-        } else {
-            Err(GpuError::InvalidInput(format!(
-                "linearize asked for {n} data points; the data has {} (subset {})",
-                self.order.len(),
-                self.subset
-            )))
+        match covers(n_points as usize, self.order.len(), self.subset)
+            .map_err(GpuError::InvalidInput)?
+        {
+            Covers::All => Ok(self.chunks.len()),
+            Covers::Subset => Ok(self.subset_chunks),
         }
     }
 }
@@ -945,12 +939,7 @@ impl GpuBackend {
                 points.len()
             )));
         }
-        if subset > points.len() {
-            return Err(GpuError::InvalidInput(format!(
-                "data subset of {subset} points exceeds the {} data points",
-                points.len()
-            )));
-        }
+        check_subset(points.len(), subset).map_err(GpuError::InvalidInput)?;
         let (lo, hi) = points
             .iter()
             .fold((Vec3::INFINITY, Vec3::NEG_INFINITY), |(lo, hi), &p| {

@@ -202,7 +202,7 @@ pub(crate) struct PassOut {
 }
 
 /// The [`MODEL_NEIGHBORS`] nearest points other than `i` in `nb` (the nearest `nb.len()` points,
-/// nearest first), nearest first with ties to the lower index; `None` if `nb` has too few.
+/// nearest first), in that order with ties to the lower index; `None` if `nb` has too few.
 fn nearest_others(i: usize, nb: &[Neighbor]) -> Option<[u32; MODEL_NEIGHBORS]> {
     // The least keys (distance bits, index) kept sorted by insertion; non-negative f32
     // distances order as their bit patterns. `nb` is nearest first, so no point beyond the

@@ -213,14 +213,6 @@ impl KdTree {
         k: usize,
         f: impl Fn(usize, &[Neighbor]) -> T + Sync,
     ) -> Vec<T> {
-        self.self_knn_map_with(k, f)
-    }
-
-    fn self_knn_map_with<T: Send>(
-        &self,
-        k: usize,
-        f: impl Fn(usize, &[Neighbor]) -> T + Sync,
-    ) -> Vec<T> {
         let k = k.min(self.len());
         let mut groups = Vec::new();
         if !self.nodes.is_empty() {
@@ -330,9 +322,8 @@ impl KdTree {
             let found = sc.select(q, k, t2 * t2);
             if !found {
                 // Not certified by the group's list: an exact search of its own (same keys,
-                // so the same neighbours a certified list would give).
-                // Pruned from the start by the triangle-inequality bound (at least k points
-                // lie within it), instead of only once k candidates are in.
+                // so the same neighbours a certified list would give), pruned from the start
+                // by the triangle-inequality bound (at least k points lie within it).
                 let mut best = Best::new(k);
                 best.worst_d = bound * bound;
                 self.visit(0, q, &mut best, 0.0, &mut [0.0; 3]);
@@ -445,9 +436,9 @@ impl GroupScratch {
         // pass on the squared distance leaves them nearly sorted, and one insertion sort
         // finishes cheaply. This is O(m) with few mispredicted branches: a quickselect
         // (Wirth's) for the k-th took about 10% more time for the normals on the LiDAR pair
-        // (19.2 against 17.3 ms), for fewer instructions, and std's selection plus sort about three times the instructions
-        // on these few dozen keys. (Placing only the buckets up to the k-th's, without a
-        // branch, cost more than it saved.)
+        // (19.2 against 17.3 ms), for fewer instructions, and std's selection plus sort about
+        // three times the instructions on these few dozen keys. (Placing only the buckets up
+        // to the k-th's, without a branch, cost more than it saved.)
         const BUCKETS: usize = 32;
         let scale = if t2 > 0.0 { BUCKETS as f32 / t2 } else { 0.0 };
         // d2 * scale lies in [0, BUCKETS]; adding 2^23 puts its rounded value in the low
