@@ -13,6 +13,12 @@
 //! meanwhile, by peers.py's rule (its `QuietGate`), so both sides are timed alike.
 //! `stride` sets `RegistrationOptions::coarse_stride` (default: automatic; 1 = every point in
 //! every stage, as before the coarse subset).
+//!
+//! `peer_compare --serve INITS.json threads` runs one timed registration (plane metric) per
+//! start index read from stdin and answers each with one JSON line (`ms`, `rot_deg`,
+//! `trans_m`, `iterations`, `success`): the d2reg side of `benches/peers/lidar_interleaved.py`,
+//! which alternates it run by run with small_gicp, so that both sides meet the same spells of
+//! this machine.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -96,13 +102,56 @@ impl Gate {
     }
 }
 
+/// One registration as timed here: both clouds prepared side by side, as `d2reg register`
+/// does, then the registration on the CPU backend.
+fn run_once(
+    src0: &PointCloud,
+    tgt0: &PointCloud,
+    metric: Metric,
+    initial: Isometry3<f64>,
+    coarse_stride: Option<usize>,
+) -> Result<d2reg::Registration, d2reg::Error> {
+    let (src, tgt) = rayon::join(
+        || voxel_downsample(src0, 0.10),
+        || -> Result<_, d2reg::Error> {
+            let mut tgt = voxel_downsample(tgt0, 0.10)?;
+            prepare_target(&mut tgt, metric)?;
+            Ok(tgt)
+        },
+    );
+    let (src, tgt) = (src?, tgt?);
+    let mut be = d2reg::cpu::CpuBackend::new(None)?;
+    let opts = RegistrationOptions {
+        metric,
+        initial,
+        coarse_stride,
+        ..Default::default()
+    };
+    register_with(&mut be, &src, &tgt, &opts)
+}
+
+/// The start `delta` (peers.py's perturbation, applied on the reference) as a pose.
+fn start_pose(
+    reference: &Isometry3<f64>,
+    label: &str,
+    delta: &Option<[[f64; 4]; 4]>,
+) -> Result<Isometry3<f64>, String> {
+    match delta {
+        None => Ok(Isometry3::identity()),
+        Some(d) => Ok(reference * se3::from_matrix(d, 1e-6).map_err(|e| format!("{label}: {e}"))?),
+    }
+}
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let args: Vec<String> = std::env::args().collect();
+    let mut args: Vec<String> = std::env::args().collect();
+    let serve = args.get(1).is_some_and(|a| a == "--serve");
+    if serve {
+        args.remove(1);
+    }
     let inits: Vec<(String, Option<[[f64; 4]; 4]>)> =
-        serde_json::from_str(&std::fs::read_to_string(
-            args.get(1)
-                .ok_or("usage: peer_compare INITS.json [threads] [reps]")?,
-        )?)?;
+        serde_json::from_str(&std::fs::read_to_string(args.get(1).ok_or(
+            "usage: peer_compare [--serve] INITS.json [threads] [reps] [stride]",
+        )?)?)?;
     let threads: usize = args.get(2).and_then(|v| v.parse().ok()).unwrap_or(1);
     let reps: usize = args.get(3).and_then(|v| v.parse().ok()).unwrap_or(5);
     let coarse_stride: Option<usize> = args.get(4).and_then(|v| v.parse().ok());
@@ -123,6 +172,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         nalgebra::Translation3::new(m[0][3], m[1][3], m[2][3]),
         nalgebra::UnitQuaternion::from_matrix(&rot),
     );
+    if serve {
+        return serve_starts(&pool, &src0, &tgt0, &reference, &inits);
+    }
     let mut gate = Gate {
         // USER_HZ, 100 on Linux.
         hz: 100.0,
@@ -138,12 +190,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let mut times_all = Vec::new();
         let mut ok = 0;
         for (label, delta) in &inits {
-            let init = match delta {
-                None => Isometry3::identity(),
-                Some(d) => {
-                    reference * se3::from_matrix(d, 1e-6).map_err(|e| format!("{label}: {e}"))?
-                }
-            };
+            let init = start_pose(&reference, label, delta)?;
             let mut times = Vec::new();
             let mut last = None;
             // The block of `reps` runs is gated as peers.py gates its blocks: wait for a quiet
@@ -156,26 +203,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 times.clear();
                 for _ in 0..reps {
                     let t = Instant::now();
-                    let r = pool.install(|| -> Result<_, d2reg::Error> {
-                        // As `d2reg register` does: the two clouds prepared side by side.
-                        let (src, tgt) = rayon::join(
-                            || voxel_downsample(&src0, 0.10),
-                            || -> Result<_, d2reg::Error> {
-                                let mut tgt = voxel_downsample(&tgt0, 0.10)?;
-                                prepare_target(&mut tgt, metric)?;
-                                Ok(tgt)
-                            },
-                        );
-                        let (src, tgt) = (src?, tgt?);
-                        let mut be = d2reg::cpu::CpuBackend::new(None)?;
-                        let opts = RegistrationOptions {
-                            metric,
-                            initial: init,
-                            coarse_stride,
-                            ..Default::default()
-                        };
-                        register_with(&mut be, &src, &tgt, &opts)
-                    })?;
+                    let r = pool.install(|| run_once(&src0, &tgt0, metric, init, coarse_stride))?;
                     times.push(t.elapsed().as_secs_f64() * 1e3);
                     last = Some(r);
                 }
@@ -215,5 +243,41 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "quiet gate (as peers.py): waited {:.1} s, {} blocks retried, {} still disturbed",
         gate.waited_s, gate.retries, gate.flagged
     );
+    Ok(())
+}
+
+/// The `--serve` loop: one plane registration per start index on stdin, one JSON line each on
+/// stdout (flushed, so that the driver can time the other side next).
+fn serve_starts(
+    pool: &rayon::ThreadPool,
+    src0: &PointCloud,
+    tgt0: &PointCloud,
+    reference: &Isometry3<f64>,
+    inits: &[(String, Option<[[f64; 4]; 4]>)],
+) -> Result<(), Box<dyn std::error::Error>> {
+    use std::io::{BufRead, Write};
+    let mut out = std::io::stdout().lock();
+    for line in std::io::stdin().lock().lines() {
+        let line = line?;
+        let i: usize = line
+            .trim()
+            .parse()
+            .map_err(|e| format!("start index {line:?}: {e}"))?;
+        let (label, delta) = inits.get(i).ok_or(format!("no start {i}"))?;
+        let init = start_pose(reference, label, delta)?;
+        let t = Instant::now();
+        let r = pool.install(|| run_once(src0, tgt0, Metric::Plane, init, None))?;
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        let (dr, dt) = se3::distance(&r.transform, reference);
+        let v = serde_json::json!({
+            "ms": ms,
+            "rot_deg": dr.to_degrees(),
+            "trans_m": dt,
+            "iterations": r.iterations,
+            "success": dr.to_degrees() < 2.5 && dt < 0.2,
+        });
+        writeln!(out, "{v}")?;
+        out.flush()?;
+    }
     Ok(())
 }
