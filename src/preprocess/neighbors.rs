@@ -405,13 +405,14 @@ impl GroupScratch {
     }
 
     /// Puts the candidates nearest to `q` (by distance, then tree position) in `sorted`,
-    /// nearest first (the caller takes the first `k`), considering only those within squared
-    /// distance `t2`; false if fewer than `k` are.
+    /// nearest first for at least the first `k` (which the caller takes; the rest are not in
+    /// order), considering only those within squared distance `t2`; false if fewer than `k` are.
     fn select(&mut self, q: Vec3, k: usize, t2: f32) -> bool {
         let n = self.ts.len();
         // Distances first, in a loop over the coordinate arrays that the compiler vectorises;
-        // then a branchless compaction (about half the candidates pass, so a branch would be
-        // mispredicted half the time). Buffers only grow: no clearing per query.
+        // then a branchless compaction (about a third of the candidates pass, so a branch
+        // would often be mispredicted; an AVX2 compaction of eight at a time saved only 1% of
+        // the LiDAR normals). Buffers only grow: no clearing per query.
         if self.dist.len() < n {
             self.dist.resize(n, 0.0);
             self.keys.resize(n + 1, 0);
@@ -447,12 +448,21 @@ impl GroupScratch {
             let x = unkey(key).0 * scale + 8_388_608.0;
             (x.to_bits() & 0x7f_ffff).min(BUCKETS as u32) as usize
         };
-        let mut start = [0u32; BUCKETS + 2];
+        let mut start = [0u32; BUCKETS + 1];
         for &key in &self.keys[..m] {
-            start[bucket(key) + 1] += 1;
+            start[bucket(key)] += 1;
         }
-        for b in 0..=BUCKETS {
-            start[b + 1] += start[b];
+        // Exclusive prefix sums, the running total in a register (a loop of `start[b + 1] +=
+        // start[b]` waits on a store per bucket); `end` is the first bucket end at or past the
+        // k-th survivor.
+        let (mut total, mut end) = (0u32, m);
+        for s in &mut start {
+            let c = *s;
+            *s = total;
+            total += c;
+            if total as usize >= k && end == m {
+                end = total as usize;
+            }
         }
         self.sorted.resize(m, 0);
         for &key in &self.keys[..m] {
@@ -460,7 +470,9 @@ impl GroupScratch {
             self.sorted[start[b] as usize] = key;
             start[b] += 1;
         }
-        insertion_sort(&mut self.sorted);
+        // A bucket's keys all precede the next bucket's (the bucket grows with the distance, and
+        // equal distances share one), so only the buckets up to the k-th's need sorting.
+        insertion_sort(&mut self.sorted[..end]);
         true
     }
 }
