@@ -4,7 +4,10 @@
 //! on the GPU backend (which splits the arrays over several bindings) and on the CPU twin, and
 //! compares the two. Exits with an error if they disagree beyond f32 rounding.
 //!
-//! `cargo run --release --example split_field [model points] [data points]`
+//! With `gpu-build` as a third argument the field is also built by `shaders/field_build.wgsl`
+//! (inputs and cells split over bindings as needed) and compared with the CPU's cell by cell.
+//!
+//! `cargo run --release --example split_field [model points] [data points] [gpu-build]`
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -107,6 +110,25 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     );
 
     let mut gpu = GpuBackend::new(ctx);
+    if std::env::args().nth(3).as_deref() == Some("gpu-build") {
+        gpu.set_field_build_on_gpu(true);
+        let t = Instant::now();
+        let built = gpu.build_field(model.clone(), &opts)?;
+        let on_gpu = gpu.gpu_field_builds() == 1;
+        let same = built.top == field.top && built.cells == field.cells;
+        println!(
+            "field build on the GPU backend: {} ({:.1} s), cells equal to the CPU's: {same}",
+            if on_gpu {
+                "field_build.wgsl"
+            } else {
+                "CPU twin (fallback)"
+            },
+            t.elapsed().as_secs_f64()
+        );
+        if !(on_gpu && same) {
+            return Err("the GPU field build failed or differs from the CPU's".into());
+        }
+    }
     gpu.set_data(&data)?;
     let mut cpu = CpuBackend::new(None)?;
     cpu.set_data(&data)?;

@@ -1,11 +1,12 @@
 // Field build: WGSL twin of `field_build_brick` in src/cpu/field_build.rs. Needs field.wgsl
-// before it. One workgroup fills one band brick: for every cell, the index of the model point
+// and one of field_build_access.wgsl (inputs in one binding each) or
+// field_build_access_split.wgsl (inputs split over several) before it. One workgroup fills one band brick: for every cell, the index of the model point
 // nearest to the cell centre within the band radius, or EMPTY. The binning (points sorted by
 // cell, runs per occupied cell) is computed on the host for both backends
 // (crate::cpu::field_build::bin_points).
 //
 // Bindings follow the CPU twin's arguments: field_build_brick(grid, points, bins, brick, out),
-// with `bins` spelled out in the order of its fields.
+// with `bins` spelled out in the order of its fields (bindings 1-5 in the access files).
 
 // Rust: crate::gpu::backend::FieldBuildDispatch (16 bytes).
 struct FieldBuildDispatch {
@@ -20,11 +21,6 @@ struct FieldBuildDispatch {
 }
 
 @group(0) @binding(0) var<uniform> grid: GridParams;
-@group(0) @binding(1) var<storage, read> points: array<ModelPoint>;
-@group(0) @binding(2) var<storage, read> occ_top: array<u32>;
-@group(0) @binding(3) var<storage, read> occ_cells: array<u32>;
-@group(0) @binding(4) var<storage, read> run_start: array<u32>;
-@group(0) @binding(5) var<storage, read> sorted: array<u32>;
 @group(0) @binding(6) var<storage, read> band_bricks: array<u32>;
 @group(0) @binding(7) var<storage, read_write> out_cells: array<u32>;
 @group(0) @binding(8) var<uniform> build: FieldBuildDispatch;
@@ -52,17 +48,18 @@ fn field_build_cell(brick: u32, local: u32) -> u32 {
                     continue;
                 }
                 let nu = vec3<u32>(n);
-                let ob = occ_top[brick_index(grid, nu / BRICK)];
+                let ob = occ_top_at(brick_index(grid, nu / BRICK));
                 if (ob == EMPTY) {
                     continue;
                 }
-                let run = occ_cells[ob * BRICK_CELLS + local_index(nu)];
+                let run = occ_cell_at(ob * BRICK_CELLS + local_index(nu));
                 if (run == EMPTY) {
                     continue;
                 }
-                for (var k = run_start[run]; k < run_start[run + 1u]; k = k + 1u) {
-                    let pi = sorted[k];
-                    let dv = points[pi].p - centre;
+                let end = run_start_at(run + 1u);
+                for (var k = run_start_at(run); k < end; k = k + 1u) {
+                    let pi = sorted_at(k);
+                    let dv = point_p(pi) - centre;
                     let d2 = dv.x * dv.x + dv.y * dv.y + dv.z * dv.z;
                     // Ties go to the lower index, as on the CPU.
                     if (d2 < best_d2 || (d2 == best_d2 && pi < best)) {

@@ -191,6 +191,49 @@ fn storage_buffers_used(id: ShaderModuleId, entry: &str) -> usize {
 }
 
 #[test]
+fn split_build_bindings_are_where_the_host_binds_them() {
+    // GpuBackend::build_field_gpu binds part k > 0 of input i (points, occ_top, occ_cells) at
+    // 10 + 3 i + (k - 1), part 0 where the one-binding build module has the whole input
+    // (1-3), the runs and order whole at 4 and 5 in both modules, and the FieldBuildSplit
+    // uniform at 9.
+    let parts = d2reg::gpu::backend::MAX_FIELD_PARTS;
+    let id = ShaderModuleId::FieldBuildSplit;
+    for (i, name) in ["points", "occ_top", "occ_cells"].into_iter().enumerate() {
+        let whole = 1 + i as u32;
+        let names: Vec<String> = (0..parts).map(|k| format!("{name}_{k}")).collect();
+        let expect: Vec<u32> = std::iter::once(whole)
+            .chain((1..parts).map(|k| (10 + i * (parts - 1) + k - 1) as u32))
+            .collect();
+        assert_eq!(wgsl_bindings(id, &names), expect, "{name}");
+        assert_eq!(
+            wgsl_bindings(ShaderModuleId::FieldBuild, &[name.to_string()]),
+            vec![whole],
+            "{name} in the one-binding build"
+        );
+    }
+    for (name, at) in [("run_start", 4), ("sorted", 5)] {
+        for m in [id, ShaderModuleId::FieldBuild] {
+            assert_eq!(wgsl_bindings(m, &[name.to_string()]), vec![at], "{name}");
+        }
+    }
+    assert_eq!(wgsl_bindings(id, &["build_split".to_string()]), vec![9]);
+    assert_eq!(
+        storage_buffers_used(id, "field_build"),
+        d2reg::gpu::backend::SPLIT_BUILD_STORAGE_BUFFERS as usize
+    );
+    assert_eq!(
+        storage_buffers_used(ShaderModuleId::FieldBuild, "field_build"),
+        7
+    );
+    assert_layout!(
+        id,
+        "FieldBuildSplit",
+        d2reg::gpu::backend::FieldBuildSplit,
+        [points, occ_top, occ_cells, pad]
+    );
+}
+
+#[test]
 fn field_build_structs_match() {
     let id = ShaderModuleId::FieldBuild;
     assert_layout!(

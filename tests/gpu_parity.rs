@@ -840,8 +840,7 @@ fn fields_larger_than_one_binding_are_split_and_match_cpu() {
             0.02,
             3,
         ),
-        // Two bindings' worth of cells: the binning's occupied cells (about 40% of the band's
-        // here) still fit one, so the GPU builds the cells itself, in three runs of bricks.
+        // Two bindings' worth of cells, built in three runs of bricks.
         (
             "wavy, 2 cm cells, cells in 2 bindings",
             wavy_model(22),
@@ -868,7 +867,9 @@ fn fields_larger_than_one_binding_are_split_and_match_cpu() {
         ),
     ];
     let mut split_seen = [false; 4];
-    let mut built_on_gpu = false;
+    // Which build inputs (model points, the binning's top grid and cells) were split in a
+    // case the GPU built.
+    let mut inputs_split = [false; 3];
     for (name, model, cell, band, noise, bindings) in cases {
         let opts = FieldOptions {
             cell,
@@ -947,16 +948,45 @@ fn fields_larger_than_one_binding_are_split_and_match_cpu() {
             let cpu = linearize::linearize(&field, &data, p);
             assert_systems_close(g, &cpu, &format!("{name}: hypothesis {i}"));
         }
-        // The GPU field build writes cells larger than one binding in runs of whole bricks,
-        // one buffer each, and hands a field whose inputs exceed one binding to the CPU twin:
-        // either way the cells are the CPU backend's, and the device copy it keeps linearizes
-        // like the CPU on the field built there.
+        // The GPU field build reads inputs larger than one binding (model points, the
+        // binning, whose top grid is as long as the field's and whose other arrays are no
+        // longer than the cells or the model) split over bindings, and writes cells larger
+        // than one binding in runs of whole bricks, one buffer each: every case here is built
+        // on the GPU, to the CPU backend's cells, and the device copy it keeps linearizes like
+        // the CPU on the field built there.
         gpu.set_field_build_on_gpu(true);
         let before = gpu.gpu_field_builds();
         let built = gpu.build_field(model.clone(), &opts).unwrap();
         let on_gpu = gpu.gpu_field_builds() > before;
-        built_on_gpu |= on_gpu && expected[1] > 1;
         eprintln!("{name}: parts {expected:?}, built on the GPU: {on_gpu}");
+        assert!(on_gpu, "{name}: built by the CPU twin");
+        let (_, bins, _) = d2reg::cpu::field_build::plan_and_bin(&model, &opts).unwrap();
+        let input_parts = [
+            (
+                model.points.len(),
+                std::mem::size_of::<d2reg::field::ModelPoint>(),
+            ),
+            (bins.occ_top.len(), 4),
+            (bins.occ_cells.len(), 4),
+        ]
+        .map(|(n, e)| n.div_ceil(limit as usize / e).max(1));
+        eprintln!("{name}: build inputs (points, binning top grid, binning cells) in {input_parts:?} bindings");
+        for (seen, &p) in inputs_split.iter_mut().zip(&input_parts) {
+            *seen |= p > 1;
+        }
+        if input_parts.iter().any(|&p| p > 1) {
+            // A device with one storage buffer per stage too few for the split build: the CPU
+            // twin builds it, to the same cells.
+            let few = d2reg::gpu::backend::SPLIT_BUILD_STORAGE_BUFFERS - 1;
+            let mut small = GpuBackend::new(
+                ctx.with_storage_binding_limit(limit)
+                    .with_storage_buffers_per_stage(few),
+            );
+            small.set_field_build_on_gpu(true);
+            let twin = small.build_field(model.clone(), &opts).unwrap();
+            assert_eq!(small.gpu_field_builds(), 0, "{name}: {few} storage buffers");
+            assert_eq!(twin.cells, field.cells, "{name}");
+        }
         assert_eq!(built.top, field.top, "{name}");
         assert_eq!(built.cells, field.cells, "{name}");
         for metric in Metric::ALL {
@@ -972,7 +1002,10 @@ fn fields_larger_than_one_binding_are_split_and_match_cpu() {
         }
     }
     assert_eq!(split_seen, [true; 4], "every array split in some case");
-    assert!(built_on_gpu, "no case built split cells on the GPU");
+    assert_eq!(
+        inputs_split, [true; 3],
+        "model points, binning top grid and binning cells each split in a GPU build"
+    );
 }
 
 #[test]

@@ -30,10 +30,12 @@
 //!   are those of the CPU twin either way. On lavapipe that is up to 512 MiB per array: about
 //!   11M model points. The split modules bind [`SPLIT_STORAGE_BUFFERS`] storage buffers per
 //!   shader stage.
-//! - The GPU field build binds its inputs (model points, binning) whole, and writes cells larger
-//!   than one binding in runs of whole bricks, one dispatch and buffer per binding (read by the
-//!   linearize stage as a split field); a field whose inputs are too large for one binding is
-//!   built by the CPU twin and split for the linearize stage.
+//! - The GPU field build reads its inputs (model points, the binning) through accessors that
+//!   split those larger than one binding the same way (`shaders/field_build_access_split.wgsl`),
+//!   and writes cells larger than one binding in runs of whole bricks, one dispatch and buffer
+//!   per binding (read by the linearize stage as a split field). Only a field the build cannot
+//!   bind (see [`GpuBackend::build_field_gpu`]) is built by the CPU twin and split for the
+//!   linearize stage.
 //!
 //! An array that even [`MAX_FIELD_PARTS`] bindings cannot hold, or that needs splitting on a
 //! device with fewer than [`SPLIT_STORAGE_BUFFERS`] storage buffers per stage, gives
@@ -117,6 +119,29 @@ pub struct FieldBuildDispatch {
     /// Padding.
     pub pad: u32,
 }
+
+/// Elements per storage binding of each field-build input that can outgrow one binding (WGSL
+/// `FieldBuildSplit`, `shaders/field_build_access_split.wgsl`): part `k` of an input holds its
+/// elements `k * n .. (k + 1) * n`. The binning's runs and order (4 bytes per model point, a
+/// twelfth of the model points) are bound whole: they fit one binding whenever the model points
+/// fit [`MAX_FIELD_PARTS`].
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct FieldBuildSplit {
+    /// Model points per binding.
+    pub points: u32,
+    /// Binning top-grid entries per binding.
+    pub occ_top: u32,
+    /// Binning cells (occupied bricks × cells) per binding.
+    pub occ_cells: u32,
+    /// Padding to 16 bytes.
+    pub pad: u32,
+}
+
+/// Storage buffers per shader stage that the split field build (`FieldBuildSplit`) binds: the
+/// binning's runs and order, the band bricks, the cells it writes and [`MAX_FIELD_PARTS`]
+/// parts of each of the three inputs it splits.
+pub const SPLIT_BUILD_STORAGE_BUFFERS: u32 = 4 + 3 * MAX_FIELD_PARTS as u32;
 
 /// One field array on the device: one buffer per storage binding, in order, all but the last
 /// holding the same number of elements (the array's entry of [`FieldSplit`]).
@@ -694,12 +719,18 @@ impl GpuBackend {
     /// Builds the field of `model` with `shaders/field_build.wgsl` (binning on the host, as for
     /// the CPU backend) and keeps its device copy for the linearize stage.
     ///
-    /// The build shader binds its inputs (model points, binning) whole; when one of them is
-    /// larger than a storage binding the field is built by the CPU twin instead (the same
-    /// cells) and split over several bindings for the linearize stage at its first use. Cells
-    /// larger than one binding (the usual way a field outgrows one) are built in runs of whole
-    /// bricks, one dispatch and one buffer per binding, which the linearize stage then reads
-    /// as a split field; the neighbour graph and the top grid are split on upload likewise.
+    /// Inputs larger than one storage binding (model points, the binning's top grid and occupied
+    /// cells) are split over up to [`MAX_FIELD_PARTS`] bindings each and read by the
+    /// `FieldBuildSplit` module (`shaders/field_build_access_split.wgsl`); the model points'
+    /// buffers then serve the linearize stage as they are. Cells larger than one binding are
+    /// built in runs of whole bricks, one dispatch and one buffer per binding, which the
+    /// linearize stage reads as a split field; the neighbour graph and the top grid are split
+    /// on upload likewise. A field the build shader cannot bind (an input or the cells beyond
+    /// [`MAX_FIELD_PARTS`] bindings, the runs, order or band-brick list beyond one, or a
+    /// device with fewer than
+    /// [`SPLIT_BUILD_STORAGE_BUFFERS`] storage buffers per stage where splitting is needed) is
+    /// built by the CPU twin instead (the same cells), and split for the linearize stage at
+    /// its first use.
     pub fn build_field_gpu(
         &mut self,
         model: Arc<Model>,
@@ -712,10 +743,19 @@ impl GpuBackend {
         let binding = limits
             .max_storage_buffer_binding_size
             .min(limits.max_buffer_size);
-        let inputs = [
-            ("model points", std::mem::size_of_val(&model.points[..])),
-            ("binning top grid", bins.occ_top.len() * 4),
-            ("binning cells", bins.occ_cells.len() * 4),
+        // Inputs read through accessors that split them when needed (`FieldBuildSplit`, in
+        // this order), and inputs bound whole.
+        let split_inputs = [
+            (
+                "model points",
+                model.points.len(),
+                std::mem::size_of::<crate::field::ModelPoint>(),
+            ),
+            ("binning top grid", bins.occ_top.len(), 4),
+            ("binning cells", bins.occ_cells.len(), 4),
+        ]
+        .map(|(what, len, elem)| (what, len * elem, plan_parts(ctx, what, len, elem)));
+        let whole = [
             ("binning runs", bins.run_start.len() * 4),
             ("binning order", bins.sorted.len() * 4),
             ("band bricks", n_bricks * 4),
@@ -729,18 +769,42 @@ impl GpuBackend {
             (binding / brick_bytes) as usize
         };
         let parts = n_bricks.div_ceil(per_part_bricks.max(1)).max(1);
-        let too_large = inputs.iter().find(|(_, b)| *b as u64 > binding).copied();
-        let cells_fit = per_part_bricks > 0 && parts <= MAX_FIELD_PARTS;
-        if too_large.is_some() || !cells_fit {
-            let (what, bytes) =
-                too_large.unwrap_or(("field cells", n_bricks * BRICK_CELLS as usize * 4));
-            log::info!(
-                "{what} ({bytes} bytes) exceed what the build shader binds ({binding} bytes per \
-                 binding): building the field with the CPU twin"
-            );
+        let inputs_split = split_inputs
+            .iter()
+            .any(|(_, _, p)| p.as_ref().is_ok_and(|p| p.0 > 1));
+        let have = limits.max_storage_buffers_per_shader_stage;
+        let refusal = if let Some((what, bytes)) = whole.iter().find(|w| w.1 as u64 > binding) {
+            Some(format!(
+                "{what} ({bytes} bytes) exceed one storage binding ({binding} bytes)"
+            ))
+        } else if let Some((what, bytes, _)) = split_inputs.iter().find(|(_, _, p)| p.is_err()) {
+            Some(format!(
+                "{what} ({bytes} bytes) exceed {MAX_FIELD_PARTS} storage bindings of \
+                 {binding} bytes"
+            ))
+        } else if per_part_bricks == 0 || parts > MAX_FIELD_PARTS {
+            Some(format!(
+                "field cells ({} bytes) exceed {MAX_FIELD_PARTS} storage bindings of {binding} \
+                 bytes",
+                n_bricks as u64 * brick_bytes
+            ))
+        } else if inputs_split && have < SPLIT_BUILD_STORAGE_BUFFERS {
+            Some(format!(
+                "splitting the build's inputs needs {SPLIT_BUILD_STORAGE_BUFFERS} storage \
+                 buffers per shader stage, the device allows {have}"
+            ))
+        } else {
+            None
+        };
+        if let Some(why) = refusal {
+            log::info!("{why}: building the field with the CPU twin");
             drop(bins);
             return SquaredDistanceField::build(model, opts);
         }
+        let model_bytes = split_inputs[0].1;
+        // Every plan is Ok here (checked above).
+        let [model_plan, occ_top_plan, cells_in_plan] =
+            split_inputs.map(|(_, _, p)| p.unwrap_or((1, 1)));
         let neighbor_graph = model.neighbor_indices();
         let per_part_cells = per_part_bricks * BRICK_CELLS as usize;
         let plans = [
@@ -759,19 +823,31 @@ impl GpuBackend {
                     n_bricks * brick_bytes as usize,
                     (parts, per_part_cells),
                 ),
-                ("model points", inputs[0].1, (1, model.points.len().max(1))),
+                ("model points", model_bytes, model_plan),
                 neighbor_plan,
             ],
         )?;
         let grid_buf = upload_uniform(ctx, "field grid", &grid)?;
         let none = wgpu::BufferUsages::empty();
-        let model_buf = upload_storage(ctx, "model points", &model.points, none)?;
-        let occ_top = upload_storage(ctx, "binning top grid", &bins.occ_top, none)?;
-        let occ_cells = upload_storage(ctx, "binning cells", &bins.occ_cells, none)?;
+        let model_parts = upload_parts(ctx, "model points", &model.points, model_plan)?;
+        let occ_top = upload_parts(ctx, "binning top grid", &bins.occ_top, occ_top_plan)?;
+        let occ_cells = upload_parts(ctx, "binning cells", &bins.occ_cells, cells_in_plan)?;
         let run_start = upload_storage(ctx, "binning runs", &bins.run_start, none)?;
         let sorted = upload_storage(ctx, "binning order", &bins.sorted, none)?;
         let band = upload_storage(ctx, "band bricks", &bins.band_bricks, none)?;
-        let module = ShaderModuleId::FieldBuild;
+        let (module, build_split) = if inputs_split {
+            let per = [model_plan, occ_top_plan, cells_in_plan].map(|p| p.1 as u32);
+            let uniform = FieldBuildSplit {
+                points: per[0],
+                occ_top: per[1],
+                occ_cells: per[2],
+                pad: 0,
+            };
+            let buf = upload_uniform(ctx, "field build split", &uniform)?;
+            (ShaderModuleId::FieldBuildSplit, Some(buf))
+        } else {
+            (ShaderModuleId::FieldBuild, None)
+        };
         let pipeline = ctx.pipeline(module, "field_build")?;
         let max_x = limits.max_compute_workgroups_per_dimension.max(1);
         let mut cells = Vec::with_capacity(n_bricks * BRICK_CELLS as usize);
@@ -801,22 +877,36 @@ impl GpuBackend {
                     pad: 0,
                 };
                 let dispatch_buf = upload_uniform(ctx, "field build dispatch", &dispatch)?;
+                let split_arrays = [&model_parts, &occ_top, &occ_cells];
+                let mut entries = vec![
+                    entry(0, &grid_buf),
+                    entry(4, &run_start),
+                    entry(5, &sorted),
+                    entry(6, &band),
+                    entry(7, &cells_buf),
+                    entry(8, &dispatch_buf),
+                ];
+                // Part 0 of each splittable input where the one-binding module has it whole
+                // (bindings 1-3), and with split inputs the uniform (9) and parts 1-3 of input
+                // i at 10 + 3 i + k - 1, as `shaders/field_build_access*.wgsl` declare them.
+                for (a, whole_at) in split_arrays.iter().zip(1..) {
+                    entries.push(entry(whole_at, a.part(0)));
+                }
+                if let Some(buf) = &build_split {
+                    entries.push(entry(9, buf));
+                    for (i, a) in split_arrays.iter().enumerate() {
+                        for k in 1..MAX_FIELD_PARTS {
+                            let at = 10 + (i * (MAX_FIELD_PARTS - 1) + k - 1) as u32;
+                            entries.push(entry(at, a.part(k)));
+                        }
+                    }
+                }
                 super::buffers::dispatch_and_wait(
                     ctx,
                     module.name(),
                     "field_build",
                     &pipeline,
-                    &[
-                        entry(0, &grid_buf),
-                        entry(1, &model_buf),
-                        entry(2, &occ_top),
-                        entry(3, &occ_cells),
-                        entry(4, &run_start),
-                        entry(5, &sorted),
-                        entry(6, &band),
-                        entry(7, &cells_buf),
-                        entry(8, &dispatch_buf),
-                    ],
+                    &entries,
                     [groups, rows, 1],
                 )?;
                 cells.extend(super::buffers::read_back::<u32>(
@@ -835,7 +925,7 @@ impl GpuBackend {
             cells: Parts {
                 buffers: cell_buffers,
             },
-            model: Parts::single(model_buf),
+            model: model_parts,
             neighbors: upload_parts(
                 ctx,
                 "model neighbour graph",

@@ -29,6 +29,8 @@ pub const FILES: &[ShaderFile] = &[
     shader_file!("field_access.wgsl"),
     shader_file!("field_access_split.wgsl"),
     shader_file!("metric.wgsl"),
+    shader_file!("field_build_access.wgsl"),
+    shader_file!("field_build_access_split.wgsl"),
     shader_file!("field_build.wgsl"),
     shader_file!("linearize.wgsl"),
     shader_file!("linearize_reduce_subgroup.wgsl"),
@@ -39,8 +41,13 @@ pub const FILES: &[ShaderFile] = &[
 /// A shader module d2reg compiles: which files it concatenates and what it needs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum ShaderModuleId {
-    /// Field build, one workgroup per band brick (`field.wgsl` + `field_build.wgsl`).
+    /// Field build, one workgroup per band brick (`field.wgsl` + `field_build_access.wgsl` +
+    /// `field_build.wgsl`).
     FieldBuild,
+    /// [`Self::FieldBuild`] with its inputs split over several storage bindings each
+    /// (`field_build_access_split.wgsl`; needs
+    /// [`crate::gpu::backend::SPLIT_BUILD_STORAGE_BUFFERS`] storage buffers per shader stage).
+    FieldBuildSplit,
     /// Linearize with a subgroup reduction (needs [`wgpu::Features::SUBGROUP`]).
     LinearizeSubgroup,
     /// Linearize with a workgroup-memory tree reduction (any device).
@@ -59,6 +66,7 @@ impl ShaderModuleId {
     /// Every module, for validation.
     pub const ALL: &'static [ShaderModuleId] = &[
         ShaderModuleId::FieldBuild,
+        ShaderModuleId::FieldBuildSplit,
         ShaderModuleId::LinearizeSubgroup,
         ShaderModuleId::LinearizeTree,
         ShaderModuleId::LinearizeSubgroupSplit,
@@ -70,6 +78,7 @@ impl ShaderModuleId {
     pub fn name(self) -> &'static str {
         match self {
             ShaderModuleId::FieldBuild => "field_build",
+            ShaderModuleId::FieldBuildSplit => "field_build (split input bindings)",
             ShaderModuleId::LinearizeSubgroup => "linearize (subgroup reduction)",
             ShaderModuleId::LinearizeTree => "linearize (tree reduction)",
             ShaderModuleId::LinearizeSubgroupSplit => {
@@ -85,7 +94,14 @@ impl ShaderModuleId {
     /// The files it concatenates, in order.
     pub fn files(self) -> &'static [&'static str] {
         match self {
-            ShaderModuleId::FieldBuild => &["field.wgsl", "field_build.wgsl"],
+            ShaderModuleId::FieldBuild => {
+                &["field.wgsl", "field_build_access.wgsl", "field_build.wgsl"]
+            }
+            ShaderModuleId::FieldBuildSplit => &[
+                "field.wgsl",
+                "field_build_access_split.wgsl",
+                "field_build.wgsl",
+            ],
             ShaderModuleId::LinearizeSubgroup => &[
                 "field.wgsl",
                 "field_access.wgsl",
