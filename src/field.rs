@@ -265,8 +265,9 @@ pub fn descend(model: &Model, x: Vec3, start: u32) -> (u32, f32) {
 /// inside `best`'s certain-nearest ball (no neighbour can be closer). Returns whether it moved.
 /// The neighbours' distances are evaluated eight lanes at a time from [`Model::rows`].
 ///
-/// (A branch-free step, run in lockstep over eight queries, measured slower: two thirds of the
-/// walks stop at the first ball test, which the branch predictor learns well enough.)
+/// (A branch-free step, run in lockstep over eight queries, measured slower: on the bunny
+/// benchmark a third of the walks stop at the first ball test and two thirds at some ball test,
+/// after 0.9 rows per query, and the branch predictor learns that well enough.)
 #[inline(always)]
 pub fn descend_step(model: &Model, x: Vec3, best: &mut u32, bd: &mut f32) -> bool {
     let b = *best as usize;
