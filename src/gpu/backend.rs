@@ -726,11 +726,10 @@ impl GpuBackend {
     /// built in runs of whole bricks, one dispatch and one buffer per binding, which the
     /// linearize stage reads as a split field; the neighbour graph and the top grid are split
     /// on upload likewise. A field the build shader cannot bind (an input or the cells beyond
-    /// [`MAX_FIELD_PARTS`] bindings, the runs, order or band-brick list beyond one, or a
-    /// device with fewer than
-    /// [`SPLIT_BUILD_STORAGE_BUFFERS`] storage buffers per stage where splitting is needed) is
-    /// built by the CPU twin instead (the same cells), and split for the linearize stage at
-    /// its first use.
+    /// [`MAX_FIELD_PARTS`] bindings, the runs, order or band-brick list beyond one, or a device
+    /// with fewer than [`SPLIT_BUILD_STORAGE_BUFFERS`] storage buffers per stage where
+    /// splitting is needed) is built by the CPU twin instead (the same cells), and split for
+    /// the linearize stage at its first use.
     pub fn build_field_gpu(
         &mut self,
         model: Arc<Model>,
