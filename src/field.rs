@@ -267,7 +267,11 @@ pub fn descend(model: &Model, x: Vec3, start: u32) -> (u32, f32) {
 ///
 /// (A branch-free step, run in lockstep over eight queries, measured slower: on the bunny
 /// benchmark a third of the walks stop at the first ball test and two thirds at some ball test,
-/// after 0.9 rows per query, and the branch predictor learns that well enough.)
+/// after 0.9 rows per query, and the branch predictor learns that well enough. Reading the
+/// current sample's position and radius from a dense 16-byte copy instead of its 48-byte model
+/// point was no faster; nor was ending the walk after a move from a sample whose row provably
+/// held the nearest sample (query within half the distance to its 8th neighbour: the same
+/// results, 7% slower on the bunny benchmark for the extra load and branch per row).)
 #[inline(always)]
 pub fn descend_step(model: &Model, x: Vec3, best: &mut u32, bd: &mut f32) -> bool {
     let b = *best as usize;
