@@ -3,7 +3,8 @@
 
     cargo build --release --example peer_compare
     ~/peers/bin/python benches/peers/lidar_interleaved.py [--reps 5] [--threads 1 2] \
-        [--d2reg target/release/examples/peer_compare] [--out interleaved.json]
+        [--d2reg target/release/examples/peer_compare] [--out interleaved.json] \
+        [--sg-downsample-threads 1]
 
 Why this and not `peers.py` followed by `peer_compare`: this VM has slow spells that are not
 other processes (the same binary's pass takes 1.5x longer for minutes at a time), so two
@@ -16,7 +17,8 @@ Pair, starts, success rule and small_gicp's settings are `../shared/bench/peers.
 from there): fast_gicp 251371071 -> 251370668, points with |p|^2 < 1e-3 dropped, its ten starts
 (`make_perturbations(False)`), GICP with k = 20, max correspondence distance 1 m, 50 iterations,
 num_threads = the thread count. Timed for small_gicp: voxel downsampling of both clouds (with
-the thread count; peers.py uses one thread there, so this is the kinder measure for small_gicp),
+the thread count by default; peers.py uses one thread there, `--sg-downsample-threads 1`, so the
+default is the kinder measure for small_gicp at 2 threads),
 both k-d trees, normals and covariances of both clouds, and `align`. For d2reg,
 `peer_compare --serve` times, in its own process, the same span of its pipeline (both clouds
 downsampled, target normals, fields, registration, plane metric); loading is outside both.
@@ -80,9 +82,11 @@ def worker(args):
     json.dump([[label, None if d is None else d.tolist()] for label, d in starts], inits)
     inits.close()
 
+    ds = args.sg_downsample_threads or nth
+
     def small_gicp_once(T0):
-        s = small_gicp.voxelgrid_sampling(src, VOXEL, nth)
-        t = small_gicp.voxelgrid_sampling(tgt, VOXEL, nth)
+        s = small_gicp.voxelgrid_sampling(src, VOXEL, ds)
+        t = small_gicp.voxelgrid_sampling(tgt, VOXEL, ds)
         st, tt = small_gicp.KdTree(s, nth), small_gicp.KdTree(t, nth)
         small_gicp.estimate_normals_covariances(s, st, peers.KNN, nth)
         small_gicp.estimate_normals_covariances(t, tt, peers.KNN, nth)
@@ -167,8 +171,8 @@ def worker(args):
     d2.stdin.close()
     d2.wait()
     os.unlink(inits.name)
-    json.dump(dict(threads=nth, reps=args.reps, rows=rows, gate_retries=retries,
-                   gate_flagged=flagged), sys.stdout)
+    json.dump(dict(threads=nth, reps=args.reps, small_gicp_downsample_threads=ds, rows=rows,
+                   gate_retries=retries, gate_flagged=flagged), sys.stdout)
 
 
 def summary(res):
@@ -196,6 +200,9 @@ def main():
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--d2reg", default=str(ROOT / "target" / "release" / "examples" / "peer_compare"))
     ap.add_argument("--out", default="interleaved.json")
+    ap.add_argument("--sg-downsample-threads", type=int, default=0,
+                    help="threads of small_gicp's voxel downsampling (default: the thread count; "
+                         "1 is peers.py's recipe)")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
@@ -204,7 +211,7 @@ def main():
     for nth in args.threads:
         env = dict(os.environ, OMP_NUM_THREADS=str(nth))
         cmd = [sys.executable, __file__, "--worker", "--threads", str(nth), "--reps", str(args.reps),
-               "--d2reg", args.d2reg]
+               "--d2reg", args.d2reg, "--sg-downsample-threads", str(args.sg_downsample_threads)]
         res = json.loads(subprocess.run(cmd, env=env, check=True, stdout=subprocess.PIPE, text=True).stdout)
         res["summary"] = summary(res)
         out.append(res)
