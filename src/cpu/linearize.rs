@@ -387,7 +387,9 @@ fn accumulate_lanes<const M: u32>(
 /// Data points are transformed and looked up eight at a time; their descents are walked one by
 /// one (their lengths vary); the correspondences they find are accumulated eight at a time, and
 /// the last few of a chunk one by one, with the same per-point arithmetic. The chunk's sum is
-/// the lanes' sums, in lane order, then the rest.
+/// the lanes' sums, in lane order, then the rest. (Advancing the descents of 64 points in
+/// rounds instead, one step of every unfinished walk per round with branch-free lists, so that
+/// no walk's end is mispredicted, gave the same sums 20% slower.)
 fn chunk_partial(
     field: &SquaredDistanceField,
     chunk: &[Vec3],
