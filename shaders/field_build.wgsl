@@ -1,9 +1,9 @@
 // Field build: WGSL twin of `field_build_brick` in src/cpu/field_build.rs. Needs field.wgsl
 // and one of field_build_access.wgsl (inputs in one binding each) or
-// field_build_access_split.wgsl (inputs split over several) before it. One workgroup fills one band brick: for every cell, the index of the model point
-// nearest to the cell centre within the band radius, or EMPTY. The binning (points sorted by
-// cell, runs per occupied cell) is computed on the host for both backends
-// (crate::cpu::field_build::bin_points).
+// field_build_access_split.wgsl (inputs split over several) before it. One workgroup fills one
+// band brick: for every cell, the index of the model point nearest to the cell centre within
+// the band radius, or EMPTY. The binning (points sorted by cell, runs per occupied cell) is
+// computed on the host for both backends (crate::cpu::field_build::bin_points).
 //
 // Bindings follow the CPU twin's arguments: field_build_brick(grid, points, bins, brick, out),
 // with `bins` spelled out in the order of its fields (bindings 1-5 in the access files).
