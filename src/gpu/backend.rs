@@ -331,20 +331,38 @@ impl DeviceField {
     fn entries(&self) -> Vec<wgpu::BindGroupEntry<'_>> {
         let arrays = [&self.top, &self.cells, &self.model, &self.neighbors];
         let mut out = vec![entry(1, &self.grid)];
-        for (i, a) in arrays.iter().enumerate() {
-            out.push(entry(2 + i as u32, a.part(0)));
-        }
-        if let Some(split) = &self.split {
-            out.push(entry(10, split));
-            for (i, a) in arrays.iter().enumerate() {
-                for k in 1..MAX_FIELD_PARTS {
-                    let binding = 11 + (i * (MAX_FIELD_PARTS - 1) + k - 1) as u32;
-                    out.push(entry(binding, a.part(k)));
-                }
-            }
-        }
+        out.extend(part_entries(
+            &arrays,
+            2,
+            self.split.as_ref().map(|s| (10, s)),
+        ));
         out
     }
+}
+
+/// The bind group entries of arrays that may be split over bindings, as the `*_split.wgsl`
+/// access files declare them: part 0 of array `i` at `first + i` (where the one-binding module
+/// has the whole array), and with `split = Some((at, uniform))` the split uniform at `at` and
+/// part `k` ≥ 1 of array `i` at `at + 1 + i (MAX_FIELD_PARTS − 1) + k − 1`.
+fn part_entries<'a>(
+    arrays: &[&'a Parts],
+    first: u32,
+    split: Option<(u32, &'a wgpu::Buffer)>,
+) -> Vec<wgpu::BindGroupEntry<'a>> {
+    let mut out: Vec<_> = (first..)
+        .zip(arrays)
+        .map(|(at, a)| entry(at, a.part(0)))
+        .collect();
+    if let Some((at, uniform)) = split {
+        out.push(entry(at, uniform));
+        for (i, a) in arrays.iter().enumerate() {
+            for k in 1..MAX_FIELD_PARTS {
+                let binding = at + 1 + (i * (MAX_FIELD_PARTS - 1) + k - 1) as u32;
+                out.push(entry(binding, a.part(k)));
+            }
+        }
+    }
+    out
 }
 
 /// The data points on the device, in chunks that each fit one storage binding.
@@ -876,7 +894,6 @@ impl GpuBackend {
                     pad: 0,
                 };
                 let dispatch_buf = upload_uniform(ctx, "field build dispatch", &dispatch)?;
-                let split_arrays = [&model_parts, &occ_top, &occ_cells];
                 let mut entries = vec![
                     entry(0, &grid_buf),
                     entry(4, &run_start),
@@ -885,21 +902,13 @@ impl GpuBackend {
                     entry(7, &cells_buf),
                     entry(8, &dispatch_buf),
                 ];
-                // Part 0 of each splittable input where the one-binding module has it whole
-                // (bindings 1-3), and with split inputs the uniform (9) and parts 1-3 of input
-                // i at 10 + 3 i + k - 1, as `shaders/field_build_access*.wgsl` declare them.
-                for (a, whole_at) in split_arrays.iter().zip(1..) {
-                    entries.push(entry(whole_at, a.part(0)));
-                }
-                if let Some(buf) = &build_split {
-                    entries.push(entry(9, buf));
-                    for (i, a) in split_arrays.iter().enumerate() {
-                        for k in 1..MAX_FIELD_PARTS {
-                            let at = 10 + (i * (MAX_FIELD_PARTS - 1) + k - 1) as u32;
-                            entries.push(entry(at, a.part(k)));
-                        }
-                    }
-                }
+                // The splittable inputs at 1-3, and with split inputs the uniform at 9 and
+                // their further parts from 10 (`shaders/field_build_access*.wgsl`).
+                entries.extend(part_entries(
+                    &[&model_parts, &occ_top, &occ_cells],
+                    1,
+                    build_split.as_ref().map(|b| (9, b)),
+                ));
                 super::buffers::dispatch_and_wait(
                     ctx,
                     module.name(),
