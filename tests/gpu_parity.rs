@@ -1006,6 +1006,28 @@ fn fields_larger_than_one_binding_are_split_and_match_cpu() {
         inputs_split, [true; 3],
         "model points, binning top grid and binning cells each split in a GPU build"
     );
+    // Cells that even MAX_FIELD_PARTS bindings cannot hold: the build shader refuses them and
+    // the CPU twin builds the field, to the same cells.
+    let model = wavy_model(22);
+    let opts = FieldOptions {
+        cell: 0.02,
+        band: 0.1,
+        max_bytes: 1 << 30,
+    };
+    let field = SquaredDistanceField::build(model.clone(), &opts).unwrap();
+    let parts = d2reg::gpu::backend::MAX_FIELD_PARTS;
+    let limit = ((field.cells.len() * 4)
+        .div_ceil(parts + 1)
+        .next_multiple_of(16)) as u64;
+    let mut gpu = GpuBackend::new(ctx.with_storage_binding_limit(limit));
+    gpu.set_field_build_on_gpu(true);
+    let built = gpu.build_field(model, &opts).unwrap();
+    assert_eq!(
+        gpu.gpu_field_builds(),
+        0,
+        "cells in more than {parts} bindings"
+    );
+    assert_eq!(built.cells, field.cells);
 }
 
 #[test]
