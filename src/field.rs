@@ -241,9 +241,12 @@ pub struct NeighborRow {
     pub idx: [u32; MODEL_NEIGHBORS],
 }
 
-/// From model point `start`, walks the neighbour graph to the sample nearest to `x` (a local
-/// minimum of the distance, the global one on any reasonably sampled surface). Twin of
-/// `descend` in `shaders/linearize.wgsl`. Returns the index and its squared distance.
+/// From model point `start`, walks the neighbour graph towards the sample nearest to `x`, and
+/// stops at a local minimum of the distance over the graph: usually the nearest sample, not
+/// always (at the LiDAR pair's reference pose 1.2% of the source points within the last
+/// stage's distance stop on another sample, median 4 cm farther, where scan rings leave the
+/// 8-nearest-neighbour graph few links across them; see ARCHITECTURE.md). Twin of `descend`
+/// in `shaders/linearize.wgsl`. Returns the index and its squared distance.
 ///
 /// Each step moves to the neighbour that is strictly closer, ties to the lower index (so both
 /// backends choose the same sample), and the walk stops inside the current sample's
@@ -533,8 +536,10 @@ impl SquaredDistanceField {
         crate::cpu::field_build::build(model, opts)
     }
 
-    /// The model sample nearest to `x` (field frame): the cell's point refined by
-    /// [`descend`]; `None` if `x` is outside the band.
+    /// The model sample the registration takes as nearest to `x` (field frame): the cell's
+    /// point refined by [`descend`], which is the nearest sample except where the walk stops at
+    /// a local minimum of the neighbour graph (see there); `None` if `x` is outside the band.
+    /// For an exact nearest-neighbour query use [`crate::preprocess::KdTree`].
     pub fn nearest(&self, x: Vec3) -> Option<u32> {
         let start = lookup(&self.grid, &self.top, &self.cells, x)?;
         Some(descend(&self.model, x, start).0)
