@@ -987,8 +987,9 @@ fn fields_larger_than_one_binding_are_split_and_match_cpu() {
             assert_eq!(small.gpu_field_builds(), 0, "{name}: {few} storage buffers");
             assert_eq!(twin.cells, field.cells, "{name}");
         }
-        assert_eq!(built.top, field.top, "{name}");
-        assert_eq!(built.cells, field.cells, "{name}");
+        // Cell by cell, up to near-ties: a real GPU may fuse the distance's multiply-adds.
+        eprintln!("{name}: comparing the GPU-built cells");
+        assert_fields_match(&built, &field);
         for metric in Metric::ALL {
             let pose = random_pose(&mut rng, 0.002, 0.2 * noise as f64);
             let n = data.len() as u32;
