@@ -501,18 +501,30 @@ impl GpuBackend {
         self.gpu_reduce_above = groups;
     }
 
-    fn choose_ppt(&self, n: u32) -> u32 {
+    /// Data points per invocation for a chunk of `n` points evaluated under `n_poses` poses.
+    fn choose_ppt(&self, n: u32, n_poses: u32) -> u32 {
+        // Never more workgroups along x than the device dispatches, whatever was asked for.
+        let max_x = self
+            .ctx
+            .limits()
+            .max_compute_workgroups_per_dimension
+            .max(1);
+        let least = n.div_ceil(WG.saturating_mul(max_x)).max(1);
         if let Some(p) = self.points_per_thread {
-            return p;
+            return p.max(least);
         }
         let is_cpu = self
             .ctx
             .adapter_info()
             .is_some_and(|i| i.device_type == wgpu::DeviceType::Cpu);
         // A CPU adapter (lavapipe) runs a few workgroups at a time: long per-invocation loops
-        // amortise the reduction. A GPU wants many workgroups in flight.
+        // amortise the reduction. A GPU wants many workgroups in flight, counted over all the
+        // poses of a batch: each pose's workgroups write a row of partial sums that is read
+        // back (batches are not reduced on the device), so K poses of 1M points at one group
+        // per 256 points would bring back K x 500 KB.
         let target_groups = if is_cpu { 16 } else { 1024 };
-        n.div_ceil(WG * target_groups).clamp(1, 64)
+        let per_pose = (target_groups / n_poses.max(1)).max(1);
+        n.div_ceil(WG * per_pose).clamp(1, 64).max(least)
     }
 
     /// The linearize module for a field whose arrays are split over several bindings (`split`)
@@ -573,7 +585,7 @@ impl GpuBackend {
         let data = self.data()?;
         let mut chunks = Vec::new();
         for (points, n) in &data.chunks {
-            let ppt = self.choose_ppt(*n);
+            let ppt = self.choose_ppt(*n, n_poses);
             let groups = n.div_ceil(WG * ppt).max(1);
             let dispatch = LinearizeDispatch {
                 points_per_thread: ppt,
