@@ -168,3 +168,19 @@ fn a_destroyed_device_gives_errors_not_panics() {
     assert!(matches!(e, GpuError::DeviceLost(_)), "{e}");
     eprintln!("after destroy: {e}");
 }
+
+#[test]
+fn a_host_device_lost_under_d2reg_is_reported_as_lost() {
+    // A host application's device (wrapped with from_device, so d2reg has no device-lost
+    // callback of its own on it) destroyed under d2reg: the error must still say the device
+    // is lost, which is what lets `auto` rerun on the CPU.
+    if gpu_common::gpu("host_device_lost").is_none() {
+        return;
+    }
+    let own = GpuContext::new_headless().expect("a private headless context");
+    let host = GpuContext::from_device(own.device(), own.queue(), None).expect("wrap");
+    host.device().destroy();
+    let e = column_sums(&host, &[1.0, 2.0, 3.0, 4.0], 2).unwrap_err();
+    eprintln!("host device after destroy: {e}");
+    assert!(matches!(e, GpuError::DeviceLost(_)), "{e}");
+}

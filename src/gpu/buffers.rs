@@ -182,18 +182,20 @@ pub(crate) fn map_and_copy<T: bytemuck::Pod>(
         .poll(wgpu::PollType::wait_indefinitely())
         .map_err(|e| GpuError::Map(format!("waiting for the read-back map: {e}")))?;
     ctx.check_lost()?;
-    match rx.try_recv() {
+    let mapped = match rx.try_recv() {
+        Ok(r) => Ok(r),
+        // Another thread's poll may have run our callback's work but not yet delivered it;
+        // block until it arrives.
+        Err(_) => rx.recv(),
+    };
+    match mapped {
         Ok(Ok(())) => {}
-        Ok(Err(e)) => return Err(GpuError::Map(format!("map_async failed: {e}"))),
-        Err(_) => {
-            // Another thread's poll may have run our callback's work but not yet delivered it;
-            // block until it arrives.
-            match rx.recv() {
-                Ok(Ok(())) => {}
-                Ok(Err(e)) => return Err(GpuError::Map(format!("map_async failed: {e}"))),
-                Err(_) => return Err(GpuError::Map("map callback dropped".into())),
-            }
+        Ok(Err(e)) => {
+            // A host application's lost device fails the map without saying why.
+            ctx.host_device_lost("a failed read-back map")?;
+            return Err(GpuError::Map(format!("map_async failed: {e}")));
         }
+        Err(_) => return Err(GpuError::Map("map callback dropped".into())),
     }
     let out = {
         let view = slice

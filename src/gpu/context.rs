@@ -453,6 +453,30 @@ impl GpuContext {
         }
     }
 
+    /// After an error on a host application's device (made by [`Self::from_device`]), whether
+    /// that device is lost. d2reg installs no device-lost callback there (the host owns it) and
+    /// wgpu drops the device-lost errors of calls on a lost device, so a lost device would
+    /// otherwise show up only as validation errors on invalid objects, which `auto` does not
+    /// recover from. The probe: an empty submission, waited for; on a lost device the
+    /// submission never happens and the wait names an index that does not exist. On d2reg's
+    /// own devices the callback answers instead.
+    pub(crate) fn host_device_lost(&self, after: &str) -> Result<(), GpuError> {
+        if !self.inner.host_device {
+            return Ok(());
+        }
+        let index = self.inner.queue.submit(std::iter::empty());
+        match self.inner.device.poll(wgpu::PollType::Wait {
+            submission_index: Some(index),
+            timeout: None,
+        }) {
+            Err(wgpu::PollError::WrongSubmissionIndex(..)) => Err(GpuError::DeviceLost(format!(
+                "the host application's device is lost (an empty submission was refused after \
+                 {after})"
+            ))),
+            _ => Ok(()),
+        }
+    }
+
     /// Runs `f` inside validation, out-of-memory and internal error scopes and turns what they
     /// catch into a [`GpuError`] naming `what` (a shader or operation). `bytes` is reported with
     /// out-of-memory errors.
@@ -500,6 +524,7 @@ impl GpuContext {
             // poll delivers the device-lost callback so the error can say what happened.
             let _ = device.poll(wgpu::PollType::Poll);
             self.check_lost()?;
+            self.host_device_lost(what)?;
             return Err(match e {
                 wgpu::Error::OutOfMemory { .. } => GpuError::OutOfMemory {
                     what: what.to_string(),
@@ -612,6 +637,7 @@ impl GpuContext {
                 // callback at its next maintenance, which a non-blocking poll runs.
                 let _ = self.inner.device.poll(wgpu::PollType::Poll);
                 self.check_lost()
+                    .and_then(|()| self.host_device_lost(what))
                     .err()
                     .unwrap_or_else(|| GpuError::Map(format!("waiting for {what}: {e}")))
             })?;
