@@ -547,6 +547,30 @@ fn las_garbage_header() {
 }
 
 #[test]
+fn las_zero_or_non_finite_scale() {
+    // LAS 1.2 scale factors: x, y, z as f64 at bytes 131, 139, 147. A zero scale would collapse
+    // every point onto a plane through the offset.
+    for (at, axis, scale) in [
+        (139, 'y', 0.0),
+        (147, 'z', f64::NAN),
+        (131, 'x', f64::INFINITY),
+    ] {
+        let mut b = las_bytes(false);
+        b[at..at + 8].copy_from_slice(&scale.to_le_bytes());
+        let e = read_as("a.las", &b);
+        assert!(
+            matches!(e.kind, ReadErrorKind::LasBadScale { axis: a, .. } if a == axis),
+            "{e:?}"
+        );
+        assert!(
+            msg(&e).contains(&format!("the {axis} scale factor is")),
+            "{}",
+            msg(&e)
+        );
+    }
+}
+
+#[test]
 fn las_point_count_beyond_the_file() {
     let mut b = las_bytes(false);
     assert!(read_from_bytes(Path::new("a.las"), b.clone()).is_ok());
@@ -696,5 +720,66 @@ fn las14_extended_vlr_longer_than_the_file() {
     assert!(
         matches!(e.kind, ReadErrorKind::LasTooLarge { what: "extended VLR", claimed, .. } if claimed == 1 << 40),
         "{e:?}"
+    );
+}
+
+#[test]
+fn data_beyond_the_declared_counts() {
+    // Headers that declare fewer records than the file holds: an error naming where the
+    // undeclared data begins, not a silently shortened cloud.
+    let rec = |n: usize| -> Vec<u8> {
+        (0..3 * n)
+            .flat_map(|i| (i as f32 + 1.0).to_le_bytes())
+            .collect()
+    };
+    let e = read_as("a.ply", &ply("binary_little_endian", XYZ_F, 2, &rec(3)));
+    assert!(matches!(e.kind, ReadErrorKind::ExtraData { .. }), "{e:?}");
+    assert!(
+        msg(&e).starts_with("a.ply: byte 24 of the data (12 bytes after the declared records)")
+            && msg(&e).contains("element `vertex`: 2 records"),
+        "{e}"
+    );
+    let e = read_as("a.ply", &ply("ascii", XYZ_F, 2, b"1 2 3\n4 5 6\n\n7 8 9\n"));
+    assert!(
+        msg(&e).starts_with("a.ply: line 11: more data than the header declares"),
+        "{e}"
+    );
+    let e = read_as("a.pcd", &pcd("x y z", "binary", 2, &rec(3)));
+    assert!(
+        msg(&e).starts_with("a.pcd: byte 24 of the data") && msg(&e).contains("POINTS 2"),
+        "{e}"
+    );
+    let e = read_as("a.pcd", &pcd("x y z", "ascii", 2, b"1 2 3\n4 5 6\n7 8 9\n"));
+    assert!(msg(&e).starts_with("a.pcd: line 12: more data"), "{e}");
+    // Elements after the vertices are part of the declared data; a newline or NUL padding at
+    // the end is not undeclared data.
+    let face = "property float x\nproperty float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\n";
+    let mut body = rec(3);
+    body.push(3);
+    for i in 0..3i32 {
+        body.extend(i.to_le_bytes());
+    }
+    body.extend(b"\n\0");
+    let ok = ply("binary_little_endian", face, 3, &body);
+    assert_eq!(
+        read_from_bytes(Path::new("a.ply"), ok).unwrap().cloud.len(),
+        3
+    );
+    let ok = ply("ascii", face, 3, b"1 2 3\n4 5 6\n7 8 9\n3 0 1 2\n\n");
+    assert_eq!(
+        read_from_bytes(Path::new("a.ply"), ok).unwrap().cloud.len(),
+        3
+    );
+    // A face element declared but missing is a shortfall like any other.
+    let e = read_as("a.ply", &ply("ascii", face, 3, b"1 2 3\n4 5 6\n7 8 9\n"));
+    assert!(
+        matches!(e.kind, ReadErrorKind::TooFewRecords { ref element, found: 0, .. } if element == "face"),
+        "{e:?}"
+    );
+    let mut b = pcd("x y z", "binary", 2, &rec(2));
+    b.push(b'\n');
+    assert_eq!(
+        read_from_bytes(Path::new("a.pcd"), b).unwrap().cloud.len(),
+        2
     );
 }

@@ -224,6 +224,25 @@ pub enum ReadErrorKind {
         /// The decoder's panic message.
         message: String,
     },
+    /// Data beyond what the header declares: its counts do not describe the file, and reading
+    /// only what they declare would drop the rest without a word.
+    #[error("{at}: more data than the header declares ({declared}); the header's counts do not match the data")]
+    ExtraData {
+        /// Where the undeclared data begins: `line N` (text) or `byte N of the data, M bytes`
+        /// (binary).
+        at: String,
+        /// What the header declares (`element `vertex`: 100 records`, `100 points`).
+        declared: String,
+    },
+    /// A LAS/LAZ header's scale factor that would put every point on one plane (zero) or
+    /// nowhere (not finite).
+    #[error("LAS/LAZ header: the {axis} scale factor is {scale}; it must be finite and non-zero")]
+    LasBadScale {
+        /// `x`, `y` or `z`.
+        axis: char,
+        /// The scale factor read.
+        scale: f64,
+    },
     /// The LAS/LAZ library rejected the file.
     #[error("LAS/LAZ: {0}")]
     Las(#[from] las::Error),

@@ -102,6 +102,12 @@ fn read_unguarded(bytes: Vec<u8>) -> Result<Parsed, ReadErrorKind> {
     let file_len = bytes.len() as u64;
     let mut reader = las::Reader::new(Cursor::new(bytes))?;
     let header = reader.header();
+    let t = header.transforms();
+    for (axis, scale) in [('x', t.x.scale), ('y', t.y.scale), ('z', t.z.scale)] {
+        if !(scale.is_finite() && scale != 0.0) {
+            return Err(ReadErrorKind::LasBadScale { axis, scale });
+        }
+    }
     let total = header.number_of_points();
     let pf = *header.point_format();
     let format = if pf.is_compressed {

@@ -239,6 +239,27 @@ pub(crate) fn header_lines<'a>(
     Err(ReadErrorKind::UnterminatedHeader { expected })
 }
 
+/// Refuses binary data beyond `end`, the end of what the header declares, unless it is only
+/// whitespace or NUL padding (some writers end the file with a newline).
+pub(crate) fn no_extra_binary(
+    data: &[u8],
+    end: usize,
+    declared: impl FnOnce() -> String,
+) -> Result<(), ReadErrorKind> {
+    let rest = data.get(end..).unwrap_or_default();
+    if rest.iter().all(|b| b.is_ascii_whitespace() || *b == 0) {
+        Ok(())
+    } else {
+        Err(ReadErrorKind::ExtraData {
+            at: format!(
+                "byte {end} of the data ({} bytes after the declared records)",
+                rest.len()
+            ),
+            declared: declared(),
+        })
+    }
+}
+
 /// Checks that every attribute name can be written to a header and does not clash with the
 /// names the writer uses for positions, normals and curvature frames.
 fn check_names(path: &Path, cloud: &PointCloud, normal_names: [&str; 3]) -> Result<(), WriteError> {

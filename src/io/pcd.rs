@@ -227,6 +227,7 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
             if needed > data.len() as u64 {
                 return Err(truncated(needed, data.len()));
             }
+            crate::io::no_extra_binary(data, needed as usize, || format!("POINTS {npts}"))?;
             let mut offsets = Vec::with_capacity(fields.len());
             let mut o = 0;
             for f in &fields {
@@ -407,6 +408,12 @@ fn read_ascii(
                 found: per_line + extra,
             });
         }
+    }
+    if let Some((line, _)) = lines.next() {
+        return Err(ReadErrorKind::ExtraData {
+            at: format!("line {line}"),
+            declared: format!("POINTS {npts}"),
+        });
     }
     Ok(cols
         .into_iter()

@@ -167,6 +167,15 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
     })
 }
 
+/// The header's element counts, for [`ReadErrorKind::ExtraData`].
+fn declared(elements: &[Element]) -> String {
+    elements
+        .iter()
+        .map(|e| format!("element `{}`: {} records", e.name, e.count))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
 fn truncated(el: &Element, needed: u64, available: usize) -> ReadErrorKind {
     ReadErrorKind::Truncated {
         element: el.name.clone(),
@@ -205,12 +214,14 @@ fn read_binary(
         return Err(ReadErrorKind::MissingField { field: "x".into() });
     }
     let n;
-    let records: &[u8] = if el.fixed_stride().is_some() {
+    let vertex_end;
+    let records: &[u8] = if let Some(full) = el.fixed_stride() {
         let needed = el.count.saturating_mul(stride as u64);
         if needed > rest.len() as u64 {
             return Err(truncated(el, needed, rest.len()));
         }
         n = el.count as usize;
+        vertex_end = pos + n * full;
         rest
     } else {
         // Lists in the vertex element: copy the scalars of each record into a fixed-stride
@@ -225,9 +236,17 @@ fn read_binary(
         for index in 0..n {
             p = walk_record(rest, p, el, big, index, |b| buf.extend_from_slice(b))?;
         }
+        vertex_end = pos + p;
         compacted = buf;
         &compacted
     };
+    // The elements after the vertices, then nothing but padding: a header whose counts fall
+    // short of the data is an error, not a silently shortened cloud.
+    let mut end = vertex_end;
+    for later in &elements[vi + 1..] {
+        end = skip_binary(data, end, later, big)?;
+    }
+    crate::io::no_extra_binary(data, end, || declared(elements))?;
     let find = |name: &str| {
         layout
             .iter()
@@ -396,6 +415,25 @@ fn read_ascii(
         if k != toks.len() {
             return Err(short(k));
         }
+    }
+    // The elements after the vertices, then nothing: a header whose counts fall short of the
+    // data is an error, not a silently shortened cloud.
+    for later in &elements[vi + 1..] {
+        for found in 0..later.count {
+            if lines.next().is_none() {
+                return Err(ReadErrorKind::TooFewRecords {
+                    element: later.name.clone(),
+                    expected: later.count,
+                    found,
+                });
+            }
+        }
+    }
+    if let Some((line, _)) = lines.next() {
+        return Err(ReadErrorKind::ExtraData {
+            at: format!("line {line}"),
+            declared: declared(elements),
+        });
     }
     Ok(cols
         .into_iter()
