@@ -133,6 +133,125 @@ fn init_output_and_bad_arguments() {
 }
 
 #[test]
+fn outputs_never_overwrite_inputs_or_each_other_and_are_checked_first() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = data("stanford_bunny/bun045.ply");
+    let tgt = data("stanford_bunny/bun000.ply");
+    // Copies, so that a failure of this test cannot damage the shared scans.
+    let (s, t) = (dir.path().join("s.ply"), dir.path().join("t.ply"));
+    std::fs::copy(&src, &s).unwrap();
+    std::fs::copy(&tgt, &t).unwrap();
+    let init = dir.path().join("init.txt");
+    std::fs::write(&init, "1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n").unwrap();
+    let before: Vec<Vec<u8>> = [&s, &t, &init]
+        .iter()
+        .map(|p| std::fs::read(p).unwrap())
+        .collect();
+    let run = |extra: &[&std::ffi::OsStr]| {
+        let out = bin()
+            .args(["register", "--backend", "cpu", "--init"])
+            .arg(&init)
+            .args(extra)
+            .arg(&s)
+            .arg(&t)
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let os = |p: &std::path::Path| p.as_os_str().to_owned();
+    let json = std::ffi::OsString::from("--json");
+    let output = std::ffi::OsString::from("--output");
+    // --json naming the source, the target (through a path with `..`) or --init.
+    std::fs::create_dir(dir.path().join("sub")).unwrap();
+    let via_dotdot = dir.path().join("sub/../t.ply");
+    for victim in [os(&s), os(&via_dotdot), os(&init)] {
+        let e = run(&[&json, &victim]);
+        assert!(
+            e.contains("--json") && e.contains("refusing to overwrite"),
+            "{e}"
+        );
+    }
+    // --json and --output naming one file.
+    let same = os(&dir.path().join("o.ply"));
+    let e = run(&[&output, &same, &json, &same]);
+    assert!(e.contains("--output and --json both name"), "{e}");
+    // A missing directory, and a bad extension, fail before any loading or registering.
+    let missing = os(&dir.path().join("no/such/dir/r.json"));
+    let e = run(&[&json, &missing]);
+    assert!(
+        e.contains("does not exist") && !e.contains("loading"),
+        "{e}"
+    );
+    let bad = os(&dir.path().join("o.txt"));
+    let e = run(&[&output, &bad]);
+    assert!(
+        e.contains("unknown extension") && !e.contains("loading"),
+        "{e}"
+    );
+    for (p, b) in [&s, &t, &init].iter().zip(&before) {
+        assert_eq!(&std::fs::read(p).unwrap(), b, "{} changed", p.display());
+    }
+    // The extension's case does not matter.
+    let upper = dir.path().join("moved.PLY");
+    let out = bin()
+        .args([
+            "register",
+            "--backend",
+            "cpu",
+            "--voxel",
+            "0.004",
+            "--output",
+        ])
+        .arg(&upper)
+        .arg(&s)
+        .arg(&t)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(d2reg::io::read(&upper).unwrap().cloud.len() > 1000);
+}
+
+#[test]
+fn output_keeps_invalid_zero_returns_at_zero() {
+    // The LiDAR source marks invalid returns as (0, 0, 0); the registration drops them, and the
+    // moved cloud must keep them where downstream tools recognise them.
+    let dir = tempfile::tempdir().unwrap();
+    let src = data("small_gicp/source.ply");
+    let moved = dir.path().join("moved.pcd");
+    let out = bin()
+        .args(["register", "--backend", "cpu", "--voxel", "0.1", "--output"])
+        .arg(&moved)
+        .arg(&src)
+        .arg(data("small_gicp/target.ply"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let input = d2reg::io::read(&src).unwrap().cloud;
+    let written = d2reg::io::read(&moved).unwrap().cloud;
+    assert_eq!(written.len(), input.len());
+    let zeros = |c: &d2reg::PointCloud| {
+        (0..c.len())
+            .filter(|&i| c.world(i) == glam::DVec3::ZERO)
+            .collect::<Vec<_>>()
+    };
+    let z = zeros(&input);
+    assert!(z.len() > 1000, "the source has {} zero returns", z.len());
+    assert_eq!(zeros(&written), z);
+    // The valid points did move (about 0.5 m).
+    let i = (0..input.len()).find(|i| !z.contains(i)).unwrap();
+    assert!((written.world(i) - input.world(i)).length() > 0.3);
+}
+
+#[test]
 fn demo_runs_without_files_and_reports_each_metric() {
     let out = bin().arg("demo").output().unwrap();
     assert!(
@@ -214,4 +333,27 @@ fn a_headless_gpu_run_prints_no_spurious_wayland_errors() {
     assert!(!stderr.contains("XDG_RUNTIME_DIR"), "{stderr}");
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     eprintln!("backend: {}", v["backend"]["kind"]);
+}
+
+#[test]
+fn more_threads_than_cpus_are_clamped_with_a_warning() {
+    // --threads bounds the threads used; asking for far more than the machine has must not
+    // start them all (a hundred thousand threads made a run take minutes).
+    let out = bin()
+        .args([
+            "register",
+            "--backend",
+            "cpu",
+            "--voxel",
+            "0.004",
+            "--threads",
+            "100000",
+        ])
+        .arg(data("stanford_bunny/bun045.ply"))
+        .arg(data("stanford_bunny/bun000.ply"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("100000 threads asked for"), "{err}");
 }

@@ -1,6 +1,6 @@
 //! `d2reg funnel SOURCE TARGET --truth FILE ...`
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use d2reg::funnel::{bunny_conf_truth, render_png, run_funnel, FunnelOptions, Sweep};
 use d2reg::io;
@@ -73,6 +73,23 @@ fn file_name(p: &std::path::Path) -> Result<String, Error> {
 }
 
 pub fn run(args: &FunnelArgs) -> Result<(), Error> {
+    let mut outputs: Vec<(&str, &Path)> = Vec::new();
+    if let Some(j) = args.json.as_deref().filter(|j| *j != "-") {
+        outputs.push(("--json", Path::new(j)));
+    }
+    if let Some(png) = &args.png {
+        if crate::extension(png).as_deref() != Some("png") {
+            return Err(Error::InvalidInput(format!(
+                "--png {}: the picture is written as PNG; name it .png",
+                png.display()
+            )));
+        }
+        outputs.push(("--png", png));
+    }
+    let mut inputs = vec![args.source.as_path(), args.target.as_path()];
+    inputs.extend(args.truth.as_deref());
+    inputs.extend(args.truth_bunny_conf.as_deref());
+    crate::check_outputs(&outputs, &inputs)?;
     let truth = match (&args.truth, &args.truth_bunny_conf) {
         (Some(p), _) => se3::from_matrix(&io::read_matrix4(p)?, 1e-4)
             .map_err(|e| Error::InvalidInput(format!("--truth {}: {e}", p.display())))?,

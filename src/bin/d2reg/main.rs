@@ -5,6 +5,7 @@ mod funnel;
 mod info;
 mod register;
 
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
@@ -27,6 +28,70 @@ enum Command {
     Demo(demo::DemoArgs),
     /// Convergence funnel: register from a grid or random set of starts around a known truth.
     Funnel(funnel::FunnelArgs),
+}
+
+/// `p` made absolute and free of `.`, `..` and links as far as it exists: the file itself, or
+/// (for a file still to be written) its directory joined with its name.
+fn resolved(p: &Path) -> PathBuf {
+    if let Ok(c) = p.canonicalize() {
+        return c;
+    }
+    let parent = match p.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    match (parent.canonicalize(), p.file_name()) {
+        (Ok(d), Some(name)) => d.join(name),
+        _ => p.to_path_buf(),
+    }
+}
+
+/// Checks, before any work, the files a command will write (`outputs`, each with the flag that
+/// named it): none may be one of the `inputs` or another output, and each must be a file in an
+/// existing directory. Nothing the user gave is overwritten, and a bad path fails at once
+/// rather than after the registration.
+pub(crate) fn check_outputs(
+    outputs: &[(&str, &Path)],
+    inputs: &[&Path],
+) -> Result<(), d2reg::Error> {
+    let bad = |msg: String| Err(d2reg::Error::InvalidInput(msg));
+    for (i, &(flag, out)) in outputs.iter().enumerate() {
+        let r = resolved(out);
+        if inputs.iter().any(|input| resolved(input) == r) {
+            return bad(format!(
+                "{flag} {} is an input file; refusing to overwrite it",
+                out.display()
+            ));
+        }
+        if let Some(&(other, _)) = outputs[..i].iter().find(|(_, o)| resolved(o) == r) {
+            return bad(format!(
+                "{other} and {flag} both name {}; each needs a file of its own",
+                out.display()
+            ));
+        }
+        if out.is_dir() {
+            return bad(format!("{flag} {} is a directory", out.display()));
+        }
+        let dir = match out.parent() {
+            Some(d) if !d.as_os_str().is_empty() => d,
+            _ => Path::new("."),
+        };
+        if !dir.is_dir() {
+            return bad(format!(
+                "{flag} {}: directory {} does not exist",
+                out.display(),
+                dir.display()
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// The lower-case extension of `p`, if any.
+pub(crate) fn extension(p: &Path) -> Option<String> {
+    p.extension()
+        .and_then(|e| e.to_str())
+        .map(|e| e.to_ascii_lowercase())
 }
 
 /// On a machine without a desktop session (no `XDG_RUNTIME_DIR`), Mesa's implicit Vulkan layer

@@ -70,25 +70,24 @@ fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
 
-fn same_file(a: &Path, b: &Path) -> bool {
-    match (a.canonicalize(), b.canonicalize()) {
-        (Ok(x), Ok(y)) => x == y,
-        _ => a == b,
-    }
-}
-
 pub fn run(args: &RegisterArgs) -> Result<(), Error> {
     let t_total = Instant::now();
+    let mut outputs: Vec<(&str, &Path)> = Vec::new();
     if let Some(out) = &args.output {
-        for input in [&args.source, &args.target] {
-            if same_file(out, input) {
-                return Err(Error::InvalidInput(format!(
-                    "--output {} is an input file; refusing to overwrite it",
-                    out.display()
-                )));
-            }
+        if !matches!(crate::extension(out).as_deref(), Some("ply" | "pcd")) {
+            return Err(Error::InvalidInput(format!(
+                "--output {}: unknown extension (expected .ply or .pcd)",
+                out.display()
+            )));
         }
+        outputs.push(("--output", out));
     }
+    if let Some(j) = args.json.as_deref().filter(|j| *j != "-") {
+        outputs.push(("--json", Path::new(j)));
+    }
+    let mut inputs = vec![args.source.as_path(), args.target.as_path()];
+    inputs.extend(args.init.as_deref());
+    crate::check_outputs(&outputs, &inputs)?;
     if let Some(v) = args.voxel {
         if !(v > 0.0 && v.is_finite()) {
             return Err(Error::InvalidInput(format!(
@@ -199,16 +198,23 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
     let total = ms(t_total);
 
     if let Some(out) = &args.output {
-        let moved = source_full.transformed(&r.transform);
-        match out.extension().and_then(|e| e.to_str()) {
-            Some("pcd") => io::write_pcd(out, &moved, PcdEncoding::Binary)?,
-            Some("ply") => io::write_ply(out, &moved)?,
-            _ => {
-                return Err(Error::InvalidInput(format!(
-                    "--output {}: unknown extension (expected .ply or .pcd)",
-                    out.display()
-                )))
+        let mut moved = source_full.transformed(&r.transform);
+        if !args.keep_zeros {
+            // The invalid returns at exactly (0, 0, 0) took no part in the registration: they
+            // stay at (0, 0, 0), where downstream tools recognise them, instead of moving with
+            // the cloud into a spike of points at the source origin's image.
+            let zero = (-moved.origin()).as_vec3();
+            let zeros: Vec<usize> = (0..source_full.len())
+                .filter(|&i| source_full.world(i) == glam::DVec3::ZERO)
+                .collect();
+            let positions = moved.positions_mut();
+            for i in zeros {
+                positions[i] = zero;
             }
+        }
+        match crate::extension(out).as_deref() {
+            Some("pcd") => io::write_pcd(out, &moved, PcdEncoding::Binary)?,
+            _ => io::write_ply(out, &moved)?,
         }
     }
     let m = se3::to_matrix(&r.transform);
