@@ -455,8 +455,17 @@ fn ser_iso<S: serde::Serializer>(t: &Isometry3<f64>, s: S) -> Result<S::Ok, S::E
     se3::to_matrix(t).serialize(s)
 }
 
+/// The most starting poses a sweep may have (per metric). Each start is a whole registration:
+/// a million would take hours even at 5 ms each, and beyond it the result's per-start records
+/// (and, with absurd sweep sizes, their allocation) are what a typo costs.
+pub const MAX_STARTS: usize = 1_000_000;
+
 /// The starting poses of `sweep` around `truth`, perturbing about `center` (the source centroid
 /// in the target frame, world coordinates).
+///
+/// # Errors
+/// [`Error::InvalidInput`] for degenerate or non-finite sweep parameters, or more than
+/// [`MAX_STARTS`] starts.
 pub fn starts(
     sweep: &Sweep,
     truth: &Isometry3<f64>,
@@ -501,6 +510,10 @@ pub fn starts(
             }
             finite("max translation", *max_translation)?;
             finite("max angle", *max_angle_deg)?;
+            too_many(
+                &format!("a {n} x {n} grid with {directions} directions per cell"),
+                n.checked_mul(*n).and_then(|c| c.checked_mul(*directions)),
+            )?;
             let step = |i: usize, m: f64| -m + 2.0 * m * i as f64 / (*n - 1) as f64;
             let mut out = Vec::with_capacity(n * n * directions);
             for j in 0..*n {
@@ -534,6 +547,10 @@ pub fn starts(
             for &a in angles_deg {
                 finite("angle", a)?;
             }
+            too_many(
+                &format!("{} angles with {starts} starts each", angles_deg.len()),
+                angles_deg.len().checked_mul(*starts),
+            )?;
             let mut rng = ChaCha8Rng::seed_from_u64(*seed);
             let mut out = Vec::new();
             for &a in angles_deg {
@@ -546,6 +563,17 @@ pub fn starts(
             }
             Ok(out)
         }
+    }
+}
+
+/// Refuses a sweep of `count` starts (`None`: beyond `usize`) above [`MAX_STARTS`].
+fn too_many(what: &str, count: Option<usize>) -> Result<(), Error> {
+    match count {
+        Some(c) if c <= MAX_STARTS => Ok(()),
+        c => Err(Error::InvalidInput(format!(
+            "funnel: {what} make {} starts per metric; at most {MAX_STARTS}",
+            c.map_or_else(|| "more than 2^64".to_string(), |c| c.to_string())
+        ))),
     }
 }
 
@@ -610,13 +638,14 @@ pub fn run_funnel(
     let threads = pool
         .as_ref()
         .map_or_else(rayon::current_num_threads, |p| p.current_num_threads());
+    // The starts first: a sweep it refuses should not wait for the target's preparation.
+    let c = source.centroid().unwrap_or(Vec3::ZERO).as_dvec3() + source.origin();
+    let center = truth * nalgebra::Point3::new(c.x, c.y, c.z);
+    let starts = starts(&opts.sweep, truth, center.coords)?;
     let mut target = target.clone();
     for &m in &opts.metrics {
         prepare_target(&mut target, m)?;
     }
-    let c = source.centroid().unwrap_or(Vec3::ZERO).as_dvec3() + source.origin();
-    let center = truth * nalgebra::Point3::new(c.x, c.y, c.z);
-    let starts = starts(&opts.sweep, truth, center.coords)?;
     let mut metrics = Vec::new();
     for &metric in &opts.metrics {
         let ropts = RegistrationOptions {

@@ -81,6 +81,11 @@ pub struct RegistrationOptions {
 /// Fewest source points [`auto_coarse_stride`] leaves to a coarse stage.
 pub const COARSE_MIN_POINTS: usize = 4096;
 
+/// Fewest source points a coarse stride given by the caller may leave to the coarse stages (or
+/// all of them, for smaller sources). Fewer would leave a coarse stage without correspondences,
+/// which ends the schedule before the last stage, which sees every point, has run.
+pub const COARSE_MIN_POINTS_GIVEN: usize = 256;
+
 /// The default coarse stride for `n` source points: `n / 4096`, between 1 and 4.
 ///
 /// Why: a coarse stage only has to bring the pose into the next stage's basin, and its field's
@@ -370,6 +375,16 @@ pub(crate) fn setup(
     let stride = opts
         .coarse_stride
         .unwrap_or_else(|| auto_coarse_stride(sorted.len()));
+    let n = sorted.len();
+    let most = (n / COARSE_MIN_POINTS_GIVEN).max(1);
+    if stride > most {
+        return Err(Error::InvalidInput(format!(
+            "coarse stride {stride} leaves {} of the {n} source points to the coarse stages; \
+             at most {most} (the coarse stages need at least {COARSE_MIN_POINTS_GIVEN} points, \
+             or all of them)",
+            n.div_ceil(stride)
+        )));
+    }
     let (data, coarse) = coarse_first(sorted.positions(), cs, stride);
     let world_of_field = translation(target.origin() + model.center.as_dvec3());
     let world_of_data = translation(source.origin() + cs.as_dvec3());
@@ -1139,5 +1154,31 @@ mod tests {
         };
         let e = register_with(&mut CpuBackend::new(None).unwrap(), &source, &target, &bad);
         assert!(matches!(e, Err(Error::InvalidInput(m)) if m.contains("coarse stride")));
+        // A stride that would leave the coarse stages a handful of points is refused by name,
+        // rather than ending the schedule in a coarse stage without correspondences.
+        let n = source.len();
+        let most = n / COARSE_MIN_POINTS_GIVEN;
+        let sparse = |stride| RegistrationOptions {
+            coarse_stride: Some(stride),
+            ..Default::default()
+        };
+        let e = register_with(
+            &mut CpuBackend::new(None).unwrap(),
+            &source,
+            &target,
+            &sparse(most + 1),
+        );
+        assert!(
+            matches!(&e, Err(Error::InvalidInput(m)) if m.contains(&format!("at most {most}"))),
+            "{e:?}"
+        );
+        let r = register_with(
+            &mut CpuBackend::new(None).unwrap(),
+            &source,
+            &target,
+            &sparse(most),
+        )
+        .unwrap();
+        assert!(r.converged && r.stages.len() == auto.stages.len());
     }
 }

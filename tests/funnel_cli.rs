@@ -60,6 +60,32 @@ fn funnel_cli_refuses_bad_arguments() {
     assert!(run(&["--truth-bunny-conf", &conf, "--sweep", "spiral"]).contains("spiral"));
     assert!(run(&["--truth-bunny-conf", &conf, "--angles", "1,x"]).contains("'x'"));
     assert!(run(&["--truth-bunny-conf", &conf, "--metric", "nope"]).contains("nope"));
+    // Sweeps too large to run (a typo's worth) are refused by count, not by an abort in the
+    // allocator.
+    let e = run(&["--truth-bunny-conf", &conf, "--grid", "100000"]);
+    assert!(
+        e.contains("20000000000 starts") && e.contains("at most 1000000"),
+        "{e}"
+    );
+    let e = run(&[
+        "--truth-bunny-conf",
+        &conf,
+        "--sweep",
+        "so3",
+        "--starts",
+        "100000000000",
+    ]);
+    assert!(e.contains("starts per metric; at most"), "{e}");
+    // Outputs never overwrite an input or each other.
+    let dir = tempfile::tempdir().unwrap();
+    let both = dir.path().join("f.png");
+    let both = both.to_str().unwrap();
+    let e = run(&["--truth-bunny-conf", &conf, "--json", both, "--png", both]);
+    assert!(e.contains("--json") && e.contains("--png"), "{e}");
+    let e = run(&["--truth-bunny-conf", &conf, "--json", &bunny("bun045.ply")]);
+    assert!(e.contains("refusing to overwrite"), "{e}");
+    let e = run(&["--truth-bunny-conf", &conf, "--json", &conf]);
+    assert!(e.contains("refusing to overwrite"), "{e}");
 }
 
 #[test]
