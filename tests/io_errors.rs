@@ -783,3 +783,34 @@ fn data_beyond_the_declared_counts() {
         2
     );
 }
+
+#[test]
+fn devices_and_endless_headers_are_refused_before_reading() {
+    // /dev/zero would be read forever.
+    let e = read(Path::new("/dev/zero")).unwrap_err();
+    assert!(
+        msg(&e).starts_with("/dev/zero: ") && msg(&e).contains("device"),
+        "{e}"
+    );
+    // A large PLY whose header never ends: refused after its first few MiB, not read whole.
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("big.ply");
+    let f = std::fs::File::create(&p).unwrap();
+    use std::io::Write;
+    let mut w = std::io::BufWriter::new(&f);
+    w.write_all(b"ply\nformat ascii 1.0\n").unwrap();
+    drop(w);
+    // Sparse: a gigabyte of holes costs no disk.
+    f.set_len(1 << 30).unwrap();
+    let e = read(&p).unwrap_err();
+    assert!(
+        matches!(
+            e.kind,
+            ReadErrorKind::HeaderTooLong {
+                expected: "end_header",
+                ..
+            }
+        ),
+        "{e:?}"
+    );
+}

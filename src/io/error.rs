@@ -67,6 +67,15 @@ pub enum ReadErrorKind {
         /// The terminator that was expected.
         expected: &'static str,
     },
+    /// A large file whose header does not end within its first `limit` bytes (checked
+    /// before the file is read whole).
+    #[error("header is not terminated: no `{expected}` line in the first {limit} bytes")]
+    HeaderTooLong {
+        /// The line that ends the header (`end_header`, `DATA`).
+        expected: &'static str,
+        /// Bytes searched.
+        limit: usize,
+    },
     /// Text where text was expected is not UTF-8.
     #[error("line {line}: not UTF-8 text")]
     NotText {

@@ -162,8 +162,52 @@ fn detect(path: &Path, bytes: &[u8]) -> Result<Family, ReadErrorKind> {
 /// ```
 pub fn read(path: &Path) -> Result<Loaded, ReadError> {
     let err = |kind| ReadError::new(path, kind);
+    check_before_reading(path).map_err(err)?;
     let bytes = std::fs::read(path).map_err(|e| err(e.into()))?;
     read_bytes(path, bytes).map_err(err)
+}
+
+/// How far into a PLY or PCD file its header must end ([`check_before_reading`]).
+const HEADER_LIMIT: usize = 4 << 20;
+
+/// Refuses, before reading a file whole, what would make that read endless or wasted: a device
+/// (`/dev/zero` never ends; pipes are allowed, for `<(gunzip -c scan.ply)`), and a PLY or PCD
+/// file whose header does not end within its first [`HEADER_LIMIT`] bytes (a truncated or
+/// mislabelled multi-gigabyte file would otherwise be read into memory before the header
+/// check fails).
+fn check_before_reading(path: &Path) -> Result<(), ReadErrorKind> {
+    use std::io::Read;
+    let meta = std::fs::metadata(path)?;
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::FileTypeExt;
+        let t = meta.file_type();
+        if t.is_char_device() || t.is_block_device() || t.is_socket() {
+            return Err(ReadErrorKind::Io(std::io::Error::new(
+                std::io::ErrorKind::InvalidInput,
+                "a device or socket, not a point cloud file",
+            )));
+        }
+    }
+    if !meta.is_file() || meta.len() <= HEADER_LIMIT as u64 {
+        return Ok(());
+    }
+    let mut head = Vec::with_capacity(HEADER_LIMIT);
+    std::fs::File::open(path)?
+        .take(HEADER_LIMIT as u64)
+        .read_to_end(&mut head)?;
+    match detect(path, &head)? {
+        Family::Ply => header_lines(&head, "end_header", |l| l == "end_header").map(|_| ()),
+        Family::Pcd => header_lines(&head, "DATA", |l| l.starts_with("DATA")).map(|_| ()),
+        _ => Ok(()),
+    }
+    .map_err(|e| match e {
+        ReadErrorKind::UnterminatedHeader { expected } => ReadErrorKind::HeaderTooLong {
+            expected,
+            limit: HEADER_LIMIT,
+        },
+        e => e,
+    })
 }
 
 /// Like [`read`], from bytes already in memory; `name` is used for format detection by
