@@ -334,9 +334,16 @@ pub(crate) fn setup(
         ("kernel scale", opts.kernel_scale),
     ] {
         if let Some(v) = v {
-            if !(v > 0.0 && v.is_finite()) {
+            // Finite in f32 too: the field and the kernels work in f32.
+            if !(v > 0.0 && (v as f32).is_finite()) {
+                let got = if v.abs() < 1e15 {
+                    v.to_string()
+                } else {
+                    format!("{v:e}")
+                };
                 return Err(Error::InvalidInput(format!(
-                    "{name} must be positive and finite, got {v}"
+                    "{name} must be positive and finite (in f32, below {:e}), got {got}",
+                    f32::MAX
                 )));
             }
         }
@@ -361,6 +368,15 @@ pub(crate) fn setup(
     let model = Arc::new(model?);
     let (lo, hi) = target.bounds().unwrap_or_default();
     let extent = (hi - lo).length() as f64;
+    // The grid's cells derive from the extent and spacing in f32: a cloud too small for them
+    // (a scan in the wrong unit, say) gets this message rather than one about a cell size the
+    // caller never gave.
+    if !(extent as f32 * 1e-3 > f32::MIN_POSITIVE * 1e6) {
+        return Err(Error::InvalidInput(format!(
+            "the target cloud spans {extent:e} units, too small a region for the field's grid \
+             (were the coordinates written in another unit?)"
+        )));
+    }
     let spacing = model
         .spacing()
         .filter(|s| *s > 0.0)

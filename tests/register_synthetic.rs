@@ -138,6 +138,26 @@ fn bad_inputs_are_rejected_with_a_message() {
     };
     let e = register_with(&mut be, &target, &target, &o).unwrap_err();
     assert!(matches!(e, Error::GridTooLarge { .. }), "{e}");
+    // A distance finite in f64 but not in the f32 the field works in.
+    let o = RegistrationOptions {
+        max_distance: Some(1e300),
+        ..Default::default()
+    };
+    let e = register_with(&mut be, &target, &target, &o).unwrap_err();
+    assert!(
+        e.to_string().contains("in f32") && e.to_string().contains("1e300"),
+        "{e}"
+    );
+    // A target far too small for a grid (coordinates of order 1e-31) is named as such, not
+    // as a cell size nobody gave.
+    let tiny: Vec<Vec3> = target.positions().iter().map(|p| *p * 1e-31).collect();
+    let mut tiny = PointCloud::new(DVec3::ZERO, tiny).unwrap();
+    tiny.set_normals(target.normals().map(|n| n.to_vec()))
+        .unwrap();
+    tiny.set_curvatures(target.curvatures().map(|c| c.to_vec()))
+        .unwrap();
+    let e = register_with(&mut be, &tiny, &tiny, &RegistrationOptions::default()).unwrap_err();
+    assert!(e.to_string().contains("too small a region"), "{e}");
     // Normals missing for the plane metric.
     let bare = PointCloud::new(DVec3::ZERO, target.positions().to_vec()).unwrap();
     let o = RegistrationOptions {

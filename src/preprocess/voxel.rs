@@ -161,10 +161,11 @@ fn voxel_keys(cloud: &PointCloud, voxel: f64) -> Result<(Vec<u64>, u64), Error> 
         || lo.min_element() < -MAX_INDEX
         || hi.max_element() > MAX_INDEX
     {
+        let corner = |v: DVec3| format!("({}, {}, {})", v.x, v.y, v.z);
         return Err(Error::InvalidInput(format!(
-            "voxel size {voxel:?} is too small: voxel indices of the cloud (world bounds {:?} to {:?}) overflow 64 bits",
-            origin + cloud.bounds().map_or(Vec3::ZERO, |b| b.0).as_dvec3(),
-            origin + cloud.bounds().map_or(Vec3::ZERO, |b| b.1).as_dvec3(),
+            "voxel size {voxel:?} is too small: voxel indices of the cloud (world bounds {} to {}) overflow 64 bits",
+            corner(origin + cloud.bounds().map_or(Vec3::ZERO, |b| b.0).as_dvec3()),
+            corner(origin + cloud.bounds().map_or(Vec3::ZERO, |b| b.1).as_dvec3()),
         )));
     }
     let dims = (hi - lo) + DVec3::ONE;
