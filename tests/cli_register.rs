@@ -357,3 +357,27 @@ fn more_threads_than_cpus_are_clamped_with_a_warning() {
     assert!(out.status.success(), "{err}");
     assert!(err.contains("100000 threads asked for"), "{err}");
 }
+
+#[test]
+fn a_source_of_only_invalid_zero_returns_says_so() {
+    let dir = tempfile::tempdir().unwrap();
+    let zeros = dir.path().join("zeros.ply");
+    let mut text = String::from(
+        "ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nproperty float y\nproperty float z\nend_header\n",
+    );
+    text += &"0 0 0\n".repeat(5);
+    std::fs::write(&zeros, text).unwrap();
+    let out = bin()
+        .args(["register", "--backend", "cpu"])
+        .arg(&zeros)
+        .arg(data("stanford_bunny/bun000.ply"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("zeros.ply: 5 of its 5 points are at exactly (0, 0, 0)")
+            && err.contains("--keep-zeros"),
+        "{err}"
+    );
+}

@@ -141,7 +141,23 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
             let mut c = if args.keep_zeros {
                 cloud.clone()
             } else {
-                remove_zeros(cloud).0
+                let (kept, removed) = remove_zeros(cloud);
+                if kept.len() < 3 && removed > 0 {
+                    let (role, path) = if target {
+                        ("target", &args.target)
+                    } else {
+                        ("source", &args.source)
+                    };
+                    return Err(Error::InvalidInput(format!(
+                        "{role} {}: {removed} of its {} points are at exactly (0, 0, 0), the \
+                         mark of invalid LiDAR returns, and are dropped, leaving {}; \
+                         --keep-zeros keeps them",
+                        path.display(),
+                        cloud.len(),
+                        kept.len()
+                    )));
+                }
+                kept
             };
             if let Some(v) = args.voxel {
                 c = voxel_downsample(&c, v)?;
