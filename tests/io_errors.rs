@@ -814,3 +814,17 @@ fn devices_and_endless_headers_are_refused_before_reading() {
         "{e:?}"
     );
 }
+
+#[test]
+fn ply_with_two_vertex_elements() {
+    let mut b = ply("ascii", XYZ_F, 1, b"");
+    let at = b.windows(10).position(|w| w == b"end_header").unwrap();
+    b.splice(at..at, format!("element vertex 1\n{XYZ_F}").into_bytes());
+    b.extend(b"1 2 3\n4 5 6\n");
+    let e = read_as("a.ply", &b);
+    assert!(
+        matches!(e.kind, ReadErrorKind::BadHeader { line: 7, .. })
+            && msg(&e).contains("already declared"),
+        "{e:?}"
+    );
+}

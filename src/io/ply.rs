@@ -92,6 +92,10 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
                 let count = count
                     .parse::<u64>()
                     .map_err(|_| bad("element count is not a count"))?;
+                if elements.iter().any(|e| e.name == *name) {
+                    // Which one holds the points would be a guess.
+                    return Err(bad("an element of this name is already declared"));
+                }
                 elements.push(Element {
                     name: name.to_string(),
                     count,
