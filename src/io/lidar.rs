@@ -116,12 +116,19 @@ fn read_unguarded(bytes: Vec<u8>) -> Result<Parsed, ReadErrorKind> {
         Format::Las
     };
     let record = u64::from(pf.len());
-    if !pf.is_compressed && total.saturating_mul(record) > file_len {
+    // The bytes after the header and its variable-length records (the offset as the header
+    // and records written back would put it; the file's own field is not exposed).
+    let data_offset = header
+        .clone()
+        .into_raw()
+        .map_or(0, |r| u64::from(r.offset_to_point_data));
+    let available = file_len.saturating_sub(data_offset);
+    if !pf.is_compressed && total.saturating_mul(record) > available {
         return Err(ReadErrorKind::Truncated {
             element: "point".into(),
             count: total,
             needed: total.saturating_mul(record),
-            available: file_len,
+            available,
         });
     }
     if pf.is_compressed && total.saturating_mul(record) > file_len.saturating_mul(LAZ_MAX_RATIO) {
