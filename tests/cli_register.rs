@@ -70,7 +70,9 @@ fn init_output_and_bad_arguments() {
     std::fs::write(&nan, "1 0 0 0\n0 1 0 0\n0 0 1 nan\n0 0 0 1\n").unwrap();
     let scaled = dir.path().join("scaled.txt");
     std::fs::write(&scaled, "2 0 0 0\n0 2 0 0\n0 0 2 0\n0 0 0 1\n").unwrap();
-    for (file, needle) in [(&nan, "nan"), (&scaled, "orthonormal")] {
+    let far = dir.path().join("far.txt");
+    std::fs::write(&far, "1 0 0 1e300\n0 1 0 0\n0 0 1 0\n0 0 0 1\n").unwrap();
+    for (file, needle) in [(&nan, "nan"), (&scaled, "orthonormal"), (&far, "beyond")] {
         let out = bin()
             .args(["register", "--backend", "cpu", "--init"])
             .arg(file)

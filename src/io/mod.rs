@@ -25,6 +25,7 @@ use glam::DVec3;
 
 pub use error::{Location, ReadError, ReadErrorKind, WriteError, WriteErrorKind};
 pub use pcd::PcdEncoding;
+pub use table::MAX_COORD;
 
 use crate::cloud::PointCloud;
 use table::{Column, CURVATURE_NAMES};

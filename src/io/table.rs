@@ -59,7 +59,7 @@ const LARGE: f32 = 1.0e4;
 /// Largest coordinate magnitude accepted: Earth-centred coordinates in millimetres stay well
 /// inside, and f64 still resolves 0.1 mm here. Beyond it a centroid origin would leave the f32
 /// working coordinates without precision or overflow them.
-const MAX_COORD: f64 = 1.0e12;
+pub const MAX_COORD: f64 = 1.0e12;
 
 /// Builds the cloud from columns (all of the same length). Returns the cloud and the number of
 /// points dropped for a non-finite coordinate.

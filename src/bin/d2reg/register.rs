@@ -111,6 +111,14 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
         None => nalgebra::Isometry3::identity(),
         Some(p) => {
             let m = io::read_matrix4(p)?;
+            if let Some(t) = (0..3).map(|i| m[i][3]).find(|t| t.abs() > io::MAX_COORD) {
+                return Err(Error::InvalidInput(format!(
+                    "--init {}: translation {t:e} is beyond +-{:e}, the largest coordinate \
+                     a cloud may have",
+                    p.display(),
+                    io::MAX_COORD
+                )));
+            }
             se3::from_matrix(&m, 1e-4)
                 .map_err(|e| Error::InvalidInput(format!("--init {}: {e}", p.display())))?
         }
