@@ -27,9 +27,14 @@ if command -v nvidia-smi >/dev/null; then nvidia-smi -L 2>&1 | tee "$out/gpu.txt
 
 # The test binaries read <build checkout>/../shared/data: give them that path here.
 built=$(cat "$kit/paths")
+shared="$(dirname "$built")/shared"
 if [ ! -e "$built/../shared/data" ]; then
+  if [ -e "$shared" ] && [ ! -L "$shared" ]; then
+    echo "== $shared exists but holds no data/: the GPU tests would not find the scans" >&2
+    exit 2
+  fi
   mkdir -p "$built"
-  ln -sfn "$(pwd)/$kit/shared" "$(dirname "$built")/shared"
+  ln -sfn "$(pwd)/$kit/shared" "$shared"
 fi
 
 export D2REG_REQUIRE_GPU=1 XDG_RUNTIME_DIR=${XDG_RUNTIME_DIR:-/tmp}

@@ -11,7 +11,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 kit=.device
-grep -qx "/$kit/" .git/info/exclude 2>/dev/null || echo "/$kit/" >>.git/info/exclude
+exclude=$(git rev-parse --git-path info/exclude)
+mkdir -p "$(dirname "$exclude")"
+grep -qx "/$kit/" "$exclude" 2>/dev/null || echo "/$kit/" >>"$exclude"
 rm -rf "$kit"
 mkdir -p "$kit/bin" "$kit/gl" "$kit/shared/data/small_gicp" "$kit/shared/data/stanford_bunny"
 

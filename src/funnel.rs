@@ -571,8 +571,8 @@ fn too_many(what: &str, count: Option<usize>) -> Result<(), Error> {
     match count {
         Some(c) if c <= MAX_STARTS => Ok(()),
         c => Err(Error::InvalidInput(format!(
-            "funnel: {what} make {} starts per metric; at most {MAX_STARTS}",
-            c.map_or_else(|| "more than 2^64".to_string(), |c| c.to_string())
+            "funnel: {what}: {} starts per metric; at most {MAX_STARTS}",
+            c.map_or_else(|| format!("more than {}", usize::MAX), |c| c.to_string())
         ))),
     }
 }

@@ -335,7 +335,8 @@ pub(crate) fn setup(
     ] {
         if let Some(v) = v {
             // Finite in f32 too: the field and the kernels work in f32.
-            if !(v > 0.0 && (v as f32).is_finite()) {
+            let f = v as f32;
+            if !(f > 0.0 && f.is_finite()) {
                 let got = if v.abs() < 1e15 {
                     v.to_string()
                 } else {
@@ -358,6 +359,18 @@ pub(crate) fn setup(
             "stage ratio must exceed 1, got {}",
             opts.stage_ratio
         )));
+    }
+    if let Some(stride) = opts.coarse_stride {
+        let n = source.len();
+        let most = (n / COARSE_MIN_POINTS_GIVEN).max(1);
+        if stride > most {
+            return Err(Error::InvalidInput(format!(
+                "coarse stride {stride} leaves {} of the {n} source points to the coarse \
+                 stages; at most {most} (the coarse stages need at least \
+                 {COARSE_MIN_POINTS_GIVEN} points, or all of them)",
+                n.div_ceil(stride)
+            )));
+        }
     }
     // The model's packing and the source's Z-order sort are independent; each has serial
     // parts (the key sorts), so running them side by side keeps a second thread busy.
@@ -391,16 +404,6 @@ pub(crate) fn setup(
     let stride = opts
         .coarse_stride
         .unwrap_or_else(|| auto_coarse_stride(sorted.len()));
-    let n = sorted.len();
-    let most = (n / COARSE_MIN_POINTS_GIVEN).max(1);
-    if stride > most {
-        return Err(Error::InvalidInput(format!(
-            "coarse stride {stride} leaves {} of the {n} source points to the coarse stages; \
-             at most {most} (the coarse stages need at least {COARSE_MIN_POINTS_GIVEN} points, \
-             or all of them)",
-            n.div_ceil(stride)
-        )));
-    }
     let (data, coarse) = coarse_first(sorted.positions(), cs, stride);
     let world_of_field = translation(target.origin() + model.center.as_dvec3());
     let world_of_data = translation(source.origin() + cs.as_dvec3());

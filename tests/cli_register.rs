@@ -357,7 +357,7 @@ fn more_threads_than_cpus_are_clamped_with_a_warning() {
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{err}");
-    assert!(err.contains("100000 threads asked for"), "{err}");
+    assert_eq!(err.matches("--threads 100000: ").count(), 1, "{err}");
 }
 
 #[test]

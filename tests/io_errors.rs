@@ -440,6 +440,22 @@ fn pcd_compressed_with_lying_sizes() {
         matches!(e.kind, ReadErrorKind::Truncated { needed: 400, .. }),
         "{e:?}"
     );
+    // Bytes after a valid compressed block (one LZF literal run of the 12 bytes of one point).
+    let mut body = 13u32.to_le_bytes().to_vec();
+    body.extend(12u32.to_le_bytes());
+    body.push(11);
+    for v in [1.0f32, 2.0, 3.0] {
+        body.extend(v.to_le_bytes());
+    }
+    let ok = pcd("x y z", "binary_compressed", 1, &body);
+    let cloud = read_from_bytes(Path::new("a.pcd"), ok).unwrap().cloud;
+    assert_eq!(cloud.world(0), glam::DVec3::new(1.0, 2.0, 3.0));
+    body.extend([7u8; 12]);
+    let e = read_as("a.pcd", &pcd("x y z", "binary_compressed", 1, &body));
+    assert!(
+        matches!(&e.kind, ReadErrorKind::ExtraData { at, .. } if at.starts_with("byte 21 ")),
+        "{e:?}"
+    );
     // Garbage where LZF data should be.
     let mut body = 6u32.to_le_bytes().to_vec();
     body.extend(12u32.to_le_bytes());
@@ -787,11 +803,14 @@ fn data_beyond_the_declared_counts() {
 #[test]
 fn devices_and_endless_headers_are_refused_before_reading() {
     // /dev/zero would be read forever.
-    let e = read(Path::new("/dev/zero")).unwrap_err();
-    assert!(
-        msg(&e).starts_with("/dev/zero: ") && msg(&e).contains("device"),
-        "{e}"
-    );
+    #[cfg(unix)]
+    {
+        let e = read(Path::new("/dev/zero")).unwrap_err();
+        assert!(
+            msg(&e).starts_with("/dev/zero: ") && msg(&e).contains("device"),
+            "{e}"
+        );
+    }
     // A large PLY whose header never ends: refused after its first few MiB, not read whole.
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("big.ply");

@@ -10,31 +10,19 @@ use crate::cpu::linearize::{self, LinearSystem, LinearizeParams};
 use crate::error::Error;
 use crate::field::{FieldOptions, Model, SquaredDistanceField};
 
-/// A rayon pool of at most `threads` threads, or `None` (rayon's global pool) for `None`; zero
-/// threads is an error naming the value.
-///
-/// The count is a bound: it is clamped to the CPUs this process may run on
-/// (`std::thread::available_parallelism`), with a warning. The stages are compute-bound, so
-/// more threads than CPUs only add scheduling and per-thread set-up (1000 threads on two CPUs
-/// made a LiDAR registration 90 times slower).
+/// A rayon pool of `threads` threads, or `None` (rayon's global pool) for `None`; zero threads
+/// is an error naming the value.
 pub fn thread_pool(threads: Option<usize>) -> Result<Option<rayon::ThreadPool>, Error> {
     match threads {
         None => Ok(None),
         Some(0) => Err(Error::InvalidInput(
             "--threads must be at least 1, got 0".into(),
         )),
-        Some(asked) => {
-            let cpus = std::thread::available_parallelism().map_or(asked, |c| c.get());
-            let n = asked.min(cpus);
-            if n < asked {
-                log::warn!("{asked} threads asked for, {cpus} CPUs available: using {n}");
-            }
-            rayon::ThreadPoolBuilder::new()
-                .num_threads(n)
-                .build()
-                .map(Some)
-                .map_err(|e| Error::InvalidInput(format!("cannot start {n} threads: {e}")))
-        }
+        Some(n) => rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build()
+            .map(Some)
+            .map_err(|e| Error::InvalidInput(format!("cannot start {n} threads: {e}"))),
     }
 }
 

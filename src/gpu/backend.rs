@@ -511,7 +511,9 @@ impl GpuBackend {
             .max(1);
         let least = n.div_ceil(WG.saturating_mul(max_x)).max(1);
         if let Some(p) = self.points_per_thread {
-            return p.max(least);
+            // Nor more points per invocation than one workgroup needs for all of them (keeps
+            // the workgroup and point counts in u32).
+            return p.clamp(least, n.div_ceil(WG).max(1));
         }
         let is_cpu = self
             .ctx

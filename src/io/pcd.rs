@@ -329,6 +329,7 @@ fn decompress(data: &[u8], npts: u64, stride: usize) -> Result<Vec<u8>, ReadErro
             problem: format!("{csize} compressed bytes cannot expand to {usize_}"),
         });
     }
+    crate::io::no_extra_binary(data, 8 + csize as usize, || format!("POINTS {npts}"))?;
     if usize_ == 0 {
         return Ok(Vec::new());
     }

@@ -73,6 +73,7 @@ fn file_name(p: &std::path::Path) -> Result<String, Error> {
 }
 
 pub fn run(args: &FunnelArgs) -> Result<(), Error> {
+    let threads = crate::clamp_threads(args.threads);
     let mut outputs: Vec<(&str, &Path)> = Vec::new();
     if let Some(j) = args.json.as_deref().filter(|j| *j != "-") {
         outputs.push(("--json", Path::new(j)));
@@ -162,9 +163,9 @@ pub fn run(args: &FunnelArgs) -> Result<(), Error> {
         rotation_tolerance_deg: args.rotation_tolerance,
         translation_tolerance: args.translation_tolerance,
         registration: RegistrationOptions::default(),
-        threads: args.threads,
+        threads,
     };
-    let mut backend = d2reg::make_backend(args.backend, args.threads)?;
+    let mut backend = d2reg::make_backend(args.backend, threads)?;
     let result = run_funnel(backend.as_mut(), &source, &target, &truth, &opts)?;
     if let Some(png) = &args.png {
         render_png(&result, png)?;

@@ -87,6 +87,20 @@ pub(crate) fn check_outputs(
     Ok(())
 }
 
+/// `--threads` as a bound: clamped to the CPUs this process may run on, with a warning. The
+/// stages are compute-bound, so more threads than CPUs only add scheduling and per-thread
+/// set-up (1000 threads on two CPUs made a LiDAR registration 90 times slower). The library
+/// starts as many threads as it is asked for; the command line clamps.
+pub(crate) fn clamp_threads(threads: Option<usize>) -> Option<usize> {
+    let asked = threads?;
+    let cpus = std::thread::available_parallelism().map_or(asked, |c| c.get());
+    if asked > cpus {
+        log::warn!("--threads {asked}: {cpus} CPUs available, using {cpus}");
+        return Some(cpus);
+    }
+    Some(asked)
+}
+
 /// The lower-case extension of `p`, if any.
 pub(crate) fn extension(p: &Path) -> Option<String> {
     p.extension()

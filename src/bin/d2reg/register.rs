@@ -72,6 +72,7 @@ fn ms(t: Instant) -> f64 {
 
 pub fn run(args: &RegisterArgs) -> Result<(), Error> {
     let t_total = Instant::now();
+    let threads = crate::clamp_threads(args.threads);
     let mut outputs: Vec<(&str, &Path)> = Vec::new();
     if let Some(out) = &args.output {
         if !matches!(crate::extension(out).as_deref(), Some("ply" | "pcd")) {
@@ -123,7 +124,7 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
                 .map_err(|e| Error::InvalidInput(format!("--init {}: {e}", p.display())))?
         }
     };
-    let pool = d2reg::cpu::backend::thread_pool(args.threads)?;
+    let pool = d2reg::cpu::backend::thread_pool(threads)?;
     let work = || -> Result<(Registration, Option<GlobalRegistration>, PointCloud, f64, f64), Error> {
         eprintln!(
             "loading {} and {}",
@@ -189,13 +190,13 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
             max_distance: args.max_distance,
             max_iterations: args.max_iterations,
             backend: args.backend,
-            threads: args.threads,
+            threads,
             coarse_stride: args.coarse_stride,
             ..Default::default()
         };
         eprintln!("registering ({} metric)", args.metric);
         if args.global {
-            let mut backend = d2reg::make_backend(args.backend, args.threads)?;
+            let mut backend = d2reg::make_backend(args.backend, threads)?;
             eprintln!("global search ({:?})", args.global_method);
             let g = register_global(
                 backend.as_mut(),
