@@ -472,7 +472,17 @@ impl GroupScratch {
         }
         // A bucket's keys all precede the next bucket's (the bucket grows with the distance, and
         // equal distances share one), so only the buckets up to the k-th's need sorting.
-        insertion_sort(&mut self.sorted[..end]);
+        // Insertion sort is quadratic: where many keys share the first buckets (thousands of
+        // exact duplicates, all at distance 0, as the invalid (0, 0, 0) returns of a raw LiDAR
+        // scan are) it would take seconds, so a long run is selected first and only its k
+        // nearest sorted (the caller reads no further).
+        let run = &mut self.sorted[..end];
+        if run.len() <= INSERTION_SORT_MAX {
+            insertion_sort(run);
+        } else {
+            run.select_nth_unstable(k - 1);
+            run[..k].sort_unstable();
+        }
         true
     }
 }
@@ -578,6 +588,9 @@ impl Visit for RadiusVisit<'_> {
 }
 
 /// Sorts a nearly sorted short slice in place.
+/// Longest run of keys [`GroupScratch::select`] insertion-sorts; longer ones are selected.
+const INSERTION_SORT_MAX: usize = 256;
+
 fn insertion_sort(v: &mut [u64]) {
     for i in 1..v.len() {
         let x = v[i];
@@ -969,6 +982,18 @@ mod tests {
             Vec3::new(t.sin() * 4.0, (t * 0.9).cos() * 4.0, (t * 2.1).sin() * 0.1)
         }));
         check_self_knn_exact(&dup, &[1, 4, 9, 30]);
+        // One point repeated far more often than the longest run the selection insertion-sorts
+        // (a raw LiDAR scan's invalid returns at the origin), beside a surface.
+        let mut many = vec![Vec3::ZERO; 3 * INSERTION_SORT_MAX];
+        many.extend((0..500).map(|i| {
+            let t = i as f32 * 0.37;
+            Vec3::new(
+                t.sin() * 4.0,
+                (t * 0.9).cos() * 4.0,
+                1.0 + (t * 2.1).sin() * 0.1,
+            )
+        }));
+        check_self_knn_exact(&many, &[8, 20]);
         // A scan-like density that falls with the square of the range from a sensor, so that
         // neighbouring groups differ in density and some members need their own search.
         let scan: Vec<Vec3> = (0..4000)
