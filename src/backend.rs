@@ -73,9 +73,11 @@ impl std::str::FromStr for BackendChoice {
 /// What ran a registration.
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct BackendReport {
-    /// `"cpu"` or `"gpu"`.
+    /// `"cpu"`, `"gpu"`, or `"cpu-icp"` (classic ICP, [`crate::icp`]).
     pub kind: String,
-    /// CPU threads used (CPU backend).
+    /// CPU threads the backend's CPU work runs on: the CPU backend's stages, or the GPU
+    /// backend's field builds where it builds fields with the CPU twin (`None` where it
+    /// builds them on the GPU).
     pub threads: Option<usize>,
     /// Adapter name, driver and graphics backend (GPU backend).
     pub adapter: Option<String>,

@@ -178,7 +178,9 @@ pub struct Timings {
     pub field: f64,
     /// The iterations.
     pub register: f64,
-    /// Everything in [`register`].
+    /// The call's wall time: [`register_with`] from its start, plus the target's preparation
+    /// in [`register`]; the backend's creation (a GPU context: tens to hundreds of
+    /// milliseconds) is not in it.
     pub total: f64,
 }
 
@@ -352,6 +354,22 @@ pub(crate) fn setup(
     if opts.coarse_stride == Some(0) {
         return Err(Error::InvalidInput(
             "coarse stride must be at least 1, got 0".into(),
+        ));
+    }
+    for (name, v) in [
+        ("rotation tolerance", opts.rotation_tolerance),
+        ("translation tolerance", opts.translation_tolerance),
+        ("cost tolerance", opts.cost_tolerance),
+    ] {
+        if !(v >= 0.0 && v.is_finite()) {
+            return Err(Error::InvalidInput(format!(
+                "{name} must be finite and not negative, got {v}"
+            )));
+        }
+    }
+    if opts.mask.0.iter().all(|free| !free) {
+        return Err(Error::InvalidInput(
+            "the degree-of-freedom mask frees no parameter: nothing to estimate".into(),
         ));
     }
     if !(opts.stage_ratio > 1.0) {
@@ -705,8 +723,10 @@ impl StageSource for FieldSource<'_> {
 }
 
 /// Registers `source` to `target` with `backend`. The target must already carry what the metric
-/// needs (normals for plane, normals and curvatures for quadric): see [`register`] for the call
-/// that prepares it.
+/// needs (normals for plane, normals and curvatures for quadric):
+/// [`prepare_target`] adds them, as [`register`] does. A backend made once (say
+/// `CpuBackend::new(None)` or a `GpuBackend` over an application's device) serves any number
+/// of calls.
 pub fn register_with(
     backend: &mut dyn Backend,
     source: &PointCloud,

@@ -280,3 +280,51 @@ fn a_plane_is_reported_degenerate_without_nan() {
         r.transform.translation.z
     );
 }
+
+#[test]
+fn options_that_cannot_mean_anything_are_refused() {
+    let target = synthetic::model(40);
+    let mut be = CpuBackend::new(None).unwrap();
+    let check = |o: RegistrationOptions, needle: &str| {
+        let e = register_with(&mut CpuBackend::new(None).unwrap(), &target, &target, &o)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(needle), "{e}");
+    };
+    check(
+        RegistrationOptions {
+            rotation_tolerance: -1.0,
+            ..Default::default()
+        },
+        "rotation tolerance",
+    );
+    check(
+        RegistrationOptions {
+            translation_tolerance: f64::NAN,
+            ..Default::default()
+        },
+        "translation tolerance",
+    );
+    check(
+        RegistrationOptions {
+            cost_tolerance: -5.0,
+            ..Default::default()
+        },
+        "cost tolerance",
+    );
+    check(
+        RegistrationOptions {
+            mask: d2reg::solver::DofMask([false; 6]),
+            ..Default::default()
+        },
+        "frees no parameter",
+    );
+    // Zero tolerances are allowed (run to the cap or to no decrease).
+    let o = RegistrationOptions {
+        rotation_tolerance: 0.0,
+        translation_tolerance: 0.0,
+        cost_tolerance: 0.0,
+        ..Default::default()
+    };
+    assert!(register_with(&mut be, &target, &target, &o).is_ok());
+}

@@ -16,7 +16,7 @@ pub fn thread_pool(threads: Option<usize>) -> Result<Option<rayon::ThreadPool>, 
     match threads {
         None => Ok(None),
         Some(0) => Err(Error::InvalidInput(
-            "--threads must be at least 1, got 0".into(),
+            "threads must be at least 1, got 0".into(),
         )),
         Some(n) => rayon::ThreadPoolBuilder::new()
             .num_threads(n)

@@ -73,7 +73,7 @@ fn file_name(p: &std::path::Path) -> Result<String, Error> {
 }
 
 pub fn run(args: &FunnelArgs) -> Result<(), Error> {
-    let threads = crate::clamp_threads(args.threads);
+    let threads = crate::clamp_threads(args.threads)?;
     let mut outputs: Vec<(&str, &Path)> = Vec::new();
     if let Some(j) = args.json.as_deref().filter(|j| *j != "-") {
         outputs.push(("--json", Path::new(j)));

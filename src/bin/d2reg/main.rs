@@ -91,14 +91,21 @@ pub(crate) fn check_outputs(
 /// stages are compute-bound, so more threads than CPUs only add scheduling and per-thread
 /// set-up (1000 threads on two CPUs made a LiDAR registration 90 times slower). The library
 /// starts as many threads as it is asked for; the command line clamps.
-pub(crate) fn clamp_threads(threads: Option<usize>) -> Option<usize> {
-    let asked = threads?;
+pub(crate) fn clamp_threads(threads: Option<usize>) -> Result<Option<usize>, d2reg::Error> {
+    let Some(asked) = threads else {
+        return Ok(None);
+    };
+    if asked == 0 {
+        return Err(d2reg::Error::InvalidInput(
+            "--threads must be at least 1, got 0".into(),
+        ));
+    }
     let cpus = std::thread::available_parallelism().map_or(asked, |c| c.get());
     if asked > cpus {
         log::warn!("--threads {asked}: {cpus} CPUs available, using {cpus}");
-        return Some(cpus);
+        return Ok(Some(cpus));
     }
-    Some(asked)
+    Ok(Some(asked))
 }
 
 /// The lower-case extension of `p`, if any.

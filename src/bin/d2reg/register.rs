@@ -72,7 +72,7 @@ fn ms(t: Instant) -> f64 {
 
 pub fn run(args: &RegisterArgs) -> Result<(), Error> {
     let t_total = Instant::now();
-    let threads = crate::clamp_threads(args.threads);
+    let threads = crate::clamp_threads(args.threads)?;
     let mut outputs: Vec<(&str, &Path)> = Vec::new();
     if let Some(out) = &args.output {
         if !matches!(crate::extension(out).as_deref(), Some("ply" | "pcd")) {
