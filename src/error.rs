@@ -20,8 +20,8 @@ pub enum Error {
     InvalidInput(String),
     /// A voxel grid would not fit in memory.
     #[error(
-        "voxel grid of {}x{}x{} cells at voxel size {voxel} would need {bytes} bytes (limit {limit})",
-        dims[0], dims[1], dims[2]
+        "voxel grid of {}x{}x{} cells at voxel size {voxel} would need {} (limit {})",
+        dims[0], dims[1], dims[2], human_bytes(*bytes), human_bytes(*limit)
     )]
     GridTooLarge {
         /// Cells along x, y, z.
@@ -40,3 +40,31 @@ pub enum Error {
 
 /// Shorthand for `Result<T, d2reg::Error>`.
 pub type Result<T> = std::result::Result<T, Error>;
+
+/// `bytes` as a count and, from a KiB up, in binary units: "3221225472 bytes (3.0 GiB)"; the
+/// largest value (a size that overflowed) as "more than 16 EiB".
+fn human_bytes(bytes: u64) -> String {
+    if bytes == u64::MAX {
+        return "more than 16 EiB".into();
+    }
+    let units = ["KiB", "MiB", "GiB", "TiB", "PiB", "EiB"];
+    let mut v = bytes as f64;
+    let mut unit = None;
+    for u in units {
+        if v < 1024.0 {
+            break;
+        }
+        v /= 1024.0;
+        unit = Some(u);
+    }
+    match unit {
+        Some(u) => format!("{bytes} bytes ({v:.1} {u})"),
+        None => format!("{bytes} bytes"),
+    }
+}
+
+/// `v` widened to f64 as it reads in decimal (`0.001f32` becomes `0.001`, not
+/// `0.0010000000474974513`), for messages that print an f32 setting as f64.
+pub(crate) fn f32_as_f64(v: f32) -> f64 {
+    v.to_string().parse().unwrap_or(v as f64)
+}

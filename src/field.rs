@@ -25,7 +25,7 @@ use glam::{DVec3, Vec3};
 
 use crate::cloud::PointCloud;
 use crate::cpu::lanes::{Lane, F8, LANES};
-use crate::error::Error;
+use crate::error::{f32_as_f64, Error};
 use crate::metric::{quadric_lambda, Metric};
 
 /// Cells per brick side.
@@ -364,7 +364,7 @@ impl GridParams {
         {
             return Err(Error::GridTooLarge {
                 dims: dims_u64,
-                voxel: opts.cell as f64,
+                voxel: f32_as_f64(opts.cell),
                 bytes: top_bytes.min(u64::MAX as f64) as u64,
                 limit: opts.max_bytes,
             });

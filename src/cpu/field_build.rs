@@ -13,7 +13,7 @@ use glam::Vec3;
 use rayon::prelude::*;
 
 use crate::cpu::lanes::{Lane, F8, LANES};
-use crate::error::Error;
+use crate::error::{f32_as_f64, Error};
 use crate::field::{
     FieldOptions, GridParams, Model, ModelPoint, SquaredDistanceField, BRICK, BRICK_CELLS, EMPTY,
 };
@@ -192,7 +192,7 @@ fn lay_out(grid: &GridParams, band_bricks: &[u32], opts: &FieldOptions) -> Resul
     if bytes > opts.max_bytes {
         return Err(Error::GridTooLarge {
             dims: grid.dims.map(u64::from),
-            voxel: opts.cell as f64,
+            voxel: f32_as_f64(opts.cell),
             bytes,
             limit: opts.max_bytes,
         });
@@ -635,6 +635,11 @@ mod tests {
         let msg = e.to_string();
         assert!(matches!(e, Error::GridTooLarge { .. }), "{msg}");
         assert!(msg.contains("bytes") && msg.contains('x'), "{msg}");
+        // The cell as given (not its f32 widened to 17 digits), the bytes also in binary units.
+        assert!(
+            msg.contains("voxel size 0.0000001 ") && msg.contains("iB)"),
+            "{msg}"
+        );
         let e = SquaredDistanceField::build(
             model.clone(),
             &FieldOptions {
