@@ -1011,6 +1011,82 @@ pub fn register_prepared(
     }
 }
 
+/// How well a transform aligns two clouds, measured independently of the field
+/// ([`evaluate`]).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Evaluation {
+    /// Share of source points whose nearest target point lies within the maximum distance.
+    pub fitness: f64,
+    /// RMS distance of those pairs (0 when there are none).
+    pub rmse: f64,
+    /// How many pairs lie within the maximum distance.
+    pub inliers: usize,
+}
+
+/// Evaluates `transform` (`T_target_source`, world coordinates) as Open3D's
+/// `evaluate_registration` does: every source point, moved by `transform`, is paired with its
+/// nearest target point (exact, from a k-d tree, not the field's descent), and the pairs within
+/// `max_distance` give the fitness and the RMSE. Use it to score a pose from elsewhere, or to
+/// compare d2reg's result with another tool's on the same terms.
+///
+/// # Errors
+/// [`Error::InvalidInput`] for an empty cloud or a `max_distance` that is not positive and
+/// finite.
+///
+/// # Example
+/// ```
+/// use d2reg::registration::evaluate;
+/// let (cloud, _, _) = d2reg::PointCloud::from_world(&[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]);
+/// let e = evaluate(&cloud, &cloud, &nalgebra::Isometry3::identity(), 0.1)?;
+/// assert_eq!((e.fitness, e.rmse, e.inliers), (1.0, 0.0, 3));
+/// # Ok::<(), d2reg::Error>(())
+/// ```
+pub fn evaluate(
+    source: &PointCloud,
+    target: &PointCloud,
+    transform: &Isometry3<f64>,
+    max_distance: f64,
+) -> Result<Evaluation, Error> {
+    use rayon::prelude::*;
+    if source.is_empty() || target.is_empty() {
+        return Err(Error::InvalidInput(
+            "evaluate needs a source and a target with points".into(),
+        ));
+    }
+    let d2max = (max_distance * max_distance) as f32;
+    if !(max_distance > 0.0 && d2max > 0.0 && d2max.is_finite()) {
+        return Err(Error::InvalidInput(format!(
+            "max distance must be positive and finite, got {max_distance}"
+        )));
+    }
+    let tree = crate::preprocess::KdTree::new(target.positions());
+    let o = target.origin();
+    // Each point's squared distance, then the sums in index order: the result does not depend
+    // on the thread count.
+    let d2: Vec<Option<f32>> = (0..source.len())
+        .into_par_iter()
+        .map(|i| {
+            let w = source.world(i);
+            let m = transform * nalgebra::Point3::new(w.x, w.y, w.z);
+            let q = (DVec3::new(m.x, m.y, m.z) - o).as_vec3();
+            tree.nearest_within(q, d2max).map(|n| n.dist2)
+        })
+        .collect();
+    let (inliers, sum) = d2
+        .iter()
+        .flatten()
+        .fold((0usize, 0.0f64), |(n, s), &d| (n + 1, s + d as f64));
+    Ok(Evaluation {
+        fitness: inliers as f64 / source.len() as f64,
+        rmse: if inliers > 0 {
+            (sum / inliers as f64).sqrt()
+        } else {
+            0.0
+        },
+        inliers,
+    })
+}
+
 /// Robust scale from residual norms: 1.4826 × their median (the MAD about zero).
 pub fn mad_scale(norms: &[f32]) -> Option<f64> {
     let mut v: Vec<f32> = norms.iter().copied().filter(|&e| e >= 0.0).collect();

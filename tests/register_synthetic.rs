@@ -328,3 +328,54 @@ fn options_that_cannot_mean_anything_are_refused() {
     };
     assert!(register_with(&mut be, &target, &target, &o).is_ok());
 }
+
+#[test]
+fn evaluate_scores_a_pose_with_exact_nearest_neighbours() {
+    use d2reg::registration::evaluate;
+    // A grid plane at spacing s and the same grid lifted by h < s/2: each lifted point's
+    // nearest target point is the one right below it, at distance h.
+    let s = 0.01;
+    let h = 0.3 * s;
+    let grid: Vec<[f64; 3]> = (0..30)
+        .flat_map(|i| (0..30).map(move |j| [i as f64 * s, j as f64 * s, 0.0]))
+        .collect();
+    let lifted: Vec<[f64; 3]> = grid.iter().map(|p| [p[0], p[1], p[2] + h]).collect();
+    let (target, _, _) = PointCloud::from_world(&grid);
+    let (source, _, _) = PointCloud::from_world(&lifted);
+    let e = evaluate(&source, &target, &Isometry3::identity(), 2.0 * h).unwrap();
+    assert_eq!((e.fitness, e.inliers), (1.0, 900));
+    assert!((e.rmse - h).abs() < 1e-6, "{}", e.rmse);
+    // The right pose scores zero error; a distance below h admits no pair.
+    let down = Isometry3::translation(0.0, 0.0, -h);
+    let e = evaluate(&source, &target, &down, 2.0 * h).unwrap();
+    assert!(e.fitness == 1.0 && e.rmse < 1e-6, "{e:?}");
+    let e = evaluate(&source, &target, &Isometry3::identity(), 0.5 * h).unwrap();
+    assert_eq!((e.fitness, e.rmse, e.inliers), (0.0, 0.0, 0));
+    // Against brute force, on scattered points under a general motion.
+    let pts: Vec<[f64; 3]> = (0..400)
+        .map(|i| {
+            let t = i as f64 * 0.77;
+            [t.sin(), (1.3 * t).cos(), (0.7 * t).sin() * 0.5]
+        })
+        .collect();
+    let (cloud, _, _) = PointCloud::from_world(&pts);
+    let m = motion(0.02, -0.01, 0.03, 0.01, 0.02, -0.01);
+    let (max_d, e) = (0.05, evaluate(&cloud, &cloud, &m, 0.05).unwrap());
+    let d2: Vec<f64> = pts
+        .iter()
+        .map(|p| {
+            let q = m * nalgebra::Point3::new(p[0], p[1], p[2]);
+            pts.iter()
+                .map(|t| (q - nalgebra::Point3::new(t[0], t[1], t[2])).norm_squared())
+                .fold(f64::INFINITY, f64::min)
+        })
+        .filter(|&d| d <= max_d * max_d)
+        .collect();
+    assert!(d2.len() > 20 && d2.len() < 400, "{} pairs", d2.len());
+    assert_eq!(e.inliers, d2.len());
+    let rmse = (d2.iter().sum::<f64>() / d2.len() as f64).sqrt();
+    assert!((e.rmse - rmse).abs() < 1e-5 * max_d, "{} vs {rmse}", e.rmse);
+    // Bad input.
+    assert!(evaluate(&cloud, &cloud, &m, 0.0).is_err());
+    assert!(evaluate(&PointCloud::default(), &cloud, &m, 0.1).is_err());
+}
