@@ -7,6 +7,15 @@ fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_d2reg"))
 }
 
+/// Fails with the command's stderr unless it succeeded.
+fn assert_ok(out: &std::process::Output) {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
 fn data(rel: &str) -> PathBuf {
     PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data")).join(rel)
 }
@@ -27,11 +36,7 @@ fn register_lidar_pair_prints_json_with_the_documented_keys() {
         .arg(data("small_gicp/target.ply"))
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_ok(&out);
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     for key in [
         "transform",
@@ -120,11 +125,7 @@ fn init_output_and_bad_arguments() {
         .arg(&tgt)
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_ok(&out);
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(
         text.contains("T_target_source") && text.contains("timings ms"),
@@ -185,6 +186,11 @@ fn outputs_never_overwrite_inputs_or_each_other_and_are_checked_first() {
         e.contains("does not exist") && !e.contains("loading"),
         "{e}"
     );
+    let e = run(&[&json, &os(dir.path())]);
+    assert!(
+        e.contains("is a directory") && !e.contains("loading"),
+        "{e}"
+    );
     let bad = os(&dir.path().join("o.txt"));
     let e = run(&[&output, &bad]);
     assert!(
@@ -210,11 +216,7 @@ fn outputs_never_overwrite_inputs_or_each_other_and_are_checked_first() {
         .arg(&t)
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_ok(&out);
     assert!(d2reg::io::read(&upper).unwrap().cloud.len() > 1000);
 }
 
@@ -232,11 +234,7 @@ fn output_keeps_invalid_zero_returns_at_zero() {
         .arg(data("small_gicp/target.ply"))
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_ok(&out);
     let input = d2reg::io::read(&src).unwrap().cloud;
     let written = d2reg::io::read(&moved).unwrap().cloud;
     assert_eq!(written.len(), input.len());
@@ -256,11 +254,7 @@ fn output_keeps_invalid_zero_returns_at_zero() {
 #[test]
 fn demo_runs_without_files_and_reports_each_metric() {
     let out = bin().arg("demo").output().unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_ok(&out);
     let text = String::from_utf8_lossy(&out.stdout);
     for m in ["point", "plane", "quadric"] {
         assert!(
@@ -291,11 +285,7 @@ fn gpu_without_an_adapter_is_a_clear_error_and_auto_falls_back_to_the_cpu() {
         .arg(&tgt)
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_ok(&out);
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["backend"]["kind"], "cpu");
     assert!(

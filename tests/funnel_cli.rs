@@ -86,6 +86,9 @@ fn funnel_cli_refuses_bad_arguments() {
     assert!(e.contains("refusing to overwrite"), "{e}");
     let e = run(&["--truth-bunny-conf", &conf, "--json", &conf]);
     assert!(e.contains("refusing to overwrite"), "{e}");
+    let jpg = dir.path().join("f.jpg");
+    let e = run(&["--truth-bunny-conf", &conf, "--png", jpg.to_str().unwrap()]);
+    assert!(e.contains("name it .png"), "{e}");
 }
 
 #[test]

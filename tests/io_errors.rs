@@ -593,6 +593,18 @@ fn las_point_count_beyond_the_file() {
     // LAS 1.2 "number of point records" is the u32 at byte 107.
     b[107..111].copy_from_slice(&4_000_000_000u32.to_le_bytes());
     let e = read_as("a.las", &b);
+    // The bytes that follow the header and its records, not the whole file: 100 points of 20
+    // bytes each (format 0) after them.
+    assert!(
+        matches!(
+            e.kind,
+            ReadErrorKind::Truncated {
+                available: 2000,
+                ..
+            }
+        ),
+        "{e:?}"
+    );
     assert!(
         matches!(
             e.kind,
@@ -832,6 +844,19 @@ fn devices_and_endless_headers_are_refused_before_reading() {
         ),
         "{e:?}"
     );
+    // A valid file past the limit reads whole: its first bytes, checked, then the rest.
+    let n = 500_000;
+    let body: Vec<u8> = (0..3 * n)
+        .flat_map(|i| (i as f32 * 1e-3).to_le_bytes())
+        .collect();
+    let big = dir.path().join("valid.ply");
+    std::fs::write(&big, ply("binary_little_endian", XYZ_F, n, &body)).unwrap();
+    assert!(std::fs::metadata(&big).unwrap().len() > 4 << 20);
+    let cloud = read(&big).unwrap().cloud;
+    assert_eq!(cloud.len(), n);
+    let last = cloud.world(n - 1);
+    let want = ((3 * n - 1) as f32 * 1e-3) as f64;
+    assert!((last.z - want).abs() < 1e-3, "{last:?}");
 }
 
 #[test]

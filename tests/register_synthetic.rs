@@ -148,6 +148,13 @@ fn bad_inputs_are_rejected_with_a_message() {
         e.to_string().contains("in f32") && e.to_string().contains("1e300"),
         "{e}"
     );
+    // And one that rounds to zero there.
+    let o = RegistrationOptions {
+        max_distance: Some(1e-50),
+        ..Default::default()
+    };
+    let e = register_with(&mut be, &target, &target, &o).unwrap_err();
+    assert!(e.to_string().contains("in f32"), "{e}");
     // A target far too small for a grid (coordinates of order 1e-31) is named as such, not
     // as a cell size nobody gave.
     let tiny: Vec<Vec3> = target.positions().iter().map(|p| *p * 1e-31).collect();

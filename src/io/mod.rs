@@ -163,20 +163,19 @@ fn detect(path: &Path, bytes: &[u8]) -> Result<Family, ReadErrorKind> {
 /// ```
 pub fn read(path: &Path) -> Result<Loaded, ReadError> {
     let err = |kind| ReadError::new(path, kind);
-    check_before_reading(path).map_err(err)?;
-    let bytes = std::fs::read(path).map_err(|e| err(e.into()))?;
+    let bytes = read_checked(path).map_err(err)?;
     read_bytes(path, bytes).map_err(err)
 }
 
-/// How far into a PLY or PCD file its header must end ([`check_before_reading`]).
+/// How far into a PLY or PCD file its header must end ([`read_checked`]).
 const HEADER_LIMIT: usize = 4 << 20;
 
-/// Refuses, before reading a file whole, what would make that read endless or wasted: a device
-/// (`/dev/zero` never ends; pipes are allowed, for `<(gunzip -c scan.ply)`), and a PLY or PCD
-/// file whose header does not end within its first [`HEADER_LIMIT`] bytes (a truncated or
-/// mislabelled multi-gigabyte file would otherwise be read into memory before the header
-/// check fails).
-fn check_before_reading(path: &Path) -> Result<(), ReadErrorKind> {
+/// The file's bytes, refusing first what would make reading it whole endless or wasted: a
+/// device (`/dev/zero` never ends; pipes are allowed, for `<(gunzip -c scan.ply)`), and a PLY
+/// or PCD file whose header does not end within its first [`HEADER_LIMIT`] bytes (a truncated
+/// or mislabelled multi-gigabyte file would otherwise be read into memory before the header
+/// check fails). The first bytes are read once: the rest follows onto them.
+fn read_checked(path: &Path) -> Result<Vec<u8>, ReadErrorKind> {
     use std::io::Read;
     let meta = std::fs::metadata(path)?;
     #[cfg(unix)]
@@ -191,15 +190,16 @@ fn check_before_reading(path: &Path) -> Result<(), ReadErrorKind> {
         }
     }
     if !meta.is_file() || meta.len() <= HEADER_LIMIT as u64 {
-        return Ok(());
+        return Ok(std::fs::read(path)?);
     }
-    let mut head = Vec::with_capacity(HEADER_LIMIT);
-    std::fs::File::open(path)?
+    let mut file = std::fs::File::open(path)?;
+    let mut bytes = Vec::with_capacity(meta.len() as usize);
+    (&mut file)
         .take(HEADER_LIMIT as u64)
-        .read_to_end(&mut head)?;
-    match detect(path, &head)? {
-        Family::Ply => header_lines(&head, "end_header", |l| l == "end_header").map(|_| ()),
-        Family::Pcd => header_lines(&head, "DATA", |l| l.starts_with("DATA")).map(|_| ()),
+        .read_to_end(&mut bytes)?;
+    match detect(path, &bytes)? {
+        Family::Ply => header_lines(&bytes, "end_header", |l| l == "end_header").map(|_| ()),
+        Family::Pcd => header_lines(&bytes, "DATA", |l| l.starts_with("DATA")).map(|_| ()),
         _ => Ok(()),
     }
     .map_err(|e| match e {
@@ -208,7 +208,9 @@ fn check_before_reading(path: &Path) -> Result<(), ReadErrorKind> {
             limit: HEADER_LIMIT,
         },
         e => e,
-    })
+    })?;
+    file.read_to_end(&mut bytes)?;
+    Ok(bytes)
 }
 
 /// Like [`read`], from bytes already in memory; `name` is used for format detection by

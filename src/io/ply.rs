@@ -338,6 +338,23 @@ fn walk_record(
     Ok(pos)
 }
 
+/// Skips the `el.count` records (non-blank lines) of an element that is not read.
+fn skip_lines<'a>(
+    lines: &mut impl Iterator<Item = (usize, &'a [u8])>,
+    el: &Element,
+) -> Result<(), ReadErrorKind> {
+    for found in 0..el.count {
+        if lines.next().is_none() {
+            return Err(ReadErrorKind::TooFewRecords {
+                element: el.name.clone(),
+                expected: el.count,
+                found,
+            });
+        }
+    }
+    Ok(())
+}
+
 fn read_ascii(
     data: &[u8],
     header_len: usize,
@@ -351,15 +368,7 @@ fn read_ascii(
         .map(|(i, l)| (header_len + 1 + i, l))
         .filter(|(_, l)| !l.iter().all(u8::is_ascii_whitespace));
     for el in &elements[..vi] {
-        for found in 0..el.count {
-            if lines.next().is_none() {
-                return Err(ReadErrorKind::TooFewRecords {
-                    element: el.name.clone(),
-                    expected: el.count,
-                    found,
-                });
-            }
-        }
+        skip_lines(&mut lines, el)?;
     }
     let el = &elements[vi];
     // At least two bytes (a digit and a separator) per value: caps what a lying count can
@@ -423,15 +432,7 @@ fn read_ascii(
     // The elements after the vertices, then nothing: a header whose counts fall short of the
     // data is an error, not a silently shortened cloud.
     for later in &elements[vi + 1..] {
-        for found in 0..later.count {
-            if lines.next().is_none() {
-                return Err(ReadErrorKind::TooFewRecords {
-                    element: later.name.clone(),
-                    expected: later.count,
-                    found,
-                });
-            }
-        }
+        skip_lines(&mut lines, later)?;
     }
     if let Some((line, _)) = lines.next() {
         return Err(ReadErrorKind::ExtraData {

@@ -36,13 +36,17 @@ fn resolved(p: &Path) -> PathBuf {
     if let Ok(c) = p.canonicalize() {
         return c;
     }
-    let parent = match p.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d,
-        _ => Path::new("."),
-    };
-    match (parent.canonicalize(), p.file_name()) {
+    match (parent_dir(p).canonicalize(), p.file_name()) {
         (Ok(d), Some(name)) => d.join(name),
         _ => p.to_path_buf(),
+    }
+}
+
+/// The directory `p` lies in (`.` for a bare file name).
+fn parent_dir(p: &Path) -> &Path {
+    match p.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
     }
 }
 
@@ -72,10 +76,7 @@ pub(crate) fn check_outputs(
         if out.is_dir() {
             return bad(format!("{flag} {} is a directory", out.display()));
         }
-        let dir = match out.parent() {
-            Some(d) if !d.as_os_str().is_empty() => d,
-            _ => Path::new("."),
-        };
+        let dir = parent_dir(out);
         if !dir.is_dir() {
             return bad(format!(
                 "{flag} {}: directory {} does not exist",
