@@ -18,7 +18,8 @@ use rayon::prelude::*;
 
 use crate::cpu::lanes::{Lane, F8, LANES, V3};
 use crate::field::{
-    descend, descend_step, lookup, lookup_lanes, ModelPoint, SquaredDistanceField, MAX_DESCENT,
+    descend, descend_step, lookup, lookup_lanes, ModelPoint, NeighborRow, SquaredDistanceField,
+    MAX_DESCENT,
 };
 use crate::metric::{quadric_lambda, quadric_lambda_lanes, robust_weight_cost_lanes};
 
@@ -467,6 +468,7 @@ fn chunk_metric<const M: u32>(
             std::array::from_fn(|l| Vec3::new(xs[0].0[l], xs[1].0[l], xs[2].0[l]));
         let mut bd: [f32; LANES] =
             std::array::from_fn(|l| Vec3::from(model[best[l] as usize].p).distance_squared(x[l]));
+        prefetch_rows(&field.model.rows, &best, found);
         let mut m = found;
         while m != 0 {
             let l = m.trailing_zeros() as usize;
@@ -502,6 +504,34 @@ fn chunk_metric<const M: u32>(
     }
     acc
 }
+
+/// Asks the cache for the neighbour rows that the found lanes' walks start from. The walks run
+/// one after another, each a chain of dependent loads, so that without this a walk's first row
+/// is only requested once the previous walk has ended. (Looking up the next group before
+/// walking this one, to put its loads in flight too, gained less than this alone.)
+#[inline(always)]
+fn prefetch_rows(rows: &[NeighborRow], best: &[u32; LANES], found: u32) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let mut m = found;
+        while m != 0 {
+            let l = m.trailing_zeros() as usize;
+            m &= m - 1;
+            let r: *const NeighborRow = &rows[best[l] as usize];
+            // SAFETY: `r` points into `rows`, and a row is 128 bytes, so both lines are in
+            // bounds (a prefetch has no architectural effect anyway).
+            unsafe {
+                use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+                _mm_prefetch::<_MM_HINT_T0>(r.cast());
+                _mm_prefetch::<_MM_HINT_T0>(r.cast::<i8>().add(64));
+            }
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (rows, best, found);
+}
+
+const _: () = assert!(std::mem::size_of::<NeighborRow>() == 128);
 
 /// Adds partial sums in the order given (fixed chunk order: the result does not depend on the
 /// thread count).
