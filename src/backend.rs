@@ -140,7 +140,8 @@ pub trait Backend {
 }
 
 /// A backend for `choice`: `Cpu` → [`crate::cpu::CpuBackend`] (with `threads`); `Gpu` →
-/// [`crate::gpu::GpuBackend`] on a headless context, or the error that says why there is none;
+/// [`crate::gpu::GpuBackend`] on the process's shared headless context
+/// ([`crate::gpu::GpuContext::shared`]), or the error that says why there is none;
 /// `Auto` → the GPU if an adapter is found (software Vulkan counts), else the CPU, with the
 /// reason recorded in [`BackendReport::fallback`].
 pub fn make_backend(
@@ -151,8 +152,8 @@ pub fn make_backend(
     use crate::gpu::{GpuBackend, GpuContext};
     match choice {
         BackendChoice::Cpu => Ok(Box::new(CpuBackend::new(threads)?)),
-        BackendChoice::Gpu => Ok(Box::new(GpuBackend::new(GpuContext::new_headless()?))),
-        BackendChoice::Auto => match GpuContext::new_headless() {
+        BackendChoice::Gpu => Ok(Box::new(GpuBackend::new(GpuContext::shared()?))),
+        BackendChoice::Auto => match GpuContext::shared() {
             Ok(ctx) => Ok(Box::new(GpuBackend::new(ctx))),
             Err(e) => {
                 log::info!("no GPU backend, using the CPU: {e}");

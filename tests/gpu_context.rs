@@ -157,6 +157,25 @@ fn from_device_uses_the_hosts_device() {
 }
 
 #[test]
+fn the_shared_context_is_one_device_for_the_whole_process() {
+    // `register` under auto or gpu runs on `GpuContext::shared`: every call, from any thread,
+    // must get the same device (and its compiled pipelines), not a new one.
+    let Some(first) = gpu_common::gpu("shared_context") else {
+        return;
+    };
+    let again = GpuContext::shared().expect("the shared context");
+    assert!(again.same_context(&first));
+    let other = std::thread::spawn(GpuContext::shared)
+        .join()
+        .expect("thread")
+        .expect("the shared context on another thread");
+    assert!(other.same_context(&first));
+    // A private context is another one (so the comparison above can fail).
+    let private = GpuContext::new_headless().expect("a private context");
+    assert!(!private.same_context(&first));
+}
+
+#[test]
 fn a_destroyed_device_gives_errors_not_panics() {
     // A private context (not the shared one), whose device is destroyed under it.
     if gpu_common::gpu("device_lost").is_none() {

@@ -5,12 +5,23 @@
 //! default): out-of-memory through the submission's own error-scope mapping, device loss by
 //! destroying the (private) device so that wgpu loses it for real. `tests/gpu_oom.rs` has an
 //! allocation that the driver itself refuses.
+//!
+//! `register` runs on the process's shared GPU context, and the device-loss fault destroys its
+//! device, so these tests take turns ([`serial`]); the next registration after a loss gets a new
+//! shared device, which `auto_falls_back_to_the_cpu_when_the_device_is_lost` checks.
 
 mod gpu_common;
 
 use d2reg::gpu::testing::{clear_fault, faults_fired, inject_fault, Fault};
 use d2reg::gpu::GpuError;
 use d2reg::{se3, synthetic, BackendChoice, Error, Metric, PointCloud, RegistrationOptions};
+
+/// Holds the lock that keeps these tests from running at the same time (a poisoned lock, left
+/// by a failed test, still serialises).
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    SERIAL.lock().unwrap_or_else(|p| p.into_inner())
+}
 
 /// The synthetic surface and a moved scan of it (as in `register`'s example).
 fn problem() -> (PointCloud, PointCloud) {
@@ -69,6 +80,7 @@ fn check_auto_falls_back(fault: Fault, message: &str) {
 
 #[test]
 fn auto_falls_back_to_the_cpu_when_the_gpu_runs_out_of_memory() {
+    let _turn = serial();
     if gpu_common::gpu("fault_oom_auto").is_none() {
         return;
     }
@@ -77,14 +89,21 @@ fn auto_falls_back_to_the_cpu_when_the_gpu_runs_out_of_memory() {
 
 #[test]
 fn auto_falls_back_to_the_cpu_when_the_device_is_lost() {
+    let _turn = serial();
     if gpu_common::gpu("fault_lost_auto").is_none() {
         return;
     }
     check_auto_falls_back(Fault::DeviceLost, "GPU device lost");
+    // The shared device is gone; the next registration runs on a new one.
+    let (source, target) = problem();
+    let r = d2reg::register(&source, &target, &opts(BackendChoice::Gpu))
+        .expect("a new shared device after the loss");
+    assert_eq!(r.backend.kind, "gpu");
 }
 
 #[test]
 fn the_gpu_backend_returns_the_typed_error_instead() {
+    let _turn = serial();
     if gpu_common::gpu("fault_gpu_choice").is_none() {
         return;
     }
@@ -107,6 +126,7 @@ fn the_gpu_backend_returns_the_typed_error_instead() {
 
 #[test]
 fn a_fault_armed_on_one_thread_does_not_reach_another() {
+    let _turn = serial();
     if gpu_common::gpu("fault_thread_local").is_none() {
         return;
     }

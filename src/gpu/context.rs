@@ -188,6 +188,42 @@ impl GpuContext {
         pollster::block_on(Self::new_headless_async())
     }
 
+    /// The process's shared headless context: made by [`Self::new_headless`] on the first call
+    /// and handed out again by every later one, with the pipelines already compiled for it.
+    /// [`crate::make_backend`] (so [`crate::register`] under `BackendChoice::Auto` or `Gpu`)
+    /// runs on it: a program that registers many pairs creates one device and compiles d2reg's
+    /// pipelines once, not on every call (which made ten registrations of a 3,000-point pair
+    /// on lavapipe 2.4x slower).
+    ///
+    /// Once that device is lost, the next call makes a new context in its place. A failure is
+    /// not remembered: the next call tries again. `D2REG_ADAPTER` is read when the context is
+    /// made, so a later change applies only after a device loss. The device lives until the
+    /// process ends; make a private one with [`Self::new_headless`] to control its lifetime.
+    ///
+    /// # Errors
+    /// Those of [`Self::new_headless`].
+    pub fn shared() -> Result<Self, GpuError> {
+        static SHARED: Mutex<Option<GpuContext>> = Mutex::new(None);
+        // A panic elsewhere while the lock was held leaves the slot as valid as before.
+        let mut slot = SHARED.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(ctx) = slot.as_ref() {
+            if ctx.check_lost().is_ok() {
+                return Ok(ctx.clone());
+            }
+            log::warn!("the shared GPU device was lost; creating a new one");
+        }
+        *slot = None;
+        let ctx = Self::new_headless()?;
+        *slot = Some(ctx.clone());
+        Ok(ctx)
+    }
+
+    /// Whether `self` and `other` are clones of one context (one device, one pipeline cache),
+    /// as every [`Self::shared`] call returns until its device is lost.
+    pub fn same_context(&self, other: &GpuContext) -> bool {
+        Arc::ptr_eq(&self.inner, &other.inner)
+    }
+
     async fn new_headless_async() -> Result<Self, GpuError> {
         let backends = wgpu::Backends::VULKAN | wgpu::Backends::METAL | wgpu::Backends::DX12;
         let instance = wgpu::Instance::new(wgpu::InstanceDescriptor {

@@ -7,11 +7,8 @@
 //! print a loud skip notice and return (see `tests/gpu_common/mod.rs`).
 
 use std::cell::Cell;
-use std::sync::OnceLock;
 
 use super::GpuContext;
-
-static CONTEXT: OnceLock<Result<GpuContext, String>> = OnceLock::new();
 
 /// Whether the environment demands a GPU (`CI=true` or `D2REG_REQUIRE_GPU=1`).
 pub fn gpu_required() -> bool {
@@ -20,15 +17,14 @@ pub fn gpu_required() -> bool {
     ci || req
 }
 
-/// One headless context per process, shared by every test in it (creating a device on lavapipe
-/// costs tens of milliseconds and each one holds memory). `Err` holds the reason none exists.
+/// The process's shared headless context ([`GpuContext::shared`], the one
+/// [`crate::make_backend`] uses), so that a test process creates one device rather than one
+/// per test (each costs time on lavapipe and holds memory). `Err` holds the reason none exists.
 ///
 /// The caller decides what a missing GPU means: `tests/gpu_common` fails the test when
 /// [`gpu_required`] and otherwise prints a loud skip notice.
 pub fn shared_context() -> Result<GpuContext, String> {
-    CONTEXT
-        .get_or_init(|| GpuContext::new_headless().map_err(|e| e.to_string()))
-        .clone()
+    GpuContext::shared().map_err(|e| e.to_string())
 }
 
 /// A failure that [`inject_fault`] makes a later GPU submission report. Test-only fault
@@ -41,7 +37,9 @@ pub enum Fault {
     OutOfMemory,
     /// The device is destroyed just before the submission (`wgpu::Device::destroy`), so wgpu
     /// loses it for real and fires the device-lost callback: [`super::GpuError::DeviceLost`]
-    /// from then on, for every user of the device. Arm it only for a private device.
+    /// from then on, for every user of the device. Arm it only where no other thread is using
+    /// the device: `register` runs on [`GpuContext::shared`], whose next caller then gets a
+    /// new device.
     DeviceLost,
 }
 
