@@ -1027,7 +1027,8 @@ pub struct Evaluation {
 /// `evaluate_registration` does: every source point, moved by `transform`, is paired with its
 /// nearest target point (exact, from a k-d tree, not the field's descent), and the pairs within
 /// `max_distance` give the fitness and the RMSE. Use it to score a pose from elsewhere, or to
-/// compare d2reg's result with another tool's on the same terms.
+/// compare d2reg's result with another tool's on the same terms; [`correspondences`] gives the
+/// pairs themselves.
 ///
 /// # Errors
 /// [`Error::InvalidInput`] for an empty cloud or a `max_distance` that is not positive and
@@ -1047,10 +1048,61 @@ pub fn evaluate(
     transform: &Isometry3<f64>,
     max_distance: f64,
 ) -> Result<Evaluation, Error> {
+    let pairs = correspondences(source, target, transform, max_distance)?;
+    // Sums in source order: the result does not depend on the thread count.
+    let sum: f64 = pairs.iter().map(|c| c.distance * c.distance).sum();
+    let inliers = pairs.len();
+    Ok(Evaluation {
+        fitness: inliers as f64 / source.len() as f64,
+        rmse: if inliers > 0 {
+            (sum / inliers as f64).sqrt()
+        } else {
+            0.0
+        },
+        inliers,
+    })
+}
+
+/// A source point and its nearest target point ([`correspondences`]).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Correspondence {
+    /// Index of the source point in the source cloud.
+    pub source: usize,
+    /// Index of its nearest target point in the target cloud.
+    pub target: usize,
+    /// Their distance, with the source point moved by the transform (world units).
+    pub distance: f64,
+}
+
+/// The pairs that [`evaluate`] scores (Open3D's `correspondence_set`): for every source point
+/// moved by `transform` (`T_target_source`) whose nearest target point lies within
+/// `max_distance`, the two indices and their distance, in source order. Exact nearest
+/// neighbours from a k-d tree (ties to the lower target index), independent of the field.
+///
+/// # Errors
+/// As [`evaluate`].
+///
+/// # Example
+/// ```
+/// use d2reg::registration::correspondences;
+/// let (target, _, _) = d2reg::PointCloud::from_world(&[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]);
+/// let (source, _, _) = d2reg::PointCloud::from_world(&[[1.0, 0.05, 0.0], [5.0, 0.0, 0.0]]);
+/// let c = correspondences(&source, &target, &nalgebra::Isometry3::identity(), 0.1)?;
+/// assert_eq!(c.len(), 1);
+/// assert_eq!((c[0].source, c[0].target), (0, 1));
+/// assert!((c[0].distance - 0.05).abs() < 1e-6);
+/// # Ok::<(), d2reg::Error>(())
+/// ```
+pub fn correspondences(
+    source: &PointCloud,
+    target: &PointCloud,
+    transform: &Isometry3<f64>,
+    max_distance: f64,
+) -> Result<Vec<Correspondence>, Error> {
     use rayon::prelude::*;
     if source.is_empty() || target.is_empty() {
         return Err(Error::InvalidInput(
-            "evaluate needs a source and a target with points".into(),
+            "evaluating a pose needs a source and a target with points".into(),
         ));
     }
     let d2max = (max_distance * max_distance) as f32;
@@ -1061,30 +1113,20 @@ pub fn evaluate(
     }
     let tree = crate::preprocess::KdTree::new(target.positions());
     let o = target.origin();
-    // Each point's squared distance, then the sums in index order: the result does not depend
-    // on the thread count.
-    let d2: Vec<Option<f32>> = (0..source.len())
+    let nearest: Vec<Option<Correspondence>> = (0..source.len())
         .into_par_iter()
         .map(|i| {
             let w = source.world(i);
             let m = transform * nalgebra::Point3::new(w.x, w.y, w.z);
             let q = (DVec3::new(m.x, m.y, m.z) - o).as_vec3();
-            tree.nearest_within(q, d2max).map(|n| n.dist2)
+            tree.nearest_within(q, d2max).map(|n| Correspondence {
+                source: i,
+                target: n.index,
+                distance: (n.dist2 as f64).sqrt(),
+            })
         })
         .collect();
-    let (inliers, sum) = d2
-        .iter()
-        .flatten()
-        .fold((0usize, 0.0f64), |(n, s), &d| (n + 1, s + d as f64));
-    Ok(Evaluation {
-        fitness: inliers as f64 / source.len() as f64,
-        rmse: if inliers > 0 {
-            (sum / inliers as f64).sqrt()
-        } else {
-            0.0
-        },
-        inliers,
-    })
+    Ok(nearest.into_iter().flatten().collect())
 }
 
 /// Robust scale from residual norms: 1.4826 × their median (the MAD about zero).

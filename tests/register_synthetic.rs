@@ -386,3 +386,55 @@ fn evaluate_scores_a_pose_with_exact_nearest_neighbours() {
     assert!(evaluate(&cloud, &cloud, &m, 0.0).is_err());
     assert!(evaluate(&PointCloud::default(), &cloud, &m, 0.1).is_err());
 }
+
+#[test]
+fn correspondences_are_the_brute_force_nearest_pairs() {
+    use d2reg::registration::correspondences;
+    // Scattered source and target clouds (not the same points) under a general motion: each
+    // pair must be the source point's nearest target point within the distance, and every
+    // source point with one must be listed, in order.
+    let cloud = |n: usize, a: f64| -> Vec<[f64; 3]> {
+        (0..n)
+            .map(|i| {
+                let t = i as f64 * a;
+                [t.sin(), (1.3 * t).cos(), (0.7 * t).sin() * 0.5]
+            })
+            .collect()
+    };
+    let (src, tgt) = (cloud(300, 0.77), cloud(500, 0.41));
+    let (source, _, _) = PointCloud::from_world(&src);
+    let (target, _, _) = PointCloud::from_world(&tgt);
+    let m = motion(0.02, -0.01, 0.03, 0.01, 0.02, -0.01);
+    let max_d = 0.08;
+    let got = correspondences(&source, &target, &m, max_d).unwrap();
+    let want: Vec<(usize, usize, f64)> = src
+        .iter()
+        .enumerate()
+        .filter_map(|(i, p)| {
+            let q = m * nalgebra::Point3::new(p[0], p[1], p[2]);
+            let (j, d) = tgt
+                .iter()
+                .map(|t| (q - nalgebra::Point3::new(t[0], t[1], t[2])).norm())
+                .enumerate()
+                .fold((usize::MAX, f64::INFINITY), |b, (j, d)| {
+                    if d < b.1 {
+                        (j, d)
+                    } else {
+                        b
+                    }
+                });
+            (d <= max_d).then_some((i, j, d))
+        })
+        .collect();
+    assert!(want.len() > 30 && want.len() < 300, "{} pairs", want.len());
+    assert_eq!(got.len(), want.len());
+    for (c, w) in got.iter().zip(&want) {
+        assert_eq!((c.source, c.target), (w.0, w.1), "{c:?} vs {w:?}");
+        assert!((c.distance - w.2).abs() < 1e-5, "{c:?} vs {w:?}");
+    }
+    // evaluate scores exactly these pairs.
+    let e = d2reg::registration::evaluate(&source, &target, &m, max_d).unwrap();
+    assert_eq!(e.inliers, got.len());
+    assert!(correspondences(&source, &PointCloud::default(), &m, max_d).is_err());
+    assert!(correspondences(&source, &target, &m, f64::NAN).is_err());
+}
