@@ -39,8 +39,10 @@ echo "== cargo fmt --check"
 cargo fmt --all -- --check
 echo "== cargo clippy -D warnings"
 cargo clippy --all-targets --quiet -- -D warnings
-echo "== cargo check --no-default-features (the library without the CLI and PNG dependencies)"
-cargo check --all-targets --no-default-features --quiet
+echo "== cargo clippy --no-default-features (the library without the CLI, PNG and LAS dependencies)"
+cargo clippy --all-targets --no-default-features --quiet -- -D warnings
+echo "== the readers without the las feature (LAS/LAZ refused with an error naming the feature)"
+cargo test --no-default-features --test io_errors --quiet
 echo "== cargo doc -D warnings (broken or private intra-doc links)"
 RUSTDOCFLAGS="-D warnings" cargo doc --no-deps --quiet
 echo "== cargo test"

@@ -532,6 +532,7 @@ fn binary_garbage_with_a_text_extension() {
     );
 }
 
+#[cfg(feature = "las")]
 fn las_bytes(compressed: bool) -> Vec<u8> {
     let mut b = las::Builder::from((1, 2));
     b.point_format = las::point::Format::new(0).unwrap();
@@ -550,10 +551,26 @@ fn las_bytes(compressed: bool) -> Vec<u8> {
     w.into_inner().unwrap().into_inner()
 }
 
+#[cfg(feature = "las")]
 fn u32_at(b: &[u8], at: usize) -> u32 {
     u32::from_le_bytes(b[at..at + 4].try_into().unwrap())
 }
 
+#[cfg(not(feature = "las"))]
+#[test]
+fn las_without_the_feature_names_the_feature() {
+    let e = read_as("a.las", b"LASF\0\0\0\0");
+    assert!(
+        matches!(
+            e.kind,
+            ReadErrorKind::FeatureDisabled { feature: "las", .. }
+        ),
+        "{e:?}"
+    );
+    assert!(msg(&e).contains("`las` feature"), "{}", msg(&e));
+}
+
+#[cfg(feature = "las")]
 #[test]
 fn las_garbage_header() {
     let mut bytes = b"LASF".to_vec();
@@ -562,6 +579,7 @@ fn las_garbage_header() {
     assert!(matches!(e.kind, ReadErrorKind::Las(_)), "{e:?}");
 }
 
+#[cfg(feature = "las")]
 #[test]
 fn las_zero_or_non_finite_scale() {
     // LAS 1.2 scale factors: x, y, z as f64 at bytes 131, 139, 147. A zero scale would collapse
@@ -586,6 +604,7 @@ fn las_zero_or_non_finite_scale() {
     }
 }
 
+#[cfg(feature = "las")]
 #[test]
 fn las_point_count_beyond_the_file() {
     let mut b = las_bytes(false);
@@ -617,6 +636,7 @@ fn las_point_count_beyond_the_file() {
     );
 }
 
+#[cfg(feature = "las")]
 #[test]
 fn laz_chunk_table_and_point_count_lies() {
     let good = las_bytes(true);
@@ -718,6 +738,7 @@ fn absurd_coordinates_are_refused_not_turned_into_infinities() {
     assert!(msg(&e).contains("point 1"), "{e}");
 }
 
+#[cfg(feature = "las")]
 #[test]
 fn las14_extended_vlr_longer_than_the_file() {
     let mut b = las::Builder::from((1, 4));

@@ -1,7 +1,6 @@
 //! Mutated files (truncated, bytes flipped, header counts edited) read as `Ok` or `Err`, never a
 //! panic, never an abort on a huge allocation.
 
-use std::io::Cursor;
 use std::path::Path;
 use std::sync::OnceLock;
 
@@ -67,11 +66,12 @@ fn corpus() -> &'static Vec<(String, Vec<u8>)> {
         v.push(("c.pcd".into(), f));
         v.push(("a.xyz".into(), b"# c\n1 2 3\n4 5 6 \n\n7 8 9\n".to_vec()));
         v.push(("a.csv".into(), b"x,y,z,i\n1,2,3,4\n5,6,7,8\n".to_vec()));
+        #[cfg(feature = "las")]
         for (name, compressed) in [("a.las", false), ("a.laz", true)] {
             let mut b = las::Builder::from((1, 2));
             b.point_format = las::point::Format::new(1).unwrap();
             b.point_format.is_compressed = compressed;
-            let mut w = las::Writer::new(Cursor::new(Vec::new()), b.into_header().unwrap()).unwrap();
+            let mut w = las::Writer::new(std::io::Cursor::new(Vec::new()), b.into_header().unwrap()).unwrap();
             for p in &pts {
                 w.write_point(las::Point { x: p[0], y: p[1], z: p[2], gps_time: Some(1.0), ..Default::default() })
                     .unwrap();

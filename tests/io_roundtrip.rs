@@ -235,6 +235,7 @@ fn xyz_and_csv_text() {
     assert_eq!(l.cloud.attribute("intensity").unwrap(), &[10.0, 20.0]);
 }
 
+#[cfg(feature = "las")]
 fn write_las(path: &Path, world: &[[f64; 3]]) {
     let mut b = las::Builder::from((1, 2));
     b.point_format = las::point::Format::new(2).unwrap();
@@ -273,6 +274,7 @@ fn write_las(path: &Path, world: &[[f64; 3]]) {
     w.close().unwrap();
 }
 
+#[cfg(feature = "las")]
 #[test]
 fn las_and_laz_keep_utm_coordinates_to_submillimetre() {
     let dir = tempfile::tempdir().unwrap();

@@ -253,8 +253,17 @@ pub enum ReadErrorKind {
         scale: f64,
     },
     /// The LAS/LAZ library rejected the file.
+    #[cfg(feature = "las")]
     #[error("LAS/LAZ: {0}")]
     Las(#[from] las::Error),
+    /// A format whose reader this build of d2reg leaves out.
+    #[error("{format} files need d2reg built with the `{feature}` feature (on by default)")]
+    FeatureDisabled {
+        /// The format (`LAS/LAZ`).
+        format: &'static str,
+        /// The Cargo feature that adds its reader.
+        feature: &'static str,
+    },
     /// A finite coordinate so large that it cannot be a position (the f32 working coordinates
     /// would overflow or lose all precision).
     #[error("point {point}: coordinate {value:e} is beyond +-{limit:e}")]

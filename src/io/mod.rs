@@ -9,6 +9,7 @@
 //! a header are checked against the bytes that follow before anything is reserved.
 
 mod error;
+#[cfg(feature = "las")]
 mod lidar;
 mod pcd;
 mod ply;
@@ -224,7 +225,15 @@ fn read_bytes(path: &Path, bytes: Vec<u8>) -> Result<Loaded, ReadErrorKind> {
         Family::Ply => ply::read(&bytes)?,
         Family::Pcd => pcd::read(&bytes)?,
         Family::Text { csv } => text::read_points(&bytes, csv)?,
+        #[cfg(feature = "las")]
         Family::Las => lidar::read(bytes)?,
+        #[cfg(not(feature = "las"))]
+        Family::Las => {
+            return Err(ReadErrorKind::FeatureDisabled {
+                format: "LAS/LAZ",
+                feature: "las",
+            });
+        }
     };
     let (mut cloud, dropped) = table::assemble(parsed.columns, parsed.xyz)?;
     cloud.set_viewpoint(parsed.viewpoint);
