@@ -136,6 +136,29 @@ fn init_output_and_bad_arguments() {
 }
 
 #[test]
+fn json_replaces_its_file_and_leaves_other_links_to_it_alone() {
+    // An existing --json file that is also linked from elsewhere (not an input): the report
+    // replaces the name given, and the other link keeps what it held.
+    let dir = tempfile::tempdir().unwrap();
+    let keep = dir.path().join("keep.txt");
+    std::fs::write(&keep, "kept\n").unwrap();
+    let report = dir.path().join("r.json");
+    std::fs::hard_link(&keep, &report).unwrap();
+    let out = bin()
+        .args(["register", "--backend", "cpu", "--voxel", "0.004", "--json"])
+        .arg(&report)
+        .arg(data("stanford_bunny/bun045.ply"))
+        .arg(data("stanford_bunny/bun000.ply"))
+        .output()
+        .unwrap();
+    assert_ok(&out);
+    assert_eq!(std::fs::read_to_string(&keep).unwrap(), "kept\n");
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert!(j["transform"].is_array(), "{j}");
+}
+
+#[test]
 fn outputs_never_overwrite_inputs_or_each_other_and_are_checked_first() {
     let dir = tempfile::tempdir().unwrap();
     let src = data("stanford_bunny/bun045.ply");
@@ -175,6 +198,14 @@ fn outputs_never_overwrite_inputs_or_each_other_and_are_checked_first() {
             "{e}"
         );
     }
+    // --json naming a hard link to the target: another path, the same file.
+    let link = dir.path().join("link.json");
+    std::fs::hard_link(&t, &link).unwrap();
+    let e = run(&[&json, &os(&link)]);
+    assert!(
+        e.contains("--json") && e.contains("refusing to overwrite"),
+        "{e}"
+    );
     // --json and --output naming one file.
     let same = os(&dir.path().join("o.ply"));
     let e = run(&[&output, &same, &json, &same]);

@@ -51,18 +51,34 @@ fn ensure_font() -> Result<(), Error> {
 /// (translation offset in mm across, rotation about y in degrees up, colour the share of the
 /// cell's starts that succeeded) with a colour bar; for [`Sweep::So3`] the success rate
 /// against the start angle, one line per metric.
+///
+/// The picture is drawn into a temporary file beside `path` and renamed over it once complete,
+/// as the cloud writers do: a failed drawing leaves no partial file, and a file that `path`
+/// named before (or another hard link to it) keeps its contents.
 pub fn render_png(result: &FunnelResult, path: &Path) -> Result<(), Error> {
     ensure_font()?;
     let err = |e: String| Error::InvalidInput(format!("cannot draw {}: {e}", path.display()));
-    match &result.sweep {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    // The image encoder picks the format by extension: the temporary name ends in `.png`.
+    let tmp = path.with_file_name(format!(".{name}.{}.d2reg-tmp.png", std::process::id()));
+    let drawn = match &result.sweep {
         Sweep::XzRy {
             n,
             max_translation,
             max_angle_deg,
             ..
-        } => draw_grid(result, path, *n, *max_translation, *max_angle_deg).map_err(err),
-        Sweep::So3 { angles_deg, .. } => draw_so3(result, path, angles_deg).map_err(err),
+        } => draw_grid(result, &tmp, *n, *max_translation, *max_angle_deg),
+        Sweep::So3 { angles_deg, .. } => draw_so3(result, &tmp, angles_deg),
+    };
+    let done = drawn.and_then(|()| std::fs::rename(&tmp, path).map_err(|e| e.to_string()));
+    if done.is_err() {
+        // Best effort: the temporary file is ours and incomplete.
+        let _ = std::fs::remove_file(&tmp);
     }
+    done.map_err(err)
 }
 
 fn share_color(v: f64) -> plotters::style::RGBColor {

@@ -352,6 +352,13 @@ fn check_names(path: &Path, cloud: &PointCloud, normal_names: [&str; 3]) -> Resu
     Ok(())
 }
 
+/// Writes `bytes` to `path` the way the cloud writers do: through a temporary file in the same
+/// folder, renamed over `path` once complete, so that a failed write leaves no half-written
+/// file and a file that `path` named before (or other hard links to it) keeps its contents.
+pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<(), WriteError> {
+    write_atomic(path, |w| w.write_all(bytes))
+}
+
 /// Writes through a temporary file in the same folder, renamed over `path` only once complete:
 /// a failed write never leaves a half-written file, and readers never see one.
 fn write_atomic(

@@ -176,8 +176,8 @@ pub fn run(args: &FunnelArgs) -> Result<(), Error> {
         if j == "-" {
             println!("{text}");
         } else {
-            std::fs::write(j, text + "\n")
-                .map_err(|e| Error::InvalidInput(format!("cannot write --json {j}: {e}")))?;
+            d2reg::io::write_file_atomic(Path::new(j), (text + "\n").as_bytes())
+                .map_err(|e| Error::InvalidInput(format!("cannot write --json: {e}")))?;
         }
     }
     if args.json.as_deref() != Some("-") {

@@ -42,6 +42,26 @@ fn resolved(p: &Path) -> PathBuf {
     }
 }
 
+/// Whether `a` and `b` both exist and are one file (the same device and inode: hard links, bind
+/// mounts), which comparing resolved paths does not see. Outputs are written through a
+/// temporary file and a rename, which leaves another link's contents alone, but an output
+/// that is an input is refused all the same.
+fn same_file(a: &Path, b: &Path) -> bool {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        match (std::fs::metadata(a), std::fs::metadata(b)) {
+            (Ok(x), Ok(y)) => x.dev() == y.dev() && x.ino() == y.ino(),
+            _ => false,
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = (a, b);
+        false
+    }
+}
+
 /// The directory `p` lies in (`.` for a bare file name).
 fn parent_dir(p: &Path) -> &Path {
     match p.parent() {
@@ -61,13 +81,19 @@ pub(crate) fn check_outputs(
     let bad = |msg: String| Err(d2reg::Error::InvalidInput(msg));
     for (i, &(flag, out)) in outputs.iter().enumerate() {
         let r = resolved(out);
-        if inputs.iter().any(|input| resolved(input) == r) {
+        if inputs
+            .iter()
+            .any(|input| resolved(input) == r || same_file(input, out))
+        {
             return bad(format!(
                 "{flag} {} is an input file; refusing to overwrite it",
                 out.display()
             ));
         }
-        if let Some(&(other, _)) = outputs[..i].iter().find(|(_, o)| resolved(o) == r) {
+        if let Some(&(other, _)) = outputs[..i]
+            .iter()
+            .find(|(_, o)| resolved(o) == r || same_file(o, out))
+        {
             return bad(format!(
                 "{other} and {flag} both name {}; each needs a file of its own",
                 out.display()

@@ -284,8 +284,8 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
         serde_json::to_string_pretty(&doc).map_err(|e| Error::InvalidInput(e.to_string()))?;
     match args.json.as_deref() {
         Some("-") => println!("{text}"),
-        Some(path) => std::fs::write(path, text + "\n")
-            .map_err(|e| Error::InvalidInput(format!("cannot write --json {path}: {e}")))?,
+        Some(path) => d2reg::io::write_file_atomic(Path::new(path), (text + "\n").as_bytes())
+            .map_err(|e| Error::InvalidInput(format!("cannot write --json: {e}")))?,
         None => {}
     }
     if args.json.as_deref() != Some("-") {
