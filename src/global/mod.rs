@@ -35,6 +35,12 @@ use crate::preprocess::{estimate_normals, voxel_downsample, Neighborhood, Normal
 use crate::registration::{register_with, Registration, RegistrationOptions};
 use crate::se3;
 
+/// Downsampled points beyond which the global search warns that it will be slow. The default
+/// voxel leaves about 1,400 points of a Stanford bunny scan (0.8 s for `register --global` on
+/// bun315 → bun000, 2 cores) and 440 of the LiDAR pair; 7,000 bunny points took 4 s and 21,000
+/// took 23 s.
+pub const GLOBAL_POINTS_WARN: usize = 10_000;
+
 pub use fpfh::{compute_fpfh, match_descriptors, Fpfh};
 pub use multistart::{score_rotations, so3_grid};
 pub use ransac::{ransac, Hypothesis, RansacOptions};
@@ -269,6 +275,19 @@ pub fn register_global(
     crate::registration::check_cloud(&src_d, "downsampled source")?;
     crate::registration::check_cloud(&tgt_d, "downsampled target")?;
     timings.preprocess = ms(t);
+    // The default voxel leaves a few thousand points; the features, their matching and the
+    // multi-start scoring grow with the count (superlinearly for the features, whose radius is
+    // a number of voxels), so a tiny voxel is slow without being wrong: say so up front.
+    let most = src_d.len().max(tgt_d.len());
+    if most > GLOBAL_POINTS_WARN {
+        log::warn!(
+            "global search on {} source and {} target points (voxel {voxel}): this can take \
+             a long time; a larger global voxel (default: 1/50 of the target's diagonal) is \
+             faster",
+            src_d.len(),
+            tgt_d.len()
+        );
+    }
 
     let mut proposals: Vec<(InitialFrom, Isometry3<f64>, f64)> = Vec::new();
     let mut correspondences = 0;
