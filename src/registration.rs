@@ -1048,10 +1048,12 @@ pub fn evaluate(
     transform: &Isometry3<f64>,
     max_distance: f64,
 ) -> Result<Evaluation, Error> {
-    let pairs = correspondences(source, target, transform, max_distance)?;
+    let nearest = nearest_targets(source, target, transform, max_distance)?;
     // Sums in source order: the result does not depend on the thread count.
-    let sum: f64 = pairs.iter().map(|c| c.distance * c.distance).sum();
-    let inliers = pairs.len();
+    let (inliers, sum) = nearest
+        .iter()
+        .flatten()
+        .fold((0usize, 0.0f64), |(n, s), &(_, d2)| (n + 1, s + d2 as f64));
     Ok(Evaluation {
         fitness: inliers as f64 / source.len() as f64,
         rmse: if inliers > 0 {
@@ -1099,6 +1101,28 @@ pub fn correspondences(
     transform: &Isometry3<f64>,
     max_distance: f64,
 ) -> Result<Vec<Correspondence>, Error> {
+    let nearest = nearest_targets(source, target, transform, max_distance)?;
+    Ok(nearest
+        .into_iter()
+        .enumerate()
+        .filter_map(|(i, n)| {
+            n.map(|(j, d2)| Correspondence {
+                source: i,
+                target: j,
+                distance: (d2 as f64).sqrt(),
+            })
+        })
+        .collect())
+}
+
+/// For every source point moved by `transform`, its nearest target point within
+/// `max_distance` and their squared distance (what [`evaluate`] and [`correspondences`] read).
+fn nearest_targets(
+    source: &PointCloud,
+    target: &PointCloud,
+    transform: &Isometry3<f64>,
+    max_distance: f64,
+) -> Result<Vec<Option<(usize, f32)>>, Error> {
     use rayon::prelude::*;
     if source.is_empty() || target.is_empty() {
         return Err(Error::InvalidInput(
@@ -1113,20 +1137,15 @@ pub fn correspondences(
     }
     let tree = crate::preprocess::KdTree::new(target.positions());
     let o = target.origin();
-    let nearest: Vec<Option<Correspondence>> = (0..source.len())
+    Ok((0..source.len())
         .into_par_iter()
         .map(|i| {
             let w = source.world(i);
             let m = transform * nalgebra::Point3::new(w.x, w.y, w.z);
             let q = (DVec3::new(m.x, m.y, m.z) - o).as_vec3();
-            tree.nearest_within(q, d2max).map(|n| Correspondence {
-                source: i,
-                target: n.index,
-                distance: (n.dist2 as f64).sqrt(),
-            })
+            tree.nearest_within(q, d2max).map(|n| (n.index, n.dist2))
         })
-        .collect();
-    Ok(nearest.into_iter().flatten().collect())
+        .collect())
 }
 
 /// Robust scale from residual norms: 1.4826 × their median (the MAD about zero).

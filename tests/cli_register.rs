@@ -137,25 +137,62 @@ fn init_output_and_bad_arguments() {
 
 #[test]
 fn json_replaces_its_file_and_leaves_other_links_to_it_alone() {
-    // An existing --json file that is also linked from elsewhere (not an input): the report
-    // replaces the name given, and the other link keeps what it held.
+    use std::os::unix::fs::PermissionsExt;
     let dir = tempfile::tempdir().unwrap();
+    let register = |json: &std::path::Path| {
+        bin()
+            .args(["register", "--backend", "cpu", "--voxel", "0.004", "--json"])
+            .arg(json)
+            .arg(data("stanford_bunny/bun045.ply"))
+            .arg(data("stanford_bunny/bun000.ply"))
+            .output()
+            .unwrap()
+    };
+    let is_report = |p: &std::path::Path| {
+        let j: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap();
+        j["transform"].is_array()
+    };
+    // An existing --json file that is also linked from elsewhere (not an input), private
+    // (0600): the report replaces the name given and keeps the mode; the other link keeps what
+    // it held.
     let keep = dir.path().join("keep.txt");
     std::fs::write(&keep, "kept\n").unwrap();
     let report = dir.path().join("r.json");
     std::fs::hard_link(&keep, &report).unwrap();
-    let out = bin()
-        .args(["register", "--backend", "cpu", "--voxel", "0.004", "--json"])
-        .arg(&report)
-        .arg(data("stanford_bunny/bun045.ply"))
-        .arg(data("stanford_bunny/bun000.ply"))
-        .output()
-        .unwrap();
-    assert_ok(&out);
+    std::fs::set_permissions(&report, std::fs::Permissions::from_mode(0o600)).unwrap();
+    assert_ok(&register(&report));
     assert_eq!(std::fs::read_to_string(&keep).unwrap(), "kept\n");
-    let j: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
-    assert!(j["transform"].is_array(), "{j}");
+    assert!(is_report(&report));
+    let mode = std::fs::metadata(&report).unwrap().permissions().mode() & 0o777;
+    assert_eq!(mode, 0o600, "mode {mode:o}");
+    // A symbolic link stays a link, and the file it names gets the report.
+    let named = dir.path().join("named.json");
+    std::fs::write(&named, "old\n").unwrap();
+    let link = dir.path().join("link.json");
+    std::os::unix::fs::symlink(&named, &link).unwrap();
+    assert_ok(&register(&link));
+    assert!(std::fs::symlink_metadata(&link)
+        .unwrap()
+        .file_type()
+        .is_symlink());
+    assert!(is_report(&named));
+    // A read-only file is refused (as writing it in place would be), and left as it was.
+    let ro = dir.path().join("ro.json");
+    std::fs::write(&ro, "ro\n").unwrap();
+    std::fs::set_permissions(&ro, std::fs::Permissions::from_mode(0o444)).unwrap();
+    let out = register(&ro);
+    assert!(!out.status.success());
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(e.contains("read-only"), "{e}");
+    assert_eq!(std::fs::read_to_string(&ro).unwrap(), "ro\n");
+    // No temporary file is left behind, after success or failure.
+    let left: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains("d2reg-tmp"))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
 }
 
 #[test]
@@ -206,6 +243,12 @@ fn outputs_never_overwrite_inputs_or_each_other_and_are_checked_first() {
         e.contains("--json") && e.contains("refusing to overwrite"),
         "{e}"
     );
+    // --output and --json naming one existing file through two hard links.
+    let (o1, o2) = (dir.path().join("one.ply"), dir.path().join("two.json"));
+    std::fs::write(&o1, "x").unwrap();
+    std::fs::hard_link(&o1, &o2).unwrap();
+    let e = run(&[&output, &os(&o1), &json, &os(&o2)]);
+    assert!(e.contains("--output and --json both name"), "{e}");
     // --json and --output naming one file.
     let same = os(&dir.path().join("o.ply"));
     let e = run(&[&output, &same, &json, &same]);

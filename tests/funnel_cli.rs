@@ -42,6 +42,12 @@ fn funnel_cli_writes_json_and_png() {
     // ±5° and ±5 mm from the truth are well inside the plane metric's funnel.
     assert_eq!(m["successes"], 4, "{m}");
     assert_eq!(&std::fs::read(&png).unwrap()[1..4], b"PNG");
+    // Both were written through temporary files that are gone.
+    let names: Vec<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(names.iter().all(|n| !n.contains("d2reg-tmp")), "{names:?}");
 }
 
 #[test]

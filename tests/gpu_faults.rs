@@ -125,6 +125,27 @@ fn the_gpu_backend_returns_the_typed_error_instead() {
 }
 
 #[test]
+fn a_released_shared_context_is_replaced_by_a_new_one() {
+    // Here rather than in gpu_context.rs: releasing the shared context must not race with the
+    // tests there that compare it with itself.
+    let _turn = serial();
+    let Some(first) = gpu_common::gpu("release_shared") else {
+        return;
+    };
+    assert!(d2reg::gpu::GpuContext::shared()
+        .unwrap()
+        .same_context(&first));
+    d2reg::gpu::GpuContext::release_shared();
+    let next = d2reg::gpu::GpuContext::shared().expect("a new shared context");
+    assert!(!next.same_context(&first));
+    // The released one still works for whoever holds it.
+    let (source, target) = problem();
+    let mut be = d2reg::gpu::GpuBackend::new(first);
+    let r = d2reg::register_with(&mut be, &source, &target, &opts(BackendChoice::Gpu));
+    assert!(r.is_ok_and(|r| r.converged));
+}
+
+#[test]
 fn a_fault_armed_on_one_thread_does_not_reach_another() {
     let _turn = serial();
     if gpu_common::gpu("fault_thread_local").is_none() {

@@ -52,32 +52,31 @@ fn ensure_font() -> Result<(), Error> {
 /// cell's starts that succeeded) with a colour bar; for [`Sweep::So3`] the success rate
 /// against the start angle, one line per metric.
 ///
-/// The picture is drawn into a temporary file beside `path` and renamed over it once complete,
-/// as the cloud writers do: a failed drawing leaves no partial file, and a file that `path`
-/// named before (or another hard link to it) keeps its contents.
+/// The image format follows `path`'s extension (PNG for `.png`; the command line accepts only
+/// that). The picture is drawn into a temporary file beside `path` and renamed over it once
+/// complete, as the cloud writers do: a failed drawing leaves no partial file, and other hard
+/// links to a replaced file keep their contents.
 pub fn render_png(result: &FunnelResult, path: &Path) -> Result<(), Error> {
     ensure_font()?;
     let err = |e: String| Error::InvalidInput(format!("cannot draw {}: {e}", path.display()));
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    // The image encoder picks the format by extension: the temporary name ends in `.png`.
-    let tmp = path.with_file_name(format!(".{name}.{}.d2reg-tmp.png", std::process::id()));
-    let drawn = match &result.sweep {
-        Sweep::XzRy {
-            n,
-            max_translation,
-            max_angle_deg,
-            ..
-        } => draw_grid(result, &tmp, *n, *max_translation, *max_angle_deg),
-        Sweep::So3 { angles_deg, .. } => draw_so3(result, &tmp, angles_deg),
-    };
-    let done = drawn.and_then(|()| std::fs::rename(&tmp, path).map_err(|e| e.to_string()));
-    if done.is_err() {
-        // Best effort: the temporary file is ours and incomplete.
-        let _ = std::fs::remove_file(&tmp);
-    }
+    // Drawn into a temporary file that keeps `path`'s extension, since the image encoder
+    // chooses the format by it; synced before the rename, like the cloud writers' files.
+    let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("png");
+    let done = crate::io::replace_file(path, Some(ext), |tmp, file| {
+        drop(file);
+        match &result.sweep {
+            Sweep::XzRy {
+                n,
+                max_translation,
+                max_angle_deg,
+                ..
+            } => draw_grid(result, tmp, *n, *max_translation, *max_angle_deg),
+            Sweep::So3 { angles_deg, .. } => draw_so3(result, tmp, angles_deg),
+        }
+        .map_err(std::io::Error::other)?;
+        std::fs::File::open(tmp)?.sync_all()
+    })
+    .map_err(|e| e.to_string());
     done.map_err(err)
 }
 

@@ -100,6 +100,13 @@ fn backend_name(b: wgpu::Backend) -> String {
     format!("{b:?}")
 }
 
+/// The slot of [`GpuContext::shared`]. A panic elsewhere while the lock was held leaves the slot
+/// as valid as before, so a poisoned lock is taken as it is.
+fn lock_shared() -> std::sync::MutexGuard<'static, Option<GpuContext>> {
+    static SHARED: Mutex<Option<GpuContext>> = Mutex::new(None);
+    SHARED.lock().unwrap_or_else(|p| p.into_inner())
+}
+
 /// Preference order of device types: lower is better.
 fn device_rank(t: wgpu::DeviceType) -> u8 {
     match t {
@@ -197,16 +204,17 @@ impl GpuContext {
     ///
     /// Once that device is lost, the next call makes a new context in its place. A failure is
     /// not remembered: the next call tries again. `D2REG_ADAPTER` is read when the context is
-    /// made, so a later change applies only after a device loss. The device lives until the
-    /// process ends; make a private one with [`Self::new_headless`] to control its lifetime.
+    /// made, so a later change applies only after a device loss. The device lives until
+    /// [`Self::release_shared`] or the end of the process; make a private one with
+    /// [`Self::new_headless`] to control its lifetime yourself.
     ///
     /// # Errors
     /// Those of [`Self::new_headless`].
     pub fn shared() -> Result<Self, GpuError> {
-        static SHARED: Mutex<Option<GpuContext>> = Mutex::new(None);
-        // A panic elsewhere while the lock was held leaves the slot as valid as before.
-        let mut slot = SHARED.lock().unwrap_or_else(|p| p.into_inner());
+        let mut slot = lock_shared();
         if let Some(ctx) = slot.as_ref() {
+            // Let a pending device-lost callback run before the check.
+            let _ = ctx.inner.device.poll(wgpu::PollType::Poll);
             if ctx.check_lost().is_ok() {
                 return Ok(ctx.clone());
             }
@@ -216,6 +224,15 @@ impl GpuContext {
         let ctx = Self::new_headless()?;
         *slot = Some(ctx.clone());
         Ok(ctx)
+    }
+
+    /// Lets go of the shared context ([`Self::shared`]): its device is destroyed once the last
+    /// clone in use (a backend still running, say) is dropped, and the next [`Self::shared`]
+    /// makes a new one. The `d2reg` command calls it before exiting; a program that wants no
+    /// live device at exit (some drivers' exit handlers have misbehaved with one) can too.
+    pub fn release_shared() {
+        let old = lock_shared().take();
+        drop(old);
     }
 
     /// Whether `self` and `other` are clones of one context (one device, one pipeline cache),

@@ -49,8 +49,10 @@ impl fmt::Display for Location {
     }
 }
 
-/// The problems a reader can report.
+/// The problems a reader can report. Non-exhaustive: the `Las` variant exists only with the
+/// `las` feature, and later readers may add problems, so a `match` needs a `_` arm.
 #[derive(Debug, Error)]
+#[non_exhaustive]
 pub enum ReadErrorKind {
     /// The operating system refused to open or read the file.
     #[error("I/O error: {0}")]

@@ -20,7 +20,7 @@ mod text;
 use std::fmt;
 use std::fs::File;
 use std::io::{BufWriter, Write};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use glam::DVec3;
 
@@ -352,40 +352,99 @@ fn check_names(path: &Path, cloud: &PointCloud, normal_names: [&str; 3]) -> Resu
     Ok(())
 }
 
-/// Writes `bytes` to `path` the way the cloud writers do: through a temporary file in the same
-/// folder, renamed over `path` once complete, so that a failed write leaves no half-written
-/// file and a file that `path` named before (or other hard links to it) keeps its contents.
+/// Writes `bytes` to `path` the way the cloud writers do: into a new temporary file in the same
+/// folder, renamed over the destination once complete. A failed write leaves no half-written
+/// file; other hard links to a replaced file keep their contents; a symbolic link stays a link
+/// (the file it names is replaced); an existing file keeps its permissions, and a read-only one
+/// is refused.
 pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<(), WriteError> {
     write_atomic(path, |w| w.write_all(bytes))
 }
 
-/// Writes through a temporary file in the same folder, renamed over `path` only once complete:
-/// a failed write never leaves a half-written file, and readers never see one.
+/// Writes through a temporary file in the same folder, renamed over `path` only once complete
+/// ([`replace_file`]): a failed write never leaves a half-written file, and readers never see
+/// one.
 fn write_atomic(
     path: &Path,
     body: impl FnOnce(&mut BufWriter<File>) -> std::io::Result<()>,
 ) -> Result<(), WriteError> {
-    let err = |e: std::io::Error| WriteError {
+    replace_file(path, None, |_, file| {
+        let mut w = BufWriter::new(file);
+        body(&mut w)?;
+        w.flush()?;
+        w.into_inner().map_err(|e| e.into_error())?.sync_all()
+    })
+    .map_err(|e| WriteError {
         path: path.to_path_buf(),
         kind: e.into(),
+    })
+}
+
+/// Replaces the file `path` names with one that `body` writes: `body` gets a new temporary file
+/// in the same folder (its path and an open handle) and fills it; the temporary file is then
+/// renamed over the destination, or removed if anything failed.
+///
+/// - The destination is the file at the end of `path`'s symbolic links, so a link stays a link.
+/// - An existing destination's permissions carry over; a read-only one is refused
+///   (`PermissionDenied`), as writing it in place would be.
+/// - The temporary name is new (`create_new`, with a per-process counter), so no other file,
+///   link or concurrent write is ever opened through it. It ends in `.{ext}` when `ext` is given
+///   (for writers that choose the encoding by extension).
+pub(crate) fn replace_file(
+    path: &Path,
+    ext: Option<&str>,
+    body: impl FnOnce(&Path, File) -> std::io::Result<()>,
+) -> std::io::Result<()> {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static NEXT: AtomicU64 = AtomicU64::new(0);
+    let is_link = std::fs::symlink_metadata(path).is_ok_and(|m| m.file_type().is_symlink());
+    let dest = if is_link {
+        std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf())
+    } else {
+        path.to_path_buf()
     };
-    let name = path
+    let existing = std::fs::metadata(&dest).ok();
+    if let Some(m) = &existing {
+        if m.permissions().readonly() {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::PermissionDenied,
+                "the file exists and is read-only",
+            ));
+        }
+    }
+    let name = dest
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
-    let tmp: PathBuf = path.with_file_name(format!(".{name}.{}.d2reg-tmp", std::process::id()));
+    let suffix = ext.map(|e| format!(".{e}")).unwrap_or_default();
+    let (tmp, file) = loop {
+        let k = NEXT.fetch_add(1, Ordering::Relaxed);
+        let tmp = dest.with_file_name(format!(
+            ".{name}.{}.{k}.d2reg-tmp{suffix}",
+            std::process::id()
+        ));
+        match std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&tmp)
+        {
+            Ok(f) => break (tmp, f),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+            Err(e) => return Err(e),
+        }
+    };
     let result = (|| {
-        let mut w = BufWriter::new(File::create(&tmp)?);
-        body(&mut w)?;
-        w.flush()?;
-        w.into_inner().map_err(|e| e.into_error())?.sync_all()?;
-        std::fs::rename(&tmp, path)
+        body(&tmp, file)?;
+        if let Some(m) = &existing {
+            std::fs::set_permissions(&tmp, m.permissions())?;
+        }
+        std::fs::rename(&tmp, &dest)
     })();
     if result.is_err() {
         // Best effort: the temporary file is ours and incomplete.
         let _ = std::fs::remove_file(&tmp);
     }
-    result.map_err(err)
+    result
 }
 
 /// Writes `cloud` as binary little-endian PLY: `x y z` (double when the cloud has a non-zero

@@ -168,6 +168,9 @@ fn main() -> ExitCode {
         Command::Demo(args) => demo::run(&args),
         Command::Funnel(args) => funnel::run(&args),
     };
+    // The backends are gone; destroy the shared GPU device before the process exits rather
+    // than leave it to the driver's exit handlers.
+    d2reg::gpu::GpuContext::release_shared();
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
