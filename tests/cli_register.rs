@@ -135,6 +135,7 @@ fn init_output_and_bad_arguments() {
     assert_eq!(written.len(), d2reg::io::read(&src).unwrap().cloud.len());
 }
 
+#[cfg(unix)]
 #[test]
 fn json_replaces_its_file_and_leaves_other_links_to_it_alone() {
     use std::os::unix::fs::PermissionsExt;
