@@ -222,9 +222,13 @@ pub struct Registration {
     /// RMS distance of those correspondences.
     pub rmse: f64,
     /// The information matrix `H` at the result, in the tangent space of the field frame
-    /// (left perturbation about the target's centroid, `(ω, v)`).
+    /// (left perturbation about [`Self::field_center`], world axes, `(ω, v)`);
+    /// [`Self::information_about`] moves it to another point.
     #[serde(serialize_with = "ser_mat6")]
     pub information: Matrix6<f64>,
+    /// World coordinates of the field frame's origin (the target's centroid), about which
+    /// [`Self::information`] is expressed.
+    pub field_center: [f64; 3],
     /// Eigen-analysis of `H`.
     pub degeneracy: Degeneracy,
     /// Timings (ms).
@@ -233,6 +237,21 @@ pub struct Registration {
     pub backend: BackendReport,
     /// The metric used.
     pub metric: Metric,
+}
+
+impl Registration {
+    /// [`Self::information`] for left increments about the world point `center` (world axes),
+    /// as a pose graph needs it in its own frame: `center = [0, 0, 0]` gives the increments of
+    /// `T_target_source` itself, `T ← Exp(ξ) T`. Far from the data (georeferenced coordinates,
+    /// say) the matrix couples rotation and translation strongly and is badly conditioned;
+    /// the field frame's own matrix is the better one to invert there.
+    pub fn information_about(&self, center: [f64; 3]) -> Matrix6<f64> {
+        // An increment about `center` is ξ_field = Ad(T_field_c) ξ_c in the field frame, with
+        // T_field_c the translation by (center − field_center) between the two origins.
+        let d = nalgebra::Vector3::from(center) - nalgebra::Vector3::from(self.field_center);
+        let a = se3::adjoint(&Isometry3::translation(d.x, d.y, d.z));
+        a.transpose() * self.information * a
+    }
 }
 
 fn ser_iso<S: serde::Serializer>(t: &Isometry3<f64>, s: S) -> Result<S::Ok, S::Error> {
@@ -517,6 +536,7 @@ impl Setup {
                 0.0
             },
             information: sys.h,
+            field_center: self.world_of_field.translation.vector.into(),
             degeneracy: degeneracy(&sys.h, &opts.mask, self.extent, 1e6),
             timings: o.timings,
             backend,

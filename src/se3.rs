@@ -8,7 +8,7 @@
 //! `∂r/∂ξ = [ (x × a)ᵀ  aᵀ ]`. Every Jacobian in d2reg (CPU and WGSL) follows this, and the tests
 //! check it against finite differences.
 
-use nalgebra::{Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3, Vector6};
+use nalgebra::{Isometry3, Matrix3, Matrix6, Translation3, UnitQuaternion, Vector3, Vector6};
 
 /// The SE(3) exponential of `ξ = (ω, v)` (rotation first), as an isometry.
 pub fn exp(xi: &Vector6<f64>) -> Isometry3<f64> {
@@ -100,6 +100,20 @@ pub fn from_matrix(m: &[[f64; 4]; 4], tol: f64) -> Result<Isometry3<f64>, String
     ))
 }
 
+/// The adjoint of `T = (R, t)` on increments `ξ = (ω, v)`: `Exp(Ad_T ξ) = T · Exp(ξ) · T⁻¹`,
+/// `Ad_T = [[R, 0], [[t]× R, R]]`. An increment expressed in frame B is `Ad_{T_A_B}` of itself
+/// in frame A, so an information matrix `H_B` (a quadratic form on B's increments) is
+/// `Ad_{T_A_B}⁻ᵀ H_B Ad_{T_A_B}⁻¹ = Ad_{T_B_A}ᵀ H_B Ad_{T_B_A}` in A.
+pub fn adjoint(t: &Isometry3<f64>) -> Matrix6<f64> {
+    let r = t.rotation.to_rotation_matrix().into_inner();
+    let tr = t.translation.vector.cross_matrix() * r;
+    let mut a = Matrix6::zeros();
+    a.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
+    a.fixed_view_mut::<3, 3>(3, 0).copy_from(&tr);
+    a.fixed_view_mut::<3, 3>(3, 3).copy_from(&r);
+    a
+}
+
 /// The row-major 4x4 matrix of an isometry.
 pub fn to_matrix(t: &Isometry3<f64>) -> [[f64; 4]; 4] {
     let h = t.to_homogeneous();
@@ -115,6 +129,24 @@ pub fn to_matrix(t: &Isometry3<f64>) -> [[f64; 4]; 4] {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn adjoint_moves_increments_between_frames() {
+        // Exp(Ad_T ξ) = T Exp(ξ) T⁻¹ for a general T and ξ (exactly: conjugation maps the
+        // one-parameter subgroup onto the one of Ad_T ξ).
+        let t = exp(&Vector6::new(0.4, -0.3, 0.8, 1.5, -2.0, 0.7));
+        for xi in [
+            Vector6::new(0.1, -0.2, 0.3, 1.0, 2.0, -3.0),
+            Vector6::new(0.0, 0.0, 0.0, 0.5, 0.0, 0.0),
+            Vector6::new(0.7, 0.0, 0.0, 0.0, 0.0, 0.0),
+        ] {
+            let (rot, trans) = distance(&exp(&(adjoint(&t) * xi)), &(t * exp(&xi) * t.inverse()));
+            assert!(rot < 1e-12 && trans < 1e-12, "{rot} {trans}");
+        }
+        // Ad of the inverse is the inverse of Ad.
+        let p = adjoint(&t) * adjoint(&t.inverse());
+        assert!((p - Matrix6::identity()).norm() < 1e-12);
+    }
 
     #[test]
     fn exp_log_round_trip() {

@@ -438,3 +438,54 @@ fn correspondences_are_the_brute_force_nearest_pairs() {
     assert!(correspondences(&source, &PointCloud::default(), &m, max_d).is_err());
     assert!(correspondences(&source, &target, &m, f64::NAN).is_err());
 }
+
+#[test]
+fn information_about_a_point_is_the_sum_of_its_jacobians_there() {
+    // A cloud registered to itself under the point metric (no robust kernel): every source point
+    // matches itself, so H about any point p is Σ JᵀJ with J = [−[y]×, I], y = x − p (the
+    // left-perturbation Jacobian of a point, se3's convention). Checked in the field frame
+    // (p = field_center, which is what `information` is) and about two other points.
+    let cloud = synthetic::model(40);
+    let o = RegistrationOptions {
+        metric: Metric::Point,
+        backend: d2reg::BackendChoice::Cpu,
+        ..Default::default()
+    };
+    let r = d2reg::register(&cloud, &cloud, &o).unwrap();
+    assert!(
+        r.converged && r.fitness == 1.0,
+        "{:?} {}",
+        r.reason,
+        r.fitness
+    );
+    let expected = |p: nalgebra::Vector3<f64>| {
+        let mut h = nalgebra::Matrix6::<f64>::zeros();
+        for i in 0..cloud.len() {
+            let w = cloud.world(i);
+            let y = r.transform * nalgebra::Point3::new(w.x, w.y, w.z) - nalgebra::Point3::from(p);
+            let mut j = nalgebra::Matrix3x6::<f64>::zeros();
+            j.fixed_view_mut::<3, 3>(0, 0)
+                .copy_from(&(-y.cross_matrix()));
+            j.fixed_view_mut::<3, 3>(0, 3)
+                .copy_from(&nalgebra::Matrix3::identity());
+            h += j.transpose() * j;
+        }
+        h
+    };
+    let c = nalgebra::Vector3::from(r.field_center);
+    for p in [
+        c,
+        nalgebra::Vector3::new(0.0, 0.0, 0.0),
+        c + nalgebra::Vector3::new(0.3, -0.5, 0.2),
+    ] {
+        let got = r.information_about(p.into());
+        let want = expected(p);
+        let err = (got - want).norm() / want.norm();
+        assert!(
+            err < 1e-4,
+            "about {p:?}: relative error {err:e}\n{got}\n{want}"
+        );
+    }
+    let err = (r.information_about(r.field_center) - r.information).norm();
+    assert!(err <= 1e-9 * r.information.norm(), "{err:e}");
+}
