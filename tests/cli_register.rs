@@ -154,19 +154,19 @@ fn json_replaces_its_file_and_leaves_other_links_to_it_alone() {
             serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap();
         j["transform"].is_array()
     };
-    // An existing --json file that is also linked from elsewhere (not an input), private
-    // (0600): the report replaces the name given and keeps the mode; the other link keeps what
-    // it held.
+    // An existing --json file that is also linked from elsewhere (not an input), with a mode
+    // no new file gets whatever the umask (execute bits): the report replaces the name given
+    // and keeps the mode; the other link keeps what it held.
     let keep = dir.path().join("keep.txt");
     std::fs::write(&keep, "kept\n").unwrap();
     let report = dir.path().join("r.json");
     std::fs::hard_link(&keep, &report).unwrap();
-    std::fs::set_permissions(&report, std::fs::Permissions::from_mode(0o600)).unwrap();
+    std::fs::set_permissions(&report, std::fs::Permissions::from_mode(0o751)).unwrap();
     assert_ok(&register(&report));
     assert_eq!(std::fs::read_to_string(&keep).unwrap(), "kept\n");
     assert!(is_report(&report));
     let mode = std::fs::metadata(&report).unwrap().permissions().mode() & 0o777;
-    assert_eq!(mode, 0o600, "mode {mode:o}");
+    assert_eq!(mode, 0o751, "mode {mode:o}");
     // A symbolic link stays a link, and the file it names gets the report.
     let named = dir.path().join("named.json");
     std::fs::write(&named, "old\n").unwrap();
@@ -178,6 +178,28 @@ fn json_replaces_its_file_and_leaves_other_links_to_it_alone() {
         .file_type()
         .is_symlink());
     assert!(is_report(&named));
+    // A dangling link gets its target created, and stays a link.
+    let dangling = dir.path().join("dangling.json");
+    std::os::unix::fs::symlink("made.json", &dangling).unwrap();
+    assert_ok(&register(&dangling));
+    assert!(std::fs::symlink_metadata(&dangling)
+        .unwrap()
+        .file_type()
+        .is_symlink());
+    assert!(is_report(&dir.path().join("made.json")));
+    // A link to a pipe (as /dev/stdout is when output is piped) is written in place.
+    let to_stdout = dir.path().join("stdout.json");
+    std::os::unix::fs::symlink("/proc/self/fd/1", &to_stdout).unwrap();
+    let out = register(&to_stdout);
+    assert_ok(&out);
+    assert!(std::fs::symlink_metadata(&to_stdout)
+        .unwrap()
+        .file_type()
+        .is_symlink());
+    assert!(
+        String::from_utf8_lossy(&out.stdout).contains("\"transform\""),
+        "no report on stdout"
+    );
     // A read-only file is refused (as writing it in place would be), and left as it was.
     let ro = dir.path().join("ro.json");
     std::fs::write(&ro, "ro\n").unwrap();

@@ -74,7 +74,8 @@ pub fn render_png(result: &FunnelResult, path: &Path) -> Result<(), Error> {
             Sweep::So3 { angles_deg, .. } => draw_so3(result, tmp, angles_deg),
         }
         .map_err(std::io::Error::other)?;
-        std::fs::File::open(tmp)?.sync_all()
+        // Write access: Windows flushes only handles that may write.
+        crate::io::sync_if_file(&std::fs::OpenOptions::new().write(true).open(tmp)?)
     })
     .map_err(|e| e.to_string());
     done.map_err(err)

@@ -372,7 +372,7 @@ fn write_atomic(
         let mut w = BufWriter::new(file);
         body(&mut w)?;
         w.flush()?;
-        w.into_inner().map_err(|e| e.into_error())?.sync_all()
+        sync_if_file(&w.into_inner().map_err(|e| e.into_error())?)
     })
     .map_err(|e| WriteError {
         path: path.to_path_buf(),
@@ -380,13 +380,25 @@ fn write_atomic(
     })
 }
 
+/// Flushes `f` to the disk if it is a regular file (a pipe or a terminal has no disk to reach,
+/// and refuses `fsync`).
+pub(crate) fn sync_if_file(f: &File) -> std::io::Result<()> {
+    if f.metadata()?.is_file() {
+        f.sync_all()?;
+    }
+    Ok(())
+}
+
 /// Replaces the file `path` names with one that `body` writes: `body` gets a new temporary file
 /// in the same folder (its path and an open handle) and fills it; the temporary file is then
 /// renamed over the destination, or removed if anything failed.
 ///
-/// - The destination is the file at the end of `path`'s symbolic links, so a link stays a link.
-/// - An existing destination's permissions carry over; a read-only one is refused
-///   (`PermissionDenied`), as writing it in place would be.
+/// - The destination is the file at the end of `path`'s symbolic links, so a link stays a link
+///   (a dangling link's target is created).
+/// - An existing destination's permission bits carry over (not its owner or group); a read-only
+///   one is refused (`PermissionDenied`), as writing it in place would be, and a directory too.
+/// - A destination that exists but is not a regular file (a pipe or a terminal, such as
+///   `/dev/stdout`) cannot be replaced: `body` writes it in place, through `path`.
 /// - The temporary name is new (`create_new`, with a per-process counter), so no other file,
 ///   link or concurrent write is ever opened through it. It ends in `.{ext}` when `ext` is given
 ///   (for writers that choose the encoding by extension).
@@ -395,23 +407,31 @@ pub(crate) fn replace_file(
     ext: Option<&str>,
     body: impl FnOnce(&Path, File) -> std::io::Result<()>,
 ) -> std::io::Result<()> {
+    use std::io::{Error, ErrorKind};
     use std::sync::atomic::{AtomicU64, Ordering};
     static NEXT: AtomicU64 = AtomicU64::new(0);
-    let is_link = std::fs::symlink_metadata(path).is_ok_and(|m| m.file_type().is_symlink());
-    let dest = if is_link {
-        std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf())
-    } else {
-        path.to_path_buf()
-    };
-    let existing = std::fs::metadata(&dest).ok();
-    if let Some(m) = &existing {
-        if m.permissions().readonly() {
-            return Err(std::io::Error::new(
-                std::io::ErrorKind::PermissionDenied,
+    let existing = std::fs::metadata(path).ok();
+    let dest = match &existing {
+        Some(m) if m.is_dir() => {
+            return Err(Error::new(ErrorKind::IsADirectory, "it is a directory"));
+        }
+        Some(m) if m.permissions().readonly() => {
+            return Err(Error::new(
+                ErrorKind::PermissionDenied,
                 "the file exists and is read-only",
             ));
         }
-    }
+        Some(m) if !m.is_file() => return body(path, File::create(path)?),
+        Some(_) => std::fs::canonicalize(path)?,
+        None => match std::fs::read_link(path) {
+            // A dangling link: its target, relative to the link's folder.
+            Ok(target) => match path.parent() {
+                Some(dir) if target.is_relative() => dir.join(target),
+                _ => target,
+            },
+            Err(_) => path.to_path_buf(),
+        },
+    };
     let name = dest
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
