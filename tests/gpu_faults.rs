@@ -3,7 +3,7 @@
 //!
 //! The failures are injected with `d2reg::gpu::testing::inject_fault` (armed per thread, off by
 //! default): out-of-memory through the submission's own error-scope mapping, device loss by
-//! destroying the (private) device so that wgpu loses it for real. `tests/gpu_oom.rs` has an
+//! destroying the device so that wgpu loses it for real. `tests/gpu_oom.rs` has an
 //! allocation that the driver itself refuses.
 //!
 //! `register` runs on the process's shared GPU context, and the device-loss fault destroys its
