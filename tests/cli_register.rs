@@ -1,7 +1,8 @@
 //! The `register` and `demo` commands, run as a user would.
 
-use std::path::PathBuf;
-use std::process::Command;
+use std::ffi::OsStr;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
 
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_d2reg"))
@@ -16,26 +17,28 @@ fn assert_ok(out: &std::process::Output) {
     );
 }
 
+/// `d2reg register FLAGS... SOURCE TARGET`, run to completion.
+fn register(flags: &[&dyn AsRef<OsStr>], source: &Path, target: &Path) -> Output {
+    bin()
+        .arg("register")
+        .args(flags.iter().map(|f| AsRef::<OsStr>::as_ref(*f)))
+        .arg(source)
+        .arg(target)
+        .output()
+        .unwrap()
+}
+
 fn data(rel: &str) -> PathBuf {
     PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data")).join(rel)
 }
 
 #[test]
 fn register_lidar_pair_prints_json_with_the_documented_keys() {
-    let out = bin()
-        .args([
-            "register",
-            "--backend",
-            "cpu",
-            "--voxel",
-            "0.1",
-            "--json",
-            "-",
-        ])
-        .arg(data("small_gicp/source.ply"))
-        .arg(data("small_gicp/target.ply"))
-        .output()
-        .unwrap();
+    let out = register(
+        &[&"--backend", &"cpu", &"--voxel", &"0.1", &"--json", &"-"],
+        &data("small_gicp/source.ply"),
+        &data("small_gicp/target.ply"),
+    );
     assert_ok(&out);
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     for key in [
@@ -78,13 +81,7 @@ fn init_output_and_bad_arguments() {
     let far = dir.path().join("far.txt");
     std::fs::write(&far, "1 0 0 1e300\n0 1 0 0\n0 0 1 0\n0 0 0 1\n").unwrap();
     for (file, needle) in [(&nan, "nan"), (&scaled, "orthonormal"), (&far, "beyond")] {
-        let out = bin()
-            .args(["register", "--backend", "cpu", "--init"])
-            .arg(file)
-            .arg(&src)
-            .arg(&tgt)
-            .output()
-            .unwrap();
+        let out = register(&[&"--backend", &"cpu", &"--init", file], &src, &tgt);
         let err = String::from_utf8_lossy(&out.stderr).to_lowercase();
         assert!(!out.status.success() && err.contains(needle), "{err}");
     }
@@ -94,13 +91,7 @@ fn init_output_and_bad_arguments() {
         ["--threads", "0"],
         ["--coarse-stride", "0"],
     ] {
-        let out = bin()
-            .arg("register")
-            .args(args)
-            .arg(&src)
-            .arg(&tgt)
-            .output()
-            .unwrap();
+        let out = register(&[&args[0], &args[1]], &src, &tgt);
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(
             !out.status.success() && err.contains(args[0]),
@@ -108,23 +99,22 @@ fn init_output_and_bad_arguments() {
         );
     }
     // --output refuses to overwrite an input, and writes the moved source otherwise.
-    let out = bin()
-        .args(["register", "--backend", "cpu", "--output"])
-        .arg(&src)
-        .arg(&src)
-        .arg(&tgt)
-        .output()
-        .unwrap();
+    let out = register(&[&"--backend", &"cpu", &"--output", &src], &src, &tgt);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("refusing"));
     let moved = dir.path().join("moved.ply");
-    let out = bin()
-        .args(["register", "--backend", "cpu", "--threads", "1", "--output"])
-        .arg(&moved)
-        .arg(&src)
-        .arg(&tgt)
-        .output()
-        .unwrap();
+    let out = register(
+        &[
+            &"--backend",
+            &"cpu",
+            &"--threads",
+            &"1",
+            &"--output",
+            &moved,
+        ],
+        &src,
+        &tgt,
+    );
     assert_ok(&out);
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(
@@ -140,14 +130,12 @@ fn init_output_and_bad_arguments() {
 fn json_replaces_its_file_and_leaves_other_links_to_it_alone() {
     use std::os::unix::fs::PermissionsExt;
     let dir = tempfile::tempdir().unwrap();
-    let register = |json: &std::path::Path| {
-        bin()
-            .args(["register", "--backend", "cpu", "--voxel", "0.004", "--json"])
-            .arg(json)
-            .arg(data("stanford_bunny/bun045.ply"))
-            .arg(data("stanford_bunny/bun000.ply"))
-            .output()
-            .unwrap()
+    let run_json = |json: &Path| {
+        register(
+            &[&"--backend", &"cpu", &"--voxel", &"0.004", &"--json", &json],
+            &data("stanford_bunny/bun045.ply"),
+            &data("stanford_bunny/bun000.ply"),
+        )
     };
     let is_report = |p: &std::path::Path| {
         let j: serde_json::Value =
@@ -162,7 +150,7 @@ fn json_replaces_its_file_and_leaves_other_links_to_it_alone() {
     let report = dir.path().join("r.json");
     std::fs::hard_link(&keep, &report).unwrap();
     std::fs::set_permissions(&report, std::fs::Permissions::from_mode(0o751)).unwrap();
-    assert_ok(&register(&report));
+    assert_ok(&run_json(&report));
     assert_eq!(std::fs::read_to_string(&keep).unwrap(), "kept\n");
     assert!(is_report(&report));
     let mode = std::fs::metadata(&report).unwrap().permissions().mode() & 0o777;
@@ -172,7 +160,7 @@ fn json_replaces_its_file_and_leaves_other_links_to_it_alone() {
     std::fs::write(&named, "old\n").unwrap();
     let link = dir.path().join("link.json");
     std::os::unix::fs::symlink(&named, &link).unwrap();
-    assert_ok(&register(&link));
+    assert_ok(&run_json(&link));
     assert!(std::fs::symlink_metadata(&link)
         .unwrap()
         .file_type()
@@ -181,7 +169,7 @@ fn json_replaces_its_file_and_leaves_other_links_to_it_alone() {
     // A dangling link gets its target created, and stays a link.
     let dangling = dir.path().join("dangling.json");
     std::os::unix::fs::symlink("made.json", &dangling).unwrap();
-    assert_ok(&register(&dangling));
+    assert_ok(&run_json(&dangling));
     assert!(std::fs::symlink_metadata(&dangling)
         .unwrap()
         .file_type()
@@ -190,7 +178,7 @@ fn json_replaces_its_file_and_leaves_other_links_to_it_alone() {
     // A link to a pipe (as /dev/stdout is when output is piped) is written in place.
     let to_stdout = dir.path().join("stdout.json");
     std::os::unix::fs::symlink("/proc/self/fd/1", &to_stdout).unwrap();
-    let out = register(&to_stdout);
+    let out = run_json(&to_stdout);
     assert_ok(&out);
     assert!(std::fs::symlink_metadata(&to_stdout)
         .unwrap()
@@ -204,7 +192,7 @@ fn json_replaces_its_file_and_leaves_other_links_to_it_alone() {
     let ro = dir.path().join("ro.json");
     std::fs::write(&ro, "ro\n").unwrap();
     std::fs::set_permissions(&ro, std::fs::Permissions::from_mode(0o444)).unwrap();
-    let out = register(&ro);
+    let out = run_json(&ro);
     assert!(!out.status.success());
     let e = String::from_utf8_lossy(&out.stderr);
     assert!(e.contains("read-only"), "{e}");
@@ -234,14 +222,9 @@ fn outputs_never_overwrite_inputs_or_each_other_and_are_checked_first() {
         .map(|p| std::fs::read(p).unwrap())
         .collect();
     let run = |extra: &[&std::ffi::OsStr]| {
-        let out = bin()
-            .args(["register", "--backend", "cpu", "--init"])
-            .arg(&init)
-            .args(extra)
-            .arg(&s)
-            .arg(&t)
-            .output()
-            .unwrap();
+        let mut flags: Vec<&dyn AsRef<OsStr>> = vec![&"--backend", &"cpu", &"--init", &init];
+        flags.extend(extra.iter().map(|e| e as &dyn AsRef<OsStr>));
+        let out = register(&flags, &s, &t);
         assert!(!out.status.success());
         String::from_utf8_lossy(&out.stderr).into_owned()
     };
@@ -299,20 +282,18 @@ fn outputs_never_overwrite_inputs_or_each_other_and_are_checked_first() {
     }
     // The extension's case does not matter.
     let upper = dir.path().join("moved.PLY");
-    let out = bin()
-        .args([
-            "register",
-            "--backend",
-            "cpu",
-            "--voxel",
-            "0.004",
-            "--output",
-        ])
-        .arg(&upper)
-        .arg(&s)
-        .arg(&t)
-        .output()
-        .unwrap();
+    let out = register(
+        &[
+            &"--backend",
+            &"cpu",
+            &"--voxel",
+            &"0.004",
+            &"--output",
+            &upper,
+        ],
+        &s,
+        &t,
+    );
     assert_ok(&out);
     assert!(d2reg::io::read(&upper).unwrap().cloud.len() > 1000);
 }
@@ -324,13 +305,18 @@ fn output_keeps_invalid_zero_returns_at_zero() {
     let dir = tempfile::tempdir().unwrap();
     let src = data("small_gicp/source.ply");
     let moved = dir.path().join("moved.pcd");
-    let out = bin()
-        .args(["register", "--backend", "cpu", "--voxel", "0.1", "--output"])
-        .arg(&moved)
-        .arg(&src)
-        .arg(data("small_gicp/target.ply"))
-        .output()
-        .unwrap();
+    let out = register(
+        &[
+            &"--backend",
+            &"cpu",
+            &"--voxel",
+            &"0.1",
+            &"--output",
+            &moved,
+        ],
+        &src,
+        &data("small_gicp/target.ply"),
+    );
     assert_ok(&out);
     let input = d2reg::io::read(&src).unwrap().cloud;
     let written = d2reg::io::read(&moved).unwrap().cloud;
@@ -428,20 +414,18 @@ fn a_headless_gpu_run_prints_no_spurious_wayland_errors() {
 fn more_threads_than_cpus_are_clamped_with_a_warning() {
     // --threads bounds the threads used; asking for far more than the machine has must not
     // start them all (a hundred thousand threads made a run take minutes).
-    let out = bin()
-        .args([
-            "register",
-            "--backend",
-            "cpu",
-            "--voxel",
-            "0.004",
-            "--threads",
-            "100000",
-        ])
-        .arg(data("stanford_bunny/bun045.ply"))
-        .arg(data("stanford_bunny/bun000.ply"))
-        .output()
-        .unwrap();
+    let out = register(
+        &[
+            &"--backend",
+            &"cpu",
+            &"--voxel",
+            &"0.004",
+            &"--threads",
+            &"100000",
+        ],
+        &data("stanford_bunny/bun045.ply"),
+        &data("stanford_bunny/bun000.ply"),
+    );
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{err}");
     assert_eq!(err.matches("--threads 100000: ").count(), 1, "{err}");
@@ -456,12 +440,11 @@ fn a_source_of_only_invalid_zero_returns_says_so() {
     );
     text += &"0 0 0\n".repeat(5);
     std::fs::write(&zeros, text).unwrap();
-    let out = bin()
-        .args(["register", "--backend", "cpu"])
-        .arg(&zeros)
-        .arg(data("stanford_bunny/bun000.ply"))
-        .output()
-        .unwrap();
+    let out = register(
+        &[&"--backend", &"cpu"],
+        &zeros,
+        &data("stanford_bunny/bun000.ply"),
+    );
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
     assert!(
