@@ -127,6 +127,21 @@ fn writes_are_atomic_and_replace_the_target() {
     assert_eq!(read(&p).unwrap().cloud.len(), 50, "old file untouched");
     // Writing into a missing folder is an I/O error, not a panic.
     assert!(write_pcd(&dir.path().join("no/such/dir.pcd"), &c, PcdEncoding::Ascii).is_err());
+    // A directory and a read-only file are refused, and no temporary file is left.
+    let sub = dir.path().join("sub");
+    std::fs::create_dir(&sub).unwrap();
+    let e = d2reg::io::write_file_atomic(&sub, b"x").unwrap_err();
+    assert!(e.to_string().contains("directory"), "{e}");
+    let mut ro = std::fs::metadata(&p).unwrap().permissions();
+    ro.set_readonly(true);
+    std::fs::set_permissions(&p, ro).unwrap();
+    let e = write_ply(&p, &sample(&small_world())).unwrap_err();
+    assert!(e.to_string().contains("read-only"), "{e}");
+    let names: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(names.len(), 2, "only out.ply and sub: {names:?}");
 }
 
 /// A PLY header plus data, built by hand (independent of the writer).
