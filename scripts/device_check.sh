@@ -6,9 +6,11 @@
 #   2. the GPU tests (parity with the CPU twins, context, faults, batched funnels), with
 #      D2REG_REQUIRE_GPU=1 so that a missing adapter fails instead of skipping;
 #   3. linearize throughput on 10M and 1M data points, and the per-call cost at 10k and 100
-#      points (the host round trip of issue 4: pose up, dispatch, partial sums back);
+#      points (the host round trip of issue 4: pose up, dispatch, partial sums back); then
+#      10M points at 1, 4, 16 and 64 points per invocation;
 #   4. `d2reg register --backend gpu` on the real scans, beside `--backend cpu`.
-# A dry run here (lavapipe): D2REG_CHECK_POINTS="100000 10000" bash scripts/device_check.sh
+# A dry run here (lavapipe):
+#   D2REG_CHECK_POINTS="100000 10000" D2REG_CHECK_PPT_POINTS=100000 bash scripts/device_check.sh
 set -uo pipefail
 cd "$(dirname "$0")/.."
 kit=.device
@@ -49,8 +51,16 @@ done
 for n in ${D2REG_CHECK_POINTS:-10000000 1000000 10000 100}; do
   timeout 120 "$kit/bin/headless" "$n" >"$out/headless_$n.txt" 2>&1 || status=1
 done
+# Points per invocation on 10M points (the backend's own choice is 39 there): the sweep says
+# whether a GPU wants shorter loops and more workgroups than the default gives it.
+for ppt in ${D2REG_CHECK_PPT:-1 4 16 64}; do
+  n=${D2REG_CHECK_PPT_POINTS:-10000000}
+  timeout 120 "$kit/bin/headless" "$n" "$ppt" >"$out/headless_${n}_ppt$ppt.txt" 2>&1 || status=1
+done
 grep -h -E '"name"|"backend"|"driver"' "$out"/headless_*.txt | sort -u
-grep -h '^linearize' "$out"/headless_*.txt
+for f in "$out"/headless_*.txt; do
+  grep -h '^linearize' "$f" | sed "s|^|$(basename "$f" .txt): |"
+done
 
 s=$kit/shared/data
 for be in gpu cpu; do

@@ -294,6 +294,51 @@ pub fn check_cloud(cloud: &PointCloud, role: &str) -> Result<(), Error> {
     Ok(())
 }
 
+/// Normals (and, for the quadric metric, curvature frames) that the target carries but that
+/// `metric` cannot use: not finite, or not of unit length (a file's normal written as NaN or 0
+/// for a point that had too few neighbours, as PCL does). Describes the first such entry and
+/// how many there are; `None` when every entry `metric` reads is usable or none is present.
+///
+/// Unchecked, such an entry turns H into NaN while the cost stays finite, and the stage stops
+/// at once as "converged" at its starting pose.
+pub(crate) fn frame_problem(target: &PointCloud, metric: Metric) -> Option<String> {
+    fn unit(v: Vec3) -> bool {
+        v.is_finite() && (v.length_squared() - 1.0).abs() <= 1e-2
+    }
+    fn describe<T: std::fmt::Debug>(what: &str, bad: &[(usize, T)], total: usize) -> String {
+        let (i, v) = &bad[0];
+        format!(
+            "target {what} {i} is {v:?} ({} of {total} target {what}s are not finite or not \
+             of unit length)",
+            bad.len()
+        )
+    }
+    if metric == Metric::Point {
+        return None;
+    }
+    let normals = target.normals()?;
+    let bad: Vec<(usize, Vec3)> = normals
+        .iter()
+        .enumerate()
+        .filter(|(_, n)| !unit(**n))
+        .map(|(i, n)| (i, *n))
+        .collect();
+    if !bad.is_empty() {
+        return Some(describe("normal", &bad, normals.len()));
+    }
+    if metric != Metric::Quadric {
+        return None;
+    }
+    let frames = target.curvatures()?;
+    let bad: Vec<(usize, crate::Curvature)> = frames
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| !(c.k1.is_finite() && c.k2.is_finite() && unit(Vec3::from(c.e1))))
+        .map(|(i, c)| (i, *c))
+        .collect();
+    (!bad.is_empty()).then(|| describe("curvature frame", &bad, frames.len()))
+}
+
 /// The schedule of maximum distances, coarse to fine.
 fn schedule(first: f64, last: f64, ratio: f64) -> Vec<f64> {
     let mut out = vec![];
@@ -348,6 +393,18 @@ pub(crate) fn setup(
             "the quadric metric needs target curvatures".into(),
         ));
     }
+    if let Some(problem) = frame_problem(target, opts.metric) {
+        return Err(Error::InvalidInput(format!(
+            "{problem}; the {} metric needs finite unit normals{} (re-estimate them, as \
+             `register` and `prepare_target` do, or drop those points)",
+            opts.metric,
+            if opts.metric == Metric::Quadric {
+                " and curvature frames"
+            } else {
+                ""
+            }
+        )));
+    }
     for (name, v) in [
         ("max distance", opts.max_distance),
         ("initial max distance", opts.initial_max_distance),
@@ -355,20 +412,38 @@ pub(crate) fn setup(
         ("kernel scale", opts.kernel_scale),
     ] {
         if let Some(v) = v {
-            // Finite in f32 too: the field and the kernels work in f32.
+            // The field and the kernels square these in f32: the square must be a finite,
+            // normal f32 too, or the truncated cost turns infinite (0 · ∞ = NaN when every
+            // point is matched) and the robust kernels' costs NaN.
             let f = v as f32;
-            if !(f > 0.0 && f.is_finite()) {
-                let got = if v.abs() < 1e15 {
+            if !(f > 0.0 && f.is_finite() && (f * f).is_normal() && (f * f).is_finite()) {
+                let got = if (1e-6..1e15).contains(&v.abs()) {
                     v.to_string()
                 } else {
                     format!("{v:e}")
                 };
                 return Err(Error::InvalidInput(format!(
-                    "{name} must be positive and finite (in f32, below {:e}), got {got}",
-                    f32::MAX
+                    "{name} must be positive and finite, between {:.1e} and {:.1e} (its square \
+                     is an f32), got {got}",
+                    f32::MIN_POSITIVE.sqrt(),
+                    f32::MAX.sqrt()
                 )));
             }
         }
+    }
+    let init = opts.initial.to_homogeneous();
+    if let Some(v) = init.iter().find(|v| !v.is_finite()) {
+        return Err(Error::InvalidInput(format!(
+            "the initial pose holds a non-finite entry ({v})"
+        )));
+    }
+    let t = opts.initial.translation.vector.amax();
+    if t > crate::io::MAX_COORD {
+        return Err(Error::InvalidInput(format!(
+            "the initial pose's translation ({t:e}) exceeds {:e}, the largest coordinate d2reg \
+             accepts",
+            crate::io::MAX_COORD
+        )));
     }
     if opts.coarse_stride == Some(0) {
         return Err(Error::InvalidInput(
@@ -959,6 +1034,21 @@ pub fn prepare_target(target: &mut PointCloud, metric: Metric) -> Result<f64, Er
         },
         ..Default::default()
     };
+    // Unusable normals or frames in the input (NaN, zero) are estimated anew, as if absent;
+    // the caller's cloud is a copy (`register`) or theirs to keep (`prepare_target`).
+    let normals_only = if metric == Metric::Point {
+        Metric::Point
+    } else {
+        Metric::Plane
+    };
+    if let Some(problem) = frame_problem(target, normals_only) {
+        log::warn!("{problem}: estimating the target's normals from its points instead");
+        target.set_normals(None)?;
+        target.set_curvatures(None)?;
+    } else if let Some(problem) = frame_problem(target, metric) {
+        log::warn!("{problem}: estimating the target's curvatures from its points instead");
+        target.set_curvatures(None)?;
+    }
     match metric {
         Metric::Point => {}
         // The passes keep their neighbour graph for the model `setup` packs next.

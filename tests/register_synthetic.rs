@@ -145,16 +145,74 @@ fn bad_inputs_are_rejected_with_a_message() {
     };
     let e = register_with(&mut be, &target, &target, &o).unwrap_err();
     assert!(
-        e.to_string().contains("in f32") && e.to_string().contains("1e300"),
+        e.to_string().contains("is an f32") && e.to_string().contains("1e300"),
         "{e}"
     );
-    // And one that rounds to zero there.
+    // And one that rounds to zero there; and values finite in f32 whose squares are not
+    // (the truncated cost of a matched point was 0 · ∞ = NaN, and each stage "converged" at
+    // once), or underflow (the Cauchy cost was NaN).
+    for (name, o) in [
+        (
+            "max distance",
+            RegistrationOptions {
+                max_distance: Some(1e-50),
+                ..Default::default()
+            },
+        ),
+        (
+            "max distance",
+            RegistrationOptions {
+                max_distance: Some(1e20),
+                ..Default::default()
+            },
+        ),
+        (
+            "kernel scale",
+            RegistrationOptions {
+                kernel_scale: Some(1e-25),
+                ..Default::default()
+            },
+        ),
+        (
+            "kernel scale",
+            RegistrationOptions {
+                kernel_scale: Some(2e19),
+                ..Default::default()
+            },
+        ),
+    ] {
+        let e = register_with(&mut be, &target, &target, &o).unwrap_err();
+        assert!(
+            e.to_string().contains(name) && e.to_string().contains("is an f32"),
+            "{e}"
+        );
+    }
+    // The largest distance allowed still registers.
     let o = RegistrationOptions {
-        max_distance: Some(1e-50),
+        max_distance: Some(1e19),
         ..Default::default()
     };
-    let e = register_with(&mut be, &target, &target, &o).unwrap_err();
-    assert!(e.to_string().contains("in f32"), "{e}");
+    let r = register_with(&mut be, &target, &target, &o).unwrap();
+    assert!(r.transform.to_homogeneous().iter().all(|v| v.is_finite()));
+    // An initial pose that is not finite, or beyond any coordinate, is refused rather than
+    // returned as a NaN transform.
+    for (init, needle) in [
+        (
+            Isometry3::from_parts(
+                nalgebra::Translation3::new(f64::NAN, 0.0, 0.0),
+                nalgebra::UnitQuaternion::identity(),
+            ),
+            "non-finite",
+        ),
+        (Isometry3::translation(0.0, 1e13, 0.0), "largest coordinate"),
+    ] {
+        let o = RegistrationOptions {
+            initial: init,
+            ..Default::default()
+        };
+        let e = register_with(&mut be, &target, &target, &o).unwrap_err();
+        assert!(e.to_string().contains(needle), "{e}");
+    }
     // A target far too small for a grid (coordinates of order 1e-31) is named as such, not
     // as a cell size nobody gave.
     let tiny: Vec<Vec3> = target.positions().iter().map(|p| *p * 1e-31).collect();
@@ -175,6 +233,74 @@ fn bad_inputs_are_rejected_with_a_message() {
         .unwrap_err()
         .to_string()
         .contains("normals"));
+}
+
+#[test]
+fn unusable_target_normals_are_refused_or_estimated_anew() {
+    // A file's normal written as NaN (PCL does this for a point with too few neighbours) or
+    // as zero used to make H NaN with a finite cost: the stage stopped at once, "converged",
+    // at its starting pose.
+    let target = synthetic::model(60);
+    let m = motion(0.05, -0.04, 0.03, 0.02, 0.01, -0.02);
+    let source = synthetic::scan(3000, -0.5, 0.0, &m, 3);
+    for (bad, what) in [
+        (Vec3::NAN, "normal"),
+        (Vec3::ZERO, "normal"),
+        (Vec3::new(0.0, 0.0, 2.0), "normal"),
+    ] {
+        let mut t = target.clone();
+        let mut normals = t.normals().unwrap().to_vec();
+        for i in [7, 100, 101] {
+            normals[i] = bad;
+        }
+        t.set_normals(Some(normals)).unwrap();
+        for metric in [Metric::Plane, Metric::Quadric] {
+            let o = RegistrationOptions {
+                metric,
+                backend: d2reg::BackendChoice::Cpu,
+                ..Default::default()
+            };
+            let e = register_with(&mut CpuBackend::new(None).unwrap(), &source, &t, &o)
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains(&format!("target {what} 7 is")) && e.contains("3 of"),
+                "{metric}: {e}"
+            );
+            // The one-call path estimates them again and registers.
+            let r = d2reg::register(&source, &t, &o).unwrap();
+            let (dr, dt) = se3::distance(&r.transform, &m.inverse());
+            assert!(r.converged && dr < 1e-3 && dt < 1e-3, "{metric}: {dr} {dt}");
+        }
+        // The point metric reads no normals: nothing to refuse.
+        let o = RegistrationOptions {
+            metric: Metric::Point,
+            ..Default::default()
+        };
+        assert!(register_with(&mut CpuBackend::new(None).unwrap(), &source, &t, &o).is_ok());
+    }
+    // A curvature frame with a NaN curvature matters to the quadric metric only.
+    let mut t = target.clone();
+    let mut frames = t.curvatures().unwrap().to_vec();
+    frames[5].k1 = f32::NAN;
+    t.set_curvatures(Some(frames)).unwrap();
+    let quadric = RegistrationOptions {
+        metric: Metric::Quadric,
+        backend: d2reg::BackendChoice::Cpu,
+        ..Default::default()
+    };
+    let e = register_with(&mut CpuBackend::new(None).unwrap(), &source, &t, &quadric)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("target curvature frame 5 is"), "{e}");
+    let plane = RegistrationOptions {
+        metric: Metric::Plane,
+        ..quadric.clone()
+    };
+    assert!(register_with(&mut CpuBackend::new(None).unwrap(), &source, &t, &plane).is_ok());
+    let r = d2reg::register(&source, &t, &quadric).unwrap();
+    let (dr, dt) = se3::distance(&r.transform, &m.inverse());
+    assert!(r.converged && dr < 1e-3 && dt < 1e-3, "{dr} {dt}");
 }
 
 #[test]
