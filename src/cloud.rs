@@ -82,7 +82,8 @@ impl std::fmt::Debug for NeighborCache {
 /// How many points a constructor dropped because a coordinate was NaN or infinite.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct FiniteReport {
-    /// Points dropped for a non-finite coordinate.
+    /// Points dropped for a non-finite coordinate (or, where the constructor says so, one
+    /// beyond ±[`crate::io::MAX_COORD`]).
     pub dropped: usize,
 }
 
@@ -103,6 +104,22 @@ impl PointCloud {
                 "origin {origin:?} is not finite"
             )));
         }
+        // Beyond it, differences of coordinates (extents, bounds, grid keys) overflow f32.
+        let limit = crate::io::MAX_COORD;
+        if let Some(i) = positions
+            .iter()
+            .position(|p| f64::from(p.abs().max_element()) > limit)
+        {
+            return Err(Error::InvalidInput(format!(
+                "point {i} has a coordinate beyond ±{limit:e}: {:?}",
+                positions[i]
+            )));
+        }
+        if origin.abs().max_element() > limit {
+            return Err(Error::InvalidInput(format!(
+                "origin {origin:?} is beyond ±{limit:e}"
+            )));
+        }
         Ok(Self {
             origin,
             positions,
@@ -110,15 +127,17 @@ impl PointCloud {
         })
     }
 
-    /// A cloud from f64 world coordinates. Points with a non-finite coordinate are dropped and
-    /// counted; the origin is chosen as the rounded centroid of the finite points so that the
-    /// f32 working coordinates stay small.
+    /// A cloud from f64 world coordinates. Points with a non-finite coordinate, or one beyond
+    /// ±[`crate::io::MAX_COORD`] (whose differences overflow the f32 working coordinates), are
+    /// dropped and counted; the origin is chosen as the rounded centroid of the kept points so
+    /// that the f32 working coordinates stay small.
     ///
     /// Returns the cloud and the indices (into `points`) of the points kept, so that callers can
     /// carry other per-point data along.
     pub fn from_world(points: &[[f64; 3]]) -> (Self, Vec<usize>, FiniteReport) {
+        let limit = crate::io::MAX_COORD;
         let kept: Vec<usize> = (0..points.len())
-            .filter(|&i| points[i].iter().all(|c| c.is_finite()))
+            .filter(|&i| points[i].iter().all(|c| c.is_finite() && c.abs() <= limit))
             .collect();
         let origin = choose_origin(kept.iter().map(|&i| DVec3::from(points[i])));
         let positions = kept
@@ -140,10 +159,11 @@ impl PointCloud {
     }
 
     /// A cloud from f32 coordinates that are already in working units (origin zero), dropping
-    /// non-finite points. Returns the kept indices and the count dropped.
+    /// points with a non-finite coordinate or one beyond ±[`crate::io::MAX_COORD`]. Returns the kept indices and the count dropped.
     pub fn from_f32_filtered(points: &[[f32; 3]]) -> (Self, Vec<usize>, FiniteReport) {
+        let limit = crate::io::MAX_COORD as f32;
         let kept: Vec<usize> = (0..points.len())
-            .filter(|&i| points[i].iter().all(|c| c.is_finite()))
+            .filter(|&i| points[i].iter().all(|c| c.is_finite() && c.abs() <= limit))
             .collect();
         let positions = kept.iter().map(|&i| Vec3::from(points[i])).collect();
         let report = FiniteReport {
@@ -247,6 +267,17 @@ impl PointCloud {
                 values,
             }),
         }
+        Ok(())
+    }
+
+    /// Appends attributes whose names are known to be new and distinct (a reader's columns,
+    /// checked for duplicates there): no per-name search, which is quadratic over thousands
+    /// of columns. Errors, changing nothing, if a length does not match.
+    pub(crate) fn append_attributes(&mut self, attributes: Vec<Attribute>) -> Result<(), Error> {
+        for a in &attributes {
+            self.check_len(&a.name, Some(a.values.len()))?;
+        }
+        self.attributes.extend(attributes);
         Ok(())
     }
 
@@ -392,6 +423,28 @@ fn choose_origin(points: impl Iterator<Item = DVec3>) -> DVec3 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn coordinates_beyond_max_coord_are_refused_or_dropped_not_made_infinite() {
+        // Finite in f64 but not in f32 (1e39), or f32 values whose differences overflow (3e38):
+        // the extent turned infinite and the error later named a cell size nobody gave.
+        let (c, kept, report) =
+            PointCloud::from_world(&[[1e39, 0.0, 0.0], [-1e39, 0.0, 0.0], [0.0, 1.0, 0.0]]);
+        assert_eq!((c.len(), kept, report.dropped), (1, vec![2], 2));
+        assert!(c.positions().iter().all(|p| p.is_finite()));
+        let (c, _, report) = PointCloud::from_f32_filtered(&[[3e38, 0.0, 0.0], [1.0, 2.0, 3.0]]);
+        assert_eq!((c.len(), report.dropped), (1, 1));
+        let e = PointCloud::new(DVec3::ZERO, vec![Vec3::ZERO, Vec3::new(3e38, 0.0, 0.0)])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("point 1") && e.contains("beyond"), "{e}");
+        let e = PointCloud::new(DVec3::splat(1e13), vec![Vec3::ZERO])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("origin"), "{e}");
+        // Up to the limit is fine.
+        assert!(PointCloud::new(DVec3::splat(1e12), vec![Vec3::splat(1e12)]).is_ok());
+    }
 
     #[test]
     fn georeferenced_points_keep_submillimetre_precision() {

@@ -106,6 +106,7 @@ impl Prepared {
 
     /// Registers from `initial` (`T_target_source`, world coordinates) on the calling thread.
     pub fn register(&self, initial: &Isometry3<f64>) -> Result<Registration, Error> {
+        crate::registration::check_pose(initial, "initial pose")?;
         let t = Instant::now();
         let mut su = self.setup.clone();
         su.pose = self.world_of_field.inverse() * initial * self.world_of_data;
@@ -134,6 +135,9 @@ impl Prepared {
         backend: &mut dyn Backend,
         initials: &[Isometry3<f64>],
     ) -> Result<Vec<Registration>, Error> {
+        for initial in initials {
+            crate::registration::check_pose(initial, "initial pose")?;
+        }
         let t = Instant::now();
         let su = &self.setup;
         let opts = &self.opts;
@@ -449,6 +453,8 @@ pub struct FunnelResult {
     pub points: [usize; 2],
     /// Threads the starts ran on.
     pub threads: usize,
+    /// The backend that ran them.
+    pub backend: crate::backend::BackendReport,
 }
 
 fn ser_iso<S: serde::Serializer>(t: &Isometry3<f64>, s: S) -> Result<S::Ok, S::Error> {
@@ -624,6 +630,7 @@ pub fn run_funnel(
             "the funnel needs at least one metric".into(),
         ));
     }
+    crate::registration::check_pose(truth, "truth")?;
     for (name, v) in [
         ("rotation tolerance", opts.rotation_tolerance_deg),
         ("translation tolerance", opts.translation_tolerance),
@@ -698,6 +705,7 @@ pub fn run_funnel(
         metrics,
         points: [source.len(), target.len()],
         threads,
+        backend: backend.report(),
     })
 }
 
@@ -802,8 +810,12 @@ pub fn bunny_conf_truth(
     source_name: &str,
     target_name: &str,
 ) -> Result<Isometry3<f64>, Error> {
-    let conf = std::fs::read_to_string(conf_path)
-        .map_err(|e| Error::InvalidInput(format!("cannot read {}: {e}", conf_path.display())))?;
+    let cannot = |e: &dyn std::fmt::Display| {
+        Error::InvalidInput(format!("cannot read {}: {e}", conf_path.display()))
+    };
+    let conf = crate::io::read_small_text(conf_path, crate::io::SMALL_TEXT_LIMIT)
+        .map_err(|e| cannot(&e))?;
+    let conf = String::from_utf8(conf).map_err(|e| cannot(&e))?;
     Ok(bunny_conf_pose(&conf, conf_path, target_name)?.inverse()
         * bunny_conf_pose(&conf, conf_path, source_name)?)
 }

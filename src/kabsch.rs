@@ -122,6 +122,17 @@ fn fit(
             "SVD of the cross-covariance failed".into(),
         ));
     };
+    // Collinear or coincident target points (the source's are checked above) leave the
+    // cross-covariance of rank 1 or 0: the rotation about one axis is then as free.
+    let mut sv: Vec<f64> = svd.singular_values.iter().copied().collect();
+    sv.sort_by(|a, b| b.total_cmp(a));
+    if !(sv[1] > 1e-12 * sv[0].max(f64::MIN_POSITIVE)) {
+        return Err(Error::Degenerate(
+            "the target points of the correspondences are collinear (or one point): the \
+             rotation about their line is undetermined"
+                .into(),
+        ));
+    }
     // Reflection correction: flip the smallest singular direction if det(U Vᵀ) < 0.
     let d = if (u * vt).determinant() < 0.0 {
         -1.0
@@ -214,6 +225,24 @@ mod tests {
             .collect();
         let e = kabsch(&line, &line, None).unwrap_err();
         assert!(e.to_string().contains("collinear"), "{e}");
+        // Target points on a line, or all one point, with a general source: the rotation
+        // about that line is as free (this returned some rotation, and Umeyama scale 0).
+        let p = cloud(10, 3);
+        let one = vec![Point3::new(1.0, 2.0, 3.0); 10];
+        for q in [line.clone(), one] {
+            for e in [
+                kabsch(&p, &q, None).unwrap_err(),
+                umeyama(&p, &q, None).unwrap_err(),
+            ] {
+                assert!(
+                    matches!(&e, Error::Degenerate(m) if m.contains("target points")),
+                    "{e}"
+                );
+            }
+        }
+        // A planar target (rank 2) is still determined.
+        let flat: Vec<_> = p.iter().map(|x| Point3::new(x.x, x.y, 0.0)).collect();
+        assert!(kabsch(&p, &flat, None).is_ok());
         let p = cloud(5, 1);
         assert!(kabsch(&p, &p[..4], None).is_err());
         assert!(kabsch(&p, &p, Some(&[1.0, 1.0, f64::NAN, 1.0, 1.0])).is_err());

@@ -271,8 +271,18 @@ fn translation(v: DVec3) -> Isometry3<f64> {
 pub fn check_cloud(cloud: &PointCloud, role: &str) -> Result<(), Error> {
     if cloud.len() < 3 {
         return Err(Error::InvalidInput(format!(
-            "the {role} cloud has {} points; registration needs at least 3",
-            cloud.len()
+            "the {role} cloud has {} point{}; registration needs at least 3",
+            cloud.len(),
+            if cloud.len() == 1 { "" } else { "s" }
+        )));
+    }
+    // Point indices are u32 in the field, the k-d tree, the stages' point counts and on the
+    // GPU (u32::MAX marks "none"): a larger cloud would be truncated silently.
+    if cloud.len() >= u32::MAX as usize {
+        return Err(Error::InvalidInput(format!(
+            "the {role} cloud has {} points; at most {} are supported",
+            cloud.len(),
+            u32::MAX - 1
         )));
     }
     let c = cloud.centroid().unwrap_or(Vec3::ZERO).as_dvec3();
@@ -337,6 +347,26 @@ pub(crate) fn frame_problem(target: &PointCloud, metric: Metric) -> Option<Strin
         .map(|(i, c)| (i, *c))
         .collect();
     (!bad.is_empty()).then(|| describe("curvature frame", &bad, frames.len()))
+}
+
+/// A pose given by the caller (`what`: "initial pose", "truth"), refused when it holds a
+/// non-finite entry or a translation beyond [`crate::io::MAX_COORD`]: the registration would
+/// otherwise return a NaN transform as a result.
+pub(crate) fn check_pose(pose: &Isometry3<f64>, what: &str) -> Result<(), Error> {
+    if let Some(v) = pose.to_homogeneous().iter().find(|v| !v.is_finite()) {
+        return Err(Error::InvalidInput(format!(
+            "the {what} holds a non-finite entry ({v})"
+        )));
+    }
+    let t = pose.translation.vector.amax();
+    if t > crate::io::MAX_COORD {
+        return Err(Error::InvalidInput(format!(
+            "the {what}'s translation ({t:e}) exceeds {:e}, the largest coordinate d2reg \
+             accepts",
+            crate::io::MAX_COORD
+        )));
+    }
+    Ok(())
 }
 
 /// The schedule of maximum distances, coarse to fine.
@@ -431,20 +461,7 @@ pub(crate) fn setup(
             }
         }
     }
-    let init = opts.initial.to_homogeneous();
-    if let Some(v) = init.iter().find(|v| !v.is_finite()) {
-        return Err(Error::InvalidInput(format!(
-            "the initial pose holds a non-finite entry ({v})"
-        )));
-    }
-    let t = opts.initial.translation.vector.amax();
-    if t > crate::io::MAX_COORD {
-        return Err(Error::InvalidInput(format!(
-            "the initial pose's translation ({t:e}) exceeds {:e}, the largest coordinate d2reg \
-             accepts",
-            crate::io::MAX_COORD
-        )));
-    }
+    check_pose(&opts.initial, "initial pose")?;
     if opts.coarse_stride == Some(0) {
         return Err(Error::InvalidInput(
             "coarse stride must be at least 1, got 0".into(),

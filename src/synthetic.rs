@@ -64,8 +64,9 @@ pub fn surface_point(x: f64, y: f64) -> (DVec3, DVec3, Curvature) {
 }
 
 /// The demo model: `n × n` samples of the surface over `[-1, 1]²` with exact normals and
-/// curvatures.
+/// curvatures (`n` below 2 counts as 2).
 pub fn model(n: usize) -> PointCloud {
+    let n = n.max(2);
     let mut pts = Vec::with_capacity(n * n);
     let mut normals = Vec::with_capacity(n * n);
     let mut curv = Vec::with_capacity(n * n);
@@ -88,7 +89,8 @@ pub fn model(n: usize) -> PointCloud {
 
 /// A partial, noisy scan of the surface: `count` random samples over `x ∈ [x_min, 1]`, Gaussian
 /// noise of standard deviation `noise` along the normal, then moved by `motion` (so that
-/// `T_target_source = motion⁻¹`).
+/// `T_target_source = motion⁻¹`). `x_min` is clamped to `[-1, 0.99]`; a non-finite `noise`
+/// or `motion` gives an empty cloud.
 pub fn scan(
     count: usize,
     x_min: f64,
@@ -96,6 +98,11 @@ pub fn scan(
     motion: &Isometry3<f64>,
     seed: u64,
 ) -> PointCloud {
+    let x_min = if x_min.is_nan() {
+        -1.0
+    } else {
+        x_min.clamp(-1.0, 0.99)
+    };
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let pts: Vec<Vec3> = (0..count)
         .map(|_| {

@@ -345,6 +345,87 @@ fn demo_runs_without_files_and_reports_each_metric() {
             "no {m} row in:\n{text}"
         );
     }
+    assert!(
+        text.contains("Reached the true pose: plane") && text.contains("settle in far fewer"),
+        "{text}"
+    );
+    // Numbers that mean nothing are refused, negative ones parsed as numbers (clap took
+    // `-1` for a flag); a start no metric recovers is said to be one.
+    for (args, needle) in [
+        (["--angle", "nan"], "--angle"),
+        (["--angle", "inf"], "--angle"),
+        (["--noise", "-1"], "--noise"),
+        (["--noise", "1e9"], "--noise"),
+    ] {
+        let out = bin().arg("demo").args(args).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && err.contains(needle),
+            "{args:?}: {err}"
+        );
+    }
+    let out = bin().args(["demo", "--angle", "-170"]).output().unwrap();
+    assert_ok(&out);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains("Not reached: ") && !text.contains("settle in far fewer"),
+        "{text}"
+    );
+}
+
+#[test]
+fn clouds_that_never_meet_exit_3_and_write_no_output() {
+    // The bunny and the LiDAR sweep, identity start: no source point comes near the target.
+    let dir = tempfile::tempdir().unwrap();
+    let moved = dir.path().join("moved.ply");
+    let json = dir.path().join("r.json");
+    let out = register(
+        &[&"--backend", &"cpu", &"--output", &moved, &"--json", &json],
+        &data("stanford_bunny/bun000.ply"),
+        &data("small_gicp/target.ply"),
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(3), "{err}");
+    assert!(
+        err.contains("nothing was registered") && err.contains("--output was not written"),
+        "{err}"
+    );
+    assert!(!moved.exists());
+    // The report is still written, and says why, in the words the text output uses too.
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!(v["reason"], "no_correspondences");
+    assert!(String::from_utf8_lossy(&out.stdout).contains("(no_correspondences)"));
+}
+
+#[test]
+fn negative_values_reach_the_checks_and_init_errors_name_the_flag() {
+    let src = data("stanford_bunny/bun045.ply");
+    let tgt = data("stanford_bunny/bun000.ply");
+    for args in [
+        ["--max-iterations", "-1"],
+        ["--seed", "-1"],
+        ["--threads", "-2"],
+    ] {
+        let out = register(&[&args[0], &args[1]], &src, &tgt);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && err.contains(args[0]) && !err.contains("unexpected argument"),
+            "{args:?}: {err}"
+        );
+    }
+    let out = register(&[&"--init", &"no-such-matrix.txt"], &src, &tgt);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("--init: no-such-matrix.txt"),
+        "{err}"
+    );
+    // A cloud passed as --init by mistake is refused without being read whole.
+    let out = register(&[&"--init", &tgt], &src, &tgt);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("not a small text file"),
+        "{err}"
+    );
 }
 
 #[test]

@@ -129,14 +129,19 @@ fn ransac_recovers_a_motion_from_mostly_wrong_correspondences() {
         seed: 1,
         keep: 3,
     };
-    let hyps = ransac(&src, &tgt, &corr, &opts);
+    let hyps = ransac(&src, &tgt, &corr, &opts).unwrap();
     let (dr, dt) = se3::distance(&hyps[0].transform, &truth);
     assert!(dr < 1e-9 && dt < 1e-9, "{dr} {dt}");
     let right = corr.iter().filter(|(i, j)| i == j).count();
     assert_eq!(hyps[0].inliers, right);
     // Same seed, same answer; fewer than 3 correspondences, no answer.
-    assert_eq!(ransac(&src, &tgt, &corr, &opts), hyps);
-    assert!(ransac(&src, &tgt, &corr[..2], &opts).is_empty());
+    assert_eq!(ransac(&src, &tgt, &corr, &opts).unwrap(), hyps);
+    assert!(ransac(&src, &tgt, &corr[..2], &opts).unwrap().is_empty());
+    // An index beyond its cloud is an error naming it, not a panic inside a worker.
+    let mut bad = corr.clone();
+    bad[3].1 = tgt.len() as u32;
+    let e = ransac(&src, &tgt, &bad, &opts).unwrap_err().to_string();
+    assert!(e.contains("correspondence 3"), "{e}");
 }
 
 #[test]

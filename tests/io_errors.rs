@@ -255,6 +255,62 @@ fn ply_ascii_wrong_value_count_names_the_line() {
 }
 
 #[test]
+fn ply_ascii_short_line_counts_every_missing_value() {
+    // One value of four: the line needs four (it said "expected 2" before).
+    let props = "property float x\nproperty float y\nproperty float z\nproperty float w\n";
+    let e = read_as("a.ply", &ply("ascii", props, 2, b"1 2 3 4\n7\n"));
+    assert!(
+        matches!(
+            e.kind,
+            ReadErrorKind::WrongValueCount {
+                line: 10,
+                expected: 4,
+                found: 1
+            }
+        ),
+        "{e:?}"
+    );
+    // A list whose count runs past the line, followed by one more property: 3 + (1 + 5) + 1.
+    let props = "property float x\nproperty float y\nproperty float z\n\
+                 property list uchar int i\nproperty float w\n";
+    let e = read_as("a.ply", &ply("ascii", props, 1, b"1 2 3 5 1 2\n"));
+    assert!(
+        matches!(
+            e.kind,
+            ReadErrorKind::WrongValueCount {
+                expected: 10,
+                found: 6,
+                ..
+            }
+        ),
+        "{e:?}"
+    );
+}
+
+#[test]
+fn ply_ascii_list_count_must_be_a_whole_number() {
+    // PLY allows float count types; `inf` used to overflow the token index (a panic in debug
+    // builds, a silently misparsed line in release), and 2.7 was taken as 2.
+    let props = "property float x\nproperty float y\nproperty float z\n\
+                 property list float int i\n";
+    for count in ["inf", "1e300", "2.7", "-1", "nan"] {
+        let body = format!("1 2 3 {count} 4 5\n");
+        let e = read_as("a.ply", &ply("ascii", props, 1, body.as_bytes()));
+        match &e.kind {
+            ReadErrorKind::BadValue { field, value, .. } => {
+                assert_eq!((field.as_str(), value.as_str()), ("i", count), "{e}")
+            }
+            ReadErrorKind::WrongValueCount { .. } if count == "1e300" => {}
+            k => panic!("{count}: {k:?}"),
+        }
+    }
+    // A whole float count is fine.
+    let ok = ply("ascii", props, 1, b"1 2 3 2.0 4 5\n");
+    let cloud = read_from_bytes(Path::new("a.ply"), ok).unwrap().cloud;
+    assert_eq!(cloud.len(), 1);
+}
+
+#[test]
 fn ply_ascii_bad_value_names_line_field_value() {
     let e = read_as("a.ply", &ply("ascii", XYZ_F, 2, b"1 2 3\n4 five 6\n"));
     match &e.kind {
@@ -432,12 +488,15 @@ fn pcd_compressed_with_lying_sizes() {
         matches!(&e.kind, ReadErrorKind::Decompress { problem } if problem.contains("cannot expand")),
         "{e:?}"
     );
-    // More compressed bytes claimed than follow.
+    // More compressed bytes claimed than follow: named as the size word's claim, not as the
+    // points' (ASCII data under DATA binary_compressed said "361 records needing 892350000
+    // bytes", its first four characters read as a size).
     let mut body = 400u32.to_le_bytes().to_vec();
     body.extend(12u32.to_le_bytes());
     let e = read_as("a.pcd", &pcd("x y z", "binary_compressed", 1, &body));
     assert!(
-        matches!(e.kind, ReadErrorKind::Truncated { needed: 400, .. }),
+        matches!(&e.kind, ReadErrorKind::Decompress { problem }
+            if problem.contains("declares 400 compressed bytes, but only 0 follow")),
         "{e:?}"
     );
     // Bytes after a valid compressed block (one LZF literal run of the 12 bytes of one point).
@@ -462,6 +521,30 @@ fn pcd_compressed_with_lying_sizes() {
     body.extend([0xffu8; 6]);
     let e = read_as("a.pcd", &pcd("x y z", "binary_compressed", 1, &body));
     assert!(matches!(e.kind, ReadErrorKind::Decompress { .. }), "{e:?}");
+}
+
+#[test]
+fn pcd_field_of_many_components_reads_every_one() {
+    // COUNT 200000 on a one-point file: 200,000 columns, read in time linear in their number
+    // (the duplicate check and the attribute setter each scanned the earlier names, a
+    // quadratic loop that made a 1 MB file take minutes).
+    let k = 200_000usize;
+    let mut v = format!(
+        "VERSION 0.7\nFIELDS x y z a\nSIZE 4 4 4 1\nTYPE F F F U\nCOUNT 1 1 1 {k}\nWIDTH 1\n\
+         HEIGHT 1\nPOINTS 1\nDATA binary\n"
+    )
+    .into_bytes();
+    for c in [1.0f32, 2.0, 3.0] {
+        v.extend(c.to_le_bytes());
+    }
+    v.extend((0..k).map(|i| (i % 251) as u8));
+    let cloud = read_from_bytes(Path::new("a.pcd"), v).unwrap().cloud;
+    let attrs = cloud.attributes();
+    assert_eq!(attrs.len(), k);
+    for i in [0, 1, 250, 251, k - 1] {
+        assert_eq!(attrs[i].name, format!("a_{i}"));
+        assert_eq!(attrs[i].values, vec![(i % 251) as f32]);
+    }
 }
 
 #[test]

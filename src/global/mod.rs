@@ -45,6 +45,12 @@ pub use fpfh::{compute_fpfh, match_descriptors, Fpfh};
 pub use multistart::{score_rotations, so3_grid};
 pub use ransac::{ransac, Hypothesis, RansacOptions};
 
+/// The most rotations [`GlobalOptions::rotations`] may ask for.
+pub const MAX_GLOBAL_ROTATIONS: usize = 1 << 20;
+
+/// The most samples [`GlobalOptions::ransac_iterations`] may ask for.
+pub const MAX_RANSAC_ITERATIONS: usize = 100_000_000;
+
 /// Which global searches run.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -255,6 +261,22 @@ pub fn register_global(
             "global registration needs at least 1 candidate per search".into(),
         ));
     }
+    // Each rotation is a registration's worth of scoring and each sample a Kabsch fit: past
+    // these, a typo costs hours (or, for the grid, an allocation that aborts).
+    for (name, v, most) in [
+        ("rotations", opts.rotations, MAX_GLOBAL_ROTATIONS),
+        (
+            "RANSAC iterations",
+            opts.ransac_iterations,
+            MAX_RANSAC_ITERATIONS,
+        ),
+    ] {
+        if v > most {
+            return Err(Error::InvalidInput(format!(
+                "global {name}: {v} asked, at most {most}"
+            )));
+        }
+    }
     crate::registration::check_cloud(source, "source")?;
     crate::registration::check_cloud(target, "target")?;
     let voxel = match opts.voxel {
@@ -312,7 +334,7 @@ pub fn register_global(
                 seed: opts.seed,
                 keep: opts.candidates,
             },
-        );
+        )?;
         timings.ransac = ms(t);
         log::debug!(
             "global: {} correspondences, {} RANSAC hypotheses",

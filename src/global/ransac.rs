@@ -12,6 +12,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
+use crate::error::Error;
 use crate::kabsch::kabsch;
 use crate::se3;
 
@@ -48,14 +49,28 @@ pub struct Hypothesis {
 /// Runs RANSAC on correspondences `corr` between `source` and `target` points (world
 /// coordinates) and returns up to `keep` distinct hypotheses (more than 5° or 5 inlier distances
 /// apart), best first, each refitted by Kabsch to its inliers. Empty if no sample passed.
+///
+/// # Errors
+/// [`Error::InvalidInput`] for a correspondence whose index is beyond its cloud.
 pub fn ransac(
     source: &[Point3<f64>],
     target: &[Point3<f64>],
     corr: &[(u32, u32)],
     opts: &RansacOptions,
-) -> Vec<Hypothesis> {
+) -> Result<Vec<Hypothesis>, Error> {
+    if let Some((k, &(i, j))) = corr
+        .iter()
+        .enumerate()
+        .find(|(_, &(i, j))| i as usize >= source.len() || j as usize >= target.len())
+    {
+        return Err(Error::InvalidInput(format!(
+            "correspondence {k} is ({i}, {j}), beyond the {} source or {} target points",
+            source.len(),
+            target.len()
+        )));
+    }
     if corr.len() < 3 {
-        return Vec::new();
+        return Ok(Vec::new());
     }
     let eps2 = opts.inlier_distance * opts.inlier_distance;
     let count = |t: &Isometry3<f64>| {
@@ -112,7 +127,7 @@ pub fn ransac(
             out.push(h);
         }
     }
-    out
+    Ok(out)
 }
 
 /// Refits a hypothesis by Kabsch to its inliers (twice: the inlier set can grow).

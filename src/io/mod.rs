@@ -194,7 +194,15 @@ fn read_checked(path: &Path) -> Result<Vec<u8>, ReadErrorKind> {
         return Ok(std::fs::read(path)?);
     }
     let mut file = std::fs::File::open(path)?;
-    let mut bytes = Vec::with_capacity(meta.len() as usize);
+    let mut bytes = Vec::new();
+    // The whole file will be read: reserve it now, but as an error, not an abort, when the
+    // memory is not there (a sparse or multi-gigabyte file).
+    bytes.try_reserve_exact(meta.len() as usize).map_err(|_| {
+        std::io::Error::new(
+            std::io::ErrorKind::OutOfMemory,
+            format!("cannot hold the file's {} bytes in memory", meta.len()),
+        )
+    })?;
     (&mut file)
         .take(HEADER_LIMIT as u64)
         .read_to_end(&mut bytes)?;
@@ -260,8 +268,45 @@ fn read_bytes(path: &Path, bytes: Vec<u8>) -> Result<Loaded, ReadErrorKind> {
 /// [`ReadErrorKind::NonFinite`] with the line, or [`ReadErrorKind::WrongRowCount`].
 pub fn read_matrix4(path: &Path) -> Result<[[f64; 4]; 4], ReadError> {
     let err = |kind| ReadError::new(path, kind);
-    let bytes = std::fs::read(path).map_err(|e| err(e.into()))?;
+    let bytes = read_small_text(path, SMALL_TEXT_LIMIT).map_err(err)?;
     text::read_matrix4(&bytes).map_err(err)
+}
+
+/// The most bytes [`read_small_text`] reads for a matrix or a pose list: far more than any such
+/// file needs, far less than a point cloud passed there by mistake.
+pub const SMALL_TEXT_LIMIT: u64 = 1 << 20;
+
+/// The bytes of a small text file (a matrix, a pose list), refusing a device or socket
+/// (`/dev/zero` never ends) and anything longer than `limit` bytes, before reading more than
+/// `limit + 1` of them.
+///
+/// # Errors
+/// [`ReadErrorKind::Io`]: the file cannot be read, is a device or socket, or is too long.
+pub fn read_small_text(path: &Path, limit: u64) -> Result<Vec<u8>, ReadErrorKind> {
+    use std::io::Read;
+    let meta = std::fs::metadata(path)?;
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::FileTypeExt;
+        let t = meta.file_type();
+        if t.is_char_device() || t.is_block_device() || t.is_socket() {
+            return Err(ReadErrorKind::Io(std::io::Error::new(
+                std::io::ErrorKind::InvalidInput,
+                "a device or socket, not a text file",
+            )));
+        }
+    }
+    let mut bytes = Vec::new();
+    std::fs::File::open(path)?
+        .take(limit + 1)
+        .read_to_end(&mut bytes)?;
+    if bytes.len() as u64 > limit {
+        return Err(ReadErrorKind::Io(std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!("longer than {limit} bytes: not a small text file (a point cloud?)"),
+        )));
+    }
+    Ok(bytes)
 }
 
 /// Header lines as `(1-based line number, text)`.

@@ -309,11 +309,12 @@ fn decompress(data: &[u8], npts: u64, stride: usize) -> Result<Vec<u8>, ReadErro
     let (csize, usize_) = (word(0)?, word(4)?);
     let body = &data[8..];
     if csize > body.len() as u64 {
-        return Err(ReadErrorKind::Truncated {
-            element: "point".into(),
-            count: npts,
-            needed: csize,
-            available: body.len() as u64,
+        return Err(ReadErrorKind::Decompress {
+            problem: format!(
+                "the first size word after DATA declares {csize} compressed bytes, but only {} \
+                 follow (text data under `DATA binary_compressed` reads like this)",
+                body.len()
+            ),
         });
     }
     let expected = npts.saturating_mul(stride as u64);

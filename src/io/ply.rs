@@ -63,6 +63,9 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
     let (lines, data_start) = header_lines(bytes, "end_header", |l| l == "end_header")?;
     let mut format = None;
     let mut elements: Vec<Element> = Vec::new();
+    // Element names, and (element, property) names, declared so far: a set, because a 4 MB
+    // header can declare 200,000 properties and scanning the earlier ones is quadratic.
+    let mut names: std::collections::HashSet<(Option<usize>, String)> = Default::default();
     for &(line, text) in &lines {
         let bad = |problem: &str| ReadErrorKind::BadHeader {
             line,
@@ -92,7 +95,7 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
                 let count = count
                     .parse::<u64>()
                     .map_err(|_| bad("element count is not a count"))?;
-                if elements.iter().any(|e| e.name == *name) {
+                if !names.insert((None, name.to_string())) {
                     // Which one holds the points would be a guess.
                     return Err(bad("an element of this name is already declared"));
                 }
@@ -104,6 +107,7 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
             }
             ["element", ..] => return Err(bad("expected `element NAME COUNT`")),
             ["property", rest @ ..] => {
+                let which = elements.len();
                 let el = elements
                     .last_mut()
                     .ok_or_else(|| bad("property before any element"))?;
@@ -132,7 +136,7 @@ pub(crate) fn read(bytes: &[u8]) -> Result<Parsed, ReadErrorKind> {
                         ))
                     }
                 };
-                if el.props.iter().any(|p| p.name == prop.name) {
+                if !names.insert((Some(which), prop.name.clone())) {
                     return Err(ReadErrorKind::DuplicateField { field: prop.name });
                 }
                 el.props.push(prop);
@@ -398,7 +402,11 @@ fn read_ascii(
             expected,
             found: toks.len(),
         };
-        for (col, p) in cols.iter_mut() {
+        let props = cols.len();
+        for (i, (col, p)) in cols.iter_mut().enumerate() {
+            // The values the line needs, as far as known: those read, and at least one for
+            // this and each later property.
+            let need = |k: usize| k + props - i;
             let bad = |tok: &str, t: ScalarType| ReadErrorKind::BadValue {
                 line,
                 field: p.name.clone(),
@@ -407,19 +415,25 @@ fn read_ascii(
             };
             match (p.kind, col) {
                 (Kind::Scalar(t), Some(c)) => {
-                    let tok = *toks.get(k).ok_or_else(|| short(k + 1))?;
+                    let tok = *toks.get(k).ok_or_else(|| short(need(k)))?;
                     push(c, t.parse(tok).ok_or_else(|| bad(tok, t))?);
                     k += 1;
                 }
                 (Kind::List { count, .. }, _) => {
-                    let tok = *toks.get(k).ok_or_else(|| short(k + 1))?;
+                    let tok = *toks.get(k).ok_or_else(|| short(need(k)))?;
+                    // A count is a whole number (PLY allows float count types), and one
+                    // beyond the line's tokens cannot be right: refused before `as usize`
+                    // (inf would wrap the sum).
                     let n = count
                         .parse(tok)
-                        .filter(|v| *v >= 0.0)
+                        .filter(|v| *v >= 0.0 && v.fract() == 0.0)
                         .ok_or_else(|| bad(tok, count))?;
+                    if n > toks.len() as f64 {
+                        return Err(short(need(k + n as usize)));
+                    }
                     k += 1 + n as usize;
                     if k > toks.len() {
-                        return Err(short(k));
+                        return Err(short(need(k) - 1));
                     }
                 }
                 (Kind::Scalar(_), None) => {}

@@ -67,12 +67,13 @@ pub(crate) fn assemble(
     mut columns: Vec<Column>,
     packed: Option<Vec<Vec3>>,
 ) -> Result<(PointCloud, usize), ReadErrorKind> {
-    for (i, c) in columns.iter().enumerate() {
-        if columns[..i].iter().any(|d| d.name == c.name) {
-            return Err(ReadErrorKind::DuplicateField {
-                field: c.name.clone(),
-            });
-        }
+    // A set, not a scan of the earlier names: a PCD field with COUNT 1000000 makes a million
+    // columns from a one-point file, and the scan was a minutes-long quadratic loop.
+    let mut seen = std::collections::HashSet::with_capacity(columns.len());
+    if let Some(c) = columns.iter().find(|c| !seen.insert(c.name.as_str())) {
+        return Err(ReadErrorKind::DuplicateField {
+            field: c.name.clone(),
+        });
     }
     let xyz = match packed {
         Some(p) => Xyz::Packed(p),
@@ -173,10 +174,15 @@ pub(crate) fn assemble(
             .collect();
         cloud.set_curvatures(Some(v)).map_err(len_err)?;
     }
-    for c in columns {
-        let v = pick(c.data.into_f32());
-        cloud.set_attribute(&c.name, v).map_err(len_err)?;
-    }
+    // The names are unique (checked above): appended at once, not looked up one by one.
+    let attributes = columns
+        .into_iter()
+        .map(|c| crate::cloud::Attribute {
+            values: pick(c.data.into_f32()),
+            name: c.name,
+        })
+        .collect();
+    cloud.append_attributes(attributes).map_err(len_err)?;
     Ok((cloud, dropped))
 }
 

@@ -19,6 +19,19 @@ pub struct DemoArgs {
 }
 
 pub fn run(args: &DemoArgs) -> Result<(), d2reg::Error> {
+    if !(args.angle.is_finite() && args.angle.abs() <= 180.0) {
+        return Err(d2reg::Error::InvalidInput(format!(
+            "--angle must be between -180 and 180 degrees, got {}",
+            args.angle
+        )));
+    }
+    // Beyond a tenth of the size the noise buries the surface's shape: nothing to register.
+    if !(0.0..=0.1).contains(&args.noise) {
+        return Err(d2reg::Error::InvalidInput(format!(
+            "--noise must be between 0 and 0.1 (a fraction of the model's size), got {}",
+            args.noise
+        )));
+    }
     let model = synthetic::model(160);
     let a = args.angle.to_radians();
     // A motion about a tilted axis with a translation of a few percent of the size (2 units).
@@ -43,6 +56,8 @@ pub fn run(args: &DemoArgs) -> Result<(), d2reg::Error> {
         "{:<8} {:>10} {:>12} {:>11} {:>9} {:>8} {:>9}",
         "metric", "iterations", "rot err deg", "trans err", "fitness", "rmse", "ms"
     );
+    // Per metric: iterations, and whether it reached the truth.
+    let mut outcomes = Vec::new();
     for metric in Metric::ALL {
         let mut backend = CpuBackend::new(None)?;
         let opts = RegistrationOptions {
@@ -51,6 +66,16 @@ pub fn run(args: &DemoArgs) -> Result<(), d2reg::Error> {
         };
         let r = d2reg::register_with(&mut backend, &scan, &model, &opts)?;
         let (dr, dt) = se3::distance(&r.transform, &truth);
+        // Within a tenth of a degree and a thousandth of the size: a stage can converge to
+        // another pose (a wide start, heavy noise), which the demo, knowing the truth, names.
+        let outcome = if !r.converged {
+            Outcome::NotConverged
+        } else if dr.to_degrees() < 0.1 && dt < 2e-3 {
+            Outcome::Reached
+        } else {
+            Outcome::Elsewhere
+        };
+        outcomes.push((metric, r.iterations, outcome));
         println!(
             "{:<8} {:>10} {:>12.4} {:>11.6} {:>9.3} {:>8.5} {:>9.1}{}",
             metric.to_string(),
@@ -60,10 +85,64 @@ pub fn run(args: &DemoArgs) -> Result<(), d2reg::Error> {
             r.fitness,
             r.rmse,
             r.timings.total,
-            if r.converged { "" } else { "  (not converged)" }
+            match outcome {
+                Outcome::NotConverged => "  (not converged)",
+                Outcome::Elsewhere => "  (converged away from the truth)",
+                Outcome::Reached => "",
+            }
         );
     }
     println!();
-    println!("Point-to-plane and the curvature-aware quadric settle in far fewer iterations than point-to-point.");
+    println!("{}", summary(&outcomes));
     Ok(())
+}
+
+/// The closing sentence, from what the metrics did (point-to-point first).
+fn summary(outcomes: &[(Metric, usize, Outcome)]) -> String {
+    let list = |pick: &dyn Fn(Outcome) -> bool,
+                what: &dyn Fn(&(Metric, usize, Outcome)) -> String| {
+        outcomes
+            .iter()
+            .filter(|o| pick(o.2))
+            .map(what)
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let reached = list(&|o| o == Outcome::Reached, &|o| {
+        format!("{} ({} iterations)", o.0, o.1)
+    });
+    let missed = list(&|o| o != Outcome::Reached, &|o| {
+        let why = match o.2 {
+            Outcome::NotConverged => "did not converge",
+            _ => "converged to another pose",
+        };
+        format!("{} ({why} after {} iterations)", o.0, o.1)
+    });
+    let mut text = String::new();
+    if !reached.is_empty() {
+        text += &format!("Reached the true pose: {reached}. ");
+    }
+    if !missed.is_empty() {
+        text += &format!("Not reached: {missed}. ");
+    }
+    // The claim the demo exists to show, made only when this run shows it.
+    let point = outcomes[0];
+    let others = &outcomes[1..];
+    if others.iter().all(|o| o.2 == Outcome::Reached)
+        && (point.2 != Outcome::Reached || others.iter().all(|o| 2 * o.1 <= point.1))
+    {
+        text += "Point-to-plane and the curvature-aware quadric settle in far fewer iterations \
+                 than point-to-point.";
+    } else if !missed.is_empty() {
+        text += "A smaller --angle or --noise is nearer the basin.";
+    }
+    text.trim_end().to_string()
+}
+
+/// How a metric's registration ended, against the known truth.
+#[derive(Clone, Copy, PartialEq)]
+enum Outcome {
+    Reached,
+    NotConverged,
+    Elsewhere,
 }

@@ -105,9 +105,11 @@ pub fn run(args: &FunnelArgs) -> Result<(), Error> {
     };
     let metrics = match args.metric.as_str() {
         "all" => vec![Metric::Point, Metric::Plane, Metric::Quadric],
-        m => vec![m
-            .parse::<Metric>()
-            .map_err(|e| Error::InvalidInput(format!("--metric: {e}")))?],
+        m => vec![m.parse::<Metric>().map_err(|_| {
+            Error::InvalidInput(format!(
+                "--metric: unknown metric '{m}' (expected point, plane, quadric or all)"
+            ))
+        })?],
     };
     let angles = args
         .angles
@@ -166,7 +168,26 @@ pub fn run(args: &FunnelArgs) -> Result<(), Error> {
         threads,
     };
     let mut backend = d2reg::make_backend(args.backend, threads)?;
-    let result = run_funnel(backend.as_mut(), &source, &target, &truth, &opts)?;
+    // One metric at a time, so that a run of minutes says where it is; the starts and the
+    // results are those of one call over every metric.
+    let mut result: Option<d2reg::funnel::FunnelResult> = None;
+    for (k, &metric) in opts.metrics.iter().enumerate() {
+        eprintln!(
+            "funnel: metric {metric} ({} of {})",
+            k + 1,
+            opts.metrics.len()
+        );
+        let one = FunnelOptions {
+            metrics: vec![metric],
+            ..opts.clone()
+        };
+        let r = run_funnel(backend.as_mut(), &source, &target, &truth, &one)?;
+        match &mut result {
+            None => result = Some(r),
+            Some(all) => all.metrics.extend(r.metrics),
+        }
+    }
+    let result = result.ok_or_else(|| Error::InvalidInput("--metric names no metric".into()))?;
     if let Some(png) = &args.png {
         render_png(&result, png)?;
     }
@@ -182,9 +203,16 @@ pub fn run(args: &FunnelArgs) -> Result<(), Error> {
     }
     if args.json.as_deref() != Some("-") {
         println!(
-            "{} starts per metric on {} threads ({} source, {} target points)",
+            "{} starts per metric on {} threads, backend {}{} ({} source, {} target points)",
             result.starts.len(),
             result.threads,
+            result.backend.kind,
+            result
+                .backend
+                .adapter
+                .as_deref()
+                .map(|a| format!(" ({a})"))
+                .unwrap_or_default(),
             result.points[0],
             result.points[1]
         );

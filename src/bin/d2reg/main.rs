@@ -23,10 +23,13 @@ enum Command {
     /// Print a point cloud file's format, point count, fields, bounds and spacing.
     Info(info::InfoArgs),
     /// Register SOURCE to TARGET and print T_target_source.
+    #[command(allow_negative_numbers = true)]
     Register(register::RegisterArgs),
     /// Register a built-in partial, noisy scan of a curved surface with each metric (no files).
+    #[command(allow_negative_numbers = true)]
     Demo(demo::DemoArgs),
     /// Convergence funnel: register from a grid or random set of starts around a known truth.
+    #[command(allow_negative_numbers = true)]
     Funnel(funnel::FunnelArgs),
 }
 
@@ -135,6 +138,16 @@ pub(crate) fn clamp_threads(threads: Option<usize>) -> Result<Option<usize>, d2r
     Ok(Some(asked))
 }
 
+/// A unit enum's name as the JSON spells it (`no_decrease`, `fpfh_ransac`), so that the text
+/// output and the JSON use the same words.
+pub(crate) fn label<T: serde::Serialize>(v: &T) -> String {
+    match serde_json::to_value(v) {
+        Ok(serde_json::Value::String(s)) => s,
+        Ok(other) => other.to_string(),
+        Err(e) => e.to_string(),
+    }
+}
+
 /// The lower-case extension of `p`, if any.
 pub(crate) fn extension(p: &Path) -> Option<String> {
     p.extension()
@@ -163,16 +176,16 @@ fn main() -> ExitCode {
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("warn")).init();
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Info(args) => info::run(&args),
+        Command::Info(args) => info::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Register(args) => register::run(&args),
-        Command::Demo(args) => demo::run(&args),
-        Command::Funnel(args) => funnel::run(&args),
+        Command::Demo(args) => demo::run(&args).map(|()| ExitCode::SUCCESS),
+        Command::Funnel(args) => funnel::run(&args).map(|()| ExitCode::SUCCESS),
     };
     // The backends are gone; destroy the shared GPU device before the process exits rather
     // than leave it to the driver's exit handlers.
     d2reg::gpu::GpuContext::release_shared();
     match result {
-        Ok(()) => ExitCode::SUCCESS,
+        Ok(code) => code,
         Err(e) => {
             eprintln!("error: {e}");
             ExitCode::FAILURE

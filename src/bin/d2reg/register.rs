@@ -1,6 +1,7 @@
 //! `d2reg register SOURCE TARGET ...`
 
 use std::path::{Path, PathBuf};
+use std::process::ExitCode;
 use std::time::Instant;
 
 use d2reg::global::{register_global, GlobalOptions, GlobalRegistration};
@@ -20,7 +21,7 @@ pub struct RegisterArgs {
     /// Initial T_target_source: a 4x4 text matrix.
     #[arg(long)]
     pub init: Option<PathBuf>,
-    /// Error metric.
+    /// Error metric: point, plane or quadric.
     #[arg(long, default_value = "quadric")]
     pub metric: Metric,
     /// Backend: auto (GPU if present, else CPU), cpu or gpu.
@@ -70,7 +71,12 @@ fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
 
-pub fn run(args: &RegisterArgs) -> Result<(), Error> {
+/// Exit status of a registration that ran but found no correspondence at all (the clouds do
+/// not overlap at the initial pose): its result is the initial pose, which a script must not
+/// take for a registration. 1 is an error before or during the run; 2 is a usage error (clap).
+pub const NO_CORRESPONDENCES_EXIT: u8 = 3;
+
+pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
     let t_total = Instant::now();
     let threads = crate::clamp_threads(args.threads)?;
     let mut outputs: Vec<(&str, &Path)> = Vec::new();
@@ -111,7 +117,7 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
     let initial = match &args.init {
         None => nalgebra::Isometry3::identity(),
         Some(p) => {
-            let m = io::read_matrix4(p)?;
+            let m = io::read_matrix4(p).map_err(|e| Error::InvalidInput(format!("--init: {e}")))?;
             if let Some(t) = (0..3).map(|i| m[i][3]).find(|t| t.abs() > io::MAX_COORD) {
                 return Err(Error::InvalidInput(format!(
                     "--init {}: translation {t:e} is beyond +-{:e}, the largest coordinate \
@@ -124,6 +130,9 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
                 .map_err(|e| Error::InvalidInput(format!("--init {}: {e}", p.display())))?
         }
     };
+    if args.global && args.init.is_some() {
+        log::warn!("--global finds its own initial pose: --init is ignored");
+    }
     let pool = d2reg::cpu::backend::thread_pool(threads)?;
     let work = || -> Result<(Registration, Option<GlobalRegistration>, PointCloud, f64, f64), Error> {
         eprintln!(
@@ -132,7 +141,20 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
             args.target.display()
         );
         let t = Instant::now();
-        let source_full = io::read(&args.source)?.cloud;
+        let loaded = io::read(&args.source)?;
+        if loaded.dropped > 0 {
+            log::warn!(
+                "{}: {} points with a non-finite coordinate are left out{}",
+                args.source.display(),
+                loaded.dropped,
+                if args.output.is_some() {
+                    " (of --output too)"
+                } else {
+                    ""
+                }
+            );
+        }
+        let source_full = loaded.cloud;
         let target = io::read(&args.target)?.cloud;
         let load = ms(t);
         let t = Instant::now();
@@ -197,7 +219,7 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
         eprintln!("registering ({} metric)", args.metric);
         if args.global {
             let mut backend = d2reg::make_backend(args.backend, threads)?;
-            eprintln!("global search ({:?})", args.global_method);
+            eprintln!("global search ({})", crate::label(&args.global_method));
             let g = register_global(
                 backend.as_mut(),
                 &source,
@@ -221,8 +243,9 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
     };
     r.timings.preprocess += pre;
     let total = ms(t_total);
+    let nothing = r.reason == d2reg::registration::StopReason::NoCorrespondences;
 
-    if let Some(out) = &args.output {
+    if let Some(out) = args.output.as_ref().filter(|_| !nothing) {
         let mut moved = source_full.transformed(&r.transform);
         if !args.keep_zeros {
             // The invalid returns at exactly (0, 0, 0) took no part in the registration: they
@@ -299,13 +322,17 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
         let (rot, tr) = se3::magnitude(&r.transform);
         println!("motion: {:.4} deg, {:.5} units", rot.to_degrees(), tr);
         println!(
-            "converged: {} ({:?}), iterations: {}, fitness: {:.4}, inlier rmse: {:.6}",
-            r.converged, r.reason, r.iterations, r.fitness, r.rmse
+            "converged: {} ({}), iterations: {}, fitness: {:.4}, inlier rmse: {:.6}",
+            r.converged,
+            crate::label(&r.reason),
+            r.iterations,
+            r.fitness,
+            r.rmse
         );
         if let Some(g) = &global {
             println!(
-                "global: initial pose from {:?} (candidate {} of {}), {:.1} ms",
-                g.initial_from,
+                "global: initial pose from {} (candidate {} of {}), {:.1} ms",
+                crate::label(&g.initial_from),
                 g.winner,
                 g.candidates.len(),
                 g.timings.total
@@ -333,5 +360,25 @@ pub fn run(args: &RegisterArgs) -> Result<(), Error> {
             load, r.timings.preprocess, r.timings.field, r.timings.register, total
         );
     }
-    Ok(())
+    if nothing {
+        eprintln!(
+            "error: no source point came within {:.6} of the target at the initial pose: \
+             nothing was registered{} (do the clouds overlap? try --init or --global)",
+            r.stages.first().map_or(f64::NAN, |s| s.max_distance),
+            if args.output.is_some() {
+                ", and --output was not written"
+            } else {
+                ""
+            }
+        );
+        return Ok(ExitCode::from(NO_CORRESPONDENCES_EXIT));
+    }
+    if !r.converged {
+        log::warn!(
+            "the registration did not converge ({} after {} iterations): the pose is the last one",
+            crate::label(&r.reason),
+            r.iterations
+        );
+    }
+    Ok(ExitCode::SUCCESS)
 }
