@@ -81,6 +81,10 @@ pub struct BackendReport {
     pub threads: Option<usize>,
     /// Adapter name, driver and graphics backend (GPU backend).
     pub adapter: Option<String>,
+    /// The GPU backend runs on a software adapter, the CPU itself (lavapipe): `auto` takes it
+    /// when no GPU is present, but the CPU backend runs the same stages faster on the same
+    /// cores (BENCHMARKS.md, "GPU backend (lavapipe)").
+    pub software: bool,
     /// Why a GPU was not used, when `auto` fell back to the CPU.
     pub fallback: Option<String>,
 }

@@ -489,6 +489,28 @@ fn a_headless_gpu_run_prints_no_spurious_wayland_errors() {
     assert!(!stderr.contains("XDG_RUNTIME_DIR"), "{stderr}");
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     eprintln!("backend: {}", v["backend"]["kind"]);
+    // A software adapter is reported as one, and the text output says what it means.
+    let software = v["backend"]["software"].as_bool().unwrap();
+    let adapter = v["backend"]["adapter"].as_str().unwrap_or("");
+    assert_eq!(
+        software,
+        adapter.contains("llvmpipe") || adapter.contains("(Cpu,"),
+        "{}",
+        v["backend"]
+    );
+    let out = bin()
+        .args(["register", "--backend", "auto", "--voxel", "0.25"])
+        .arg(data("small_gicp/source.ply"))
+        .arg(data("small_gicp/target.ply"))
+        .output()
+        .unwrap();
+    assert_ok(&out);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(
+        text.contains("auto chose a software GPU"),
+        software,
+        "{text}"
+    );
 }
 
 #[test]

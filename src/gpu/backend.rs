@@ -1144,6 +1144,10 @@ impl Backend for GpuBackend {
                 "{} ({}, {} {}, {})",
                 a.name, a.device_type, a.driver, a.driver_info, a.backend
             )),
+            software: self
+                .ctx
+                .adapter_info()
+                .is_some_and(|i| i.device_type == wgpu::DeviceType::Cpu),
             fallback: None,
         }
     }

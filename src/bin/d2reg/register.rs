@@ -355,6 +355,12 @@ pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
         if let Some(f) = &r.backend.fallback {
             println!("  fell back to the CPU: {f}");
         }
+        if r.backend.software && args.backend == BackendChoice::Auto {
+            println!(
+                "  (auto chose a software GPU, which runs on this machine's CPU; --backend cpu \
+                 is usually faster here)"
+            );
+        }
         println!(
             "timings ms: load {:.1}, preprocess {:.1}, field {:.1}, register {:.1}, total {:.1}",
             load, r.timings.preprocess, r.timings.field, r.timings.register, total
