@@ -121,3 +121,81 @@ fn register_global_reports_where_the_initial_pose_came_from() {
     assert_eq!(doc["global"]["candidates"][w]["from"], from);
     assert_eq!(doc["converged"], true);
 }
+
+#[test]
+fn funnel_cli_per_metric_runs_equal_one_library_call_over_all_metrics() {
+    // The command runs one metric at a time (to report progress); its results must be those
+    // of `run_funnel` over every metric at once, whose target preparation order (the plane
+    // metric's normals, then the quadric's curvatures on them) it repeats.
+    use d2reg::funnel::{bunny_conf_truth, run_funnel, FunnelOptions, Sweep};
+    use d2reg::preprocess::{remove_zeros, voxel_downsample};
+    let out = d2reg()
+        .args(["funnel", &bunny("bun045.ply"), &bunny("bun000.ply")])
+        .args(["--truth-bunny-conf", &bunny("bun.conf")])
+        .args([
+            "--metric", "all", "--grid", "2", "--angles", "20", "--voxel", "0.004",
+        ])
+        .args([
+            "--max-translation",
+            "0.01",
+            "--starts",
+            "1",
+            "--threads",
+            "1",
+        ])
+        .args(["--backend", "cpu", "--json", "-"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stderr).contains("funnel: metric quadric (3 of 3)"));
+    let cli: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let read = |n: &str| {
+        let c = remove_zeros(&d2reg::io::read(bunny(n).as_ref()).unwrap().cloud).0;
+        voxel_downsample(&c, 0.004).unwrap()
+    };
+    let truth = bunny_conf_truth(bunny("bun.conf").as_ref(), "bun045.ply", "bun000.ply").unwrap();
+    let opts = FunnelOptions {
+        metrics: d2reg::Metric::ALL.to_vec(),
+        sweep: Sweep::XzRy {
+            n: 2,
+            max_translation: 0.01,
+            max_angle_deg: 20.0,
+            directions: 1,
+        },
+        rotation_tolerance_deg: 0.5,
+        translation_tolerance: 1e-3,
+        registration: Default::default(),
+        threads: Some(1),
+    };
+    let mut backend = d2reg::make_backend(d2reg::BackendChoice::Cpu, Some(1)).unwrap();
+    let lib = run_funnel(
+        backend.as_mut(),
+        &read("bun045.ply"),
+        &read("bun000.ply"),
+        &truth,
+        &opts,
+    )
+    .unwrap();
+    assert_eq!(cli["metrics"].as_array().unwrap().len(), lib.metrics.len());
+    for (c, l) in cli["metrics"].as_array().unwrap().iter().zip(&lib.metrics) {
+        let c = c["results"].as_array().unwrap();
+        assert_eq!(c.len(), l.results.len());
+        for (cr, lr) in c.iter().zip(&l.results) {
+            assert_eq!(cr["iterations"], lr.iterations, "{}", l.metric);
+            // Equal up to the JSON's decimal round trip (serde_json may miss the last bit).
+            let d = cr["rotation_error_deg"].as_f64().unwrap() - lr.rotation_error_deg;
+            assert!(
+                d.abs() <= 1e-12 * lr.rotation_error_deg.max(1.0),
+                "{}: {d}",
+                l.metric
+            );
+            let d = cr["translation_error"].as_f64().unwrap() - lr.translation_error;
+            assert!(d.abs() <= 1e-15, "{}: {d}", l.metric);
+        }
+    }
+    assert_eq!(cli["backend"]["kind"], "cpu");
+}

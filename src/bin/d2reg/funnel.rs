@@ -168,8 +168,12 @@ pub fn run(args: &FunnelArgs) -> Result<(), Error> {
         threads,
     };
     let mut backend = d2reg::make_backend(args.backend, threads)?;
-    // One metric at a time, so that a run of minutes says where it is; the starts and the
-    // results are those of one call over every metric.
+    // One metric at a time, so that a run of minutes says where it is; the results are those of
+    // one call over every metric (tests/funnel_cli.rs). The target is prepared for every metric
+    // once, in that call's order (the normals, then the curvatures on them), not per call.
+    for &m in &opts.metrics {
+        d2reg::registration::prepare_target(&mut target, m)?;
+    }
     let mut result: Option<d2reg::funnel::FunnelResult> = None;
     for (k, &metric) in opts.metrics.iter().enumerate() {
         eprintln!(
