@@ -104,20 +104,17 @@ impl PointCloud {
                 "origin {origin:?} is not finite"
             )));
         }
-        // Beyond it, differences of coordinates (extents, bounds, grid keys) overflow f32.
+        // The readers' limit on world coordinates (`io::MAX_COORD`): beyond it the f32 working
+        // coordinates keep no useful precision, and near f32::MAX their differences (extents,
+        // bounds, grid keys) overflow.
         let limit = crate::io::MAX_COORD;
         if let Some(i) = positions
             .iter()
-            .position(|p| f64::from(p.abs().max_element()) > limit)
+            .position(|p| (origin + p.as_dvec3()).abs().max_element() > limit)
         {
             return Err(Error::InvalidInput(format!(
-                "point {i} has a coordinate beyond ±{limit:e}: {:?}",
+                "point {i} (origin {origin:?} + {:?}) has a world coordinate beyond ±{limit:e}",
                 positions[i]
-            )));
-        }
-        if origin.abs().max_element() > limit {
-            return Err(Error::InvalidInput(format!(
-                "origin {origin:?} is beyond ±{limit:e}"
             )));
         }
         Ok(Self {
@@ -438,12 +435,16 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("point 1") && e.contains("beyond"), "{e}");
+        // The limit is on world coordinates, origin included.
         let e = PointCloud::new(DVec3::splat(1e13), vec![Vec3::ZERO])
             .unwrap_err()
             .to_string();
-        assert!(e.contains("origin"), "{e}");
-        // Up to the limit is fine.
-        assert!(PointCloud::new(DVec3::splat(1e12), vec![Vec3::splat(1e12)]).is_ok());
+        assert!(
+            e.contains("point 0") && e.contains("world coordinate"),
+            "{e}"
+        );
+        assert!(PointCloud::new(DVec3::splat(6e11), vec![Vec3::splat(6e11)]).is_err());
+        assert!(PointCloud::new(DVec3::splat(5e11), vec![Vec3::splat(4e11)]).is_ok());
     }
 
     #[test]

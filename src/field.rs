@@ -120,9 +120,9 @@ impl Model {
         let curv = cloud.curvatures();
         let points = (0..cloud.len())
             .map(|i| {
-                let n = normals.map(|n| n[i]).unwrap_or(Vec3::ZERO);
+                let n = unit(normals.map(|n| n[i]).unwrap_or(Vec3::ZERO));
                 let (k1, k2, e1) = match curv {
-                    Some(c) => (c[i].k1, c[i].k2, Vec3::from(c[i].e1)),
+                    Some(c) => (c[i].k1, c[i].k2, unit(Vec3::from(c[i].e1))),
                     None => (0.0, 0.0, n.any_orthonormal_vector()),
                 };
                 ModelPoint {
@@ -199,6 +199,19 @@ impl Model {
                 let p = Vec3::from(m.p);
                 (lo.min(p), hi.max(p))
             })
+    }
+}
+
+/// `v` scaled to unit length where it is a finite, non-zero vector of another length (a file's
+/// normals written with two decimals, or quantised to bytes, are up to a few percent off), else
+/// `v` itself: unit vectors keep their bits, and the registration refuses non-finite or zero
+/// ones before packing ([`crate::registration`]).
+fn unit(v: Vec3) -> Vec3 {
+    let l2 = v.length_squared();
+    if (l2 - 1.0).abs() > 1e-6 && l2 > 0.0 && l2.is_finite() {
+        v / l2.sqrt()
+    } else {
+        v
     }
 }
 

@@ -611,8 +611,10 @@ pub fn random_motion(rng: &mut impl Rng, r: f64) -> nalgebra::Isometry3<f64> {
     )
 }
 
-/// Runs the funnel of `source` onto `target` around `truth` (`T_target_source`). Target normals
-/// and curvatures are estimated (on a copy) when a metric needs them and the target lacks them.
+/// Runs the funnel of `source` onto `target` around `truth` (`T_target_source`). The target is
+/// prepared on a copy by [`prepare_target`] for each metric in turn: normals and curvatures
+/// estimated when a metric needs them and the target lacks them, unusable ones (NaN, zero)
+/// handled as that function says.
 /// `backend` builds the fields; the starts run in parallel on the CPU, or in lockstep batches on
 /// a GPU backend (see the module docs).
 ///

@@ -122,14 +122,16 @@ fn fit(
             "SVD of the cross-covariance failed".into(),
         ));
     };
-    // Collinear or coincident target points (the source's are checked above) leave the
-    // cross-covariance of rank 1 or 0: the rotation about one axis is then as free.
+    // Collinear or coincident target points (the source's are checked above), or pairs whose
+    // offsets are uncorrelated, leave the cross-covariance of rank 1 or 0: the rotation about
+    // one axis is then as free.
     let mut sv: Vec<f64> = svd.singular_values.iter().copied().collect();
     sv.sort_by(|a, b| b.total_cmp(a));
     if !(sv[1] > 1e-12 * sv[0].max(f64::MIN_POSITIVE)) {
         return Err(Error::Degenerate(
-            "the target points of the correspondences are collinear (or one point): the \
-             rotation about their line is undetermined"
+            "the cross-covariance has rank below 2 (the target points of the correspondences \
+             are collinear or one point, or carry no rotation): the rotation about one axis \
+             is undetermined"
                 .into(),
         ));
     }

@@ -304,49 +304,61 @@ pub fn check_cloud(cloud: &PointCloud, role: &str) -> Result<(), Error> {
     Ok(())
 }
 
-/// Normals (and, for the quadric metric, curvature frames) that the target carries but that
-/// `metric` cannot use: not finite, or not of unit length (a file's normal written as NaN or 0
-/// for a point that had too few neighbours, as PCL does). Describes the first such entry and
-/// how many there are; `None` when every entry `metric` reads is usable or none is present.
+/// The normals (and, for the quadric metric, curvature frames) the target carries that
+/// `metric` cannot use: a non-finite component, or a normal or principal direction of length
+/// zero (PCL writes NaN normals for points with too few neighbours). Returns what they are
+/// (`"normal"`, `"curvature frame"`) and their indices, ascending; `None` when every entry
+/// `metric` reads is usable or none is present. Finite, non-zero directions of another length
+/// are usable: [`Model::from_cloud`] normalises them.
 ///
 /// Unchecked, such an entry turns H into NaN while the cost stays finite, and the stage stops
 /// at once as "converged" at its starting pose.
-pub(crate) fn frame_problem(target: &PointCloud, metric: Metric) -> Option<String> {
-    fn unit(v: Vec3) -> bool {
-        v.is_finite() && (v.length_squared() - 1.0).abs() <= 1e-2
-    }
-    fn describe<T: std::fmt::Debug>(what: &str, bad: &[(usize, T)], total: usize) -> String {
-        let (i, v) = &bad[0];
-        format!(
-            "target {what} {i} is {v:?} ({} of {total} target {what}s are not finite or not \
-             of unit length)",
-            bad.len()
-        )
+pub(crate) fn unusable_frames(
+    target: &PointCloud,
+    metric: Metric,
+) -> Option<(&'static str, Vec<usize>)> {
+    fn direction(v: Vec3) -> bool {
+        v.is_finite() && v.length_squared() > 1e-12
     }
     if metric == Metric::Point {
         return None;
     }
     let normals = target.normals()?;
-    let bad: Vec<(usize, Vec3)> = normals
-        .iter()
-        .enumerate()
-        .filter(|(_, n)| !unit(**n))
-        .map(|(i, n)| (i, *n))
+    let bad: Vec<usize> = (0..normals.len())
+        .filter(|&i| !direction(normals[i]))
         .collect();
     if !bad.is_empty() {
-        return Some(describe("normal", &bad, normals.len()));
+        return Some(("normal", bad));
     }
     if metric != Metric::Quadric {
         return None;
     }
     let frames = target.curvatures()?;
-    let bad: Vec<(usize, crate::Curvature)> = frames
-        .iter()
-        .enumerate()
-        .filter(|(_, c)| !(c.k1.is_finite() && c.k2.is_finite() && unit(Vec3::from(c.e1))))
-        .map(|(i, c)| (i, *c))
+    let bad: Vec<usize> = (0..frames.len())
+        .filter(|&i| {
+            let c = &frames[i];
+            !(c.k1.is_finite() && c.k2.is_finite() && direction(Vec3::from(c.e1)))
+        })
         .collect();
-    (!bad.is_empty()).then(|| describe("curvature frame", &bad, frames.len()))
+    (!bad.is_empty()).then_some(("curvature frame", bad))
+}
+
+/// [`unusable_frames`] in words: the first such entry, its value, and how many there are.
+pub(crate) fn frame_problem(target: &PointCloud, metric: Metric) -> Option<String> {
+    let (what, bad) = unusable_frames(target, metric)?;
+    let i = bad[0];
+    let value = if what == "normal" {
+        target.normals().map(|n| format!("{:?}", n[i]))
+    } else {
+        target.curvatures().map(|c| format!("{:?}", c[i]))
+    }
+    .unwrap_or_default();
+    Some(format!(
+        "target {what} {i} is {value} ({} of the target's {} {what}s are not finite or of \
+         length zero)",
+        bad.len(),
+        target.len()
+    ))
 }
 
 /// A pose given by the caller (`what`: "initial pose", "truth"), refused when it holds a
@@ -425,8 +437,8 @@ pub(crate) fn setup(
     }
     if let Some(problem) = frame_problem(target, opts.metric) {
         return Err(Error::InvalidInput(format!(
-            "{problem}; the {} metric needs finite unit normals{} (re-estimate them, as \
-             `register` and `prepare_target` do, or drop those points)",
+            "{problem}; the {} metric needs finite, non-zero normals{} (drop those points \
+             or re-estimate them, as `register` and `prepare_target` do)",
             opts.metric,
             if opts.metric == Metric::Quadric {
                 " and curvature frames"
@@ -1039,7 +1051,10 @@ impl StageRun {
 
 /// Estimates what `metric` needs on the target and is missing: normals (oriented toward the
 /// cloud's recorded viewpoint when it has one; the quadric form does not depend on their sign)
-/// and principal curvatures. Returns the milliseconds spent.
+/// and principal curvatures. Normals or curvature frames the target carries but `metric`
+/// cannot use (NaN, zero length) are handled first, with a warning: up to a tenth of the
+/// points, those points are removed from `target`; beyond, those entries are estimated anew
+/// for every point. Returns the milliseconds spent.
 pub fn prepare_target(target: &mut PointCloud, metric: Metric) -> Result<f64, Error> {
     use crate::preprocess::{estimate_curvatures, CurvatureOptions, NormalOptions, Orientation};
     let t = Instant::now();
@@ -1051,20 +1066,41 @@ pub fn prepare_target(target: &mut PointCloud, metric: Metric) -> Result<f64, Er
         },
         ..Default::default()
     };
-    // Unusable normals or frames in the input (NaN, zero) are estimated anew, as if absent;
-    // the caller's cloud is a copy (`register`) or theirs to keep (`prepare_target`).
+    // Unusable normals or frames in the input (NaN, zero): a few points that carry them are
+    // left out, as PCL's removeNaNNormalsFromPointCloud does, which keeps the file's other
+    // normals; past a tenth of the points they are all estimated anew, as if absent.
     let normals_only = if metric == Metric::Point {
         Metric::Point
     } else {
         Metric::Plane
     };
-    if let Some(problem) = frame_problem(target, normals_only) {
-        log::warn!("{problem}: estimating the target's normals from its points instead");
-        target.set_normals(None)?;
-        target.set_curvatures(None)?;
-    } else if let Some(problem) = frame_problem(target, metric) {
-        log::warn!("{problem}: estimating the target's curvatures from its points instead");
-        target.set_curvatures(None)?;
+    for m in [normals_only, metric] {
+        let (Some(problem), Some((what, bad))) =
+            (frame_problem(target, m), unusable_frames(target, m))
+        else {
+            continue;
+        };
+        let n = target.len();
+        if bad.len() * 10 <= n {
+            log::warn!("{problem}: leaving those {} target points out", bad.len());
+            let mut bad = bad.into_iter().peekable();
+            let keep: Vec<usize> = (0..n)
+                .filter(|&i| {
+                    let drop = bad.peek() == Some(&i);
+                    if drop {
+                        bad.next();
+                    }
+                    !drop
+                })
+                .collect();
+            *target = target.select(&keep);
+        } else {
+            log::warn!("{problem}: estimating the target's {what}s from its points instead");
+            if what == "normal" {
+                target.set_normals(None)?;
+            }
+            target.set_curvatures(None)?;
+        }
     }
     match metric {
         Metric::Point => {}

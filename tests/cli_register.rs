@@ -375,14 +375,25 @@ fn demo_runs_without_files_and_reports_each_metric() {
 
 #[test]
 fn clouds_that_never_meet_exit_3_and_write_no_output() {
-    // The bunny and the LiDAR sweep, identity start: no source point comes near the target.
+    // The bunny moved 10 m away from itself: no source point comes near the target.
     let dir = tempfile::tempdir().unwrap();
     let moved = dir.path().join("moved.ply");
     let json = dir.path().join("r.json");
+    let far = dir.path().join("far.txt");
+    std::fs::write(&far, "1 0 0 10\n0 1 0 0\n0 0 1 0\n0 0 0 1\n").unwrap();
     let out = register(
-        &[&"--backend", &"cpu", &"--output", &moved, &"--json", &json],
+        &[
+            &"--backend",
+            &"cpu",
+            &"--init",
+            &far,
+            &"--output",
+            &moved,
+            &"--json",
+            &json,
+        ],
+        &data("stanford_bunny/bun045.ply"),
         &data("stanford_bunny/bun000.ply"),
-        &data("small_gicp/target.ply"),
     );
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(3), "{err}");

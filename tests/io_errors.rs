@@ -300,9 +300,21 @@ fn ply_ascii_list_count_must_be_a_whole_number() {
             ReadErrorKind::BadValue { field, value, .. } => {
                 assert_eq!((field.as_str(), value.as_str()), ("i", count), "{e}")
             }
-            ReadErrorKind::WrongValueCount { .. } if count == "1e300" => {}
             k => panic!("{count}: {k:?}"),
         }
+    }
+    // Whole, finite counts far beyond the line (1e20 as a float, 1e300 as a double): the
+    // line is short, and the count of values it needs saturates rather than overflows.
+    for (ty, count) in [("float", "1e20"), ("double", "1e300")] {
+        let props = format!(
+            "property float x\nproperty float y\nproperty float z\nproperty list {ty} int i\n"
+        );
+        let body = format!("1 2 3 {count} 4 5\n");
+        let e = read_as("a.ply", &ply("ascii", &props, 1, body.as_bytes()));
+        assert!(
+            matches!(e.kind, ReadErrorKind::WrongValueCount { found: 6, .. }),
+            "{ty} {count}: {e:?}"
+        );
     }
     // A whole float count is fine.
     let ok = ply("ascii", props, 1, b"1 2 3 2.0 4 5\n");

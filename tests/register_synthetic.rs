@@ -236,71 +236,132 @@ fn bad_inputs_are_rejected_with_a_message() {
 }
 
 #[test]
-fn unusable_target_normals_are_refused_or_estimated_anew() {
+fn unusable_target_normals_are_refused_or_handled() {
     // A file's normal written as NaN (PCL does this for a point with too few neighbours) or
     // as zero used to make H NaN with a finite cost: the stage stopped at once, "converged",
     // at its starting pose.
     let target = synthetic::model(60);
     let m = motion(0.05, -0.04, 0.03, 0.02, 0.01, -0.02);
     let source = synthetic::scan(3000, -0.5, 0.0, &m, 3);
-    for (bad, what) in [
-        (Vec3::NAN, "normal"),
-        (Vec3::ZERO, "normal"),
-        (Vec3::new(0.0, 0.0, 2.0), "normal"),
-    ] {
+    let cpu = |metric| RegistrationOptions {
+        metric,
+        backend: d2reg::BackendChoice::Cpu,
+        ..Default::default()
+    };
+    let recovers = |r: &d2reg::Registration| {
+        let (dr, dt) = se3::distance(&r.transform, &m.inverse());
+        r.converged && dr < 1e-3 && dt < 1e-3
+    };
+    let with_normals = |bad: Vec3, at: &[usize]| {
         let mut t = target.clone();
         let mut normals = t.normals().unwrap().to_vec();
-        for i in [7, 100, 101] {
+        for &i in at {
             normals[i] = bad;
         }
         t.set_normals(Some(normals)).unwrap();
+        t
+    };
+    for bad in [Vec3::NAN, Vec3::ZERO, Vec3::new(0.0, f32::INFINITY, 0.0)] {
+        let t = with_normals(bad, &[7, 100, 101]);
         for metric in [Metric::Plane, Metric::Quadric] {
-            let o = RegistrationOptions {
-                metric,
-                backend: d2reg::BackendChoice::Cpu,
-                ..Default::default()
-            };
-            let e = register_with(&mut CpuBackend::new(None).unwrap(), &source, &t, &o)
-                .unwrap_err()
-                .to_string();
+            let e = register_with(
+                &mut CpuBackend::new(None).unwrap(),
+                &source,
+                &t,
+                &cpu(metric),
+            )
+            .unwrap_err()
+            .to_string();
             assert!(
-                e.contains(&format!("target {what} 7 is")) && e.contains("3 of"),
+                e.contains("target normal 7 is") && e.contains("3 of the target's 3600"),
                 "{metric}: {e}"
             );
-            // The one-call path estimates them again and registers.
-            let r = d2reg::register(&source, &t, &o).unwrap();
-            let (dr, dt) = se3::distance(&r.transform, &m.inverse());
-            assert!(r.converged && dr < 1e-3 && dt < 1e-3, "{metric}: {dr} {dt}");
+            // The one-call path leaves those three points out and registers.
+            let r = d2reg::register(&source, &t, &cpu(metric)).unwrap();
+            assert!(recovers(&r), "{metric}: {r:?}");
         }
         // The point metric reads no normals: nothing to refuse.
-        let o = RegistrationOptions {
-            metric: Metric::Point,
-            ..Default::default()
-        };
-        assert!(register_with(&mut CpuBackend::new(None).unwrap(), &source, &t, &o).is_ok());
+        assert!(register_with(
+            &mut CpuBackend::new(None).unwrap(),
+            &source,
+            &t,
+            &cpu(Metric::Point)
+        )
+        .is_ok());
+        // Past a tenth of the points, the normals are estimated anew instead.
+        let many: Vec<usize> = (0..3600).step_by(5).collect();
+        let t = with_normals(bad, &many);
+        let mut prepared = t.clone();
+        d2reg::registration::prepare_target(&mut prepared, Metric::Plane).unwrap();
+        assert_eq!(prepared.len(), t.len());
+        assert!(prepared.normals().unwrap().iter().all(|n| n.is_finite()));
+        assert!(recovers(
+            &d2reg::register(&source, &t, &cpu(Metric::Plane)).unwrap()
+        ));
+    }
+    // Finite normals that are not of unit length (a file's, written with two decimals) are
+    // normalised, not refused: the same result as with the unit normals.
+    let long = {
+        let mut t = target.clone();
+        let n: Vec<Vec3> = t
+            .normals()
+            .unwrap()
+            .iter()
+            .enumerate()
+            .map(|(i, n)| *n * (1.0 + 0.02 * (i as f32).sin()))
+            .collect();
+        t.set_normals(Some(n)).unwrap();
+        t
+    };
+    let model = d2reg::field::Model::from_cloud(&long).unwrap();
+    assert!(model
+        .points
+        .iter()
+        .all(|p| (Vec3::from(p.n).length() - 1.0).abs() < 1e-6));
+    for metric in [Metric::Plane, Metric::Quadric] {
+        let a = register_with(
+            &mut CpuBackend::new(None).unwrap(),
+            &source,
+            &long,
+            &cpu(metric),
+        )
+        .unwrap();
+        let b = register_with(
+            &mut CpuBackend::new(None).unwrap(),
+            &source,
+            &target,
+            &cpu(metric),
+        )
+        .unwrap();
+        let (dr, dt) = se3::distance(&a.transform, &b.transform);
+        assert!(
+            dr < 1e-6 && dt < 1e-6 && a.iterations == b.iterations,
+            "{metric}: {dr} {dt}"
+        );
     }
     // A curvature frame with a NaN curvature matters to the quadric metric only.
     let mut t = target.clone();
     let mut frames = t.curvatures().unwrap().to_vec();
     frames[5].k1 = f32::NAN;
     t.set_curvatures(Some(frames)).unwrap();
-    let quadric = RegistrationOptions {
-        metric: Metric::Quadric,
-        backend: d2reg::BackendChoice::Cpu,
-        ..Default::default()
-    };
-    let e = register_with(&mut CpuBackend::new(None).unwrap(), &source, &t, &quadric)
-        .unwrap_err()
-        .to_string();
+    let e = register_with(
+        &mut CpuBackend::new(None).unwrap(),
+        &source,
+        &t,
+        &cpu(Metric::Quadric),
+    )
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("target curvature frame 5 is"), "{e}");
-    let plane = RegistrationOptions {
-        metric: Metric::Plane,
-        ..quadric.clone()
-    };
-    assert!(register_with(&mut CpuBackend::new(None).unwrap(), &source, &t, &plane).is_ok());
-    let r = d2reg::register(&source, &t, &quadric).unwrap();
-    let (dr, dt) = se3::distance(&r.transform, &m.inverse());
-    assert!(r.converged && dr < 1e-3 && dt < 1e-3, "{dr} {dt}");
+    assert!(register_with(
+        &mut CpuBackend::new(None).unwrap(),
+        &source,
+        &t,
+        &cpu(Metric::Plane)
+    )
+    .is_ok());
+    let r = d2reg::register(&source, &t, &cpu(Metric::Quadric)).unwrap();
+    assert!(recovers(&r), "{r:?}");
 }
 
 #[test]

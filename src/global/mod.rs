@@ -69,7 +69,8 @@ impl std::str::FromStr for GlobalMethod {
     fn from_str(s: &str) -> Result<Self, String> {
         match s {
             "both" => Ok(Self::Both),
-            "fpfh" | "fpfh-ransac" | "ransac" => Ok(Self::FpfhRansac),
+            // `fpfh_ransac` is how the JSON and the text output name it.
+            "fpfh" | "fpfh-ransac" | "fpfh_ransac" | "ransac" => Ok(Self::FpfhRansac),
             "multistart" => Ok(Self::Multistart),
             _ => Err(format!(
                 "unknown global method '{s}' (expected both, fpfh or multistart)"

@@ -195,8 +195,9 @@ fn read_checked(path: &Path) -> Result<Vec<u8>, ReadErrorKind> {
     }
     let mut file = std::fs::File::open(path)?;
     let mut bytes = Vec::new();
-    // The whole file will be read: reserve it now, but as an error, not an abort, when the
-    // memory is not there (a sparse or multi-gigabyte file).
+    // The whole file will be read: reserve it now, as an error rather than an abort where the
+    // system refuses the reservation (a size beyond the address space or a memory limit; under
+    // Linux's overcommit a merely large one is granted and fails, if at all, when touched).
     bytes.try_reserve_exact(meta.len() as usize).map_err(|_| {
         std::io::Error::new(
             std::io::ErrorKind::OutOfMemory,

@@ -406,7 +406,7 @@ fn read_ascii(
         for (i, (col, p)) in cols.iter_mut().enumerate() {
             // The values the line needs, as far as known: those read, and at least one for
             // this and each later property.
-            let need = |k: usize| k + props - i;
+            let need = |k: usize| k.saturating_add(props - i);
             let bad = |tok: &str, t: ScalarType| ReadErrorKind::BadValue {
                 line,
                 field: p.name.clone(),
@@ -429,7 +429,9 @@ fn read_ascii(
                         .filter(|v| *v >= 0.0 && v.fract() == 0.0)
                         .ok_or_else(|| bad(tok, count))?;
                     if n > toks.len() as f64 {
-                        return Err(short(need(k + n as usize)));
+                        // Saturating: a count of 1e20 is whole and finite, and `as usize`
+                        // saturates it.
+                        return Err(short(need(k.saturating_add(n as usize))));
                     }
                     k += 1 + n as usize;
                     if k > toks.len() {

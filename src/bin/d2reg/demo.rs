@@ -25,10 +25,11 @@ pub fn run(args: &DemoArgs) -> Result<(), d2reg::Error> {
             args.angle
         )));
     }
-    // Beyond a tenth of the size the noise buries the surface's shape: nothing to register.
-    if !(0.0..=0.1).contains(&args.noise) {
+    // Past a fiftieth of the size (a standard deviation of 0.04 on a 2-unit surface whose
+    // bumps are 0.2 high) the noise buries the surface's shape: nothing left to show.
+    if !(0.0..=0.02).contains(&args.noise) {
         return Err(d2reg::Error::InvalidInput(format!(
-            "--noise must be between 0 and 0.1 (a fraction of the model's size), got {}",
+            "--noise must be between 0 and 0.02 (a fraction of the model's size), got {}",
             args.noise
         )));
     }
@@ -66,16 +67,17 @@ pub fn run(args: &DemoArgs) -> Result<(), d2reg::Error> {
         };
         let r = d2reg::register_with(&mut backend, &scan, &model, &opts)?;
         let (dr, dt) = se3::distance(&r.transform, &truth);
-        // Within a tenth of a degree and a thousandth of the size: a stage can converge to
-        // another pose (a wide start, heavy noise), which the demo, knowing the truth, names.
+        // Near the truth: within a tenth of a degree and a thousandth of the size, widened
+        // with the noise (at the largest --noise the errors grow to about a degree). A stage
+        // can converge to another pose (a wide start), which the demo, knowing the truth, names.
         let outcome = if !r.converged {
             Outcome::NotConverged
-        } else if dr.to_degrees() < 0.1 && dt < 2e-3 {
+        } else if dr.to_degrees() < 0.1 + 50.0 * args.noise && dt < 2e-3 + args.noise {
             Outcome::Reached
         } else {
             Outcome::Elsewhere
         };
-        outcomes.push((metric, r.iterations, outcome));
+        outcomes.push((metric, r.iterations, outcome, dr.to_degrees()));
         println!(
             "{:<8} {:>10} {:>12.4} {:>11.6} {:>9.3} {:>8.5} {:>9.1}{}",
             metric.to_string(),
@@ -87,7 +89,7 @@ pub fn run(args: &DemoArgs) -> Result<(), d2reg::Error> {
             r.timings.total,
             match outcome {
                 Outcome::NotConverged => "  (not converged)",
-                Outcome::Elsewhere => "  (converged away from the truth)",
+                Outcome::Elsewhere => "  (converged, away from the truth)",
                 Outcome::Reached => "",
             }
         );
@@ -97,10 +99,12 @@ pub fn run(args: &DemoArgs) -> Result<(), d2reg::Error> {
     Ok(())
 }
 
+/// One metric's run: iterations, outcome, rotation error in degrees.
+type Row = (Metric, usize, Outcome, f64);
+
 /// The closing sentence, from what the metrics did (point-to-point first).
-fn summary(outcomes: &[(Metric, usize, Outcome)]) -> String {
-    let list = |pick: &dyn Fn(Outcome) -> bool,
-                what: &dyn Fn(&(Metric, usize, Outcome)) -> String| {
+fn summary(outcomes: &[Row]) -> String {
+    let list = |pick: &dyn Fn(Outcome) -> bool, what: &dyn Fn(&Row) -> String| {
         outcomes
             .iter()
             .filter(|o| pick(o.2))
@@ -114,9 +118,12 @@ fn summary(outcomes: &[(Metric, usize, Outcome)]) -> String {
     let missed = list(&|o| o != Outcome::Reached, &|o| {
         let why = match o.2 {
             Outcome::NotConverged => "did not converge",
-            _ => "converged to another pose",
+            _ => "converged",
         };
-        format!("{} ({why} after {} iterations)", o.0, o.1)
+        format!(
+            "{} ({why} after {} iterations, {:.2}° from the truth)",
+            o.0, o.1, o.3
+        )
     });
     let mut text = String::new();
     if !reached.is_empty() {

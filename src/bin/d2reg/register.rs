@@ -13,6 +13,12 @@ use serde_json::json;
 
 /// Arguments of `d2reg register`.
 #[derive(clap::Args)]
+#[command(
+    after_help = "Exit status: 0 when the registration ran (a warning says so when it did \
+not converge), 1 on an error, 2 on a usage error, 3 when too few source points came near the \
+target at the initial pose to register anything (the text and --json are written, --output is \
+not)."
+)]
 pub struct RegisterArgs {
     /// The data cloud, moved onto the target.
     pub source: PathBuf,
@@ -243,7 +249,11 @@ pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
     };
     r.timings.preprocess += pre;
     let total = ms(t_total);
-    let nothing = r.reason == d2reg::registration::StopReason::NoCorrespondences;
+    // Nothing registered: the first stage found too few correspondences to take a step, so the
+    // result is the initial pose. (A later stage that finds too few ends a registration that
+    // has moved: that is "not converged", with its pose written.)
+    let nothing =
+        r.reason == d2reg::registration::StopReason::NoCorrespondences && r.iterations == 0;
 
     if let Some(out) = args.output.as_ref().filter(|_| !nothing) {
         let mut moved = source_full.transformed(&r.transform);
@@ -368,13 +378,23 @@ pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
     }
     if nothing {
         eprintln!(
-            "error: no source point came within {:.6} of the target at the initial pose: \
-             nothing was registered{} (do the clouds overlap? try --init or --global)",
+            "error: fewer than 6 source points came within {:.6} of the target at the {}: \
+             nothing was registered{} ({})",
             r.stages.first().map_or(f64::NAN, |s| s.max_distance),
+            if global.is_some() {
+                "global search's pose"
+            } else {
+                "initial pose"
+            },
             if args.output.is_some() {
                 ", and --output was not written"
             } else {
                 ""
+            },
+            if global.is_some() {
+                "the global candidates do not overlap the target; try another --global-voxel"
+            } else {
+                "do the clouds overlap? try --init or --global"
             }
         );
         return Ok(ExitCode::from(NO_CORRESPONDENCES_EXIT));
