@@ -15,9 +15,11 @@ struct FieldBuildDispatch {
     // Workgroups along x; the brick slot is first + wg.y * groups + wg.x.
     groups: u32,
     // Slot of this dispatch's first brick: cells larger than one storage binding are built one
-    // binding per dispatch, `out_cells` holding this dispatch's bricks from its offset 0.
+    // binding at a time, each into its own `out_cells`.
     first: u32,
-    pad: u32,
+    // Brick of `out_cells` this dispatch's first brick goes to: a binding's bricks are filled
+    // by several dispatches of a bounded size (a driver's watchdog ends long GPU tasks).
+    out_first: u32,
 }
 
 @group(0) @binding(0) var<uniform> grid: GridParams;
@@ -86,6 +88,7 @@ fn field_build(@builtin(workgroup_id) wg: vec3<u32>,
     }
     let brick = band_bricks[build.first + slot];
     for (var half = 0u; half < BRICK_CELLS; half = half + 256u) {
-        out_cells[slot * BRICK_CELLS + half + lid] = field_build_cell(brick, half + lid);
+        out_cells[(build.out_first + slot) * BRICK_CELLS + half + lid] =
+            field_build_cell(brick, half + lid);
     }
 }

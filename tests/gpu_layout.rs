@@ -252,7 +252,7 @@ fn field_build_structs_match() {
         id,
         "FieldBuildDispatch",
         d2reg::gpu::backend::FieldBuildDispatch,
-        [n_bricks, groups, first, pad]
+        [n_bricks, groups, first, out_first]
     );
 }
 

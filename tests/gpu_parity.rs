@@ -437,6 +437,9 @@ fn field_build_matches_cpu() {
         return;
     };
     let mut gpu = GpuBackend::new(ctx);
+    // On a CPU adapter (lavapipe, as in CI) `build_field` would use the CPU twin and compare
+    // it with itself: the shader is asked for explicitly, and counted.
+    gpu.set_field_build_on_gpu(true);
     for (seed, cell, band) in [(13u64, 0.02f32, 0.06f32), (14, 0.05, 0.3), (15, 0.01, 0.01)] {
         let model = wavy_model(seed);
         let opts = FieldOptions {
@@ -445,8 +448,52 @@ fn field_build_matches_cpu() {
             max_bytes: 1 << 30,
         };
         let c = SquaredDistanceField::build(model.clone(), &opts).unwrap();
+        let builds = gpu.gpu_field_builds();
         let g = gpu.build_field(model, &opts).unwrap();
+        assert_eq!(
+            gpu.gpu_field_builds(),
+            builds + 1,
+            "built by field_build.wgsl"
+        );
         assert!(c.allocated_bricks() > 0);
+        assert_fields_match(&g, &c);
+    }
+}
+
+#[test]
+fn field_build_in_bounded_dispatches_matches_cpu() {
+    // A binding's bricks are built a few per dispatch (a driver's watchdog ends long GPU
+    // tasks); each dispatch writes its bricks at its own offset. Three bricks per dispatch,
+    // on a field in one binding and on one whose cells span two.
+    let Some(ctx) = gpu_common::gpu("field_build_batches") else {
+        return;
+    };
+    let model = wavy_model(22);
+    let opts = FieldOptions {
+        cell: 0.02,
+        band: 0.1,
+        max_bytes: 1 << 30,
+    };
+    let c = SquaredDistanceField::build(model.clone(), &opts).unwrap();
+    let bricks = c.allocated_bricks();
+    assert!(bricks > 7, "{bricks} bricks");
+    let cells_bytes = (bricks * 512 * 4) as u64;
+    for limit in [None, Some((cells_bytes / 2).next_multiple_of(512 * 4 * 4))] {
+        let ctx = match limit {
+            Some(l) => ctx.with_storage_binding_limit(l),
+            None => ctx.clone(),
+        };
+        let mut gpu = GpuBackend::new(ctx);
+        gpu.set_field_build_on_gpu(true);
+        gpu.set_field_build_batch(Some(3));
+        let g = gpu.build_field(model.clone(), &opts).unwrap();
+        assert_eq!(gpu.gpu_field_builds(), 1);
+        // At least ⌈bricks / 3⌉ dispatches (more where a binding's run does not divide by 3).
+        assert!(
+            gpu.field_build_dispatches() >= bricks.div_ceil(3),
+            "{} dispatches for {bricks} bricks",
+            gpu.field_build_dispatches()
+        );
         assert_fields_match(&g, &c);
     }
 }

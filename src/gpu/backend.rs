@@ -64,6 +64,11 @@ const WG: u32 = 256;
 /// More workgroups than this per pose are first reduced on the GPU (`shaders/reduce.wgsl`)
 /// before coming back.
 const GPU_REDUCE_ABOVE: u32 = 4096;
+/// Cells times window cells (the `(2·band_cells + 1)³` each cell searches) one field-build
+/// dispatch may visit: about 2·10⁹, a fraction of a second on a discrete GPU. A dispatch far
+/// longer would trip the watchdog some drivers put on a single GPU task (Windows' TDR, about
+/// 2 s), which loses the device mid-build; a 10M-point model at a fine cell is past it.
+const FIELD_BUILD_VISITS: u64 = 1 << 31;
 /// Fields kept on the device (a registration uses one per stage of its schedule).
 const FIELD_CACHE: usize = 6;
 /// Most storage bindings one field array is split over (`shaders/field_access_split.wgsl`
@@ -113,11 +118,13 @@ pub struct FieldBuildDispatch {
     /// Workgroups along x; the brick slot is `first + wg.y * groups + wg.x`.
     pub groups: u32,
     /// Band-brick slot of this dispatch's first brick: a field whose cells span several
-    /// storage bindings is built one binding (one run of slots) per dispatch, each writing its
-    /// own buffer from its offset 0.
+    /// storage bindings is built one binding (one run of slots) at a time, each into its own
+    /// buffer.
     pub first: u32,
-    /// Padding.
-    pub pad: u32,
+    /// Brick of that binding's buffer this dispatch's first brick is written to: a binding's
+    /// bricks are filled by several dispatches of at most [`GpuBackend::field_build_batch`]
+    /// bricks each.
+    pub out_first: u32,
 }
 
 /// Elements per storage binding of each field-build input that can outgrow one binding (WGSL
@@ -417,6 +424,10 @@ pub struct GpuBackend {
     gpu_reduce_above: u32,
     /// Fields `field_build.wgsl` has built (the others went to the CPU twin).
     gpu_field_builds: usize,
+    /// Most bricks per field-build dispatch, when a test sets it.
+    field_build_batch: Option<usize>,
+    /// Field-build dispatches recorded so far (for tests).
+    field_build_dispatches: usize,
 }
 
 impl std::fmt::Debug for GpuBackend {
@@ -453,6 +464,8 @@ impl GpuBackend {
             max_chunk_points: None,
             gpu_reduce_above: GPU_REDUCE_ABOVE,
             gpu_field_builds: 0,
+            field_build_batch: None,
+            field_build_dispatches: 0,
             // On a CPU adapter (lavapipe) the field build's divergent window search runs about
             // 5x slower than the rayon twin on the same cores (13.7 s vs 2.5 s for the LiDAR
             // schedule), so Backend::build_field uses the CPU twin there.
@@ -461,6 +474,30 @@ impl GpuBackend {
                 .is_some_and(|i| i.device_type == wgpu::DeviceType::Cpu),
             ctx,
         }
+    }
+
+    /// Bricks per field-build dispatch for a grid whose cells search a window of
+    /// `band_cells` around them: as many as keep a dispatch within [`FIELD_BUILD_VISITS`],
+    /// or what [`GpuBackend::set_field_build_batch`] set.
+    pub fn field_build_batch(&self, band_cells: u32) -> usize {
+        self.field_build_batch.unwrap_or_else(|| {
+            let window = u64::from(2 * band_cells + 1).pow(3);
+            (FIELD_BUILD_VISITS / (u64::from(BRICK_CELLS) * window)).max(1) as usize
+        })
+    }
+
+    /// Sets the most bricks per field-build dispatch (`None`: by the window, see
+    /// [`GpuBackend::field_build_batch`]), so that tests reach the batched build on small
+    /// fields.
+    #[doc(hidden)]
+    pub fn set_field_build_batch(&mut self, bricks: Option<usize>) {
+        self.field_build_batch = bricks.map(|b| b.max(1));
+    }
+
+    /// Field-build dispatches recorded so far, every field included.
+    #[doc(hidden)]
+    pub fn field_build_dispatches(&self) -> usize {
+        self.field_build_dispatches
     }
 
     /// Whether [`Backend::build_field`] runs `field_build.wgsl` (true) or the CPU twin (false).
@@ -898,14 +935,18 @@ impl GpuBackend {
                 n_cells as u64 * 4,
                 wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
             )?;
-            if count > 0 {
-                let groups = (count as u32).min(max_x);
-                let rows = (count as u32).div_ceil(groups);
+            // The binding's bricks in batches, one dispatch (and wait) each: no GPU task
+            // outlasts a driver's watchdog however large the field.
+            let batch = self.field_build_batch(grid.band_cells);
+            for out_first in (0..count).step_by(batch) {
+                let n = batch.min(count - out_first);
+                let groups = (n as u32).min(max_x);
+                let rows = (n as u32).div_ceil(groups);
                 let dispatch = FieldBuildDispatch {
-                    n_bricks: count as u32,
+                    n_bricks: n as u32,
                     groups,
-                    first: first as u32,
-                    pad: 0,
+                    first: (first + out_first) as u32,
+                    out_first: out_first as u32,
                 };
                 let dispatch_buf = upload_uniform(ctx, "field build dispatch", &dispatch)?;
                 let mut entries = vec![
@@ -931,6 +972,9 @@ impl GpuBackend {
                     &entries,
                     [groups, rows, 1],
                 )?;
+                self.field_build_dispatches += 1;
+            }
+            if count > 0 {
                 cells.extend(super::buffers::read_back::<u32>(
                     ctx, &cells_buf, 0, n_cells,
                 )?);
