@@ -477,8 +477,10 @@ impl GpuBackend {
     }
 
     /// Bricks per field-build dispatch for a grid whose cells search a window of
-    /// `band_cells` around them: as many as keep a dispatch within [`FIELD_BUILD_VISITS`],
-    /// or what [`GpuBackend::set_field_build_batch`] set.
+    /// `band_cells` around them: as many as keep a dispatch within about 2·10⁹ visits of a
+    /// cell to a window cell (a fraction of a second on a discrete GPU, well inside the 2 s
+    /// watchdog some drivers put on one GPU task), or what
+    /// [`GpuBackend::set_field_build_batch`] set.
     pub fn field_build_batch(&self, band_cells: u32) -> usize {
         self.field_build_batch.unwrap_or_else(|| {
             let window = u64::from(2 * band_cells + 1).pow(3);
