@@ -500,6 +500,12 @@ fn a_headless_gpu_run_prints_no_spurious_wayland_errors() {
     assert!(!stderr.contains("XDG_RUNTIME_DIR"), "{stderr}");
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     eprintln!("backend: {}", v["backend"]["kind"]);
+    // Where a GPU is required (CI, with lavapipe), auto must have run on it: otherwise this
+    // test checks nothing.
+    if d2reg::gpu::testing::gpu_required() {
+        assert_eq!(v["backend"]["kind"], "gpu", "{}", v["backend"]);
+        assert!(v["backend"]["fallback"].is_null(), "{}", v["backend"]);
+    }
     // A software adapter is reported as one, and the text output says what it means.
     let software = v["backend"]["software"].as_bool().unwrap();
     let adapter = v["backend"]["adapter"].as_str().unwrap_or("");

@@ -114,6 +114,21 @@ fn assert_systems_close(gpu: &LinearSystem, cpu: &LinearSystem, what: &str) {
         gpu.h,
         cpu.h
     );
+    // Entry by entry against its own scale √(H_ii H_jj) too: on data far from the centroid
+    // (the LiDAR scan, 10-20 m) the rotation block dwarfs the translation block, which the
+    // bound above would then hold only to about a percent.
+    for i in 0..6 {
+        for j in 0..6 {
+            let scale = (cpu.h[(i, i)] * cpu.h[(j, j)]).sqrt();
+            let d = (gpu.h[(i, j)] - cpu.h[(i, j)]).abs();
+            assert!(
+                d <= tol(scale) + 1e-6 * tol(hs),
+                "{what}: H[{i},{j}] differs by {d:e} (scale {scale:e})\n{}\n{}",
+                gpu.h,
+                cpu.h
+            );
+        }
+    }
     let bs = cpu.b.abs().max().max(1e-3 * hs);
     assert!(
         (gpu.b - cpu.b).abs().max() <= tol(bs),
@@ -206,6 +221,12 @@ fn both_reductions_match_cpu() {
         .unwrap()
         .without_subgroups();
     assert!(!tree_ctx.has_subgroups());
+    // Where the tests must run on a GPU (CI's lavapipe has subgroups), the default leg is the
+    // subgroup one: otherwise both legs would run the tree and this test would test one path.
+    if d2reg::gpu::testing::gpu_required() {
+        assert!(ctx.has_subgroups(), "the required adapter has no subgroups");
+    }
+    let norms = linearize::residual_norms(&field, &data, &p);
     for (name, c) in [("default", ctx.clone()), ("tree", tree_ctx)] {
         for ppt in [None, Some(1), Some(7), Some(64)] {
             let mut gpu = GpuBackend::new(c.clone());
@@ -213,6 +234,7 @@ fn both_reductions_match_cpu() {
             gpu.set_data(&data).unwrap();
             let g = gpu.linearize(&field, &p).unwrap();
             assert_systems_close(&g, &cpu, &format!("{name} reduction, ppt {ppt:?}"));
+            assert_norms_close(&gpu.residual_norms(&field, &p).unwrap(), &norms);
         }
     }
 }
@@ -380,6 +402,10 @@ fn batched_hypotheses_match_one_by_one() {
         })
         .collect();
     let mut gpu = GpuBackend::new(ctx);
+    // One point per invocation: 47 workgroups per pose, so that a mix-up of the pose and
+    // group indices of the partial sums shows (at one group per pose, the default on a CPU
+    // adapter, the two layouts coincide).
+    gpu.set_points_per_thread(Some(1));
     gpu.set_data(&data).unwrap();
     let batch = gpu.linearize_hypotheses(&field, &poses).unwrap();
     assert_eq!(batch.len(), poses.len());
@@ -501,7 +527,15 @@ fn field_build_in_bounded_dispatches_matches_cpu() {
 fn lidar() -> Option<(Vec<Vec3>, Vec<Vec3>, Isometry3<f64>)> {
     let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data/small_gicp/");
     if !std::path::Path::new(dir).exists() {
-        eprintln!("SKIPPED: no test data at {dir}");
+        assert!(
+            !d2reg::gpu::testing::gpu_required(),
+            "the GPU tests are required but the scans are missing: {dir}"
+        );
+        use std::io::Write;
+        let _ = writeln!(
+            std::io::stderr(),
+            "\n===== SKIPPED: no test data at {dir} =====\n"
+        );
         return None;
     }
     let src = gpu_common::read_xyz(&format!("{dir}source.ply"));
@@ -537,7 +571,10 @@ fn stages_match_cpu_on_a_real_lidar_scan() {
     };
     let cpu_field = SquaredDistanceField::build(model.clone(), &opts).unwrap();
     let mut gpu = GpuBackend::new(ctx);
+    // The shader, also on a CPU adapter (where `build_field` would use the CPU twin).
+    gpu.set_field_build_on_gpu(true);
     let gpu_field = gpu.build_field(model.clone(), &opts).unwrap();
+    assert_eq!(gpu.gpu_field_builds(), 1, "built by field_build.wgsl");
     assert_fields_match(&gpu_field, &cpu_field);
     // Data in the field frame at the reference pose: centred source, pose from data to field.
     let center = model.center.as_dvec3();
@@ -978,6 +1015,29 @@ fn fields_larger_than_one_binding_are_split_and_match_cpu() {
         assert_norms_close(
             &gpu.residual_norms(&field, &p).unwrap(),
             &linearize::residual_norms(&field, &data, &p),
+        );
+        // The split modules with the workgroup-memory tree as well: lavapipe has subgroups, so
+        // the default context never runs them.
+        let tree = GpuContext::from_device(ctx.device(), ctx.queue(), None)
+            .unwrap()
+            .without_subgroups()
+            .with_storage_binding_limit(limit);
+        let mut tree = GpuBackend::new(tree);
+        tree.set_data(&data).unwrap();
+        assert_norms_close(
+            &tree.residual_norms(&field, &p).unwrap(),
+            &linearize::residual_norms(&field, &data, &p),
+        );
+        let q = LinearizeParams::new(&Isometry3::identity(), 4.0 * noise, 2, 1, noise, p.n_points);
+        assert_systems_close(
+            &tree.linearize(&field, &q).unwrap(),
+            &linearize::linearize(&field, &data, &q),
+            &format!("{name}: tree reduction"),
+        );
+        assert_eq!(
+            tree.device_field_parts()[0].1,
+            parts[0].1,
+            "{name}: split as well"
         );
         let poses: Vec<LinearizeParams> = (0..5)
             .map(|_| {
