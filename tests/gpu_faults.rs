@@ -161,3 +161,45 @@ fn a_fault_armed_on_one_thread_does_not_reach_another() {
     assert_eq!(other.unwrap(), "gpu");
     assert_eq!(clear_fault(), Some(Fault::OutOfMemory), "still armed here");
 }
+
+#[test]
+fn faults_in_the_gpu_field_build_are_typed_errors_too() {
+    // On lavapipe the registrations above build their fields with the CPU twin, so their
+    // faults land in linearize; here the shader builds the field, on a private context (the
+    // device-loss fault destroys the device it runs on).
+    let _turn = serial();
+    if gpu_common::gpu("fault_field_build").is_none() {
+        return;
+    }
+    let model =
+        std::sync::Arc::new(d2reg::field::Model::from_cloud(&synthetic::model(60)).unwrap());
+    let field_opts = d2reg::field::FieldOptions {
+        cell: 0.05,
+        band: 0.1,
+        max_bytes: 1 << 30,
+    };
+    for fault in [Fault::OutOfMemory, Fault::DeviceLost] {
+        let ctx = d2reg::gpu::GpuContext::new_headless().unwrap();
+        let mut gpu = d2reg::gpu::GpuBackend::new(ctx);
+        gpu.set_field_build_on_gpu(true);
+        let fired = faults_fired();
+        inject_fault(fault, 0);
+        let r = d2reg::backend::Backend::build_field(&mut gpu, model.clone(), &field_opts);
+        assert!(
+            clear_fault().is_none() && faults_fired() == fired + 1,
+            "{fault:?} fired"
+        );
+        match (fault, r) {
+            (Fault::OutOfMemory, Err(Error::Gpu(GpuError::OutOfMemory { what, .. }))) => {
+                assert!(what.starts_with("field_build"), "{what}");
+            }
+            (Fault::DeviceLost, Err(Error::Gpu(GpuError::DeviceLost(_)))) => {}
+            (f, r) => panic!("{f:?}: got {:?}", r.map(|f| f.allocated_bricks())),
+        }
+        assert_eq!(
+            gpu.gpu_field_builds(),
+            0,
+            "{fault:?}: no field from a failed build"
+        );
+    }
+}
