@@ -487,6 +487,66 @@ fn field_build_matches_cpu() {
 }
 
 #[test]
+fn dispatches_wrapped_into_two_dimensions_match_cpu() {
+    // With at most 3 workgroups per dimension every stage wraps its workgroups into rows
+    // (wg.y * groups + wg.x) or, for batched poses, into several dispatches: the field build
+    // (5 bricks per dispatch: 3 groups by 2 rows), linearize (more points per invocation),
+    // the residual norms (47 blocks: 3 groups by 16 rows) and 5 hypotheses (batches of 3
+    // and 2). A device reaches these paths only past 16.7M points in one chunk.
+    let Some(ctx) = gpu_common::gpu("wrapped_dispatches") else {
+        return;
+    };
+    let model = wavy_model(10);
+    let field = wavy_field(model.clone());
+    let data = data_near(&model, 12_000, 0.02, 11);
+    let mut gpu = GpuBackend::new(ctx.with_max_workgroups_per_dimension(3));
+    gpu.set_field_build_on_gpu(true);
+    gpu.set_field_build_batch(Some(5));
+    let opts = FieldOptions {
+        cell: 0.02,
+        band: 0.06,
+        max_bytes: 1 << 30,
+    };
+    let built = gpu.build_field(model.clone(), &opts).unwrap();
+    assert_eq!(gpu.gpu_field_builds(), 1);
+    assert_fields_match(
+        &built,
+        &SquaredDistanceField::build(model.clone(), &opts).unwrap(),
+    );
+    gpu.set_data(&data).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(27);
+    let poses: Vec<LinearizeParams> = (0..5)
+        .map(|_| {
+            let t = random_pose(&mut rng, 0.05, 0.05);
+            LinearizeParams::new(&t, 0.08, Metric::Quadric.code(), 3, 0.02, data.len() as u32)
+        })
+        .collect();
+    let single = gpu.linearize(&field, &poses[0]).unwrap();
+    assert_systems_close(
+        &single,
+        &linearize::linearize(&field, &data, &poses[0]),
+        "single",
+    );
+    for (i, (g, p)) in gpu
+        .linearize_hypotheses(&field, &poses)
+        .unwrap()
+        .iter()
+        .zip(&poses)
+        .enumerate()
+    {
+        assert_systems_close(
+            g,
+            &linearize::linearize(&field, &data, p),
+            &format!("pose {i}"),
+        );
+    }
+    assert_norms_close(
+        &gpu.residual_norms(&field, &poses[1]).unwrap(),
+        &linearize::residual_norms(&field, &data, &poses[1]),
+    );
+}
+
+#[test]
 fn field_build_in_bounded_dispatches_matches_cpu() {
     // A binding's bricks are built a few per dispatch (a driver's watchdog ends long GPU
     // tasks); each dispatch writes its bricks at its own offset. Three bricks per dispatch,

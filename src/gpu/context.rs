@@ -404,6 +404,18 @@ impl GpuContext {
         self.derived(limits, self.inner.features)
     }
 
+    /// The same device, with `max_compute_workgroups_per_dimension` lowered to `n` (never
+    /// raised, at least 1) in everything d2reg plans, so that tests reach the dispatches that
+    /// wrap their workgroups into a second dimension, and the batches of hypotheses, on small
+    /// inputs (a real device needs 16.7M points in one chunk for that).
+    #[doc(hidden)]
+    pub fn with_max_workgroups_per_dimension(&self, n: u32) -> Self {
+        let mut limits = self.inner.limits.clone();
+        limits.max_compute_workgroups_per_dimension =
+            limits.max_compute_workgroups_per_dimension.min(n.max(1));
+        self.derived(limits, self.inner.features)
+    }
+
     /// The same device, with `max_storage_buffers_per_shader_stage` lowered to `n` (never
     /// raised), so that tests can check what d2reg does on a device with few storage bindings.
     #[doc(hidden)]
