@@ -125,9 +125,9 @@ impl PointCloud {
     }
 
     /// A cloud from f64 world coordinates. Points with a non-finite coordinate, or one beyond
-    /// ±[`crate::io::MAX_COORD`] (whose differences overflow the f32 working coordinates), are
-    /// dropped and counted; the origin is chosen as the rounded centroid of the kept points so
-    /// that the f32 working coordinates stay small.
+    /// ±[`crate::io::MAX_COORD`] (the readers' limit, past which the f32 working coordinates
+    /// keep no useful precision), are dropped and counted; the origin is chosen as the rounded
+    /// centroid of the kept points so that the f32 working coordinates stay small.
     ///
     /// Returns the cloud and the indices (into `points`) of the points kept, so that callers can
     /// carry other per-point data along.
@@ -156,7 +156,8 @@ impl PointCloud {
     }
 
     /// A cloud from f32 coordinates that are already in working units (origin zero), dropping
-    /// points with a non-finite coordinate or one beyond ±[`crate::io::MAX_COORD`]. Returns the kept indices and the count dropped.
+    /// points with a non-finite coordinate or one beyond ±[`crate::io::MAX_COORD`]. Returns the
+    /// kept indices and the count dropped.
     pub fn from_f32_filtered(points: &[[f32; 3]]) -> (Self, Vec<usize>, FiniteReport) {
         let limit = crate::io::MAX_COORD as f32;
         let kept: Vec<usize> = (0..points.len())

@@ -77,9 +77,10 @@ fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
 
-/// Exit status of a registration that ran but found no correspondence at all (the clouds do
-/// not overlap at the initial pose): its result is the initial pose, which a script must not
-/// take for a registration. 1 is an error before or during the run; 2 is a usage error (clap).
+/// Exit status of a registration that ran but whose first stage found too few correspondences
+/// to take a step (the clouds do not overlap at the initial pose): its result is the initial
+/// pose, which a script must not take for a registration. 1 is an error before or during the
+/// run; 2 is a usage error (clap).
 pub const NO_CORRESPONDENCES_EXIT: u8 = 3;
 
 pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
