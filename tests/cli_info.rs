@@ -27,7 +27,7 @@ fn info_json_on_the_lidar_scan() {
     let v = info(&[SOURCE, "--json"]);
     let keys: Vec<&str> = v.as_object().unwrap().keys().map(String::as_str).collect();
     let mut want = [
-        "format", "points", "fields", "bbox_min", "bbox_max", "spacing", "dropped",
+        "format", "points", "fields", "bbox_min", "bbox_max", "spacing", "dropped", "normals",
     ];
     want.sort();
     let mut keys = keys;
@@ -52,6 +52,43 @@ fn info_json_on_the_lidar_scan() {
     );
     let s = v["spacing"].as_f64().unwrap();
     assert!(s > 0.0 && s < 1.0, "spacing {s}");
+    assert!(v["normals"].is_null(), "the scan has no normals");
+}
+
+#[test]
+fn info_counts_the_normals_registration_cannot_use() {
+    // PCL's bun0.pcd carries normals; a copy with two of them NaN and one zero.
+    let bun0 = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data/pcl/bun0.pcd");
+    let v = info(&[bun0, "--json"]);
+    assert_eq!(v["normals"]["count"], 397);
+    assert_eq!(v["normals"]["unusable"], 0);
+    let text = std::fs::read_to_string(bun0).unwrap();
+    let (head, body) = text.split_at(text.find("DATA ascii\n").unwrap() + 11);
+    let mut lines: Vec<String> = body.lines().map(str::to_string).collect();
+    for (i, n) in [(3, "nan nan nan"), (10, "nan 0 1"), (20, "0 0 0")] {
+        let mut f: Vec<&str> = lines[i].split_whitespace().collect();
+        let n: Vec<&str> = n.split(' ').collect();
+        f[3..6].copy_from_slice(&n);
+        lines[i] = f.join(" ");
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad_normals.pcd");
+    std::fs::write(&bad, format!("{head}{}\n", lines.join("\n"))).unwrap();
+    let v = info(&[bad.to_str().unwrap(), "--json"]);
+    assert_eq!(v["normals"]["count"], 397);
+    assert_eq!(v["normals"]["unusable"], 3);
+    // And `register` onto that file as the target leaves those three points out, says so, and
+    // registers (before, a NaN normal could end a stage at once as "converged").
+    let bun4 = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data/pcl/bun4.pcd");
+    let out = Command::new(env!("CARGO_BIN_EXE_d2reg"))
+        .args(["register", "--backend", "cpu", "--metric", "plane", bun4])
+        .arg(&bad)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("leaving those 3 target points out"), "{err}");
+    assert!(String::from_utf8_lossy(&out.stdout).contains("converged: true"));
 }
 
 #[test]

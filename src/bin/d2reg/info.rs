@@ -19,7 +19,8 @@ pub struct InfoArgs {
 }
 
 /// Reads the file and prints its format, point count, fields, world bounding box, point
-/// spacing (median nearest-neighbour distance) and the number of points dropped.
+/// spacing (median nearest-neighbour distance), the number of points dropped, and the normals
+/// it carries (with how many are NaN or zero).
 pub fn run(args: &InfoArgs) -> Result<(), d2reg::Error> {
     let loaded = d2reg::io::read(&args.file)?;
     let mut cloud = loaded.cloud;
@@ -37,6 +38,16 @@ pub fn run(args: &InfoArgs) -> Result<(), d2reg::Error> {
         )
     });
     let spacing = d2reg::preprocess::point_spacing(cloud.positions());
+    // Normals from the file, and how many of them the registration cannot use (NaN or zero,
+    // as PCL writes for points with too few neighbours; the same rule as
+    // `registration::prepare_target`, which leaves those points out).
+    let normals = cloud.normals().map(|n| {
+        let unusable = n
+            .iter()
+            .filter(|v| !(v.is_finite() && v.length_squared() > 1e-12))
+            .count();
+        (n.len(), unusable)
+    });
     if args.json {
         let v = serde_json::json!({
             "format": loaded.format.to_string(),
@@ -46,6 +57,10 @@ pub fn run(args: &InfoArgs) -> Result<(), d2reg::Error> {
             "bbox_max": bbox.map(|b| b.1.to_array()),
             "spacing": spacing,
             "dropped": dropped,
+            "normals": normals.map(|(count, unusable)| serde_json::json!({
+                "count": count,
+                "unusable": unusable,
+            })),
         });
         println!("{v}");
     } else {
@@ -68,6 +83,14 @@ pub fn run(args: &InfoArgs) -> Result<(), d2reg::Error> {
             "dropped:  {dropped} (non-finite{})",
             if args.drop_zeros { " or zero" } else { "" }
         );
+        match normals {
+            Some((count, 0)) => println!("normals:  {count}"),
+            Some((count, bad)) => println!(
+                "normals:  {count}, {bad} of them NaN or zero (registration leaves those points \
+                 out, or estimates all normals anew past a tenth)"
+            ),
+            None => println!("normals:  none"),
+        }
     }
     Ok(())
 }

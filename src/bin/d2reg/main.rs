@@ -20,7 +20,7 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Print a point cloud file's format, point count, fields, bounds and spacing.
+    /// Print a point cloud file's format, point count, fields, bounds, spacing and normals.
     Info(info::InfoArgs),
     /// Register SOURCE to TARGET and print T_target_source.
     #[command(allow_negative_numbers = true)]
