@@ -76,6 +76,7 @@ pub enum RobustKernel {
     /// `s² ln(1 + (e/s)²)`.
     Cauchy,
     /// `s² e² / (s² + e²)`.
+    #[serde(rename = "geman-mcclure")] // as `FromStr` and the command line spell it
     GemanMcClure,
 }
 

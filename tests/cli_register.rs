@@ -409,6 +409,48 @@ fn clouds_that_never_meet_exit_3_and_write_no_output() {
 }
 
 #[test]
+fn robust_kernels_are_chosen_on_the_command_line() {
+    let src = data("stanford_bunny/bun045.ply");
+    let tgt = data("stanford_bunny/bun000.ply");
+    let out = register(
+        &[
+            &"--backend",
+            &"cpu",
+            &"--voxel",
+            &"0.003",
+            &"--kernel",
+            &"geman-mcclure",
+            &"--kernel-scale",
+            &"0.002",
+            &"--json",
+            &"-",
+        ],
+        &src,
+        &tgt,
+    );
+    assert_ok(&out);
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["kernel"], "geman-mcclure");
+    assert_eq!(v["converged"], true);
+    for (args, needle) in [
+        (vec!["--kernel", "bogus"], "expected none, huber"),
+        (vec!["--kernel-scale", "0.01"], "needs a --kernel"),
+        (
+            vec!["--kernel", "huber", "--kernel-scale", "-1"],
+            "--kernel-scale must be positive",
+        ),
+    ] {
+        let flags: Vec<&dyn AsRef<OsStr>> = args.iter().map(|a| a as &dyn AsRef<OsStr>).collect();
+        let out = register(&flags, &src, &tgt);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && err.contains(needle),
+            "{args:?}: {err}"
+        );
+    }
+}
+
+#[test]
 fn negative_values_reach_the_checks_and_init_errors_name_the_flag() {
     let src = data("stanford_bunny/bun045.ply");
     let tgt = data("stanford_bunny/bun000.ply");

@@ -33,6 +33,13 @@ pub struct RegisterArgs {
     /// Backend: auto (GPU if present, else CPU), cpu or gpu.
     #[arg(long, default_value = "auto")]
     pub backend: BackendChoice,
+    /// Robust kernel: none, huber, tukey, cauchy or geman-mcclure.
+    #[arg(long, default_value = "none")]
+    pub kernel: d2reg::metric::RobustKernel,
+    /// Scale of the robust kernel, in target units (default: per stage, 1.4826 x the median
+    /// residual).
+    #[arg(long, allow_hyphen_values = true)]
+    pub kernel_scale: Option<f64>,
     /// Voxel size to downsample both clouds first.
     #[arg(long, allow_hyphen_values = true)]
     pub voxel: Option<f64>,
@@ -114,12 +121,22 @@ pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
             "--coarse-stride must be at least 1, got 0".into(),
         ));
     }
-    if let Some(d) = args.max_distance {
-        if !(d > 0.0 && d.is_finite()) {
-            return Err(Error::InvalidInput(format!(
-                "--max-distance must be positive, got {d}"
-            )));
+    for (flag, v) in [
+        ("--max-distance", args.max_distance),
+        ("--kernel-scale", args.kernel_scale),
+    ] {
+        if let Some(d) = v {
+            if !(d > 0.0 && d.is_finite()) {
+                return Err(Error::InvalidInput(format!(
+                    "{flag} must be positive, got {d}"
+                )));
+            }
         }
+    }
+    if args.kernel_scale.is_some() && args.kernel == d2reg::metric::RobustKernel::None {
+        return Err(Error::InvalidInput(
+            "--kernel-scale needs a --kernel other than none".into(),
+        ));
     }
     let initial = match &args.init {
         None => nalgebra::Isometry3::identity(),
@@ -215,6 +232,8 @@ pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
         let pre = ms(t);
         let opts = RegistrationOptions {
             metric: args.metric,
+            kernel: args.kernel,
+            kernel_scale: args.kernel_scale,
             initial,
             max_distance: args.max_distance,
             max_iterations: args.max_iterations,
@@ -298,6 +317,7 @@ pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
         "fitness": r.fitness,
         "rmse": r.rmse,
         "metric": r.metric,
+        "kernel": args.kernel,
         "backend": r.backend,
         "stages": r.stages,
         "degeneracy": r.degeneracy,
