@@ -317,15 +317,12 @@ pub(crate) fn unusable_frames(
     target: &PointCloud,
     metric: Metric,
 ) -> Option<(&'static str, Vec<usize>)> {
-    fn direction(v: Vec3) -> bool {
-        v.is_finite() && v.length_squared() > 1e-12
-    }
     if metric == Metric::Point {
         return None;
     }
     let normals = target.normals()?;
     let bad: Vec<usize> = (0..normals.len())
-        .filter(|&i| !direction(normals[i]))
+        .filter(|&i| !usable_direction(normals[i]))
         .collect();
     if !bad.is_empty() {
         return Some(("normal", bad));
@@ -337,15 +334,26 @@ pub(crate) fn unusable_frames(
     let bad: Vec<usize> = (0..frames.len())
         .filter(|&i| {
             let c = &frames[i];
-            !(c.k1.is_finite() && c.k2.is_finite() && direction(Vec3::from(c.e1)))
+            !(c.k1.is_finite() && c.k2.is_finite() && usable_direction(Vec3::from(c.e1)))
         })
         .collect();
     (!bad.is_empty()).then_some(("curvature frame", bad))
 }
 
+/// Whether a normal or principal direction read from a file can be used: finite and not of
+/// length zero (any other length is normalised when the model is packed). `d2reg info` counts
+/// a file's normals by the same rule.
+pub fn usable_direction(v: Vec3) -> bool {
+    v.is_finite() && v.length_squared() > 1e-12
+}
+
 /// [`unusable_frames`] in words: the first such entry, its value, and how many there are.
 pub(crate) fn frame_problem(target: &PointCloud, metric: Metric) -> Option<String> {
     let (what, bad) = unusable_frames(target, metric)?;
+    Some(describe_frames(target, what, &bad))
+}
+
+fn describe_frames(target: &PointCloud, what: &str, bad: &[usize]) -> String {
     let i = bad[0];
     let value = if what == "normal" {
         target.normals().map(|n| format!("{:?}", n[i]))
@@ -353,12 +361,12 @@ pub(crate) fn frame_problem(target: &PointCloud, metric: Metric) -> Option<Strin
         target.curvatures().map(|c| format!("{:?}", c[i]))
     }
     .unwrap_or_default();
-    Some(format!(
+    format!(
         "target {what} {i} is {value} ({} of the target's {} {what}s are not finite or of \
          length zero)",
         bad.len(),
         target.len()
-    ))
+    )
 }
 
 /// A pose given by the caller (`what`: "initial pose", "truth"), refused when it holds a
@@ -1075,11 +1083,10 @@ pub fn prepare_target(target: &mut PointCloud, metric: Metric) -> Result<f64, Er
         Metric::Plane
     };
     for m in [normals_only, metric] {
-        let (Some(problem), Some((what, bad))) =
-            (frame_problem(target, m), unusable_frames(target, m))
-        else {
+        let Some((what, bad)) = unusable_frames(target, m) else {
             continue;
         };
+        let problem = describe_frames(target, what, &bad);
         let n = target.len();
         if bad.len() * 10 <= n {
             log::warn!("{problem}: leaving those {} target points out", bad.len());

@@ -988,3 +988,17 @@ fn ply_with_two_vertex_elements() {
         "{e:?}"
     );
 }
+
+#[cfg(unix)]
+#[test]
+fn devices_are_refused_before_reading() {
+    // `/dev/zero` never ends: a cloud or a matrix read from it would fill the memory.
+    let zero = Path::new("/dev/zero");
+    let e = read(zero).unwrap_err();
+    assert!(
+        matches!(&e.kind, ReadErrorKind::Io(_)) && msg(&e).contains("not a point cloud file"),
+        "{e}"
+    );
+    let e = read_matrix4(zero).unwrap_err();
+    assert!(msg(&e).contains("device or socket, not a text file"), "{e}");
+}

@@ -178,18 +178,7 @@ const HEADER_LIMIT: usize = 4 << 20;
 /// check fails). The first bytes are read once: the rest follows onto them.
 fn read_checked(path: &Path) -> Result<Vec<u8>, ReadErrorKind> {
     use std::io::Read;
-    let meta = std::fs::metadata(path)?;
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::FileTypeExt;
-        let t = meta.file_type();
-        if t.is_char_device() || t.is_block_device() || t.is_socket() {
-            return Err(ReadErrorKind::Io(std::io::Error::new(
-                std::io::ErrorKind::InvalidInput,
-                "a device or socket, not a point cloud file",
-            )));
-        }
-    }
+    let meta = metadata_not_device(path, "a point cloud file")?;
     if !meta.is_file() || meta.len() <= HEADER_LIMIT as u64 {
         return Ok(std::fs::read(path)?);
     }
@@ -285,18 +274,7 @@ pub const SMALL_TEXT_LIMIT: u64 = 1 << 20;
 /// [`ReadErrorKind::Io`]: the file cannot be read, is a device or socket, or is too long.
 pub fn read_small_text(path: &Path, limit: u64) -> Result<Vec<u8>, ReadErrorKind> {
     use std::io::Read;
-    let meta = std::fs::metadata(path)?;
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::FileTypeExt;
-        let t = meta.file_type();
-        if t.is_char_device() || t.is_block_device() || t.is_socket() {
-            return Err(ReadErrorKind::Io(std::io::Error::new(
-                std::io::ErrorKind::InvalidInput,
-                "a device or socket, not a text file",
-            )));
-        }
-    }
+    metadata_not_device(path, "a text file")?;
     let mut bytes = Vec::new();
     std::fs::File::open(path)?
         .take(limit + 1)
@@ -308,6 +286,26 @@ pub fn read_small_text(path: &Path, limit: u64) -> Result<Vec<u8>, ReadErrorKind
         )));
     }
     Ok(bytes)
+}
+
+/// `path`'s metadata, refusing a device or socket (`/dev/zero` never ends; pipes are allowed)
+/// where `expected` (what the file should be, for the message) was asked for.
+fn metadata_not_device(path: &Path, expected: &str) -> Result<std::fs::Metadata, ReadErrorKind> {
+    let meta = std::fs::metadata(path)?;
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::FileTypeExt;
+        let t = meta.file_type();
+        if t.is_char_device() || t.is_block_device() || t.is_socket() {
+            return Err(ReadErrorKind::Io(std::io::Error::new(
+                std::io::ErrorKind::InvalidInput,
+                format!("a device or socket, not {expected}"),
+            )));
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = expected;
+    Ok(meta)
 }
 
 /// Header lines as `(1-based line number, text)`.

@@ -44,7 +44,7 @@ pub fn run(args: &InfoArgs) -> Result<(), d2reg::Error> {
     let normals = cloud.normals().map(|n| {
         let unusable = n
             .iter()
-            .filter(|v| !(v.is_finite() && v.length_squared() > 1e-12))
+            .filter(|v| !d2reg::registration::usable_direction(**v))
             .count();
         (n.len(), unusable)
     });
