@@ -1381,6 +1381,16 @@ mod tests {
         cost: impl Fn(f64) -> f64,
         tol: (f64, f64),
     ) -> (StopReason, usize, Vec<IterationRecord>, f64) {
+        stage_with(overshoot, cost, tol, &RegistrationOptions::default())
+    }
+
+    /// [`stage_on`] under `opts` (its iteration cap and cost tolerance).
+    fn stage_with(
+        overshoot: f64,
+        cost: impl Fn(f64) -> f64,
+        tol: (f64, f64),
+        opts: &RegistrationOptions,
+    ) -> (StopReason, usize, Vec<IterationRecord>, f64) {
         let sys = |t: f64| LinearSystem {
             h: nalgebra::Matrix6::identity(),
             b: nalgebra::Vector6::new(0.0, 0.0, 0.0, overshoot * t, 0.0, 0.0),
@@ -1391,10 +1401,83 @@ mod tests {
         let mut lin = |p: &Isometry3<f64>| Ok(sys(p.translation.vector.x));
         let mut pose = Isometry3::translation(1.0, 0.0, 0.0);
         let mut history = Vec::new();
-        let opts = RegistrationOptions::default();
         let (reason, _, iters) =
-            run_stage(&mut lin, &mut pose, 0, 100, 0.0, tol, &opts, &mut history).unwrap();
+            run_stage(&mut lin, &mut pose, 0, 100, 0.0, tol, opts, &mut history).unwrap();
         (reason, iters, history, pose.translation.vector.x)
+    }
+
+    #[test]
+    fn a_step_below_the_tolerances_stops_the_stage() {
+        // Gauss–Newton on t²: the first step lands on t ≈ 0 (1.0 long, less the 1e-6 damping,
+        // far above the tolerance); the second is about 1e-6 and settles the stage.
+        let (reason, iters, h, t) = stage_on(1.0, |t| t * t, (1e-5, 1e-5));
+        assert_eq!(reason, StopReason::SmallStep);
+        assert_eq!(iters, 2);
+        assert!((h[0].translation_step - 1.0).abs() < 1e-5);
+        assert!(h[1].translation_step < 1e-5);
+        assert!(t.abs() < 1e-9);
+        // The same steps under a tolerance of 2 settle at once.
+        let (reason, iters, _, _) = stage_on(1.0, |t| t * t, (1e-5, 2.0));
+        assert_eq!((reason, iters), (StopReason::SmallStep, 1));
+    }
+
+    #[test]
+    fn three_small_cost_changes_in_a_row_stop_the_stage() {
+        // Steps halve t (0.5, 0.25, 0.125: far above the step tolerance), but the cost barely
+        // moves: after the third such step the stage stops as converged.
+        let flat = |t: f64| 1.0 + 1e-9 * t * t;
+        let (reason, iters, h, _) = stage_on(0.5, flat, (1e-9, 1e-9));
+        assert_eq!(reason, StopReason::SmallCostChange);
+        assert!(reason.converged());
+        assert_eq!(iters, 3);
+        assert!(h.iter().all(|r| r.accepted && r.translation_step > 0.1));
+        // The rule counts relative changes: the same curve under a tolerance below them runs on.
+        let opts = RegistrationOptions {
+            cost_tolerance: 1e-12,
+            max_iterations: 6,
+            ..Default::default()
+        };
+        let (reason, iters, _, _) = stage_with(0.5, flat, (1e-9, 1e-9), &opts);
+        assert_eq!((reason, iters), (StopReason::IterationCap, 6));
+    }
+
+    #[test]
+    fn the_iteration_cap_stops_a_stage_that_still_descends() {
+        // A tenth of the way to t = 0 per step: the cost falls by 19% each time, so only the cap
+        // ends the stage, which is then not converged.
+        let opts = RegistrationOptions {
+            max_iterations: 5,
+            ..Default::default()
+        };
+        let (reason, iters, h, t) = stage_with(0.1, |t| t * t, (1e-9, 1e-9), &opts);
+        assert_eq!(reason, StopReason::IterationCap);
+        assert!(!reason.converged());
+        assert_eq!((iters, h.len()), (5, 5));
+        assert!((t - 0.9f64.powi(5)).abs() < 1e-5, "{t}");
+    }
+
+    #[test]
+    fn a_registration_that_hits_the_cap_says_so() {
+        use crate::cpu::CpuBackend;
+        let target = crate::synthetic::model(80);
+        let motion = se3::exp(&nalgebra::Vector6::new(0.1, 0.0, 0.05, 0.02, 0.0, 0.0));
+        let source = crate::synthetic::scan(5_000, -0.6, 0.0, &motion, 3);
+        let run = |max_iterations: usize| {
+            let opts = RegistrationOptions {
+                metric: Metric::Plane,
+                max_iterations,
+                ..Default::default()
+            };
+            register_with(&mut CpuBackend::new(None).unwrap(), &source, &target, &opts).unwrap()
+        };
+        let capped = run(1);
+        assert!(capped.hit_iteration_cap);
+        assert!(capped.stages.iter().all(|s| s.iterations == 1));
+        assert_eq!(capped.reason, StopReason::IterationCap);
+        assert!(!capped.converged);
+        let free = run(50);
+        assert!(!free.hit_iteration_cap, "{:?}", free.stages);
+        assert!(free.converged);
     }
 
     #[test]

@@ -601,6 +601,87 @@ mod tests {
     }
 
     #[test]
+    fn field_values_off_the_surface_follow_each_metric() {
+        // A unit sphere with its exact normals (outward) and curvatures (κ = −1: the surface
+        // bends away from +n). For x at height h above it and tangential offset s from its
+        // nearest sample f, the true squared distance is (|x| − 1)² ≈ h² + h s² / (1 + h): the
+        // quadric form is exact to that order, point-to-plane drops the s² term and
+        // point-to-point counts all of s².
+        let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
+        let n = 20_000;
+        let pts: Vec<Vec3> = (0..n)
+            .map(|i| {
+                let y = 1.0 - 2.0 * (i as f32 + 0.5) / n as f32;
+                let rr = (1.0 - y * y).sqrt();
+                let t = golden * i as f32;
+                Vec3::new(rr * t.cos(), y, rr * t.sin())
+            })
+            .collect();
+        let normals: Vec<Vec3> = pts.iter().map(|p| p.normalize()).collect();
+        let curv = normals
+            .iter()
+            .map(|n| {
+                let e1 = n.any_orthonormal_vector();
+                crate::cloud::Curvature {
+                    k1: -1.0,
+                    k2: -1.0,
+                    e1: e1.to_array(),
+                    e2: n.cross(e1).to_array(),
+                }
+            })
+            .collect();
+        let mut c = PointCloud::new(DVec3::ZERO, pts).unwrap();
+        c.set_normals(Some(normals)).unwrap();
+        c.set_curvatures(Some(curv)).unwrap();
+        let model = Arc::new(Model::from_cloud(&c).unwrap());
+        let f = SquaredDistanceField::build(
+            model.clone(),
+            &FieldOptions {
+                cell: 0.04,
+                band: 0.24,
+                max_bytes: 1 << 30,
+            },
+        )
+        .unwrap();
+        // The field frame's origin is the cloud's centroid (near, not at, the sphere's centre).
+        let centre = c.centroid().unwrap();
+        let mut rng = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = || {
+            rng = rng
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (rng >> 40) as f32 / (1u64 << 24) as f32
+        };
+        let (mut err, mut count) = ([0.0f64; 3], 0);
+        for _ in 0..2000 {
+            let dir = Vec3::new(next() - 0.5, next() - 0.5, next() - 0.5).normalize_or_zero();
+            let h = 0.05 + 0.1 * next();
+            let x = dir * (1.0 + h) - centre;
+            let truth = ((x + centre).length() - 1.0).powi(2);
+            let m = model.points[f.nearest(x).unwrap() as usize];
+            let d = x - Vec3::from(m.p);
+            // Each metric's value is its own formula at the nearest sample ...
+            let point = f.value(x, Metric::Point).unwrap();
+            let plane = f.value(x, Metric::Plane).unwrap();
+            let quadric = f.value(x, Metric::Quadric).unwrap();
+            assert!((point - d.length_squared()).abs() <= 1e-6 * point, "{x:?}");
+            assert!((plane - d.dot(Vec3::from(m.n)).powi(2)).abs() <= 1e-6 * plane);
+            // ... and they bracket the truth as the formulas say.
+            assert!(plane <= truth * (1.0 + 1e-3) && truth <= point * (1.0 + 1e-3));
+            for (e, v) in err.iter_mut().zip([point, plane, quadric]) {
+                *e += ((v - truth) / truth).abs() as f64;
+            }
+            count += 1;
+        }
+        let [point, plane, quadric] = err.map(|e| e / count as f64);
+        // Mean relative errors measured: point 1.5e-2, plane 1.2e-3, quadric 1.1e-6 (the
+        // samples are about 0.025 apart, so s² is about 1e-4 against h² of 0.0025 to 0.0225).
+        assert!(quadric < 1e-4, "quadric {quadric}");
+        assert!(quadric * 100.0 < plane, "quadric {quadric}, plane {plane}");
+        assert!(plane * 5.0 < point, "plane {plane}, point {point}");
+    }
+
+    #[test]
     fn sparse_grid_memory_follows_the_surface() {
         let model = sphere_model(20000, 1.0);
         let f = SquaredDistanceField::build(
