@@ -1,5 +1,5 @@
-//! The bunny scans and the random starts shared by `metric_study` and `foot_point_study`, so
-//! that both compare their variants from exactly the same poses.
+//! The bunny scans and the random starts shared by `metric_study`, `foot_point_study` and
+//! `curvature_study`, so that all three compare their variants from exactly the same poses.
 
 use std::path::PathBuf;
 
