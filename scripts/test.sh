@@ -1,13 +1,15 @@
 #!/usr/bin/env bash
 # Runs every test of d2reg on a fresh Debian 12 machine that has only the Rust toolchain.
 # Installs what the tests need first, when missing: a Vulkan driver (Mesa's lavapipe, software
-# Vulkan) for the GPU tests and a TrueType font for the funnel PNG test. Under CI=true the GPU
-# tests fail (rather than skip) when no adapter is found, so a missing driver cannot pass silently.
+# Vulkan) for the GPU tests and a TrueType font for the funnel PNG test. Under CI=true, or once
+# lavapipe is installed, the GPU tests fail (rather than skip) when no adapter is found, so a
+# missing or broken driver cannot pass silently.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-have_vulkan_icd() {
-  compgen -G '/usr/share/vulkan/icd.d/*.json' >/dev/null || compgen -G '/etc/vulkan/icd.d/*.json' >/dev/null
+# Lavapipe's ICD in particular: another vendor's ICD file says nothing about a device being there.
+have_lavapipe_icd() {
+  compgen -G '/usr/share/vulkan/icd.d/lvp_icd*.json' >/dev/null || compgen -G '/etc/vulkan/icd.d/lvp_icd*.json' >/dev/null
 }
 
 # apt_install PACKAGE WHY: installs a Debian package as root, or through sudo, or says why not.
@@ -26,7 +28,20 @@ apt_install() {
   $sudo env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "$1" >/dev/null
 }
 
-have_vulkan_icd || apt_install mesa-vulkan-drivers "the GPU tests (lavapipe, software Vulkan)"
+have_lavapipe_icd || apt_install mesa-vulkan-drivers "the GPU tests (lavapipe, software Vulkan)"
+# With lavapipe installed an adapter must be found: from here on a GPU test that finds none fails
+# instead of skipping, whether or not the runner sets CI=true (D2REG_REQUIRE_GPU=0 opts out).
+if have_lavapipe_icd && [ -z "${D2REG_REQUIRE_GPU:-}" ]; then
+  export D2REG_REQUIRE_GPU=1
+fi
+echo "== GPU tests: D2REG_REQUIRE_GPU=${D2REG_REQUIRE_GPU:-unset}, CI=${CI:-unset} (CI=true or D2REG_REQUIRE_GPU=1: a missing adapter fails the GPU tests)"
+# The official Rust images' minimal profile has neither rustfmt nor clippy.
+for component in rustfmt clippy; do
+  if ! cargo "${component/rustfmt/fmt}" --version >/dev/null 2>&1 && command -v rustup >/dev/null 2>&1; then
+    echo "== rustup component add $component"
+    rustup component add "$component"
+  fi
+done
 # The funnel PNG test draws text with a TrueType font found at run time (d2reg ships none).
 if [ ! -e /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] && [ -z "${D2REG_FONT:-}" ]; then
   apt_install fonts-dejavu-core "the funnel PNG test"

@@ -671,12 +671,82 @@ fn register_both(
     }
     let gpu = d2reg::register_with(&mut gpu_backend, source, target, opts).unwrap();
     assert_eq!(gpu.backend.kind, "gpu");
+    // A leg that asks for GPU fields must have built them there: a silent fallback to the CPU
+    // twin would make it compare the CPU with itself.
+    match field_on_gpu {
+        Some(true) => assert!(
+            gpu_backend.gpu_field_builds() > 0,
+            "no field built on the GPU"
+        ),
+        Some(false) => assert_eq!(gpu_backend.gpu_field_builds(), 0),
+        None => {}
+    }
     eprintln!(
         "timings (ms): cpu field {:.0} register {:.0}; gpu (field on gpu: {field_on_gpu:?}) field \
-         {:.0} register {:.0}",
-        cpu.timings.field, cpu.timings.register, gpu.timings.field, gpu.timings.register
+         {:.0} register {:.0}; iterations cpu {} gpu {}",
+        cpu.timings.field,
+        cpu.timings.register,
+        gpu.timings.field,
+        gpu.timings.register,
+        cpu.iterations,
+        gpu.iterations
     );
+    // The same iteration counts in nearly all cases: f32 sums in another order may move one
+    // stage's stop by an iteration, no more.
+    assert!(
+        cpu.iterations.abs_diff(gpu.iterations) <= 1,
+        "iterations: cpu {}, gpu {}",
+        cpu.iterations,
+        gpu.iterations
+    );
+    assert_eq!(cpu.converged, gpu.converged);
     (cpu, gpu)
+}
+
+#[test]
+fn registration_on_gpu_matches_cpu_on_the_bunny_pairs() {
+    // The default metric (the quadric, with normals and curvatures estimated as `register`
+    // does) on the Stanford scans, from a perturbed start, against the bun.conf truth.
+    let Some(ctx) = gpu_common::gpu("registration_parity_bunny") else {
+        return;
+    };
+    let dir = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../shared/data/stanford_bunny/"
+    );
+    let read = |n: &str| {
+        d2reg::io::read(std::path::Path::new(&format!("{dir}{n}")))
+            .unwrap()
+            .cloud
+    };
+    let mut target = read("bun000.ply");
+    d2reg::registration::prepare_target(&mut target, Metric::Quadric).unwrap();
+    let (lo, hi) = target.bounds().unwrap();
+    let extent = (hi - lo).length() as f64;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(45);
+    for name in ["bun045.ply", "bun315.ply"] {
+        let source = read(name);
+        let truth = d2reg::funnel::bunny_conf_truth(
+            std::path::Path::new(&format!("{dir}bun.conf")),
+            name,
+            "bun000.ply",
+        )
+        .unwrap();
+        let opts = d2reg::RegistrationOptions {
+            initial: random_pose(&mut rng, 0.15, 0.01) * truth,
+            ..Default::default()
+        };
+        let (cpu, gpu) = register_both(&ctx, &source, &target, &opts, None);
+        let (rot, tr) = se3::magnitude(&(gpu.transform.inverse() * cpu.transform));
+        eprintln!("{name}: gpu vs cpu {rot:.2e} rad {tr:.2e} m (extent {extent:.3} m)");
+        assert!(rot <= 1e-4, "{name}: rotation differs by {rot} rad");
+        assert!(tr <= 1e-4 * extent, "{name}: translation differs by {tr}");
+        let (r_err, t_err) = se3::magnitude(&(truth.inverse() * gpu.transform));
+        assert!(
+            r_err < 0.25f64.to_radians() && t_err < 5e-4,
+            "{name}: gpu result {r_err} rad {t_err} m from the truth"
+        );
+    }
 }
 
 #[test]
