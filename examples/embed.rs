@@ -4,7 +4,8 @@
 //! with `GpuContext::from_device`, which creates nothing of its own, and runs a registration of
 //! a rigidly moved copy of a synthetic surface on that device.
 //!
-//! `cargo run --release --example embed`
+//! `cargo run --release --example embed` (exits with an error if the registration misses the
+//! motion; `scripts/test.sh` runs it)
 
 use d2reg::gpu::{GpuBackend, GpuContext};
 use d2reg::metric::Metric;
@@ -98,5 +99,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     );
     // The app's device is still its own: it can keep using it after d2reg is done.
     device.poll(wgpu::PollType::wait_indefinitely())?;
+    // `scripts/test.sh` runs this example: a miss is an error, not just a printed number.
+    if !result.converged || rot > 1e-4 || tr > 1e-4 {
+        return Err(format!("missed the known motion by {rot:.2e} rad, {tr:.2e}").into());
+    }
     Ok(())
 }

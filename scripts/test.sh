@@ -63,3 +63,10 @@ RUSTDOCFLAGS="-D warnings" cargo doc --no-deps --quiet
 echo "== cargo test"
 # lib, binary, integration tests, examples (built) and doctests; benches are run by hand.
 cargo test --quiet
+echo "== examples/embed (an application's own wgpu device handed to d2reg; fails if it misses)"
+ci="${CI:-}"
+if [ "${D2REG_REQUIRE_GPU:-}" = 1 ] || [ "${ci,,}" = true ] || [ "$ci" = 1 ]; then
+  cargo run --quiet --example embed
+else
+  cargo run --quiet --example embed || echo "== examples/embed failed (no GPU required here: not an error)"
+fi

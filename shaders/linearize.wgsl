@@ -43,6 +43,10 @@ struct LinearizeDispatch {
     pad: u32,
 }
 
+// The poses of one dispatch, one 80-byte LinearizeParams each: the only upload per iteration.
+// A storage array, not a uniform, because the batched hypotheses put K of them in one dispatch
+// (workgroup y picks the pose) and a uniform array needs its length at compile time; for one
+// pose it is the same 80 bytes either way.
 @group(0) @binding(0) var<storage, read> params: array<LinearizeParams>;
 @group(0) @binding(1) var<uniform> grid: GridParams;
 // Bindings 2-5 (the field's top grid, cells, model points and neighbour graph) and their

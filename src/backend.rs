@@ -79,8 +79,12 @@ pub struct BackendReport {
     /// backend's field builds where it builds fields with the CPU twin (`None` where it
     /// builds them on the GPU).
     pub threads: Option<usize>,
-    /// Adapter name, driver and graphics backend (GPU backend).
+    /// Adapter name, driver and graphics backend (GPU backend), in one line for people.
     pub adapter: Option<String>,
+    /// The same adapter field by field (GPU backend): name, driver, graphics backend, device
+    /// type, subgroups, whether it is the host application's device, and the adapters the
+    /// headless search skipped and why.
+    pub device: Option<crate::gpu::AdapterReport>,
     /// The GPU backend runs on a software adapter, the CPU itself (lavapipe): `auto` takes it
     /// when no GPU is present, but the CPU backend runs the same stages faster on the same
     /// cores (BENCHMARKS.md, "GPU backend (lavapipe)").

@@ -548,6 +548,20 @@ fn a_headless_gpu_run_prints_no_spurious_wayland_errors() {
         assert_eq!(v["backend"]["kind"], "gpu", "{}", v["backend"]);
         assert!(v["backend"]["fallback"].is_null(), "{}", v["backend"]);
     }
+    // The adapter field by field, beside the one-line summary, which is made of those fields.
+    if v["backend"]["kind"] == "gpu" {
+        let device = &v["backend"]["device"];
+        let summary = v["backend"]["adapter"].as_str().unwrap();
+        for key in ["name", "driver", "backend", "device_type"] {
+            let value = device[key]
+                .as_str()
+                .unwrap_or_else(|| panic!("{key}: {device}"));
+            assert!(summary.contains(value), "{key} {value} not in {summary}");
+        }
+        assert!(device["subgroups"].is_boolean() && device["skipped"].is_array());
+    } else {
+        assert!(v["backend"]["device"].is_null(), "{}", v["backend"]);
+    }
     // A software adapter is reported as one, and the text output says what it means.
     let software = v["backend"]["software"].as_bool().unwrap();
     let adapter = v["backend"]["adapter"].as_str().unwrap_or("");

@@ -45,6 +45,34 @@ fn adapter_report_names_the_adapter_and_is_serializable() {
 }
 
 #[test]
+fn the_device_has_the_adapters_limits_not_wgpus_defaults() {
+    let Some(ctx) = gpu_common::gpu("adapter_limits") else {
+        return;
+    };
+    let info = ctx
+        .adapter_info()
+        .expect("a headless context knows its adapter")
+        .clone();
+    let backends = wgpu::Backends::VULKAN | wgpu::Backends::METAL | wgpu::Backends::DX12;
+    let instance = wgpu::Instance::new(wgpu::InstanceDescriptor {
+        backends,
+        ..wgpu::InstanceDescriptor::new_without_display_handle()
+    });
+    let adapter = pollster::block_on(instance.enumerate_adapters(backends))
+        .into_iter()
+        .find(|a| a.get_info() == info)
+        .expect("the context's adapter is enumerated again");
+    assert_eq!(*ctx.limits(), adapter.limits());
+    // Where they differ from wgpu's defaults (lavapipe: larger workgroup and buffer limits),
+    // this test tells the two apart.
+    let differs = adapter.limits() != wgpu::Limits::default();
+    eprintln!("adapter limits differ from wgpu's defaults: {differs}");
+    if d2reg::gpu::testing::gpu_required() {
+        assert!(differs, "the required adapter has wgpu's default limits");
+    }
+}
+
+#[test]
 fn column_sums_match_the_cpu_twin() {
     let Some(ctx) = gpu_common::gpu("column_sums") else {
         return;

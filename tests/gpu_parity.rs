@@ -240,6 +240,41 @@ fn both_reductions_match_cpu() {
 }
 
 #[test]
+fn data_larger_than_a_storage_binding_is_split_by_the_limit() {
+    // The limit-driven path (as 10M points meet lavapipe's 128 MiB), not the test cap: 50,001
+    // points of 16 bytes in 320 KiB bindings are 20,480 points (80 workgroups of 256) per
+    // chunk, so 3 chunks. (The field's 1 MB of cells fits the 4 bindings it may split over.)
+    let Some(ctx) = gpu_common::gpu("binding_limit_chunks") else {
+        return;
+    };
+    let model = wavy_model(6);
+    let field = wavy_field(model.clone());
+    let data = data_near(&model, 50_001, 0.02, 8);
+    let mut gpu = GpuBackend::new(ctx.with_storage_binding_limit(320 << 10));
+    gpu.set_data(&data).unwrap();
+    assert_eq!(gpu.data_chunks(), 3);
+    let mut whole = GpuBackend::new(ctx);
+    whole.set_data(&data).unwrap();
+    assert_eq!(whole.data_chunks(), 1);
+    for metric in [Metric::Plane, Metric::Quadric] {
+        let p = LinearizeParams::new(
+            &Isometry3::identity(),
+            0.08,
+            metric.code(),
+            0,
+            1.0,
+            data.len() as u32,
+        );
+        let cpu = linearize::linearize(&field, &data, &p);
+        assert_systems_close(&gpu.linearize(&field, &p).unwrap(), &cpu, "3 chunks");
+        assert_norms_close(
+            &gpu.residual_norms(&field, &p).unwrap(),
+            &linearize::residual_norms(&field, &data, &p),
+        );
+    }
+}
+
+#[test]
 fn chunked_data_matches_unchunked() {
     let Some(ctx) = gpu_common::gpu("chunked") else {
         return;
@@ -326,16 +361,31 @@ fn second_level_gpu_reduction_matches_cpu() {
         data.len() as u32,
     );
     let cpu = linearize::linearize(&field, &data, &p);
-    let mut gpu = GpuBackend::new(ctx);
-    gpu.set_points_per_thread(Some(1));
-    gpu.set_gpu_reduce_above(4);
-    gpu.set_data(&data).unwrap();
-    // 79 workgroups > 4: the GPU reduction path.
-    assert_systems_close(
-        &gpu.linearize(&field, &p).unwrap(),
-        &cpu,
-        "reduced on the GPU",
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
+    let moved = LinearizeParams::new(
+        &random_pose(&mut rng, 0.02, 0.01),
+        0.08,
+        Metric::Quadric.code(),
+        2,
+        0.03,
+        data.len() as u32,
     );
+    let cpu_moved = linearize::linearize(&field, &data, &moved);
+    for chunk_cap in [None, Some(12_000)] {
+        let mut gpu = GpuBackend::new(ctx.clone());
+        gpu.set_points_per_thread(Some(1));
+        gpu.set_gpu_reduce_above(4);
+        gpu.set_max_chunk_points(chunk_cap);
+        gpu.set_data(&data).unwrap();
+        // 79 workgroups > 4 (47 and 32 in two chunks): the GPU reduction path, prepared once
+        // and reused by the iterations after the first (another pose, then the first again).
+        let what = format!("reduced on the GPU, chunk cap {chunk_cap:?}");
+        for (pose, want) in [(&p, &cpu), (&moved, &cpu_moved), (&p, &cpu)] {
+            assert_systems_close(&gpu.linearize(&field, pose).unwrap(), want, &what);
+            assert_eq!(gpu.gpu_reduced_chunks(), gpu.data_chunks(), "{what}");
+        }
+        assert_eq!(gpu.data_chunks(), if chunk_cap.is_some() { 2 } else { 1 });
+    }
 }
 
 fn assert_norms_close(gpu: &[f32], cpu: &[f32]) {

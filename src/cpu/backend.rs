@@ -80,6 +80,7 @@ impl Backend for CpuBackend {
             kind: "cpu".into(),
             threads: Some(self.threads()),
             adapter: None,
+            device: None,
             software: false,
             fallback: self.fallback.clone(),
         }

@@ -13,7 +13,10 @@
 //! depend on the order beyond rounding, and per-point outputs are put back in the caller's
 //! order). Each field is uploaded (or built) once and cached by its id. Per iteration only the
 //! pose goes up (80 bytes per pose) and only one row of 32 partial sums per workgroup comes
-//! back; the host adds them in `f64`.
+//! back; the host adds them in `f64`. Where one pose spans more than `GPU_REDUCE_ABOVE`
+//! workgroups, `shaders/reduce.wgsl` first sums those rows on the device, recorded in the same
+//! submission with buffers prepared once per data chunk: one submission and one map per
+//! iteration either way.
 //!
 //! A field's device copy is found by [`SquaredDistanceField::id`]: build a new field rather than
 //! editing one in place, or the device keeps the old contents.
@@ -48,7 +51,6 @@ use std::sync::Arc;
 use glam::Vec3;
 
 use super::buffers::{map_and_copy, upload_storage, upload_uniform, zeroed};
-use super::reduce::column_sums_of_buffer;
 use super::shaders::ShaderModuleId;
 use super::{GpuContext, GpuError};
 use crate::backend::{check_subset, covers, Backend, BackendReport, Covers};
@@ -409,6 +411,9 @@ struct ChunkScratch {
     bind_group: wgpu::BindGroup,
     dispatch: LinearizeDispatch,
     n_points: u32,
+    /// The second-level reduction of `partials`, for one pose over more than
+    /// `gpu_reduce_above` workgroups (then `staging` is not read).
+    reduce: Option<super::reduce::PreparedColumnSums>,
 }
 
 /// The registration stages on a GPU through wgpu (see the module docs).
@@ -533,11 +538,28 @@ impl GpuBackend {
         self.max_chunk_points = n.map(|n| n.max(1));
     }
 
+    /// How many storage buffers the uploaded data points occupy (0 before any upload): one
+    /// unless the cloud exceeds the device's largest storage binding (or the test cap of
+    /// `set_max_chunk_points`).
+    pub fn data_chunks(&self) -> usize {
+        self.data.as_ref().map_or(0, |d| d.chunks.len())
+    }
+
+    /// How many data chunks of the last single-pose linearize had their partials summed on the
+    /// GPU (`shaders/reduce.wgsl`) before read-back. For tests.
+    #[doc(hidden)]
+    pub fn gpu_reduced_chunks(&self) -> usize {
+        self.scratch.as_ref().map_or(0, |s| {
+            s.chunks.iter().filter(|c| c.reduce.is_some()).count()
+        })
+    }
+
     /// Lowers the workgroup count above which one pose's partials are reduced on the GPU
     /// (`shaders/reduce.wgsl`) before read-back, so that tests reach that path on small data.
     #[doc(hidden)]
     pub fn set_gpu_reduce_above(&mut self, groups: u32) {
         self.gpu_reduce_above = groups;
+        self.scratch = None;
     }
 
     /// Data points per invocation for a chunk of `n` points evaluated under `n_poses` poses.
@@ -669,6 +691,17 @@ impl GpuBackend {
                     entries: &entries,
                 })
             })?;
+            // Many workgroups and one pose: their partials are summed on the GPU first.
+            let reduce = (n_poses == 1 && groups > self.gpu_reduce_above)
+                .then(|| {
+                    super::reduce::PreparedColumnSums::new(
+                        ctx,
+                        &partials,
+                        groups,
+                        PARTIAL_LEN as u32,
+                    )
+                })
+                .transpose()?;
             chunks.push(ChunkScratch {
                 params,
                 partials,
@@ -676,6 +709,7 @@ impl GpuBackend {
                 bind_group,
                 dispatch,
                 n_points: *n,
+                reduce,
             });
         }
         self.scratch = Some(Scratch {
@@ -733,18 +767,19 @@ impl GpuBackend {
                 &c.bind_group,
                 [c.dispatch.groups, k, 1],
             );
-            if !gpu_reduced(c, k, self.gpu_reduce_above) {
-                encoder.copy_buffer_to_buffer(&c.partials, 0, &c.staging, 0, c.partials.size());
+            match &c.reduce {
+                Some(r) => r.record(&mut encoder),
+                None => {
+                    encoder.copy_buffer_to_buffer(&c.partials, 0, &c.staging, 0, c.partials.size())
+                }
             }
         }
         ctx.submit_and_wait(module.name(), encoder)?;
         for c in used {
             let rows = c.dispatch.groups as usize;
-            if gpu_reduced(c, k, self.gpu_reduce_above) {
-                // Many workgroups and one pose: a second-level reduction on the GPU first.
-                let sums =
-                    column_sums_of_buffer(ctx, &c.partials, c.dispatch.groups, PARTIAL_LEN as u32)?;
-                for (t, v) in totals[0].iter_mut().zip(sums) {
+            if let Some(r) = &c.reduce {
+                // Reduced on the GPU in the same submission; only its per-group sums come back.
+                for (t, v) in totals[0].iter_mut().zip(r.read(ctx)?) {
                     *t += v;
                 }
             } else {
@@ -1164,11 +1199,6 @@ impl GpuBackend {
     }
 }
 
-/// Whether a chunk's partials are summed on the GPU before read-back (one pose, many groups).
-fn gpu_reduced(c: &ChunkScratch, k: u32, above: u32) -> bool {
-    k == 1 && c.dispatch.groups > above
-}
-
 fn none() -> wgpu::BufferUsages {
     wgpu::BufferUsages::empty()
 }
@@ -1195,6 +1225,7 @@ impl Backend for GpuBackend {
                 .adapter_info()
                 .is_some_and(|i| i.device_type == wgpu::DeviceType::Cpu),
             fallback: None,
+            device: Some(a),
         }
     }
 

@@ -2,7 +2,7 @@
 //! reduction of per-workgroup partial sums. The GPU sums groups of rows in `f32`; the host adds
 //! the groups' results in `f64`.
 
-use super::buffers::{chunk_ranges, read_back, upload_storage, upload_uniform, zeroed};
+use super::buffers::{chunk_ranges, map_and_copy, upload_storage, upload_uniform, zeroed};
 use super::shaders::ShaderModuleId;
 use super::{GpuContext, GpuError};
 
@@ -88,52 +88,118 @@ pub(crate) fn column_sums_of_buffer(
     if rows == 0 {
         return Ok(vec![0.0; width as usize]);
     }
-    let max_groups = ctx.limits().max_compute_workgroups_per_dimension.max(1);
-    let rows_per_group = MIN_ROWS_PER_GROUP.max(rows.div_ceil(max_groups));
-    let groups = rows.div_ceil(rows_per_group);
-    let params = ReduceParams {
-        rows,
-        width,
-        rows_per_group,
-        _pad: 0,
-    };
-    let out_len = groups as usize * width as usize;
-    let output = zeroed(
-        ctx,
-        "reduce output",
-        out_len as u64 * 4,
-        wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
-    )?;
-    let uniform = upload_uniform(ctx, "reduce params", &params)?;
-    let pipeline = ctx.pipeline(ShaderModuleId::Reduce, "column_sums")?;
-    let name = ShaderModuleId::Reduce.name();
-    super::buffers::dispatch_and_wait(
-        ctx,
-        name,
-        "reduce",
-        &pipeline,
-        &[
-            wgpu::BindGroupEntry {
-                binding: 0,
-                resource: input.as_entire_binding(),
-            },
-            wgpu::BindGroupEntry {
-                binding: 1,
-                resource: output.as_entire_binding(),
-            },
-            wgpu::BindGroupEntry {
-                binding: 2,
-                resource: uniform.as_entire_binding(),
-            },
-        ],
-        [groups, 1, 1],
-    )?;
-    let partials: Vec<f32> = read_back(ctx, &output, 0, out_len)?;
-    let mut total = vec![0.0f64; width as usize];
-    for row in partials.chunks_exact(width as usize) {
-        for (t, &p) in total.iter_mut().zip(row) {
-            *t += f64::from(p);
-        }
+    let sums = PreparedColumnSums::new(ctx, input, rows, width)?;
+    let mut encoder = ctx
+        .device()
+        .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+            label: Some("reduce"),
+        });
+    sums.record(&mut encoder);
+    ctx.submit_and_wait(ShaderModuleId::Reduce.name(), encoder)?;
+    sums.read(ctx)
+}
+
+/// The second-level reduction of one buffer, prepared once: its parameters, output, read-back
+/// buffer, pipeline and bind group. The linearize stage keeps one per large data chunk and
+/// records it into the submission of the pass that fills its input, so that an iteration costs
+/// one submission and one map and allocates nothing.
+pub(crate) struct PreparedColumnSums {
+    width: u32,
+    groups: u32,
+    pipeline: wgpu::ComputePipeline,
+    bind_group: wgpu::BindGroup,
+    output: wgpu::Buffer,
+    staging: wgpu::Buffer,
+    /// Bound in `bind_group`; kept so that its lifetime is visibly this struct's.
+    _params: wgpu::Buffer,
+}
+
+impl PreparedColumnSums {
+    /// Prepares the sums of the first `rows` (at least one) rows of `width` floats in `input`.
+    pub(crate) fn new(
+        ctx: &GpuContext,
+        input: &wgpu::Buffer,
+        rows: u32,
+        width: u32,
+    ) -> Result<Self, GpuError> {
+        let max_groups = ctx.limits().max_compute_workgroups_per_dimension.max(1);
+        let rows_per_group = MIN_ROWS_PER_GROUP.max(rows.max(1).div_ceil(max_groups));
+        let groups = rows.max(1).div_ceil(rows_per_group);
+        let params = ReduceParams {
+            rows,
+            width,
+            rows_per_group,
+            _pad: 0,
+        };
+        let out_bytes = groups as u64 * width as u64 * 4;
+        let output = zeroed(
+            ctx,
+            "reduce output",
+            out_bytes,
+            wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
+        )?;
+        let staging = zeroed(
+            ctx,
+            "reduce read-back",
+            out_bytes.next_multiple_of(wgpu::COPY_BUFFER_ALIGNMENT),
+            wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+        )?;
+        let uniform = upload_uniform(ctx, "reduce params", &params)?;
+        let pipeline = ctx.pipeline(ShaderModuleId::Reduce, "column_sums")?;
+        let bind_group = ctx.scoped(ShaderModuleId::Reduce.name(), 0, || {
+            ctx.device().create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some("reduce"),
+                layout: &pipeline.get_bind_group_layout(0),
+                entries: &[
+                    wgpu::BindGroupEntry {
+                        binding: 0,
+                        resource: input.as_entire_binding(),
+                    },
+                    wgpu::BindGroupEntry {
+                        binding: 1,
+                        resource: output.as_entire_binding(),
+                    },
+                    wgpu::BindGroupEntry {
+                        binding: 2,
+                        resource: uniform.as_entire_binding(),
+                    },
+                ],
+            })
+        })?;
+        Ok(Self {
+            width,
+            groups,
+            pipeline,
+            bind_group,
+            output,
+            staging,
+            _params: uniform,
+        })
     }
-    Ok(total)
+
+    /// Records the reduction and the copy of its per-group sums to the read-back buffer.
+    pub(crate) fn record(&self, encoder: &mut wgpu::CommandEncoder) {
+        super::buffers::record_dispatch(
+            encoder,
+            "reduce",
+            &self.pipeline,
+            &self.bind_group,
+            [self.groups, 1, 1],
+        );
+        encoder.copy_buffer_to_buffer(&self.output, 0, &self.staging, 0, self.staging.size());
+    }
+
+    /// After the recorded work was submitted: the column sums, the groups added in `f64`.
+    pub(crate) fn read(&self, ctx: &GpuContext) -> Result<Vec<f64>, GpuError> {
+        let width = self.width as usize;
+        let bytes = (self.groups as usize * width * 4) as u64;
+        let partials: Vec<f32> = map_and_copy(ctx, &self.staging, bytes)?;
+        let mut total = vec![0.0f64; width];
+        for row in partials.chunks_exact(width) {
+            for (t, &p) in total.iter_mut().zip(row) {
+                *t += f64::from(p);
+            }
+        }
+        Ok(total)
+    }
 }
