@@ -1,5 +1,6 @@
-//! Linearize throughput at 1M data points: the GPU backend (on whatever adapter
-//! `GpuContext::new_headless` picks; lavapipe on the CI machine) against the CPU backend.
+//! The GPU backend (on whatever adapter `GpuContext::new_headless` picks; lavapipe on the CI
+//! machine) against the CPU backend: linearize throughput at 1M data points, and registration
+//! end to end on the LiDAR pair at a 0.10 m voxel.
 //!
 //! `cargo bench --bench gpu -- --warm-up-time 1 --measurement-time 3`
 
@@ -116,5 +117,51 @@ fn bench(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench);
+/// Everything but loading, as `benches/registration.rs` times it for the CPU alone: both voxel
+/// downsamplings, the target's normals (and curvatures), the fields and the iterations, on each
+/// backend. The GPU context is made once, outside the timing (an application keeps one).
+fn bench_end_to_end(c: &mut Criterion) {
+    use d2reg::preprocess::voxel_downsample;
+    use d2reg::registration::prepare_target;
+    use d2reg::{register_with, RegistrationOptions};
+    let load = |rel: &str| {
+        let path = std::path::PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data"))
+            .join(rel);
+        d2reg::io::read(&path).expect("scan").cloud
+    };
+    let src0 = load("small_gicp/source.ply");
+    let tgt0 = load("small_gicp/target.ply");
+    let ctx = d2reg::gpu::testing::shared_context();
+    if let Err(e) = &ctx {
+        eprintln!("SKIPPED GPU end-to-end benches: no adapter: {e}");
+    }
+    let mut group = c.benchmark_group("lidar_0.10m_end_to_end_backends");
+    group.sample_size(10);
+    for metric in [Metric::Plane, Metric::Quadric] {
+        let run = |backend: &mut dyn Backend| {
+            let src = voxel_downsample(&src0, 0.1).expect("voxel");
+            let mut tgt = voxel_downsample(&tgt0, 0.1).expect("voxel");
+            prepare_target(&mut tgt, metric).expect("normals");
+            let opts = RegistrationOptions {
+                metric,
+                ..Default::default()
+            };
+            register_with(backend, &src, &tgt, &opts).expect("registration")
+        };
+        group.bench_function(format!("cpu/{metric}"), |b| {
+            b.iter(|| run(&mut CpuBackend::new(None).unwrap()))
+        });
+        if let Ok(ctx) = &ctx {
+            let name = ctx.adapter_report().name;
+            // Warm up: the shaders compile at the first dispatch.
+            run(&mut GpuBackend::new(ctx.clone()));
+            group.bench_function(format!("gpu/{metric} [{name}]"), |b| {
+                b.iter(|| run(&mut GpuBackend::new(ctx.clone())))
+            });
+        }
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench, bench_end_to_end);
 criterion_main!(benches);

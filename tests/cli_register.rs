@@ -90,6 +90,8 @@ fn init_output_and_bad_arguments() {
         ["--max-distance", "-1"],
         ["--threads", "0"],
         ["--coarse-stride", "0"],
+        ["--cell", "0"],
+        ["--cell", "nan"],
     ] {
         let out = register(&[&args[0], &args[1]], &src, &tgt);
         let err = String::from_utf8_lossy(&out.stderr);
@@ -98,6 +100,16 @@ fn init_output_and_bad_arguments() {
             "{args:?}: {err}"
         );
     }
+    // A field cell far too small for the bunny's extent: refused before any allocation, with
+    // the grid's dimensions and the memory it would need.
+    let out = register(&[&"--backend", &"cpu", &"--cell", &"1e-7"], &src, &tgt);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    let dims = err
+        .split_whitespace()
+        .find(|w| w.split('x').count() == 3 && w.split('x').all(|d| d.parse::<u64>().is_ok()));
+    assert!(dims.is_some(), "no grid dimensions: {err}");
+    assert!(err.contains("bytes") && err.contains("PiB"), "{err}");
     // --output refuses to overwrite an input, and writes the moved source otherwise.
     let out = register(&[&"--backend", &"cpu", &"--output", &src], &src, &tgt);
     assert!(!out.status.success());

@@ -46,6 +46,11 @@ pub struct RegisterArgs {
     /// Maximum correspondence distance of the last stage (default: 3 target point spacings).
     #[arg(long, allow_hyphen_values = true)]
     pub max_distance: Option<f64>,
+    /// Cell size of the finest squared distance field, in target units (default: 2 target
+    /// point spacings, at least 1/1000 of its extent). A cell too small for the extent is
+    /// refused with the grid's dimensions and the memory it would need.
+    #[arg(long, allow_hyphen_values = true)]
+    pub cell: Option<f64>,
     /// Iteration cap per stage.
     #[arg(long, default_value_t = 50)]
     pub max_iterations: usize,
@@ -124,6 +129,7 @@ pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
     for (flag, v) in [
         ("--max-distance", args.max_distance),
         ("--kernel-scale", args.kernel_scale),
+        ("--cell", args.cell),
     ] {
         if let Some(d) = v {
             if !(d > 0.0 && d.is_finite()) {
@@ -236,6 +242,7 @@ pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
             kernel_scale: args.kernel_scale,
             initial,
             max_distance: args.max_distance,
+            cell: args.cell,
             max_iterations: args.max_iterations,
             backend: args.backend,
             threads,
