@@ -641,3 +641,23 @@ fn a_source_of_only_invalid_zero_returns_says_so() {
         "{err}"
     );
 }
+
+#[test]
+fn clouds_on_one_line_are_refused_by_role() {
+    let dir = tempfile::tempdir().unwrap();
+    let line = dir.path().join("line.xyz");
+    let rows: String = (0..40)
+        .map(|i| format!("{} 0 0\n", i as f32 * 0.01))
+        .collect();
+    std::fs::write(&line, rows).unwrap();
+    let bunny = data("stanford_bunny/bun000.ply");
+    for (source, target, role) in [(&line, &bunny, "source"), (&bunny, &line, "target")] {
+        let out = register(&[&"--backend", &"cpu"], source, target);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{role}: {err}");
+        assert!(
+            err.contains(&format!("{role} cloud's")) && err.contains("one line"),
+            "{role}: {err}"
+        );
+    }
+}

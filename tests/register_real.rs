@@ -140,7 +140,7 @@ fn lidar_pair_lands_within_0_3_degrees_and_5_cm() {
     let truth = lidar_truth();
     let mut starts = vec![Isometry3::identity()];
     starts.extend(perturbed_starts(&truth, 2.0, 0.2));
-    check_from_starts("lidar", &src, &tgt, &truth, &starts, (0.3, 0.05), false);
+    check_from_starts("lidar", &src, &tgt, &truth, &starts, (0.3, 0.05), true);
 }
 
 #[test]
@@ -149,27 +149,38 @@ fn classic_icp_reference_agrees_with_the_field_method_on_bun045() {
     let mut tgt = load("stanford_bunny/bun000.ply");
     prepare_target(&mut tgt, Metric::Plane).unwrap();
     let truth = bunny_truth("bun045.ply");
-    let opts = RegistrationOptions {
-        metric: Metric::Plane,
-        ..Default::default()
-    };
-    let icp = d2reg::icp::register_icp(&src, &tgt, &opts).unwrap();
-    let mut be = CpuBackend::new(None).unwrap();
-    let field = register_with(&mut be, &src, &tgt, &opts).unwrap();
-    let (dr, dt) = se3::distance(&icp.transform, &truth);
-    assert!(
-        icp.converged && dr.to_degrees() < 0.25 && dt < 0.5e-3,
-        "icp: {:.3}° {:.3} mm",
-        dr.to_degrees(),
-        dt * 1e3
-    );
-    let (dr, dt) = se3::distance(&icp.transform, &field.transform);
-    assert!(
-        dr.to_degrees() < 0.05 && dt < 0.2e-3,
-        "icp vs field: {:.3}° {:.3} mm",
-        dr.to_degrees(),
-        dt * 1e3
-    );
+    for metric in [Metric::Point, Metric::Plane] {
+        let opts = RegistrationOptions {
+            metric,
+            max_iterations: 100,
+            ..Default::default()
+        };
+        let icp = d2reg::icp::register_icp(&src, &tgt, &opts).unwrap();
+        assert_eq!(icp.backend.kind, "cpu-icp");
+        let mut be = CpuBackend::new(None).unwrap();
+        let field = register_with(&mut be, &src, &tgt, &opts).unwrap();
+        let (dr, dt) = se3::distance(&icp.transform, &truth);
+        eprintln!(
+            "icp {metric}: {:.3}° {:.3} mm, {} iterations (field {})",
+            dr.to_degrees(),
+            dt * 1e3,
+            icp.iterations,
+            field.iterations
+        );
+        assert!(
+            icp.converged && dr.to_degrees() < 0.25 && dt < 0.5e-3,
+            "icp {metric}: {:.3}° {:.3} mm",
+            dr.to_degrees(),
+            dt * 1e3
+        );
+        let (dr, dt) = se3::distance(&icp.transform, &field.transform);
+        assert!(
+            dr.to_degrees() < 0.05 && dt < 0.2e-3,
+            "icp {metric} vs field: {:.3}° {:.3} mm",
+            dr.to_degrees(),
+            dt * 1e3
+        );
+    }
 }
 
 #[test]

@@ -117,8 +117,29 @@ fn bad_inputs_are_rejected_with_a_message() {
     let line = PointCloud::new(DVec3::ZERO, (0..50).map(|i| Vec3::X * i as f32).collect()).unwrap();
     let e = register_with(&mut be, &line, &target, &RegistrationOptions::default()).unwrap_err();
     assert!(matches!(e, Error::Degenerate(_)), "{e}");
+    assert!(
+        e.to_string()
+            .contains("source cloud's 50 points are all on one line"),
+        "{e}"
+    );
+    // A target on a line (with normals, so that only its shape is wrong), under every metric.
+    let mut line_target = line.clone();
+    line_target.set_normals(Some(vec![Vec3::Z; 50])).unwrap();
+    for metric in Metric::ALL {
+        let o = RegistrationOptions {
+            metric,
+            ..Default::default()
+        };
+        let e = register_with(&mut be, &target, &line_target, &o).unwrap_err();
+        assert!(matches!(e, Error::Degenerate(_)), "{metric}: {e}");
+        assert!(
+            e.to_string().contains("target cloud's 50 points"),
+            "{metric}: {e}"
+        );
+    }
     let empty = PointCloud::default();
-    assert!(register_with(&mut be, &target, &empty, &RegistrationOptions::default()).is_err());
+    let e = register_with(&mut be, &target, &empty, &RegistrationOptions::default()).unwrap_err();
+    assert!(e.to_string().contains("target"), "{e}");
     for bad in [0.0, -1.0, f64::NAN] {
         let o = RegistrationOptions {
             max_distance: Some(bad),
