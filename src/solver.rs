@@ -85,6 +85,51 @@ pub fn degeneracy(h: &Matrix6<f64>, mask: &DofMask, extent: f64, weak_ratio: f64
 /// independent of units; the tiny `ε` keeps a rank-deficient `H` (a plane, a corridor) solvable,
 /// so that weak directions get a zero step instead of noise. Never returns NaN: a system that
 /// cannot be solved gives a zero step.
+///
+/// # Example
+/// The registration loop driven by hand with the stage API (`examples/stage_loop.rs` runs it
+/// on real scans, with a coarse-to-fine schedule): a model and its field, the data points on a
+/// backend, then linearize, solve and retract until the pose settles.
+/// ```
+/// use std::sync::Arc;
+/// use d2reg::cpu::{linearize::LinearizeParams, CpuBackend};
+/// use d2reg::field::{FieldOptions, Model};
+/// use d2reg::solver::{solve_step, DofMask};
+/// use d2reg::{se3, synthetic, Backend, Metric};
+/// use nalgebra::{Isometry3, Translation3, Vector6};
+///
+/// let target = synthetic::model(60);
+/// let motion = se3::exp(&Vector6::new(0.03, 0.0, 0.02, 0.02, 0.0, 0.0));
+/// let source = synthetic::scan(2000, -0.5, 0.0, &motion, 2);
+/// // The field frame: the model's points are stored relative to `c`; the data goes in the
+/// // same frame, so the pose maps data-frame points into the field frame.
+/// let model = Arc::new(Model::from_cloud(&target)?);
+/// let c = target.origin() + model.center.as_dvec3();
+/// let points: Vec<glam::Vec3> =
+///     (0..source.len()).map(|i| (source.world(i) - c).as_vec3()).collect();
+/// let mut backend = CpuBackend::new(None)?;
+/// backend.set_data(&points)?;
+/// let max_distance = 0.1;
+/// let opts = FieldOptions {
+///     cell: 2.0 * model.spacing().unwrap(),
+///     band: max_distance,
+///     max_bytes: 1 << 28,
+/// };
+/// let field = backend.build_field(model.clone(), &opts)?;
+/// let mut pose = Isometry3::identity();
+/// for _ in 0..30 {
+///     let n = points.len() as u32;
+///     let params = LinearizeParams::new(&pose, max_distance, Metric::Plane.code(), 0, 1.0, n);
+///     let system = backend.linearize(&field, &params)?;
+///     pose = se3::retract(&pose, &solve_step(&system, &DofMask::ALL, 1e-6));
+/// }
+/// // Back to world coordinates: T_target_source = Trans(c) · pose · Trans(−c).
+/// let shift = Translation3::new(c.x, c.y, c.z);
+/// let found = shift * pose * shift.inverse();
+/// let (rot, trans) = se3::distance(&found, &motion.inverse());
+/// assert!(rot < 1e-4 && trans < 1e-4, "{rot} rad, {trans}");
+/// # Ok::<(), d2reg::Error>(())
+/// ```
 pub fn solve_step(sys: &LinearSystem, mask: &DofMask, lambda: f64) -> Vector6<f64> {
     let act = mask.active();
     let n = act.len();
