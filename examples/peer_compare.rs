@@ -14,8 +14,8 @@
 //! `stride` sets `RegistrationOptions::coarse_stride` (default: automatic; 1 = every point in
 //! every stage, as before the coarse subset).
 //!
-//! `peer_compare --serve INITS.json threads` runs one timed registration (plane metric) per
-//! start index read from stdin and answers each with one JSON line (`ms`, `rot_deg`,
+//! `peer_compare --serve INITS.json threads [metric]` runs one timed registration (plane metric
+//! unless `metric` says `quadric` or `point`) per start index read from stdin and answers each with one JSON line (`ms`, `rot_deg`,
 //! `trans_m`, `iterations`, `success`): the d2reg side of `benches/peers/lidar_interleaved.py`,
 //! which alternates it run by run with small_gicp, so that both sides meet the same spells of
 //! this machine.
@@ -173,7 +173,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         nalgebra::UnitQuaternion::from_matrix(&rot),
     );
     if serve {
-        return serve_starts(&pool, &src0, &tgt0, &reference, &inits);
+        let metric: Metric = match args.get(3) {
+            Some(m) => m.parse().map_err(|e| format!("metric {m:?}: {e}"))?,
+            None => Metric::Plane,
+        };
+        return serve_starts(&pool, &src0, &tgt0, &reference, &inits, metric);
     }
     let mut gate = Gate {
         // USER_HZ, 100 on Linux.
@@ -246,14 +250,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     Ok(())
 }
 
-/// The `--serve` loop: one plane registration per start index on stdin, one JSON line each on
-/// stdout (flushed, so that the driver can time the other side next).
+/// The `--serve` loop: one registration under `metric` per start index on stdin, one JSON line
+/// each on stdout (flushed, so that the driver can time the other side next).
 fn serve_starts(
     pool: &rayon::ThreadPool,
     src0: &PointCloud,
     tgt0: &PointCloud,
     reference: &Isometry3<f64>,
     inits: &[(String, Option<[[f64; 4]; 4]>)],
+    metric: Metric,
 ) -> Result<(), Box<dyn std::error::Error>> {
     use std::io::{BufRead, Write};
     let mut out = std::io::stdout().lock();
@@ -266,7 +271,7 @@ fn serve_starts(
         let (label, delta) = inits.get(i).ok_or(format!("no start {i}"))?;
         let init = start_pose(reference, label, delta)?;
         let t = Instant::now();
-        let r = pool.install(|| run_once(src0, tgt0, Metric::Plane, init, None))?;
+        let r = pool.install(|| run_once(src0, tgt0, metric, init, None))?;
         let ms = t.elapsed().as_secs_f64() * 1e3;
         let (dr, dt) = se3::distance(&r.transform, reference);
         let v = serde_json::json!({

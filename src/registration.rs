@@ -76,6 +76,21 @@ pub struct RegistrationOptions {
     /// stage all of them. `None`: [`auto_coarse_stride`] (1 to 4 by the source's size);
     /// `Some(1)`: every point in every stage.
     pub coarse_stride: Option<usize>,
+    /// Called after each stage of the schedule, so that a caller can show progress (the CLI
+    /// prints a line per stage on stderr). `None`: nothing is called.
+    pub on_stage: Option<OnStage>,
+}
+
+/// A progress callback of [`RegistrationOptions::on_stage`]: called with the stage's index
+/// (0 = coarsest), the number of stages in the schedule and the stage's report, on the thread
+/// that runs the registration.
+#[derive(Clone)]
+pub struct OnStage(pub std::sync::Arc<dyn Fn(usize, usize, &StageReport) + Send + Sync>);
+
+impl std::fmt::Debug for OnStage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("OnStage(..)")
+    }
 }
 
 /// Fewest source points [`auto_coarse_stride`] leaves to a coarse stage.
@@ -120,6 +135,7 @@ impl Default for RegistrationOptions {
             backend: BackendChoice::Auto,
             threads: None,
             coarse_stride: None,
+            on_stage: None,
         }
     }
 }
@@ -742,6 +758,9 @@ pub(crate) fn run_schedule(
             iterations: iters,
             reason,
         });
+        if let (Some(OnStage(f)), Some(report)) = (&opts.on_stage, reports.last()) {
+            f(si, su.stages.len(), report);
+        }
         last = Some(sys);
         points = n as usize;
         if reason == StopReason::NoCorrespondences {
@@ -1454,6 +1473,33 @@ mod tests {
         assert!(!reason.converged());
         assert_eq!((iters, h.len()), (5, 5));
         assert!((t - 0.9f64.powi(5)).abs() < 1e-5, "{t}");
+    }
+
+    #[test]
+    fn on_stage_reports_every_stage_in_order() {
+        use crate::cpu::CpuBackend;
+        use std::sync::{Arc, Mutex};
+        let target = crate::synthetic::model(80);
+        let motion = se3::exp(&nalgebra::Vector6::new(0.1, 0.0, 0.05, 0.02, 0.0, 0.0));
+        let source = crate::synthetic::scan(5_000, -0.6, 0.0, &motion, 3);
+        let seen = Arc::new(Mutex::new(Vec::new()));
+        let log = seen.clone();
+        let opts = RegistrationOptions {
+            metric: Metric::Plane,
+            on_stage: Some(OnStage(Arc::new(move |i, n, s: &StageReport| {
+                log.lock().unwrap().push((i, n, s.iterations, s.reason));
+            }))),
+            ..Default::default()
+        };
+        let r =
+            register_with(&mut CpuBackend::new(None).unwrap(), &source, &target, &opts).unwrap();
+        let seen = seen.lock().unwrap();
+        let n = r.stages.len();
+        assert!(n > 1, "a schedule of one stage tests little");
+        let want: Vec<_> = (r.stages.iter().enumerate())
+            .map(|(i, s)| (i, n, s.iterations, s.reason))
+            .collect();
+        assert_eq!(*seen, want);
     }
 
     #[test]

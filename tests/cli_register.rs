@@ -133,6 +133,17 @@ fn init_output_and_bad_arguments() {
         text.contains("T_target_source") && text.contains("timings ms"),
         "{text}"
     );
+    // Progress on stderr: a line per stage of the schedule, numbered of its total.
+    let err = String::from_utf8_lossy(&out.stderr);
+    let stages: Vec<&str> = err.lines().filter(|l| l.contains("  stage ")).collect();
+    let n = stages.len();
+    assert!(n > 1, "{err}");
+    for (i, l) in stages.iter().enumerate() {
+        assert!(
+            l.contains(&format!("stage {}/{n}: max distance", i + 1)),
+            "{err}"
+        );
+    }
     let written = d2reg::io::read(&moved).unwrap().cloud;
     assert_eq!(written.len(), d2reg::io::read(&src).unwrap().cloud.len());
 }

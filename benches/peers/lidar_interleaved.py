@@ -4,7 +4,7 @@
     cargo build --release --example peer_compare
     ~/peers/bin/python benches/peers/lidar_interleaved.py [--reps 5] [--threads 1 2] \
         [--d2reg target/release/examples/peer_compare] [--out interleaved.json] \
-        [--sg-downsample-threads 1]
+        [--sg-downsample-threads 1] [--metric plane|quadric|point]
 
 Why this and not `peers.py` followed by `peer_compare`: this VM has slow spells that are not
 other processes (the same binary's pass takes 1.5x longer for minutes at a time), so two
@@ -21,7 +21,8 @@ the thread count by default; peers.py uses one thread there, `--sg-downsample-th
 default is the kinder measure for small_gicp at 2 threads),
 both k-d trees, normals and covariances of both clouds, and `align`. For d2reg,
 `peer_compare --serve` times, in its own process, the same span of its pipeline (both clouds
-downsampled, target normals, fields, registration, plane metric); loading is outside both.
+downsampled, target normals, fields, registration; plane metric unless `--metric` says
+otherwise); loading is outside both.
 
 A round is redone (up to 6 times, after waiting for a quiet machine) when processes other than
 the two sides took more than one tick or 5% of the capacity meanwhile, by peers.py's QuietGate
@@ -92,7 +93,7 @@ def worker(args):
         small_gicp.estimate_normals_covariances(t, tt, peers.KNN, nth)
         return small_gicp.align(t, s, tt, T0, "GICP", MAX_CORR, nth, peers.MAX_ITER)
 
-    d2 = subprocess.Popen([args.d2reg, "--serve", inits.name, str(nth)], stdin=subprocess.PIPE,
+    d2 = subprocess.Popen([args.d2reg, "--serve", inits.name, str(nth), args.metric], stdin=subprocess.PIPE,
                           stdout=subprocess.PIPE, text=True)
 
     def d2reg_once(i):
@@ -200,6 +201,8 @@ def main():
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--d2reg", default=str(ROOT / "target" / "release" / "examples" / "peer_compare"))
     ap.add_argument("--out", default="interleaved.json")
+    ap.add_argument("--metric", default="plane", choices=["point", "plane", "quadric"],
+                    help="d2reg's metric (plane, as every earlier sitting; quadric is the CLI's default)")
     ap.add_argument("--sg-downsample-threads", type=int, default=0,
                     help="threads of small_gicp's voxel downsampling (default: the thread count; "
                          "1 is peers.py's recipe)")
@@ -211,7 +214,8 @@ def main():
     for nth in args.threads:
         env = dict(os.environ, OMP_NUM_THREADS=str(nth))
         cmd = [sys.executable, __file__, "--worker", "--threads", str(nth), "--reps", str(args.reps),
-               "--d2reg", args.d2reg, "--sg-downsample-threads", str(args.sg_downsample_threads)]
+               "--d2reg", args.d2reg, "--sg-downsample-threads", str(args.sg_downsample_threads),
+               "--metric", args.metric]
         res = json.loads(subprocess.run(cmd, env=env, check=True, stdout=subprocess.PIPE, text=True).stdout)
         res["summary"] = summary(res)
         out.append(res)

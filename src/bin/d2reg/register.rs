@@ -247,6 +247,20 @@ pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
             backend: args.backend,
             threads,
             coarse_stride: args.coarse_stride,
+            // A line per stage of the schedule on stderr, as each ends.
+            on_stage: Some(d2reg::registration::OnStage(std::sync::Arc::new(
+                |i, n, s: &d2reg::registration::StageReport| {
+                    eprintln!(
+                        "  stage {}/{n}: max distance {:.4}, cell {:.4}: {} iteration{} ({})",
+                        i + 1,
+                        s.max_distance,
+                        s.cell,
+                        s.iterations,
+                        if s.iterations == 1 { "" } else { "s" },
+                        crate::label(&s.reason)
+                    )
+                },
+            ))),
             ..Default::default()
         };
         eprintln!("registering ({} metric)", args.metric);
