@@ -184,7 +184,7 @@ fn classic_icp_reference_agrees_with_the_field_method_on_bun045() {
 }
 
 #[test]
-fn plane_and_quadric_settle_3x_faster_than_point_with_as_wide_a_basin() {
+fn plane_and_quadric_settle_3x_faster_than_point() {
     let src = load("stanford_bunny/bun045.ply");
     let mut tgt = load("stanford_bunny/bun000.ply");
     prepare_target(&mut tgt, Metric::Quadric).unwrap();
@@ -225,5 +225,101 @@ fn plane_and_quadric_settle_3x_faster_than_point_with_as_wide_a_basin() {
         plane.1 * 3 <= point.1 && quadric.1 * 3 <= point.1,
         "{stats:?}"
     );
-    assert!(plane.0 >= point.0 && quadric.0 >= point.0, "{stats:?}");
+    // Every metric succeeds from these 30° starts: they measure speed, not the basin (see
+    // the test below for that).
+    assert!(stats.iter().all(|s| s.0 == 3), "{stats:?}");
+}
+
+/// The start `Trans(c + t) · Rot(axis, angle) · Trans(−c) · truth`, with `c` the source's
+/// centroid in the target frame (the funnel's convention), `t` in millimetres.
+fn moved_start(
+    src: &PointCloud,
+    truth: &Isometry3<f64>,
+    axis: [f64; 3],
+    deg: f64,
+    t_mm: [f64; 3],
+) -> Isometry3<f64> {
+    let s = src.centroid().unwrap().as_dvec3() + src.origin();
+    let c = truth * nalgebra::Point3::new(s.x, s.y, s.z);
+    let w = nalgebra::Vector3::from(axis).normalize() * deg.to_radians();
+    let rot = se3::exp(&Vector6::new(w.x, w.y, w.z, 0.0, 0.0, 0.0));
+    let t = nalgebra::Vector3::from(t_mm) * 1e-3;
+    Translation3::from(c.coords + t) * rot * Translation3::from(-c.coords) * truth
+}
+
+#[test]
+fn the_basins_differ_by_direction_and_no_metric_is_widest_everywhere() {
+    // Whether point-to-plane and the quadric have at least as wide a basin as point-to-point
+    // depends on the direction of the start (BENCHMARKS.md, "Basins by direction"): each start
+    // below sits well inside a region where the verdicts are the same (the neighbouring starts
+    // ±5°, ±5 mm and with the axis tilted 5° agree), far from a knife edge, and each verdict
+    // holds with a cap of 50 and of 300 iterations per stage. Verdicts: point, plane, quadric.
+    let mut tgt = load("stanford_bunny/bun000.ply");
+    prepare_target(&mut tgt, Metric::Quadric).unwrap();
+    let cases: [(&str, [f64; 3], f64, [f64; 3], [bool; 3]); 4] = [
+        // A 60° turn about z on bun045: only point-to-plane finds the truth; point-to-point and
+        // the quadric settle 50–56° away.
+        (
+            "bun045.ply",
+            [0.0, 0.0, 1.0],
+            60.0,
+            [0.0, 0.0, 0.0],
+            [false, true, false],
+        ),
+        // 110° about y with 5 cm along −z on bun315: plane and quadric succeed, point does not.
+        (
+            "bun315.ply",
+            [0.0, 1.0, 0.0],
+            110.0,
+            [0.0, 0.0, -50.0],
+            [false, true, true],
+        ),
+        // −85° about y with 3.5 cm along −x on bun315: point-to-point succeeds (in about 90
+        // iterations), plane and quadric settle 75–87° away. Here the claim fails.
+        (
+            "bun315.ply",
+            [0.0, 1.0, 0.0],
+            -85.0,
+            [-35.0, 0.0, 0.0],
+            [true, false, false],
+        ),
+        (
+            "bun315.ply",
+            [0.0, 1.0, 0.0],
+            -80.0,
+            [-25.0, 0.0, 0.0],
+            [true, false, false],
+        ),
+    ];
+    let mut verdicts = Vec::new();
+    for (name, axis, deg, t_mm, want) in cases {
+        let src = load(&format!("stanford_bunny/{name}"));
+        let truth = bunny_truth(name);
+        let init = moved_start(&src, &truth, axis, deg, t_mm);
+        let got: Vec<bool> = Metric::ALL
+            .iter()
+            .map(|&metric| {
+                let opts = RegistrationOptions {
+                    metric,
+                    initial: init,
+                    ..Default::default()
+                };
+                let r =
+                    register_with(&mut CpuBackend::new(None).unwrap(), &src, &tgt, &opts).unwrap();
+                let (dr, dt) = se3::distance(&r.transform, &truth);
+                eprintln!(
+                    "{name} {deg}° about {axis:?}, {t_mm:?} mm, {metric}: {:.2}° {:.2} mm, {} \
+                     iterations",
+                    dr.to_degrees(),
+                    dt * 1e3,
+                    r.iterations
+                );
+                dr.to_degrees() < 1.0 && dt < 2e-3
+            })
+            .collect();
+        verdicts.push((name, deg, got.clone(), want));
+    }
+    for (name, deg, got, want) in &verdicts {
+        assert_eq!(got, want, "{name} {deg}°: {verdicts:?}");
+    }
 }
