@@ -59,6 +59,35 @@ fn bench_field(c: &mut Criterion) {
     g.finish();
 }
 
+/// The build's cost against the model's size: the synthetic wavy surface sampled on n × n grids
+/// of the same extent, with the cell and band at the same multiples of the spacing, so that the
+/// cells, bricks and candidates per point stay alike and a linear build takes 4x per row.
+fn bench_field_scaling(c: &mut Criterion) {
+    let mut g = c.benchmark_group("field_build_scaling");
+    g.sample_size(10);
+    for n in [100usize, 200, 400, 800] {
+        let model = Arc::new(Model::from_cloud(&d2reg::synthetic::model(n)).expect("model"));
+        let s = 2.0 / (n - 1) as f32;
+        let opts = FieldOptions {
+            cell: 2.0 * s,
+            band: 3.0 * s,
+            max_bytes: 1 << 31,
+        };
+        let f = SquaredDistanceField::build(model.clone(), &opts).expect("field");
+        eprintln!(
+            "{} points: {} bricks, {} bytes",
+            n * n,
+            f.allocated_bricks(),
+            f.memory_bytes()
+        );
+        g.throughput(Throughput::Elements((n * n) as u64));
+        g.bench_function(BenchmarkId::from_parameter(n * n), |b| {
+            b.iter(|| SquaredDistanceField::build(model.clone(), &opts).expect("field"))
+        });
+    }
+    g.finish();
+}
+
 fn bench_linearize(c: &mut Criterion) {
     let mut t = load("stanford_bunny/bun000.ply");
     prepare_target(&mut t, Metric::Quadric).expect("normals");
@@ -137,5 +166,11 @@ fn bench_end_to_end(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, bench_field, bench_linearize, bench_end_to_end);
+criterion_group!(
+    benches,
+    bench_field,
+    bench_field_scaling,
+    bench_linearize,
+    bench_end_to_end
+);
 criterion_main!(benches);

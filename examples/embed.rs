@@ -21,12 +21,19 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         backends,
         ..wgpu::InstanceDescriptor::new_without_display_handle()
     });
-    let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+    let adapter = match pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
         power_preference: wgpu::PowerPreference::HighPerformance,
         force_fallback_adapter: false,
         compatible_surface: None,
         ..Default::default()
-    }))?;
+    })) {
+        Ok(a) => a,
+        Err(e) => {
+            // Exit status 2 tells "no adapter on this machine" from a failed registration.
+            eprintln!("no adapter: {e}");
+            std::process::exit(2);
+        }
+    };
     let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
         label: Some("host app"),
         // Subgroups make d2reg's reductions faster; the app enables what it likes.

@@ -150,7 +150,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     let inits: Vec<(String, Option<[[f64; 4]; 4]>)> =
         serde_json::from_str(&std::fs::read_to_string(args.get(1).ok_or(
-            "usage: peer_compare [--serve] INITS.json [threads] [reps] [stride]",
+            "usage: peer_compare INITS.json [threads] [reps] [stride], or \
+             peer_compare --serve INITS.json [threads] [point|plane|quadric]",
         )?)?)?;
     let threads: usize = args.get(2).and_then(|v| v.parse().ok()).unwrap_or(1);
     let reps: usize = args.get(3).and_then(|v| v.parse().ok()).unwrap_or(5);

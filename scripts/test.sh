@@ -16,7 +16,8 @@ have_lavapipe_icd() {
 apt_install() {
   local sudo=""
   if [ "$(id -u)" != 0 ]; then
-    if command -v sudo >/dev/null 2>&1; then sudo="sudo"; else
+    # -n: never wait for a password (a developer's machine); a refusal is reported below.
+    if command -v sudo >/dev/null 2>&1; then sudo="sudo -n"; else
       echo "== cannot install $1 (not root, no sudo): $2 will fail or skip"; return 0
     fi
   fi
@@ -24,13 +25,15 @@ apt_install() {
     echo "== cannot install $1 (no apt-get): $2 will fail or skip"; return 0
   fi
   echo "== installing $1 for $2"
-  $sudo apt-get update -qq
-  $sudo env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "$1" >/dev/null
+  if ! { $sudo apt-get update -qq && $sudo env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "$1" >/dev/null; }; then
+    echo "== installing $1 failed: $2 will fail or skip"
+  fi
 }
 
 have_lavapipe_icd || apt_install mesa-vulkan-drivers "the GPU tests (lavapipe, software Vulkan)"
 # With lavapipe installed an adapter must be found: from here on a GPU test that finds none fails
-# instead of skipping, whether or not the runner sets CI=true (D2REG_REQUIRE_GPU=0 opts out).
+# instead of skipping, whether or not the runner sets CI=true (outside CI, D2REG_REQUIRE_GPU=0
+# opts out; under CI=true the GPU tests are required regardless).
 if have_lavapipe_icd && [ -z "${D2REG_REQUIRE_GPU:-}" ]; then
   export D2REG_REQUIRE_GPU=1
 fi
@@ -64,9 +67,14 @@ echo "== cargo test"
 # lib, binary, integration tests, examples (built) and doctests; benches are run by hand.
 cargo test --quiet
 echo "== examples/embed (an application's own wgpu device handed to d2reg; fails if it misses)"
+# Exit status 2: no adapter; an error when a GPU is required, else a skip. Any other failure
+# (a missed motion) is an error either way.
 ci="${CI:-}"
-if [ "${D2REG_REQUIRE_GPU:-}" = 1 ] || [ "${ci,,}" = true ] || [ "$ci" = 1 ]; then
-  cargo run --quiet --example embed
-else
-  cargo run --quiet --example embed || echo "== examples/embed failed (no GPU required here: not an error)"
+embed=0
+cargo run --quiet --example embed || embed=$?
+if [ "$embed" = 2 ] && ! { [ "${D2REG_REQUIRE_GPU:-}" = 1 ] || [ "${ci,,}" = true ] || [ "$ci" = 1 ]; }; then
+  echo "== examples/embed: no adapter here (not required): skipped"
+elif [ "$embed" != 0 ]; then
+  echo "== examples/embed failed (exit status $embed)"
+  exit 1
 fi

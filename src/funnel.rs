@@ -78,6 +78,8 @@ impl Prepared {
     ) -> Result<Self, Error> {
         let mut opts = opts.clone();
         opts.initial = Isometry3::identity();
+        // Many starts run at once, on any thread: a per-stage callback would interleave them.
+        opts.on_stage = None;
         let su = setup(source, target, &opts)?;
         // The same fields as the field stage source of `register_with` builds.
         let (wanted, stage_field) = field_plan(&stage_plan(&su), opts.max_field_bytes);

@@ -77,15 +77,39 @@ pub struct RegistrationOptions {
     /// `Some(1)`: every point in every stage.
     pub coarse_stride: Option<usize>,
     /// Called after each stage of the schedule, so that a caller can show progress (the CLI
-    /// prints a line per stage on stderr). `None`: nothing is called.
+    /// prints a line per stage on stderr). `None`: nothing is called. The registrations of
+    /// [`crate::funnel::Prepared`] (many starts, in parallel) and of the global search's
+    /// candidates do not call it; the global search's final refinement does.
     pub on_stage: Option<OnStage>,
 }
 
-/// A progress callback of [`RegistrationOptions::on_stage`]: called with the stage's index
-/// (0 = coarsest), the number of stages in the schedule and the stage's report, on the thread
-/// that runs the registration.
+/// What [`RegistrationOptions::on_stage`] is told after a stage ends.
+#[derive(Clone, Copy, Debug)]
+#[non_exhaustive]
+pub struct StageProgress<'a> {
+    /// The stage's index, 0 for the coarsest.
+    pub index: usize,
+    /// Stages in the schedule. Fewer calls arrive when a stage finds too few correspondences:
+    /// the schedule ends there.
+    pub count: usize,
+    /// How the stage ran.
+    pub report: &'a StageReport,
+}
+
+/// The callback type of [`OnStage`].
+type StageCallback = dyn Fn(&StageProgress) + Send + Sync;
+
+/// A progress callback for [`RegistrationOptions::on_stage`], called on the thread that runs
+/// the registration.
 #[derive(Clone)]
-pub struct OnStage(pub std::sync::Arc<dyn Fn(usize, usize, &StageReport) + Send + Sync>);
+pub struct OnStage(std::sync::Arc<StageCallback>);
+
+impl OnStage {
+    /// Wraps `f`.
+    pub fn new(f: impl Fn(&StageProgress) + Send + Sync + 'static) -> Self {
+        Self(std::sync::Arc::new(f))
+    }
+}
 
 impl std::fmt::Debug for OnStage {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -759,7 +783,11 @@ pub(crate) fn run_schedule(
             reason,
         });
         if let (Some(OnStage(f)), Some(report)) = (&opts.on_stage, reports.last()) {
-            f(si, su.stages.len(), report);
+            f(&StageProgress {
+                index: si,
+                count: su.stages.len(),
+                report,
+            });
         }
         last = Some(sys);
         points = n as usize;
@@ -1486,9 +1514,12 @@ mod tests {
         let log = seen.clone();
         let opts = RegistrationOptions {
             metric: Metric::Plane,
-            on_stage: Some(OnStage(Arc::new(move |i, n, s: &StageReport| {
-                log.lock().unwrap().push((i, n, s.iterations, s.reason));
-            }))),
+            on_stage: Some(OnStage::new(move |p: &StageProgress| {
+                let s = p.report;
+                log.lock()
+                    .unwrap()
+                    .push((p.index, p.count, s.iterations, s.reason));
+            })),
             ..Default::default()
         };
         let r =

@@ -109,7 +109,7 @@ fn init_output_and_bad_arguments() {
         .split_whitespace()
         .find(|w| w.split('x').count() == 3 && w.split('x').all(|d| d.parse::<u64>().is_ok()));
     assert!(dims.is_some(), "no grid dimensions: {err}");
-    assert!(err.contains("bytes") && err.contains("PiB"), "{err}");
+    assert!(err.contains("bytes ("), "no memory figure: {err}");
     // --output refuses to overwrite an input, and writes the moved source otherwise.
     let out = register(&[&"--backend", &"cpu", &"--output", &src], &src, &tgt);
     assert!(!out.status.success());
@@ -571,17 +571,20 @@ fn a_headless_gpu_run_prints_no_spurious_wayland_errors() {
         assert_eq!(v["backend"]["kind"], "gpu", "{}", v["backend"]);
         assert!(v["backend"]["fallback"].is_null(), "{}", v["backend"]);
     }
-    // The adapter field by field, beside the one-line summary, which is made of those fields.
+    // The adapter field by field: the one this machine's headless search picks (the process
+    // under test made its own, by the same search).
     if v["backend"]["kind"] == "gpu" {
         let device = &v["backend"]["device"];
-        let summary = v["backend"]["adapter"].as_str().unwrap();
-        for key in ["name", "driver", "backend", "device_type"] {
-            let value = device[key]
-                .as_str()
-                .unwrap_or_else(|| panic!("{key}: {device}"));
-            assert!(summary.contains(value), "{key} {value} not in {summary}");
-        }
-        assert!(device["subgroups"].is_boolean() && device["skipped"].is_array());
+        let here = d2reg::gpu::testing::shared_context()
+            .expect("the process under test found an adapter")
+            .adapter_report();
+        assert!(!here.name.is_empty());
+        assert_eq!(device["name"], here.name.as_str(), "{device}");
+        assert_eq!(device["driver"], here.driver.as_str(), "{device}");
+        assert_eq!(device["backend"], here.backend.as_str(), "{device}");
+        assert_eq!(device["device_type"], here.device_type.as_str(), "{device}");
+        assert_eq!(device["subgroups"], here.subgroups, "{device}");
+        assert!(device["skipped"].is_array(), "{device}");
     } else {
         assert!(v["backend"]["device"].is_null(), "{}", v["backend"]);
     }

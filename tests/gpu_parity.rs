@@ -383,9 +383,32 @@ fn second_level_gpu_reduction_matches_cpu() {
         for (pose, want) in [(&p, &cpu), (&moved, &cpu_moved), (&p, &cpu)] {
             assert_systems_close(&gpu.linearize(&field, pose).unwrap(), want, &what);
             assert_eq!(gpu.gpu_reduced_chunks(), gpu.data_chunks(), "{what}");
+            assert_eq!(gpu.scratch_builds(), 1, "{what}: buffers made again");
         }
         assert_eq!(gpu.data_chunks(), if chunk_cap.is_some() { 2 } else { 1 });
     }
+    // More workgroups than one reduce group sums (2048 rows): the host adds several groups'
+    // sums. 600,000 points at one point per invocation are 2344 workgroups, 2 reduce groups.
+    let big = data_near(&model, 600_000, 0.02, 22);
+    let p = LinearizeParams::new(
+        &Isometry3::identity(),
+        0.08,
+        Metric::Plane.code(),
+        0,
+        1.0,
+        big.len() as u32,
+    );
+    let mut gpu = GpuBackend::new(ctx);
+    gpu.set_points_per_thread(Some(1));
+    gpu.set_gpu_reduce_above(4);
+    gpu.set_data(&big).unwrap();
+    let g = gpu.linearize(&field, &p).unwrap();
+    assert_eq!(gpu.gpu_reduced_chunks(), 1, "reduced on the GPU");
+    assert_systems_close(
+        &g,
+        &linearize::linearize(&field, &big, &p),
+        "2 reduce groups",
+    );
 }
 
 fn assert_norms_close(gpu: &[f32], cpu: &[f32]) {
@@ -741,13 +764,13 @@ fn register_both(
         cpu.iterations,
         gpu.iterations
     );
-    // The same iteration counts in nearly all cases: f32 sums in another order may move one
+    // The same iteration counts in nearly all cases: f32 sums in another order may move a
     // stage's stop by an iteration, no more.
+    let per_stage = |r: &d2reg::Registration| r.stages.iter().map(|s| s.iterations).collect();
+    let (c, g): (Vec<usize>, Vec<usize>) = (per_stage(&cpu), per_stage(&gpu));
     assert!(
-        cpu.iterations.abs_diff(gpu.iterations) <= 1,
-        "iterations: cpu {}, gpu {}",
-        cpu.iterations,
-        gpu.iterations
+        c.len() == g.len() && c.iter().zip(&g).all(|(a, b)| a.abs_diff(*b) <= 1),
+        "iterations per stage: cpu {c:?}, gpu {g:?}"
     );
     assert_eq!(cpu.converged, gpu.converged);
     (cpu, gpu)

@@ -256,7 +256,9 @@ fn the_basins_differ_by_direction_and_no_metric_is_widest_everywhere() {
     // holds with a cap of 50 and of 300 iterations per stage. Verdicts: point, plane, quadric.
     let mut tgt = load("stanford_bunny/bun000.ply");
     prepare_target(&mut tgt, Metric::Quadric).unwrap();
-    let cases: [(&str, [f64; 3], f64, [f64; 3], [bool; 3]); 4] = [
+    /// Pair, rotation axis, angle (°), translation (mm), and whether point, plane, quadric succeed.
+    type Case = (&'static str, [f64; 3], f64, [f64; 3], [bool; 3]);
+    let cases: [Case; 4] = [
         // A 60° turn about z on bun045: only point-to-plane finds the truth; point-to-point and
         // the quadric settle 50–56° away.
         (

@@ -15,8 +15,8 @@
 //! pose goes up (80 bytes per pose) and only one row of 32 partial sums per workgroup comes
 //! back; the host adds them in `f64`. Where one pose spans more than `GPU_REDUCE_ABOVE`
 //! workgroups, `shaders/reduce.wgsl` first sums those rows on the device, recorded in the same
-//! submission with buffers prepared once per data chunk: one submission and one map per
-//! iteration either way.
+//! submission with buffers prepared once per data chunk: either way an iteration is one
+//! submission and one map per data chunk, with no GPU allocation.
 //!
 //! A field's device copy is found by [`SquaredDistanceField::id`]: build a new field rather than
 //! editing one in place, or the device keeps the old contents.
@@ -407,13 +407,18 @@ struct Scratch {
 struct ChunkScratch {
     params: wgpu::Buffer,
     partials: wgpu::Buffer,
-    staging: wgpu::Buffer,
+    read_back: ReadBack,
     bind_group: wgpu::BindGroup,
     dispatch: LinearizeDispatch,
     n_points: u32,
-    /// The second-level reduction of `partials`, for one pose over more than
-    /// `gpu_reduce_above` workgroups (then `staging` is not read).
-    reduce: Option<super::reduce::PreparedColumnSums>,
+}
+
+/// How a chunk's partial sums come back to the host.
+enum ReadBack {
+    /// Every workgroup's row, copied into this mappable buffer.
+    Rows(wgpu::Buffer),
+    /// Summed on the GPU first (one pose over more than `gpu_reduce_above` workgroups).
+    Reduced(super::reduce::PreparedColumnSums),
 }
 
 /// The registration stages on a GPU through wgpu (see the module docs).
@@ -427,6 +432,8 @@ pub struct GpuBackend {
     max_chunk_points: Option<usize>,
     field_on_gpu: bool,
     gpu_reduce_above: u32,
+    /// See [`GpuBackend::scratch_builds`].
+    scratch_builds: usize,
     /// Fields `field_build.wgsl` has built (the others went to the CPU twin).
     gpu_field_builds: usize,
     /// Most bricks per field-build dispatch, when a test sets it.
@@ -468,6 +475,7 @@ impl GpuBackend {
             points_per_thread: None,
             max_chunk_points: None,
             gpu_reduce_above: GPU_REDUCE_ABOVE,
+            scratch_builds: 0,
             gpu_field_builds: 0,
             field_build_batch: None,
             field_build_dispatches: 0,
@@ -545,13 +553,24 @@ impl GpuBackend {
         self.data.as_ref().map_or(0, |d| d.chunks.len())
     }
 
-    /// How many data chunks of the last single-pose linearize had their partials summed on the
-    /// GPU (`shaders/reduce.wgsl`) before read-back. For tests.
+    /// How many data chunks the current per-chunk buffers sum on the GPU
+    /// (`shaders/reduce.wgsl`) before read-back: those of a single-pose call over more than
+    /// `gpu_reduce_above` workgroups; 0 after a batch of several poses. For tests.
     #[doc(hidden)]
     pub fn gpu_reduced_chunks(&self) -> usize {
         self.scratch.as_ref().map_or(0, |s| {
-            s.chunks.iter().filter(|c| c.reduce.is_some()).count()
+            (s.chunks.iter())
+                .filter(|c| matches!(c.read_back, ReadBack::Reduced(_)))
+                .count()
         })
+    }
+
+    /// How many times the per-chunk linearize buffers (poses, partial sums, read-back, second
+    /// level reduction, bind groups) were made: once per data, field and pose count, not per
+    /// iteration. For tests.
+    #[doc(hidden)]
+    pub fn scratch_builds(&self) -> usize {
+        self.scratch_builds
     }
 
     /// Lowers the workgroup count above which one pose's partials are reduced on the GPU
@@ -670,12 +689,6 @@ impl GpuBackend {
                 partial_bytes,
                 wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
             )?;
-            let staging = zeroed(
-                ctx,
-                "linearize read-back",
-                partial_bytes,
-                wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            )?;
             let dispatch_buf = upload_uniform(ctx, "linearize dispatch", &dispatch)?;
             let mut entries = f.entries();
             entries.extend([
@@ -692,26 +705,31 @@ impl GpuBackend {
                 })
             })?;
             // Many workgroups and one pose: their partials are summed on the GPU first.
-            let reduce = (n_poses == 1 && groups > self.gpu_reduce_above)
-                .then(|| {
-                    super::reduce::PreparedColumnSums::new(
-                        ctx,
-                        &partials,
-                        groups,
-                        PARTIAL_LEN as u32,
-                    )
-                })
-                .transpose()?;
+            let read_back = if n_poses == 1 && groups > self.gpu_reduce_above {
+                ReadBack::Reduced(super::reduce::PreparedColumnSums::new(
+                    ctx,
+                    &partials,
+                    groups,
+                    PARTIAL_LEN as u32,
+                )?)
+            } else {
+                ReadBack::Rows(zeroed(
+                    ctx,
+                    "linearize read-back",
+                    partial_bytes,
+                    wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                )?)
+            };
             chunks.push(ChunkScratch {
                 params,
                 partials,
-                staging,
+                read_back,
                 bind_group,
                 dispatch,
                 n_points: *n,
-                reduce,
             });
         }
+        self.scratch_builds += 1;
         self.scratch = Some(Scratch {
             field_id,
             n_poses,
@@ -767,30 +785,34 @@ impl GpuBackend {
                 &c.bind_group,
                 [c.dispatch.groups, k, 1],
             );
-            match &c.reduce {
-                Some(r) => r.record(&mut encoder),
-                None => {
-                    encoder.copy_buffer_to_buffer(&c.partials, 0, &c.staging, 0, c.partials.size())
+            match &c.read_back {
+                ReadBack::Reduced(r) => r.record(&mut encoder),
+                ReadBack::Rows(staging) => {
+                    encoder.copy_buffer_to_buffer(&c.partials, 0, staging, 0, c.partials.size())
                 }
             }
         }
         ctx.submit_and_wait(module.name(), encoder)?;
         for c in used {
             let rows = c.dispatch.groups as usize;
-            if let Some(r) = &c.reduce {
-                // Reduced on the GPU in the same submission; only its per-group sums come back.
-                for (t, v) in totals[0].iter_mut().zip(r.read(ctx)?) {
-                    *t += v;
+            match &c.read_back {
+                ReadBack::Reduced(r) => {
+                    // Reduced on the GPU in the same submission; only its per-group sums come
+                    // back.
+                    for (t, v) in totals[0].iter_mut().zip(r.read(ctx)?) {
+                        *t += v;
+                    }
                 }
-            } else {
-                let bytes = (poses.len() * rows * PARTIAL_LEN * 4) as u64;
-                let partials: Vec<f32> = map_and_copy(ctx, &c.staging, bytes)?;
-                for (pose, total) in totals.iter_mut().enumerate() {
-                    let block =
-                        &partials[pose * rows * PARTIAL_LEN..(pose + 1) * rows * PARTIAL_LEN];
-                    for row in block.chunks_exact(PARTIAL_LEN) {
-                        for (t, &v) in total.iter_mut().zip(row) {
-                            *t += f64::from(v);
+                ReadBack::Rows(staging) => {
+                    let bytes = (poses.len() * rows * PARTIAL_LEN * 4) as u64;
+                    let partials: Vec<f32> = map_and_copy(ctx, staging, bytes)?;
+                    for (pose, total) in totals.iter_mut().enumerate() {
+                        let block =
+                            &partials[pose * rows * PARTIAL_LEN..(pose + 1) * rows * PARTIAL_LEN];
+                        for row in block.chunks_exact(PARTIAL_LEN) {
+                            for (t, &v) in total.iter_mut().zip(row) {
+                                *t += f64::from(v);
+                            }
                         }
                     }
                 }

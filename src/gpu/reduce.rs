@@ -102,7 +102,7 @@ pub(crate) fn column_sums_of_buffer(
 /// The second-level reduction of one buffer, prepared once: its parameters, output, read-back
 /// buffer, pipeline and bind group. The linearize stage keeps one per large data chunk and
 /// records it into the submission of the pass that fills its input, so that an iteration costs
-/// one submission and one map and allocates nothing.
+/// one submission and one map per chunk and allocates nothing on the GPU.
 pub(crate) struct PreparedColumnSums {
     width: u32,
     groups: u32,
@@ -186,7 +186,8 @@ impl PreparedColumnSums {
             &self.bind_group,
             [self.groups, 1, 1],
         );
-        encoder.copy_buffer_to_buffer(&self.output, 0, &self.staging, 0, self.staging.size());
+        let bytes = self.groups as u64 * self.width as u64 * 4;
+        encoder.copy_buffer_to_buffer(&self.output, 0, &self.staging, 0, bytes);
     }
 
     /// After the recorded work was submitted: the column sums, the groups added in `f64`.

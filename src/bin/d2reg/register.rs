@@ -248,11 +248,13 @@ pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
             threads,
             coarse_stride: args.coarse_stride,
             // A line per stage of the schedule on stderr, as each ends.
-            on_stage: Some(d2reg::registration::OnStage(std::sync::Arc::new(
-                |i, n, s: &d2reg::registration::StageReport| {
+            on_stage: Some(d2reg::registration::OnStage::new(
+                |p: &d2reg::registration::StageProgress| {
+                    let s = p.report;
                     eprintln!(
-                        "  stage {}/{n}: max distance {:.4}, cell {:.4}: {} iteration{} ({})",
-                        i + 1,
+                        "  stage {}/{}: max distance {:.4}, cell {:.4}: {} iteration{} ({})",
+                        p.index + 1,
+                        p.count,
                         s.max_distance,
                         s.cell,
                         s.iterations,
@@ -260,7 +262,7 @@ pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
                         crate::label(&s.reason)
                     )
                 },
-            ))),
+            )),
             ..Default::default()
         };
         eprintln!("registering ({} metric)", args.metric);
