@@ -107,6 +107,37 @@ fn lock_shared() -> std::sync::MutexGuard<'static, Option<GpuContext>> {
     SHARED.lock().unwrap_or_else(|p| p.into_inner())
 }
 
+/// Why the headless search does not use an adapter described by `info`, with compute shaders
+/// (`compute`) and `limits`, under the `D2REG_ADAPTER` filter (lower case); `None` when it is a
+/// candidate.
+fn skip_reason(
+    info: &wgpu::AdapterInfo,
+    compute: bool,
+    limits: &wgpu::Limits,
+    name_filter: Option<&str>,
+) -> Option<String> {
+    if info.backend == wgpu::Backend::Gl {
+        // Not enabled in the instance; kept as a guard should the backend set ever change.
+        return Some("GL backend is never used (first dispatch takes 11-69 s)".into());
+    }
+    if let Some(filter) = name_filter {
+        if !info.name.to_lowercase().contains(filter) {
+            return Some(format!("name does not contain D2REG_ADAPTER={filter:?}"));
+        }
+    }
+    if !compute {
+        return Some("no compute shaders".into());
+    }
+    unsupported_reason(limits)
+}
+
+/// Sorts candidates into the order the headless search tries them: a discrete GPU first, then
+/// integrated, virtual, other, and a CPU adapter (lavapipe) last. The sort is stable: among
+/// equal types the driver's enumeration order decides.
+fn by_preference<T>(candidates: &mut [(T, wgpu::AdapterInfo)]) {
+    candidates.sort_by_key(|(_, info)| device_rank(info.device_type));
+}
+
 /// Preference order of device types: lower is better.
 fn device_rank(t: wgpu::DeviceType) -> u8 {
     match t {
@@ -256,42 +287,20 @@ impl GpuContext {
         let mut candidates = Vec::new();
         for adapter in instance.enumerate_adapters(backends).await {
             let info = adapter.get_info();
-            let skip = |reason: String| SkippedAdapter {
-                name: info.name.clone(),
-                backend: backend_name(info.backend),
-                reason,
-            };
-            if info.backend == wgpu::Backend::Gl {
-                // Not enabled above; kept as a guard should the backend set ever change.
-                skipped.push(skip(
-                    "GL backend is never used (first dispatch takes 11-69 s)".into(),
-                ));
-                continue;
-            }
-            if let Some(filter) = &name_filter {
-                if !info.name.to_lowercase().contains(filter) {
-                    skipped.push(skip(format!(
-                        "name does not contain D2REG_ADAPTER={filter:?}"
-                    )));
-                    continue;
-                }
-            }
-            let downlevel = adapter.get_downlevel_capabilities();
-            if !downlevel
+            let compute = adapter
+                .get_downlevel_capabilities()
                 .flags
-                .contains(wgpu::DownlevelFlags::COMPUTE_SHADERS)
-            {
-                skipped.push(skip("no compute shaders".into()));
-                continue;
+                .contains(wgpu::DownlevelFlags::COMPUTE_SHADERS);
+            match skip_reason(&info, compute, &adapter.limits(), name_filter.as_deref()) {
+                Some(reason) => skipped.push(SkippedAdapter {
+                    name: info.name.clone(),
+                    backend: backend_name(info.backend),
+                    reason,
+                }),
+                None => candidates.push((adapter, info)),
             }
-            if let Some(reason) = unsupported_reason(&adapter.limits()) {
-                skipped.push(skip(reason));
-                continue;
-            }
-            candidates.push((adapter, info));
         }
-        // Stable sort: among equal ranks the enumeration order (the driver's) decides.
-        candidates.sort_by_key(|(_, info)| device_rank(info.device_type));
+        by_preference(&mut candidates);
 
         let mut failures = Vec::new();
         let mut chosen = None;
@@ -713,6 +722,72 @@ impl GpuContext {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn info(
+        name: &str,
+        device_type: wgpu::DeviceType,
+        backend: wgpu::Backend,
+    ) -> wgpu::AdapterInfo {
+        wgpu::AdapterInfo {
+            name: name.into(),
+            vendor: 0,
+            device: 0,
+            device_type,
+            device_pci_bus_id: String::new(),
+            driver: String::new(),
+            driver_info: String::new(),
+            backend,
+            subgroup_min_size: 4,
+            subgroup_max_size: 128,
+            transient_saves_memory: None,
+            limit_bucket: None,
+        }
+    }
+
+    #[test]
+    fn the_headless_search_skips_what_it_cannot_use_and_says_why() {
+        use wgpu::{Backend, DeviceType};
+        let ok = wgpu::Limits::default();
+        let gpu = info("Some GPU", DeviceType::DiscreteGpu, Backend::Vulkan);
+        assert_eq!(skip_reason(&gpu, true, &ok, None), None);
+        let gl = info("Some GPU", DeviceType::DiscreteGpu, Backend::Gl);
+        assert!(skip_reason(&gl, true, &ok, None)
+            .unwrap()
+            .contains("GL backend"));
+        let why = skip_reason(&gpu, true, &ok, Some("llvmpipe")).unwrap();
+        assert!(why.contains("D2REG_ADAPTER=\"llvmpipe\""), "{why}");
+        // The filter is matched against the lower-cased name.
+        assert_eq!(skip_reason(&gpu, true, &ok, Some("some g")), None);
+        assert!(skip_reason(&gpu, false, &ok, None)
+            .unwrap()
+            .contains("compute"));
+        let small = wgpu::Limits {
+            max_compute_invocations_per_workgroup: REQUIRED_INVOCATIONS / 2,
+            ..ok.clone()
+        };
+        let why = skip_reason(&gpu, true, &small, None).unwrap();
+        assert!(why.contains(&REQUIRED_INVOCATIONS.to_string()), "{why}");
+    }
+
+    #[test]
+    fn a_real_gpu_is_tried_before_a_software_one_in_the_drivers_order() {
+        use wgpu::{Backend, DeviceType};
+        let mut c: Vec<(u32, wgpu::AdapterInfo)> = [
+            (0, DeviceType::Cpu),
+            (1, DeviceType::IntegratedGpu),
+            (2, DeviceType::Other),
+            (3, DeviceType::DiscreteGpu),
+            (4, DeviceType::VirtualGpu),
+            (5, DeviceType::DiscreteGpu),
+            (6, DeviceType::Cpu),
+        ]
+        .into_iter()
+        .map(|(i, t)| (i, info(&format!("adapter {i}"), t, Backend::Vulkan)))
+        .collect();
+        by_preference(&mut c);
+        let order: Vec<u32> = c.iter().map(|(i, _)| *i).collect();
+        assert_eq!(order, [3, 5, 1, 4, 2, 0, 6]);
+    }
 
     fn ctx() -> Option<GpuContext> {
         match crate::gpu::testing::shared_context() {
