@@ -204,3 +204,36 @@ impl PreparedColumnSums {
         Ok(total)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_bind_group_the_shader_rejects_is_an_error_naming_the_shader() {
+        // A real module through the backend's own path: an input buffer without STORAGE usage
+        // cannot be bound to reduce.wgsl; the error scope turns wgpu's validation error into a
+        // value that names the module, and the device stays usable.
+        let Ok(ctx) = crate::gpu::testing::shared_context() else {
+            assert!(!crate::gpu::testing::gpu_required(), "no adapter");
+            return;
+        };
+        let input = ctx.device().create_buffer(&wgpu::BufferDescriptor {
+            label: Some("not a storage buffer"),
+            size: 4 * 40,
+            usage: wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        });
+        match PreparedColumnSums::new(&ctx, &input, 10, 4) {
+            Err(GpuError::Validation { shader, message }) => {
+                assert_eq!(shader, ShaderModuleId::Reduce.name());
+                assert!(!message.is_empty());
+            }
+            Err(e) => panic!("expected a validation error, got {e:?}"),
+            Ok(_) => panic!("expected a validation error, got a bind group"),
+        }
+        let data: Vec<f32> = (0..40).map(|i| i as f32).collect();
+        let sums = column_sums(&ctx, &data, 4).unwrap();
+        assert_eq!(sums, column_sums_cpu(&data, 4).unwrap());
+    }
+}
