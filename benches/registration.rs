@@ -28,6 +28,15 @@ fn pool(n: usize) -> rayon::ThreadPool {
         .expect("thread pool")
 }
 
+/// The fields of these benches: cell 2 and band 3 point spacings `s`.
+fn spacing_field(s: f32) -> FieldOptions {
+    FieldOptions {
+        cell: 2.0 * s,
+        band: 3.0 * s,
+        max_bytes: 1 << 31,
+    }
+}
+
 fn bench_field(c: &mut Criterion) {
     let mut g = c.benchmark_group("field_build");
     for (name, rel) in [
@@ -38,11 +47,7 @@ fn bench_field(c: &mut Criterion) {
         prepare_target(&mut t, Metric::Quadric).expect("normals");
         let model = Arc::new(Model::from_cloud(&t).expect("model"));
         let s = point_spacing(t.positions()).expect("spacing");
-        let opts = FieldOptions {
-            cell: 2.0 * s,
-            band: 3.0 * s,
-            max_bytes: 1 << 31,
-        };
+        let opts = spacing_field(s);
         let f = SquaredDistanceField::build(model.clone(), &opts).expect("field");
         eprintln!(
             "{name}: {} points, cell {:.5}, {} bricks, {} bytes (grid {})",
@@ -68,11 +73,7 @@ fn bench_field_scaling(c: &mut Criterion) {
     for n in [100usize, 200, 400, 800] {
         let model = Arc::new(Model::from_cloud(&d2reg::synthetic::model(n)).expect("model"));
         let s = 2.0 / (n - 1) as f32;
-        let opts = FieldOptions {
-            cell: 2.0 * s,
-            band: 3.0 * s,
-            max_bytes: 1 << 31,
-        };
+        let opts = spacing_field(s);
         let f = SquaredDistanceField::build(model.clone(), &opts).expect("field");
         eprintln!(
             "{} points: {} bricks, {} bytes",

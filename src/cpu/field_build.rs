@@ -436,16 +436,33 @@ mod tests {
     use crate::PointCloud;
     use glam::DVec3;
 
-    fn sphere_model(n: usize, r: f32) -> Arc<Model> {
+    /// `n` points evenly spread over the sphere of radius `r` about the origin (a Fibonacci
+    /// lattice).
+    fn sphere_points(n: usize, r: f32) -> Vec<Vec3> {
         let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
-        let pts: Vec<Vec3> = (0..n)
+        (0..n)
             .map(|i| {
                 let y = 1.0 - 2.0 * (i as f32 + 0.5) / n as f32;
                 let rr = (1.0 - y * y).sqrt();
                 let t = golden * i as f32;
                 Vec3::new(rr * t.cos(), y, rr * t.sin()) * r
             })
-            .collect();
+            .collect()
+    }
+
+    /// A deterministic stream of uniform values in [0, 1) (a 64-bit LCG) from `seed`.
+    fn uniform(seed: u64) -> impl FnMut() -> f32 {
+        let mut rng = seed;
+        move || {
+            rng = rng
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (rng >> 40) as f32 / (1u64 << 24) as f32
+        }
+    }
+
+    fn sphere_model(n: usize, r: f32) -> Arc<Model> {
+        let pts = sphere_points(n, r);
         let normals = pts.iter().map(|p| p.normalize()).collect();
         let mut c = PointCloud::new(DVec3::ZERO, pts).unwrap();
         c.set_normals(Some(normals)).unwrap();
@@ -554,13 +571,7 @@ mod tests {
             },
         )
         .unwrap();
-        let mut rng = 12345u64;
-        let mut next = || {
-            rng = rng
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (rng >> 40) as f32 / (1u64 << 24) as f32
-        };
+        let mut next = uniform(12345);
         let mut checked = 0;
         for _ in 0..3000 {
             let dir = Vec3::new(next() - 0.5, next() - 0.5, next() - 0.5).normalize_or_zero();
@@ -607,16 +618,7 @@ mod tests {
         // nearest sample f, the true squared distance is (|x| − 1)² ≈ h² + h s² / (1 + h): the
         // quadric form is exact to that order, point-to-plane drops the s² term and
         // point-to-point counts all of s².
-        let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
-        let n = 20_000;
-        let pts: Vec<Vec3> = (0..n)
-            .map(|i| {
-                let y = 1.0 - 2.0 * (i as f32 + 0.5) / n as f32;
-                let rr = (1.0 - y * y).sqrt();
-                let t = golden * i as f32;
-                Vec3::new(rr * t.cos(), y, rr * t.sin())
-            })
-            .collect();
+        let pts = sphere_points(20_000, 1.0);
         let normals: Vec<Vec3> = pts.iter().map(|p| p.normalize()).collect();
         let curv = normals
             .iter()
@@ -645,13 +647,7 @@ mod tests {
         .unwrap();
         // The field frame's origin is the cloud's centroid (near, not at, the sphere's centre).
         let centre = c.centroid().unwrap();
-        let mut rng = 0x9e37_79b9_7f4a_7c15u64;
-        let mut next = || {
-            rng = rng
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (rng >> 40) as f32 / (1u64 << 24) as f32
-        };
+        let mut next = uniform(0x9e37_79b9_7f4a_7c15);
         let (mut err, mut count) = ([0.0f64; 3], 0);
         for _ in 0..2000 {
             let dir = Vec3::new(next() - 0.5, next() - 0.5, next() - 0.5).normalize_or_zero();
