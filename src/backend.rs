@@ -49,12 +49,14 @@ pub(crate) fn covers(n_points: usize, all: usize, subset: usize) -> Result<Cover
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum BackendChoice {
-    /// A GPU if one is present (software Vulkan counts), else the CPU.
+    /// A hardware GPU (discrete, integrated or virtual) if one is present, else the CPU. A
+    /// software adapter (lavapipe) is used only when `D2REG_ADAPTER` names it: on such a
+    /// machine the CPU backend runs the same stages faster on the same cores.
     #[default]
     Auto,
     /// The CPU (rayon).
     Cpu,
-    /// The GPU; an error if there is no adapter.
+    /// The GPU, a software adapter (lavapipe) included; an error if there is no adapter.
     Gpu,
 }
 
@@ -85,11 +87,12 @@ pub struct BackendReport {
     /// type, subgroups, whether it is the host application's device, and the adapters the
     /// headless search skipped and why.
     pub device: Option<crate::gpu::AdapterReport>,
-    /// The GPU backend runs on a software adapter, the CPU itself (lavapipe): `auto` takes it
-    /// when no GPU is present, but the CPU backend runs the same stages faster on the same
-    /// cores (BENCHMARKS.md, "GPU backend (lavapipe)").
+    /// The GPU backend runs on a software adapter, the CPU itself (lavapipe): `auto` never
+    /// takes one unless `D2REG_ADAPTER` names it, since the CPU backend runs the same stages
+    /// faster on the same cores (BENCHMARKS.md, "GPU backend (lavapipe)").
     pub software: bool,
-    /// Why a GPU was not used, when `auto` fell back to the CPU.
+    /// Why a GPU was not used, when `auto` ran the CPU: each adapter found and why it was
+    /// passed over (software, filtered out, too small), or why the GPU failed mid-run.
     pub fallback: Option<String>,
 }
 
@@ -150,8 +153,8 @@ pub trait Backend {
 /// A backend for `choice`: `Cpu` → [`crate::cpu::CpuBackend`] (with `threads`); `Gpu` →
 /// [`crate::gpu::GpuBackend`] on the process's shared headless context
 /// ([`crate::gpu::GpuContext::shared`]), or the error that says why there is none;
-/// `Auto` → the GPU if an adapter is found (software Vulkan counts), else the CPU, with the
-/// reason recorded in [`BackendReport::fallback`].
+/// `Auto` → the GPU on a hardware adapter ([`crate::gpu::GpuContext::shared_hardware`]), else
+/// the CPU, with the reason each adapter was passed over in [`BackendReport::fallback`].
 pub fn make_backend(
     choice: BackendChoice,
     threads: Option<usize>,
@@ -161,10 +164,10 @@ pub fn make_backend(
     match choice {
         BackendChoice::Cpu => Ok(Box::new(CpuBackend::new(threads)?)),
         BackendChoice::Gpu => Ok(Box::new(GpuBackend::new(GpuContext::shared()?))),
-        BackendChoice::Auto => match GpuContext::shared() {
+        BackendChoice::Auto => match GpuContext::shared_hardware() {
             Ok(ctx) => Ok(Box::new(GpuBackend::new(ctx))),
             Err(e) => {
-                log::info!("no GPU backend, using the CPU: {e}");
+                log::info!("auto: no hardware GPU, using the CPU: {e}");
                 Ok(Box::new(
                     CpuBackend::new(threads)?.with_fallback(e.to_string()),
                 ))

@@ -33,6 +33,10 @@ pub enum Error {
         /// The limit in force.
         limit: u64,
     },
+    /// Multi-camera pose estimation: a bad observation or truth file, cameras that are not
+    /// linked, an option out of range.
+    #[error(transparent)]
+    Cameras(#[from] crate::cameras::CamerasError),
     /// The geometry does not determine the answer (too few points, collinear points, ...).
     #[error("degenerate input: {0}")]
     Degenerate(String),

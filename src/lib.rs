@@ -14,6 +14,7 @@
 )]
 
 pub mod backend;
+pub mod cameras;
 pub mod cloud;
 pub mod cpu;
 pub mod error;

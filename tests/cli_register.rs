@@ -543,14 +543,15 @@ fn gpu_without_an_adapter_is_a_clear_error_and_auto_falls_back_to_the_cpu() {
 fn a_headless_gpu_run_prints_no_spurious_wayland_errors() {
     // Without a desktop session (no XDG_RUNTIME_DIR), Mesa's device-select layer would make
     // libwayland print "error: XDG_RUNTIME_DIR is invalid ..." when the GPU context is created;
-    // the CLI turns that layer off. Only meaningful where an adapter exists (lavapipe in CI).
+    // the CLI turns that layer off. Only meaningful where an adapter exists (lavapipe in CI),
+    // so this asks for the GPU explicitly (auto passes over a software adapter).
     let out = bin()
         .env_remove("XDG_RUNTIME_DIR")
         .env_remove("NODEVICE_SELECT")
         .args([
             "register",
             "--backend",
-            "auto",
+            "gpu",
             "--voxel",
             "0.25",
             "--json",
@@ -561,44 +562,35 @@ fn a_headless_gpu_run_prints_no_spurious_wayland_errors() {
         .output()
         .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
+    let Some(here) = d2reg::gpu::testing::shared_context().ok() else {
+        assert!(
+            !d2reg::gpu::testing::gpu_required(),
+            "a GPU is required: {stderr}"
+        );
+        assert!(!out.status.success() && stderr.contains("adapter"), "{stderr}");
+        return;
+    };
     assert!(out.status.success(), "{stderr}");
     assert!(!stderr.contains("XDG_RUNTIME_DIR"), "{stderr}");
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    eprintln!("backend: {}", v["backend"]["kind"]);
-    // Where a GPU is required (CI, with lavapipe), auto must have run on it: otherwise this
-    // test checks nothing.
-    if d2reg::gpu::testing::gpu_required() {
-        assert_eq!(v["backend"]["kind"], "gpu", "{}", v["backend"]);
-        assert!(v["backend"]["fallback"].is_null(), "{}", v["backend"]);
-    }
+    assert_eq!(v["backend"]["kind"], "gpu", "{}", v["backend"]);
+    assert!(v["backend"]["fallback"].is_null(), "{}", v["backend"]);
     // The adapter field by field: the one this machine's headless search picks (the process
     // under test made its own, by the same search).
-    if v["backend"]["kind"] == "gpu" {
-        let device = &v["backend"]["device"];
-        let here = d2reg::gpu::testing::shared_context()
-            .expect("the process under test found an adapter")
-            .adapter_report();
-        assert!(!here.name.is_empty());
-        assert_eq!(device["name"], here.name.as_str(), "{device}");
-        assert_eq!(device["driver"], here.driver.as_str(), "{device}");
-        assert_eq!(device["backend"], here.backend.as_str(), "{device}");
-        assert_eq!(device["device_type"], here.device_type.as_str(), "{device}");
-        assert_eq!(device["subgroups"], here.subgroups, "{device}");
-        assert!(device["skipped"].is_array(), "{device}");
-    } else {
-        assert!(v["backend"]["device"].is_null(), "{}", v["backend"]);
-    }
+    let here = here.adapter_report();
+    let device = &v["backend"]["device"];
+    assert!(!here.name.is_empty());
+    assert_eq!(device["name"], here.name.as_str(), "{device}");
+    assert_eq!(device["driver"], here.driver.as_str(), "{device}");
+    assert_eq!(device["backend"], here.backend.as_str(), "{device}");
+    assert_eq!(device["device_type"], here.device_type.as_str(), "{device}");
+    assert_eq!(device["subgroups"], here.subgroups, "{device}");
+    assert!(device["skipped"].is_array(), "{device}");
     // A software adapter is reported as one, and the text output says what it means.
     let software = v["backend"]["software"].as_bool().unwrap();
-    let adapter = v["backend"]["adapter"].as_str().unwrap_or("");
-    assert_eq!(
-        software,
-        adapter.contains("llvmpipe") || adapter.contains("(Cpu,"),
-        "{}",
-        v["backend"]
-    );
+    assert_eq!(software, here.device_type == "Cpu", "{}", v["backend"]);
     let out = bin()
-        .args(["register", "--backend", "auto", "--voxel", "0.25"])
+        .args(["register", "--backend", "gpu", "--voxel", "0.25"])
         .arg(data("small_gicp/source.ply"))
         .arg(data("small_gicp/target.ply"))
         .output()
@@ -606,10 +598,66 @@ fn a_headless_gpu_run_prints_no_spurious_wayland_errors() {
     assert_ok(&out);
     let text = String::from_utf8_lossy(&out.stdout);
     assert_eq!(
-        text.contains("auto chose a software GPU"),
+        text.contains("a software GPU, which runs on this machine's CPU"),
         software,
         "{text}"
     );
+}
+
+#[test]
+fn auto_runs_on_a_hardware_gpu_only_and_says_why_it_passed_over_the_others() {
+    // Issue 21: `auto` must not choose a software adapter (lavapipe) over the CPU backend,
+    // which runs the same stages several times faster on the same cores; a software adapter
+    // only when asked for (`--backend gpu`, above, or D2REG_ADAPTER naming it).
+    let run = |adapter: Option<&str>| {
+        let mut cmd = bin();
+        cmd.env_remove("D2REG_ADAPTER");
+        if let Some(a) = adapter {
+            cmd.env("D2REG_ADAPTER", a);
+        }
+        let out = cmd
+            .args(["register", "--voxel", "0.25", "--json", "-"])
+            .arg(data("small_gicp/source.ply"))
+            .arg(data("small_gicp/target.ply"))
+            .output()
+            .unwrap();
+        assert_ok(&out);
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        v["backend"].clone()
+    };
+    let here = d2reg::gpu::testing::shared_context().ok();
+    if here.is_none() {
+        assert!(!d2reg::gpu::testing::gpu_required(), "a GPU is required");
+    }
+    let backend = run(None);
+    match here.as_ref().map(|c| c.adapter_report()) {
+        // Only a software adapter here (CI's lavapipe): the CPU ran, and the report names the
+        // adapter and why it was passed over.
+        Some(a) if a.device_type == "Cpu" || a.device_type == "Other" => {
+            assert_eq!(backend["kind"], "cpu", "{backend}");
+            let why = backend["fallback"].as_str().unwrap_or_default();
+            assert!(why.contains(&a.name), "{why}");
+            assert!(why.contains("software") || why.contains("Other"), "{why}");
+            assert!(why.contains("--backend gpu"), "{why}");
+            // Named by the user, it is taken.
+            let named = run(Some(&a.name));
+            assert_eq!(named["kind"], "gpu", "{named}");
+            assert_eq!(named["software"], a.device_type == "Cpu", "{named}");
+        }
+        // A hardware GPU: auto runs on it.
+        Some(a) => {
+            assert_eq!(backend["kind"], "gpu", "{backend}");
+            assert_eq!(backend["device"]["name"], a.name.as_str(), "{backend}");
+        }
+        // No adapter at all: the CPU, saying so.
+        None => {
+            assert_eq!(backend["kind"], "cpu", "{backend}");
+            assert!(backend["fallback"].is_string(), "{backend}");
+        }
+    }
+    // A name that matches nothing: the CPU, and the reason names the filter.
+    let none = run(Some("no-such-adapter-xyz"));
+    assert_eq!(none["kind"], "cpu", "{none}");
 }
 
 #[test]

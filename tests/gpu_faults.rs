@@ -54,10 +54,35 @@ fn register_with_fault(
     (r, left.is_none() && faults_fired() == fired + 1)
 }
 
-fn check_auto_falls_back(fault: Fault, message: &str) {
+/// Sets `D2REG_ADAPTER` to this machine's adapter while held, so that `auto` runs on it even
+/// when it is a software one (lavapipe), which `auto` passes over unless it is named; the
+/// variable's old value comes back on drop. Only under [`serial`]: the environment is the
+/// process's.
+struct NamedAdapter(Option<std::ffi::OsString>);
+
+impl NamedAdapter {
+    fn set(ctx: &d2reg::gpu::GpuContext) -> Self {
+        let old = std::env::var_os("D2REG_ADAPTER");
+        std::env::set_var("D2REG_ADAPTER", ctx.adapter_report().name);
+        Self(old)
+    }
+}
+
+impl Drop for NamedAdapter {
+    fn drop(&mut self) {
+        match self.0.take() {
+            Some(v) => std::env::set_var("D2REG_ADAPTER", v),
+            None => std::env::remove_var("D2REG_ADAPTER"),
+        }
+    }
+}
+
+fn check_auto_falls_back(ctx: &d2reg::gpu::GpuContext, fault: Fault, message: &str) {
     let (source, target) = problem();
     let cpu = d2reg::register(&source, &target, &opts(BackendChoice::Cpu)).unwrap();
-    // Without a fault, Auto runs on the GPU here (a GPU test: an adapter exists).
+    let _named = NamedAdapter::set(ctx);
+    // Without a fault, Auto runs on the GPU here (a GPU test: an adapter exists, and it is
+    // named, so auto takes it even when it is software).
     let gpu = d2reg::register(&source, &target, &opts(BackendChoice::Auto)).unwrap();
     assert_eq!(gpu.backend.kind, "gpu");
     assert!(gpu.iterations >= 3, "{} iterations", gpu.iterations);
@@ -81,19 +106,19 @@ fn check_auto_falls_back(fault: Fault, message: &str) {
 #[test]
 fn auto_falls_back_to_the_cpu_when_the_gpu_runs_out_of_memory() {
     let _turn = serial();
-    if gpu_common::gpu("fault_oom_auto").is_none() {
+    let Some(ctx) = gpu_common::gpu("fault_oom_auto") else {
         return;
-    }
-    check_auto_falls_back(Fault::OutOfMemory, "out of GPU memory");
+    };
+    check_auto_falls_back(&ctx, Fault::OutOfMemory, "out of GPU memory");
 }
 
 #[test]
 fn auto_falls_back_to_the_cpu_when_the_device_is_lost() {
     let _turn = serial();
-    if gpu_common::gpu("fault_lost_auto").is_none() {
+    let Some(ctx) = gpu_common::gpu("fault_lost_auto") else {
         return;
-    }
-    check_auto_falls_back(Fault::DeviceLost, "GPU device lost");
+    };
+    check_auto_falls_back(&ctx, Fault::DeviceLost, "GPU device lost");
     // The shared device is gone; the next registration runs on a new one.
     let (source, target) = problem();
     let r = d2reg::register(&source, &target, &opts(BackendChoice::Gpu))

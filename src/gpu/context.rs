@@ -7,7 +7,8 @@
 //!   wgpu's GL fallback on llvmpipe takes 11-69 s for its first compute dispatch), enumerates the
 //!   adapters and picks a discrete GPU, then an integrated one, then a virtual one, then a CPU
 //!   adapter (lavapipe); [`GpuContext::adapter_report`] says which one and why the others were
-//!   skipped.
+//!   skipped. [`GpuContext::shared_hardware`], what `BackendChoice::Auto` runs on, takes
+//!   hardware adapters only ([`is_hardware`]) unless `D2REG_ADAPTER` names one.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -107,6 +108,14 @@ fn lock_shared() -> std::sync::MutexGuard<'static, Option<GpuContext>> {
     SHARED.lock().unwrap_or_else(|p| p.into_inner())
 }
 
+/// What [`GpuContext::shared_hardware`] found when no hardware adapter was there: the
+/// `D2REG_ADAPTER` value it searched under and the listing of what it passed over. Taken before
+/// the shared slot when both are held.
+fn lock_no_hardware() -> std::sync::MutexGuard<'static, Option<(Option<String>, String)>> {
+    static NONE: Mutex<Option<(Option<String>, String)>> = Mutex::new(None);
+    NONE.lock().unwrap_or_else(|p| p.into_inner())
+}
+
 /// Why the headless search does not use an adapter described by `info`, with compute shaders
 /// (`compute`) and `limits`, under the `D2REG_ADAPTER` filter (lower case); `None` when it is a
 /// candidate.
@@ -115,6 +124,7 @@ fn skip_reason(
     compute: bool,
     limits: &wgpu::Limits,
     name_filter: Option<&str>,
+    search: Search,
 ) -> Option<String> {
     if info.backend == wgpu::Backend::Gl {
         // Not enabled in the instance; kept as a guard should the backend set ever change.
@@ -128,7 +138,51 @@ fn skip_reason(
     if !compute {
         return Some("no compute shaders".into());
     }
-    unsupported_reason(limits)
+    if let Some(why) = unsupported_reason(limits) {
+        return Some(why);
+    }
+    if search == Search::Hardware && name_filter.is_none() {
+        return software_reason(info.device_type);
+    }
+    None
+}
+
+/// Which adapters a headless search may choose.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Search {
+    /// Any usable adapter, a CPU adapter (lavapipe) last: `--backend gpu`, [`GpuContext::shared`].
+    Any,
+    /// Hardware adapters only (discrete, integrated, virtual GPU): what `auto` runs on, since on
+    /// a machine whose only adapter is software the CPU backend runs the same stages several
+    /// times faster on the same cores. A `D2REG_ADAPTER` filter lifts the restriction: an
+    /// adapter named by the user is taken whatever its type.
+    Hardware,
+}
+
+/// Whether `auto` may run on an adapter of type `t`: discrete, integrated and virtual GPUs are
+/// hardware; a `Cpu` adapter (lavapipe, llvmpipe, SwiftShader, WARP) computes on this machine's
+/// CPU, and `Other` says nothing about where it computes, so neither is chosen unasked.
+pub fn is_hardware(t: wgpu::DeviceType) -> bool {
+    matches!(
+        t,
+        wgpu::DeviceType::DiscreteGpu | wgpu::DeviceType::IntegratedGpu | wgpu::DeviceType::VirtualGpu
+    )
+}
+
+/// Why `auto` passes over an adapter of type `t` (`None` for hardware): the sentence the result
+/// and the command line's report carry.
+fn software_reason(t: wgpu::DeviceType) -> Option<String> {
+    if is_hardware(t) {
+        return None;
+    }
+    let what = match t {
+        wgpu::DeviceType::Cpu => "a software adapter that runs on this machine's CPU",
+        _ => "an adapter of type Other, not known to be a GPU",
+    };
+    Some(format!(
+        "{what}: auto runs the CPU backend instead, which is faster on the same cores \
+         (--backend gpu, or D2REG_ADAPTER naming it, uses it)"
+    ))
 }
 
 /// Sorts candidates into the order the headless search tries them: a discrete GPU first, then
@@ -223,7 +277,7 @@ impl GpuContext {
     /// `apt-get install mesa-vulkan-drivers` gives lavapipe); [`GpuError::RequestDevice`] when
     /// every usable adapter refused to create a device.
     pub fn new_headless() -> Result<Self, GpuError> {
-        pollster::block_on(Self::new_headless_async())
+        pollster::block_on(Self::new_headless_async(Search::Any))
     }
 
     /// The process's shared headless context: made by [`Self::new_headless`] on the first call
@@ -257,11 +311,64 @@ impl GpuContext {
         Ok(ctx)
     }
 
+    /// The shared context ([`Self::shared`]) if it runs on a hardware GPU ([`is_hardware`]), else
+    /// why not: the context `BackendChoice::Auto` runs on. When no shared context exists yet,
+    /// the headless search looks at hardware adapters only, so on a machine whose only adapter
+    /// is software (lavapipe) no device is created at all. With `D2REG_ADAPTER` set, the adapter
+    /// it names is taken whatever its type: the user asked for it.
+    ///
+    /// The answer "no hardware GPU" is remembered for the process (per `D2REG_ADAPTER` value;
+    /// [`Self::release_shared`] forgets it), so that a program registering many pairs on such a
+    /// machine enumerates the adapters once.
+    ///
+    /// # Errors
+    /// [`GpuError::NoAdapter`] listing every adapter found and why it was passed over.
+    pub fn shared_hardware() -> Result<Self, GpuError> {
+        let filter = std::env::var("D2REG_ADAPTER").ok().filter(|s| !s.is_empty());
+        let mut none = lock_no_hardware();
+        if let Some((f, why)) = none.as_ref() {
+            if *f == filter {
+                return Err(GpuError::NoAdapter(why.clone()));
+            }
+        }
+        let mut slot = lock_shared();
+        if let Some(ctx) = slot.as_ref() {
+            let _ = ctx.inner.device.poll(wgpu::PollType::Poll);
+            if ctx.check_lost().is_ok() {
+                let t = ctx.inner.info.as_ref().map(|i| i.device_type);
+                return match t.and_then(software_reason) {
+                    Some(why) if filter.is_none() => {
+                        let report = ctx.adapter_report();
+                        Err(GpuError::NoAdapter(format!(
+                            "{} ({}, {}): {why}",
+                            report.name, report.backend, report.device_type
+                        )))
+                    }
+                    _ => Ok(ctx.clone()),
+                };
+            }
+            log::warn!("the shared GPU device was lost; creating a new one");
+        }
+        *slot = None;
+        match pollster::block_on(Self::new_headless_async(Search::Hardware)) {
+            Ok(ctx) => {
+                *slot = Some(ctx.clone());
+                Ok(ctx)
+            }
+            Err(GpuError::NoAdapter(why)) => {
+                *none = Some((filter, why.clone()));
+                Err(GpuError::NoAdapter(why))
+            }
+            Err(e) => Err(e),
+        }
+    }
+
     /// Lets go of the shared context ([`Self::shared`]): its device is destroyed once the last
     /// clone in use (a backend still running, say) is dropped, and the next [`Self::shared`]
     /// makes a new one. The `d2reg` command calls it before exiting; a program that wants no
     /// live device at exit (some drivers' exit handlers have misbehaved with one) can too.
     pub fn release_shared() {
+        lock_no_hardware().take();
         let old = lock_shared().take();
         drop(old);
     }
@@ -272,7 +379,7 @@ impl GpuContext {
         Arc::ptr_eq(&self.inner, &other.inner)
     }
 
-    async fn new_headless_async() -> Result<Self, GpuError> {
+    async fn new_headless_async(search: Search) -> Result<Self, GpuError> {
         let backends = wgpu::Backends::VULKAN | wgpu::Backends::METAL | wgpu::Backends::DX12;
         let instance = wgpu::Instance::new(wgpu::InstanceDescriptor {
             backends,
@@ -291,7 +398,13 @@ impl GpuContext {
                 .get_downlevel_capabilities()
                 .flags
                 .contains(wgpu::DownlevelFlags::COMPUTE_SHADERS);
-            match skip_reason(&info, compute, &adapter.limits(), name_filter.as_deref()) {
+            match skip_reason(
+                &info,
+                compute,
+                &adapter.limits(),
+                name_filter.as_deref(),
+                search,
+            ) {
                 Some(reason) => skipped.push(SkippedAdapter {
                     name: info.name.clone(),
                     backend: backend_name(info.backend),
@@ -749,24 +862,55 @@ mod tests {
         use wgpu::{Backend, DeviceType};
         let ok = wgpu::Limits::default();
         let gpu = info("Some GPU", DeviceType::DiscreteGpu, Backend::Vulkan);
-        assert_eq!(skip_reason(&gpu, true, &ok, None), None);
+        assert_eq!(skip_reason(&gpu, true, &ok, None, Search::Any), None);
         let gl = info("Some GPU", DeviceType::DiscreteGpu, Backend::Gl);
-        assert!(skip_reason(&gl, true, &ok, None)
+        assert!(skip_reason(&gl, true, &ok, None, Search::Any)
             .unwrap()
             .contains("GL backend"));
-        let why = skip_reason(&gpu, true, &ok, Some("llvmpipe")).unwrap();
+        let why = skip_reason(&gpu, true, &ok, Some("llvmpipe"), Search::Any).unwrap();
         assert!(why.contains("D2REG_ADAPTER=\"llvmpipe\""), "{why}");
         // The filter is matched against the lower-cased name.
-        assert_eq!(skip_reason(&gpu, true, &ok, Some("some g")), None);
-        assert!(skip_reason(&gpu, false, &ok, None)
+        assert_eq!(skip_reason(&gpu, true, &ok, Some("some g"), Search::Any), None);
+        assert!(skip_reason(&gpu, false, &ok, None, Search::Any)
             .unwrap()
             .contains("compute"));
         let small = wgpu::Limits {
             max_compute_invocations_per_workgroup: REQUIRED_INVOCATIONS / 2,
             ..ok.clone()
         };
-        let why = skip_reason(&gpu, true, &small, None).unwrap();
+        let why = skip_reason(&gpu, true, &small, None, Search::Any).unwrap();
         assert!(why.contains(&REQUIRED_INVOCATIONS.to_string()), "{why}");
+    }
+
+    #[test]
+    fn auto_passes_over_software_adapters_unless_one_is_named() {
+        use wgpu::{Backend, DeviceType};
+        let ok = wgpu::Limits::default();
+        for t in [
+            DeviceType::DiscreteGpu,
+            DeviceType::IntegratedGpu,
+            DeviceType::VirtualGpu,
+        ] {
+            let gpu = info("Some GPU", t, Backend::Vulkan);
+            assert!(is_hardware(t));
+            assert_eq!(skip_reason(&gpu, true, &ok, None, Search::Hardware), None);
+        }
+        let lvp = info("llvmpipe (LLVM 15.0.6, 256 bits)", DeviceType::Cpu, Backend::Vulkan);
+        let why = skip_reason(&lvp, true, &ok, None, Search::Hardware).unwrap();
+        assert!(why.contains("software") && why.contains("CPU backend"), "{why}");
+        assert!(why.contains("--backend gpu") && why.contains("D2REG_ADAPTER"), "{why}");
+        let other = info("Mystery", DeviceType::Other, Backend::Vulkan);
+        let why = skip_reason(&other, true, &ok, None, Search::Hardware).unwrap();
+        assert!(why.contains("Other"), "{why}");
+        // `--backend gpu` takes the software adapter; so does auto once the user names it.
+        assert_eq!(skip_reason(&lvp, true, &ok, None, Search::Any), None);
+        assert_eq!(
+            skip_reason(&lvp, true, &ok, Some("llvmpipe"), Search::Hardware),
+            None
+        );
+        // A filter that does not match still skips, for the filter's reason.
+        let why = skip_reason(&lvp, true, &ok, Some("nvidia"), Search::Hardware).unwrap();
+        assert!(why.contains("D2REG_ADAPTER"), "{why}");
     }
 
     #[test]

@@ -43,7 +43,7 @@ pub mod shaders;
 pub mod testing;
 
 pub use backend::GpuBackend;
-pub use context::{AdapterReport, GpuContext, SkippedAdapter};
+pub use context::{is_hardware, AdapterReport, GpuContext, SkippedAdapter};
 pub use reduce::column_sums;
 
 use thiserror::Error;

@@ -36,6 +36,7 @@ pub const FILES: &[ShaderFile] = &[
     shader_file!("linearize_reduce_subgroup.wgsl"),
     shader_file!("linearize_reduce_tree.wgsl"),
     shader_file!("reduce.wgsl"),
+    shader_file!("pose_likelihood.wgsl"),
 ];
 
 /// A shader module d2reg compiles: which files it concatenates and what it needs.
@@ -60,6 +61,8 @@ pub enum ShaderModuleId {
     LinearizeTreeSplit,
     /// Column sums of a row-major matrix (`reduce.wgsl`).
     Reduce,
+    /// The multi-camera particle filter's likelihood (`pose_likelihood.wgsl`).
+    PoseLikelihood,
 }
 
 impl ShaderModuleId {
@@ -72,6 +75,7 @@ impl ShaderModuleId {
         ShaderModuleId::LinearizeSubgroupSplit,
         ShaderModuleId::LinearizeTreeSplit,
         ShaderModuleId::Reduce,
+        ShaderModuleId::PoseLikelihood,
     ];
 
     /// The module's name (used as its label and in error messages).
@@ -88,6 +92,7 @@ impl ShaderModuleId {
                 "linearize (tree reduction, split field bindings)"
             }
             ShaderModuleId::Reduce => "reduce",
+            ShaderModuleId::PoseLikelihood => "pose_likelihood",
         }
     }
 
@@ -131,6 +136,7 @@ impl ShaderModuleId {
                 "linearize_reduce_tree.wgsl",
             ],
             ShaderModuleId::Reduce => &["reduce.wgsl"],
+            ShaderModuleId::PoseLikelihood => &["pose_likelihood.wgsl"],
         }
     }
 

@@ -407,12 +407,12 @@ pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
                 .unwrap_or_default()
         );
         if let Some(f) = &r.backend.fallback {
-            println!("  fell back to the CPU: {f}");
+            println!("  why not a GPU: {f}");
         }
-        if r.backend.software && args.backend == BackendChoice::Auto {
+        if r.backend.software {
             println!(
-                "  (auto chose a software GPU, which runs on this machine's CPU; --backend cpu \
-                 is usually faster here)"
+                "  (a software GPU, which runs on this machine's CPU; --backend cpu or the \
+                 default auto is usually faster here)"
             );
         }
         println!(
