@@ -288,6 +288,35 @@ fn shared_constants_match() {
 }
 
 #[test]
+fn pose_likelihood_structs_and_constants_match() {
+    use d2reg::cameras::pose_likelihood as pl;
+    let id = ShaderModuleId::PoseLikelihood;
+    assert_layout!(id, "Particle", pl::Particle, [q, t]);
+    assert_layout!(id, "PairInput", pl::PairInput, [sigma, zj]);
+    assert_layout!(
+        id,
+        "LikelihoodParams",
+        pl::LikelihoodParams,
+        [n_particles, per_pair, inv_sigma_image, inv_sigma_depth]
+    );
+    assert_eq!(
+        wgsl_u32_const(id, "LIKELIHOOD_WG"),
+        d2reg::cameras::gpu::LIKELIHOOD_WG
+    );
+    let source = id.source();
+    let module = naga::front::wgsl::parse_str(&source).unwrap();
+    let (_, c) = module
+        .constants
+        .iter()
+        .find(|(_, c)| c.name.as_deref() == Some("BEHIND"))
+        .expect("BEHIND");
+    match module.global_expressions[c.init] {
+        naga::Expression::Literal(naga::Literal::F32(v)) => assert_eq!(v, pl::BEHIND),
+        ref e => panic!("BEHIND is not an f32 literal: {e:?}"),
+    }
+}
+
+#[test]
 fn the_layout_check_can_fail() {
     // A Rust struct with a different field order must not pass.
     #[repr(C)]

@@ -8,7 +8,7 @@
 //! 2. **Estimate**: the weighted mean (translation mean, rotation by the weighted quaternion
 //!    average: the leading eigenvector of `Σ wₙ qₙ qₙᵀ`), and the weighted covariance of the
 //!    particles' offsets from it in the tangent space of [`crate::se3`].
-//! 3. **Resampling**: `(1 − α − β) N` particles by systematic resampling of the weights, `α N`
+//! 3. **Resampling** (when the weights have degenerated): `(1 − α − β) N` particles by systematic resampling of the weights, `α N`
 //!    drawn anew from the step's measurements, `β N` from the three-camera constraint; every
 //!    weight is then `1/N`.
 //!
@@ -29,9 +29,17 @@
 //! - *Perturbation* "±5°, ±0.05 m": the α and β particles are moved by a rotation and a
 //!   translation with each component uniform in ±5° and ±0.05 m. The resampled particles get a
 //!   Gaussian kernel (a regularised particle filter: a static parameter's particles would
-//!   otherwise collapse onto copies of a few), whose spread is half the spread of the best 5% of
-//!   the particles by weight, clamped to [0.01°, 5°] and [0.1 mm, 0.05 m]: the weighted spread
-//!   itself is zero when one particle takes all the weight, which low noise makes common.
+//!   otherwise collapse onto copies of a few), whose spread is [`KERNEL_BANDWIDTH`] times the
+//!   spread of the best 5% of the particles by weight, clamped to [0.01°, 5°] and
+//!   [0.1 mm, 0.05 m] (the weighted spread itself is zero when one particle takes all the
+//!   weight, which low noise makes common), after shrinking them towards the mean by
+//!   `√(1 − h²)` (Liu and West) so that the kernel does not inflate the set at every
+//!   resampling.
+//! - *When to resample*: when the effective sample size falls below 90% of the set
+//!   ([`RESAMPLE_ESS`]; at low noise nearly every step, at high noise the weights carry a few
+//!   steps' evidence between resamplings). The bandwidth (0.3) and this threshold were chosen
+//!   on the low-noise acceptance case (σ_depth 0.02 m, σ_image 0.005, seeds 1-3: 12-17 mm
+//!   against 27-33 mm with 0.5 and half the set); BENCHMARKS.md gives the grid they produce.
 //! - *Randomness*: each pair has its own ChaCha8 stream (seeded from the filter's seed and the
 //!   pair), and pairs are processed in parallel only where nothing depends on order, so a rerun
 //!   with the same seed is bit-identical on the same backend, whatever the thread count.
@@ -47,6 +55,18 @@ use super::pose_likelihood::{self, LikelihoodParams, PairInput, Particle};
 use super::sensor::{back_project, sigma_points, Measurement, Noise, SIGMA_WEIGHTS};
 use super::sim::gaussian;
 use super::RelativePose;
+
+/// Resampling happens when the effective sample size `1 / Σ w²` falls below this fraction of the
+/// set.
+pub const RESAMPLE_ESS: f64 = 0.9;
+
+/// Bandwidth of the regularisation kernel relative to the particles' spread; the particles are
+/// first shrunk towards the mean by `√(1 − h²)` (Liu and West 2001), so that the kernel keeps
+/// the set's mean and covariance instead of inflating them at every resampling.
+pub const KERNEL_BANDWIDTH: f64 = 0.3;
+
+/// The fewest particles whose spread sets the kernel's (the best by weight).
+const ELITE_MIN: usize = 20;
 
 /// Options of the particle filter (the paper's values by default).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -284,33 +304,47 @@ impl ParticleFilter {
         };
         let ll = self.engine.run(&particles, &inputs, &params)?;
         // Weights and estimates, pair by pair in parallel (each touches its own set only).
-        let mut updated: Vec<(usize, PairSet)> = weigh
+        let mut slot_of = vec![None; self.sets.len()];
+        for (slot, &k) in weigh.iter().enumerate() {
+            slot_of[k] = Some(slot);
+        }
+        self.sets
+            .par_iter_mut()
+            .enumerate()
+            .filter_map(|(k, s)| slot_of[k].map(|slot| (slot, s)))
+            .for_each(|(slot, s)| {
+                let l = &ll[slot * n..(slot + 1) * n];
+                let logw: Vec<f64> = s
+                    .weights
+                    .iter()
+                    .zip(l)
+                    .map(|(w, &l)| w.ln() + f64::from(l))
+                    .collect();
+                let top = logw.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let mut sum = 0.0;
+                for (w, lw) in s.weights.iter_mut().zip(&logw) {
+                    *w = (lw - top).exp();
+                    sum += *w;
+                }
+                for w in &mut s.weights {
+                    *w /= sum;
+                }
+                s.updates += 1;
+                s.estimate = Some(weighted_mean(&s.poses, &s.weights));
+            });
+        // Resample the pairs whose weights have degenerated (effective sample size below
+        // RESAMPLE_ESS of the set): between resamplings the weights carry the evidence of several steps.
+        let resample_now: Vec<bool> = self
+            .sets
             .iter()
             .enumerate()
-            .map(|(slot, &k)| (slot, self.sets[k].clone()))
+            .map(|(k, s)| {
+                let ess = 1.0 / s.weights.iter().map(|x| x * x).sum::<f64>();
+                slot_of[k].is_some() && ess < RESAMPLE_ESS * n as f64
+            })
             .collect();
-        updated.par_iter_mut().for_each(|(slot, s)| {
-            let l = &ll[*slot * n..(*slot + 1) * n];
-            let logw: Vec<f64> = s
-                .weights
-                .iter()
-                .zip(l)
-                .map(|(w, &l)| w.ln() + f64::from(l))
-                .collect();
-            let top = logw.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-            let mut sum = 0.0;
-            for (w, lw) in s.weights.iter_mut().zip(&logw) {
-                *w = (lw - top).exp();
-                sum += *w;
-            }
-            for w in &mut s.weights {
-                *w /= sum;
-            }
-            s.updates += 1;
-            s.estimate = Some(weighted_mean(&s.poses, &s.weights));
-        });
-        for (slot, s) in updated {
-            self.sets[weigh[slot]] = s;
+        if !resample_now.iter().any(|&r| r) {
+            return Ok(());
         }
         // Resampling reads every set as weighted now (the constraint draws from the others)
         // and writes its own: a snapshot first, so the order of pairs does not matter.
@@ -321,17 +355,14 @@ impl ParticleFilter {
             .collect();
         let opts = self.opts;
         let n_cameras = self.n_cameras;
-        let mut chosen: Vec<(usize, PairSet)> = weigh
-            .iter()
-            .map(|&k| (k, self.sets[k].clone()))
-            .collect();
-        chosen.par_iter_mut().for_each(|(_, s)| {
-            let (zi, zj) = (row[s.i].expect("seen"), row[s.j].expect("seen"));
-            resample(s, &zi, &zj, &opts, n_cameras, &snapshot);
-        });
-        for (k, s) in chosen {
-            self.sets[k] = s;
-        }
+        self.sets
+            .par_iter_mut()
+            .enumerate()
+            .filter(|(k, _)| resample_now[*k])
+            .for_each(|(_, s)| {
+                let (zi, zj) = (row[s.i].expect("seen"), row[s.j].expect("seen"));
+                resample(s, &zi, &zj, &opts, n_cameras, &snapshot);
+            });
         Ok(())
     }
 
@@ -581,14 +612,18 @@ fn resample(
     // The kernel's spread: half that of the best 5% of the particles, clamped.
     let mut order: Vec<usize> = (0..n).collect();
     order.sort_by(|&a, &b| s.weights[b].total_cmp(&s.weights[a]));
-    let elite = &order[..(n / 20).max(2)];
+    let ess = 1.0 / s.weights.iter().map(|x| x * x).sum::<f64>();
+    let elite = &order[..(ess.round() as usize).clamp(ELITE_MIN, n)];
     let elite_poses: Vec<Isometry3<f64>> = elite.iter().map(|&k| s.poses[k]).collect();
     let uniform = vec![1.0 / elite.len() as f64; elite.len()];
     let spread = weighted_mean(&elite_poses, &uniform).covariance;
-    let rot_sd = (0.5 * ((spread[(0, 0)] + spread[(1, 1)] + spread[(2, 2)]) / 3.0).sqrt())
+    let h = KERNEL_BANDWIDTH;
+    let rot_sd = (h * ((spread[(0, 0)] + spread[(1, 1)] + spread[(2, 2)]) / 3.0).sqrt())
         .clamp(0.01f64.to_radians(), opts.perturb_degrees.to_radians().max(0.01f64.to_radians()));
-    let tr_sd = (0.5 * ((spread[(3, 3)] + spread[(4, 4)] + spread[(5, 5)]) / 3.0).sqrt())
+    let tr_sd = (h * ((spread[(3, 3)] + spread[(4, 4)] + spread[(5, 5)]) / 3.0).sqrt())
         .clamp(1e-4, opts.perturb_metres.max(1e-4));
+    let shrink = (1.0 - h * h).sqrt();
+    let mean = s.estimate.map_or(s.poses[0], |e| e.transform);
     // Systematic resampling.
     let rng = &mut s.rng;
     let mut out = Vec::with_capacity(n);
@@ -609,7 +644,8 @@ fn resample(
             tr_sd * gaussian(rng),
             tr_sd * gaussian(rng),
         );
-        out.push(jitter(&s.poses[idx], &xi));
+        let towards = offset(&s.poses[idx], &mean) * shrink;
+        out.push(jitter(&jitter(&mean, &towards), &xi));
     }
     for _ in 0..n_alpha {
         let t = sample_from_measurements(zi, zj, &opts.noise, rng);

@@ -23,9 +23,12 @@ pub mod filter;
 pub mod gpu;
 pub mod ml;
 pub mod observations;
+#[cfg(feature = "png")]
+pub mod png;
 pub mod pose_likelihood;
 pub mod sensor;
 pub mod sim;
+pub mod table;
 
 pub use error::CamerasError;
 pub use filter::{FilterOptions, LikelihoodEngine, ParticleFilter};

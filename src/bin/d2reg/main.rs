@@ -1,5 +1,6 @@
-//! The `d2reg` command line: `info`, `register`, `demo`, `funnel`.
+//! The `d2reg` command line: `info`, `register`, `demo`, `funnel`, `cameras`.
 
+mod cameras;
 mod demo;
 mod funnel;
 mod info;
@@ -31,6 +32,8 @@ enum Command {
     /// Convergence funnel: register from a grid or random set of starts around a known truth.
     #[command(allow_negative_numbers = true)]
     Funnel(funnel::FunnelArgs),
+    /// Relative poses of depth cameras that watch one moving object: simulate, estimate, table.
+    Cameras(cameras::CamerasArgs),
 }
 
 /// `p` made absolute and free of `.`, `..` and links as far as it exists: the file itself, or
@@ -180,6 +183,7 @@ fn main() -> ExitCode {
         Command::Register(args) => register::run(&args),
         Command::Demo(args) => demo::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Funnel(args) => funnel::run(&args).map(|()| ExitCode::SUCCESS),
+        Command::Cameras(args) => cameras::run(&args).map(|()| ExitCode::SUCCESS),
     };
     // The backends are gone; destroy the shared GPU device before the process exits rather
     // than leave it to the driver's exit handlers.
