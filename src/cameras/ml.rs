@@ -30,6 +30,7 @@
 //! increments of `ⁱT_j`, rotation first).
 
 use nalgebra::{DMatrix, DVector, Isometry3, Matrix3, Matrix6, Point3, Vector3, Vector6};
+use rayon::prelude::*;
 
 use super::error::CamerasError;
 use super::observations::Observations;
@@ -209,12 +210,16 @@ pub fn estimate(obs: &Observations, opts: &MlOptions) -> Result<MlSolution, Came
     refine(obs, &init, opts)
 }
 
-/// One observation in the problem: camera, point index, whitened measurement.
+/// One observation in the problem: camera, point index, measurement.
 struct Obs {
     camera: usize,
     point: usize,
     z: Vector3<f64>,
 }
+
+/// Points per chunk of the parallel sums: chunks are summed in order, so the result does not
+/// depend on the thread count.
+const CHUNK: usize = 64;
 
 /// The residual of an observation at `p` (camera frame): whitened error, or `None` behind the
 /// camera.
@@ -226,13 +231,189 @@ fn residual(p: &Vector3<f64>, z: &Vector3<f64>, w: &Vector3<f64>) -> Option<Vect
     Some((h - z).component_mul(w))
 }
 
+/// One camera's share of a point's normal equations: the camera (index among the unknowns),
+/// its 6x6 block, gradient, and the 6x3 coupling to the point.
+type CameraTerms = (usize, Matrix6<f64>, Vector6<f64>, nalgebra::Matrix6x3<f64>);
+
+/// One point's share of the normal equations: its 3x3 block and gradient, and the terms of each
+/// observation by a camera `c ≥ 1`.
+struct PointBlock {
+    hpp: Matrix3<f64>,
+    bp: Vector3<f64>,
+    cams: Vec<CameraTerms>,
+}
+
+/// The problem: observations grouped by point.
+struct Problem<'a> {
+    list: &'a [Obs],
+    /// `list[ranges[s]]` are point `s`'s observations.
+    ranges: Vec<std::ops::Range<usize>>,
+    w: Vector3<f64>,
+    robust: Robust,
+    /// Cameras with unknowns (`n − 1`).
+    m: usize,
+}
+
+impl Problem<'_> {
+    /// `Σ ρ(|e|²)`, infinite when a point is behind a camera.
+    fn cost(&self, x: &[Isometry3<f64>], pts: &[Vector3<f64>]) -> f64 {
+        let parts: Vec<f64> = self
+            .ranges
+            .par_chunks(CHUNK)
+            .map(|chunk| {
+                let mut c = 0.0;
+                for r in chunk {
+                    for o in &self.list[r.clone()] {
+                        let p = x[o.camera] * Point3::from(pts[o.point]);
+                        match residual(&p.coords, &o.z, &self.w) {
+                            Some(e) => c += self.robust.eval(e.norm_squared()).0,
+                            None => return f64::INFINITY,
+                        }
+                    }
+                }
+                c
+            })
+            .collect();
+        parts.iter().sum()
+    }
+
+    /// Every point's block at `(x, pts)`, in parallel.
+    fn linearize(&self, x: &[Isometry3<f64>], pts: &[Vector3<f64>]) -> Vec<PointBlock> {
+        let wm = Matrix3::from_diagonal(&self.w);
+        self.ranges
+            .par_iter()
+            .with_min_len(CHUNK)
+            .map(|r| {
+                let mut b = PointBlock {
+                    hpp: Matrix3::zeros(),
+                    bp: Vector3::zeros(),
+                    cams: Vec::with_capacity(r.len()),
+                };
+                for o in &self.list[r.clone()] {
+                    let xc = &x[o.camera];
+                    let p = (xc * Point3::from(pts[o.point])).coords;
+                    let Some(e) = residual(&p, &o.z, &self.w) else {
+                        continue;
+                    };
+                    let (_, d) = self.robust.eval(e.norm_squared());
+                    let jh = wm * project_jacobian(&p);
+                    // ∂p/∂P = R_c; ∂p/∂ξ = [−[p]× I].
+                    let jp = jh * xc.rotation.to_rotation_matrix().into_inner();
+                    b.hpp += jp.transpose() * jp * d;
+                    b.bp += jp.transpose() * e * d;
+                    if o.camera == 0 {
+                        continue;
+                    }
+                    let mut dxi = nalgebra::Matrix3x6::zeros();
+                    dxi.fixed_view_mut::<3, 3>(0, 0)
+                        .copy_from(&(-p.cross_matrix()));
+                    dxi.fixed_view_mut::<3, 3>(0, 3)
+                        .copy_from(&Matrix3::identity());
+                    let jc = jh * dxi;
+                    b.cams.push((
+                        o.camera - 1,
+                        jc.transpose() * jc * d,
+                        jc.transpose() * e * d,
+                        jc.transpose() * jp * d,
+                    ));
+                }
+                b
+            })
+            .collect()
+    }
+
+    /// The reduced camera system `S δc = −rhs` with Marquardt's damping `λ` on every diagonal
+    /// (cameras and points): `S = H_cc − Σ_s H_cs H_ss⁻¹ H_sc`, `rhs = b_c − Σ_s H_cs H_ss⁻¹ b_s`,
+    /// and the points' damped inverses; `None` when a point's block is singular.
+    fn reduced(
+        &self,
+        blocks: &[PointBlock],
+        lambda: f64,
+    ) -> Option<(DMatrix<f64>, DVector<f64>, Vec<Matrix3<f64>>)> {
+        let m6 = 6 * self.m;
+        let inv: Vec<Matrix3<f64>> = blocks
+            .par_iter()
+            .with_min_len(CHUNK)
+            .map(|b| {
+                let mut d = b.hpp;
+                for k in 0..3 {
+                    d[(k, k)] *= 1.0 + lambda;
+                }
+                d.try_inverse()
+            })
+            .collect::<Option<_>>()?;
+        type Part = (DMatrix<f64>, DMatrix<f64>, DVector<f64>);
+        let parts: Vec<Part> = blocks
+            .par_chunks(CHUNK)
+            .zip(inv.par_chunks(CHUNK))
+            .map(|(bs, is)| {
+                let mut hcc = DMatrix::zeros(m6, m6);
+                let mut sub = DMatrix::zeros(m6, m6);
+                let mut rhs = DVector::zeros(m6);
+                for (b, i) in bs.iter().zip(is) {
+                    let ibp = i * b.bp;
+                    for (ca, ha, ga, wa) in &b.cams {
+                        let ka = 6 * ca;
+                        let mut v = hcc.fixed_view_mut::<6, 6>(ka, ka);
+                        v += ha;
+                        let mut r = rhs.fixed_rows_mut::<6>(ka);
+                        r += ga - wa * ibp;
+                        let left = wa * i;
+                        for (cb, _, _, wb) in &b.cams {
+                            let mut v = sub.fixed_view_mut::<6, 6>(ka, 6 * cb);
+                            v += left * wb.transpose();
+                        }
+                    }
+                }
+                (hcc, sub, rhs)
+            })
+            .collect();
+        let mut hcc = DMatrix::zeros(m6, m6);
+        let mut s = DMatrix::zeros(m6, m6);
+        let mut rhs = DVector::zeros(m6);
+        for (h, sub, r) in parts {
+            hcc += h;
+            s -= sub;
+            rhs += r;
+        }
+        for k in 0..m6 {
+            hcc[(k, k)] *= 1.0 + lambda;
+        }
+        Some((s + hcc, rhs, inv))
+    }
+
+    /// One damped step: `(δ cameras, δ points)`, or `None` when the system is singular.
+    fn step(
+        &self,
+        blocks: &[PointBlock],
+        lambda: f64,
+    ) -> Option<(DVector<f64>, Vec<Vector3<f64>>)> {
+        let (s, rhs, inv) = self.reduced(blocks, lambda)?;
+        let dc = -s.cholesky()?.solve(&rhs);
+        // δP_s = −H_ss⁻¹ (b_s + H_sc δc).
+        let dp = blocks
+            .par_iter()
+            .zip(&inv)
+            .with_min_len(CHUNK)
+            .map(|(b, i)| {
+                let mut a = b.bp;
+                for (c, _, _, wc) in &b.cams {
+                    a += wc.transpose() * dc.fixed_rows::<6>(6 * c);
+                }
+                -(i * a)
+            })
+            .collect();
+        Some((dc, dp))
+    }
+}
+
 /// Refines poses `⁰T_c` (camera 0 the identity; from [`initial_poses`], the particle filter, or
 /// elsewhere) to the maximum-likelihood solution.
 ///
 /// # Errors
 /// [`CamerasError::InvalidParameter`] when `initial` does not have one pose per camera, when
-/// the initial poses put an observed object behind a camera everywhere, or when the reduced
-/// system is singular (a camera whose observations do not fix its pose); those of
+/// the initial poses put an observed object behind a camera, or when the reduced system is
+/// singular (a camera whose observations do not fix its pose); those of
 /// [`Observations::check_connected`].
 pub fn refine(
     obs: &Observations,
@@ -253,17 +434,18 @@ pub fn refine(
         1.0 / opts.noise.sigma_image,
         1.0 / opts.noise.sigma_depth,
     );
-    // X_c = ᶜT_0, with X_0 pinned to the identity.
-    let anchor = initial[0].inverse();
-    let mut x: Vec<Isometry3<f64>> = initial.iter().map(|p| p.inverse() * anchor.inverse()).collect();
+    // X_c = ᶜT_0 = (⁰T_c)⁻¹ ⁰T_0, so that camera 0 is the identity whatever `initial[0]` is.
+    let mut x: Vec<Isometry3<f64>> = initial.iter().map(|p| p.inverse() * initial[0]).collect();
     x[0] = Isometry3::identity();
     // Points: steps seen by two or more cameras, fused from the initial poses.
     let mut list = Vec::new();
+    let mut ranges = Vec::new();
     let mut points = Vec::new();
     for row in &obs.at {
         if row.iter().filter(|m| m.is_some()).count() < 2 {
             continue;
         }
+        let first = list.len();
         let mut info = Matrix3::zeros();
         let mut rhs = Vector3::zeros();
         for (c, m) in row.iter().enumerate() {
@@ -280,22 +462,17 @@ pub fn refine(
                 z: Vector3::new(m.x, m.y, m.depth),
             });
         }
-        let p = info.try_inverse().map(|i| i * rhs).unwrap_or(rhs);
-        points.push(p);
+        ranges.push(first..list.len());
+        points.push(info.try_inverse().map(|i| i * rhs).unwrap_or(rhs));
     }
-    let m = n - 1;
-    let cost_of = |x: &[Isometry3<f64>], pts: &[Vector3<f64>]| -> f64 {
-        let mut c = 0.0;
-        for o in &list {
-            let p = x[o.camera] * Point3::from(pts[o.point]);
-            match residual(&p.coords, &o.z, &w) {
-                Some(e) => c += opts.robust.eval(e.norm_squared()).0,
-                None => return f64::INFINITY,
-            }
-        }
-        c
+    let problem = Problem {
+        list: &list,
+        ranges,
+        w,
+        robust: opts.robust,
+        m: n - 1,
     };
-    let initial_cost = cost_of(&x, &points);
+    let initial_cost = problem.cost(&x, &points);
     if !initial_cost.is_finite() {
         return Err(CamerasError::InvalidParameter(
             "the initial poses put an observed object behind a camera".into(),
@@ -305,14 +482,12 @@ pub fn refine(
     let mut lambda = 1e-4;
     let mut iterations = 0;
     let mut converged = false;
-    let mut reduced = DMatrix::zeros(6 * m, 6 * m);
     while iterations < opts.max_iterations {
         iterations += 1;
-        let (hcc, bc, hpp, bp, hcp) = normal_equations(&list, &x, &points, &w, opts.robust, m);
+        let blocks = problem.linearize(&x, &points);
         let mut improved = false;
         for _ in 0..12 {
-            let step = solve(&hcc, &bc, &hpp, &bp, &hcp, &list, m, points.len(), lambda);
-            let Some((dc, dp)) = step else {
+            let Some((dc, dp)) = problem.step(&blocks, lambda) else {
                 lambda *= 10.0;
                 continue;
             };
@@ -322,7 +497,7 @@ pub fn refine(
                 x2[c] = crate::se3::retract(&x[c], &xi);
             }
             let p2: Vec<Vector3<f64>> = points.iter().zip(&dp).map(|(p, d)| p + d).collect();
-            let c2 = cost_of(&x2, &p2);
+            let c2 = problem.cost(&x2, &p2);
             if c2 < cost {
                 let rel = (cost - c2) / cost.max(1e-300);
                 x = x2;
@@ -330,27 +505,23 @@ pub fn refine(
                 cost = c2;
                 lambda = (lambda * 0.3).max(1e-12);
                 improved = true;
-                if rel < opts.tolerance {
-                    converged = true;
-                }
+                converged = rel < opts.tolerance;
                 break;
             }
             lambda *= 10.0;
         }
-        if !improved {
-            // No step decreases the cost: a minimum to the precision the cost has.
+        // No step decreases the cost: a minimum to the precision the cost has.
+        if !improved || converged {
             converged = true;
-        }
-        if converged {
             break;
         }
     }
-    // Covariance: the reduced system at the solution, undamped.
-    let (hcc, _, hpp, _, hcp) = normal_equations(&list, &x, &points, &w, opts.robust, m);
-    reduced.copy_from(&schur(&hcc, &hpp, &hcp, &list, m, points.len(), 0.0).ok_or_else(|| {
+    // Covariance: the inverse of the undamped reduced system at the solution.
+    let blocks = problem.linearize(&x, &points);
+    let (reduced, _, _) = problem.reduced(&blocks, 0.0).ok_or_else(|| {
         CamerasError::InvalidParameter("a point's normal equations are singular".into())
-    })?);
-    let covariance = reduced.clone().cholesky().map(|c| c.inverse()).ok_or_else(|| {
+    })?;
+    let covariance = reduced.cholesky().map(|c| c.inverse()).ok_or_else(|| {
         CamerasError::InvalidParameter(
             "the reduced camera system is singular: some camera's observations do not fix its pose"
                 .into(),
@@ -368,163 +539,6 @@ pub fn refine(
         points: points.len(),
         observations: list.len(),
     })
-}
-
-type Blocks = (
-    DMatrix<f64>,
-    DVector<f64>,
-    Vec<Matrix3<f64>>,
-    Vec<Vector3<f64>>,
-    Vec<nalgebra::Matrix6x3<f64>>,
-);
-
-/// The normal equations: the camera block `H_cc`, `b_c`, the points' 3x3 blocks and `b_p`, and
-/// one 6x3 coupling block per observation (zero for camera 0).
-fn normal_equations(
-    list: &[Obs],
-    x: &[Isometry3<f64>],
-    points: &[Vector3<f64>],
-    w: &Vector3<f64>,
-    robust: Robust,
-    m: usize,
-) -> Blocks {
-    let mut hcc = DMatrix::zeros(6 * m, 6 * m);
-    let mut bc = DVector::zeros(6 * m);
-    let mut hpp = vec![Matrix3::zeros(); points.len()];
-    let mut bp = vec![Vector3::zeros(); points.len()];
-    let mut hcp = Vec::with_capacity(list.len());
-    let wm = Matrix3::from_diagonal(w);
-    for o in list {
-        let xc = &x[o.camera];
-        let p = (xc * Point3::from(points[o.point])).coords;
-        let Some(e) = residual(&p, &o.z, w) else {
-            hcp.push(nalgebra::Matrix6x3::zeros());
-            continue;
-        };
-        let (_, d) = robust.eval(e.norm_squared());
-        let jh = wm * project_jacobian(&p);
-        // ∂p/∂P = R_c; ∂p/∂ξ = [−[p]× I].
-        let r = xc.rotation.to_rotation_matrix().into_inner();
-        let jp = jh * r;
-        hpp[o.point] += jp.transpose() * jp * d;
-        bp[o.point] += jp.transpose() * e * d;
-        if o.camera == 0 {
-            hcp.push(nalgebra::Matrix6x3::zeros());
-            continue;
-        }
-        let mut dxi = nalgebra::Matrix3x6::zeros();
-        dxi.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-p.cross_matrix()));
-        dxi.fixed_view_mut::<3, 3>(0, 3).copy_from(&Matrix3::identity());
-        let jc = jh * dxi;
-        let k = 6 * (o.camera - 1);
-        let blk = jc.transpose() * jc * d;
-        let cur = hcc.fixed_view::<6, 6>(k, k).clone_owned();
-        hcc.fixed_view_mut::<6, 6>(k, k).copy_from(&(cur + blk));
-        let g = jc.transpose() * e * d;
-        let cur = bc.fixed_rows::<6>(k).clone_owned();
-        bc.fixed_rows_mut::<6>(k).copy_from(&(cur + g));
-        hcp.push(jc.transpose() * jp * d);
-    }
-    (hcc, bc, hpp, bp, hcp)
-}
-
-/// `S = H_cc − Σ_s H_cs H_ss⁻¹ H_sc` with the points' blocks damped by `λ` (Marquardt's
-/// diagonal scaling); `None` when a point block is singular.
-fn schur(
-    hcc: &DMatrix<f64>,
-    hpp: &[Matrix3<f64>],
-    hcp: &[nalgebra::Matrix6x3<f64>],
-    list: &[Obs],
-    m: usize,
-    n_points: usize,
-    lambda: f64,
-) -> Option<DMatrix<f64>> {
-    let inv = damped_inverses(hpp, lambda)?;
-    let mut s = hcc.clone();
-    // Observations of one point are contiguous in `list`: gather them per point.
-    let mut start = 0;
-    while start < list.len() {
-        let pt = list[start].point;
-        let mut end = start;
-        while end < list.len() && list[end].point == pt {
-            end += 1;
-        }
-        for a in start..end {
-            if list[a].camera == 0 {
-                continue;
-            }
-            let ka = 6 * (list[a].camera - 1);
-            let left = hcp[a] * inv[pt];
-            for b in start..end {
-                if list[b].camera == 0 {
-                    continue;
-                }
-                let kb = 6 * (list[b].camera - 1);
-                let blk = left * hcp[b].transpose();
-                let cur = s.fixed_view::<6, 6>(ka, kb).clone_owned();
-                s.fixed_view_mut::<6, 6>(ka, kb).copy_from(&(cur - blk));
-            }
-        }
-        start = end;
-    }
-    let _ = (m, n_points);
-    Some(s)
-}
-
-fn damped_inverses(hpp: &[Matrix3<f64>], lambda: f64) -> Option<Vec<Matrix3<f64>>> {
-    hpp.iter()
-        .map(|h| {
-            let mut d = *h;
-            for k in 0..3 {
-                d[(k, k)] *= 1.0 + lambda;
-            }
-            d.try_inverse()
-        })
-        .collect()
-}
-
-/// One damped step: `(δ cameras, δ points)`, or `None` when the system is singular.
-fn solve(
-    hcc: &DMatrix<f64>,
-    bc: &DVector<f64>,
-    hpp: &[Matrix3<f64>],
-    bp: &[Vector3<f64>],
-    hcp: &[nalgebra::Matrix6x3<f64>],
-    list: &[Obs],
-    m: usize,
-    n_points: usize,
-    lambda: f64,
-) -> Option<(DVector<f64>, Vec<Vector3<f64>>)> {
-    let mut hd = hcc.clone();
-    for k in 0..6 * m {
-        hd[(k, k)] *= 1.0 + lambda;
-    }
-    let s = schur(&hd, hpp, hcp, list, m, n_points, lambda)?;
-    let inv = damped_inverses(hpp, lambda)?;
-    // rhs = b_c − Σ H_cs H_ss⁻¹ b_s.
-    let mut rhs = bc.clone();
-    for (a, o) in list.iter().enumerate() {
-        if o.camera == 0 {
-            continue;
-        }
-        let k = 6 * (o.camera - 1);
-        let v = hcp[a] * (inv[o.point] * bp[o.point]);
-        let cur = rhs.fixed_rows::<6>(k).clone_owned();
-        rhs.fixed_rows_mut::<6>(k).copy_from(&(cur - v));
-    }
-    let dc = -s.cholesky()?.solve(&rhs);
-    // δP_s = −H_ss⁻¹ (b_s + H_sc δc).
-    let mut acc = bp.to_vec();
-    for (a, o) in list.iter().enumerate() {
-        if o.camera == 0 {
-            continue;
-        }
-        let k = 6 * (o.camera - 1);
-        let d = dc.fixed_rows::<6>(k).clone_owned();
-        acc[o.point] += hcp[a].transpose() * d;
-    }
-    let dp = acc.iter().zip(&inv).map(|(a, i)| -(i * a)).collect();
-    Some((dc, dp))
 }
 
 #[cfg(test)]
