@@ -22,6 +22,7 @@ enum CamerasCommand {
     /// write the observations (CSV) and the truth (JSON, beside them).
     Simulate(SimulateArgs),
     /// Estimate every relative pose from an observation file.
+    #[command(allow_negative_numbers = true)]
     Estimate(EstimateArgs),
     /// Reproduce the paper's grid (3 σ_depth x 3 σ_image x 4 checkpoints) for the filter, the
     /// filter without the constraint, ML and the Kabsch start.
@@ -32,10 +33,10 @@ enum CamerasCommand {
 #[derive(clap::Args)]
 pub struct SimulateArgs {
     /// Standard deviation of the range, metres.
-    #[arg(long, default_value_t = 0.2)]
+    #[arg(long, default_value_t = 0.2, allow_negative_numbers = true)]
     sigma_depth: f64,
     /// Standard deviation of the normalised image coordinates.
-    #[arg(long, default_value_t = 0.05)]
+    #[arg(long, default_value_t = 0.05, allow_negative_numbers = true)]
     sigma_image: f64,
     /// Steps of the robot's walk.
     #[arg(long, default_value_t = 1000)]
@@ -67,16 +68,16 @@ pub struct EstimateArgs {
     #[arg(long)]
     no_constraint: bool,
     /// Standard deviation of the range, metres (default: from --truth).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     sigma_depth: Option<f64>,
     /// Standard deviation of the normalised image coordinates (default: from --truth).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     sigma_image: Option<f64>,
     /// Robust kernel of ML: none (Gaussian maximum likelihood), huber or cauchy.
     #[arg(long, default_value = "none")]
     robust: String,
     /// Scale of the robust kernel, in standard deviations.
-    #[arg(long, default_value_t = 3.0)]
+    #[arg(long, default_value_t = 3.0, allow_negative_numbers = true)]
     robust_scale: f64,
     /// A truth file (as `simulate` writes): print each pose's error.
     #[arg(long)]
