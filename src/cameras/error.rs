@@ -26,7 +26,9 @@ pub enum CamerasError {
         problem: String,
     },
     /// A depth that is NaN, infinite, zero or negative.
-    #[error("{file}:{line}: field depth = {value}: a depth must be a finite positive range in metres")]
+    #[error(
+        "{file}:{line}: field depth = {value}: a depth must be a finite positive range in metres"
+    )]
     BadDepth {
         /// The file.
         file: String,

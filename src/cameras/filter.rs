@@ -44,7 +44,9 @@
 //!   pair), and pairs are processed in parallel only where nothing depends on order, so a rerun
 //!   with the same seed is bit-identical on the same backend, whatever the thread count.
 
-use nalgebra::{Isometry3, Matrix4, Matrix6, Quaternion, Translation3, UnitQuaternion, Vector3, Vector6};
+use nalgebra::{
+    Isometry3, Matrix4, Matrix6, Quaternion, Translation3, UnitQuaternion, Vector3, Vector6,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -156,9 +158,9 @@ impl LikelihoodEngine {
         params: &LikelihoodParams,
     ) -> Result<Vec<f32>, CamerasError> {
         match self {
-            LikelihoodEngine::Cpu => Ok(pose_likelihood::log_likelihoods(
-                particles, inputs, params,
-            )),
+            LikelihoodEngine::Cpu => {
+                Ok(pose_likelihood::log_likelihoods(particles, inputs, params))
+            }
             LikelihoodEngine::Gpu(g) => g
                 .log_likelihoods(particles, inputs, params)
                 .map_err(|e| CamerasError::InvalidParameter(format!("GPU likelihood: {e}"))),
@@ -189,6 +191,9 @@ pub struct ParticleFilter {
     engine: LikelihoodEngine,
     steps: usize,
 }
+
+/// A pair's set as resampling reads it: started, poses, weights.
+type Snapshot = (bool, Vec<Isometry3<f64>>, Vec<f64>);
 
 /// The pairs `(i, j)`, `i < j`, camera 0 first.
 pub fn pairs(n: usize) -> Vec<(usize, usize)> {
@@ -348,7 +353,7 @@ impl ParticleFilter {
         }
         // Resampling reads every set as weighted now (the constraint draws from the others)
         // and writes its own: a snapshot first, so the order of pairs does not matter.
-        let snapshot: Vec<(bool, Vec<Isometry3<f64>>, Vec<f64>)> = self
+        let snapshot: Vec<Snapshot> = self
             .sets
             .iter()
             .map(|s| (s.started, s.poses.clone(), s.weights.clone()))
@@ -477,8 +482,9 @@ pub fn sample_from_measurements(
     let pj = back_project(&noisy(zj, noise, rng));
     let u = unit_vector(rng);
     let roll = rng.random_range(0.0..std::f64::consts::TAU);
-    let align = UnitQuaternion::rotation_between(&pj, &u)
-        .unwrap_or_else(|| UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI));
+    let align = UnitQuaternion::rotation_between(&pj, &u).unwrap_or_else(|| {
+        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI)
+    });
     let spin = UnitQuaternion::from_scaled_axis(u * roll);
     let r = spin * align;
     Isometry3::from_parts(Translation3::from(pi - r * pj), r)
@@ -524,11 +530,14 @@ fn weighted_mean(poses: &[Isometry3<f64>], w: &[f64]) -> RelativePose {
         t += p.translation.vector * wk;
     }
     let eig = m.symmetric_eigen();
-    let (imax, _) = eig
-        .eigenvalues
-        .iter()
-        .enumerate()
-        .fold((0, f64::NEG_INFINITY), |b, (k, &v)| if v > b.1 { (k, v) } else { b });
+    let (imax, _) =
+        eig.eigenvalues
+            .iter()
+            .enumerate()
+            .fold(
+                (0, f64::NEG_INFINITY),
+                |b, (k, &v)| if v > b.1 { (k, v) } else { b },
+            );
     let q = eig.eigenvectors.column(imax);
     let rot = UnitQuaternion::from_quaternion(Quaternion::new(q[3], q[0], q[1], q[2]));
     let mean = Isometry3::from_parts(Translation3::from(t), rot);
@@ -553,7 +562,7 @@ fn offset(p: &Isometry3<f64>, mean: &Isometry3<f64>) -> Vector6<f64> {
 
 /// The pose `ⁱT_j` of particle `a` in the snapshot, from the stored set `(min, max)`.
 fn draw_relative(
-    snapshot: &[(bool, Vec<Isometry3<f64>>, Vec<f64>)],
+    snapshot: &[Snapshot],
     n_cameras: usize,
     i: usize,
     j: usize,
@@ -591,7 +600,7 @@ fn resample(
     zj: &Measurement,
     opts: &FilterOptions,
     n_cameras: usize,
-    snapshot: &[(bool, Vec<Isometry3<f64>>, Vec<f64>)],
+    snapshot: &[Snapshot],
 ) {
     let n = s.poses.len();
     let n_alpha = (opts.alpha * n as f64).round() as usize;
@@ -618,8 +627,10 @@ fn resample(
     let uniform = vec![1.0 / elite.len() as f64; elite.len()];
     let spread = weighted_mean(&elite_poses, &uniform).covariance;
     let h = KERNEL_BANDWIDTH;
-    let rot_sd = (h * ((spread[(0, 0)] + spread[(1, 1)] + spread[(2, 2)]) / 3.0).sqrt())
-        .clamp(0.01f64.to_radians(), opts.perturb_degrees.to_radians().max(0.01f64.to_radians()));
+    let rot_sd = (h * ((spread[(0, 0)] + spread[(1, 1)] + spread[(2, 2)]) / 3.0).sqrt()).clamp(
+        0.01f64.to_radians(),
+        opts.perturb_degrees.to_radians().max(0.01f64.to_radians()),
+    );
     let tr_sd = (h * ((spread[(3, 3)] + spread[(4, 4)] + spread[(5, 5)]) / 3.0).sqrt())
         .clamp(1e-4, opts.perturb_metres.max(1e-4));
     let shrink = (1.0 - h * h).sqrt();
@@ -649,13 +660,23 @@ fn resample(
     }
     for _ in 0..n_alpha {
         let t = sample_from_measurements(zi, zj, &opts.noise, rng);
-        out.push(perturb_uniform(&t, opts.perturb_degrees, opts.perturb_metres, rng));
+        out.push(perturb_uniform(
+            &t,
+            opts.perturb_degrees,
+            opts.perturb_metres,
+            rng,
+        ));
     }
     for _ in 0..n_beta {
         let k = thirds[rng.random_range(0..thirds.len())];
         let ik = draw_relative(snapshot, n_cameras, s.i, k, rng).expect("started");
         let kj = draw_relative(snapshot, n_cameras, k, s.j, rng).expect("started");
-        out.push(perturb_uniform(&(ik * kj), opts.perturb_degrees, opts.perturb_metres, rng));
+        out.push(perturb_uniform(
+            &(ik * kj),
+            opts.perturb_degrees,
+            opts.perturb_metres,
+            rng,
+        ));
     }
     s.poses = out;
     s.weights = vec![1.0 / n as f64; n];
@@ -702,6 +723,9 @@ mod tests {
             mean_axis_z += (t.rotation * Vector3::z()).z;
         }
         mean_axis_z /= n as f64;
-        assert!(mean_axis_z.abs() < 4.0 * (1.0f64 / 3.0 / n as f64).sqrt(), "{mean_axis_z}");
+        assert!(
+            mean_axis_z.abs() < 4.0 * (1.0f64 / 3.0 / n as f64).sqrt(),
+            "{mean_axis_z}"
+        );
     }
 }

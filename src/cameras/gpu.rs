@@ -165,11 +165,11 @@ impl GpuLikelihood {
             q.write_buffer(&b.particles, 0, bytemuck::cast_slice(particles));
             q.write_buffer(&b.inputs, 0, bytemuck::cast_slice(inputs));
             q.write_buffer(&b.params, 0, bytemuck::bytes_of(params));
-            let mut encoder = ctx
-                .device()
-                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                    label: Some("pose_likelihood"),
-                });
+            let mut encoder =
+                ctx.device()
+                    .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                        label: Some("pose_likelihood"),
+                    });
             record_dispatch(
                 &mut encoder,
                 "pose_likelihood",

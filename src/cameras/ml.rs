@@ -152,7 +152,10 @@ impl MlSolution {
 /// # Errors
 /// Those of [`Observations::check_connected`], and [`CamerasError::InvalidParameter`] when
 /// the common points of a pair are degenerate (all on one line).
-pub fn initial_poses(obs: &Observations, noise: &Noise) -> Result<Vec<Isometry3<f64>>, CamerasError> {
+pub fn initial_poses(
+    obs: &Observations,
+    noise: &Noise,
+) -> Result<Vec<Isometry3<f64>>, CamerasError> {
     obs.check_connected()?;
     let n = obs.n_cameras;
     let mut poses: Vec<Option<Isometry3<f64>>> = vec![None; n];
@@ -172,7 +175,10 @@ pub fn initial_poses(obs: &Observations, noise: &Noise) -> Result<Vec<Isometry3<
         let a_t_b = pair_kabsch(obs, noise, a, b)?;
         poses[b] = Some(poses[a].expect("in the tree") * a_t_b);
     }
-    Ok(poses.into_iter().map(|p| p.expect("every camera placed")).collect())
+    Ok(poses
+        .into_iter()
+        .map(|p| p.expect("every camera placed"))
+        .collect())
 }
 
 /// `ᵃT_b` from the common steps of cameras `a` and `b` by weighted Kabsch.
@@ -242,6 +248,9 @@ struct PointBlock {
     bp: Vector3<f64>,
     cams: Vec<CameraTerms>,
 }
+
+/// The reduced camera system, its right-hand side and the points' damped inverses.
+type Reduced = (DMatrix<f64>, DVector<f64>, Vec<Matrix3<f64>>);
 
 /// The problem: observations grouped by point.
 struct Problem<'a> {
@@ -325,11 +334,7 @@ impl Problem<'_> {
     /// The reduced camera system `S δc = −rhs` with Marquardt's damping `λ` on every diagonal
     /// (cameras and points): `S = H_cc − Σ_s H_cs H_ss⁻¹ H_sc`, `rhs = b_c − Σ_s H_cs H_ss⁻¹ b_s`,
     /// and the points' damped inverses; `None` when a point's block is singular.
-    fn reduced(
-        &self,
-        blocks: &[PointBlock],
-        lambda: f64,
-    ) -> Option<(DMatrix<f64>, DVector<f64>, Vec<Matrix3<f64>>)> {
+    fn reduced(&self, blocks: &[PointBlock], lambda: f64) -> Option<Reduced> {
         let m6 = 6 * self.m;
         let inv: Vec<Matrix3<f64>> = blocks
             .par_iter()

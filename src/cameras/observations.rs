@@ -222,7 +222,10 @@ impl Observations {
             ));
         }
         if !header_seen {
-            return Err(parse_err(1, format!("empty file: expected the header `{HEADER}`")));
+            return Err(parse_err(
+                1,
+                format!("empty file: expected the header `{HEADER}`"),
+            ));
         }
         Self::from_rows(&rows, n_cameras, file)
     }
@@ -344,16 +347,37 @@ mod tests {
         let cases: &[(&str, &str)] = &[
             ("step,cam,x,y,depth\n", "header"),
             ("step,camera,x,y,depth\n0,0,0.1,0.2\n", "4 fields"),
-            ("step,camera,x,y,depth\n0,0,abc,0.2,1\n", "field x = \"abc\""),
-            ("step,camera,x,y,depth\n0,-1,0.1,0.2,1\n", "field camera = \"-1\""),
+            (
+                "step,camera,x,y,depth\n0,0,abc,0.2,1\n",
+                "field x = \"abc\"",
+            ),
+            (
+                "step,camera,x,y,depth\n0,-1,0.1,0.2,1\n",
+                "field camera = \"-1\"",
+            ),
             ("step,camera,x,y,depth\n0,0,0.1,0.2,NaN\n", "depth = NaN"),
             ("step,camera,x,y,depth\n0,0,0.1,0.2,-2\n", "depth = -2"),
             ("step,camera,x,y,depth\n0,0,inf,0.2,2\n", "field x = inf"),
-            ("step,camera,x,y,depth\n3,0,0.1,0.2,2\n2,1,0.1,0.2,2\n", "step 2 comes after step 3"),
-            ("step,camera,x,y,depth\n3,0,0.1,0.2,2\n3,0,0.1,0.2,2\n", "already has"),
-            ("step,camera,x,y,depth\n0,0,0.1,0.2,2\n0,2,0.1,0.2,2\n", "camera 1 has no observations"),
-            ("step,camera,x,y,depth\n0,999,0.1,0.2,2\n", "camera 999 is unknown"),
-            ("step,camera,x,y,depth\n0,0,0.1,0.2,2\n", "at least two cameras"),
+            (
+                "step,camera,x,y,depth\n3,0,0.1,0.2,2\n2,1,0.1,0.2,2\n",
+                "step 2 comes after step 3",
+            ),
+            (
+                "step,camera,x,y,depth\n3,0,0.1,0.2,2\n3,0,0.1,0.2,2\n",
+                "already has",
+            ),
+            (
+                "step,camera,x,y,depth\n0,0,0.1,0.2,2\n0,2,0.1,0.2,2\n",
+                "camera 1 has no observations",
+            ),
+            (
+                "step,camera,x,y,depth\n0,999,0.1,0.2,2\n",
+                "camera 999 is unknown",
+            ),
+            (
+                "step,camera,x,y,depth\n0,0,0.1,0.2,2\n",
+                "at least two cameras",
+            ),
             ("", "empty file"),
         ];
         for (text, want) in cases {
@@ -365,7 +389,10 @@ mod tests {
         assert!(e.to_string().starts_with("obs.csv:4:"), "{e}");
         // With the truth's camera count, ids beyond it are unknown.
         let e = Observations::parse(GOOD, Some(1), "obs.csv").unwrap_err();
-        assert!(matches!(e, CamerasError::UnknownCamera { camera: 1, .. }), "{e}");
+        assert!(
+            matches!(e, CamerasError::UnknownCamera { camera: 1, .. }),
+            "{e}"
+        );
     }
 
     #[test]
@@ -381,7 +408,14 @@ mod tests {
         let o = parse(&text).unwrap();
         let e = o.check_connected().unwrap_err();
         assert!(
-            matches!(e, CamerasError::TooFewCommon { i: 1, j: 2, count: 2 }),
+            matches!(
+                e,
+                CamerasError::TooFewCommon {
+                    i: 1,
+                    j: 2,
+                    count: 2
+                }
+            ),
             "{e}"
         );
         // Camera 2 seen only alone: not connected at all.
@@ -391,7 +425,12 @@ mod tests {
         }
         text += "5,2,0,0,2\n";
         let e = parse(&text).unwrap().check_connected().unwrap_err();
-        assert!(matches!(e, CamerasError::NotConnected { a: 0, b: 2 }), "{e}");
-        assert!(e.to_string().contains("never see the object at the same step"));
+        assert!(
+            matches!(e, CamerasError::NotConnected { a: 0, b: 2 }),
+            "{e}"
+        );
+        assert!(e
+            .to_string()
+            .contains("never see the object at the same step"));
     }
 }

@@ -30,8 +30,8 @@ fn draw(results: &[CellResult], path: &Path) -> Result<(), String> {
     }
     let cols = 3usize;
     let rows = cells.len().div_ceil(cols).max(1);
-    let root = BitMapBackend::new(path, (360 * cols as u32, 280 * rows as u32 + 40))
-        .into_drawing_area();
+    let root =
+        BitMapBackend::new(path, (360 * cols as u32, 280 * rows as u32 + 40)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| e.to_string())?;
     let (title, body) = root.split_vertically(40);
     title
@@ -55,10 +55,7 @@ fn draw(results: &[CellResult], path: &Path) -> Result<(), String> {
         let lo = finite.clone().fold(f64::INFINITY, f64::min).max(0.1) / 1.5;
         let hi = finite.fold(0.0f64, f64::max).max(lo * 10.0) * 1.5;
         let mut chart = ChartBuilder::on(panel)
-            .caption(
-                format!("σ_depth {sd} m, σ_image {si}"),
-                ("sans-serif", 16),
-            )
+            .caption(format!("σ_depth {sd} m, σ_image {si}"), ("sans-serif", 16))
             .margin(8)
             .x_label_area_size(30)
             .y_label_area_size(50)

@@ -126,9 +126,7 @@ pub fn log_likelihoods(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::cameras::sensor::{
-        project, sigma_points, Measurement, Noise, SIGMA_WEIGHTS,
-    };
+    use crate::cameras::sensor::{project, sigma_points, Measurement, Noise, SIGMA_WEIGHTS};
     use nalgebra::{Isometry3, Point3, Vector3};
 
     fn particle(t: &Isometry3<f64>) -> Particle {
@@ -191,7 +189,10 @@ mod tests {
                 want += SIGMA_WEIGHTS[k] * (-0.5 * e).exp();
             }
             let want = want.ln();
-            assert!((got - want).abs() < 1e-4 * (1.0 + want.abs()), "{got} vs {want}");
+            assert!(
+                (got - want).abs() < 1e-4 * (1.0 + want.abs()),
+                "{got} vs {want}"
+            );
         }
         // The true pose scores better than a wrong one.
         let good = particle_log_likelihood(&particle(&i_t_j), &input, &params);
@@ -199,7 +200,10 @@ mod tests {
         let bad = particle_log_likelihood(&particle(&wrong), &input, &params);
         assert!(good > bad + 1.0, "{good} vs {bad}");
         // A pose that puts the object behind camera j scores BEHIND.
-        let behind = Isometry3::new(Vector3::zeros(), Vector3::new(0.0, std::f64::consts::PI, 0.0)) * i_t_j;
+        let behind = Isometry3::new(
+            Vector3::zeros(),
+            Vector3::new(0.0, std::f64::consts::PI, 0.0),
+        ) * i_t_j;
         let b = particle_log_likelihood(&particle(&behind), &input, &params);
         assert!(b < BEHIND * 0.5, "{b}");
     }

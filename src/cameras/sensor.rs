@@ -200,21 +200,14 @@ mod tests {
             sigma_depth: 1e-3,
         };
         let pts = sigma_points(&m, &noise);
-        let mean: Vector3<f64> = pts
-            .iter()
-            .zip(SIGMA_WEIGHTS)
-            .map(|(p, w)| p * w)
-            .sum();
+        let mean: Vector3<f64> = pts.iter().zip(SIGMA_WEIGHTS).map(|(p, w)| p * w).sum();
         let cov: Matrix3<f64> = pts
             .iter()
             .zip(SIGMA_WEIGHTS)
             .map(|(p, w)| (p - mean) * (p - mean).transpose() * w)
             .sum();
         let want = point_covariance(&m, &noise);
-        assert!(
-            (cov - want).norm() < 1e-3 * want.norm(),
-            "{cov} vs {want}"
-        );
+        assert!((cov - want).norm() < 1e-3 * want.norm(), "{cov} vs {want}");
         assert!((SIGMA_WEIGHTS.iter().sum::<f64>() - 1.0).abs() < 1e-15);
     }
 }

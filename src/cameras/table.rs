@@ -176,7 +176,10 @@ fn run_seed(
         let t2 = std::time::Instant::now();
         errors[3][c] = mean_error(&init.iter().map(|p| Some(*p)).collect::<Vec<_>>(), &truth);
         if let Ok(sol) = sol {
-            errors[2][c] = mean_error(&sol.poses.iter().map(|p| Some(*p)).collect::<Vec<_>>(), &truth);
+            errors[2][c] = mean_error(
+                &sol.poses.iter().map(|p| Some(*p)).collect::<Vec<_>>(),
+                &truth,
+            );
         }
         if c + 1 == opts.checkpoints.len() {
             ms[3] = (t1 - t0).as_secs_f64() * 1e3;

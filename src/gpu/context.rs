@@ -165,7 +165,9 @@ enum Search {
 pub fn is_hardware(t: wgpu::DeviceType) -> bool {
     matches!(
         t,
-        wgpu::DeviceType::DiscreteGpu | wgpu::DeviceType::IntegratedGpu | wgpu::DeviceType::VirtualGpu
+        wgpu::DeviceType::DiscreteGpu
+            | wgpu::DeviceType::IntegratedGpu
+            | wgpu::DeviceType::VirtualGpu
     )
 }
 
@@ -324,7 +326,9 @@ impl GpuContext {
     /// # Errors
     /// [`GpuError::NoAdapter`] listing every adapter found and why it was passed over.
     pub fn shared_hardware() -> Result<Self, GpuError> {
-        let filter = std::env::var("D2REG_ADAPTER").ok().filter(|s| !s.is_empty());
+        let filter = std::env::var("D2REG_ADAPTER")
+            .ok()
+            .filter(|s| !s.is_empty());
         let mut none = lock_no_hardware();
         if let Some((f, why)) = none.as_ref() {
             if *f == filter {
@@ -870,7 +874,10 @@ mod tests {
         let why = skip_reason(&gpu, true, &ok, Some("llvmpipe"), Search::Any).unwrap();
         assert!(why.contains("D2REG_ADAPTER=\"llvmpipe\""), "{why}");
         // The filter is matched against the lower-cased name.
-        assert_eq!(skip_reason(&gpu, true, &ok, Some("some g"), Search::Any), None);
+        assert_eq!(
+            skip_reason(&gpu, true, &ok, Some("some g"), Search::Any),
+            None
+        );
         assert!(skip_reason(&gpu, false, &ok, None, Search::Any)
             .unwrap()
             .contains("compute"));
@@ -895,10 +902,20 @@ mod tests {
             assert!(is_hardware(t));
             assert_eq!(skip_reason(&gpu, true, &ok, None, Search::Hardware), None);
         }
-        let lvp = info("llvmpipe (LLVM 15.0.6, 256 bits)", DeviceType::Cpu, Backend::Vulkan);
+        let lvp = info(
+            "llvmpipe (LLVM 15.0.6, 256 bits)",
+            DeviceType::Cpu,
+            Backend::Vulkan,
+        );
         let why = skip_reason(&lvp, true, &ok, None, Search::Hardware).unwrap();
-        assert!(why.contains("software") && why.contains("CPU backend"), "{why}");
-        assert!(why.contains("--backend gpu") && why.contains("D2REG_ADAPTER"), "{why}");
+        assert!(
+            why.contains("software") && why.contains("CPU backend"),
+            "{why}"
+        );
+        assert!(
+            why.contains("--backend gpu") && why.contains("D2REG_ADAPTER"),
+            "{why}"
+        );
         let other = info("Mystery", DeviceType::Other, Backend::Vulkan);
         let why = skip_reason(&other, true, &ok, None, Search::Hardware).unwrap();
         assert!(why.contains("Other"), "{why}");

@@ -4,8 +4,8 @@
 use std::path::{Path, PathBuf};
 
 use d2reg::cameras::{
-    eval, filter, ml, simulate, table, CamerasError, FilterOptions, MlOptions, Noise,
-    Observations, ParticleFilter, RelativePose, Robust, SimOptions, Truth,
+    eval, filter, ml, simulate, table, CamerasError, FilterOptions, MlOptions, Noise, Observations,
+    ParticleFilter, RelativePose, Robust, SimOptions, Truth,
 };
 use d2reg::{se3, BackendChoice, Error};
 
@@ -162,7 +162,10 @@ fn write(path: &Path, text: &str) -> Result<(), Error> {
 }
 
 fn run_simulate(a: &SimulateArgs) -> Result<(), Error> {
-    let truth_path = a.truth.clone().unwrap_or_else(|| default_truth_path(&a.out));
+    let truth_path = a
+        .truth
+        .clone()
+        .unwrap_or_else(|| default_truth_path(&a.out));
     crate::check_outputs(&[("--out", &a.out), ("--truth", &truth_path)], &[])?;
     let noise = Noise {
         sigma_image: a.sigma_image,
@@ -200,7 +203,9 @@ fn matrix_json(t: &nalgebra::Isometry3<f64>) -> serde_json::Value {
 }
 
 fn cov_json(c: &nalgebra::Matrix6<f64>) -> serde_json::Value {
-    let rows: Vec<Vec<f64>> = (0..6).map(|r| (0..6).map(|k| c[(r, k)]).collect()).collect();
+    let rows: Vec<Vec<f64>> = (0..6)
+        .map(|r| (0..6).map(|k| c[(r, k)]).collect())
+        .collect();
     serde_json::json!(rows)
 }
 
@@ -295,7 +300,11 @@ fn run_estimate(a: &EstimateArgs) -> Result<(), Error> {
             } else {
                 let init: Vec<_> = from_zero
                     .iter()
-                    .map(|p| p.ok_or_else(|| Error::InvalidInput("the filter left a camera without a pose".into())))
+                    .map(|p| {
+                        p.ok_or_else(|| {
+                            Error::InvalidInput("the filter left a camera without a pose".into())
+                        })
+                    })
                     .collect::<Result<_, _>>()?;
                 pf_poses = Some(init.clone());
                 let sol = ml::refine(&obs, &init, &mo)?;
@@ -312,13 +321,18 @@ fn run_estimate(a: &EstimateArgs) -> Result<(), Error> {
     };
     let solve_ms = t0.elapsed().as_secs_f64() * 1e3;
     // Text report.
-    println!("relative poses (camera-i-from-camera-j), method {}:", a.method);
+    println!(
+        "relative poses (camera-i-from-camera-j), method {}:",
+        a.method
+    );
     let mut json_rows = Vec::new();
     for r in &rows {
         let t = &r.pose.transform;
         let (axis_angle, v) = (t.rotation.scaled_axis(), t.translation.vector);
         let c = &r.pose.covariance;
-        let sd_rot = ((c[(0, 0)] + c[(1, 1)] + c[(2, 2)]).max(0.0)).sqrt().to_degrees();
+        let sd_rot = ((c[(0, 0)] + c[(1, 1)] + c[(2, 2)]).max(0.0))
+            .sqrt()
+            .to_degrees();
         let sd_t = ((c[(3, 3)] + c[(4, 4)] + c[(5, 5)]).max(0.0)).sqrt() * 1e3;
         print!(
             "  {}<-{}: t = ({:.4}, {:.4}, {:.4}) m, rotation {:.3}° about ({:.3}, {:.3}, {:.3}); 1σ {:.1} mm, {:.3}°",
@@ -360,7 +374,8 @@ fn run_estimate(a: &EstimateArgs) -> Result<(), Error> {
         "backend": backend,
     });
     if let Some(sol) = &ml_solution {
-        out["initial_poses"] = serde_json::json!(sol.initial.iter().map(se3::to_matrix).collect::<Vec<_>>());
+        out["initial_poses"] =
+            serde_json::json!(sol.initial.iter().map(se3::to_matrix).collect::<Vec<_>>());
         out["ml"] = serde_json::json!({
             "cost": sol.cost, "initial_cost": sol.initial_cost, "iterations": sol.iterations,
             "converged": sol.converged, "points": sol.points, "observations": sol.observations,
@@ -370,7 +385,11 @@ fn run_estimate(a: &EstimateArgs) -> Result<(), Error> {
             sol.cost,
             sol.initial_cost,
             sol.iterations,
-            if sol.converged { "" } else { " (not converged)" },
+            if sol.converged {
+                ""
+            } else {
+                " (not converged)"
+            },
             sol.points,
             sol.observations
         );
@@ -384,7 +403,9 @@ fn run_estimate(a: &EstimateArgs) -> Result<(), Error> {
                 if j == 0 {
                     return Some(nalgebra::Isometry3::identity());
                 }
-                rows.iter().find(|r| r.i == 0 && r.j == j).map(|r| r.pose.transform)
+                rows.iter()
+                    .find(|r| r.i == 0 && r.j == j)
+                    .map(|r| r.pose.transform)
             })
             .collect();
         if let Some(e) = eval::mean_error(&from_zero, truth) {
