@@ -15,6 +15,12 @@ pub enum Error {
     /// The GPU backend failed (no adapter, out of memory, device lost, validation).
     #[error(transparent)]
     Gpu(#[from] crate::gpu::GpuError),
+    /// A curve or surface fit cannot start or go on (see [`crate::fit::FitError`]).
+    #[error(transparent)]
+    Fit(#[from] crate::fit::FitError),
+    /// A quadratic programme is malformed or infeasible (see [`crate::qp::QpError`]).
+    #[error(transparent)]
+    Qp(#[from] crate::qp::QpError),
     /// An argument or input cloud is unusable; the message names it and its value.
     #[error("invalid input: {0}")]
     InvalidInput(String),

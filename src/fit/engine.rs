@@ -1,0 +1,618 @@
+//! The fitting loop shared by curves and surfaces (see the module docs of [`crate::fit`]).
+
+use nalgebra::{DMatrix, DVector, SVector};
+use rayon::prelude::*;
+use serde::Serialize;
+
+use super::obstacle::{Obstacle, ObstacleFoot};
+use super::shapes::{check_support, Foot, Sample, Shape};
+use super::{
+    BSplineCurve, BSplineSurface, Enclose, FitError, FitOptions, IterationReport, StopReason,
+};
+use crate::error::Error;
+use crate::qp::{self, Qp, QpOptions};
+
+/// A fitted curve and how the fit went.
+#[derive(Clone, Debug)]
+pub struct CurveFit<const D: usize> {
+    /// The fitted curve.
+    pub curve: BSplineCurve<D>,
+    /// One entry per state: the initial curve (iteration 0), then each accepted step.
+    pub history: Vec<IterationReport>,
+    /// Why it stopped.
+    pub stop: StopReason,
+}
+
+/// A fitted surface and how the fit went.
+#[derive(Clone, Debug)]
+pub struct SurfaceFit {
+    /// The fitted surface.
+    pub surface: BSplineSurface,
+    /// One entry per state: the initial surface (iteration 0), then each accepted step.
+    pub history: Vec<IterationReport>,
+    /// Why it stopped.
+    pub stop: StopReason,
+}
+
+/// Fits `initial` to `points` (2D or 3D curves, open or closed).
+///
+/// # Errors
+/// [`FitError`]s (wrapped in [`Error::Fit`]) for too few or non-finite points, collinear data
+/// for a closed curve, a control net the data do not support (without smoothing), bad options,
+/// enclosing a space curve, and infeasible constraints.
+///
+/// # Example
+/// ```
+/// use d2reg::fit::{fit_curve, init, FitOptions};
+/// use nalgebra::Vector2;
+/// // 200 points on an ellipse, a closed cubic with 12 control points from a circle.
+/// let pts: Vec<_> = (0..200)
+///     .map(|i| {
+///         let a = i as f64 * std::f64::consts::TAU / 200.0;
+///         Vector2::new(2.0 * a.cos(), a.sin())
+///     })
+///     .collect();
+/// let start = init::circle(Vector2::zeros(), 3.0, 12, 3).unwrap();
+/// let fit = fit_curve(&pts, &start, &[], &FitOptions::default()).unwrap();
+/// assert!(fit.history.last().unwrap().rms_distance < 1e-3);
+/// ```
+pub fn fit_curve<const D: usize>(
+    points: &[SVector<f64, D>],
+    initial: &BSplineCurve<D>,
+    obstacles: &[&dyn Obstacle<D>],
+    options: &FitOptions,
+) -> Result<CurveFit<D>, Error> {
+    check_points(points, initial.control.len())?;
+    if initial.is_closed() {
+        check_spread(points, "closed curve")?;
+    }
+    let (curve, history, stop) = run(initial.clone(), points, obstacles, options)?;
+    Ok(CurveFit {
+        curve,
+        history,
+        stop,
+    })
+}
+
+/// Fits the surface `initial` to `points` (see [`fit_curve`]).
+///
+/// # Errors
+/// As [`fit_curve`]; collinear data are refused.
+pub fn fit_surface(
+    points: &[SVector<f64, 3>],
+    initial: &BSplineSurface,
+    obstacles: &[&dyn Obstacle<3>],
+    options: &FitOptions,
+) -> Result<SurfaceFit, Error> {
+    for k in [&initial.knots_u, &initial.knots_v] {
+        if k.degree() > 3 {
+            return Err(FitError::BadDegree {
+                degree: k.degree(),
+            }
+            .into());
+        }
+    }
+    check_points(points, initial.control.len())?;
+    check_spread(points, "surface")?;
+    let (surface, history, stop) = run(initial.clone(), points, obstacles, options)?;
+    Ok(SurfaceFit {
+        surface,
+        history,
+        stop,
+    })
+}
+
+fn check_points<const D: usize>(points: &[SVector<f64, D>], needed: usize) -> Result<(), FitError> {
+    if let Some(i) = points.iter().position(|p| p.iter().any(|v| !v.is_finite())) {
+        return Err(FitError::NonFinite {
+            what: "data point",
+            index: i,
+        });
+    }
+    if points.len() < needed {
+        return Err(FitError::TooFewPoints {
+            points: points.len(),
+            needed,
+        });
+    }
+    Ok(())
+}
+
+/// Refuses data that lie on a line: the two largest principal spreads must differ by less
+/// than a factor 10⁶.
+pub(crate) fn check_spread<const D: usize>(
+    points: &[SVector<f64, D>],
+    shape: &'static str,
+) -> Result<(), FitError> {
+    let (_, axes, sd) = principal_axes(points);
+    let _ = axes;
+    if !(sd[1] > 1e-6 * sd[0]) {
+        return Err(FitError::Collinear {
+            points: points.len(),
+            spread: sd[1],
+            length: sd[0],
+            shape,
+        });
+    }
+    Ok(())
+}
+
+/// Centroid, principal axes (columns, by decreasing spread) and standard deviations.
+pub(crate) fn principal_axes<const D: usize>(
+    points: &[SVector<f64, D>],
+) -> (SVector<f64, D>, nalgebra::SMatrix<f64, D, D>, SVector<f64, D>) {
+    let n = points.len().max(1) as f64;
+    let c = points.iter().fold(SVector::<f64, D>::zeros(), |a, p| a + p) / n;
+    let mut cov = nalgebra::SMatrix::<f64, D, D>::zeros();
+    for p in points {
+        let v = p - c;
+        cov += v * v.transpose();
+    }
+    cov /= n;
+    let eig = nalgebra::SymmetricEigen::new(DMatrix::from_fn(D, D, |r, c| cov[(r, c)]));
+    let mut order: Vec<usize> = (0..D).collect();
+    order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
+    let mut axes = nalgebra::SMatrix::<f64, D, D>::zeros();
+    let mut sd = SVector::<f64, D>::zeros();
+    for (k, &i) in order.iter().enumerate() {
+        axes.set_column(k, &eig.eigenvectors.column(i));
+        sd[k] = eig.eigenvalues[i].max(0.0).sqrt();
+    }
+    (c, axes, sd)
+}
+
+/// The state of a fit: foot points, samples near obstacles, and the measures of the merit.
+struct Eval<const D: usize> {
+    feet: Vec<Foot<D>>,
+    /// (sample index, sample, obstacle index, its foot) for samples within the margin of an
+    /// obstacle.
+    near: Vec<(usize, Sample<D>, usize, ObstacleFoot<D>)>,
+    mean_d2: f64,
+    max_d: f64,
+    enclose_max: f64,
+    enclose_ms: f64,
+    obstacle_max: f64,
+    obstacle_ms: f64,
+    energy: f64,
+}
+
+impl<const D: usize> Eval<D> {
+    fn merit(&self, smoothing: f64, violation_weight: f64) -> f64 {
+        self.mean_d2 + smoothing * self.energy + violation_weight * (self.enclose_ms + self.obstacle_ms)
+    }
+}
+
+fn quad_form(g: &[f64], ctrl: &[f64], n: usize, d: usize) -> f64 {
+    let mut e = 0.0;
+    for i in 0..n {
+        for j in 0..n {
+            let gij = g[i * n + j];
+            if gij != 0.0 {
+                for a in 0..d {
+                    e += gij * ctrl[i * d + a] * ctrl[j * d + a];
+                }
+            }
+        }
+    }
+    e
+}
+
+fn flat<const D: usize>(ctrl: &[SVector<f64, D>]) -> Vec<f64> {
+    ctrl.iter().flat_map(|c| c.iter().copied()).collect()
+}
+
+fn evaluate<const D: usize, S: Shape<D>>(
+    shape: &S,
+    points: &[SVector<f64, D>],
+    obstacles: &[&dyn Obstacle<D>],
+    options: &FitOptions,
+    gram: &[f64],
+) -> Eval<D> {
+    let feet = shape.foot_points(points, options.method, options.samples_per_span);
+    let k = points.len().max(1) as f64;
+    let (mut sum_d2, mut max_d, mut emax, mut ems) = (0.0, 0.0f64, 0.0f64, 0.0);
+    for (f, p) in feet.iter().zip(points) {
+        let r = p - f.x;
+        let d2 = r.norm_squared();
+        sum_d2 += d2;
+        max_d = max_d.max(d2.sqrt());
+        if let Some(side) = options.enclose {
+            let s = r.dot(&f.normal);
+            let v = match side {
+                Enclose::Outer => s,
+                Enclose::Inner => -s,
+            }
+            .max(0.0);
+            emax = emax.max(v);
+            ems += v * v;
+        }
+    }
+    let mut near = Vec::new();
+    let (mut omax, mut oms) = (0.0f64, 0.0);
+    if !obstacles.is_empty() {
+        let samples = shape.samples(options.samples_per_span);
+        type Hit<const D: usize> = (usize, Sample<D>, usize, ObstacleFoot<D>);
+        let hits: Vec<Vec<Hit<D>>> = samples
+            .par_iter()
+            .enumerate()
+            .map(|(i, s)| {
+                obstacles
+                    .iter()
+                    .enumerate()
+                    .filter_map(|(o, ob)| {
+                        let f = ob.closest(&s.x);
+                        (f.distance < options.obstacle_margin).then_some((i, *s, o, f))
+                    })
+                    .collect()
+            })
+            .collect();
+        for hit in hits.into_iter().flatten() {
+            let v = (-hit.3.distance).max(0.0);
+            omax = omax.max(v);
+            oms += v * v;
+            near.push(hit);
+        }
+        oms /= samples.len().max(1) as f64;
+    }
+    let n = shape.control().len();
+    let energy = if gram.is_empty() {
+        0.0
+    } else {
+        quad_form(gram, &flat(shape.control()), n, D)
+    };
+    Eval {
+        feet,
+        near,
+        mean_d2: sum_d2 / k,
+        max_d,
+        enclose_max: emax,
+        enclose_ms: ems / k,
+        obstacle_max: omax,
+        obstacle_ms: oms,
+        energy,
+    }
+}
+
+/// `H` (row-major, `nD × nD`) and `g` of the data terms, `1/K Σ` over the foot points, summed
+/// in fixed chunks in order (the result does not depend on the thread count).
+fn assemble<const D: usize>(
+    feet: &[Foot<D>],
+    points: &[SVector<f64, D>],
+    n_ctrl: usize,
+) -> (Vec<f64>, Vec<f64>) {
+    let nv = n_ctrl * D;
+    let k = feet.len().max(1) as f64;
+    let chunk = (feet.len().div_ceil(16)).max(2048);
+    let parts: Vec<(Vec<f64>, Vec<f64>)> = feet
+        .par_chunks(chunk)
+        .zip(points.par_chunks(chunk))
+        .map(|(fs, ps)| {
+            let mut h = vec![0.0; nv * nv];
+            let mut g = vec![0.0; nv];
+            for (f, p) in fs.iter().zip(ps) {
+                let ar = f.a * (f.x - p);
+                let b = &f.basis;
+                for i in 0..b.n {
+                    let ci = b.index[i] as usize * D;
+                    let wi = b.weight[i] / k;
+                    for a in 0..D {
+                        g[ci + a] += wi * ar[a];
+                    }
+                    for j in 0..b.n {
+                        let cj = b.index[j] as usize * D;
+                        let w = wi * b.weight[j];
+                        for a in 0..D {
+                            let row = &mut h[(ci + a) * nv + cj..(ci + a) * nv + cj + D];
+                            for (bb, slot) in row.iter_mut().enumerate() {
+                                *slot += w * f.a[(a, bb)];
+                            }
+                        }
+                    }
+                }
+            }
+            (h, g)
+        })
+        .collect();
+    let mut h = vec![0.0; nv * nv];
+    let mut g = vec![0.0; nv];
+    for (ph, pg) in parts {
+        h.iter_mut().zip(&ph).for_each(|(a, b)| *a += b);
+        g.iter_mut().zip(&pg).for_each(|(a, b)| *a += b);
+    }
+    (h, g)
+}
+
+/// Constraint rows `a·c ≤ b` with stable ids (enclosing: the data point's index; obstacles:
+/// `K + sample · #obstacles + obstacle`).
+fn constraints<const D: usize>(
+    eval: &Eval<D>,
+    points: &[SVector<f64, D>],
+    n_obstacles: usize,
+    options: &FitOptions,
+    nv: usize,
+) -> (Vec<f64>, Vec<f64>, Vec<usize>) {
+    let (mut a, mut b, mut ids) = (Vec::new(), Vec::new(), Vec::new());
+    let mut row = vec![0.0; nv];
+    if let Some(side) = options.enclose {
+        // Outer: (p − x_c(u))·n ≤ 0  ⇔  −Σ Nᵢ n·cᵢ ≤ (f − p)·n. Inner: the opposite.
+        let sign = match side {
+            Enclose::Outer => 1.0,
+            Enclose::Inner => -1.0,
+        };
+        for (k, (f, p)) in eval.feet.iter().zip(points).enumerate() {
+            row.iter_mut().for_each(|v| *v = 0.0);
+            for i in 0..f.basis.n {
+                let ci = f.basis.index[i] as usize * D;
+                for d in 0..D {
+                    row[ci + d] -= sign * f.basis.weight[i] * f.normal[d];
+                }
+            }
+            a.extend_from_slice(&row);
+            b.push(sign * (f.x - p).dot(&f.normal));
+            ids.push(k);
+        }
+    }
+    // Obstacles: (f^O − x_c(u))·n^O ≤ 0  ⇔  −Σ Nᵢ n^O·cᵢ ≤ (x(u) − f^O)·n^O.
+    for &(s_idx, ref s, o, ref f) in &eval.near {
+        row.iter_mut().for_each(|v| *v = 0.0);
+        for i in 0..s.basis.n {
+            let ci = s.basis.index[i] as usize * D;
+            for d in 0..D {
+                row[ci + d] -= s.basis.weight[i] * f.normal[d];
+            }
+        }
+        a.extend_from_slice(&row);
+        b.push((s.x - f.foot).dot(&f.normal));
+        ids.push(points.len() + s_idx * n_obstacles + o);
+    }
+    (a, b, ids)
+}
+
+/// The QP of the first constrained step of a curve fit from `initial`: the data and smoothing
+/// terms, the proximal term `10⁻⁶ ×` the mean diagonal, and the enclosing and obstacle
+/// constraints. For benches, the peer scripts and cross-checks of [`crate::qp`].
+///
+/// # Errors
+/// As [`fit_curve`].
+pub fn curve_step_qp<const D: usize>(
+    points: &[SVector<f64, D>],
+    initial: &BSplineCurve<D>,
+    obstacles: &[&dyn Obstacle<D>],
+    options: &FitOptions,
+) -> Result<qp::OwnedQp, Error> {
+    check_points(points, initial.control.len())?;
+    options.check()?;
+    let n = initial.control.len();
+    let nv = n * D;
+    let gram = if options.smoothing > 0.0 {
+        initial.knots.gram(2)
+    } else {
+        Vec::new()
+    };
+    let cur = evaluate(initial, points, obstacles, options, &gram);
+    let (mut h, mut g) = assemble(&cur.feet, points, n);
+    add_smoothing(&mut h, &mut g, &gram, initial.control(), options.smoothing);
+    let mean_diag = (0..nv).map(|i| h[i * nv + i]).sum::<f64>() / nv as f64;
+    for i in 0..nv {
+        h[i * nv + i] += 1e-6 * mean_diag;
+    }
+    let (a, b, _) = constraints(&cur, points, obstacles.len(), options, nv);
+    Ok(qp::OwnedQp { n: nv, h, g, a, b })
+}
+
+/// Adds `w Σᵢⱼ Gᵢⱼ (dᵢ + cᵢ)·(dⱼ + cⱼ)` (halved, as the data terms) to `H` and `g`.
+fn add_smoothing<const D: usize>(
+    h: &mut [f64],
+    g: &mut [f64],
+    gram: &[f64],
+    control: &[SVector<f64, D>],
+    w: f64,
+) {
+    if gram.is_empty() || w == 0.0 {
+        return;
+    }
+    let n = control.len();
+    let nv = n * D;
+    for i in 0..n {
+        for j in 0..n {
+            let gij = w * gram[i * n + j];
+            if gij == 0.0 {
+                continue;
+            }
+            for a in 0..D {
+                h[(i * D + a) * nv + j * D + a] += gij;
+                g[i * D + a] += gij * control[j][a];
+            }
+        }
+    }
+}
+
+/// The fitting loop.
+fn run<const D: usize, S: Shape<D>>(
+    mut shape: S,
+    points: &[SVector<f64, D>],
+    obstacles: &[&dyn Obstacle<D>],
+    options: &FitOptions,
+) -> Result<(S, Vec<IterationReport>, StopReason), Error> {
+    options.check()?;
+    if options.enclose.is_some() && !shape.can_enclose() {
+        return Err(FitError::BadOption {
+            name: "enclose",
+            value: format!("{:?}", options.enclose),
+            why: "enclosing needs a planar curve or a surface",
+        }
+        .into());
+    }
+    let n = shape.control().len();
+    let nv = n * D;
+    let gram = if options.smoothing > 0.0 {
+        shape.gram()
+    } else {
+        Vec::new()
+    };
+    let mut w = options.smoothing;
+    let mut cur = evaluate(&shape, points, obstacles, options, &gram);
+    if options.smoothing == 0.0 {
+        check_support(n, &cur.feet)?;
+    }
+    let report = |it: usize, e: &Eval<D>, w: f64, extra: Extra| IterationReport {
+        iteration: it,
+        rms_distance: e.mean_d2.sqrt(),
+        max_distance: e.max_d,
+        merit: e.merit(w, options.violation_weight),
+        smoothing: w,
+        enclose_violation: e.enclose_max,
+        obstacle_violation: e.obstacle_max,
+        constraints: extra.constraints,
+        active: extra.active,
+        qp_iterations: extra.qp_iterations,
+        proximal: extra.proximal,
+        trials: extra.trials,
+        step: extra.step,
+    };
+    let mut history = vec![report(0, &cur, w, Extra::default())];
+    let mut mu = 1e-6;
+    let mut warm_ids: Vec<usize> = Vec::new();
+    let mut stop = StopReason::MaxIterations;
+    for it in 0..options.max_iterations {
+        let (mut h, mut g) = assemble(&cur.feet, points, n);
+        add_smoothing(&mut h, &mut g, &gram, shape.control(), w);
+        let mean_diag = (0..nv).map(|i| h[i * nv + i]).sum::<f64>() / nv as f64;
+        let (ca, cb, ids) = constraints(&cur, points, obstacles.len(), options, nv);
+        let merit_cur = cur.merit(w, options.violation_weight);
+        let mut trials = 0;
+        let accepted = loop {
+            trials += 1;
+            let mut hm = h.clone();
+            for i in 0..nv {
+                hm[i * nv + i] += mu * mean_diag.max(1e-300);
+            }
+            let (step, active, qp_iterations) = if cb.is_empty() {
+                let m = DMatrix::from_row_slice(nv, nv, &hm);
+                let Some(chol) = m.cholesky() else {
+                    if mu < 1.0 {
+                        mu *= 100.0;
+                        continue;
+                    }
+                    return Err(FitError::Singular {
+                        iteration: it,
+                        why: format!("no Cholesky factor with proximal weight {mu:e}"),
+                    }
+                    .into());
+                };
+                let x = chol.solve(&(-DVector::from_column_slice(&g)));
+                (x.as_slice().to_vec(), Vec::new(), 0)
+            } else {
+                let warm: Vec<usize> = ids
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, id)| warm_ids.contains(id))
+                    .map(|(r, _)| r)
+                    .collect();
+                let qp = Qp {
+                    n: nv,
+                    h: &hm,
+                    g: &g,
+                    a: &ca,
+                    b: &cb,
+                };
+                match qp::solve(
+                    &qp,
+                    &QpOptions {
+                        warm_start: warm,
+                        ..QpOptions::default()
+                    },
+                ) {
+                    Ok(s) => (s.x, s.active, s.iterations),
+                    Err(qp::QpError::NotPositiveDefinite { .. }) if mu < 1.0 => {
+                        mu *= 100.0;
+                        continue;
+                    }
+                    Err(e @ qp::QpError::Infeasible { .. }) => {
+                        return Err(FitError::Infeasible {
+                            iteration: it,
+                            source: e,
+                        }
+                        .into())
+                    }
+                    Err(e) => {
+                        return Err(FitError::Singular {
+                            iteration: it,
+                            why: e.to_string(),
+                        }
+                        .into())
+                    }
+                }
+            };
+            let mut trial = shape.clone();
+            let mut max_step = 0.0f64;
+            for (i, c) in trial.control_mut().iter_mut().enumerate() {
+                let mut dv = SVector::<f64, D>::zeros();
+                for a in 0..D {
+                    dv[a] = step[i * D + a];
+                }
+                max_step = max_step.max(dv.norm());
+                *c += dv;
+            }
+            let next = evaluate(&trial, points, obstacles, options, &gram);
+            let merit_next = next.merit(w, options.violation_weight);
+            if merit_next < merit_cur {
+                let extra = Extra {
+                    constraints: cb.len(),
+                    active: active.len(),
+                    qp_iterations,
+                    proximal: mu,
+                    trials,
+                    step: max_step,
+                };
+                warm_ids = active.iter().map(|&r| ids[r]).collect();
+                break Some((trial, next, merit_next, extra));
+            }
+            // Rejected: converged already if the change is within the tolerance, else damp.
+            if (merit_next - merit_cur).abs() <= options.tolerance * merit_cur.abs()
+                || max_step <= 1e-12 * (1.0 + shape_scale(shape.control()))
+                || mu >= 1e6
+            {
+                break None;
+            }
+            mu = if mu < 1e-4 { 1e-4 } else { mu * 10.0 };
+        };
+        let Some((trial, next, merit_next, extra)) = accepted else {
+            stop = if (history.len() > 1) || cur.mean_d2 == 0.0 {
+                StopReason::Converged
+            } else {
+                StopReason::NoDecrease
+            };
+            // A rejection at the tolerance is convergence; one at μ = 10⁶ is not.
+            if mu >= 1e6 {
+                stop = StopReason::NoDecrease;
+            }
+            break;
+        };
+        shape = trial;
+        cur = next;
+        mu = (mu * 0.1).max(1e-8);
+        history.push(report(it + 1, &cur, w, extra));
+        let decrease = merit_cur - merit_next;
+        w *= options.smoothing_decay;
+        if decrease <= options.tolerance * merit_cur.abs() {
+            stop = StopReason::Converged;
+            break;
+        }
+    }
+    Ok((shape, history, stop))
+}
+
+fn shape_scale<const D: usize>(ctrl: &[SVector<f64, D>]) -> f64 {
+    ctrl.iter().map(|c| c.amax()).fold(0.0, f64::max)
+}
+
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+struct Extra {
+    constraints: usize,
+    active: usize,
+    qp_iterations: usize,
+    proximal: f64,
+    trials: usize,
+    step: f64,
+}

@@ -1,0 +1,380 @@
+//! Forbidden regions for a fit: shapes the curve or surface must keep out of.
+//!
+//! An [`Obstacle`] answers one question for a point `x`: its signed distance from the region
+//! (positive outside), the nearest boundary point (the obstacle's foot point `f^O`) and the
+//! outward unit normal there. A fit turns every curve or surface sample `s` closer than the
+//! margin `ε_d` into the linear constraint `(f^O − x_c(u))·n^O ≤ 0`: the moved sample stays on
+//! the outer side of the obstacle's tangent plane at its foot point. For a convex obstacle that
+//! half-space contains the whole obstacle, so the constraint is conservative.
+
+use nalgebra::{SVector, Vector2};
+
+use super::FitError;
+use crate::preprocess::KdTree;
+
+/// The nearest boundary point of an obstacle.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ObstacleFoot<const D: usize> {
+    /// Signed distance of the query from the obstacle (negative inside).
+    pub distance: f64,
+    /// Nearest point on the obstacle's boundary.
+    pub foot: SVector<f64, D>,
+    /// Outward unit normal at `foot`.
+    pub normal: SVector<f64, D>,
+}
+
+/// A region a fitted curve or surface must keep out of.
+pub trait Obstacle<const D: usize>: Send + Sync {
+    /// Signed distance, foot point and outward normal for `x`.
+    fn closest(&self, x: &SVector<f64, D>) -> ObstacleFoot<D>;
+    /// A short description for reports ("disc centre (1, 0) radius 0.5").
+    fn describe(&self) -> String;
+}
+
+/// A disc (2D) or ball (3D).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Ball<const D: usize> {
+    /// Centre.
+    pub centre: SVector<f64, D>,
+    /// Radius (> 0).
+    pub radius: f64,
+}
+
+impl<const D: usize> Ball<D> {
+    /// A ball; the radius must be positive and finite.
+    pub fn new(centre: SVector<f64, D>, radius: f64) -> Result<Self, FitError> {
+        if !(radius > 0.0 && radius.is_finite()) || centre.iter().any(|v| !v.is_finite()) {
+            return Err(FitError::BadObstacle {
+                why: format!("ball radius {radius} at {:?}", centre.as_slice()),
+            });
+        }
+        Ok(Self { centre, radius })
+    }
+}
+
+impl<const D: usize> Obstacle<D> for Ball<D> {
+    fn closest(&self, x: &SVector<f64, D>) -> ObstacleFoot<D> {
+        let v = x - self.centre;
+        let r = v.norm();
+        let normal = if r > 0.0 {
+            v / r
+        } else {
+            let mut e = SVector::<f64, D>::zeros();
+            e[0] = 1.0;
+            e
+        };
+        ObstacleFoot {
+            distance: r - self.radius,
+            foot: self.centre + normal * self.radius,
+            normal,
+        }
+    }
+    fn describe(&self) -> String {
+        format!(
+            "{} centre {:?} radius {}",
+            if D == 2 { "disc" } else { "ball" },
+            self.centre.as_slice(),
+            self.radius
+        )
+    }
+}
+
+/// An axis-aligned box (rectangle in 2D).
+#[derive(Clone, Debug, PartialEq)]
+pub struct AaBox<const D: usize> {
+    /// Lower corner.
+    pub lo: SVector<f64, D>,
+    /// Upper corner.
+    pub hi: SVector<f64, D>,
+}
+
+impl<const D: usize> AaBox<D> {
+    /// A box with `lo < hi` in every coordinate.
+    pub fn new(lo: SVector<f64, D>, hi: SVector<f64, D>) -> Result<Self, FitError> {
+        if (0..D).any(|i| !(lo[i] < hi[i]) || !lo[i].is_finite() || !hi[i].is_finite()) {
+            return Err(FitError::BadObstacle {
+                why: format!("box from {:?} to {:?}", lo.as_slice(), hi.as_slice()),
+            });
+        }
+        Ok(Self { lo, hi })
+    }
+}
+
+impl<const D: usize> Obstacle<D> for AaBox<D> {
+    fn closest(&self, x: &SVector<f64, D>) -> ObstacleFoot<D> {
+        let inside = (0..D).all(|i| x[i] >= self.lo[i] && x[i] <= self.hi[i]);
+        if !inside {
+            let mut foot = *x;
+            for i in 0..D {
+                foot[i] = foot[i].clamp(self.lo[i], self.hi[i]);
+            }
+            let v = x - foot;
+            let d = v.norm();
+            return ObstacleFoot {
+                distance: d,
+                foot,
+                normal: v / d,
+            };
+        }
+        // Inside: the nearest face.
+        let (mut best, mut axis, mut upper) = (f64::INFINITY, 0, false);
+        for i in 0..D {
+            let (a, b) = (x[i] - self.lo[i], self.hi[i] - x[i]);
+            if a < best {
+                (best, axis, upper) = (a, i, false);
+            }
+            if b < best {
+                (best, axis, upper) = (b, i, true);
+            }
+        }
+        let mut foot = *x;
+        let mut normal = SVector::<f64, D>::zeros();
+        if upper {
+            foot[axis] = self.hi[axis];
+            normal[axis] = 1.0;
+        } else {
+            foot[axis] = self.lo[axis];
+            normal[axis] = -1.0;
+        }
+        ObstacleFoot {
+            distance: -best,
+            foot,
+            normal,
+        }
+    }
+    fn describe(&self) -> String {
+        format!("box {:?} to {:?}", self.lo.as_slice(), self.hi.as_slice())
+    }
+}
+
+/// A simple polygon (2D), vertices in either orientation.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Polygon {
+    vertices: Vec<Vector2<f64>>,
+}
+
+impl Polygon {
+    /// A polygon from at least 3 finite vertices (not repeated at the end).
+    pub fn new(vertices: Vec<Vector2<f64>>) -> Result<Self, FitError> {
+        if vertices.len() < 3 {
+            return Err(FitError::BadObstacle {
+                why: format!("polygon with {} vertices (need 3)", vertices.len()),
+            });
+        }
+        if let Some(i) = vertices.iter().position(|v| !v.x.is_finite() || !v.y.is_finite()) {
+            return Err(FitError::BadObstacle {
+                why: format!("polygon vertex {i} is not finite"),
+            });
+        }
+        let area2: f64 = (0..vertices.len())
+            .map(|i| {
+                let (a, b) = (vertices[i], vertices[(i + 1) % vertices.len()]);
+                a.x * b.y - a.y * b.x
+            })
+            .sum();
+        if !(area2.abs() > 0.0) {
+            return Err(FitError::BadObstacle {
+                why: "polygon has zero area".into(),
+            });
+        }
+        Ok(Self { vertices })
+    }
+
+    /// The vertices.
+    pub fn vertices(&self) -> &[Vector2<f64>] {
+        &self.vertices
+    }
+
+    /// Whether `x` lies inside (even-odd crossing rule).
+    pub fn contains(&self, x: &Vector2<f64>) -> bool {
+        let n = self.vertices.len();
+        let mut inside = false;
+        for i in 0..n {
+            let (a, b) = (self.vertices[i], self.vertices[(i + 1) % n]);
+            if (a.y > x.y) != (b.y > x.y) {
+                let xc = a.x + (x.y - a.y) / (b.y - a.y) * (b.x - a.x);
+                if x.x < xc {
+                    inside = !inside;
+                }
+            }
+        }
+        inside
+    }
+}
+
+impl Obstacle<2> for Polygon {
+    fn closest(&self, x: &Vector2<f64>) -> ObstacleFoot<2> {
+        let n = self.vertices.len();
+        let (mut best, mut foot, mut edge) = (f64::INFINITY, *x, 0);
+        for i in 0..n {
+            let (a, b) = (self.vertices[i], self.vertices[(i + 1) % n]);
+            let ab = b - a;
+            let t = ((x - a).dot(&ab) / ab.norm_squared()).clamp(0.0, 1.0);
+            let q = a + ab * t;
+            let d = (x - q).norm_squared();
+            if d < best {
+                (best, foot, edge) = (d, q, i);
+            }
+        }
+        let d = best.sqrt();
+        let inside = self.contains(x);
+        let normal = if d > 1e-12 {
+            let v = (x - foot) / d;
+            if inside {
+                -v
+            } else {
+                v
+            }
+        } else {
+            // On the boundary: the edge's outward normal.
+            let (a, b) = (self.vertices[edge], self.vertices[(edge + 1) % n]);
+            let t = (b - a).normalize();
+            let right = Vector2::new(t.y, -t.x);
+            let probe = foot + right * 1e-9;
+            if self.contains(&probe) {
+                -right
+            } else {
+                right
+            }
+        };
+        ObstacleFoot {
+            distance: if inside { -d } else { d },
+            foot,
+            normal,
+        }
+    }
+    fn describe(&self) -> String {
+        format!("polygon of {} vertices", self.vertices.len())
+    }
+}
+
+/// Another point cloud as obstacle: each point thickened into a ball of radius `radius`
+/// (nearest point through a k-d tree; the normal points from the nearest point to the query).
+pub struct PointObstacle<const D: usize> {
+    points: Vec<SVector<f64, D>>,
+    tree: KdTree,
+    radius: f64,
+}
+
+impl<const D: usize> PointObstacle<D> {
+    /// An obstacle from at least one finite point and a radius ≥ 0.
+    pub fn new(points: Vec<SVector<f64, D>>, radius: f64) -> Result<Self, FitError> {
+        if points.is_empty() {
+            return Err(FitError::BadObstacle {
+                why: "point obstacle without points".into(),
+            });
+        }
+        if !(radius >= 0.0 && radius.is_finite()) {
+            return Err(FitError::BadObstacle {
+                why: format!("point obstacle radius {radius}"),
+            });
+        }
+        if let Some(i) = points.iter().position(|p| p.iter().any(|v| !v.is_finite())) {
+            return Err(FitError::BadObstacle {
+                why: format!("obstacle point {i} is not finite"),
+            });
+        }
+        let pts: Vec<glam::Vec3> = points.iter().map(to_vec3).collect();
+        let tree = KdTree::new(&pts);
+        Ok(Self {
+            points,
+            tree,
+            radius,
+        })
+    }
+}
+
+pub(crate) fn to_vec3<const D: usize>(p: &SVector<f64, D>) -> glam::Vec3 {
+    glam::Vec3::new(
+        p[0] as f32,
+        if D > 1 { p[1] as f32 } else { 0.0 },
+        if D > 2 { p[2] as f32 } else { 0.0 },
+    )
+}
+
+impl<const D: usize> Obstacle<D> for PointObstacle<D> {
+    fn closest(&self, x: &SVector<f64, D>) -> ObstacleFoot<D> {
+        // The tree answers in f32; the nearest is then measured in f64 among the candidate and
+        // its few neighbours (ties within f32 resolution).
+        let near = self.tree.knn(to_vec3(x), 4);
+        let (mut best, mut q) = (f64::INFINITY, self.points[0]);
+        for nb in near {
+            let p = self.points[nb.index];
+            let d = (x - p).norm_squared();
+            if d < best {
+                (best, q) = (d, p);
+            }
+        }
+        let d = best.sqrt();
+        let normal = if d > 0.0 {
+            (x - q) / d
+        } else {
+            let mut e = SVector::<f64, D>::zeros();
+            e[0] = 1.0;
+            e
+        };
+        ObstacleFoot {
+            distance: d - self.radius,
+            foot: q + normal * self.radius,
+            normal,
+        }
+    }
+    fn describe(&self) -> String {
+        format!("{} points, radius {}", self.points.len(), self.radius)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn signed_distances_and_normals() {
+        let disc = Ball::new(Vector2::new(1.0, 0.0), 0.5).unwrap();
+        let f = disc.closest(&Vector2::new(2.0, 0.0));
+        assert!((f.distance - 0.5).abs() < 1e-15 && (f.foot.x - 1.5).abs() < 1e-15);
+        assert!(disc.closest(&Vector2::new(1.1, 0.0)).distance < 0.0);
+
+        let bx = AaBox::new(Vector2::new(0.0, 0.0), Vector2::new(2.0, 1.0)).unwrap();
+        let f = bx.closest(&Vector2::new(1.0, 0.9));
+        assert!((f.distance + 0.1).abs() < 1e-12 && f.normal == Vector2::new(0.0, 1.0));
+        let f = bx.closest(&Vector2::new(3.0, 2.0));
+        assert!((f.distance - 2f64.sqrt()).abs() < 1e-12);
+
+        // The same square as a polygon in both orientations agrees with the box.
+        let sq = vec![
+            Vector2::new(0.0, 0.0),
+            Vector2::new(2.0, 0.0),
+            Vector2::new(2.0, 1.0),
+            Vector2::new(0.0, 1.0),
+        ];
+        let mut rev = sq.clone();
+        rev.reverse();
+        for poly in [Polygon::new(sq).unwrap(), Polygon::new(rev).unwrap()] {
+            for q in [
+                Vector2::new(1.0, 0.9),
+                Vector2::new(3.0, 2.0),
+                Vector2::new(-0.5, 0.5),
+                Vector2::new(0.3, 0.2),
+            ] {
+                let (a, b) = (poly.closest(&q), bx.closest(&q));
+                assert!((a.distance - b.distance).abs() < 1e-12, "{q:?}");
+                assert!((a.normal - b.normal).norm() < 1e-9, "{q:?}: {:?} {:?}", a.normal, b.normal);
+            }
+            let on = poly.closest(&Vector2::new(1.0, 1.0));
+            assert!(on.distance.abs() < 1e-15 && (on.normal - Vector2::new(0.0, 1.0)).norm() < 1e-12);
+        }
+
+        let pts = PointObstacle::new(vec![Vector2::new(0.0, 0.0), Vector2::new(1.0, 0.0)], 0.25).unwrap();
+        let f = pts.closest(&Vector2::new(1.0, 1.0));
+        assert!((f.distance - 0.75).abs() < 1e-12 && (f.foot - Vector2::new(1.0, 0.25)).norm() < 1e-12);
+    }
+
+    #[test]
+    fn bad_obstacles_are_refused() {
+        assert!(Ball::new(Vector2::new(0.0, 0.0), -1.0).is_err());
+        assert!(AaBox::new(Vector2::new(0.0, 0.0), Vector2::new(0.0, 1.0)).is_err());
+        assert!(Polygon::new(vec![Vector2::new(0.0, 0.0), Vector2::new(1.0, 0.0)]).is_err());
+        assert!(PointObstacle::<2>::new(vec![], 0.1).is_err());
+    }
+}

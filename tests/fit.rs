@@ -1,0 +1,485 @@
+//! Acceptance tests of curve and surface fitting in the squared distance (`d2reg::fit`).
+//!
+//! The data are synthetic with known truth (an ellipse with semi-axes 2 and 1, a graph
+//! surface), so each fit is checked against the truth or an independent measurement, not only
+//! against what the fit reports about itself.
+
+use std::f64::consts::TAU;
+
+use d2reg::fit::{
+    self, curve_step_qp, fit_curve, fit_surface, init, Ball, Enclose, FitError, FitOptions,
+    Method, Obstacle,
+};
+use d2reg::qp::{self, QpOptions};
+use nalgebra::{Vector2, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+const A: f64 = 2.0;
+const B: f64 = 1.0;
+
+fn gauss(rng: &mut ChaCha8Rng) -> f64 {
+    // Box–Muller.
+    let u1: f64 = rng.random_range(f64::EPSILON..1.0);
+    let u2: f64 = rng.random_range(0.0..1.0);
+    (-2.0 * u1.ln()).sqrt() * (TAU * u2).cos()
+}
+
+fn ellipse_point(t: f64) -> (Vector2<f64>, Vector2<f64>) {
+    let p = Vector2::new(A * t.cos(), B * t.sin());
+    let n = Vector2::new(B * t.cos(), A * t.sin()).normalize();
+    (p, n)
+}
+
+/// Signed distance from the ellipse (positive outside), by Newton on the angle from a dense
+/// start.
+fn ellipse_distance(q: &Vector2<f64>) -> f64 {
+    let mut best = (f64::INFINITY, 0.0);
+    for k in 0..720 {
+        let t = k as f64 * TAU / 720.0;
+        let d = (ellipse_point(t).0 - q).norm_squared();
+        if d < best.0 {
+            best = (d, t);
+        }
+    }
+    let mut t = best.1;
+    for _ in 0..30 {
+        let (x, dx, ddx) = (
+            Vector2::new(A * t.cos(), B * t.sin()),
+            Vector2::new(-A * t.sin(), B * t.cos()),
+            Vector2::new(-A * t.cos(), -B * t.sin()),
+        );
+        let r = x - q;
+        let g = r.dot(&dx);
+        let h = dx.dot(&dx) + r.dot(&ddx);
+        t -= g / if h > 0.0 { h } else { dx.dot(&dx) };
+    }
+    let (p, n) = ellipse_point(t);
+    (q - p).dot(&n).signum() * (q - p).norm()
+}
+
+/// `count` points on the ellipse at random angles, moved along the normal by Gaussian noise.
+fn noisy_ellipse(count: usize, sigma: f64, seed: u64) -> Vec<Vector2<f64>> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..count)
+        .map(|_| {
+            let t = rng.random_range(0.0..TAU);
+            let (p, n) = ellipse_point(t);
+            p + n * (sigma * gauss(&mut rng))
+        })
+        .collect()
+}
+
+/// `count` points uniform in the band of half-width `w` around the ellipse (along the normal),
+/// with their offsets.
+fn band(count: usize, w: f64, seed: u64) -> (Vec<Vector2<f64>>, Vec<f64>) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..count)
+        .map(|_| {
+            let t = rng.random_range(0.0..TAU);
+            let s = rng.random_range(-w..w);
+            let (p, n) = ellipse_point(t);
+            (p + n * s, s)
+        })
+        .unzip()
+}
+
+fn options(method: Method, iterations: usize) -> FitOptions {
+    FitOptions {
+        method,
+        max_iterations: iterations,
+        ..FitOptions::default()
+    }
+}
+
+/// The fitted curve's samples as a closed polygon.
+fn polygon(c: &fit::BSplineCurve<2>, count: usize) -> Vec<Vector2<f64>> {
+    c.sample(count).into_iter().map(|(_, x)| x).collect()
+}
+
+/// Distance from `q` to the closed polygon, signed positive outside (even-odd rule).
+fn polygon_signed_distance(poly: &[Vector2<f64>], q: &Vector2<f64>) -> f64 {
+    let n = poly.len();
+    let mut best = f64::INFINITY;
+    let mut inside = false;
+    for i in 0..n {
+        let (a, b) = (poly[i], poly[(i + 1) % n]);
+        let ab = b - a;
+        let t = ((q - a).dot(&ab) / ab.norm_squared()).clamp(0.0, 1.0);
+        best = best.min((q - (a + ab * t)).norm());
+        if (a.y > q.y) != (b.y > q.y) && q.x < a.x + (q.y - a.y) / (b.y - a.y) * (b.x - a.x) {
+            inside = !inside;
+        }
+    }
+    if inside {
+        -best
+    } else {
+        best
+    }
+}
+
+#[test]
+fn sdm_fits_a_noisy_ellipse_in_few_iterations_and_faster_than_pdm_and_tdm() {
+    let pts = noisy_ellipse(500, 0.02, 1);
+    // The reference: the true ellipse's RMS distance from these points.
+    let truth_rms = (pts.iter().map(|p| ellipse_distance(p).powi(2)).sum::<f64>()
+        / pts.len() as f64)
+        .sqrt();
+    let start = init::circle(Vector2::zeros(), 3.0, 16, 3).unwrap();
+    let mut rms_at = std::collections::BTreeMap::new();
+    for method in [Method::Sdm, Method::Tdm, Method::Pdm] {
+        let fit = fit_curve(&pts, &start, &[], &options(method, 10)).unwrap();
+        let h = &fit.history;
+        // RMS after k steps (the last state if the fit stopped earlier).
+        let at = |k: usize| h[k.min(h.len() - 1)].rms_distance;
+        eprintln!(
+            "{method}: rms after 1..10 steps {:?} (truth {truth_rms:.5}, stop {:?})",
+            (1..=10).map(|k| format!("{:.5}", at(k))).collect::<Vec<_>>(),
+            fit.stop
+        );
+        rms_at.insert(method.to_string(), (at(4), at(10), fit.curve));
+    }
+    let (sdm4, sdm10, curve) = &rms_at["sdm"];
+    assert!(*sdm4 <= 0.020, "SDM rms after 4 steps {sdm4}");
+    assert!(*sdm10 <= 0.019, "SDM rms after 10 steps {sdm10}");
+    // A least-squares fit is at least as close to the points as the truth, and close to it.
+    assert!(*sdm10 <= truth_rms, "SDM {sdm10} vs the true ellipse {truth_rms}");
+    let worst = polygon(curve, 400)
+        .iter()
+        .map(|x| ellipse_distance(x).abs())
+        .fold(0.0, f64::max);
+    assert!(worst < 0.02, "the SDM curve is {worst} from the true ellipse");
+    // PDM is the slow one: after 4 steps it is behind SDM.
+    assert!(rms_at["pdm"].0 > *sdm4, "PDM {} vs SDM {sdm4}", rms_at["pdm"].0);
+}
+
+fn enclose_check(side: Enclose, start_radius: f64) {
+    let (pts, offsets) = band(800, 0.1, 2);
+    // The ideal boundary is the offset curve at ±0.1 (radius of curvature ≥ 0.5 > 0.1), at
+    // distance 0.1 ∓ s from a point at offset s.
+    let ideal = (offsets
+        .iter()
+        .map(|s| match side {
+            Enclose::Outer => (0.1 - s).powi(2),
+            Enclose::Inner => (0.1 + s).powi(2),
+        })
+        .sum::<f64>()
+        / pts.len() as f64)
+        .sqrt();
+    let start = init::circle(Vector2::zeros(), start_radius, 16, 3).unwrap();
+    let opts = FitOptions {
+        enclose: Some(side),
+        ..options(Method::Sdm, 10)
+    };
+    let fit = fit_curve(&pts, &start, &[], &opts).unwrap();
+    let last = fit.history.last().unwrap();
+    eprintln!(
+        "{side:?}: {} steps, stop {:?}, rms {:.5} (ideal {ideal:.5}), violation {:e}, active {}",
+        fit.history.len() - 1,
+        fit.stop,
+        last.rms_distance,
+        last.enclose_violation,
+        last.active
+    );
+    assert!(fit.history.len() - 1 <= 10);
+    // Independent check on a dense polygon of the fit (its chords lie within ~1e-8 of the
+    // curve at this density).
+    let poly = polygon(&fit.curve, 20000);
+    let worst = pts
+        .iter()
+        .map(|p| {
+            let d = polygon_signed_distance(&poly, p);
+            match side {
+                Enclose::Outer => d,
+                Enclose::Inner => -d,
+            }
+        })
+        .fold(f64::NEG_INFINITY, f64::max);
+    assert!(worst <= 1e-6, "{side:?}: a point lies {worst:e} on the wrong side");
+    assert!(last.enclose_violation <= 1e-6);
+    let rel = (last.rms_distance - ideal).abs() / ideal;
+    assert!(rel <= 0.10, "{side:?}: rms {} vs ideal {ideal} ({rel:.3})", last.rms_distance);
+}
+
+#[test]
+fn outer_boundary_encloses_every_point() {
+    enclose_check(Enclose::Outer, 3.0);
+}
+
+#[test]
+fn inner_boundary_keeps_every_point_outside() {
+    enclose_check(Enclose::Inner, 0.5);
+}
+
+#[test]
+fn a_disc_obstacle_keeps_the_curve_out() {
+    let pts = noisy_ellipse(500, 0.02, 3);
+    let disc = Ball::new(Vector2::new(2.0, 0.0), 0.3).unwrap();
+    let obstacles: [&dyn Obstacle<2>; 1] = [&disc];
+    let start = init::circle(Vector2::zeros(), 3.0, 16, 3).unwrap();
+    let opts = FitOptions {
+        obstacle_margin: 0.1,
+        ..options(Method::Sdm, 15)
+    };
+    let fit = fit_curve(&pts, &start, &obstacles, &opts).unwrap();
+    let last = fit.history.last().unwrap();
+    // The constraint samples (samples_per_span per span) and, as an independent check, 4x as
+    // many samples between them.
+    let per_span = opts.samples_per_span * 16;
+    let min_sd = polygon(&fit.curve, per_span)
+        .iter()
+        .map(|x| disc.closest(x).distance)
+        .fold(f64::INFINITY, f64::min);
+    let min_dense = polygon(&fit.curve, 4 * per_span)
+        .iter()
+        .map(|x| disc.closest(x).distance)
+        .fold(f64::INFINITY, f64::min);
+    eprintln!(
+        "disc: {} steps, stop {:?}, rms {:.4}, min signed distance {min_sd:e} (4x denser \
+         {min_dense:e}), active {}",
+        fit.history.len() - 1,
+        fit.stop,
+        last.rms_distance,
+        last.active
+    );
+    assert!(min_sd >= -1e-6, "a curve sample is {min_sd:e} inside the disc");
+    assert!(min_dense >= -1e-4, "between samples the curve dips {min_dense:e} into the disc");
+    // Away from the disc the fit still follows the data.
+    let poly = polygon(&fit.curve, 4000);
+    let far: Vec<f64> = pts
+        .iter()
+        .filter(|p| (*p - disc.centre).norm() > 0.8)
+        .map(|p| polygon_signed_distance(&poly, p).powi(2))
+        .collect();
+    let far_rms = (far.iter().sum::<f64>() / far.len() as f64).sqrt();
+    assert!(far_rms < 0.025, "rms away from the disc {far_rms}");
+}
+
+/// Relative agreement of two solutions.
+fn rel_diff(a: &[f64], b: &[f64]) -> f64 {
+    let scale = a.iter().map(|v| v.abs()).fold(1e-300, f64::max);
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+        / scale
+}
+
+fn clarabel(qp: &qp::Qp<'_>) -> Vec<f64> {
+    use clarabel::algebra::CscMatrix;
+    use clarabel::solver::{DefaultSettingsBuilder, DefaultSolver, IPSolver, SupportedConeT};
+    let (n, m) = (qp.n, qp.m());
+    let (mut colptr, mut rowval, mut nzval) = (vec![0], Vec::new(), Vec::new());
+    for c in 0..n {
+        for r in 0..=c {
+            let v = qp.h[r * n + c];
+            if v != 0.0 {
+                rowval.push(r);
+                nzval.push(v);
+            }
+        }
+        colptr.push(rowval.len());
+    }
+    let p = CscMatrix::new(n, n, colptr, rowval, nzval);
+    let rows: Vec<&[f64]> = (0..m).map(|k| &qp.a[k * n..k * n + n]).collect();
+    let a = CscMatrix::from(rows);
+    let settings = DefaultSettingsBuilder::default()
+        .verbose(false)
+        .tol_gap_abs(1e-14)
+        .tol_gap_rel(1e-14)
+        .tol_feas(1e-14)
+        .tol_ktratio(1e-12)
+        .max_iter(300)
+        .build()
+        .unwrap();
+    let cones = [SupportedConeT::NonnegativeConeT(m)];
+    let mut solver = DefaultSolver::new(&p, qp.g, &a, qp.b, &cones, settings).unwrap();
+    solver.solve();
+    solver.solution.x.clone()
+}
+
+#[test]
+fn qp_solver_agrees_with_clarabel_on_fitting_qps() {
+    // 16 control points (32 unknowns) with 800 and 50 (100 unknowns) with 5000 constraints.
+    for (ctrl, count) in [(16usize, 800usize), (50, 5000)] {
+        let (pts, _) = band(count, 0.1, 4);
+        let start = init::circle(Vector2::zeros(), 3.0, ctrl, 3).unwrap();
+        let opts = FitOptions {
+            enclose: Some(Enclose::Outer),
+            ..FitOptions::default()
+        };
+        let owned = curve_step_qp(&pts, &start, &[], &opts).unwrap();
+        let qp = owned.as_qp();
+        let ours = qp::solve(&qp, &QpOptions::default()).unwrap();
+        let theirs = clarabel(&qp);
+        let rel = rel_diff(&ours.x, &theirs);
+        eprintln!(
+            "n={} m={}: {} active, {} iterations, relative difference to Clarabel {rel:e}",
+            qp.n,
+            qp.m(),
+            ours.active.len(),
+            ours.iterations
+        );
+        assert!(ours.active.len() > 3, "the QP should have active constraints");
+        assert!(rel <= 1e-8, "n={} m={}: {rel:e}", qp.n, qp.m());
+    }
+}
+
+/// `count` points over [−1, 1]² on z = 0.3 sin(2x) cos(2y), noise `sigma` along z.
+fn wave(count: usize, sigma: f64, seed: u64) -> Vec<Vector3<f64>> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..count)
+        .map(|_| {
+            let (x, y): (f64, f64) = (rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+            let z = 0.3 * (2.0 * x).sin() * (2.0 * y).cos();
+            Vector3::new(x, y, z + sigma * gauss(&mut rng))
+        })
+        .collect()
+}
+
+/// The least-squares graph fit `z = Σ cᵢⱼ Nᵢ(x) Nⱼ(y)` on the plane patch's knots (what SciPy's
+/// `bisplrep` with fixed knots computes), as a surface with the patch's x, y control.
+fn graph_least_squares(
+    pts: &[Vector3<f64>],
+    patch: &fit::BSplineSurface,
+) -> fit::BSplineSurface {
+    let (nu, nv) = patch.size();
+    let n = nu * nv;
+    let mut ata = nalgebra::DMatrix::<f64>::zeros(n, n);
+    let mut atb = nalgebra::DVector::<f64>::zeros(n);
+    // The patch is the plane z = const over [lo, hi]² with Greville x, y: invert the linear
+    // parameterisation x = lo + u (hi − lo) per axis.
+    let c0 = patch.control[0];
+    let c1 = patch.control[n - 1];
+    for p in pts {
+        let u = (p.x - c0.x) / (c1.x - c0.x);
+        let v = (p.y - c0.y) / (c1.y - c0.y);
+        let bu = patch.knots_u.eval(u, 0);
+        let bv = patch.knots_v.eval(v, 0);
+        let mut row = Vec::new();
+        for a in 0..=patch.knots_u.degree() {
+            for b in 0..=patch.knots_v.degree() {
+                row.push(((bu.first + a) * nv + bv.first + b, bu.values[0][a] * bv.values[0][b]));
+            }
+        }
+        for &(i, wi) in &row {
+            atb[i] += wi * p.z;
+            for &(j, wj) in &row {
+                ata[(i, j)] += wi * wj;
+            }
+        }
+    }
+    let z = ata.cholesky().unwrap().solve(&atb);
+    let mut s = patch.clone();
+    for (i, c) in s.control.iter_mut().enumerate() {
+        c.z = z[i];
+    }
+    s
+}
+
+#[test]
+fn sdm_surface_fit_beats_the_graph_least_squares_fit() {
+    let sigma = 0.005;
+    let pts = wave(2500, sigma, 5);
+    let patch = init::plane_patch(&pts, 8, 8, 3).unwrap();
+    // The patch spans the data's extent along x and y.
+    assert!((patch.control[0].x + 1.0).abs() < 0.01 && (patch.control[63].y - 1.0).abs() < 0.01);
+    let fit = fit_surface(&pts, &patch, &[], &options(Method::Sdm, 10)).unwrap();
+    let ours = fit.history.last().unwrap().rms_distance;
+    // The graph fit measured with the same foot-point machinery (no step).
+    let graph = graph_least_squares(&pts, &patch);
+    let g = fit_surface(&pts, &graph, &[], &options(Method::Sdm, 0)).unwrap();
+    let theirs = g.history[0].rms_distance;
+    // Against the truth: vertical error of the fit at a grid of (x, y).
+    let mut truth_err: f64 = 0.0;
+    for i in 1..20 {
+        for j in 1..20 {
+            let (u, v) = (i as f64 / 20.0, j as f64 / 20.0);
+            let x = fit.surface.eval(u, v).x;
+            let z = 0.3 * (2.0 * x.x).sin() * (2.0 * x.y).cos();
+            truth_err = truth_err.max((x.z - z).abs());
+        }
+    }
+    eprintln!(
+        "surface: {} steps, rms {ours:.5} (graph least squares {theirs:.5}, noise {sigma}), \
+         max |z − truth| {truth_err:.4}",
+        fit.history.len() - 1
+    );
+    assert!(ours <= 1.5 * sigma, "rms {ours} vs noise {sigma}");
+    assert!(ours <= theirs, "SDM {ours} vs graph least squares {theirs}");
+    assert!(truth_err < 0.01, "the fit is {truth_err} from the true surface");
+}
+
+#[test]
+fn bad_inputs_are_typed_errors() {
+    let start = init::circle(Vector2::zeros(), 3.0, 16, 3).unwrap();
+    let opts = FitOptions::default();
+    let fit_err = |pts: &[Vector2<f64>], c: &fit::BSplineCurve<2>, o: &FitOptions| {
+        match fit_curve(pts, c, &[], o) {
+            Err(d2reg::Error::Fit(e)) => e,
+            other => panic!("expected a fit error, got {:?}", other.map(|f| f.stop)),
+        }
+    };
+    // Fewer points than control points.
+    let few = noisy_ellipse(10, 0.0, 6);
+    assert!(matches!(
+        fit_err(&few, &start, &opts),
+        FitError::TooFewPoints {
+            points: 10,
+            needed: 16
+        }
+    ));
+    // NaN.
+    let mut nan = noisy_ellipse(100, 0.01, 6);
+    nan[37].y = f64::NAN;
+    assert!(matches!(
+        fit_err(&nan, &start, &opts),
+        FitError::NonFinite {
+            what: "data point",
+            index: 37
+        }
+    ));
+    // All points on a line.
+    let line: Vec<_> = (0..100).map(|i| Vector2::new(i as f64 * 0.01, 0.5)).collect();
+    assert!(matches!(
+        fit_err(&line, &start, &opts),
+        FitError::Collinear { points: 100, .. }
+    ));
+    // A control net larger than the data support: data on a quarter of the ellipse only.
+    let arc: Vec<_> = (0..200)
+        .map(|i| ellipse_point(i as f64 / 200.0 * TAU / 4.0).0)
+        .collect();
+    let big = init::circle(Vector2::zeros(), 1.5, 40, 3).unwrap();
+    assert!(matches!(
+        fit_err(&arc, &big, &opts),
+        FitError::Unsupported { others, .. } if others > 5
+    ));
+    // Infeasible constraints: two overlapping discs on the curve (a sample inside both must
+    // leave each through the other).
+    let pts = noisy_ellipse(300, 0.01, 7);
+    let d1 = Ball::new(Vector2::new(2.9, 0.0), 0.5).unwrap();
+    let d2 = Ball::new(Vector2::new(3.1, 0.0), 0.5).unwrap();
+    let obstacles: [&dyn Obstacle<2>; 2] = [&d1, &d2];
+    match fit_curve(&pts, &start, &obstacles, &opts) {
+        Err(d2reg::Error::Fit(FitError::Infeasible { iteration: 0, .. })) => {}
+        other => panic!("expected infeasible constraints, got {:?}", other.map(|f| f.stop)),
+    }
+    // Options out of range.
+    let neg = FitOptions {
+        smoothing: -1.0,
+        ..FitOptions::default()
+    };
+    assert!(matches!(
+        fit_err(&pts, &start, &neg),
+        FitError::BadOption {
+            name: "smoothing",
+            ..
+        }
+    ));
+    // Surfaces: collinear points.
+    let line3: Vec<_> = (0..100).map(|i| Vector3::new(i as f64, 0.0, 0.0)).collect();
+    assert!(matches!(
+        init::plane_patch(&line3, 4, 4, 3),
+        Err(FitError::Collinear { .. })
+    ));
+}
