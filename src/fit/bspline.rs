@@ -77,13 +77,22 @@ impl KnotVector {
             return bad(format!("knot {i} is {}", knots[i]));
         }
         if let Some(i) = (1..knots.len()).find(|&i| knots[i] < knots[i - 1]) {
-            return bad(format!("knot {i} ({}) < knot {} ({})", knots[i], i - 1, knots[i - 1]));
+            return bad(format!(
+                "knot {i} ({}) < knot {} ({})",
+                knots[i],
+                i - 1,
+                knots[i - 1]
+            ));
         }
         let p = degree;
         let (k0, k1) = (knots[0], knots[knots.len() - 1]);
-        if knots[..=p].iter().any(|&k| k != k0) || knots[knots.len() - p - 1..].iter().any(|&k| k != k1)
+        if knots[..=p].iter().any(|&k| k != k0)
+            || knots[knots.len() - p - 1..].iter().any(|&k| k != k1)
         {
-            return bad(format!("the first and last {} knots must be equal (clamped)", p + 1));
+            return bad(format!(
+                "the first and last {} knots must be equal (clamped)",
+                p + 1
+            ));
         }
         if !(k1 > k0) {
             return bad(format!("empty parameter range [{k0}, {k1}]"));
@@ -93,7 +102,10 @@ impl KnotVector {
         for w in interior.windows(2) {
             run = if w[1] == w[0] { run + 1 } else { 1 };
             if run > p {
-                return bad(format!("interior knot {} repeated more than {p} times", w[0]));
+                return bad(format!(
+                    "interior knot {} repeated more than {p} times",
+                    w[0]
+                ));
             }
         }
         Ok(Self {
@@ -374,7 +386,7 @@ impl KnotVector {
 
     /// The knots after inserting `u` once (Boehm), and the blend of the old control points
     /// each new one is: `new[i] = Σ (old index, weight)`.
-    fn insertion(&self, u: f64) -> Result<(KnotVector, Vec<Vec<(usize, f64)>>), FitError> {
+    fn insertion(&self, u: f64) -> Result<(KnotVector, Vec<Blend>), FitError> {
         let p = self.degree;
         let (lo, hi) = self.domain();
         if !(u > lo && u < hi) {
@@ -452,6 +464,9 @@ impl KnotVector {
     }
 }
 
+/// One new control point as a weighted sum of old ones: `(old index, weight)`.
+type Blend = Vec<(usize, f64)>;
+
 fn check_degree(degree: usize) -> Result<(), FitError> {
     if degree == 0 || degree > MAX_DEGREE {
         return Err(FitError::BadDegree { degree });
@@ -516,7 +531,10 @@ impl<const D: usize> BSplineCurve<D> {
                 expected: knots.len(),
             });
         }
-        if let Some(i) = control.iter().position(|c| c.iter().any(|v| !v.is_finite())) {
+        if let Some(i) = control
+            .iter()
+            .position(|c| c.iter().any(|v| !v.is_finite()))
+        {
             return Err(FitError::NonFinite {
                 what: "control point",
                 index: i,
@@ -584,7 +602,9 @@ impl<const D: usize> BSplineCurve<D> {
             .map(|terms| {
                 terms
                     .iter()
-                    .fold(SVector::<f64, D>::zeros(), |acc, &(i, w)| acc + self.control[i] * w)
+                    .fold(SVector::<f64, D>::zeros(), |acc, &(i, w)| {
+                        acc + self.control[i] * w
+                    })
             })
             .collect();
         Ok(Self { knots, control })
@@ -612,7 +632,9 @@ pub fn curvature_of<const D: usize>(d1: &SVector<f64, D>, d2: &SVector<f64, D>) 
         (d1[0] * d2[1] - d1[1] * d2[0]) / (s2 * s2.sqrt())
     } else {
         // |x' × x''|² = |x'|²|x''|² − (x'·x'')².
-        let c = (s2 * d2.norm_squared() - d1.dot(d2).powi(2)).max(0.0).sqrt();
+        let c = (s2 * d2.norm_squared() - d1.dot(d2).powi(2))
+            .max(0.0)
+            .sqrt();
         c / (s2 * s2.sqrt())
     }
 }
@@ -667,7 +689,11 @@ impl SurfacePoint {
     pub fn principal_frame(&self) -> PrincipalFrame {
         let nrm = self.du.cross(&self.dv);
         let n = nrm / nrm.norm().max(1e-300);
-        let (e, f, g) = (self.du.dot(&self.du), self.du.dot(&self.dv), self.dv.dot(&self.dv));
+        let (e, f, g) = (
+            self.du.dot(&self.du),
+            self.du.dot(&self.dv),
+            self.dv.dot(&self.dv),
+        );
         let (l, m, nn) = (self.duu.dot(&n), self.duv.dot(&n), self.dvv.dot(&n));
         // Shape operator S = I⁻¹ II in the (x_u, x_v) basis.
         let det = e * g - f * f;
@@ -691,7 +717,11 @@ impl SurfacePoint {
         };
         let mut e1 = self.du * w.0 + self.dv * w.1;
         let len = e1.norm();
-        e1 = if len > 0.0 { e1 / len } else { self.du.normalize() };
+        e1 = if len > 0.0 {
+            e1 / len
+        } else {
+            self.du.normalize()
+        };
         let e2 = n.cross(&e1);
         PrincipalFrame { n, e1, e2, k1, k2 }
     }
@@ -711,7 +741,10 @@ impl BSplineSurface {
                 expected,
             });
         }
-        if let Some(i) = control.iter().position(|c| c.iter().any(|v| !v.is_finite())) {
+        if let Some(i) = control
+            .iter()
+            .position(|c| c.iter().any(|v| !v.is_finite()))
+        {
             return Err(FitError::NonFinite {
                 what: "control point",
                 index: i,
@@ -796,7 +829,9 @@ pub fn thin_plate_gram(ku: &KnotVector, kv: &KnotVector) -> Vec<f64> {
             }
             for j in 0..nv {
                 for l in 0..nv {
-                    let v = a2 * gv[0][j * nv + l] + 2.0 * a1 * gv[1][j * nv + l] + a0 * gv[2][j * nv + l];
+                    let v = a2 * gv[0][j * nv + l]
+                        + 2.0 * a1 * gv[1][j * nv + l]
+                        + a0 * gv[2][j * nv + l];
                     g[(i * nv + j) * n + k * nv + l] = v;
                 }
             }
@@ -817,8 +852,14 @@ mod tests {
             let u = lo + (hi - lo) * (s as f64 + 0.37) / 37.0;
             let b = kv.eval(u, 2);
             let sum: f64 = b.values[0][..=kv.degree()].iter().sum();
-            assert!((sum - 1.0).abs() < 1e-12, "partition of unity at {u}: {sum}");
-            assert!(b.values[0].iter().all(|&v| v >= -1e-15), "negative basis at {u}");
+            assert!(
+                (sum - 1.0).abs() < 1e-12,
+                "partition of unity at {u}: {sum}"
+            );
+            assert!(
+                b.values[0].iter().all(|&v| v >= -1e-15),
+                "negative basis at {u}"
+            );
             let bp = kv.eval(u + h, 2);
             let bm = kv.eval(u - h, 2);
             if bp.first != b.first || bm.first != b.first {
@@ -827,8 +868,14 @@ mod tests {
             for j in 0..=kv.degree() {
                 let d1 = (bp.values[0][j] - bm.values[0][j]) / (2.0 * h);
                 let d2 = (bp.values[1][j] - bm.values[1][j]) / (2.0 * h);
-                assert!((d1 - b.values[1][j]).abs() < 1e-5 * (1.0 + d1.abs()), "N' at {u}");
-                assert!((d2 - b.values[2][j]).abs() < 1e-4 * (1.0 + d2.abs()), "N'' at {u}");
+                assert!(
+                    (d1 - b.values[1][j]).abs() < 1e-5 * (1.0 + d1.abs()),
+                    "N' at {u}"
+                );
+                assert!(
+                    (d2 - b.values[2][j]).abs() < 1e-4 * (1.0 + d2.abs()),
+                    "N'' at {u}"
+                );
             }
         }
     }
@@ -839,9 +886,11 @@ mod tests {
             finite_diff_check(&KnotVector::clamped_uniform(p + 4, p).unwrap());
             finite_diff_check(&KnotVector::periodic_uniform(p + 3, p).unwrap());
         }
-        let nonuniform =
-            KnotVector::clamped(vec![0.0, 0.0, 0.0, 0.0, 0.1, 0.15, 0.5, 0.5, 1.0, 1.0, 1.0, 1.0], 3)
-                .unwrap();
+        let nonuniform = KnotVector::clamped(
+            vec![0.0, 0.0, 0.0, 0.0, 0.1, 0.15, 0.5, 0.5, 1.0, 1.0, 1.0, 1.0],
+            3,
+        )
+        .unwrap();
         finite_diff_check(&nonuniform);
         let periodic = KnotVector::periodic(&[0.0, 0.2, 0.3, 0.7, 0.8, 1.3, 2.0], 3).unwrap();
         finite_diff_check(&periodic);
@@ -901,11 +950,13 @@ mod tests {
         let ctrl: Vec<_> = (0..7)
             .map(|i| Vector2::new(i as f64, ((i * i) % 5) as f64))
             .collect();
-        let open = BSplineCurve::new(KnotVector::clamped_uniform(7, 3).unwrap(), ctrl.clone())
-            .unwrap();
-        let closed =
-            BSplineCurve::new(KnotVector::periodic(&[0.0, 0.1, 0.3, 0.4, 0.6, 0.85, 0.9, 1.0], 3).unwrap(), ctrl)
-                .unwrap();
+        let open =
+            BSplineCurve::new(KnotVector::clamped_uniform(7, 3).unwrap(), ctrl.clone()).unwrap();
+        let closed = BSplineCurve::new(
+            KnotVector::periodic(&[0.0, 0.1, 0.3, 0.4, 0.6, 0.85, 0.9, 1.0], 3).unwrap(),
+            ctrl,
+        )
+        .unwrap();
         for c in [open, closed] {
             for &u in &[0.05, 0.2, 0.33, 0.77, 0.95] {
                 let d = c.insert_knot(u).unwrap();
@@ -930,7 +981,11 @@ mod tests {
             .map(|&g| Vector2::new(g, 0.0))
             .collect::<Vec<_>>();
         let mut c = BSplineCurve::new(kv.clone(), ctrl).unwrap();
-        assert!(c.bending_energy().abs() < 1e-10, "a line has no bending energy: {}", c.bending_energy());
+        assert!(
+            c.bending_energy().abs() < 1e-10,
+            "a line has no bending energy: {}",
+            c.bending_energy()
+        );
         // Quadratic y = u²: control points from a least-squares interpolation are exact, so
         // compare with a numerical integral instead.
         for (i, p) in c.control.iter_mut().enumerate() {
@@ -974,9 +1029,15 @@ mod tests {
         }
         let s = BSplineSurface::new(ku, kv, ctrl).unwrap();
         let p = s.eval(0.3, 0.6);
-        assert!((p.x[2] - 0.5 * (0.09 + 0.36)).abs() < 1e-12, "blossom control gives the graph");
+        assert!(
+            (p.x[2] - 0.5 * (0.09 + 0.36)).abs() < 1e-12,
+            "blossom control gives the graph"
+        );
         let f = s.eval(0.0, 0.0).principal_frame();
-        assert!((f.k1 - 1.0).abs() < 1e-9 && (f.k2 - 1.0).abs() < 1e-9, "{f:?}");
+        assert!(
+            (f.k1 - 1.0).abs() < 1e-9 && (f.k2 - 1.0).abs() < 1e-9,
+            "{f:?}"
+        );
         let f = s.eval(0.5, 0.2).principal_frame();
         assert!(f.k1 >= f.k2 && f.k1 > 0.0);
         assert!(f.n.dot(&f.e1).abs() < 1e-12 && f.e1.dot(&f.e2).abs() < 1e-12);

@@ -86,10 +86,7 @@ pub fn fit_surface(
 ) -> Result<SurfaceFit, Error> {
     for k in [&initial.knots_u, &initial.knots_v] {
         if k.degree() > 3 {
-            return Err(FitError::BadDegree {
-                degree: k.degree(),
-            }
-            .into());
+            return Err(FitError::BadDegree { degree: k.degree() }.into());
         }
     }
     check_points(points, initial.control.len())?;
@@ -100,6 +97,55 @@ pub fn fit_surface(
         history,
         stop,
     })
+}
+
+/// A data point's foot point on a curve or surface.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct FootPoint<const D: usize> {
+    /// Parameter (`[u, 0]` on curves).
+    pub param: [f64; 2],
+    /// The foot point `x(u)`.
+    #[serde(skip)]
+    pub point: SVector<f64, D>,
+    /// Distance of the data point from it.
+    pub distance: f64,
+}
+
+/// The foot points of `points` on `curve`: the nearest of `samples_per_span` samples per knot
+/// span, then Newton (as each fitting step computes them).
+pub fn curve_foot_points<const D: usize>(
+    curve: &BSplineCurve<D>,
+    points: &[SVector<f64, D>],
+    samples_per_span: usize,
+) -> Vec<FootPoint<D>> {
+    curve
+        .foot_points(points, super::Method::Pdm, samples_per_span.max(2))
+        .iter()
+        .zip(points)
+        .map(|(f, p)| FootPoint {
+            param: f.param,
+            point: f.x,
+            distance: (p - f.x).norm(),
+        })
+        .collect()
+}
+
+/// The foot points of `points` on `surface` (see [`curve_foot_points`]).
+pub fn surface_foot_points(
+    surface: &BSplineSurface,
+    points: &[SVector<f64, 3>],
+    samples_per_span: usize,
+) -> Vec<FootPoint<3>> {
+    surface
+        .foot_points(points, super::Method::Pdm, samples_per_span.max(2))
+        .iter()
+        .zip(points)
+        .map(|(f, p)| FootPoint {
+            param: f.param,
+            point: f.x,
+            distance: (p - f.x).norm(),
+        })
+        .collect()
 }
 
 fn check_points<const D: usize>(points: &[SVector<f64, D>], needed: usize) -> Result<(), FitError> {
@@ -140,7 +186,11 @@ pub(crate) fn check_spread<const D: usize>(
 /// Centroid, principal axes (columns, by decreasing spread) and standard deviations.
 pub(crate) fn principal_axes<const D: usize>(
     points: &[SVector<f64, D>],
-) -> (SVector<f64, D>, nalgebra::SMatrix<f64, D, D>, SVector<f64, D>) {
+) -> (
+    SVector<f64, D>,
+    nalgebra::SMatrix<f64, D, D>,
+    SVector<f64, D>,
+) {
     let n = points.len().max(1) as f64;
     let c = points.iter().fold(SVector::<f64, D>::zeros(), |a, p| a + p) / n;
     let mut cov = nalgebra::SMatrix::<f64, D, D>::zeros();
@@ -167,18 +217,36 @@ struct Eval<const D: usize> {
     /// (sample index, sample, obstacle index, its foot) for samples within the margin of an
     /// obstacle.
     near: Vec<(usize, Sample<D>, usize, ObstacleFoot<D>)>,
+    /// Every sample (when there are obstacles).
+    samples: Vec<Sample<D>>,
     mean_d2: f64,
     max_d: f64,
     enclose_max: f64,
-    enclose_ms: f64,
+    enclose_sum: f64,
     obstacle_max: f64,
-    obstacle_ms: f64,
+    obstacle_sum: f64,
+    /// Number of data points (the penalty's normalisation, as the objective's).
+    k: f64,
     energy: f64,
 }
 
 impl<const D: usize> Eval<D> {
-    fn merit(&self, smoothing: f64, violation_weight: f64) -> f64 {
-        self.mean_d2 + smoothing * self.energy + violation_weight * (self.enclose_ms + self.obstacle_ms)
+    /// The objective: mean squared distance plus the smoothing energy.
+    fn objective(&self, smoothing: f64) -> f64 {
+        self.mean_d2 + smoothing * self.energy
+    }
+
+    /// The constraint violation: the farthest data point on the wrong side plus the deepest
+    /// sample inside an obstacle (true geometry, not the linearisation).
+    fn violation(&self) -> f64 {
+        self.enclose_max + self.obstacle_max
+    }
+
+    /// The exact ℓ1 penalty merit `f + ν/K Σ violations` (Han 1977; Powell 1978): with `ν`
+    /// above twice the largest QP multiplier times `K`, a constrained minimiser of `f` is an
+    /// unconstrained minimiser of the merit, and a small enough QP step decreases it.
+    fn merit(&self, smoothing: f64, nu: f64) -> f64 {
+        self.objective(smoothing) + nu * (self.enclose_sum + self.obstacle_sum) / self.k
     }
 }
 
@@ -210,7 +278,7 @@ fn evaluate<const D: usize, S: Shape<D>>(
 ) -> Eval<D> {
     let feet = shape.foot_points(points, options.method, options.samples_per_span);
     let k = points.len().max(1) as f64;
-    let (mut sum_d2, mut max_d, mut emax, mut ems) = (0.0, 0.0f64, 0.0f64, 0.0);
+    let (mut sum_d2, mut max_d, mut emax, mut esum) = (0.0, 0.0f64, 0.0f64, 0.0);
     for (f, p) in feet.iter().zip(points) {
         let r = p - f.x;
         let d2 = r.norm_squared();
@@ -224,13 +292,14 @@ fn evaluate<const D: usize, S: Shape<D>>(
             }
             .max(0.0);
             emax = emax.max(v);
-            ems += v * v;
+            esum += v;
         }
     }
     let mut near = Vec::new();
-    let (mut omax, mut oms) = (0.0f64, 0.0);
+    let (mut omax, mut osum) = (0.0f64, 0.0);
+    let mut samples = Vec::new();
     if !obstacles.is_empty() {
-        let samples = shape.samples(options.samples_per_span);
+        samples = shape.samples(options.samples_per_span);
         type Hit<const D: usize> = (usize, Sample<D>, usize, ObstacleFoot<D>);
         let hits: Vec<Vec<Hit<D>>> = samples
             .par_iter()
@@ -247,12 +316,10 @@ fn evaluate<const D: usize, S: Shape<D>>(
             })
             .collect();
         for hit in hits.into_iter().flatten() {
-            let v = (-hit.3.distance).max(0.0);
-            omax = omax.max(v);
-            oms += v * v;
+            omax = omax.max(-hit.3.distance);
+            osum += (-hit.3.distance).max(0.0);
             near.push(hit);
         }
-        oms /= samples.len().max(1) as f64;
     }
     let n = shape.control().len();
     let energy = if gram.is_empty() {
@@ -263,12 +330,14 @@ fn evaluate<const D: usize, S: Shape<D>>(
     Eval {
         feet,
         near,
+        samples,
         mean_d2: sum_d2 / k,
         max_d,
         enclose_max: emax,
-        enclose_ms: ems / k,
+        enclose_sum: esum,
         obstacle_max: omax,
-        obstacle_ms: oms,
+        obstacle_sum: osum,
+        k,
         energy,
     }
 }
@@ -352,20 +421,32 @@ fn constraints<const D: usize>(
             ids.push(k);
         }
     }
-    // Obstacles: (f^O − x_c(u))·n^O ≤ 0  ⇔  −Σ Nᵢ n^O·cᵢ ≤ (x(u) − f^O)·n^O.
     for &(s_idx, ref s, o, ref f) in &eval.near {
-        row.iter_mut().for_each(|v| *v = 0.0);
-        for i in 0..s.basis.n {
-            let ci = s.basis.index[i] as usize * D;
-            for d in 0..D {
-                row[ci + d] -= s.basis.weight[i] * f.normal[d];
-            }
-        }
-        a.extend_from_slice(&row);
-        b.push((s.x - f.foot).dot(&f.normal));
+        push_obstacle_row(&mut a, &mut b, s, f, nv);
         ids.push(points.len() + s_idx * n_obstacles + o);
     }
     (a, b, ids)
+}
+
+/// The obstacle constraint of one sample: `(f^O − x_c(u))·n^O ≤ 0`, i.e.
+/// `−Σ Nᵢ n^O·cᵢ ≤ (x(u) − f^O)·n^O`.
+fn push_obstacle_row<const D: usize>(
+    a: &mut Vec<f64>,
+    b: &mut Vec<f64>,
+    s: &Sample<D>,
+    f: &ObstacleFoot<D>,
+    nv: usize,
+) {
+    let start = a.len();
+    a.resize(start + nv, 0.0);
+    let row = &mut a[start..];
+    for i in 0..s.basis.n {
+        let ci = s.basis.index[i] as usize * D;
+        for d in 0..D {
+            row[ci + d] -= s.basis.weight[i] * f.normal[d];
+        }
+    }
+    b.push((s.x - f.foot).dot(&f.normal));
 }
 
 /// The QP of the first constrained step of a curve fit from `initial`: the data and smoothing
@@ -427,6 +508,18 @@ fn add_smoothing<const D: usize>(
     }
 }
 
+/// The least proximal weight, relative to `H`'s mean diagonal. TDM and SDM leave the
+/// control points' motion along the curve nearly free (only the normal component of the error
+/// is penalised), so `H` is ill-conditioned in those directions; with a floor of 1e-7 the steps
+/// slid control points by up to 170 units, and in the obstacle test one span's speed grew to
+/// five times the others', so that its constraint samples lay far apart and the curve dipped
+/// 0.1 into the disc between them. The ellipse test's RMS after 10 steps is the same to 1e-5
+/// with 1e-3 and 1e-7.
+const MU_MIN: f64 = 1e-3;
+/// The proximal weight of the first step (strong: far from the data TDM and SDM slide control
+/// points along the curve by hundreds of units otherwise).
+const MU_START: f64 = 1e-3;
+
 /// The fitting loop.
 fn run<const D: usize, S: Shape<D>>(
     mut shape: S,
@@ -451,7 +544,13 @@ fn run<const D: usize, S: Shape<D>>(
         Vec::new()
     };
     let mut w = options.smoothing;
-    let mut cur = evaluate(&shape, points, obstacles, options, &gram);
+    // Enclosing constraints start after the unconstrained warm-up (see `FitOptions`).
+    let mut eff = options.clone();
+    let mut warming = options.enclose.is_some() && options.enclose_warmup;
+    if warming {
+        eff.enclose = None;
+    }
+    let mut cur = evaluate(&shape, points, obstacles, &eff, &gram);
     if options.smoothing == 0.0 {
         check_support(n, &cur.feet)?;
     }
@@ -459,7 +558,7 @@ fn run<const D: usize, S: Shape<D>>(
         iteration: it,
         rms_distance: e.mean_d2.sqrt(),
         max_distance: e.max_d,
-        merit: e.merit(w, options.violation_weight),
+        merit: e.objective(w),
         smoothing: w,
         enclose_violation: e.enclose_max,
         obstacle_violation: e.obstacle_max,
@@ -469,17 +568,22 @@ fn run<const D: usize, S: Shape<D>>(
         proximal: extra.proximal,
         trials: extra.trials,
         step: extra.step,
+        projection: false,
     };
     let mut history = vec![report(0, &cur, w, Extra::default())];
-    let mut mu = 1e-6;
+    let mut mu = MU_START;
     let mut warm_ids: Vec<usize> = Vec::new();
     let mut stop = StopReason::MaxIterations;
+    let mut stop_no_decrease = false;
+    // The violation tolerance in data units: relative to the data's RMS radius.
+    let t_tol = options.violation_tolerance * rms_radius(points);
+    let mut nu = 0.0f64;
     for it in 0..options.max_iterations {
         let (mut h, mut g) = assemble(&cur.feet, points, n);
         add_smoothing(&mut h, &mut g, &gram, shape.control(), w);
         let mean_diag = (0..nv).map(|i| h[i * nv + i]).sum::<f64>() / nv as f64;
-        let (ca, cb, ids) = constraints(&cur, points, obstacles.len(), options, nv);
-        let merit_cur = cur.merit(w, options.violation_weight);
+        let (mut ca, mut cb, mut ids) = constraints(&cur, points, obstacles.len(), &eff, nv);
+        let f_cur = cur.objective(w);
         let mut trials = 0;
         let accepted = loop {
             trials += 1;
@@ -523,7 +627,13 @@ fn run<const D: usize, S: Shape<D>>(
                         ..QpOptions::default()
                     },
                 ) {
-                    Ok(s) => (s.x, s.active, s.iterations),
+                    Ok(s) => {
+                        // The penalty weight follows the multipliers (the QP's objective is
+                        // half of f, so f's multipliers are twice the QP's).
+                        let lmax = s.multipliers.iter().copied().fold(0.0, f64::max);
+                        nu = nu.max(3.0 * lmax * points.len() as f64);
+                        (s.x, s.active, s.iterations)
+                    }
                     Err(qp::QpError::NotPositiveDefinite { .. }) if mu < 1.0 => {
                         mu *= 100.0;
                         continue;
@@ -554,8 +664,26 @@ fn run<const D: usize, S: Shape<D>>(
                 max_step = max_step.max(dv.norm());
                 *c += dv;
             }
-            let next = evaluate(&trial, points, obstacles, options, &gram);
-            let merit_next = next.merit(w, options.violation_weight);
+            let next = evaluate(&trial, points, obstacles, &eff, &gram);
+            // Lazy obstacle constraints: a sample the step moved into an obstacle although it
+            // was farther than the margin (and so unconstrained) gets its constraint,
+            // linearised at the current state, and the step is solved again.
+            let mut added = false;
+            for &(si, _, o, ref f) in &next.near {
+                let id = points.len() + si * obstacles.len() + o;
+                if f.distance < 0.0 && !ids.contains(&id) {
+                    let smp = &cur.samples[si];
+                    let of = obstacles[o].closest(&smp.x);
+                    push_obstacle_row(&mut ca, &mut cb, smp, &of, nv);
+                    ids.push(id);
+                    added = true;
+                }
+            }
+            if added {
+                continue;
+            }
+            let merit_cur = cur.merit(w, nu);
+            let merit_next = next.merit(w, nu);
             if merit_next < merit_cur {
                 let extra = Extra {
                     constraints: cb.len(),
@@ -566,41 +694,122 @@ fn run<const D: usize, S: Shape<D>>(
                     step: max_step,
                 };
                 warm_ids = active.iter().map(|&r| ids[r]).collect();
-                break Some((trial, next, merit_next, extra));
+                break Some((trial, next, merit_cur - merit_next, extra));
             }
-            // Rejected: converged already if the change is within the tolerance, else damp.
-            if (merit_next - merit_cur).abs() <= options.tolerance * merit_cur.abs()
-                || max_step <= 1e-12 * (1.0 + shape_scale(shape.control()))
-                || mu >= 1e6
+            // Rejected: converged already if feasible and the change is within the tolerance
+            // (or the step vanished), else damp and solve again.
+            let feasible = cur.violation() <= t_tol;
+            if feasible
+                && ((merit_next - merit_cur).abs() <= options.tolerance * merit_cur.abs()
+                    || max_step <= 1e-12 * (1.0 + shape_scale(shape.control())))
             {
                 break None;
             }
-            mu = if mu < 1e-4 { 1e-4 } else { mu * 10.0 };
-        };
-        let Some((trial, next, merit_next, extra)) = accepted else {
-            stop = if (history.len() > 1) || cur.mean_d2 == 0.0 {
-                StopReason::Converged
-            } else {
-                StopReason::NoDecrease
-            };
-            // A rejection at the tolerance is convergence; one at μ = 10⁶ is not.
             if mu >= 1e6 {
-                stop = StopReason::NoDecrease;
+                stop_no_decrease = true;
+                break None;
             }
+            mu *= 10.0;
+        };
+        let Some((trial, next, _, extra)) = accepted else {
+            if warming {
+                // The unconstrained fit has converged: switch the constraints on.
+                warming = false;
+                eff.enclose = options.enclose;
+                cur = evaluate(&shape, points, obstacles, &eff, &gram);
+                stop_no_decrease = false;
+                mu = MU_START;
+                continue;
+            }
+            stop = if stop_no_decrease {
+                StopReason::NoDecrease
+            } else {
+                StopReason::Converged
+            };
             break;
         };
         shape = trial;
         cur = next;
-        mu = (mu * 0.1).max(1e-8);
+        mu = (mu * 0.1).max(MU_MIN);
         history.push(report(it + 1, &cur, w, extra));
-        let decrease = merit_cur - merit_next;
+        let decrease = f_cur - cur.objective(w);
         w *= options.smoothing_decay;
-        if decrease <= options.tolerance * merit_cur.abs() {
+        if warming && decrease < 0.1 * f_cur {
+            warming = false;
+            eff.enclose = options.enclose;
+            cur = evaluate(&shape, points, obstacles, &eff, &gram);
+            mu = MU_START;
+            continue;
+        }
+        if cur.violation() <= t_tol && decrease.abs() <= options.tolerance * f_cur.abs() {
             stop = StopReason::Converged;
             break;
         }
     }
+    // Projection: up to two steps `min |c|² s.t.` the linearised constraints, which move the
+    // fit the least distance that satisfies them. Each leaves a violation second order in its
+    // own (small) length, where a fitting step leaves one second order in the whole step.
+    let constrained = eff.enclose.is_some() || !obstacles.is_empty();
+    for _ in 0..2 {
+        if !constrained || cur.violation() <= t_tol {
+            break;
+        }
+        let (ca, cb, _) = constraints(&cur, points, obstacles.len(), &eff, nv);
+        let id: Vec<f64> = (0..nv * nv)
+            .map(|k| if k % (nv + 1) == 0 { 1.0 } else { 0.0 })
+            .collect();
+        let zero = vec![0.0; nv];
+        let qp = Qp {
+            n: nv,
+            h: &id,
+            g: &zero,
+            a: &ca,
+            b: &cb,
+        };
+        let sol = match qp::solve(&qp, &QpOptions::default()) {
+            Ok(s) => s,
+            Err(e) => {
+                return Err(FitError::Infeasible {
+                    iteration: history.len() - 1,
+                    source: e,
+                }
+                .into())
+            }
+        };
+        let mut trial = shape.clone();
+        let mut max_step = 0.0f64;
+        for (i, c) in trial.control_mut().iter_mut().enumerate() {
+            let dv = SVector::<f64, D>::from_fn(|a, _| sol.x[i * D + a]);
+            max_step = max_step.max(dv.norm());
+            *c += dv;
+        }
+        let next = evaluate(&trial, points, obstacles, &eff, &gram);
+        if next.violation() >= cur.violation() {
+            break;
+        }
+        shape = trial;
+        cur = next;
+        let extra = Extra {
+            constraints: cb.len(),
+            active: sol.active.len(),
+            qp_iterations: sol.iterations,
+            proximal: 0.0,
+            trials: 1,
+            step: max_step,
+        };
+        let it = history.len();
+        history.push(IterationReport {
+            projection: true,
+            ..report(it, &cur, w, extra)
+        });
+    }
     Ok((shape, history, stop))
+}
+
+fn rms_radius<const D: usize>(points: &[SVector<f64, D>]) -> f64 {
+    let n = points.len().max(1) as f64;
+    let c = points.iter().fold(SVector::<f64, D>::zeros(), |a, p| a + p) / n;
+    (points.iter().map(|p| (p - c).norm_squared()).sum::<f64>() / n).sqrt()
 }
 
 fn shape_scale<const D: usize>(ctrl: &[SVector<f64, D>]) -> f64 {

@@ -105,7 +105,7 @@ pub fn closed_curve_from_data(
 
 /// A flat patch of `nu × nv` control points (clamped uniform knots of `degree`) over the data's
 /// principal plane, covering the data's extent there; the normal `x_u × x_v` is the direction of
-/// least spread, oriented towards `+z` when it has a z component.
+/// least spread, oriented towards `+z` (or kept where it lies in the xy plane).
 ///
 /// # Errors
 /// [`FitError::Collinear`] when the points lie on a line.
@@ -122,17 +122,29 @@ pub fn plane_patch(
         });
     }
     check_spread(points, "surface")?;
-    let (c, axes, _) = principal_axes(points);
-    let mut e1: Vector3<f64> = axes.column(0).into();
-    let mut e2: Vector3<f64> = axes.column(1).into();
-    if e1.cross(&e2).z < 0.0 {
-        e2 = -e2;
+    let (c, axes, sd) = principal_axes(points);
+    let mut n: Vector3<f64> = axes.column(2).into();
+    if n.z < 0.0 {
+        n = -n;
     }
-    // Prefer e1 along +x and e2 along +y where they are close to the axes (readable output).
-    if e1.x < 0.0 && e1.cross(&e2).z >= 0.0 {
+    // In-plane axes: the principal axes where the two spreads differ; where they are about
+    // equal (a square patch) the principal axes are arbitrary, and the world x axis projected
+    // into the plane (y where x is nearly normal to it) gives the patch that covers the data.
+    let mut e1: Vector3<f64> = if sd[0] > 1.2 * sd[1] {
+        axes.column(0).into()
+    } else {
+        let x = Vector3::x();
+        let a = if x.dot(&n).abs() < 0.9 {
+            x
+        } else {
+            Vector3::y()
+        };
+        (a - n * a.dot(&n)).normalize()
+    };
+    if e1.x < 0.0 || (e1.x == 0.0 && e1.y < 0.0) {
         e1 = -e1;
-        e2 = -e2;
     }
+    let e2 = n.cross(&e1);
     let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
     for p in points {
         let v = p - c;
@@ -148,7 +160,8 @@ pub fn plane_patch(
     let mut control = Vec::with_capacity(nu * nv);
     for &a in &gu {
         for &b in &gv {
-            control.push(c + e1 * (lo[0] + a * (hi[0] - lo[0])) + e2 * (lo[1] + b * (hi[1] - lo[1])));
+            control
+                .push(c + e1 * (lo[0] + a * (hi[0] - lo[0])) + e2 * (lo[1] + b * (hi[1] - lo[1])));
         }
     }
     BSplineSurface::new(ku, kv, control)
@@ -223,12 +236,17 @@ mod tests {
 
     #[test]
     fn collinear_data_are_refused() {
-        let pts: Vec<_> = (0..50).map(|i| Vector2::new(i as f64, 2.0 * i as f64)).collect();
+        let pts: Vec<_> = (0..50)
+            .map(|i| Vector2::new(i as f64, 2.0 * i as f64))
+            .collect();
         assert!(matches!(
             closed_curve_from_data(&pts, InitShape::Circle, 1.0, 8, 3),
             Err(FitError::Collinear { .. })
         ));
         let pts3: Vec<_> = (0..50).map(|i| Vector3::new(i as f64, 0.0, 1.0)).collect();
-        assert!(matches!(plane_patch(&pts3, 4, 4, 3), Err(FitError::Collinear { .. })));
+        assert!(matches!(
+            plane_patch(&pts3, 4, 4, 3),
+            Err(FitError::Collinear { .. })
+        ));
     }
 }

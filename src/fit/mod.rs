@@ -12,11 +12,19 @@
 //!    matrix of the basis functions' second derivatives;
 //! 4. the **step** `min ½cᵀHc + gᵀc`, with `H` from 2. and 3.: a Cholesky solve, or, with
 //!    constraints (enclosing the data, forbidden regions), a QP solved by [`crate::qp`];
-//! 5. **step control**: a proximal term `μ|c|²` (Levenberg–Marquardt). The step is accepted
-//!    when the *true* merit (mean squared distance from new foot points, smoothing energy, and
-//!    `100 ×` the mean squared constraint violation measured on the moved curve) decreases;
-//!    otherwise `μ` grows tenfold and the step is solved again. Accepted steps shrink `μ`.
-//!    Without it the constrained iteration can oscillate between two sets of active points.
+//! 5. **step control**: a proximal term `μ|c|²` (Levenberg–Marquardt) with an acceptance
+//!    test on the *true* error: the moved curve's foot points are computed again, and the step
+//!    is accepted when it lowers the exact ℓ1 penalty merit `f + ν/K Σ violations` (`f` the
+//!    mean squared distance plus smoothing energy; the violations measured on the moved curve:
+//!    distances of data points on the wrong side, depths of samples inside obstacles; `ν`
+//!    kept above the QP multipliers). Otherwise `μ` grows tenfold and the step is solved
+//!    again; accepted steps shrink it, down to a floor of `10⁻³` times `H`'s mean diagonal.
+//!    Without it the constrained iteration can oscillate between two sets of active points,
+//!    and far from the data TDM and SDM steps slide control points along the curve by
+//!    hundreds of units.
+//! 6. **projection**: after the fitting steps, while a constrained fit still violates its
+//!    constraints (each fitting step leaves a violation second order in its length), up to two
+//!    steps `min |c|²` subject to the linearised constraints (flagged in the history).
 //!
 //! # The sign convention of the squared-distance model
 //! At a foot point `f` with unit tangent `t` and curvature `κ > 0` bending towards the unit
@@ -50,7 +58,10 @@ use thiserror::Error;
 pub use bspline::{
     BSplineCurve, BSplineSurface, CurvePoint, KnotVector, PrincipalFrame, SurfacePoint,
 };
-pub use engine::{curve_step_qp, fit_curve, fit_surface, CurveFit, SurfaceFit};
+pub use engine::{
+    curve_foot_points, curve_step_qp, fit_curve, fit_surface, surface_foot_points, CurveFit,
+    FootPoint, SurfaceFit,
+};
 pub use obstacle::{AaBox, Ball, Obstacle, ObstacleFoot, PointObstacle, Polygon};
 
 /// Why a fit cannot start or cannot go on.
@@ -246,13 +257,21 @@ pub struct FitOptions {
     pub tolerance: f64,
     /// Keep the data on one side of the fit.
     pub enclose: Option<Enclose>,
+    /// Start enclosing fits without their constraints, and add them once an unconstrained
+    /// step lowers the objective by less than 10% (or none lowers it). The linearised
+    /// constraints hold only at the data points' foot parameters; a first step from far away
+    /// (a circle of radius 3 around the ellipse) moved the curve by 2 units, folded it into a
+    /// loop between constrained parameters, and the fit never left it. Near the data the steps
+    /// that enforce the constraints are small and their linearisation good.
+    pub enclose_warmup: bool,
     /// Samples of the fit closer than this to an obstacle get a constraint (`ε_d`).
     pub obstacle_margin: f64,
     /// Curve samples per knot span (per direction for surfaces) for the foot-point search and
     /// the obstacle constraints.
     pub samples_per_span: usize,
-    /// Weight of the mean squared constraint violation in the merit that accepts steps.
-    pub violation_weight: f64,
+    /// Constraint violation tolerated by the step control and the convergence test, relative
+    /// to the data's RMS radius about their centroid.
+    pub violation_tolerance: f64,
 }
 
 impl Default for FitOptions {
@@ -264,9 +283,10 @@ impl Default for FitOptions {
             max_iterations: 20,
             tolerance: 1e-7,
             enclose: None,
+            enclose_warmup: true,
             obstacle_margin: 0.05,
             samples_per_span: 16,
-            violation_weight: 100.0,
+            violation_tolerance: 1e-9,
         }
     }
 }
@@ -290,7 +310,11 @@ impl FitOptions {
             return bad("tolerance", self.tolerance, "must be finite and ≥ 0");
         }
         if !(self.obstacle_margin >= 0.0 && self.obstacle_margin.is_finite()) {
-            return bad("obstacle_margin", self.obstacle_margin, "must be finite and ≥ 0");
+            return bad(
+                "obstacle_margin",
+                self.obstacle_margin,
+                "must be finite and ≥ 0",
+            );
         }
         if self.samples_per_span < 2 || self.samples_per_span > 1000 {
             return bad(
@@ -299,8 +323,12 @@ impl FitOptions {
                 "must be in 2..=1000",
             );
         }
-        if !(self.violation_weight >= 0.0 && self.violation_weight.is_finite()) {
-            return bad("violation_weight", self.violation_weight, "must be finite and ≥ 0");
+        if !(self.violation_tolerance >= 0.0 && self.violation_tolerance.is_finite()) {
+            return bad(
+                "violation_tolerance",
+                self.violation_tolerance,
+                "must be finite and ≥ 0",
+            );
         }
         Ok(())
     }
@@ -315,7 +343,8 @@ pub struct IterationReport {
     pub rms_distance: f64,
     /// Largest distance of a data point from the fit.
     pub max_distance: f64,
-    /// The merit the step control decreases (mean squared distance + smoothing + violation).
+    /// The objective the step control decreases: mean squared distance plus the smoothing
+    /// energy times its weight.
     pub merit: f64,
     /// Smoothing weight in force.
     pub smoothing: f64,
@@ -335,6 +364,9 @@ pub struct IterationReport {
     pub trials: usize,
     /// Largest control-point displacement of the step.
     pub step: f64,
+    /// Whether this was a projection step (after the fitting steps, while the constraints are
+    /// violated: the least control-point motion that satisfies the linearised constraints).
+    pub projection: bool,
 }
 
 /// Why a fit stopped.
@@ -404,7 +436,10 @@ mod tests {
                 // Third-order terms scale with 1/(distance to the centre of curvature).
                 let bound = 2.0 * h.powi(3) / rho.min(rho - d);
                 assert!(worst < bound, "d={d} h={h}: error {worst} (bound {bound})");
-                assert!(worst_flipped > 10.0 * worst, "d={d} h={h}: the flipped sign fits too");
+                assert!(
+                    worst_flipped > 10.0 * worst,
+                    "d={d} h={h}: the flipped sign fits too"
+                );
                 if let Some((ph, pw)) = prev {
                     assert!(worst < pw * (h / ph).powi(2), "d={d}: not third order");
                 }

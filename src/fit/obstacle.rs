@@ -161,7 +161,10 @@ impl Polygon {
                 why: format!("polygon with {} vertices (need 3)", vertices.len()),
             });
         }
-        if let Some(i) = vertices.iter().position(|v| !v.x.is_finite() || !v.y.is_finite()) {
+        if let Some(i) = vertices
+            .iter()
+            .position(|v| !v.x.is_finite() || !v.y.is_finite())
+        {
             return Err(FitError::BadObstacle {
                 why: format!("polygon vertex {i} is not finite"),
             });
@@ -359,15 +362,25 @@ mod tests {
             ] {
                 let (a, b) = (poly.closest(&q), bx.closest(&q));
                 assert!((a.distance - b.distance).abs() < 1e-12, "{q:?}");
-                assert!((a.normal - b.normal).norm() < 1e-9, "{q:?}: {:?} {:?}", a.normal, b.normal);
+                assert!(
+                    (a.normal - b.normal).norm() < 1e-9,
+                    "{q:?}: {:?} {:?}",
+                    a.normal,
+                    b.normal
+                );
             }
             let on = poly.closest(&Vector2::new(1.0, 1.0));
-            assert!(on.distance.abs() < 1e-15 && (on.normal - Vector2::new(0.0, 1.0)).norm() < 1e-12);
+            assert!(
+                on.distance.abs() < 1e-15 && (on.normal - Vector2::new(0.0, 1.0)).norm() < 1e-12
+            );
         }
 
-        let pts = PointObstacle::new(vec![Vector2::new(0.0, 0.0), Vector2::new(1.0, 0.0)], 0.25).unwrap();
+        let pts =
+            PointObstacle::new(vec![Vector2::new(0.0, 0.0), Vector2::new(1.0, 0.0)], 0.25).unwrap();
         let f = pts.closest(&Vector2::new(1.0, 1.0));
-        assert!((f.distance - 0.75).abs() < 1e-12 && (f.foot - Vector2::new(1.0, 0.25)).norm() < 1e-12);
+        assert!(
+            (f.distance - 0.75).abs() < 1e-12 && (f.foot - Vector2::new(1.0, 0.25)).norm() < 1e-12
+        );
     }
 
     #[test]

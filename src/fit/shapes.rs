@@ -83,8 +83,12 @@ pub(crate) trait Shape<const D: usize>: Clone + Send + Sync {
     fn control(&self) -> &[SVector<f64, D>];
     fn control_mut(&mut self) -> &mut [SVector<f64, D>];
     /// Foot points and error forms of all data points (global search each time).
-    fn foot_points(&self, points: &[SVector<f64, D>], method: Method, per_span: usize)
-        -> Vec<Foot<D>>;
+    fn foot_points(
+        &self,
+        points: &[SVector<f64, D>],
+        method: Method,
+        per_span: usize,
+    ) -> Vec<Foot<D>>;
     /// Samples at fixed, uniform parameters.
     fn samples(&self, per_span: usize) -> Vec<Sample<D>>;
     /// Smoothing Gram matrix over the control points (`n × n`, row-major).
@@ -336,12 +340,7 @@ impl Shape<3> for BSplineSurface {
             }
         }
         let tree = KdTree::new(&pos);
-        let step = |k: &super::KnotVector| {
-            k.spans()
-                .iter()
-                .map(|s| s.2 - s.1)
-                .fold(0.0, f64::max)
-        };
+        let step = |k: &super::KnotVector| k.spans().iter().map(|s| s.2 - s.1).fold(0.0, f64::max);
         let max_step = [step(&self.knots_u), step(&self.knots_v)];
         points
             .par_iter()

@@ -165,7 +165,11 @@ impl Qp<'_> {
             return dim("no variables (n = 0)".into());
         }
         if self.h.len() != n * n {
-            return dim(format!("H has {} entries, expected n² = {}", self.h.len(), n * n));
+            return dim(format!(
+                "H has {} entries, expected n² = {}",
+                self.h.len(),
+                n * n
+            ));
         }
         if self.g.len() != n {
             return dim(format!("g has {} entries, expected n = {n}", self.g.len()));
@@ -607,7 +611,9 @@ mod tests {
         let mut h = vec![0.0; n * n];
         for i in 0..n {
             for k in 0..n {
-                h[i * n + k] = (0..n).map(|t| b_mat[i * n + t] * b_mat[k * n + t]).sum::<f64>();
+                h[i * n + k] = (0..n)
+                    .map(|t| b_mat[i * n + t] * b_mat[k * n + t])
+                    .sum::<f64>();
             }
             h[i * n + i] += 0.1;
         }
@@ -651,7 +657,10 @@ mod tests {
             };
             let s = solve(&qp, &QpOptions::default()).unwrap();
             let (stat, viol, min_l, comp) = kkt(&qp, &s);
-            assert!(!s.active.is_empty(), "n={n} m={m}: the test needs active constraints");
+            assert!(
+                !s.active.is_empty(),
+                "n={n} m={m}: the test needs active constraints"
+            );
             assert!(stat < 1e-9, "n={n} m={m}: stationarity {stat}");
             assert!(viol < 1e-10, "n={n} m={m}: violation {viol}");
             assert!(min_l >= 0.0, "n={n} m={m}: negative multiplier {min_l}");
@@ -690,7 +699,11 @@ mod tests {
             ..QpOptions::default()
         };
         let s = solve(&qp, &opts).unwrap();
-        assert!((s.x[0] - 0.75).abs() < 1e-12 && (s.x[1] - 0.75).abs() < 1e-12, "{:?}", s.x);
+        assert!(
+            (s.x[0] - 0.75).abs() < 1e-12 && (s.x[1] - 0.75).abs() < 1e-12,
+            "{:?}",
+            s.x
+        );
         assert_eq!(s.active, vec![2]);
         assert!((s.multipliers[0] - 1.25).abs() < 1e-12);
         assert!(s.iterations > 3, "the warm start should have forced drops");
@@ -792,7 +805,11 @@ mod tests {
         };
         assert!(matches!(
             solve(&qp, &QpOptions::default()),
-            Err(QpError::NonFinite { array: "g", index: 1, .. })
+            Err(QpError::NonFinite {
+                array: "g",
+                index: 1,
+                ..
+            })
         ));
         let qp = Qp {
             n: 2,
@@ -873,10 +890,16 @@ mod tests {
                 .zip(&theirs)
                 .map(|(a, b)| (a - b).abs())
                 .fold(0.0, f64::max);
-            assert!(diff <= 1e-8 * scale, "n={n} m={m}: |x − x_clarabel| = {diff:e}");
+            assert!(
+                diff <= 1e-8 * scale,
+                "n={n} m={m}: |x − x_clarabel| = {diff:e}"
+            );
             // Clarabel's optimum is not better than ours.
             let (fo, ft) = (qp.objective(&ours.x), qp.objective(&theirs));
-            assert!(fo <= ft + 1e-9 * ft.abs().max(1.0), "objective {fo} vs {ft}");
+            assert!(
+                fo <= ft + 1e-9 * ft.abs().max(1.0),
+                "objective {fo} vs {ft}"
+            );
         }
     }
 
@@ -899,6 +922,9 @@ mod tests {
                 ..QpOptions::default()
             },
         );
-        assert!(matches!(r, Err(QpError::MaxIterations { iterations: 1, .. })), "{r:?}");
+        assert!(
+            matches!(r, Err(QpError::MaxIterations { iterations: 1, .. })),
+            "{r:?}"
+        );
     }
 }
