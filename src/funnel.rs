@@ -825,6 +825,6 @@ pub fn bunny_conf_truth(
 }
 
 #[cfg(feature = "png")]
-mod png;
+pub(crate) mod png;
 #[cfg(feature = "png")]
 pub use png::render_png;

@@ -50,6 +50,8 @@ pub mod bspline;
 mod engine;
 pub mod init;
 pub mod obstacle;
+#[cfg(feature = "png")]
+mod png;
 mod shapes;
 
 use serde::Serialize;
@@ -63,6 +65,8 @@ pub use engine::{
     FootPoint, SurfaceFit,
 };
 pub use obstacle::{AaBox, Ball, Obstacle, ObstacleFoot, PointObstacle, Polygon};
+#[cfg(feature = "png")]
+pub use png::render_curve_png;
 
 /// Why a fit cannot start or cannot go on.
 #[derive(Debug, Error)]

@@ -29,6 +29,11 @@ pub trait Obstacle<const D: usize>: Send + Sync {
     fn closest(&self, x: &SVector<f64, D>) -> ObstacleFoot<D>;
     /// A short description for reports ("disc centre (1, 0) radius 0.5").
     fn describe(&self) -> String;
+    /// Closed outlines in the xy plane for pictures (a single point is a point obstacle's
+    /// sample); empty when the obstacle has none.
+    fn outline(&self) -> Vec<Vec<[f64; 2]>> {
+        Vec::new()
+    }
 }
 
 /// A disc (2D) or ball (3D).
@@ -68,6 +73,15 @@ impl<const D: usize> Obstacle<D> for Ball<D> {
             foot: self.centre + normal * self.radius,
             normal,
         }
+    }
+    fn outline(&self) -> Vec<Vec<[f64; 2]>> {
+        let c = [self.centre[0], if D > 1 { self.centre[1] } else { 0.0 }];
+        vec![(0..=96)
+            .map(|i| {
+                let a = i as f64 * std::f64::consts::TAU / 96.0;
+                [c[0] + self.radius * a.cos(), c[1] + self.radius * a.sin()]
+            })
+            .collect()]
     }
     fn describe(&self) -> String {
         format!(
@@ -144,6 +158,19 @@ impl<const D: usize> Obstacle<D> for AaBox<D> {
     }
     fn describe(&self) -> String {
         format!("box {:?} to {:?}", self.lo.as_slice(), self.hi.as_slice())
+    }
+    fn outline(&self) -> Vec<Vec<[f64; 2]>> {
+        if D < 2 {
+            return Vec::new();
+        }
+        let (a, b) = (self.lo, self.hi);
+        vec![vec![
+            [a[0], a[1]],
+            [b[0], a[1]],
+            [b[0], b[1]],
+            [a[0], b[1]],
+            [a[0], a[1]],
+        ]]
     }
 }
 
@@ -249,6 +276,11 @@ impl Obstacle<2> for Polygon {
     fn describe(&self) -> String {
         format!("polygon of {} vertices", self.vertices.len())
     }
+    fn outline(&self) -> Vec<Vec<[f64; 2]>> {
+        let mut v: Vec<[f64; 2]> = self.vertices.iter().map(|p| [p.x, p.y]).collect();
+        v.push(v[0]);
+        vec![v]
+    }
 }
 
 /// Another point cloud as obstacle: each point thickened into a ball of radius `radius`
@@ -324,6 +356,12 @@ impl<const D: usize> Obstacle<D> for PointObstacle<D> {
     }
     fn describe(&self) -> String {
         format!("{} points, radius {}", self.points.len(), self.radius)
+    }
+    fn outline(&self) -> Vec<Vec<[f64; 2]>> {
+        self.points
+            .iter()
+            .map(|p| vec![[p[0], if D > 1 { p[1] } else { 0.0 }]])
+            .collect()
     }
 }
 

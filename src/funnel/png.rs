@@ -17,7 +17,7 @@ const FONT_PATHS: [&str; 5] = [
 ];
 
 /// Registers a font with plotters once per process.
-fn ensure_font() -> Result<(), Error> {
+pub(crate) fn ensure_font() -> Result<(), Error> {
     use std::sync::OnceLock;
     static FONT: OnceLock<Result<(), String>> = OnceLock::new();
     FONT.get_or_init(|| {

@@ -1,6 +1,7 @@
-//! The `d2reg` command line: `info`, `register`, `demo`, `funnel`.
+//! The `d2reg` command line: `info`, `register`, `demo`, `funnel`, `fit`.
 
 mod demo;
+mod fit;
 mod funnel;
 mod info;
 mod register;
@@ -31,6 +32,9 @@ enum Command {
     /// Convergence funnel: register from a grid or random set of starts around a known truth.
     #[command(allow_negative_numbers = true)]
     Funnel(funnel::FunnelArgs),
+    /// Fit a B-spline curve or surface to a point cloud in the squared distance (optionally
+    /// enclosing the data and keeping out of obstacles).
+    Fit(fit::FitArgs),
 }
 
 /// `p` made absolute and free of `.`, `..` and links as far as it exists: the file itself, or
@@ -180,6 +184,7 @@ fn main() -> ExitCode {
         Command::Register(args) => register::run(&args),
         Command::Demo(args) => demo::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Funnel(args) => funnel::run(&args).map(|()| ExitCode::SUCCESS),
+        Command::Fit(args) => fit::run(&args).map(|()| ExitCode::SUCCESS),
     };
     // The backends are gone; destroy the shared GPU device before the process exits rather
     // than leave it to the driver's exit handlers.
