@@ -1,0 +1,188 @@
+//! `d2reg fit curve` and `d2reg fit surface` end to end: outputs written and readable, inputs
+//! never overwritten, bad input reported as an error that names the problem.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn d2reg(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_d2reg"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Points on the ellipse with semi-axes 2 and 1 (deterministic angles, a small wobble
+/// along the normal), as two-column text.
+fn ellipse_file(dir: &Path, name: &str, count: usize) -> PathBuf {
+    let mut s = String::from("# x y\n");
+    for i in 0..count {
+        let t = i as f64 * std::f64::consts::TAU / count as f64;
+        let w = 0.01 * (7.0 * t).sin();
+        let (nx, ny) = (t.cos(), 2.0 * t.sin());
+        let l = nx.hypot(ny);
+        s += &format!("{} {}\n", 2.0 * t.cos() + w * nx / l, t.sin() + w * ny / l);
+    }
+    let p = dir.join(name);
+    std::fs::write(&p, s).unwrap();
+    p
+}
+
+#[test]
+fn fit_curve_writes_json_png_and_ply() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = ellipse_file(dir.path(), "e.xyz", 400);
+    let (json, png, ply) = (
+        dir.path().join("fit.json"),
+        dir.path().join("fit.png"),
+        dir.path().join("curve.ply"),
+    );
+    let o = d2reg(&[
+        "fit",
+        "curve",
+        input.to_str().unwrap(),
+        "--closed",
+        "--control-points",
+        "16",
+        "--json",
+        json.to_str().unwrap(),
+        "--png",
+        png.to_str().unwrap(),
+        "--output",
+        ply.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!(v["control_points"].as_array().unwrap().len(), 16);
+    assert_eq!(v["closed"], true);
+    assert_eq!(v["degree"], 3);
+    // The wobble is ±0.01: the fit follows it to within that.
+    let rms = v["rms_distance"].as_f64().unwrap();
+    assert!(rms < 0.01, "rms {rms}");
+    assert!(v["iterations"].as_array().unwrap().len() >= 2);
+    let png_bytes = std::fs::read(&png).unwrap();
+    assert_eq!(&png_bytes[1..4], b"PNG");
+    // The PLY polyline reads back through d2reg's own reader.
+    let loaded = d2reg::io::read(&ply).unwrap();
+    assert_eq!(loaded.cloud.len(), 320);
+    let text = std::fs::read_to_string(&ply).unwrap();
+    assert!(text.contains("element edge 320"));
+}
+
+#[test]
+fn fit_surface_writes_a_mesh() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut s = String::new();
+    for i in 0..40 {
+        for j in 0..40 {
+            let (x, y) = (i as f64 / 39.0 * 2.0 - 1.0, j as f64 / 39.0 * 2.0 - 1.0);
+            s += &format!("{x} {y} {}\n", 0.2 * x * x - 0.1 * y);
+        }
+    }
+    let input = dir.path().join("s.xyz");
+    std::fs::write(&input, s).unwrap();
+    let (json, ply) = (dir.path().join("s.json"), dir.path().join("s.ply"));
+    let o = d2reg(&[
+        "fit",
+        "surface",
+        input.to_str().unwrap(),
+        "--control-points",
+        "6",
+        "5",
+        "--json",
+        json.to_str().unwrap(),
+        "--output",
+        ply.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!(v["control_points"].as_array().unwrap().len(), 30);
+    // A quadratic graph is in the bicubic space: the fit is exact up to the solver.
+    assert!(
+        v["rms_distance"].as_f64().unwrap() < 1e-4,
+        "{}",
+        v["rms_distance"]
+    );
+    let text = std::fs::read_to_string(&ply).unwrap();
+    assert!(text.contains("element face"));
+}
+
+#[test]
+fn outputs_never_overwrite_inputs() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = ellipse_file(dir.path(), "e.xyz", 100);
+    let before = std::fs::read(&input).unwrap();
+    let o = d2reg(&[
+        "fit",
+        "curve",
+        input.to_str().unwrap(),
+        "--closed",
+        "--output",
+        input.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("is an input file"), "{}", stderr(&o));
+    assert_eq!(std::fs::read(&input).unwrap(), before);
+}
+
+/// Runs `d2reg fit curve FILE --closed EXTRA..` and returns its error message.
+fn curve_error(file: &Path, extra: &[&str]) -> String {
+    let mut args = vec!["fit", "curve", file.to_str().unwrap(), "--closed"];
+    args.extend_from_slice(extra);
+    let o = d2reg(&args);
+    assert!(
+        !o.status.success(),
+        "expected a failure: {}",
+        String::from_utf8_lossy(&o.stdout)
+    );
+    assert!(!stderr(&o).contains("panicked"), "{}", stderr(&o));
+    stderr(&o)
+}
+
+#[test]
+fn bad_inputs_are_errors_that_name_the_problem() {
+    let dir = tempfile::tempdir().unwrap();
+    // Fewer points than control points.
+    let few = ellipse_file(dir.path(), "few.xyz", 8);
+    let e = curve_error(&few, &["--control-points", "16"]);
+    assert!(
+        e.contains("8 data points cannot determine a spline with 16"),
+        "{e}"
+    );
+    // NaN in two-column text.
+    let nan = dir.path().join("nan.xyz");
+    std::fs::write(&nan, "0 0\n1 0\nnan 1\n").unwrap();
+    let e = curve_error(&nan, &[]);
+    assert!(e.contains("line 3") && e.contains("not finite"), "{e}");
+    // All points on a line.
+    let line = dir.path().join("line.xyz");
+    let text: String = (0..50).map(|i| format!("{} {}\n", i, 2 * i)).collect();
+    std::fs::write(&line, text).unwrap();
+    let e = curve_error(&line, &[]);
+    assert!(e.contains("lie on a line"), "{e}");
+    // A control net larger than the data support: a quarter arc and 40 control points.
+    let arc = dir.path().join("arc.xyz");
+    let text: String = (0..200)
+        .map(|i| {
+            let t = i as f64 / 200.0 * std::f64::consts::FRAC_PI_2;
+            format!("{} {}\n", 2.0 * t.cos(), t.sin())
+        })
+        .collect();
+    std::fs::write(&arc, text).unwrap();
+    let e = curve_error(&arc, &["--control-points", "40"]);
+    assert!(e.contains("no data point in its support"), "{e}");
+    // (Infeasible constraints are a library test, `tests/fit.rs`: the command line reports
+    // that error like any other.)
+    let input = ellipse_file(dir.path(), "e.xyz", 300);
+    // A malformed obstacle.
+    let bad = dir.path().join("bad.json");
+    std::fs::write(&bad, r#"{"discs": [{"centre": [1.0], "radius": 0.5}]}"#).unwrap();
+    let e = curve_error(&input, &["--obstacle", bad.to_str().unwrap()]);
+    assert!(e.contains("array of 2 numbers"), "{e}");
+    // A slice with no point in it.
+    let e = curve_error(&input, &["--slice", "z=5", "--thickness", "0.1"]);
+    assert!(e.contains("no point of the 300 lies in the slice"), "{e}");
+}
