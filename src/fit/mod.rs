@@ -66,7 +66,7 @@ pub use engine::{
 };
 pub use obstacle::{AaBox, Ball, Obstacle, ObstacleFoot, PointObstacle, Polygon};
 #[cfg(feature = "png")]
-pub use png::render_curve_png;
+pub use png::{render_curve_png, render_surface_png};
 
 /// Why a fit cannot start or cannot go on.
 #[derive(Debug, Error)]

@@ -66,6 +66,9 @@ pub struct Common {
     /// Step limit.
     #[arg(long, default_value_t = 20)]
     pub max_iterations: usize,
+    /// Keep only the points inside this box (world coordinates).
+    #[arg(long, num_args = 6, value_names = ["XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"], allow_hyphen_values = true)]
+    pub crop: Option<Vec<f64>>,
     /// Write the result as JSON to this file, or `-` for standard output.
     #[arg(long)]
     pub json: Option<String>,
@@ -109,6 +112,10 @@ pub struct SurfaceArgs {
     /// Write the sampled surface as a PLY triangle mesh.
     #[arg(long)]
     pub output: Option<PathBuf>,
+    /// Draw the data, coloured by signed distance, and the surface's iso-parameter lines,
+    /// seen along the patch's normal (PNG).
+    #[arg(long)]
+    pub png: Option<PathBuf>,
 }
 
 /// Runs `d2reg fit`.
@@ -188,6 +195,27 @@ fn read_xy_text(path: &Path) -> Option<Result<Vec<DVec3>, Error>> {
         return None;
     }
     Some(Ok(out))
+}
+
+/// The points of `path` inside `--crop`, if given.
+fn read_cropped(c: &Common) -> Result<(Vec<DVec3>, usize), Error> {
+    let mut pts = read_points(&c.points)?;
+    let total = pts.len();
+    if let Some(b) = &c.crop {
+        let (lo, hi) = (DVec3::new(b[0], b[1], b[2]), DVec3::new(b[3], b[4], b[5]));
+        if !(lo.cmplt(hi).all()) {
+            return Err(bad(format!(
+                "--crop: the minimum {lo} must lie below the maximum {hi}"
+            )));
+        }
+        pts.retain(|p| p.cmpge(lo).all() && p.cmple(hi).all());
+        if pts.is_empty() {
+            return Err(bad(format!(
+                "--crop: none of the {total} points lies in the box"
+            )));
+        }
+    }
+    Ok((pts, total))
 }
 
 fn centroid(p: &[DVec3]) -> DVec3 {
@@ -357,8 +385,7 @@ fn run_curve(a: &CurveArgs) -> Result<(), Error> {
         extra.push(("--output", p));
     }
     check_common_outputs(c, &extra)?;
-    let mut world = read_points(&c.points)?;
-    let total = world.len();
+    let (mut world, total) = read_cropped(c)?;
     // Which axes the fit uses: a slice keeps the other two; flat XY data (all z equal) the
     // first two; anything else is a 3D curve.
     let mut axes2: Option<[usize; 2]> = None;
@@ -637,9 +664,12 @@ fn run_surface(a: &SurfaceArgs) -> Result<(), Error> {
     if let Some(p) = &a.output {
         extra.push(("--output", p));
     }
+    if let Some(p) = &a.png {
+        extra.push(("--png", p));
+    }
     check_common_outputs(c, &extra)?;
     let (nu, nv) = (a.control_points[0], a.control_points[1]);
-    let world = read_points(&c.points)?;
+    let (world, total) = read_cropped(c)?;
     let origin = centroid(&world);
     let scale = rms_radius(&world, origin);
     let to_local = move |p: DVec3| Vector3::new(p.x - origin.x, p.y - origin.y, p.z - origin.z);
@@ -653,7 +683,7 @@ fn run_surface(a: &SurfaceArgs) -> Result<(), Error> {
     let last = result.history.last().cloned();
     if c.json.as_deref() != Some("-") {
         println!(
-            "fit surface: {} points, {nu} x {nv} control points, degree {}, {}",
+            "fit surface: {} of {total} points, {nu} x {nv} control points, degree {}, {}",
             pts.len(),
             c.degree,
             c.method
@@ -664,6 +694,7 @@ fn run_surface(a: &SurfaceArgs) -> Result<(), Error> {
     let doc = json!({
         "kind": "surface",
         "points": pts.len(),
+        "points_in_file": total,
         "degree": [s.knots_u.degree(), s.knots_v.degree()],
         "control_points_shape": [nu, nv],
         "knots_u": s.knots_u.knots(),
@@ -679,6 +710,14 @@ fn run_surface(a: &SurfaceArgs) -> Result<(), Error> {
         "iterations": history_json(&result.history),
     });
     write_json(c, &doc)?;
+    if let Some(png) = &a.png {
+        let title = format!(
+            "{} surface, {nu} x {nv} control points: rms {:.3e}",
+            c.method,
+            last.as_ref().map_or(f64::NAN, |l| l.rms_distance)
+        );
+        fit::render_surface_png(&pts, s, &title, png)?;
+    }
     if let Some(out) = &a.output {
         let m = 4 * nu.max(nv);
         let mut v = Vec::with_capacity((m + 1) * (m + 1));

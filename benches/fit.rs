@@ -1,0 +1,201 @@
+//! Curve and surface fitting steps, and the dual active-set QP against Clarabel on the QPs the
+//! fits produce. Also writes those QPs as JSON to `target/fit_qps/` for
+//! `benches/peers/qp_peers.py` (Python quadprog and Clarabel on the same problems).
+//! Run: `cargo bench --bench fit -- --warm-up-time 1 --measurement-time 3`
+
+use std::f64::consts::TAU;
+
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
+use d2reg::fit::{self, init, Enclose, FitOptions, Method};
+use d2reg::qp::{self, OwnedQp, QpOptions};
+use nalgebra::{Vector2, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn pool(n: usize) -> rayon::ThreadPool {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(n)
+        .build()
+        .expect("thread pool")
+}
+
+fn ellipse_noisy(count: usize, sigma: f64, seed: u64) -> Vec<Vector2<f64>> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..count)
+        .map(|_| {
+            let t: f64 = rng.random_range(0.0..TAU);
+            let n = Vector2::new(t.cos(), 2.0 * t.sin()).normalize();
+            let s: f64 = rng.random_range(-1.0..1.0);
+            Vector2::new(2.0 * t.cos(), t.sin()) + n * (sigma * s)
+        })
+        .collect()
+}
+
+fn band(count: usize, seed: u64) -> Vec<Vector2<f64>> {
+    ellipse_noisy(count, 0.1, seed)
+}
+
+/// One SDM step on 10,000 points with 64 control points: `fit_curve` with one step minus
+/// `fit_curve` with none (which computes the foot points once) is the cost of a step in the
+/// loop (foot points, terms, assembly, solve).
+fn bench_curve_step(c: &mut Criterion) {
+    let pts = ellipse_noisy(10_000, 0.02, 1);
+    // Start from a converged fit, as the loop's later steps are.
+    let start = init::circle(Vector2::zeros(), 3.0, 64, 3).unwrap();
+    let opts = FitOptions {
+        max_iterations: 6,
+        ..FitOptions::default()
+    };
+    let warm = fit::fit_curve(&pts, &start, &[], &opts).unwrap().curve;
+    let mut g = c.benchmark_group("fit_curve_10k_64");
+    for threads in [1, 2] {
+        let p = pool(threads);
+        for steps in [0usize, 1] {
+            let o = FitOptions {
+                max_iterations: steps,
+                tolerance: 0.0,
+                ..FitOptions::default()
+            };
+            g.bench_with_input(
+                BenchmarkId::new(format!("sdm_{steps}_steps"), threads),
+                &threads,
+                |b, _| b.iter(|| p.install(|| fit::fit_curve(&pts, &warm, &[], &o).unwrap())),
+            );
+        }
+    }
+    g.finish();
+}
+
+fn wave(count: usize, seed: u64) -> Vec<Vector3<f64>> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..count)
+        .map(|_| {
+            let (x, y): (f64, f64) = (rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+            let n: f64 = rng.random_range(-0.005..0.005);
+            Vector3::new(x, y, 0.3 * (2.0 * x).sin() * (2.0 * y).cos() + n)
+        })
+        .collect()
+}
+
+/// One SDM surface step, 16 x 16 control net, 50,000 points (as for curves).
+fn bench_surface_step(c: &mut Criterion) {
+    let pts = wave(50_000, 2);
+    let patch = init::plane_patch(&pts, 16, 16, 3).unwrap();
+    let warm = fit::fit_surface(
+        &pts,
+        &patch,
+        &[],
+        &FitOptions {
+            max_iterations: 3,
+            ..FitOptions::default()
+        },
+    )
+    .unwrap()
+    .surface;
+    let mut g = c.benchmark_group("fit_surface_50k_16x16");
+    g.sample_size(10);
+    let p = pool(2);
+    for steps in [0usize, 1] {
+        let o = FitOptions {
+            max_iterations: steps,
+            tolerance: 0.0,
+            ..FitOptions::default()
+        };
+        g.bench_function(format!("sdm_{steps}_steps_2_threads"), |b| {
+            b.iter(|| p.install(|| fit::fit_surface(&pts, &warm, &[], &o).unwrap()))
+        });
+    }
+    g.finish();
+}
+
+/// The first constrained step's QP of an outer-boundary fit (after the unconstrained warm-up:
+/// a fit that converged without constraints).
+fn fit_qp(ctrl: usize, count: usize) -> OwnedQp {
+    let pts = band(count, 4);
+    let start = init::circle(Vector2::zeros(), 3.0, ctrl, 3).unwrap();
+    let near = fit::fit_curve(
+        &pts,
+        &start,
+        &[],
+        &FitOptions {
+            max_iterations: 4,
+            ..FitOptions::default()
+        },
+    )
+    .unwrap()
+    .curve;
+    let opts = FitOptions {
+        enclose: Some(Enclose::Outer),
+        method: Method::Sdm,
+        ..FitOptions::default()
+    };
+    fit::curve_step_qp(&pts, &near, &[], &opts).unwrap()
+}
+
+fn clarabel_solve(q: &qp::Qp<'_>) -> Vec<f64> {
+    use clarabel::algebra::CscMatrix;
+    use clarabel::solver::{DefaultSettingsBuilder, DefaultSolver, IPSolver, SupportedConeT};
+    let (n, m) = (q.n, q.m());
+    let (mut colptr, mut rowval, mut nzval) = (vec![0], Vec::new(), Vec::new());
+    for c in 0..n {
+        for r in 0..=c {
+            let v = q.h[r * n + c];
+            if v != 0.0 {
+                rowval.push(r);
+                nzval.push(v);
+            }
+        }
+        colptr.push(rowval.len());
+    }
+    let p = CscMatrix::new(n, n, colptr, rowval, nzval);
+    let rows: Vec<&[f64]> = (0..m).map(|k| &q.a[k * n..k * n + n]).collect();
+    let a = CscMatrix::from(rows);
+    // Clarabel's default tolerances (1e-8): the comparison of speed is at its usual accuracy.
+    let settings = DefaultSettingsBuilder::default()
+        .verbose(false)
+        .build()
+        .unwrap();
+    let cones = [SupportedConeT::NonnegativeConeT(m)];
+    let mut s = DefaultSolver::new(&p, q.g, &a, q.b, &cones, settings).unwrap();
+    s.solve();
+    s.solution.x.clone()
+}
+
+fn bench_qp(c: &mut Criterion) {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target/fit_qps");
+    let _ = std::fs::create_dir_all(&dir);
+    let mut g = c.benchmark_group("qp");
+    for (ctrl, count) in [(16usize, 500usize), (16, 800), (50, 5000)] {
+        let owned = fit_qp(ctrl, count);
+        let q = owned.as_qp();
+        let name = format!("n{}_m{}", q.n, q.m());
+        let _ = std::fs::write(
+            dir.join(format!("{name}.json")),
+            serde_json::to_vec(&owned).unwrap(),
+        );
+        let ours = qp::solve(&q, &QpOptions::default()).unwrap();
+        let theirs = clarabel_solve(&q);
+        let diff = ours
+            .x
+            .iter()
+            .zip(&theirs)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        eprintln!(
+            "{name}: {} active, {} iterations; |x - x_clarabel| = {diff:e} (Clarabel at its \
+             default 1e-8 tolerances)",
+            ours.active.len(),
+            ours.iterations
+        );
+        g.bench_function(BenchmarkId::new("goldfarb_idnani", &name), |b| {
+            b.iter(|| qp::solve(&q, &QpOptions::default()).unwrap())
+        });
+        g.bench_function(BenchmarkId::new("clarabel", &name), |b| {
+            b.iter(|| clarabel_solve(&q))
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench_curve_step, bench_surface_step, bench_qp);
+criterion_main!(benches);
