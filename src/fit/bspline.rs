@@ -26,6 +26,10 @@ pub struct KnotVector {
     /// Clamped: the `n + degree + 1` knots. Periodic: the `n + 2·degree + 1` knots of the
     /// unrolled curve (`n + degree` control points, the last `degree` repeating the first).
     knots: Vec<f64>,
+    /// `1/(t[i+k] − t[i])` (0 where the knots coincide) at `inv[k * len + i]`, `k = 0..=degree`:
+    /// the recurrences multiply instead of divide (the divisions were half of a foot-point
+    /// pass).
+    inv: Vec<f64>,
 }
 
 /// The non-zero basis functions at one parameter: `values[r][j]` is the `r`-th derivative of
@@ -58,7 +62,9 @@ impl KnotVector {
             n,
             periodic: false,
             knots,
-        })
+            inv: Vec::new(),
+        }
+        .finish())
     }
 
     /// Clamped knots from the full vector (`n + degree + 1` non-decreasing values, the first and
@@ -113,7 +119,9 @@ impl KnotVector {
             n: knots.len() - p - 1,
             periodic: false,
             knots,
-        })
+            inv: Vec::new(),
+        }
+        .finish())
     }
 
     /// Periodic uniform knots on `[0, 1)` for `n` control points (a closed curve).
@@ -162,7 +170,26 @@ impl KnotVector {
             n,
             periodic: true,
             knots,
-        })
+            inv: Vec::new(),
+        }
+        .finish())
+    }
+
+    /// Fills the reciprocal knot differences.
+    fn finish(mut self) -> Self {
+        let len = self.knots.len();
+        self.inv = vec![0.0; (self.degree + 1) * len];
+        for k in 1..=self.degree {
+            for i in 0..len {
+                if i + k < len {
+                    let d = self.knots[i + k] - self.knots[i];
+                    if d > 0.0 {
+                        self.inv[k * len + i] = 1.0 / d;
+                    }
+                }
+            }
+        }
+        self
     }
 
     /// The degree.
@@ -209,8 +236,9 @@ impl KnotVector {
     /// The control point of unrolled index `i`.
     #[inline]
     pub fn index(&self, i: usize) -> usize {
-        if self.periodic {
-            i % self.n
+        // Unrolled indices stay below n + degree ≤ 2n: one subtraction, no division.
+        if self.periodic && i >= self.n {
+            i - self.n
         } else {
             i
         }
@@ -270,6 +298,8 @@ impl KnotVector {
     pub fn eval_span(&self, span: usize, u: f64, nd: usize) -> BasisValues {
         let p = self.degree;
         let t = &self.knots;
+        let len = t.len();
+        let inv = |k: usize, i: usize| self.inv[k * len + i];
         // b[k][j] = N_{span-k+j, k}(u).
         let mut b = [[0.0f64; M]; M];
         b[0][0] = 1.0;
@@ -278,52 +308,40 @@ impl KnotVector {
                 let i = span + j - k;
                 let mut v = 0.0;
                 if j >= 1 {
-                    let den = t[i + k] - t[i];
-                    if den > 0.0 {
-                        v += b[k - 1][j - 1] * (u - t[i]) / den;
-                    }
+                    v += b[k - 1][j - 1] * (u - t[i]) * inv(k, i);
                 }
                 if j < k {
-                    let den = t[i + k + 1] - t[i + 1];
-                    if den > 0.0 {
-                        v += b[k - 1][j] * (t[i + k + 1] - u) / den;
-                    }
+                    v += b[k - 1][j] * (t[i + k + 1] - u) * inv(k, i + 1);
                 }
                 b[k][j] = v;
             }
         }
         let mut values = [[0.0f64; M]; 3];
         values[0][..=p].copy_from_slice(&b[p][..=p]);
-        for r in 1..=nd.min(2).min(p) {
-            for j in 0..=p {
-                let mut c = [0.0f64; M];
-                c[j] = 1.0;
-                let mut k = p;
-                for _ in 0..r {
-                    let mut next = [0.0f64; M];
-                    for (jj, &cj) in c.iter().enumerate().take(k + 1) {
-                        if cj == 0.0 {
-                            continue;
-                        }
-                        let i = span + jj - k;
-                        if jj >= 1 {
-                            let den = t[i + k] - t[i];
-                            if den > 0.0 {
-                                next[jj - 1] += cj * k as f64 / den;
-                            }
-                        }
-                        if jj < k {
-                            let den = t[i + k + 1] - t[i + 1];
-                            if den > 0.0 {
-                                next[jj] -= cj * k as f64 / den;
-                            }
-                        }
-                    }
-                    c = next;
-                    k -= 1;
+        // Derivatives from the lower-degree values: N'ᵢ,ₖ = k (Nᵢ,ₖ₋₁/(tᵢ₊ₖ − tᵢ) −
+        // Nᵢ₊₁,ₖ₋₁/(tᵢ₊ₖ₊₁ − tᵢ₊₁)), applied to values (first derivative) or to the first
+        // derivatives of degree k − 1 (second derivative).
+        let deriv = |lower: &[f64; M], k: usize| -> [f64; M] {
+            let mut out = [0.0f64; M];
+            for (j, o) in out.iter_mut().enumerate().take(k + 1) {
+                let i = span + j - k;
+                let mut v = 0.0;
+                if j >= 1 {
+                    v += lower[j - 1] * inv(k, i);
                 }
-                values[r][j] = (0..=k).map(|jj| c[jj] * b[k][jj]).sum();
+                if j < k {
+                    v -= lower[j] * inv(k, i + 1);
+                }
+                *o = k as f64 * v;
             }
+            out
+        };
+        if nd >= 1 && p >= 1 {
+            values[1] = deriv(&b[p - 1], p);
+        }
+        if nd >= 2 && p >= 2 {
+            let d1_lower = deriv(&b[p - 2], p - 1);
+            values[2] = deriv(&d1_lower, p);
         }
         BasisValues {
             first: span - p,
@@ -421,7 +439,9 @@ impl KnotVector {
                 n: self.n + 1,
                 periodic: false,
                 knots,
-            };
+                inv: Vec::new(),
+            }
+            .finish();
             return Ok((kv, blend));
         }
         // Periodic: insert u and all its periodic copies into the bi-infinite knot sequence.

@@ -144,7 +144,11 @@ fn curve_newton<const D: usize>(
         let moved = (un - u).abs();
         u = un;
         b = c.knots.eval(u, 2);
-        if moved <= 1e-14 * (hi - lo) {
+        // Newton converges quadratically from the nearest sample: a step of 1e-10 of a span
+        // moves the foot point by about 1e-10 of the span's length, far below any tolerance
+        // here. (A bound of 1e-14 of the domain, below f64 resolution for many curves, made
+        // most points run all 12 iterations: 4x the foot-point time.)
+        if moved <= 1e-10 * max_step {
             break;
         }
     }
@@ -290,11 +294,11 @@ fn surface_newton(
         let du = (-(c * gu - b * gv) / det).clamp(-max_step[0], max_step[0]);
         let dv = (-(a * gv - b * gu) / det).clamp(-max_step[1], max_step[1]);
         let (un, vn) = ((u + du).clamp(ul, uh), (v + dv).clamp(vl, vh));
-        let moved = ((un - u) / (uh - ul)).abs() + ((vn - v) / (vh - vl)).abs();
+        let moved = ((un - u) / max_step[0]).abs() + ((vn - v) / max_step[1]).abs();
         (u, v) = (un, vn);
         bu = s.knots_u.eval(u, 2);
         bv = s.knots_v.eval(v, 2);
-        if moved <= 1e-14 {
+        if moved <= 1e-10 {
             break;
         }
     }
