@@ -1,7 +1,8 @@
-//! The `d2reg` command line: `info`, `register`, `demo`, `funnel`, `cameras`.
+//! The `d2reg` command line: `info`, `register`, `demo`, `funnel`, `cameras`, `fit`.
 
 mod cameras;
 mod demo;
+mod fit;
 mod funnel;
 mod info;
 mod register;
@@ -34,6 +35,9 @@ enum Command {
     Funnel(funnel::FunnelArgs),
     /// Relative poses of depth cameras that watch one moving object: simulate, estimate, table.
     Cameras(cameras::CamerasArgs),
+    /// Fit a B-spline curve or surface to a point cloud in the squared distance (optionally
+    /// enclosing the data and keeping out of obstacles).
+    Fit(fit::FitArgs),
 }
 
 /// `p` made absolute and free of `.`, `..` and links as far as it exists: the file itself, or
@@ -184,6 +188,7 @@ fn main() -> ExitCode {
         Command::Demo(args) => demo::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Funnel(args) => funnel::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Cameras(args) => cameras::run(&args).map(|()| ExitCode::SUCCESS),
+        Command::Fit(args) => fit::run(&args).map(|()| ExitCode::SUCCESS),
     };
     // The backends are gone; destroy the shared GPU device before the process exits rather
     // than leave it to the driver's exit handlers.
