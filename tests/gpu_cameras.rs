@@ -6,7 +6,9 @@ mod gpu_common;
 use d2reg::cameras::filter::{pair_input, sample_from_measurements, to_particle};
 use d2reg::cameras::gpu::GpuLikelihood;
 use d2reg::cameras::pose_likelihood::{log_likelihoods, LikelihoodParams};
-use d2reg::cameras::{eval, simulate, FilterOptions, LikelihoodEngine, Measurement, Noise, ParticleFilter, SimOptions};
+use d2reg::cameras::{
+    eval, simulate, FilterOptions, LikelihoodEngine, Measurement, Noise, ParticleFilter, SimOptions,
+};
 use rand::{Rng, SeedableRng};
 
 #[test]
@@ -16,9 +18,30 @@ fn gpu_likelihood_matches_the_cpu_twin() {
     };
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
     for (noise, per_pair, pairs) in [
-        (Noise { sigma_image: 0.05, sigma_depth: 0.2 }, 2000u32, 6usize),
-        (Noise { sigma_image: 0.005, sigma_depth: 0.02 }, 333, 5),
-        (Noise { sigma_image: 0.2, sigma_depth: 1.0 }, 64, 1),
+        (
+            Noise {
+                sigma_image: 0.05,
+                sigma_depth: 0.2,
+            },
+            2000u32,
+            6usize,
+        ),
+        (
+            Noise {
+                sigma_image: 0.005,
+                sigma_depth: 0.02,
+            },
+            333,
+            5,
+        ),
+        (
+            Noise {
+                sigma_image: 0.2,
+                sigma_depth: 1.0,
+            },
+            64,
+            1,
+        ),
     ] {
         let mut particles = Vec::new();
         let mut inputs = Vec::new();
@@ -54,11 +77,20 @@ fn gpu_likelihood_matches_the_cpu_twin() {
             worst = worst.max((c - g).abs() / (1.0 + c.abs()));
             assert!((c - g).abs() <= tol, "cpu {c} gpu {g}");
         }
-        eprintln!("{} particles: worst relative difference {worst:.2e}", particles.len());
+        eprintln!(
+            "{} particles: worst relative difference {worst:.2e}",
+            particles.len()
+        );
         // The same buffers serve a second, smaller call.
         let few = &particles[..per_pair as usize];
-        let p1 = LikelihoodParams { n_particles: few.len() as u32, ..params };
-        assert_eq!(stage.log_likelihoods(few, &inputs[..1], &p1).unwrap().len(), few.len());
+        let p1 = LikelihoodParams {
+            n_particles: few.len() as u32,
+            ..params
+        };
+        assert_eq!(
+            stage.log_likelihoods(few, &inputs[..1], &p1).unwrap().len(),
+            few.len()
+        );
     }
 }
 
@@ -67,9 +99,21 @@ fn the_filter_on_the_gpu_is_as_accurate_as_on_the_cpu_and_repeats_itself() {
     let Some(ctx) = gpu_common::gpu("the_filter_on_the_gpu") else {
         return;
     };
-    let noise = Noise { sigma_image: 0.005, sigma_depth: 0.02 };
-    let (obs, truth) = simulate(&SimOptions { steps: 300, noise, seed: 1 }).unwrap();
-    let opts = FilterOptions { noise, seed: 1, ..Default::default() };
+    let noise = Noise {
+        sigma_image: 0.005,
+        sigma_depth: 0.02,
+    };
+    let (obs, truth) = simulate(&SimOptions {
+        steps: 300,
+        noise,
+        seed: 1,
+    })
+    .unwrap();
+    let opts = FilterOptions {
+        noise,
+        seed: 1,
+        ..Default::default()
+    };
     let run = |engine| {
         let mut pf = ParticleFilter::new(4, opts, engine).unwrap();
         pf.run(&obs).unwrap();
@@ -85,4 +129,58 @@ fn the_filter_on_the_gpu_is_as_accurate_as_on_the_cpu_and_repeats_itself() {
     // Bit-identical on a rerun on the same backend.
     let again = run(LikelihoodEngine::Gpu(GpuLikelihood::new(ctx)));
     assert_eq!(gpu.estimates(), again.estimates());
+}
+
+#[test]
+fn under_auto_a_gpu_that_runs_out_of_memory_hands_the_filter_to_the_cpu() {
+    let Some(ctx) = gpu_common::gpu("filter_falls_back") else {
+        return;
+    };
+    use d2reg::gpu::testing::{clear_fault, inject_fault, Fault};
+    let noise = Noise {
+        sigma_image: 0.05,
+        sigma_depth: 0.2,
+    };
+    let (obs, _) = simulate(&SimOptions {
+        steps: 40,
+        noise,
+        seed: 2,
+    })
+    .unwrap();
+    let opts = FilterOptions {
+        particles: 200,
+        noise,
+        seed: 3,
+        ..Default::default()
+    };
+    let cpu = {
+        let mut pf = ParticleFilter::new(4, opts, LikelihoodEngine::Cpu).unwrap();
+        pf.run(&obs).unwrap();
+        pf.estimates()
+    };
+    // Without the fallback the fault is a typed error.
+    let mut strict = ParticleFilter::new(
+        4,
+        opts,
+        LikelihoodEngine::Gpu(GpuLikelihood::new(ctx.clone())),
+    )
+    .unwrap();
+    inject_fault(Fault::OutOfMemory, 0);
+    let e = strict.run(&obs).unwrap_err();
+    clear_fault();
+    assert!(matches!(e, d2reg::cameras::CamerasError::Gpu(_)), "{e}");
+    // With it (auto), the first likelihood fails on the GPU and the whole run is the CPU's.
+    let mut pf = ParticleFilter::new(4, opts, LikelihoodEngine::Gpu(GpuLikelihood::new(ctx)))
+        .unwrap()
+        .with_cpu_fallback();
+    inject_fault(Fault::OutOfMemory, 0);
+    pf.run(&obs).unwrap();
+    clear_fault();
+    assert_eq!(pf.engine().kind(), "cpu");
+    assert!(
+        pf.fallback().unwrap().contains("out of GPU memory"),
+        "{:?}",
+        pf.fallback()
+    );
+    assert_eq!(pf.estimates(), cpu);
 }

@@ -123,6 +123,9 @@ pub enum CamerasError {
         /// What is wrong.
         problem: String,
     },
+    /// The GPU likelihood stage failed (out of memory, device lost, validation).
+    #[error("the particle filter's GPU likelihood stage: {0}")]
+    Gpu(#[from] crate::gpu::GpuError),
     /// An option out of range (particles, noise, steps), naming it and its value.
     #[error("invalid parameter: {0}")]
     InvalidParameter(String),

@@ -161,9 +161,7 @@ impl LikelihoodEngine {
             LikelihoodEngine::Cpu => {
                 Ok(pose_likelihood::log_likelihoods(particles, inputs, params))
             }
-            LikelihoodEngine::Gpu(g) => g
-                .log_likelihoods(particles, inputs, params)
-                .map_err(|e| CamerasError::InvalidParameter(format!("GPU likelihood: {e}"))),
+            LikelihoodEngine::Gpu(g) => Ok(g.log_likelihoods(particles, inputs, params)?),
         }
     }
 }
@@ -190,6 +188,10 @@ pub struct ParticleFilter {
     sets: Vec<PairSet>,
     engine: LikelihoodEngine,
     steps: usize,
+    /// Whether a GPU failure the CPU can recover from (out of memory, device lost, too large)
+    /// moves the likelihood to the CPU (`auto`'s rule) instead of failing the step.
+    fall_back: bool,
+    fallback: Option<String>,
 }
 
 /// A pair's set as resampling reads it: started, poses, weights.
@@ -242,7 +244,23 @@ impl ParticleFilter {
             sets,
             engine,
             steps: 0,
+            fall_back: false,
+            fallback: None,
         })
+    }
+
+    /// Under `auto`: a GPU that runs out of memory, is lost or cannot hold the particles
+    /// mid-run is replaced by the CPU twin for the rest of the run (the likelihood of that step
+    /// is recomputed on the CPU, so the run goes on as if it had started there), and
+    /// [`Self::fallback`] says why.
+    pub fn with_cpu_fallback(mut self) -> Self {
+        self.fall_back = true;
+        self
+    }
+
+    /// Why the likelihood moved from the GPU to the CPU, if it did.
+    pub fn fallback(&self) -> Option<&str> {
+        self.fallback.as_deref()
     }
 
     /// The engine the likelihood runs on.
@@ -307,7 +325,23 @@ impl ParticleFilter {
             inv_sigma_image: (1.0 / noise.sigma_image) as f32,
             inv_sigma_depth: (1.0 / noise.sigma_depth) as f32,
         };
-        let ll = self.engine.run(&particles, &inputs, &params)?;
+        let ll = match self.engine.run(&particles, &inputs, &params) {
+            Err(CamerasError::Gpu(e))
+                if self.fall_back
+                    && matches!(
+                        e,
+                        crate::gpu::GpuError::OutOfMemory { .. }
+                            | crate::gpu::GpuError::DeviceLost(_)
+                            | crate::gpu::GpuError::TooLarge { .. }
+                    ) =>
+            {
+                log::warn!("the GPU likelihood failed ({e}); going on on the CPU");
+                self.fallback = Some(format!("the GPU failed: {e}"));
+                self.engine = LikelihoodEngine::Cpu;
+                self.engine.run(&particles, &inputs, &params)?
+            }
+            r => r?,
+        };
         // Weights and estimates, pair by pair in parallel (each touches its own set only).
         let mut slot_of = vec![None; self.sets.len()];
         for (slot, &k) in weigh.iter().enumerate() {

@@ -63,6 +63,10 @@ fn draw(results: &[CellResult], path: &Path) -> Result<(), String> {
             .map_err(|e| e.to_string())?;
         chart
             .configure_mesh()
+            .x_labels(5)
+            .x_label_formatter(&|v| format!("{v:.0}"))
+            .y_label_formatter(&|v| format!("{v:.0}"))
+            .light_line_style(WHITE)
             .x_desc("steps")
             .y_desc("mm")
             .draw()

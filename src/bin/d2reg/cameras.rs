@@ -284,12 +284,18 @@ fn run_estimate(a: &EstimateArgs) -> Result<(), Error> {
                 ..Default::default()
             };
             let mut pf = ParticleFilter::new(n, fo, engine)?;
+            if a.backend == BackendChoice::Auto {
+                pf = pf.with_cpu_fallback();
+            }
             let every = (obs.at.len() / 10).max(1);
             for (k, row) in obs.at.iter().enumerate() {
                 pf.step(row)?;
                 if (k + 1) % every == 0 {
                     eprintln!("  filter: step {} of {}", k + 1, obs.at.len());
                 }
+            }
+            if let Some(why) = pf.fallback() {
+                backend = serde_json::json!({"kind": "cpu", "fallback": why});
             }
             let from_zero = pf.poses_from_zero();
             if a.method == "pf" {
