@@ -41,12 +41,29 @@ fn band(count: usize, seed: u64) -> Vec<Vector2<f64>> {
 fn bench_curve_step(c: &mut Criterion) {
     let pts = ellipse_noisy(10_000, 0.02, 1);
     // Start from a converged fit, as the loop's later steps are.
+    // Start one step into the fit from a circle: the next step is accepted at once (on a
+    // converged curve every trial is rejected and the step control retries with growing μ).
     let start = init::circle(Vector2::zeros(), 3.0, 64, 3).unwrap();
     let opts = FitOptions {
-        max_iterations: 6,
+        max_iterations: 1,
         ..FitOptions::default()
     };
     let warm = fit::fit_curve(&pts, &start, &[], &opts).unwrap().curve;
+    let check = fit::fit_curve(
+        &pts,
+        &warm,
+        &[],
+        &FitOptions {
+            max_iterations: 1,
+            tolerance: 0.0,
+            ..FitOptions::default()
+        },
+    )
+    .unwrap();
+    eprintln!(
+        "curve step: trials {}, rms {:.5} -> {:.5}",
+        check.history[1].trials, check.history[0].rms_distance, check.history[1].rms_distance
+    );
     let mut g = c.benchmark_group("fit_curve_10k_64");
     for threads in [1, 2] {
         let p = pool(threads);
@@ -86,7 +103,7 @@ fn bench_surface_step(c: &mut Criterion) {
         &patch,
         &[],
         &FitOptions {
-            max_iterations: 3,
+            max_iterations: 1,
             ..FitOptions::default()
         },
     )

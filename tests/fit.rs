@@ -563,12 +563,13 @@ fn bad_inputs_are_typed_errors() {
         fit_err(&arc, &big, &opts),
         FitError::Unsupported { others, .. } if others > 5
     ));
-    // Infeasible constraints: two overlapping discs on the curve (a sample inside both must
-    // leave each through the other).
+    // Infeasible constraints: two overlapping boxes across the curve. A sample near (3, 0)
+    // lies in both, nearest to box A's face x = 3.2 (so it must move to x ≥ 3.2) and to box
+    // B's face x = 2.8 (x ≤ 2.8).
     let pts = noisy_ellipse(300, 0.01, 7);
-    let d1 = Ball::new(Vector2::new(2.9, 0.0), 0.5).unwrap();
-    let d2 = Ball::new(Vector2::new(3.1, 0.0), 0.5).unwrap();
-    let obstacles: [&dyn Obstacle<2>; 2] = [&d1, &d2];
+    let b1 = d2reg::fit::AaBox::new(Vector2::new(2.5, -1.0), Vector2::new(3.2, 1.0)).unwrap();
+    let b2 = d2reg::fit::AaBox::new(Vector2::new(2.8, -1.0), Vector2::new(3.5, 1.0)).unwrap();
+    let obstacles: [&dyn Obstacle<2>; 2] = [&b1, &b2];
     match fit_curve(&pts, &start, &obstacles, &opts) {
         Err(d2reg::Error::Fit(FitError::Infeasible { iteration: 0, .. })) => {}
         other => panic!(

@@ -30,6 +30,9 @@ pub struct KnotVector {
     /// the recurrences multiply instead of divide (the divisions were half of a foot-point
     /// pass).
     inv: Vec<f64>,
+    /// Periodic uniform cubic knots: `(τ₀, 1/h)`, for the closed-form basis (the default
+    /// closed curve, and the foot-point pass's hot path).
+    uniform_cubic: Option<(f64, f64)>,
 }
 
 /// The non-zero basis functions at one parameter: `values[r][j]` is the `r`-th derivative of
@@ -63,6 +66,7 @@ impl KnotVector {
             periodic: false,
             knots,
             inv: Vec::new(),
+            uniform_cubic: None,
         }
         .finish())
     }
@@ -120,6 +124,7 @@ impl KnotVector {
             periodic: false,
             knots,
             inv: Vec::new(),
+            uniform_cubic: None,
         }
         .finish())
     }
@@ -171,6 +176,7 @@ impl KnotVector {
             periodic: true,
             knots,
             inv: Vec::new(),
+            uniform_cubic: None,
         }
         .finish())
     }
@@ -189,7 +195,44 @@ impl KnotVector {
                 }
             }
         }
+        if self.periodic && self.degree == 3 {
+            let p = self.degree;
+            let (lo, hi) = (self.knots[p], self.knots[self.n + p]);
+            let h = (hi - lo) / self.n as f64;
+            let uniform = (0..self.n)
+                .all(|i| ((self.knots[p + i + 1] - self.knots[p + i]) - h).abs() <= 1e-12 * h);
+            if uniform {
+                self.uniform_cubic = Some((lo, 1.0 / h));
+            }
+        }
         self
+    }
+
+    /// The uniform cubic B-spline's four non-zero functions and two derivatives at local
+    /// coordinate `t ∈ [0, 1)` of a span of width `1/s`.
+    #[inline]
+    fn uniform_cubic_basis(t: f64, s: f64, nd: usize) -> [[f64; M]; 3] {
+        let (t2, t3) = (t * t, t * t * t);
+        let w = 1.0 - t;
+        let mut v = [[0.0f64; M]; 3];
+        v[0][0] = w * w * w / 6.0;
+        v[0][1] = (3.0 * t3 - 6.0 * t2 + 4.0) / 6.0;
+        v[0][2] = (-3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0) / 6.0;
+        v[0][3] = t3 / 6.0;
+        if nd >= 1 {
+            v[1][0] = -0.5 * w * w * s;
+            v[1][1] = (1.5 * t2 - 2.0 * t) * s;
+            v[1][2] = (-1.5 * t2 + t + 0.5) * s;
+            v[1][3] = 0.5 * t2 * s;
+        }
+        if nd >= 2 {
+            let s2 = s * s;
+            v[2][0] = w * s2;
+            v[2][1] = (3.0 * t - 2.0) * s2;
+            v[2][2] = (-3.0 * t + 1.0) * s2;
+            v[2][3] = t * s2;
+        }
+        v
     }
 
     /// The degree.
@@ -290,6 +333,14 @@ impl KnotVector {
     /// The non-zero basis functions at `u` and their first `nd ≤ 2` derivatives.
     pub fn eval(&self, u: f64, nd: usize) -> BasisValues {
         let u = self.normalize(u);
+        if let Some((lo, s)) = self.uniform_cubic {
+            let x = (u - lo) * s;
+            let k = (x.floor() as usize).min(self.n - 1);
+            return BasisValues {
+                first: k,
+                values: Self::uniform_cubic_basis(x - k as f64, s, nd),
+            };
+        }
         let span = self.span(u);
         self.eval_span(span, u, nd)
     }
@@ -440,6 +491,7 @@ impl KnotVector {
                 periodic: false,
                 knots,
                 inv: Vec::new(),
+                uniform_cubic: None,
             }
             .finish();
             return Ok((kv, blend));
@@ -924,6 +976,32 @@ mod tests {
         let v = &b.values[0];
         assert!((v[0] - 1.0 / 6.0).abs() < 1e-14 && (v[1] - 4.0 / 6.0).abs() < 1e-14);
         assert!((v[2] - 1.0 / 6.0).abs() < 1e-14 && v[3].abs() < 1e-14);
+    }
+
+    #[test]
+    fn uniform_cubic_fast_path_equals_the_recurrence() {
+        let kv = KnotVector::periodic_uniform(11, 3).unwrap();
+        assert!(kv.uniform_cubic.is_some());
+        for k in 0..200 {
+            let u = (k as f64 * 0.6180339887) % 1.0;
+            let fast = kv.eval(u, 2);
+            let slow = kv.eval_span(kv.span(u), u, 2);
+            assert_eq!(fast.first, slow.first, "u = {u}");
+            for r in 0..3 {
+                for j in 0..4 {
+                    let (a, b) = (fast.values[r][j], slow.values[r][j]);
+                    assert!(
+                        (a - b).abs() <= 1e-9 * (1.0 + b.abs()),
+                        "u={u} r={r} j={j}: {a} {b}"
+                    );
+                }
+            }
+        }
+        // Non-uniform periodic knots keep the recurrence.
+        assert!(KnotVector::periodic(&[0.0, 0.1, 0.5, 0.6, 1.0], 3)
+            .unwrap()
+            .uniform_cubic
+            .is_none());
     }
 
     #[test]

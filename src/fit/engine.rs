@@ -450,7 +450,7 @@ fn push_obstacle_row<const D: usize>(
 }
 
 /// The QP of the first constrained step of a curve fit from `initial`: the data and smoothing
-/// terms, the proximal term `10⁻⁶ ×` the mean diagonal, and the enclosing and obstacle
+/// terms, the first step's proximal term (`10⁻³ ×` the mean diagonal), and the enclosing and obstacle
 /// constraints. For benches, the peer scripts and cross-checks of [`crate::qp`].
 ///
 /// # Errors
@@ -475,7 +475,7 @@ pub fn curve_step_qp<const D: usize>(
     add_smoothing(&mut h, &mut g, &gram, initial.control(), options.smoothing);
     let mean_diag = (0..nv).map(|i| h[i * nv + i]).sum::<f64>() / nv as f64;
     for i in 0..nv {
-        h[i * nv + i] += 1e-6 * mean_diag;
+        h[i * nv + i] += MU_START * mean_diag;
     }
     let (a, b, _) = constraints(&cur, points, obstacles.len(), options, nv);
     Ok(qp::OwnedQp { n: nv, h, g, a, b })
