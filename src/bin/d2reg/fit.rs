@@ -515,7 +515,7 @@ fn closed_start_3d(
         (2.0 * eig.eigenvalues[idx[0]].max(0.0)).sqrt(),
         (2.0 * eig.eigenvalues[idx[1]].max(0.0)).sqrt(),
     );
-    if !(b > 1e-6 * a) {
+    if b.is_nan() || b <= 1e-6 * a {
         return Err(fit::FitError::Collinear {
             points: pts.len(),
             spread: b,
