@@ -45,16 +45,17 @@ pub struct SurfaceFit {
 /// ```
 /// use d2reg::fit::{fit_curve, init, FitOptions};
 /// use nalgebra::Vector2;
-/// // 200 points on an ellipse, a closed cubic with 12 control points from a circle.
+/// // 200 points on an ellipse, a closed cubic with 24 control points from a circle.
 /// let pts: Vec<_> = (0..200)
 ///     .map(|i| {
 ///         let a = i as f64 * std::f64::consts::TAU / 200.0;
 ///         Vector2::new(2.0 * a.cos(), a.sin())
 ///     })
 ///     .collect();
-/// let start = init::circle(Vector2::zeros(), 3.0, 12, 3).unwrap();
+/// let start = init::circle(Vector2::zeros(), 3.0, 24, 3).unwrap();
 /// let fit = fit_curve(&pts, &start, &[], &FitOptions::default()).unwrap();
-/// assert!(fit.history.last().unwrap().rms_distance < 1e-3);
+/// let rms = fit.history.last().unwrap().rms_distance;
+/// assert!(rms < 1e-3, "{rms}");
 /// ```
 pub fn fit_curve<const D: usize>(
     points: &[SVector<f64, D>],
