@@ -174,9 +174,17 @@ fn bad_inputs_are_errors_that_name_the_problem() {
     std::fs::write(&arc, text).unwrap();
     let e = curve_error(&arc, &["--control-points", "40"]);
     assert!(e.contains("no data point in its support"), "{e}");
-    // (Infeasible constraints are a library test, `tests/fit.rs`: the command line reports
-    // that error like any other.)
+    // Infeasible constraints: two overlapping boxes across the curve's vertex at (2, 0); a
+    // sample there is nearest to the face x = 2.2 of one and x = 1.8 of the other.
     let input = ellipse_file(dir.path(), "e.xyz", 300);
+    let boxes = dir.path().join("boxes.json");
+    std::fs::write(
+        &boxes,
+        r#"{"boxes": [{"lo": [1.5, -1.0], "hi": [2.2, 1.0]}, {"lo": [1.8, -1.0], "hi": [2.5, 1.0]}]}"#,
+    )
+    .unwrap();
+    let e = curve_error(&input, &["--obstacle", boxes.to_str().unwrap()]);
+    assert!(e.contains("infeasible"), "{e}");
     // A malformed obstacle.
     let bad = dir.path().join("bad.json");
     std::fs::write(&bad, r#"{"discs": [{"centre": [1.0], "radius": 0.5}]}"#).unwrap();
