@@ -45,16 +45,17 @@ pub struct SurfaceFit {
 /// ```
 /// use d2reg::fit::{fit_curve, init, FitOptions};
 /// use nalgebra::Vector2;
-/// // 200 points on an ellipse, a closed cubic with 12 control points from a circle.
+/// // 200 points on an ellipse, a closed cubic with 24 control points from a circle.
 /// let pts: Vec<_> = (0..200)
 ///     .map(|i| {
 ///         let a = i as f64 * std::f64::consts::TAU / 200.0;
 ///         Vector2::new(2.0 * a.cos(), a.sin())
 ///     })
 ///     .collect();
-/// let start = init::circle(Vector2::zeros(), 3.0, 12, 3).unwrap();
+/// let start = init::circle(Vector2::zeros(), 3.0, 24, 3).unwrap();
 /// let fit = fit_curve(&pts, &start, &[], &FitOptions::default()).unwrap();
-/// assert!(fit.history.last().unwrap().rms_distance < 1e-3);
+/// let rms = fit.history.last().unwrap().rms_distance;
+/// assert!(rms < 1e-3, "{rms}");
 /// ```
 pub fn fit_curve<const D: usize>(
     points: &[SVector<f64, D>],
@@ -450,7 +451,7 @@ fn push_obstacle_row<const D: usize>(
 }
 
 /// The QP of the first constrained step of a curve fit from `initial`: the data and smoothing
-/// terms, the proximal term `10⁻⁶ ×` the mean diagonal, and the enclosing and obstacle
+/// terms, the first step's proximal term (`10⁻³ ×` the mean diagonal), and the enclosing and obstacle
 /// constraints. For benches, the peer scripts and cross-checks of [`crate::qp`].
 ///
 /// # Errors
@@ -475,7 +476,7 @@ pub fn curve_step_qp<const D: usize>(
     add_smoothing(&mut h, &mut g, &gram, initial.control(), options.smoothing);
     let mean_diag = (0..nv).map(|i| h[i * nv + i]).sum::<f64>() / nv as f64;
     for i in 0..nv {
-        h[i * nv + i] += 1e-6 * mean_diag;
+        h[i * nv + i] += MU_START * mean_diag;
     }
     let (a, b, _) = constraints(&cur, points, obstacles.len(), options, nv);
     Ok(qp::OwnedQp { n: nv, h, g, a, b })
