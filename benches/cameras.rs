@@ -10,8 +10,8 @@ use d2reg::cameras::filter::{pair_input, to_particle};
 use d2reg::cameras::gpu::GpuLikelihood;
 use d2reg::cameras::pose_likelihood::{log_likelihoods, LikelihoodParams};
 use d2reg::cameras::{
-    ml, simulate, FilterOptions, LikelihoodEngine, MlOptions, Noise, Observations,
-    ParticleFilter, SimOptions,
+    ml, simulate, FilterOptions, LikelihoodEngine, MlOptions, Noise, Observations, ParticleFilter,
+    SimOptions,
 };
 
 const NOISE: Noise = Noise {
@@ -69,20 +69,27 @@ fn filter_step(c: &mut Criterion) {
         let (mut pf, _) = p.install(|| warmed(&obs, 200));
         let mut k = 0;
         // Successive steps of one run (a step's cost does not depend on the state much).
-        g.bench_function(format!("4 cameras, 6 pairs, N=2000, {threads} threads"), |b| {
-            b.iter(|| {
-                let row = &obs.at[full[k % full.len()]];
-                k += 1;
-                p.install(|| pf.step(row).unwrap())
-            })
-        });
+        g.bench_function(
+            format!("4 cameras, 6 pairs, N=2000, {threads} threads"),
+            |b| {
+                b.iter(|| {
+                    let row = &obs.at[full[k % full.len()]];
+                    k += 1;
+                    p.install(|| pf.step(row).unwrap())
+                })
+            },
+        );
     }
     g.finish();
 }
 
 fn likelihood(c: &mut Criterion) {
     let obs = room(50);
-    let row = obs.at.iter().find(|r| r.iter().all(Option::is_some)).unwrap();
+    let row = obs
+        .at
+        .iter()
+        .find(|r| r.iter().all(Option::is_some))
+        .unwrap();
     let (pf, _) = warmed(&obs, 20);
     let mut particles = Vec::new();
     let mut inputs = Vec::new();

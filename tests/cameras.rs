@@ -3,8 +3,8 @@
 //! tests/cli_cameras.rs).
 
 use d2reg::cameras::{
-    eval, ml, simulate, FilterOptions, LikelihoodEngine, MlOptions, Noise, ParticleFilter,
-    Robust, SimOptions,
+    eval, ml, simulate, FilterOptions, LikelihoodEngine, MlOptions, Noise, ParticleFilter, Robust,
+    SimOptions,
 };
 use nalgebra::Isometry3;
 
@@ -63,7 +63,11 @@ fn ml_recovers_every_relative_pose_at_low_noise() {
     pos.sort_by(f64::total_cmp);
     rot.sort_by(f64::total_cmp);
     let (mp, mr) = (pos[pos.len() / 2], rot[rot.len() / 2]);
-    eprintln!("median {mp:.2} mm, {mr:.4}°; worst {:.2} mm, {:.4}°", pos[pos.len() - 1], rot[rot.len() - 1]);
+    eprintln!(
+        "median {mp:.2} mm, {mr:.4}°; worst {:.2} mm, {:.4}°",
+        pos[pos.len() - 1],
+        rot[rot.len() - 1]
+    );
     assert!(mp < 5.0 && mr < 0.1, "median {mp} mm, {mr}°");
 }
 
@@ -99,7 +103,10 @@ fn the_ml_covariance_matches_the_errors_over_seeds() {
         }
     }
     let mean = nees.iter().sum::<f64>() / nees.len() as f64;
-    eprintln!("mean normalised error {mean:.2} over {} poses (6 expected)", nees.len());
+    eprintln!(
+        "mean normalised error {mean:.2} over {} poses (6 expected)",
+        nees.len()
+    );
     assert!((3.0..10.0).contains(&mean), "{mean}");
 }
 
@@ -131,18 +138,19 @@ fn the_filter_recovers_the_poses_at_low_noise_and_the_constraint_is_what_makes_i
         eprintln!("filter 0<-{j}: {e:?}");
         assert!(e.position_mm < 50.0 && e.rotation_deg < 1.0, "{e:?}");
     }
-    let without = run_filter(
-        &obs,
-        FilterOptions {
-            beta: 0.0,
-            ..opts
-        },
-    );
+    let without = run_filter(&obs, FilterOptions { beta: 0.0, ..opts });
     let without = eval::mean_error(&without.poses_from_zero(), &truth).unwrap();
     eprintln!("with the constraint {with:?}, without {without:?}");
-    assert!(without.position_mm > 2.0 * with.position_mm, "{without:?} vs {with:?}");
+    assert!(
+        without.position_mm > 2.0 * with.position_mm,
+        "{without:?} vs {with:?}"
+    );
     // The filter's output refined by ML reaches the ML solution from Kabsch.
-    let init: Vec<Isometry3<f64>> = pf.poses_from_zero().into_iter().map(|p| p.unwrap()).collect();
+    let init: Vec<Isometry3<f64>> = pf
+        .poses_from_zero()
+        .into_iter()
+        .map(|p| p.unwrap())
+        .collect();
     let mo = MlOptions {
         noise: LOW,
         ..Default::default()
@@ -229,7 +237,13 @@ fn robust_kernels_resist_outliers_that_pull_the_gaussian_solution() {
     let huber = solve(Robust::Huber(3.0));
     let cauchy = solve(Robust::Cauchy(3.0));
     eprintln!("none {plain:?}\nhuber {huber:?}\ncauchy {cauchy:?}");
-    assert!(huber.position_mm < 0.5 * plain.position_mm, "{huber:?} vs {plain:?}");
-    assert!(cauchy.position_mm < 0.5 * plain.position_mm, "{cauchy:?} vs {plain:?}");
+    assert!(
+        huber.position_mm < 0.5 * plain.position_mm,
+        "{huber:?} vs {plain:?}"
+    );
+    assert!(
+        cauchy.position_mm < 0.5 * plain.position_mm,
+        "{cauchy:?} vs {plain:?}"
+    );
     assert!(cauchy.position_mm < 30.0, "{cauchy:?}");
 }

@@ -567,7 +567,10 @@ fn a_headless_gpu_run_prints_no_spurious_wayland_errors() {
             !d2reg::gpu::testing::gpu_required(),
             "a GPU is required: {stderr}"
         );
-        assert!(!out.status.success() && stderr.contains("adapter"), "{stderr}");
+        assert!(
+            !out.status.success() && stderr.contains("adapter"),
+            "{stderr}"
+        );
         return;
     };
     assert!(out.status.success(), "{stderr}");

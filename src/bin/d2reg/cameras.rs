@@ -209,6 +209,19 @@ fn cov_json(c: &nalgebra::Matrix6<f64>) -> serde_json::Value {
     serde_json::json!(rows)
 }
 
+/// The text report goes to standard output, or to standard error when `--json -` takes
+/// standard output (so that the JSON there parses).
+macro_rules! say {
+    ($to_err:expr, $($t:tt)*) => {
+        if $to_err { eprintln!($($t)*) } else { println!($($t)*) }
+    };
+}
+macro_rules! say_part {
+    ($to_err:expr, $($t:tt)*) => {
+        if $to_err { eprint!($($t)*) } else { print!($($t)*) }
+    };
+}
+
 fn run_estimate(a: &EstimateArgs) -> Result<(), Error> {
     if let Some(j) = &a.json {
         if j != "-" {
@@ -219,6 +232,7 @@ fn run_estimate(a: &EstimateArgs) -> Result<(), Error> {
             crate::check_outputs(&[("--json", Path::new(j))], &inputs)?;
         }
     }
+    let to_err = a.json.as_deref() == Some("-");
     let truth = a.truth.as_deref().map(Truth::read).transpose()?;
     let noise = match (a.sigma_depth, a.sigma_image, &truth) {
         (Some(d), Some(i), _) => Noise {
@@ -266,6 +280,11 @@ fn run_estimate(a: &EstimateArgs) -> Result<(), Error> {
     let mut backend = serde_json::Value::Null;
     let mut ml_solution = None;
     let mut pf_poses: Option<Vec<nalgebra::Isometry3<f64>>> = None;
+    let mut refined_from = if a.method == "pf+ml" {
+        "filter"
+    } else {
+        "kabsch"
+    };
     let rows: Vec<Row> = match a.method.as_str() {
         "ml" => {
             let sol = ml::estimate(&obs, &mo)?;
@@ -313,7 +332,18 @@ fn run_estimate(a: &EstimateArgs) -> Result<(), Error> {
                     })
                     .collect::<Result<_, _>>()?;
                 pf_poses = Some(init.clone());
-                let sol = ml::refine(&obs, &init, &mo)?;
+                let sol = match ml::refine(&obs, &init, &mo) {
+                    Err(CamerasError::InvalidParameter(why)) if why.contains("behind a camera") => {
+                        eprintln!(
+                            "warning: the filter's poses put the object behind a camera ({why}); \
+                             refining from weighted Kabsch instead (the filter has not converged: \
+                             more steps or --particles may help)"
+                        );
+                        refined_from = "kabsch";
+                        ml::estimate(&obs, &mo)?
+                    }
+                    r => r?,
+                };
                 let rows = ml_rows(&sol, n);
                 ml_solution = Some(sol);
                 rows
@@ -327,7 +357,8 @@ fn run_estimate(a: &EstimateArgs) -> Result<(), Error> {
     };
     let solve_ms = t0.elapsed().as_secs_f64() * 1e3;
     // Text report.
-    println!(
+    say!(
+        to_err,
         "relative poses (camera-i-from-camera-j), method {}:",
         a.method
     );
@@ -340,7 +371,7 @@ fn run_estimate(a: &EstimateArgs) -> Result<(), Error> {
             .sqrt()
             .to_degrees();
         let sd_t = ((c[(3, 3)] + c[(4, 4)] + c[(5, 5)]).max(0.0)).sqrt() * 1e3;
-        print!(
+        say_part!(to_err,
             "  {}<-{}: t = ({:.4}, {:.4}, {:.4}) m, rotation {:.3}° about ({:.3}, {:.3}, {:.3}); 1σ {:.1} mm, {:.3}°",
             r.i,
             r.j,
@@ -361,13 +392,16 @@ fn run_estimate(a: &EstimateArgs) -> Result<(), Error> {
         });
         if let Some(truth) = &truth {
             let e = eval::pose_error(t, &truth.relative(r.i, r.j));
-            print!(
+            say_part!(
+                to_err,
                 "; error {:.1} mm, z axis {:.3}°, rotation {:.3}°",
-                e.position_mm, e.z_axis_deg, e.rotation_deg
+                e.position_mm,
+                e.z_axis_deg,
+                e.rotation_deg
             );
             row["error"] = serde_json::to_value(e).unwrap_or_default();
         }
-        println!();
+        say!(to_err,);
         json_rows.push(row);
     }
     let mut out = serde_json::json!({
@@ -382,14 +416,28 @@ fn run_estimate(a: &EstimateArgs) -> Result<(), Error> {
     if let Some(sol) = &ml_solution {
         out["initial_poses"] =
             serde_json::json!(sol.initial.iter().map(se3::to_matrix).collect::<Vec<_>>());
+        // χ² per degree of freedom: about 1 when the noise given is the noise in the data.
+        let dof = (3 * sol.observations).saturating_sub(3 * sol.points + 6 * (n - 1));
+        let chi2_dof = sol.cost / dof.max(1) as f64;
         out["ml"] = serde_json::json!({
             "cost": sol.cost, "initial_cost": sol.initial_cost, "iterations": sol.iterations,
             "converged": sol.converged, "points": sol.points, "observations": sol.observations,
+            "chi2_per_dof": chi2_dof, "started_from": refined_from,
         });
-        println!(
-            "ML: cost {:.6e} (from {:.6e}), {} iterations{}, {} object positions, {} observations",
+        if matches!(mo.robust, Robust::None) && chi2_dof > 3.0 {
+            eprintln!(
+                "warning: the residuals are {:.1} times the noise given explains (χ²/dof \
+                 {chi2_dof:.1}): check --sigma-depth and --sigma-image, that depth is the range \
+                 along the ray (not z), that x and y are normalised (not pixels), and for \
+                 outliers try --robust huber; the covariances assume the noise given",
+                chi2_dof.sqrt()
+            );
+        }
+        say!(to_err,
+            "ML: cost {:.6e} (from {:.6e}, {}), {} iterations{}, {} object positions, {} observations",
             sol.cost,
             sol.initial_cost,
+            if refined_from == "filter" { "the filter's poses" } else { "weighted Kabsch" },
             sol.iterations,
             if sol.converged {
                 ""
@@ -415,14 +463,16 @@ fn run_estimate(a: &EstimateArgs) -> Result<(), Error> {
             })
             .collect();
         if let Some(e) = eval::mean_error(&from_zero, truth) {
-            println!(
+            say!(
+                to_err,
                 "mean error of the poses to camera 0: {:.1} mm, z axis {:.3}°",
-                e.position_mm, e.z_axis_deg
+                e.position_mm,
+                e.z_axis_deg
             );
             out["mean_error"] = serde_json::to_value(e).unwrap_or_default();
         }
     }
-    println!("time: {solve_ms:.1} ms");
+    say!(to_err, "time: {solve_ms:.1} ms");
     if let Some(j) = &a.json {
         let text = serde_json::to_string_pretty(&out).unwrap_or_default();
         if j == "-" {
