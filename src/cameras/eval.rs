@@ -1,5 +1,5 @@
 //! Errors of estimated relative poses against a truth, as the paper reports them: the position
-//! error [mm] and the direction error of the z axis [deg] of `⁰T_j`, averaged over the cameras
+//! error (mm) and the direction error of the z axis (degrees) of `⁰T_j`, averaged over the cameras
 //! `j ≥ 1` (the three relative poses to the first camera).
 
 use nalgebra::{Isometry3, Vector3};
