@@ -126,17 +126,9 @@ pub fn log_likelihoods(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::cameras::filter::to_particle as particle;
     use crate::cameras::sensor::{project, sigma_points, Measurement, Noise, SIGMA_WEIGHTS};
     use nalgebra::{Isometry3, Point3, Vector3};
-
-    fn particle(t: &Isometry3<f64>) -> Particle {
-        let q = t.rotation.coords;
-        let v = t.translation.vector;
-        Particle {
-            q: [q.x as f32, q.y as f32, q.z as f32, q.w as f32],
-            t: [v.x as f32, v.y as f32, v.z as f32, 0.0],
-        }
-    }
 
     #[test]
     fn the_f32_stage_equals_an_f64_evaluation_of_the_sigma_point_likelihood() {
