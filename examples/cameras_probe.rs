@@ -1,7 +1,8 @@
 //! Probe: the particle filter and the ML estimator on one simulated room, errors against the
-//! truth at checkpoints. `cargo run --release --example cameras_probe -- SIGMA_DEPTH SIGMA_IMAGE STEPS SEED`.
+//! truth at checkpoints and per pair.
+//! `cargo run --release --example cameras_probe -- SIGMA_DEPTH SIGMA_IMAGE STEPS SEED PARTICLES`.
 use d2reg::cameras::{
-    eval, filter, ml, simulate, FilterOptions, LikelihoodEngine, MlOptions, Noise, SimOptions,
+    eval, ml, simulate, FilterOptions, LikelihoodEngine, MlOptions, Noise, SimOptions,
 };
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -69,7 +70,6 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 );
             }
         }
-        let _ = filter::pairs(4);
     }
     Ok(())
 }

@@ -481,7 +481,6 @@ fn run_estimate(a: &EstimateArgs) -> Result<(), Error> {
             write(Path::new(j), &text)?;
         }
     }
-    let _ = filter::pairs(n);
     Ok(())
 }
 
