@@ -3,6 +3,9 @@
 //! `benches/peers/qp_peers.py` (Python quadprog and Clarabel on the same problems).
 //! Run: `cargo bench --bench fit -- --warm-up-time 1 --measurement-time 3`
 
+#[path = "../tests/clarabel_qp/mod.rs"]
+mod clarabel_qp;
+
 use std::f64::consts::TAU;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
@@ -149,33 +152,9 @@ fn fit_qp(ctrl: usize, count: usize) -> OwnedQp {
     fit::curve_step_qp(&pts, &near, &[], &opts).unwrap()
 }
 
+/// Clarabel at its default tolerances (1e-8): the comparison of speed is at its usual accuracy.
 fn clarabel_solve(q: &qp::Qp<'_>) -> Vec<f64> {
-    use clarabel::algebra::CscMatrix;
-    use clarabel::solver::{DefaultSettingsBuilder, DefaultSolver, IPSolver, SupportedConeT};
-    let (n, m) = (q.n, q.m());
-    let (mut colptr, mut rowval, mut nzval) = (vec![0], Vec::new(), Vec::new());
-    for c in 0..n {
-        for r in 0..=c {
-            let v = q.h[r * n + c];
-            if v != 0.0 {
-                rowval.push(r);
-                nzval.push(v);
-            }
-        }
-        colptr.push(rowval.len());
-    }
-    let p = CscMatrix::new(n, n, colptr, rowval, nzval);
-    let rows: Vec<&[f64]> = (0..m).map(|k| &q.a[k * n..k * n + n]).collect();
-    let a = CscMatrix::from(rows);
-    // Clarabel's default tolerances (1e-8): the comparison of speed is at its usual accuracy.
-    let settings = DefaultSettingsBuilder::default()
-        .verbose(false)
-        .build()
-        .unwrap();
-    let cones = [SupportedConeT::NonnegativeConeT(m)];
-    let mut s = DefaultSolver::new(&p, q.g, &a, q.b, &cones, settings).unwrap();
-    s.solve();
-    s.solution.x.clone()
+    clarabel_qp::solve(q.n, q.h, q.g, q.a, q.b, None).0
 }
 
 fn bench_qp(c: &mut Criterion) {

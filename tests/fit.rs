@@ -4,6 +4,8 @@
 //! surface), so each fit is checked against the truth or an independent measurement, not only
 //! against what the fit reports about itself.
 
+mod clarabel_qp;
+
 use std::f64::consts::TAU;
 
 use d2reg::fit::{
@@ -359,37 +361,14 @@ fn rel_diff(a: &[f64], b: &[f64]) -> f64 {
         / scale
 }
 
+/// Clarabel at tight tolerances (1e-14), the reference the QP solver must agree with.
 fn clarabel(qp: &qp::Qp<'_>) -> Vec<f64> {
-    use clarabel::algebra::CscMatrix;
-    use clarabel::solver::{DefaultSettingsBuilder, DefaultSolver, IPSolver, SupportedConeT};
-    let (n, m) = (qp.n, qp.m());
-    let (mut colptr, mut rowval, mut nzval) = (vec![0], Vec::new(), Vec::new());
-    for c in 0..n {
-        for r in 0..=c {
-            let v = qp.h[r * n + c];
-            if v != 0.0 {
-                rowval.push(r);
-                nzval.push(v);
-            }
-        }
-        colptr.push(rowval.len());
-    }
-    let p = CscMatrix::new(n, n, colptr, rowval, nzval);
-    let rows: Vec<&[f64]> = (0..m).map(|k| &qp.a[k * n..k * n + n]).collect();
-    let a = CscMatrix::from(rows);
-    let settings = DefaultSettingsBuilder::default()
-        .verbose(false)
-        .tol_gap_abs(1e-14)
-        .tol_gap_rel(1e-14)
-        .tol_feas(1e-14)
-        .tol_ktratio(1e-12)
-        .max_iter(300)
-        .build()
-        .unwrap();
-    let cones = [SupportedConeT::NonnegativeConeT(m)];
-    let mut solver = DefaultSolver::new(&p, qp.g, &a, qp.b, &cones, settings).unwrap();
-    solver.solve();
-    solver.solution.x.clone()
+    let tol = clarabel_qp::Tolerances {
+        gap: 1e-14,
+        ktratio: 1e-12,
+        max_iter: 300,
+    };
+    clarabel_qp::solve(qp.n, qp.h, qp.g, qp.a, qp.b, Some(tol)).0
 }
 
 #[test]

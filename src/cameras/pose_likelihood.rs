@@ -147,18 +147,8 @@ mod tests {
             depth: zj_true.depth + 0.1,
         };
         let sig = sigma_points(&zi, &noise);
-        let mut input = PairInput {
-            zj: [zj.x as f32, zj.y as f32, zj.depth as f32, 0.0],
-            ..Default::default()
-        };
-        for k in 0..7 {
-            input.sigma[k] = [
-                sig[k].x as f32,
-                sig[k].y as f32,
-                sig[k].z as f32,
-                SIGMA_WEIGHTS[k].ln() as f32,
-            ];
-        }
+        // The stage's input as the filter builds it; the f64 reference below uses `sig` itself.
+        let input = crate::cameras::filter::pair_input(&zi, &zj, &noise);
         let params = LikelihoodParams {
             n_particles: 1,
             per_pair: 1,

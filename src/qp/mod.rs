@@ -591,6 +591,11 @@ pub fn solve(qp: &Qp<'_>, options: &QpOptions) -> Result<QpSolution, QpError> {
     }
 }
 
+// The Clarabel reference the integration tests and benches use too.
+#[cfg(test)]
+#[path = "../../tests/clarabel_qp/mod.rs"]
+mod clarabel_qp;
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -824,50 +829,20 @@ mod tests {
         ));
     }
 
-    /// Solves with Clarabel (interior point) at tight tolerances.
+    /// Solves with Clarabel (interior point) at tight tolerances; fails unless Clarabel solved it.
     pub(crate) fn clarabel_solve(qp: &Qp<'_>) -> Vec<f64> {
-        use clarabel::algebra::CscMatrix;
-        use clarabel::solver::{
-            DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
+        let tol = super::clarabel_qp::Tolerances {
+            gap: 1e-13,
+            ktratio: 1e-10,
+            max_iter: 200,
         };
-        let (n, m) = (qp.n, qp.m());
-        // P: upper triangle, column by column.
-        let (mut colptr, mut rowval, mut nzval) = (vec![0], Vec::new(), Vec::new());
-        for c in 0..n {
-            for r in 0..=c {
-                let v = qp.h[r * n + c];
-                if v != 0.0 {
-                    rowval.push(r);
-                    nzval.push(v);
-                }
-            }
-            colptr.push(rowval.len());
-        }
-        let p = CscMatrix::new(n, n, colptr, rowval, nzval);
-        let rows: Vec<&[f64]> = (0..m).map(|k| &qp.a[k * n..k * n + n]).collect();
-        let a = CscMatrix::from(rows);
-        let settings = DefaultSettingsBuilder::default()
-            .verbose(false)
-            .tol_gap_abs(1e-13)
-            .tol_gap_rel(1e-13)
-            .tol_feas(1e-13)
-            .tol_ktratio(1e-10)
-            .max_iter(200)
-            .build()
-            .expect("settings");
-        let cones = [SupportedConeT::NonnegativeConeT(m)];
-        let mut solver =
-            DefaultSolver::new(&p, qp.g, &a, qp.b, &cones, settings).expect("clarabel setup");
-        solver.solve();
+        let (x, status) = super::clarabel_qp::solve(qp.n, qp.h, qp.g, qp.a, qp.b, Some(tol));
+        use clarabel::solver::SolverStatus;
         assert!(
-            matches!(
-                solver.solution.status,
-                SolverStatus::Solved | SolverStatus::AlmostSolved
-            ),
-            "clarabel: {:?}",
-            solver.solution.status
+            matches!(status, SolverStatus::Solved | SolverStatus::AlmostSolved),
+            "clarabel: {status:?}"
         );
-        solver.solution.x.clone()
+        x
     }
 
     #[test]
