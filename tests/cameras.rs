@@ -247,3 +247,52 @@ fn robust_kernels_resist_outliers_that_pull_the_gaussian_solution() {
     );
     assert!(cauchy.position_mm < 30.0, "{cauchy:?}");
 }
+
+#[test]
+fn bad_truth_files_and_unusable_starting_poses_are_typed_errors() {
+    use d2reg::cameras::{CamerasError, Truth};
+    let cases = [
+        ("{", "truth.json"),
+        (
+            r#"{"cameras": [[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]], [[2,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]], "sigma_depth": 0.2, "sigma_image": 0.05}"#,
+            "cameras[1]",
+        ),
+        (
+            r#"{"cameras": [[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]], [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]], "sigma_depth": -1, "sigma_image": 0.05}"#,
+            "sigma_depth = -1",
+        ),
+        (
+            r#"{"cameras": [[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]], "sigma_depth": 0.2, "sigma_image": 0.05}"#,
+            "at least 2",
+        ),
+    ];
+    for (text, want) in cases {
+        let e = Truth::parse(text, "truth.json").unwrap_err();
+        assert!(matches!(e, CamerasError::Truth { .. }), "{e}");
+        assert!(e.to_string().contains(want), "{text}: {e}");
+    }
+    let noise = Noise {
+        sigma_image: 0.05,
+        sigma_depth: 0.2,
+    };
+    let (obs, truth) = simulate(&SimOptions {
+        steps: 100,
+        noise,
+        seed: 1,
+    })
+    .unwrap();
+    let mo = MlOptions {
+        noise,
+        ..Default::default()
+    };
+    let e = ml::refine(&obs, &[Isometry3::identity(); 3], &mo).unwrap_err();
+    assert!(
+        e.to_string().contains("3 initial poses for 4 cameras"),
+        "{e}"
+    );
+    // Camera 1 turned to face away: the object is behind it.
+    let mut init: Vec<Isometry3<f64>> = (0..4).map(|c| truth.relative(0, c)).collect();
+    init[1] *= Isometry3::rotation(nalgebra::Vector3::new(0.0, std::f64::consts::PI, 0.0));
+    let e = ml::refine(&obs, &init, &mo).unwrap_err();
+    assert!(e.to_string().contains("behind a camera"), "{e}");
+}
