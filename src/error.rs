@@ -43,6 +43,10 @@ pub enum Error {
     /// linked, an option out of range.
     #[error(transparent)]
     Cameras(#[from] crate::cameras::CamerasError),
+    /// The registration benchmark's files: a malformed `gt.log` line, a missing fragment, a
+    /// directory not in the benchmark's layout.
+    #[error(transparent)]
+    Eval(#[from] crate::eval::EvalError),
     /// The geometry does not determine the answer (too few points, collinear points, ...).
     #[error("degenerate input: {0}")]
     Degenerate(String),

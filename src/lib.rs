@@ -18,6 +18,7 @@ pub mod cameras;
 pub mod cloud;
 pub mod cpu;
 pub mod error;
+pub mod eval;
 pub mod field;
 pub mod fit;
 pub mod funnel;

@@ -14,8 +14,10 @@
 //! bit-identical results on the same backend, whatever the thread count of the CPU backend.
 
 pub mod fpfh;
+pub mod matching;
 pub mod multistart;
 pub mod ransac;
+pub mod sc2;
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -42,8 +44,10 @@ use crate::se3;
 pub const GLOBAL_POINTS_WARN: usize = 10_000;
 
 pub use fpfh::{compute_fpfh, match_descriptors, Fpfh};
-pub use multistart::{score_rotations, so3_grid};
+pub use matching::{match_features, Match, MatchOptions};
+pub use multistart::{score_poses, score_rotations, so3_grid};
 pub use ransac::{ransac, Hypothesis, RansacOptions};
+pub use sc2::{sc2, Sc2Options};
 
 /// The most rotations [`GlobalOptions::rotations`] may ask for.
 pub const MAX_GLOBAL_ROTATIONS: usize = 1 << 20;
@@ -55,13 +59,29 @@ pub const MAX_RANSAC_ITERATIONS: usize = 100_000_000;
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum GlobalMethod {
-    /// Both; the better candidate wins.
+    /// FPFH + SC² and the SO(3) multi-start; the best verified candidate wins.
     #[default]
     Both,
     /// FPFH + RANSAC only.
     FpfhRansac,
     /// The SO(3) multi-start only.
     Multistart,
+    /// FPFH + SC² only.
+    Sc2,
+    /// SC², RANSAC and the multi-start.
+    All,
+}
+
+impl GlobalMethod {
+    fn sc2(self) -> bool {
+        matches!(self, Self::Both | Self::Sc2 | Self::All)
+    }
+    fn ransac(self) -> bool {
+        matches!(self, Self::FpfhRansac | Self::All)
+    }
+    fn multistart(self) -> bool {
+        matches!(self, Self::Both | Self::Multistart | Self::All)
+    }
 }
 
 impl std::str::FromStr for GlobalMethod {
@@ -72,8 +92,10 @@ impl std::str::FromStr for GlobalMethod {
             // `fpfh_ransac` is how the JSON and the text output name it.
             "fpfh" | "fpfh-ransac" | "fpfh_ransac" | "ransac" => Ok(Self::FpfhRansac),
             "multistart" => Ok(Self::Multistart),
+            "sc2" => Ok(Self::Sc2),
+            "all" => Ok(Self::All),
             _ => Err(format!(
-                "unknown global method '{s}' (expected both, fpfh or multistart)"
+                "unknown global method '{s}' (expected both, sc2, fpfh, multistart or all)"
             )),
         }
     }
@@ -83,6 +105,8 @@ impl std::str::FromStr for GlobalMethod {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum InitialFrom {
+    /// FPFH correspondences and SC².
+    Sc2,
     /// FPFH correspondences and RANSAC.
     FpfhRansac,
     /// The SO(3) multi-start.
@@ -94,19 +118,25 @@ pub enum InitialFrom {
 pub struct GlobalOptions {
     /// The searches to run.
     pub method: GlobalMethod,
-    /// Voxel size of the downsampled clouds the searches use; `None`: 1/50 of the target's
-    /// bounding-box diagonal.
+    /// Voxel size of the downsampled clouds the searches use; `None`: derived from the data
+    /// ([`default_voxel`]).
     pub voxel: Option<f64>,
     /// FPFH radius in voxels (Open3D's examples use 5).
     pub feature_radius_voxels: f64,
+    /// The most FPFH matches handed to SC² (best ratio first, mutual ones before the rest).
+    pub max_matches: usize,
+    /// SC² seeds (one hypothesis each).
+    pub seeds: usize,
     /// RANSAC samples.
     pub ransac_iterations: usize,
-    /// RANSAC inlier distance in voxels.
+    /// Inlier distance of SC² and RANSAC, in voxels.
     pub inlier_distance_voxels: f64,
     /// Rotations of the multi-start grid.
     pub rotations: usize,
-    /// Candidates kept from each search for the coarse refinement.
+    /// Candidates kept from each search for the field verification.
     pub candidates: usize,
+    /// Verified candidates refined coarsely (the best by truncated cost in the field).
+    pub refine: usize,
     /// Seed of RANSAC.
     pub seed: u64,
     /// The final refinement (its `initial` is replaced by the global result).
@@ -119,17 +149,20 @@ impl Default for GlobalOptions {
             method: GlobalMethod::Both,
             voxel: None,
             feature_radius_voxels: 5.0,
+            max_matches: 3000,
+            seeds: 100,
             ransac_iterations: 20_000,
             inlier_distance_voxels: 1.5,
             rotations: 1024,
-            candidates: 4,
+            candidates: 8,
+            refine: 4,
             seed: 0,
             registration: RegistrationOptions::default(),
         }
     }
 }
 
-/// A candidate initial pose and what its coarse refinement gave.
+/// A candidate initial pose, its score in the field and what its coarse refinement gave.
 #[derive(Clone, Debug, Serialize)]
 pub struct Candidate {
     /// The search that proposed it.
@@ -137,12 +170,21 @@ pub struct Candidate {
     /// Its pose before the coarse refinement.
     #[serde(serialize_with = "ser_iso")]
     pub proposed: Isometry3<f64>,
-    /// RANSAC inliers, or the multi-start truncated cost.
+    /// SC² or RANSAC inliers among the matches, or the multi-start truncated cost.
     pub score: f64,
-    /// Its pose after the coarse refinement.
+    /// Truncated point cost of the downsampled source in the target's field at the proposed
+    /// pose (every candidate on one scale; lower is better).
+    pub verified_cost: f64,
+    /// Share of downsampled source points within the verification distance at the proposed
+    /// pose.
+    pub verified_fraction: f64,
+    /// Whether it was among the best verified and so refined.
+    pub refined_coarsely: bool,
+    /// Its pose after the coarse refinement (the proposed pose if not refined).
     #[serde(serialize_with = "ser_iso")]
     pub refined: Isometry3<f64>,
-    /// Fitness of the coarse refinement (share of downsampled source points matched).
+    /// Fitness of the coarse refinement (share of downsampled source points matched; 0 if not
+    /// refined).
     pub fitness: f64,
     /// RMSE of the coarse refinement.
     pub rmse: f64,
@@ -153,13 +195,17 @@ pub struct Candidate {
 pub struct GlobalTimings {
     /// Downsampling and normals.
     pub preprocess: f64,
-    /// FPFH descriptors and matching.
+    /// FPFH descriptors.
     pub features: f64,
+    /// Matching the descriptors.
+    pub matching: f64,
+    /// SC².
+    pub sc2: f64,
     /// RANSAC.
     pub ransac: f64,
     /// The multi-start scoring.
     pub multistart: f64,
-    /// Coarse refinement of the candidates.
+    /// Field verification and coarse refinement of the candidates.
     pub candidates: f64,
     /// The final refinement.
     pub refine: f64,
@@ -177,18 +223,28 @@ pub struct GlobalRegistration {
     /// Its initial pose (the winning candidate after coarse refinement).
     #[serde(serialize_with = "ser_iso")]
     pub initial: Isometry3<f64>,
-    /// Every candidate, in the order proposed (RANSAC first).
+    /// Every candidate, in the order proposed (SC², RANSAC, multi-start).
     pub candidates: Vec<Candidate>,
     /// Index of the winner in `candidates`.
     pub winner: usize,
-    /// FPFH correspondences found.
+    /// FPFH matches used.
     pub correspondences: usize,
+    /// Matches within the inlier distance at the final pose.
+    pub inliers: usize,
+    /// The winner's coarse fitness: the share of downsampled source points within 1.5 voxels
+    /// of the target after the coarse refinement. A pair whose clouds overlap by a share `o`
+    /// scores about `o` when right; a wrong pose scores lower. Threshold it to reject pairs.
+    pub confidence: f64,
     /// Voxel size used.
     pub voxel: f64,
     /// Points of the downsampled source and target.
     pub downsampled: [usize; 2],
     /// Timings (ms).
     pub timings: GlobalTimings,
+    /// The matches as world points (source, target), for evaluating them against a ground
+    /// truth; not serialized.
+    #[serde(skip)]
+    pub match_points: Vec<[Point3<f64>; 2]>,
 }
 
 fn ser_iso<S: serde::Serializer>(t: &Isometry3<f64>, s: S) -> Result<S::Ok, S::Error> {
@@ -197,6 +253,12 @@ fn ser_iso<S: serde::Serializer>(t: &Isometry3<f64>, s: S) -> Result<S::Ok, S::E
 
 fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
+}
+
+/// The default voxel of the global searches: 1/50 of the target's bounding-box diagonal.
+pub fn default_voxel(target: &PointCloud) -> f64 {
+    let (lo, hi) = target.bounds().unwrap_or_default();
+    (hi - lo).length() as f64 / 50.0
 }
 
 /// The downsampled cloud the global searches use: voxel centroids with PCA normals pointed
@@ -230,10 +292,57 @@ fn world_centroid(c: &PointCloud) -> Vector3<f64> {
     Vector3::new(w.x, w.y, w.z)
 }
 
-/// Registers `source` to `target` without an initial guess: FPFH + RANSAC and/or the SO(3)
-/// multi-start propose candidates, each is refined coarsely on the downsampled clouds (the one
-/// with the highest fitness wins), and the winner is refined on the full clouds with
-/// `opts.registration` through `backend`. The target must carry what the metric needs (see
+fn check_options(opts: &GlobalOptions) -> Result<(), Error> {
+    for (name, v) in [
+        ("feature radius", opts.feature_radius_voxels),
+        ("inlier distance", opts.inlier_distance_voxels),
+    ] {
+        if !(v > 0.0 && v.is_finite()) {
+            return Err(Error::InvalidInput(format!(
+                "global {name} must be positive (in voxels), got {v}"
+            )));
+        }
+    }
+    if opts.candidates == 0 || opts.refine == 0 {
+        return Err(Error::InvalidInput(
+            "global registration needs at least 1 candidate per search and 1 to refine".into(),
+        ));
+    }
+    // Each rotation is a registration's worth of scoring and each sample a Kabsch fit: past
+    // these, a typo costs hours (or, for the grid, an allocation that aborts).
+    for (name, v, most) in [
+        ("rotations", opts.rotations, MAX_GLOBAL_ROTATIONS),
+        (
+            "RANSAC iterations",
+            opts.ransac_iterations,
+            MAX_RANSAC_ITERATIONS,
+        ),
+        ("matches", opts.max_matches, MAX_GLOBAL_MATCHES),
+    ] {
+        if v > most {
+            return Err(Error::InvalidInput(format!(
+                "global {name}: {v} asked, at most {most}"
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// The most matches [`GlobalOptions::max_matches`] may ask for (SC²'s compatibility matrix
+/// grows with the square: 20,000 matches are 50 MB of bits).
+pub const MAX_GLOBAL_MATCHES: usize = 20_000;
+
+/// Registers `source` to `target` without an initial guess.
+///
+/// ```text
+/// downsample + normals ─ FPFH ─ matches ─┬─ SC² hypotheses ─────┐
+///                                        └─ RANSAC hypotheses ──┤ (as `opts.method` says)
+/// SO(3) multi-start, scored in the field ───────────────────────┤
+/// every candidate scored in the target's field in one batched call (truncated cost)
+///   ─ the best `refine` refined coarsely on the downsampled clouds (parallel)
+///   ─ highest fitness wins ─ refinement on the full clouds with `opts.registration`
+/// ```
+/// The target must carry what the metric needs (see
 /// [`crate::registration::prepare_target`]).
 ///
 /// # Errors
@@ -247,37 +356,7 @@ pub fn register_global(
 ) -> Result<GlobalRegistration, Error> {
     let t_total = Instant::now();
     let mut timings = GlobalTimings::default();
-    for (name, v) in [
-        ("feature radius", opts.feature_radius_voxels),
-        ("inlier distance", opts.inlier_distance_voxels),
-    ] {
-        if !(v > 0.0 && v.is_finite()) {
-            return Err(Error::InvalidInput(format!(
-                "global {name} must be positive (in voxels), got {v}"
-            )));
-        }
-    }
-    if opts.candidates == 0 {
-        return Err(Error::InvalidInput(
-            "global registration needs at least 1 candidate per search".into(),
-        ));
-    }
-    // Each rotation is a registration's worth of scoring and each sample a Kabsch fit: past
-    // these, a typo costs hours (or, for the grid, an allocation that aborts).
-    for (name, v, most) in [
-        ("rotations", opts.rotations, MAX_GLOBAL_ROTATIONS),
-        (
-            "RANSAC iterations",
-            opts.ransac_iterations,
-            MAX_RANSAC_ITERATIONS,
-        ),
-    ] {
-        if v > most {
-            return Err(Error::InvalidInput(format!(
-                "global {name}: {v} asked, at most {most}"
-            )));
-        }
-    }
+    check_options(opts)?;
     crate::registration::check_cloud(source, "source")?;
     crate::registration::check_cloud(target, "target")?;
     let voxel = match opts.voxel {
@@ -287,10 +366,7 @@ pub fn register_global(
                 "global voxel size must be positive, got {v}"
             )))
         }
-        None => {
-            let (lo, hi) = target.bounds().unwrap_or_default();
-            (hi - lo).length() as f64 / 50.0
-        }
+        None => default_voxel(target),
     };
     let t = Instant::now();
     let src_d = prepare_features_cloud(source, voxel)?;
@@ -311,55 +387,97 @@ pub fn register_global(
             tgt_d.len()
         );
     }
+    let (src_w, tgt_w) = (world_points(&src_d), world_points(&tgt_d));
+    let tau = opts.inlier_distance_voxels * voxel;
 
     let mut proposals: Vec<(InitialFrom, Isometry3<f64>, f64)> = Vec::new();
-    let mut correspondences = 0;
-    if opts.method != GlobalMethod::Multistart {
+    let mut corr: Vec<(u32, u32)> = Vec::new();
+    if opts.method.sc2() || opts.method.ransac() {
         let t = Instant::now();
         let radius = (opts.feature_radius_voxels * voxel) as f32;
-        let fs = compute_fpfh(&src_d, radius, 100)?;
-        let ft = compute_fpfh(&tgt_d, radius, 100)?;
-        let corr = match_descriptors(&fs, &ft, 30);
-        correspondences = corr.len();
+        let (fs, ft) = rayon::join(
+            || compute_fpfh(&src_d, radius, 100),
+            || compute_fpfh(&tgt_d, radius, 100),
+        );
+        let (fs, ft) = (fs?, ft?);
         timings.features = ms(t);
         let t = Instant::now();
-        let hyps = ransac(
-            &world_points(&src_d),
-            &world_points(&tgt_d),
-            &corr,
-            &RansacOptions {
-                iterations: opts.ransac_iterations,
-                inlier_distance: opts.inlier_distance_voxels * voxel,
-                edge_similarity: 0.9,
-                min_edge: 2.0 * voxel,
-                seed: opts.seed,
-                keep: opts.candidates,
+        let matches = match_features(
+            &fs,
+            &ft,
+            &MatchOptions {
+                max: opts.max_matches,
+                mutual_only: false,
             },
-        )?;
-        timings.ransac = ms(t);
-        log::debug!(
-            "global: {} correspondences, {} RANSAC hypotheses",
-            corr.len(),
-            hyps.len()
         );
-        proposals.extend(
-            hyps.into_iter()
-                .map(|h| (InitialFrom::FpfhRansac, h.transform, h.inliers as f64)),
-        );
+        corr = matches.iter().map(|m| (m.source, m.target)).collect();
+        timings.matching = ms(t);
+        if opts.method.sc2() {
+            let t = Instant::now();
+            let hyps = sc2(
+                &src_w,
+                &tgt_w,
+                &corr,
+                &Sc2Options {
+                    inlier_distance: tau,
+                    seeds: opts.seeds,
+                    seed_spacing: 2.0 * voxel,
+                    consensus: 30,
+                    // Every distinct hypothesis goes to the field verification, which ranks
+                    // them far better than their inlier counts do (at low overlap the right
+                    // one is often not among the first few by count).
+                    keep: opts.seeds,
+                },
+            )?;
+            timings.sc2 = ms(t);
+            proposals.extend(
+                hyps.into_iter()
+                    .map(|h| (InitialFrom::Sc2, h.transform, h.inliers as f64)),
+            );
+        }
+        if opts.method.ransac() {
+            let t = Instant::now();
+            // RANSAC wants few, good matches: the mutual ones (all of them if too few).
+            let mutual: Vec<(u32, u32)> = matches
+                .iter()
+                .filter(|m| m.mutual)
+                .map(|m| (m.source, m.target))
+                .collect();
+            let sample = if mutual.len() >= 30 { &mutual } else { &corr };
+            let hyps = ransac(
+                &src_w,
+                &tgt_w,
+                sample,
+                &RansacOptions {
+                    iterations: opts.ransac_iterations,
+                    inlier_distance: tau,
+                    edge_similarity: 0.9,
+                    min_edge: 2.0 * voxel,
+                    seed: opts.seed,
+                    keep: opts.candidates,
+                },
+            )?;
+            timings.ransac = ms(t);
+            proposals.extend(
+                hyps.into_iter()
+                    .map(|h| (InitialFrom::FpfhRansac, h.transform, h.inliers as f64)),
+            );
+        }
     }
-    if opts.method != GlobalMethod::FpfhRansac {
+    let (lo, hi) = tgt_d.bounds().unwrap_or_default();
+    let extent = (hi - lo).length() as f64;
+    let cs = src_d.centroid().unwrap_or(Vec3::ZERO);
+    let data: Vec<Vec3> = src_d.positions().iter().map(|p| *p - cs).collect();
+    let (cs_w, ct_w) = (world_centroid(&src_d), world_centroid(&tgt_d));
+    let model = Arc::new(Model::from_cloud(&tgt_d)?);
+    if opts.method.multistart() {
         let t = Instant::now();
-        let (lo, hi) = tgt_d.bounds().unwrap_or_default();
-        let extent = (hi - lo).length() as f64;
-        let cs = src_d.centroid().unwrap_or(Vec3::ZERO);
-        let data: Vec<Vec3> = src_d.positions().iter().map(|p| *p - cs).collect();
-        let model = Arc::new(Model::from_cloud(&tgt_d)?);
         let scored = score_rotations(
             backend,
-            model,
+            model.clone(),
             &data,
-            world_centroid(&src_d),
-            world_centroid(&tgt_d),
+            cs_w,
+            ct_w,
             &so3_grid(opts.rotations.max(1)),
             (0.1 * extent).max(3.0 * voxel),
             opts.registration.max_field_bytes,
@@ -390,33 +508,78 @@ pub fn register_global(
         ));
     }
 
-    // Coarse refinement of every candidate on the downsampled clouds, in parallel, with the
-    // point-to-plane metric and a common final distance so that fitness values compare.
+    // Verification: every candidate on one scale, the truncated cost of the downsampled source
+    // in the target's field, in one batched call; the best few are refined coarsely on the
+    // downsampled clouds, in parallel, with the point-to-plane metric and a common final
+    // distance so that their fitness values compare.
     let t = Instant::now();
-    let coarse_opts = RegistrationOptions {
+    let poses: Vec<Isometry3<f64>> = proposals.iter().map(|p| p.1).collect();
+    let verified = score_poses(
+        backend,
+        model,
+        &data,
+        cs_w,
+        ct_w,
+        &poses,
+        3.0 * voxel,
+        opts.registration.max_field_bytes,
+    )?;
+    let mut verify = vec![(0.0, 0.0); poses.len()];
+    for v in &verified {
+        verify[v.index] = (v.score, v.inliers as f64 / data.len().max(1) as f64);
+    }
+    let chosen: Vec<usize> = verified.iter().take(opts.refine).map(|v| v.index).collect();
+    // Feature hypotheses are good to about the inlier distance: their refinement starts at the
+    // verification distance, since a schedule that starts at a tenth of the extent lets the
+    // non-overlapping parts of a low-overlap pair pull it off (0.5-1 m slides along the floors
+    // of indoor scans). The multi-start's rotations are 10-20° apart and need the wide start.
+    let coarse_opts = |initial_max: Option<f64>| RegistrationOptions {
         metric: Metric::Plane,
         max_distance: Some(1.5 * voxel),
+        initial_max_distance: initial_max,
         max_field_bytes: opts.registration.max_field_bytes,
         ..Default::default()
     };
-    let prepared = Prepared::new(backend, &src_d, &tgt_d, &coarse_opts)?;
-    let refined: Vec<Result<Registration, Error>> = proposals
-        .par_iter()
-        .map(|(_, init, _)| prepared.register(init))
-        .collect();
-    let mut candidates = Vec::with_capacity(proposals.len());
-    for ((from, proposed, score), r) in proposals.into_iter().zip(refined) {
-        let r = r?;
-        candidates.push(Candidate {
+    let wide = |k: &usize| proposals[*k].0 == InitialFrom::Multistart;
+    let (wide_k, near_k): (Vec<usize>, Vec<usize>) = chosen.iter().partition(|k| wide(k));
+    let mut refined: Vec<(usize, Result<Registration, Error>)> = Vec::new();
+    for (ks, initial_max) in [(near_k, Some(3.0 * voxel)), (wide_k, None)] {
+        if ks.is_empty() {
+            continue;
+        }
+        let prepared = Prepared::new(backend, &src_d, &tgt_d, &coarse_opts(initial_max))?;
+        let rs: Vec<Result<Registration, Error>> = ks
+            .par_iter()
+            .map(|&k| prepared.register(&poses[k]))
+            .collect();
+        refined.extend(ks.into_iter().zip(rs));
+    }
+    let mut candidates: Vec<Candidate> = proposals
+        .into_iter()
+        .zip(&verify)
+        .map(|((from, proposed, score), &(cost, fraction))| Candidate {
             from,
             proposed,
             score,
-            refined: r.transform,
-            fitness: r.fitness,
-            rmse: r.rmse,
-        });
+            verified_cost: cost,
+            verified_fraction: fraction,
+            refined_coarsely: false,
+            refined: proposed,
+            fitness: 0.0,
+            rmse: 0.0,
+        })
+        .collect();
+    for (k, r) in refined {
+        let r = r?;
+        let c = &mut candidates[k];
+        c.refined_coarsely = true;
+        c.refined = r.transform;
+        c.fitness = r.fitness;
+        c.rmse = r.rmse;
     }
-    let winner = (0..candidates.len())
+    let winner = chosen
+        .iter()
+        .copied()
         .max_by(|&a, &b| {
             let (x, y) = (&candidates[a], &candidates[b]);
             x.fitness
@@ -429,22 +592,40 @@ pub fn register_global(
 
     let t = Instant::now();
     let initial = candidates[winner].refined;
+    // The winner is already good to about a voxel: the final schedule starts near there
+    // rather than at a tenth of the extent, where the parts of the source that do not overlap
+    // the target find false neighbours and pull a partial-overlap pair off (0.5-1 m slides
+    // along the floor of indoor scans).
     let ropts = RegistrationOptions {
         initial,
+        initial_max_distance: opts.registration.initial_max_distance.or(Some(2.0 * voxel)),
         ..opts.registration.clone()
     };
     let registration = register_with(backend, source, target, &ropts)?;
     timings.refine = ms(t);
+    let tau2 = tau * tau;
+    let final_t = registration.transform;
+    let inliers = corr
+        .iter()
+        .filter(|&&(i, j)| (final_t * src_w[i as usize] - tgt_w[j as usize]).norm_squared() <= tau2)
+        .count();
+    let match_points = corr
+        .iter()
+        .map(|&(i, j)| [src_w[i as usize], tgt_w[j as usize]])
+        .collect();
     timings.total = ms(t_total);
     Ok(GlobalRegistration {
         registration,
         initial_from: candidates[winner].from,
         initial,
+        confidence: candidates[winner].fitness,
         candidates,
         winner,
-        correspondences,
+        correspondences: corr.len(),
+        inliers,
         voxel,
         downsampled: [src_d.len(), tgt_d.len()],
         timings,
+        match_points,
     })
 }

@@ -45,21 +45,25 @@ pub fn so3_grid(n: usize) -> Vec<UnitQuaternion<f64>> {
         .collect()
 }
 
-/// One scored rotation hypothesis.
+/// One scored pose hypothesis.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Scored {
     /// `T_target_source` (world coordinates).
     pub transform: Isometry3<f64>,
     /// Truncated cost (lower is better).
     pub score: f64,
-    /// Index of the rotation in the grid.
+    /// Data points within the maximum distance.
+    pub inliers: u64,
+    /// Index of the pose (or rotation) in the input.
     pub index: usize,
 }
 
 /// Scores `rotations` of `data` (source points relative to their centroid, which sits at
 /// `source_centroid` in world coordinates) against `model` (whose field frame sits at
 /// `target_centroid`) at maximum distance `max_distance`, and returns all of them, best first
-/// (ties by index).
+/// (ties by index). Each rotation turns the source about its centroid and puts that centroid
+/// on the target's.
+#[allow(clippy::too_many_arguments)]
 pub fn score_rotations(
     backend: &mut dyn Backend,
     model: Arc<Model>,
@@ -67,6 +71,37 @@ pub fn score_rotations(
     source_centroid: nalgebra::Vector3<f64>,
     target_centroid: nalgebra::Vector3<f64>,
     rotations: &[UnitQuaternion<f64>],
+    max_distance: f64,
+    max_field_bytes: u64,
+) -> Result<Vec<Scored>, Error> {
+    let poses: Vec<Isometry3<f64>> = rotations
+        .iter()
+        .map(|q| Translation3::from(target_centroid) * *q * Translation3::from(-source_centroid))
+        .collect();
+    score_poses(
+        backend,
+        model,
+        data,
+        source_centroid,
+        target_centroid,
+        &poses,
+        max_distance,
+        max_field_bytes,
+    )
+}
+
+/// Scores world poses `T_target_source` of `data` (as for [`score_rotations`]) against `model`
+/// by the truncated point-to-point cost at `max_distance`, all in one batched call, and returns
+/// them best first (ties by index). This is the field verification of global registration:
+/// hypotheses from any estimator compare on one scale.
+#[allow(clippy::too_many_arguments)]
+pub fn score_poses(
+    backend: &mut dyn Backend,
+    model: Arc<Model>,
+    data: &[glam::Vec3],
+    source_centroid: nalgebra::Vector3<f64>,
+    target_centroid: nalgebra::Vector3<f64>,
+    poses: &[Isometry3<f64>],
     max_distance: f64,
     max_field_bytes: u64,
 ) -> Result<Vec<Scored>, Error> {
@@ -80,24 +115,25 @@ pub fn score_rotations(
     )?;
     backend.set_data(data)?;
     let n = data.len() as u32;
-    let params: Vec<LinearizeParams> = rotations
+    // In the field the data sit at their centroid and the model at its own: the field pose of
+    // a world pose T is Trans(-target centroid) T Trans(source centroid).
+    let params: Vec<LinearizeParams> = poses
         .iter()
-        .map(|q| {
-            let pose = Isometry3::from_parts(Translation3::identity(), *q);
-            LinearizeParams::new(&pose, max_distance as f32, Metric::Point.code(), 0, 1.0, n)
+        .map(|t| {
+            let f = Translation3::from(-target_centroid) * t * Translation3::from(source_centroid);
+            LinearizeParams::new(&f, max_distance as f32, Metric::Point.code(), 0, 1.0, n)
         })
         .collect();
     let systems = backend.linearize_batch(&field, &params)?;
     let outlier = robust_weight_cost(0, max_distance as f32, 1.0).1 as f64;
     let mut out: Vec<Scored> = systems
         .iter()
-        .zip(rotations)
+        .zip(poses)
         .enumerate()
-        .map(|(k, (s, q))| Scored {
-            transform: Translation3::from(target_centroid)
-                * *q
-                * Translation3::from(-source_centroid),
+        .map(|(k, (s, t))| Scored {
+            transform: *t,
             score: s.cost + (n as u64).saturating_sub(s.inliers) as f64 * outlier,
+            inliers: s.inliers,
             index: k,
         })
         .collect();

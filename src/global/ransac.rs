@@ -58,17 +58,7 @@ pub fn ransac(
     corr: &[(u32, u32)],
     opts: &RansacOptions,
 ) -> Result<Vec<Hypothesis>, Error> {
-    if let Some((k, &(i, j))) = corr
-        .iter()
-        .enumerate()
-        .find(|(_, &(i, j))| i as usize >= source.len() || j as usize >= target.len())
-    {
-        return Err(Error::InvalidInput(format!(
-            "correspondence {k} is ({i}, {j}), beyond the {} source or {} target points",
-            source.len(),
-            target.len()
-        )));
-    }
+    check_correspondences(source, target, corr)?;
     if corr.len() < 3 {
         return Ok(Vec::new());
     }
@@ -128,6 +118,26 @@ pub fn ransac(
         }
     }
     Ok(out)
+}
+
+/// [`Error::InvalidInput`] naming the first correspondence whose index is beyond its cloud.
+pub(crate) fn check_correspondences(
+    source: &[Point3<f64>],
+    target: &[Point3<f64>],
+    corr: &[(u32, u32)],
+) -> Result<(), Error> {
+    if let Some((k, &(i, j))) = corr
+        .iter()
+        .enumerate()
+        .find(|(_, &(i, j))| i as usize >= source.len() || j as usize >= target.len())
+    {
+        return Err(Error::InvalidInput(format!(
+            "correspondence {k} is ({i}, {j}), beyond the {} source or {} target points",
+            source.len(),
+            target.len()
+        )));
+    }
+    Ok(())
 }
 
 /// Refits a hypothesis by Kabsch to its inliers (twice: the inlier set can grow).

@@ -1,7 +1,8 @@
-//! The `d2reg` command line: `info`, `register`, `demo`, `funnel`, `cameras`, `fit`.
+//! The `d2reg` command line: `info`, `register`, `demo`, `funnel`, `cameras`, `fit`, `eval`.
 
 mod cameras;
 mod demo;
+mod eval;
 mod fit;
 mod funnel;
 mod info;
@@ -38,6 +39,9 @@ enum Command {
     /// Fit a B-spline curve or surface to a point cloud in the squared distance (optionally
     /// enclosing the data and keeping out of obstacles).
     Fit(fit::FitArgs),
+    /// Benchmarks with ground truth: `eval 3dmatch DIR` runs global registration over the
+    /// 3DMatch / 3DLoMatch pair lists.
+    Eval(eval::EvalArgs),
 }
 
 /// `p` made absolute and free of `.`, `..` and links as far as it exists: the file itself, or
@@ -189,6 +193,7 @@ fn main() -> ExitCode {
         Command::Funnel(args) => funnel::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Cameras(args) => cameras::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Fit(args) => fit::run(&args).map(|()| ExitCode::SUCCESS),
+        Command::Eval(args) => eval::run(&args).map(|()| ExitCode::SUCCESS),
     };
     // The backends are gone; destroy the shared GPU device before the process exits rather
     // than leave it to the driver's exit handlers.
