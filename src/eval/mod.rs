@@ -380,6 +380,8 @@ pub struct CandidateCheck {
     pub refined_right: bool,
     /// Coarse fitness (0 if not refined).
     pub fitness: f64,
+    /// FPFH matches within the inlier distance at the refined pose.
+    pub match_inliers: usize,
 }
 
 /// Registers one pair as the module docs describe.
@@ -454,6 +456,7 @@ pub fn evaluate_pair(
                         verified_cost: c.verified_cost,
                         refined: c.refined_coarsely,
                         fitness: c.fitness,
+                        match_inliers: c.match_inliers,
                     }
                 })
                 .collect();

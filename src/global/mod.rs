@@ -155,7 +155,7 @@ impl Default for GlobalOptions {
             inlier_distance_voxels: 1.5,
             rotations: 1024,
             candidates: 8,
-            refine: 4,
+            refine: 8,
             seed: 0,
             registration: RegistrationOptions::default(),
         }
@@ -186,6 +186,8 @@ pub struct Candidate {
     /// Fitness of the coarse refinement (share of downsampled source points matched; 0 if not
     /// refined).
     pub fitness: f64,
+    /// FPFH matches within the inlier distance at the refined pose.
+    pub match_inliers: usize,
     /// RMSE of the coarse refinement.
     pub rmse: f64,
 }
@@ -290,6 +292,19 @@ fn world_points(c: &PointCloud) -> Vec<Point3<f64>> {
 fn world_centroid(c: &PointCloud) -> Vector3<f64> {
     let w = c.centroid().unwrap_or(Vec3::ZERO).as_dvec3() + c.origin();
     Vector3::new(w.x, w.y, w.z)
+}
+
+/// Matches that `t` maps within `tau`.
+fn count_inliers(
+    t: &Isometry3<f64>,
+    corr: &[(u32, u32)],
+    src: &[Point3<f64>],
+    tgt: &[Point3<f64>],
+    tau: f64,
+) -> usize {
+    corr.iter()
+        .filter(|&&(i, j)| (t * src[i as usize] - tgt[j as usize]).norm_squared() <= tau * tau)
+        .count()
 }
 
 fn check_options(opts: &GlobalOptions) -> Result<(), Error> {
@@ -528,7 +543,22 @@ pub fn register_global(
     for v in &verified {
         verify[v.index] = (v.score, v.inliers as f64 / data.len().max(1) as f64);
     }
-    let chosen: Vec<usize> = verified.iter().take(opts.refine).map(|v| v.index).collect();
+    // Which to refine: the same evidence as the winner's below (the field's share of the
+    // source near the target times the matches explained), at the proposed poses; then the
+    // truncated cost, which alone decides for the multi-start without matches.
+    let explained: Vec<usize> = poses
+        .par_iter()
+        .map(|p| count_inliers(p, &corr, &src_w, &tgt_w, tau))
+        .collect();
+    let mut order: Vec<usize> = verified.iter().map(|v| v.index).collect();
+    let key = |k: usize| verify[k].1 * explained[k] as f64;
+    order.sort_by(|&a, &b| {
+        key(b)
+            .total_cmp(&key(a))
+            .then(verify[a].0.total_cmp(&verify[b].0))
+            .then(a.cmp(&b))
+    });
+    let chosen: Vec<usize> = order.into_iter().take(opts.refine).collect();
     // Feature hypotheses are good to about the inlier distance: their refinement starts at the
     // verification distance, since a schedule that starts at a tenth of the extent lets the
     // non-overlapping parts of a low-overlap pair pull it off (0.5-1 m slides along the floors
@@ -567,6 +597,7 @@ pub fn register_global(
             refined: proposed,
             fitness: 0.0,
             rmse: 0.0,
+            match_inliers: 0,
         })
         .collect();
     for (k, r) in refined {
@@ -576,14 +607,24 @@ pub fn register_global(
         c.refined = r.transform;
         c.fitness = r.fitness;
         c.rmse = r.rmse;
+        c.match_inliers = count_inliers(&c.refined, &corr, &src_w, &tgt_w, tau);
     }
+    // The winner: the largest product of fitness (the share of the source that the pose lays
+    // on the target) and the FPFH matches it explains, then the fitness alone. At low overlap
+    // the fitness alone is fooled by poses that lay one big plane (a floor, a wall) on
+    // another, which cover as much as the right pose does, and the match count alone by
+    // repeated structure; the two are independent evidence (the matches were found without
+    // any pose), and the right pose is the one with both. Without matches (the multi-start
+    // alone) the fitness decides.
+    let support = |c: &Candidate| c.fitness * c.match_inliers as f64;
     let winner = chosen
         .iter()
         .copied()
         .max_by(|&a, &b| {
             let (x, y) = (&candidates[a], &candidates[b]);
-            x.fitness
-                .total_cmp(&y.fitness)
+            support(x)
+                .total_cmp(&support(y))
+                .then(x.fitness.total_cmp(&y.fitness))
                 .then(y.rmse.total_cmp(&x.rmse))
                 .then(b.cmp(&a))
         })

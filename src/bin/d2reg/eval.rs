@@ -69,6 +69,18 @@ pub struct ThreeDMatchArgs {
     /// Seed of the global RANSAC.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// FPFH radius, in global voxels (default: the library's).
+    #[arg(long)]
+    pub feature_radius: Option<f64>,
+    /// Inlier distance of SC² and RANSAC, in global voxels (default: the library's).
+    #[arg(long)]
+    pub inlier_distance: Option<f64>,
+    /// Verified candidates refined coarsely (default: the library's).
+    #[arg(long)]
+    pub refine: Option<usize>,
+    /// The most FPFH matches (default: the library's).
+    #[arg(long)]
+    pub max_matches: Option<usize>,
     /// Write the results (every pair and the summaries) as JSON to this file, or - for stdout
     /// (the table then goes to stderr).
     #[arg(long)]
@@ -125,7 +137,12 @@ fn three_d_match(args: &ThreeDMatchArgs) -> Result<(), Error> {
     };
     let pairs = eval::discover(&args.dir, &selection)?;
     let criteria = Criteria::default();
+    let d = GlobalOptions::default();
     let opts = GlobalOptions {
+        feature_radius_voxels: args.feature_radius.unwrap_or(d.feature_radius_voxels),
+        inlier_distance_voxels: args.inlier_distance.unwrap_or(d.inlier_distance_voxels),
+        refine: args.refine.unwrap_or(d.refine),
+        max_matches: args.max_matches.unwrap_or(d.max_matches),
         method: args.global_method,
         voxel: args.global_voxel,
         seed: args.seed,
