@@ -37,10 +37,9 @@ use crate::preprocess::{estimate_normals, voxel_downsample, Neighborhood, Normal
 use crate::registration::{register_with, Registration, RegistrationOptions};
 use crate::se3;
 
-/// Downsampled points beyond which the global search warns that it will be slow. The default
-/// voxel leaves about 1,400 points of a Stanford bunny scan (0.8 s for `register --global` on
-/// bun315 → bun000, 2 cores) and 440 of the LiDAR pair; 7,000 bunny points took 4 s and 21,000
-/// took 23 s.
+/// Downsampled points beyond which the global search warns that it will be slow (the default
+/// voxel leaves about [`GLOBAL_TARGET_POINTS`]; the features' matching grows with the product
+/// of the two counts).
 pub const GLOBAL_POINTS_WARN: usize = 10_000;
 
 pub use fpfh::{compute_fpfh, match_descriptors, Fpfh};
@@ -48,6 +47,10 @@ pub use matching::{match_features, Match, MatchOptions};
 pub use multistart::{score_poses, score_rotations, so3_grid};
 pub use ransac::{ransac, Hypothesis, RansacOptions};
 pub use sc2::{sc2, Sc2Options};
+
+/// Source points the multi-start scores each rotation with (an even subset of the downsampled
+/// source).
+pub const MULTISTART_POINTS: usize = 1500;
 
 /// The most rotations [`GlobalOptions::rotations`] may ask for.
 pub const MAX_GLOBAL_ROTATIONS: usize = 1 << 20;
@@ -119,7 +122,7 @@ pub struct GlobalOptions {
     /// The searches to run.
     pub method: GlobalMethod,
     /// Voxel size of the downsampled clouds the searches use; `None`: derived from the data
-    /// ([`default_voxel`]).
+    /// ([`default_voxel`]: about 5,000 target points).
     pub voxel: Option<f64>,
     /// FPFH radius in voxels (Open3D's examples use 5).
     pub feature_radius_voxels: f64,
@@ -152,7 +155,7 @@ impl Default for GlobalOptions {
             max_matches: 3000,
             seeds: 100,
             ransac_iterations: 20_000,
-            inlier_distance_voxels: 1.5,
+            inlier_distance_voxels: 2.0,
             rotations: 1024,
             candidates: 8,
             refine: 8,
@@ -257,10 +260,33 @@ fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
 
-/// The default voxel of the global searches: 1/50 of the target's bounding-box diagonal.
-pub fn default_voxel(target: &PointCloud) -> f64 {
+/// Downsampled target points the default global voxel aims at ([`default_voxel`]).
+pub const GLOBAL_TARGET_POINTS: usize = 4000;
+
+/// The default voxel of the global searches, from the data: the voxel that leaves about
+/// [`GLOBAL_TARGET_POINTS`] points of the target, within 1/200 and 1/50 of its bounding-box
+/// diagonal.
+///
+/// Why a point budget and not a fraction of the extent or a multiple of the spacing: a
+/// fraction of the extent fits objects (a bunny scan at 1/50 keeps its ears) but leaves a room
+/// fragment 9 cm voxels, too coarse for its furniture (3DMatch's features are computed at
+/// 5 cm); the spacing says nothing of either (LiDAR spacing runs from millimetres to metres
+/// across one sweep). A budget of points gives each kind of scan the same number of FPFH
+/// descriptors to tell apart, and so about the same cost: 3DMatch fragments get about 5 cm,
+/// a bunny scan 2.6 mm, the LiDAR pair about 0.6 m. Surfaces keep a number of voxels that
+/// falls with the square of the voxel, so one count at 1/50 of the diagonal gives the answer.
+///
+/// # Errors
+/// As [`voxel_downsample`] (an empty target or an extent of zero gives the 1/50 fraction).
+pub fn default_voxel(target: &PointCloud) -> Result<f64, Error> {
     let (lo, hi) = target.bounds().unwrap_or_default();
-    (hi - lo).length() as f64 / 50.0
+    let v0 = (hi - lo).length() as f64 / 50.0;
+    if !(v0 > 0.0 && v0.is_finite()) {
+        return Ok(v0);
+    }
+    let n0 = voxel_downsample(target, v0)?.len().max(1) as f64;
+    let v = v0 * (n0 / GLOBAL_TARGET_POINTS as f64).sqrt();
+    Ok(v.clamp(v0 / 4.0, v0))
 }
 
 /// The downsampled cloud the global searches use: voxel centroids with PCA normals pointed
@@ -381,7 +407,7 @@ pub fn register_global(
                 "global voxel size must be positive, got {v}"
             )))
         }
-        None => default_voxel(target),
+        None => default_voxel(target)?,
     };
     let t = Instant::now();
     let src_d = prepare_features_cloud(source, voxel)?;
@@ -396,8 +422,8 @@ pub fn register_global(
     if most > GLOBAL_POINTS_WARN {
         log::warn!(
             "global search on {} source and {} target points (voxel {voxel}): this can take \
-             a long time; a larger global voxel (default: 1/50 of the target's diagonal) is \
-             faster",
+             a long time; a larger global voxel (the default leaves about \
+             {GLOBAL_TARGET_POINTS} target points) is faster",
             src_d.len(),
             tgt_d.len()
         );
@@ -487,10 +513,15 @@ pub fn register_global(
     let model = Arc::new(Model::from_cloud(&tgt_d)?);
     if opts.method.multistart() {
         let t = Instant::now();
+        // The grid only ranks rotations 10-20° apart, which an even subset of the source tells
+        // apart as well as all of it: at most MULTISTART_POINTS, every k-th point (3DMatch
+        // fragments leave 5,000 at 5 cm, whose 1,024 rotations took 80% of the search).
+        let stride = data.len().div_ceil(MULTISTART_POINTS).max(1);
+        let sparse: Vec<Vec3> = data.iter().step_by(stride).copied().collect();
         let scored = score_rotations(
             backend,
             model.clone(),
-            &data,
+            &sparse,
             cs_w,
             ct_w,
             &so3_grid(opts.rotations.max(1)),

@@ -104,58 +104,67 @@ impl BitMatrix {
 
 /// First-order compatibility of all pairs. Distances in f32 relative to the clouds' first
 /// points: the test compares lengths at the scale of `τ`, far above f32's resolution there.
+/// Coordinates as separate arrays so that a row's distance loop runs eight lanes wide.
 fn compatibility(p: &[Point3<f64>], q: &[Point3<f64>], tau: f64) -> BitMatrix {
     let n = p.len();
     let words = n.div_ceil(64);
-    let (p0, q0) = (p[0], q[0]);
-    let rel = |v: &[Point3<f64>], o: Point3<f64>| -> Vec<[f32; 3]> {
-        v.iter()
-            .map(|x| {
-                let d = x - o;
-                [d.x as f32, d.y as f32, d.z as f32]
-            })
-            .collect()
+    let soa = |v: &[Point3<f64>]| -> [Vec<f32>; 3] {
+        let o = v[0];
+        std::array::from_fn(|k| v.iter().map(|x| (x[k] - o[k]) as f32).collect())
     };
-    let (pf, qf) = (rel(p, p0), rel(q, q0));
+    let ([px, py, pz], [qx, qy, qz]) = (soa(p), soa(q));
     let tau = tau as f32;
     let mut bits = vec![0u64; n * words];
-    bits.par_chunks_mut(words).enumerate().for_each(|(i, row)| {
-        let (a, b) = (pf[i], qf[i]);
-        for (w, word) in row.iter_mut().enumerate() {
-            let mut x = 0u64;
-            let end = ((w + 1) * 64).min(n);
-            for j in w * 64..end {
-                let (c, d) = (pf[j], qf[j]);
+    bits.par_chunks_mut(words).enumerate().for_each_init(
+        || vec![0u8; n],
+        |near, (i, row)| {
+            let (ax, ay, az, bx, by, bz) = (px[i], py[i], pz[i], qx[i], qy[i], qz[i]);
+            for j in 0..n {
                 let lp =
-                    ((a[0] - c[0]).powi(2) + (a[1] - c[1]).powi(2) + (a[2] - c[2]).powi(2)).sqrt();
+                    ((ax - px[j]).powi(2) + (ay - py[j]).powi(2) + (az - pz[j]).powi(2)).sqrt();
                 let lq =
-                    ((b[0] - d[0]).powi(2) + (b[1] - d[1]).powi(2) + (b[2] - d[2]).powi(2)).sqrt();
-                x |= (((lp - lq).abs() < tau) as u64) << (j - w * 64);
+                    ((bx - qx[j]).powi(2) + (by - qy[j]).powi(2) + (bz - qz[j]).powi(2)).sqrt();
+                near[j] = ((lp - lq).abs() < tau) as u8;
             }
-            *word = x;
-        }
-        row[i / 64] &= !(1u64 << (i % 64));
-    });
+            near[i] = 0;
+            for (word, chunk) in row.iter_mut().zip(near.chunks(64)) {
+                *word = chunk
+                    .iter()
+                    .enumerate()
+                    .fold(0u64, |w, (b, &x)| w | (x as u64) << b);
+            }
+        },
+    );
     BitMatrix { n, words, bits }
 }
 
 /// The leading eigenvector of the 0/1 matrix `C` by power iteration (spectral matching,
 /// Leordeanu and Hebert 2005): a correspondence scores high when it is compatible with many
-/// that score high. Fixed iteration count and ordered sums: deterministic.
+/// that score high. The rows as index lists (a gather per entry, not a bit walk); a fixed
+/// iteration count and ordered sums keep it deterministic. Ten iterations order the seeds as
+/// well as thirty: only the ranking is used, and the consensus cluster dominates it early.
 fn spectral_scores(c: &BitMatrix) -> Vec<f64> {
-    let mut v = vec![1.0f64; c.n];
-    for _ in 0..20 {
-        let next: Vec<f64> = (0..c.n)
-            .into_par_iter()
-            .map(|i| c.ones(i).map(|j| v[j]).sum::<f64>())
+    let rows: Vec<Vec<u32>> = (0..c.n)
+        .into_par_iter()
+        .map(|i| c.ones(i).map(|j| j as u32).collect())
+        .collect();
+    let mut v = vec![1.0f32; c.n];
+    for _ in 0..10 {
+        let next: Vec<f32> = rows
+            .par_iter()
+            .map(|r| r.iter().map(|&j| v[j as usize]).sum::<f32>())
             .collect();
-        let norm = next.iter().map(|x| x * x).sum::<f64>().sqrt();
+        let norm = next
+            .iter()
+            .map(|&x| x as f64 * x as f64)
+            .sum::<f64>()
+            .sqrt();
         if !(norm > 0.0) {
             break;
         }
-        v = next.into_iter().map(|x| x / norm).collect();
+        v = next.into_iter().map(|x| (x as f64 / norm) as f32).collect();
     }
-    v
+    v.into_iter().map(f64::from).collect()
 }
 
 /// Leading eigenvector of a small symmetric non-negative matrix (row-major, `m × m`).
@@ -175,7 +184,7 @@ fn leading_eigenvector(a: &[f64], m: usize) -> Vec<f64> {
     v
 }
 
-/// Kabsch on the correspondences `idx` (weighted), then up to two refits to every
+/// Kabsch on the correspondences `idx` (weighted), then one refit to every
 /// correspondence within `tau`; `None` if the set is degenerate.
 fn fit_and_refit(
     p: &[Point3<f64>],
@@ -194,7 +203,7 @@ fn fit_and_refit(
             .collect()
     };
     let mut inl = inliers_of(&t);
-    for _ in 0..2 {
+    for _ in 0..1 {
         if inl.len() < 3 {
             break;
         }

@@ -63,7 +63,8 @@ pub struct ThreeDMatchArgs {
     /// Global searches: both, sc2, fpfh, multistart or all.
     #[arg(long, default_value = "both")]
     pub global_method: GlobalMethod,
-    /// Voxel size of the global searches (default: derived from the data).
+    /// Voxel size of the global searches (default: the voxel that leaves about 5,000 target
+    /// points).
     #[arg(long)]
     pub global_voxel: Option<f64>,
     /// Seed of the global RANSAC.
@@ -78,6 +79,9 @@ pub struct ThreeDMatchArgs {
     /// Verified candidates refined coarsely (default: the library's).
     #[arg(long)]
     pub refine: Option<usize>,
+    /// SC² seeds (default: the library's).
+    #[arg(long)]
+    pub seeds: Option<usize>,
     /// The most FPFH matches (default: the library's).
     #[arg(long)]
     pub max_matches: Option<usize>,
@@ -143,6 +147,7 @@ fn three_d_match(args: &ThreeDMatchArgs) -> Result<(), Error> {
         inlier_distance_voxels: args.inlier_distance.unwrap_or(d.inlier_distance_voxels),
         refine: args.refine.unwrap_or(d.refine),
         max_matches: args.max_matches.unwrap_or(d.max_matches),
+        seeds: args.seeds.unwrap_or(d.seeds),
         method: args.global_method,
         voxel: args.global_voxel,
         seed: args.seed,
