@@ -1456,3 +1456,59 @@ fn a_field_beyond_four_bindings_is_a_typed_error_naming_the_array() {
         "128 KiB bindings",
     );
 }
+
+/// The global search's field verification (every candidate pose scored in one batched call)
+/// ranks and scores poses on the GPU as its CPU twin does: the bunny against itself at poses
+/// from the truth to 40° and 5 cm off.
+#[test]
+fn global_verification_scores_poses_as_the_cpu_does() {
+    let Some(ctx) = gpu_common::gpu("global_verification") else {
+        return;
+    };
+    let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../shared/data/stanford_bunny/bun000.ply");
+    let full = d2reg::io::read(&p).unwrap().cloud;
+    let tgt = d2reg::global::prepare_features_cloud(&full, 0.004).unwrap();
+    let c = tgt.centroid().unwrap();
+    let data: Vec<Vec3> = tgt.positions().iter().map(|x| *x - c).collect();
+    let cw = c.as_dvec3() + tgt.origin();
+    let centroid = nalgebra::Vector3::new(cw.x, cw.y, cw.z);
+    let poses: Vec<Isometry3<f64>> = (0..12)
+        .map(|k| {
+            let a = (k as f64 * 3.5).to_radians();
+            let about = nalgebra::Translation3::from(centroid);
+            about
+                * nalgebra::Translation3::new(0.004 * (k % 3) as f64, 0.0, 0.0)
+                * nalgebra::UnitQuaternion::from_euler_angles(a, -0.5 * a, 0.2 * a)
+                * about.inverse()
+        })
+        .collect();
+    let model = Arc::new(Model::from_cloud(&tgt).unwrap());
+    let score = |be: &mut dyn Backend| {
+        d2reg::global::score_poses(
+            be,
+            model.clone(),
+            &data,
+            centroid,
+            centroid,
+            &poses,
+            0.012,
+            1 << 30,
+        )
+        .unwrap()
+    };
+    let cpu = score(&mut CpuBackend::new(None).unwrap());
+    let gpu = score(&mut GpuBackend::new(ctx));
+    // The truth scores best; the scores agree to f32 sums.
+    assert_eq!(cpu[0].index, 0);
+    for (a, b) in cpu.iter().zip(&gpu) {
+        assert_eq!(a.index, b.index, "ranking");
+        assert_eq!(a.inliers, b.inliers);
+        assert!(
+            (a.score - b.score).abs() <= 1e-4 * a.score.abs().max(1e-6),
+            "{} {}",
+            a.score,
+            b.score
+        );
+    }
+}

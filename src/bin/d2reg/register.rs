@@ -327,6 +327,8 @@ pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
             "winner": g.winner,
             "candidates": g.candidates,
             "correspondences": g.correspondences,
+            "inliers": g.inliers,
+            "confidence": g.confidence,
             "voxel": g.voxel,
             "downsampled": g.downsampled,
             "timings_ms": g.timings,
@@ -386,10 +388,15 @@ pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
         );
         if let Some(g) = &global {
             println!(
-                "global: initial pose from {} (candidate {} of {}), {:.1} ms",
+                "global: initial pose from {} (candidate {} of {}), {} of {} FPFH matches \
+                 inliers, confidence {:.3} (coarse fitness), voxel {:.4}, {:.1} ms",
                 crate::label(&g.initial_from),
                 g.winner,
                 g.candidates.len(),
+                g.inliers,
+                g.correspondences,
+                g.confidence,
+                g.voxel,
                 g.timings.total
             );
         }
