@@ -122,7 +122,7 @@ pub struct GlobalOptions {
     /// The searches to run.
     pub method: GlobalMethod,
     /// Voxel size of the downsampled clouds the searches use; `None`: derived from the data
-    /// ([`default_voxel`]: about 5,000 target points).
+    /// (the larger of [`default_voxel`] of either cloud: about 4,000 points each at most).
     pub voxel: Option<f64>,
     /// FPFH radius in voxels (Open3D's examples use 5).
     pub feature_radius_voxels: f64,
@@ -272,8 +272,8 @@ pub const GLOBAL_TARGET_POINTS: usize = 4000;
 /// fragment 9 cm voxels, too coarse for its furniture (3DMatch's features are computed at
 /// 5 cm); the spacing says nothing of either (LiDAR spacing runs from millimetres to metres
 /// across one sweep). A budget of points gives each kind of scan the same number of FPFH
-/// descriptors to tell apart, and so about the same cost: 3DMatch fragments get about 5 cm,
-/// a bunny scan 2.6 mm, the LiDAR pair about 0.6 m. Surfaces keep a number of voxels that
+/// descriptors to tell apart, and so about the same cost: 3DMatch fragments get 3-6 cm (5 cm
+/// is the benchmark's usual voxel), a bunny scan about 3 mm, the LiDAR pair about 0.6 m. Surfaces keep a number of voxels that
 /// falls with the square of the voxel, so one count at 1/50 of the diagonal gives the answer.
 ///
 /// # Errors
@@ -407,7 +407,9 @@ pub fn register_global(
                 "global voxel size must be positive, got {v}"
             )))
         }
-        None => default_voxel(target)?,
+        // The larger of the two clouds' voxels keeps both near the budget (a small target
+        // fragment's voxel would leave a large source three times the points).
+        None => default_voxel(source)?.max(default_voxel(target)?),
     };
     let t = Instant::now();
     let src_d = prepare_features_cloud(source, voxel)?;

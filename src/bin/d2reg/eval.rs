@@ -63,8 +63,8 @@ pub struct ThreeDMatchArgs {
     /// Global searches: both, sc2, fpfh, multistart or all.
     #[arg(long, default_value = "both")]
     pub global_method: GlobalMethod,
-    /// Voxel size of the global searches (default: the voxel that leaves about 5,000 target
-    /// points).
+    /// Voxel size of the global searches (default: the voxel that leaves about 4,000 points of
+    /// the larger cloud).
     #[arg(long)]
     pub global_voxel: Option<f64>,
     /// Seed of the global RANSAC.

@@ -74,8 +74,8 @@ pub struct RegisterArgs {
     /// Global searches: both, fpfh or multistart.
     #[arg(long, default_value = "both", requires = "global")]
     pub global_method: d2reg::global::GlobalMethod,
-    /// Voxel size of the global searches (default: the voxel that leaves about 5,000 target
-    /// points, within 1/200 and 1/50 of its diagonal).
+    /// Voxel size of the global searches (default: the voxel that leaves about 4,000 points of
+    /// the larger cloud, within 1/200 and 1/50 of its diagonal).
     #[arg(long, requires = "global")]
     pub global_voxel: Option<f64>,
     /// Seed of the global RANSAC.
