@@ -97,7 +97,11 @@ pub struct BackendReport {
 }
 
 /// The stages of one registration, executed by a backend.
-pub trait Backend {
+///
+/// `Send`, so that a registration can run its work, the backend's calls included, inside the
+/// thread pool that [`crate::RegistrationOptions::threads`] asks for (`rayon::ThreadPool::install`
+/// runs its closure on one of the pool's threads).
+pub trait Backend: Send {
     /// What this backend is.
     fn report(&self) -> BackendReport;
     /// Builds the squared distance field of `model`.

@@ -352,7 +352,8 @@ pub struct FunnelOptions {
     pub translation_tolerance: f64,
     /// The registration (its `metric` and `initial` are replaced per run).
     pub registration: RegistrationOptions,
-    /// Threads over starts; `None`: rayon's global pool.
+    /// Threads of all the funnel's work (the target's preparation, the fields, the starts);
+    /// `None`: the caller's current rayon pool (see [`RegistrationOptions::threads`]).
     pub threads: Option<usize>,
 }
 
@@ -645,10 +646,21 @@ pub fn run_funnel(
             )));
         }
     }
-    let pool = crate::cpu::backend::thread_pool(opts.threads)?;
-    let threads = pool
-        .as_ref()
-        .map_or_else(rayon::current_num_threads, |p| p.current_num_threads());
+    // Everything, the target's preparation and the fields included, on one pool.
+    crate::cpu::in_pool(opts.threads, || {
+        run_funnel_here(backend, source, target, truth, opts)
+    })?
+}
+
+/// [`run_funnel`] after its checks, on the calling thread's current pool.
+fn run_funnel_here(
+    backend: &mut dyn Backend,
+    source: &PointCloud,
+    target: &PointCloud,
+    truth: &Isometry3<f64>,
+    opts: &FunnelOptions,
+) -> Result<FunnelResult, Error> {
+    let threads = rayon::current_num_threads();
     // The starts first: a sweep it refuses should not wait for the target's preparation.
     let c = source.centroid().unwrap_or(Vec3::ZERO).as_dvec3() + source.origin();
     let center = truth * nalgebra::Point3::new(c.x, c.y, c.z);
@@ -685,17 +697,11 @@ pub fn run_funnel(
             regs.iter().enumerate().map(|(k, r)| judge(k, r)).collect()
         } else {
             // On the CPU one single-threaded registration per start, in parallel.
-            let run = || -> Result<Vec<StartResult>, Error> {
-                starts
-                    .par_iter()
-                    .enumerate()
-                    .map(|(k, s)| Ok(judge(k, &prepared.register(&s.initial)?)))
-                    .collect()
-            };
-            match &pool {
-                Some(p) => p.install(run)?,
-                None => run()?,
-            }
+            starts
+                .par_iter()
+                .enumerate()
+                .map(|(k, s)| Ok(judge(k, &prepared.register(&s.initial)?)))
+                .collect::<Result<_, Error>>()?
         };
         let seconds = t.elapsed().as_secs_f64();
         metrics.push(summarize(metric, &opts.sweep, &starts, results, seconds));

@@ -98,6 +98,15 @@ pub fn register_icp(
     target: &PointCloud,
     opts: &RegistrationOptions,
 ) -> Result<Registration, Error> {
+    crate::cpu::in_pool(opts.threads, || register_icp_here(source, target, opts))?
+}
+
+/// [`register_icp`] on the calling thread's current pool.
+fn register_icp_here(
+    source: &PointCloud,
+    target: &PointCloud,
+    opts: &RegistrationOptions,
+) -> Result<Registration, Error> {
     let t_start = Instant::now();
     let su = setup(source, target, opts)?;
     let t = Instant::now();

@@ -21,6 +21,7 @@ use serde::Serialize;
 
 use crate::backend::{make_backend, recoverable_on_cpu, Backend, BackendChoice, BackendReport};
 use crate::cloud::PointCloud;
+use crate::cpu::backend::in_pool;
 use crate::cpu::linearize::{LinearSystem, LinearizeParams};
 use crate::error::Error;
 use crate::field::{FieldOptions, Model, SquaredDistanceField};
@@ -70,7 +71,17 @@ pub struct RegistrationOptions {
     pub max_field_bytes: u64,
     /// Backend for [`register`] and [`register_prepared`] (not used by [`register_with`]).
     pub backend: BackendChoice,
-    /// CPU threads for the CPU backend (`None`: all cores).
+    /// Threads for all of the registration's parallel work (`None`: the caller's current rayon
+    /// pool, which is rayon's global pool of one thread per core unless the caller runs inside
+    /// another pool). With `Some(n)`, [`register`], [`register_prepared`], [`register_with`],
+    /// [`prepare_target_with`], [`crate::icp::register_icp`] and
+    /// [`crate::global::register_global`] run every parallel section (the target's normals,
+    /// curvatures and neighbour graph, the model's packing, the spatial sort, the field builds,
+    /// the iterations, the global search's features and candidates) inside one rayon pool of `n`
+    /// threads ([`crate::cpu::backend::thread_pool`], kept per thread count), so at most `n`
+    /// threads work for the call. The CPU backend that [`register`] and [`register_prepared`]
+    /// make uses the same pool; a backend passed to [`register_with`] keeps the threads it was
+    /// made with. `Some(0)` is an error.
     pub threads: Option<usize>,
     /// The coarse stages linearize every `coarse_stride`-th source point in Z-order, the last
     /// stage all of them. `None`: [`auto_coarse_stride`] (1 to 4 by the source's size);
@@ -912,6 +923,18 @@ pub fn register_with(
     target: &PointCloud,
     opts: &RegistrationOptions,
 ) -> Result<Registration, Error> {
+    in_pool(opts.threads, || {
+        register_with_here(backend, source, target, opts)
+    })?
+}
+
+/// [`register_with`] on the calling thread's current pool.
+fn register_with_here(
+    backend: &mut dyn Backend,
+    source: &PointCloud,
+    target: &PointCloud,
+    opts: &RegistrationOptions,
+) -> Result<Registration, Error> {
     let t_start = Instant::now();
     let su = setup(source, target, opts)?;
     backend.set_data_with_subset(&su.data, su.coarse)?;
@@ -1110,6 +1133,9 @@ impl StageRun {
 /// cannot use (NaN, zero length) are handled first, with a warning: up to a tenth of the
 /// points, those points are removed from `target`; beyond, those entries are estimated anew
 /// for every point. Returns the milliseconds spent.
+///
+/// Runs on the caller's current rayon pool (rayon's global pool unless the caller is inside
+/// another); [`prepare_target_with`] runs it on a pool of [`RegistrationOptions::threads`].
 pub fn prepare_target(target: &mut PointCloud, metric: Metric) -> Result<f64, Error> {
     use crate::preprocess::{estimate_curvatures, CurvatureOptions, NormalOptions, Orientation};
     let t = Instant::now();
@@ -1178,6 +1204,15 @@ pub fn prepare_target(target: &mut PointCloud, metric: Metric) -> Result<f64, Er
     Ok(t.elapsed().as_secs_f64() * 1e3)
 }
 
+/// [`prepare_target`] for `opts.metric`, on a pool of `opts.threads` threads (see
+/// [`RegistrationOptions::threads`]).
+pub fn prepare_target_with(
+    target: &mut PointCloud,
+    opts: &RegistrationOptions,
+) -> Result<f64, Error> {
+    in_pool(opts.threads, || prepare_target(target, opts.metric))?
+}
+
 /// Registers `source` to `target`, first estimating the target normals and curvatures the
 /// metric needs, on the backend that `opts.backend` asks for (`Auto`: a GPU if one is present,
 /// else the CPU). For full control build a backend and call [`register_with`].
@@ -1199,12 +1234,15 @@ pub fn register(
     target: &PointCloud,
     opts: &RegistrationOptions,
 ) -> Result<Registration, Error> {
-    let mut target = target.clone();
-    let pre = prepare_target(&mut target, opts.metric)?;
-    let mut r = register_prepared(source, &target, opts)?;
-    r.timings.preprocess += pre;
-    r.timings.total += pre;
-    Ok(r)
+    // One pool for the preparation and the registration: the bound holds for the whole call.
+    in_pool(opts.threads, || {
+        let mut target = target.clone();
+        let pre = prepare_target(&mut target, opts.metric)?;
+        let mut r = register_prepared(source, &target, opts)?;
+        r.timings.preprocess += pre;
+        r.timings.total += pre;
+        Ok(r)
+    })?
 }
 
 /// [`register`] for a target that already carries what the metric needs. Under
@@ -1212,6 +1250,17 @@ pub fn register(
 /// mid-registration is replaced by the CPU, which reruns the registration; the result says so
 /// in `backend.fallback` ([`crate::backend::recoverable_on_cpu`]).
 pub fn register_prepared(
+    source: &PointCloud,
+    target: &PointCloud,
+    opts: &RegistrationOptions,
+) -> Result<Registration, Error> {
+    in_pool(opts.threads, || {
+        register_prepared_here(source, target, opts)
+    })?
+}
+
+/// [`register_prepared`] on the calling thread's current pool.
+fn register_prepared_here(
     source: &PointCloud,
     target: &PointCloud,
     opts: &RegistrationOptions,

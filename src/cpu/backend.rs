@@ -10,20 +10,59 @@ use crate::cpu::linearize::{self, LinearSystem, LinearizeParams};
 use crate::error::Error;
 use crate::field::{FieldOptions, Model, SquaredDistanceField};
 
-/// A rayon pool of `threads` threads, or `None` (rayon's global pool) for `None`; zero threads
-/// is an error naming the value.
-pub fn thread_pool(threads: Option<usize>) -> Result<Option<rayon::ThreadPool>, Error> {
-    match threads {
-        None => Ok(None),
-        Some(0) => Err(Error::InvalidInput(
-            "threads must be at least 1, got 0".into(),
-        )),
-        Some(n) => rayon::ThreadPoolBuilder::new()
-            .num_threads(n)
-            .build()
-            .map(Some)
-            .map_err(|e| Error::InvalidInput(format!("cannot start {n} threads: {e}"))),
+/// Pools of up to this many threads per CPU are kept for the process (see [`thread_pool`]).
+const CACHED_POOL_THREADS_PER_CPU: usize = 1;
+
+/// The pools made so far, by thread count.
+static POOLS: std::sync::Mutex<Vec<(usize, Arc<rayon::ThreadPool>)>> =
+    std::sync::Mutex::new(Vec::new());
+
+/// A rayon pool of `threads` threads, or `None` (the caller's current pool: rayon's global pool,
+/// or the pool the caller runs in) for `None`; zero threads is an error naming the value.
+///
+/// Pools of at most as many threads as the machine has CPUs are made once per thread count and
+/// kept for the process: every registration with the same `threads` (its setup, the CPU
+/// backend's stages, a funnel's or a global search's parts) then runs on the same threads, so
+/// the bound holds across them, and a call pays no thread start-up. Larger pools are made per
+/// call and end with it. The pools' threads are named `d2reg-N-i` (N threads, the i-th).
+pub fn thread_pool(threads: Option<usize>) -> Result<Option<Arc<rayon::ThreadPool>>, Error> {
+    let n = match threads {
+        None => return Ok(None),
+        Some(0) => {
+            return Err(Error::InvalidInput(
+                "threads must be at least 1, got 0".into(),
+            ))
+        }
+        Some(n) => n,
+    };
+    let cpus = std::thread::available_parallelism().map_or(1, |c| c.get());
+    let cached = n <= CACHED_POOL_THREADS_PER_CPU * cpus;
+    // A poisoned lock only means another thread panicked while holding it; the list itself is
+    // still consistent (entries are pushed whole).
+    let mut pools = POOLS.lock().unwrap_or_else(|e| e.into_inner());
+    if let Some((_, p)) = pools.iter().find(|(m, _)| *m == n) {
+        return Ok(Some(p.clone()));
     }
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(n)
+        .thread_name(move |i| format!("d2reg-{n}-{i}"))
+        .build()
+        .map(Arc::new)
+        .map_err(|e| Error::InvalidInput(format!("cannot start {n} threads: {e}")))?;
+    if cached {
+        pools.push((n, pool.clone()));
+    }
+    Ok(Some(pool))
+}
+
+/// Runs `f` on [`thread_pool`]`(threads)`: every rayon call inside it (parallel iterators,
+/// `join`) uses at most `threads` threads. `None` runs `f` on the calling thread's current pool.
+/// Called from inside that pool already, `f` runs at once on the calling thread.
+pub fn in_pool<R: Send>(threads: Option<usize>, f: impl FnOnce() -> R + Send) -> Result<R, Error> {
+    Ok(match thread_pool(threads)? {
+        Some(p) => p.install(f),
+        None => f(),
+    })
 }
 
 /// Runs every stage on the CPU. Needs no GPU device at all.
@@ -41,7 +80,7 @@ impl CpuBackend {
         Ok(Self {
             points: Vec::new(),
             subset: 0,
-            pool: thread_pool(threads)?.map(Arc::new),
+            pool: thread_pool(threads)?,
             fallback: None,
         })
     }

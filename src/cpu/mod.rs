@@ -7,4 +7,4 @@ pub mod field_build;
 pub mod lanes;
 pub mod linearize;
 
-pub use backend::{thread_pool, CpuBackend};
+pub use backend::{in_pool, thread_pool, CpuBackend};

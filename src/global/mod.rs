@@ -245,6 +245,19 @@ pub fn register_global(
     target: &PointCloud,
     opts: &GlobalOptions,
 ) -> Result<GlobalRegistration, Error> {
+    // Every part (features, RANSAC, scoring, candidates, refinement) on one pool of
+    // `opts.registration.threads`.
+    crate::cpu::in_pool(opts.registration.threads, || {
+        register_global_here(backend, source, target, opts)
+    })?
+}
+
+fn register_global_here(
+    backend: &mut dyn Backend,
+    source: &PointCloud,
+    target: &PointCloud,
+    opts: &GlobalOptions,
+) -> Result<GlobalRegistration, Error> {
     let t_total = Instant::now();
     let mut timings = GlobalTimings::default();
     for (name, v) in [
