@@ -744,7 +744,7 @@ mod tests {
             plain.neighbors.0.is_none(),
             "only the registration's preparation keeps it"
         );
-        crate::preprocess::normals::estimate_normals_keeping(&mut cloud, &opts, true).unwrap();
+        crate::preprocess::normals::estimate_normals_for_model(&mut cloud, &opts).unwrap();
         assert!(
             cloud.neighbors.0.is_some(),
             "the normal pass keeps its graph"

@@ -1186,14 +1186,13 @@ pub fn prepare_target(target: &mut PointCloud, metric: Metric) -> Result<f64, Er
         Metric::Point => {}
         // The passes keep their neighbour graph for the model `setup` packs next.
         Metric::Plane if target.normals().is_none() => {
-            crate::preprocess::normals::estimate_normals_keeping(target, &normals, true)?;
+            crate::preprocess::normals::estimate_normals_for_model(target, &normals)?;
         }
         Metric::Quadric if target.normals().is_none() => {
-            crate::preprocess::curvature::estimate_normals_and_curvatures_keeping(
+            crate::preprocess::curvature::estimate_normals_and_curvatures_for_model(
                 target,
                 &normals,
                 &CurvatureOptions::default(),
-                true,
             )?;
         }
         Metric::Quadric if target.curvatures().is_none() => {

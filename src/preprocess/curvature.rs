@@ -108,7 +108,7 @@ pub fn estimate_curvatures(
         point_spacing_with(&tree, cloud.positions())
     })?;
     let spec = PassSpec {
-        graph: false,
+        keep: Keep::Report,
         normals: None,
         curvatures: Some(nb),
     };
@@ -129,17 +129,34 @@ pub fn estimate_normals_and_curvatures(
     normal_opts: &NormalOptions,
     curvature_opts: &CurvatureOptions,
 ) -> Result<(NormalReport, CurvatureReport), Error> {
-    estimate_normals_and_curvatures_keeping(cloud, normal_opts, curvature_opts, false)
+    let (out, nn, nc) =
+        normals_and_curvatures_pass(cloud, normal_opts, curvature_opts, Keep::Report)?;
+    let nrep = out.normal_report(nn);
+    let crep = out.curvature_report(cloud.positions(), nc);
+    out.store(cloud, true)?;
+    Ok((nrep, crep))
 }
 
-/// [`estimate_normals_and_curvatures`], also keeping the neighbour graph on the cloud when
-/// `graph` (see `normals::estimate_normals_keeping`).
-pub(crate) fn estimate_normals_and_curvatures_keeping(
+/// [`estimate_normals_and_curvatures`] for a registration's model: also keeps the neighbour
+/// graph on the cloud (see `normals::estimate_normals_for_model`), and computes no report
+/// (whose medians and stability samples cost about a sixth of the pass).
+pub(crate) fn estimate_normals_and_curvatures_for_model(
     cloud: &mut PointCloud,
     normal_opts: &NormalOptions,
     curvature_opts: &CurvatureOptions,
-    graph: bool,
-) -> Result<(NormalReport, CurvatureReport), Error> {
+) -> Result<(), Error> {
+    let (out, _, _) = normals_and_curvatures_pass(cloud, normal_opts, curvature_opts, Keep::Graph)?;
+    out.store(cloud, true)
+}
+
+/// The shared pass of [`estimate_normals_and_curvatures`] and its model twin, and the
+/// neighbourhoods it used.
+fn normals_and_curvatures_pass(
+    cloud: &PointCloud,
+    normal_opts: &NormalOptions,
+    curvature_opts: &CurvatureOptions,
+    keep: Keep,
+) -> Result<(PassOut, ResolvedNeighborhood, ResolvedNeighborhood), Error> {
     let orient = resolve_orientation_for(cloud, normal_opts.orientation)?;
     let tree = KdTree::new(cloud.positions());
     let spacing = std::cell::OnceCell::new();
@@ -159,17 +176,21 @@ pub(crate) fn estimate_normals_and_curvatures_keeping(
         spacing_of,
     )?;
     let spec = PassSpec {
-        graph,
+        keep,
         normals: Some((nn, orient)),
         curvatures: Some(nc),
     };
-    let out = surface_pass(cloud.positions(), &tree, &spec, None);
-    let nrep = out.normal_report(nn);
-    let crep = out.curvature_report(cloud.positions(), nc);
-    cloud.set_normals(Some(out.normals))?;
-    cloud.set_curvatures(Some(out.curvatures))?;
-    cloud.neighbors = NeighborCache(out.graph.map(Arc::new));
-    Ok((nrep, crep))
+    Ok((surface_pass(cloud.positions(), &tree, &spec, None), nn, nc))
+}
+
+/// What a [`surface_pass`] keeps besides the normals and curvatures.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Keep {
+    /// What the reports need: per-point radii, variations, residuals, stability samples.
+    Report,
+    /// Each point's [`MODEL_NEIGHBORS`] nearest others (when the neighbourhoods are counts of
+    /// at least that many), for the registration's model; no report.
+    Graph,
 }
 
 /// What a [`surface_pass`] computes.
@@ -178,12 +199,13 @@ pub(crate) struct PassSpec {
     pub normals: Option<(ResolvedNeighborhood, Orient)>,
     /// Fit curvatures on this neighbourhood (with the estimated normals, or the given ones).
     pub curvatures: Option<ResolvedNeighborhood>,
-    /// Also keep each point's [`MODEL_NEIGHBORS`] nearest others (when the neighbourhoods are
-    /// counts of at least that many), for the registration's model.
-    pub graph: bool,
+    /// What else to keep.
+    pub keep: Keep,
 }
 
-/// Per-point results of a [`surface_pass`], in the cloud's order.
+/// Per-point results of a [`surface_pass`], in the cloud's order. The report's inputs (radii,
+/// variations, residuals, flags, samples) are empty unless the pass kept them
+/// ([`Keep::Report`]).
 pub(crate) struct PassOut {
     pub normals: Vec<Vec3>,
     normal_radius: Vec<f32>,
@@ -197,8 +219,24 @@ pub(crate) struct PassOut {
     /// kept for [`CurvatureReport::stability`] so that the report needs no second search.
     samples: Vec<(usize, Vec<u32>)>,
     /// Each point's [`MODEL_NEIGHBORS`] nearest other points, nearest first, if
-    /// [`PassSpec::graph`] asked for them and the neighbourhoods held them.
+    /// [`Keep::Graph`] asked for them and the neighbourhoods held them.
     pub graph: Option<Vec<[u32; MODEL_NEIGHBORS]>>,
+}
+
+impl PassOut {
+    /// Puts the normals (if the pass estimated them), the curvatures (if `curvatures`) and the
+    /// neighbour graph (or none) on `cloud`.
+    pub(crate) fn store(self, cloud: &mut PointCloud, curvatures: bool) -> Result<(), Error> {
+        if !self.normals.is_empty() {
+            cloud.set_curvatures(None)?;
+            cloud.set_normals(Some(self.normals))?;
+        }
+        if curvatures {
+            cloud.set_curvatures(Some(self.curvatures))?;
+        }
+        cloud.neighbors = NeighborCache(self.graph.map(Arc::new));
+        Ok(())
+    }
 }
 
 /// The [`MODEL_NEIGHBORS`] nearest points other than `i` in `nb` (the nearest `nb.len()` points,
@@ -294,10 +332,13 @@ pub(crate) fn surface_pass(
         (None, None) => None,
     };
     let stride = n.div_ceil(STABILITY_SAMPLES).max(1);
-    let work = |i: usize, all: Option<&[Neighbor]>| -> (PointOut, Option<Vec<u32>>) {
+    let report = spec.keep == Keep::Report;
+    // The report's curvature neighbourhoods of every `stride`-th point, in whatever order the
+    // tasks finish; sorted by point below, so the report does not depend on it.
+    let samples = std::sync::Mutex::new(Vec::new());
+    let work = |i: usize, all: Option<&[Neighbor]>| -> PointOut {
         let p = pts[i];
         let mut o = PointOut::default();
-        let mut sample = None;
         let mut normal = given.map(|g| g[i].as_dvec3());
         if let Some((nn, orient)) = spec.normals {
             let own;
@@ -309,7 +350,7 @@ pub(crate) fn surface_pass(
                 }
             };
             o.normal_radius = nb.last().map_or(0.0, |b| b.dist2.sqrt());
-            if spec.graph && matches!(nn, ResolvedNeighborhood::Knn(_)) {
+            if spec.keep == Keep::Graph && matches!(nn, ResolvedNeighborhood::Knn(_)) {
                 o.graph = nearest_others(i, nb);
             }
             match pca_normal(pts, p, nb) {
@@ -338,8 +379,14 @@ pub(crate) fn surface_pass(
                 }
             };
             o.curv_radius = nb.last().map_or(0.0, |b| b.dist2.sqrt());
-            if i % stride == 0 {
-                sample = Some(nb.iter().map(|b| b.index as u32).collect());
+            if report && i % stride == 0 {
+                let nb: Vec<u32> = nb.iter().map(|b| b.index as u32).collect();
+                // A poisoned lock means another point's work panicked, which the pass
+                // propagates anyway.
+                samples
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .push((i, nb));
             }
             let nrm = normal.and_then(|v| v.try_normalize());
             match nrm.and_then(|nrm| fit_quadric(pts, p, nrm, nb)) {
@@ -351,9 +398,9 @@ pub(crate) fn surface_pass(
                 None => o.curv = flat_frame(nrm.unwrap_or(DVec3::Z)),
             }
         }
-        (o, sample)
+        o
     };
-    let results: Vec<(PointOut, Option<Vec<u32>>)> = match common {
+    let results: Vec<PointOut> = match common {
         // The common case (counts): all-points k-NN, batched per tree leaf.
         Some(ResolvedNeighborhood::Knn(k)) => tree.self_knn_map(k, |i, nb| work(i, Some(nb))),
         _ => order
@@ -368,27 +415,55 @@ pub(crate) fn surface_pass(
             })
             .collect(),
     };
-    let mut full = vec![PointOut::default(); n];
-    let mut samples = Vec::new();
-    for (&i, (o, sample)) in order.iter().zip(results) {
-        full[i] = o;
-        if let Some(nb) = sample {
-            samples.push((i, nb));
+    // Back into the cloud's order, straight into the arrays the caller keeps (the report's
+    // inputs only when asked for: they would be a megabyte of fresh memory, whose page faults
+    // cost more than filling it).
+    let with = |on: bool| if on { n } else { 0 };
+    let mut out = PassOut {
+        normals: vec![Vec3::ZERO; with(spec.normals.is_some())],
+        normal_radius: vec![0.0; with(report && spec.normals.is_some())],
+        variation: vec![0.0; with(report && spec.normals.is_some())],
+        normal_ok: vec![false; with(report && spec.normals.is_some())],
+        curvatures: vec![Curvature::default(); with(spec.curvatures.is_some())],
+        curv_radius: vec![0.0; with(report && spec.curvatures.is_some())],
+        residual: vec![0.0; with(report && spec.curvatures.is_some())],
+        curv_ok: vec![false; with(report && spec.curvatures.is_some())],
+        samples: Vec::new(),
+        graph: (spec.keep == Keep::Graph).then(|| vec![[0u32; MODEL_NEIGHBORS]; n]),
+    };
+    let mut graph_complete = true;
+    for (&i, o) in order.iter().zip(results) {
+        if let Some(v) = out.normals.get_mut(i) {
+            *v = o.normal;
+        }
+        if let Some(v) = out.curvatures.get_mut(i) {
+            *v = o.curv;
+        }
+        if report {
+            if spec.normals.is_some() {
+                out.normal_radius[i] = o.normal_radius;
+                out.variation[i] = o.variation;
+                out.normal_ok[i] = o.normal_ok;
+            }
+            if spec.curvatures.is_some() {
+                out.curv_radius[i] = o.curv_radius;
+                out.residual[i] = o.residual;
+                out.curv_ok[i] = o.curv_ok;
+            }
+        }
+        if let Some(g) = out.graph.as_mut() {
+            match o.graph {
+                Some(row) => g[i] = row,
+                None => graph_complete = false,
+            }
         }
     }
-    samples.sort_unstable_by_key(|s| s.0);
-    PassOut {
-        normals: full.iter().map(|o| o.normal).collect(),
-        normal_radius: full.iter().map(|o| o.normal_radius).collect(),
-        variation: full.iter().map(|o| o.variation).collect(),
-        normal_ok: full.iter().map(|o| o.normal_ok).collect(),
-        curvatures: full.iter().map(|o| o.curv).collect(),
-        curv_radius: full.iter().map(|o| o.curv_radius).collect(),
-        residual: full.iter().map(|o| o.residual).collect(),
-        curv_ok: full.iter().map(|o| o.curv_ok).collect(),
-        samples,
-        graph: full.iter().map(|o| o.graph).collect(),
+    if !graph_complete {
+        out.graph = None;
     }
+    out.samples = samples.into_inner().unwrap_or_else(|e| e.into_inner());
+    out.samples.sort_unstable_by_key(|s| s.0);
+    out
 }
 
 fn bounds_diagonal(pts: &[Vec3]) -> f32 {

@@ -208,33 +208,57 @@ impl KdTree {
     /// vectorisable distance loop over the list and a selection. `R` is set from the k-th
     /// distances of the previous group (density changes slowly along the tree order), and a
     /// member that the list cannot certify gets its own exact search instead.
-    pub fn self_knn_map<T: Send>(
+    pub fn self_knn_map<T: Send + Default + Clone>(
         &self,
         k: usize,
         f: impl Fn(usize, &[Neighbor]) -> T + Sync,
     ) -> Vec<T> {
+        let mut out = vec![T::default(); self.len()];
+        self.self_knn_into(k, &mut out, f);
+        out
+    }
+
+    /// [`Self::self_knn_map`] into `out` (one entry per point, in
+    /// [`leaf_order`](Self::leaf_order)): each task writes its own range of `out`, so the results
+    /// need no per-task buffers and no second copy (on the LiDAR target they are megabytes of
+    /// fresh memory, whose page faults cost more than the copy).
+    ///
+    /// # Panics
+    /// If `out.len()` is not the number of points.
+    pub fn self_knn_into<T: Send>(
+        &self,
+        k: usize,
+        out: &mut [T],
+        f: impl Fn(usize, &[Neighbor]) -> T + Sync,
+    ) {
+        assert_eq!(out.len(), self.len(), "one output per point");
         let k = k.min(self.len());
         let mut groups = Vec::new();
         if !self.nodes.is_empty() {
             self.collect_groups(0, &mut groups);
         }
         // A few dozen groups per task, so that each task's first group, which has no previous
-        // group to take its radius from, is rare.
-        let per_task: Vec<Vec<T>> = groups
-            .par_chunks(32)
-            .map_init(GroupScratch::default, |sc, chunk| {
-                let mut res =
-                    Vec::with_capacity(chunk.iter().map(|g| g.1 - g.0).sum::<u32>() as usize);
+        // group to take its radius from, is rare. The groups cover the tree order in order, so
+        // a task's groups own one contiguous range of `out`.
+        let mut tasks = Vec::with_capacity(groups.len().div_ceil(32));
+        let mut rest = out;
+        for chunk in groups.chunks(32) {
+            let len = (chunk[chunk.len() - 1].1 - chunk[0].0) as usize;
+            let (mine, tail) = rest.split_at_mut(len);
+            tasks.push((chunk, mine));
+            rest = tail;
+        }
+        tasks
+            .into_par_iter()
+            .for_each_init(GroupScratch::default, |sc, (chunk, mine)| {
+                let base = chunk[0].0 as usize;
                 sc.prev_kth = None;
                 for &(s, e) in chunk {
                     self.group_knn(s as usize, e as usize, k, sc, |t, nb| {
-                        res.push(f(self.ids[t] as usize, nb))
+                        mine[t - base] = f(self.ids[t] as usize, nb)
                     });
                 }
-                res
-            })
-            .collect();
-        per_task.into_iter().flatten().collect()
+            });
     }
 
     /// The tree-order range of the points under `node`.

@@ -4,7 +4,7 @@ use glam::{DVec3, Vec3, Vec4};
 
 use crate::cloud::PointCloud;
 use crate::error::Error;
-use crate::preprocess::curvature::{surface_pass, PassSpec};
+use crate::preprocess::curvature::{surface_pass, Keep, PassOut, PassSpec};
 use crate::preprocess::neighbors::{point_spacing_with, KdTree, Neighbor};
 
 /// Neighbours used for normals under [`Neighborhood::Auto`] (see there for why).
@@ -118,17 +118,29 @@ pub fn estimate_normals(
     cloud: &mut PointCloud,
     opts: &NormalOptions,
 ) -> Result<NormalReport, Error> {
-    estimate_normals_keeping(cloud, opts, false)
+    let (out, nb) = normals_pass(cloud, opts, Keep::Report)?;
+    let report = out.normal_report(nb);
+    out.store(cloud, false)?;
+    Ok(report)
 }
 
-/// [`estimate_normals`], also keeping each point's 8 nearest others on the cloud when `graph`
-/// (for a registration model built next; it costs about 9% of the pass, so only the
-/// registration's own preparation asks for it).
-pub(crate) fn estimate_normals_keeping(
+/// [`estimate_normals`] for a registration's model: also keeps each point's 8 nearest others
+/// on the cloud (for the model built next; it costs about 9% of the pass, so only the
+/// registration's own preparation asks for it), and computes no report.
+pub(crate) fn estimate_normals_for_model(
     cloud: &mut PointCloud,
     opts: &NormalOptions,
-    graph: bool,
-) -> Result<NormalReport, Error> {
+) -> Result<(), Error> {
+    let (out, _) = normals_pass(cloud, opts, Keep::Graph)?;
+    out.store(cloud, false)
+}
+
+/// The pass of [`estimate_normals`] and its model twin, and the neighbourhood it used.
+fn normals_pass(
+    cloud: &PointCloud,
+    opts: &NormalOptions,
+    keep: Keep,
+) -> Result<(PassOut, ResolvedNeighborhood), Error> {
     let orient = resolve_orientation_for(cloud, opts.orientation)?;
     let tree = KdTree::new(cloud.positions());
     let nb = resolve(opts.neighborhood, AUTO_NORMAL_K, 3, "normal", || {
@@ -137,14 +149,9 @@ pub(crate) fn estimate_normals_keeping(
     let spec = PassSpec {
         normals: Some((nb, orient)),
         curvatures: None,
-        graph,
+        keep,
     };
-    let out = surface_pass(cloud.positions(), &tree, &spec, None);
-    let report = out.normal_report(nb);
-    cloud.set_curvatures(None)?;
-    cloud.set_normals(Some(out.normals))?;
-    cloud.neighbors = crate::cloud::NeighborCache(out.graph.map(std::sync::Arc::new));
-    Ok(report)
+    Ok((surface_pass(cloud.positions(), &tree, &spec, None), nb))
 }
 
 /// Checks a neighbourhood and resolves [`Neighborhood::Auto`] to `Knn(auto_k)` and

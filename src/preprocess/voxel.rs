@@ -40,30 +40,37 @@ pub fn voxel_downsample(cloud: &PointCloud, voxel: f64) -> Result<PointCloud, Er
         out.set_curvatures(None)?;
         return Ok(out);
     }
-    let (keys, cells) = voxel_keys(cloud, voxel)?;
+    let grid = VoxelGrid::of(cloud, voxel)?;
     // A stable sort by key: members of a voxel stay in original order, which fixes the
     // summation order. Keys of a grid of at most 2^32 voxels (a LiDAR sweep at 0.1 m has about
     // 2^24) are sorted as u32: half the radix passes and half the bytes moved.
-    let (order, runs) = if cells <= 1 << 32 {
-        sorted_runs(keys.into_iter().map(|k| k as u32).collect())
+    let (order, starts) = if grid.cells <= 1 << 32 {
+        sorted_runs(&grid, cloud, |k| k as u32)
     } else {
-        sorted_runs(keys)
+        sorted_runs(&grid, cloud, |k| k)
     };
-    let members = |r: &(usize, usize)| order[r.0..r.1].iter().map(|&i| i as usize);
+    // Voxel v's members are order[starts[v]..starts[v + 1]].
+    let members = |w: &[u32]| {
+        order[w[0] as usize..w[1] as usize]
+            .iter()
+            .map(|&i| i as usize)
+    };
+    let count = |w: &[u32]| (w[1] - w[0]) as f64;
     let pts = cloud.positions();
-    let positions: Vec<Vec3> = runs
-        .par_iter()
+    let positions: Vec<Vec3> = starts
+        .par_windows(2)
         .map(|r| {
             let s = members(r).fold(DVec3::ZERO, |s, i| s + pts[i].as_dvec3());
-            (s / (r.1 - r.0) as f64).as_vec3()
+            (s / count(r)).as_vec3()
         })
         .collect();
     let normals = cloud.normals().map(|nrm| {
-        runs.par_iter()
+        starts
+            .par_windows(2)
             .zip(&positions)
             .map(|(r, c)| {
                 let s = members(r).fold(DVec3::ZERO, |s, i| s + nrm[i].as_dvec3());
-                if s.length() > 1e-3 * (r.1 - r.0) as f64 {
+                if s.length() > 1e-3 * count(r) {
                     s.normalize().as_vec3()
                 } else {
                     // First member at the smallest distance: deterministic tie-break.
@@ -73,7 +80,7 @@ pub fn voxel_downsample(cloud: &PointCloud, voxel: f64) -> Result<PointCloud, Er
                                 .distance_squared(*c)
                                 .total_cmp(&pts[b].distance_squared(*c))
                         })
-                        .unwrap_or(r.0);
+                        .unwrap_or(r[0] as usize);
                     nrm[best]
                 }
             })
@@ -84,11 +91,11 @@ pub fn voxel_downsample(cloud: &PointCloud, voxel: f64) -> Result<PointCloud, Er
         .iter()
         .map(|a| Attribute {
             name: a.name.clone(),
-            values: runs
-                .par_iter()
+            values: starts
+                .par_windows(2)
                 .map(|r| {
                     let s: f64 = members(r).map(|i| a.values[i] as f64).sum();
-                    (s / (r.1 - r.0) as f64) as f32
+                    (s / count(r)) as f32
                 })
                 .collect(),
         })
@@ -107,23 +114,34 @@ pub fn voxel_downsample(cloud: &PointCloud, voxel: f64) -> Result<PointCloud, Er
     Ok(out)
 }
 
-/// The point indices ordered by key (stable), and the runs of equal keys in that order.
-fn sorted_runs<K: radsort::Key + Copy + Eq>(keys: Vec<K>) -> (Vec<u32>, Vec<(usize, usize)>) {
-    let mut order: Vec<(K, u32)> = keys
-        .into_iter()
+/// The point indices ordered by voxel key (stable), and where each run of equal keys starts
+/// in that order (one entry per occupied voxel, then the number of points). `narrow` turns a
+/// key into the sort's key type.
+///
+/// The keys are made with the indices they sort, straight from the positions: no array of
+/// voxel coordinates or wide keys is kept (on a 65k-point scan those were 2 MB of fresh memory
+/// per call, whose page faults cost more than recomputing a floor).
+fn sorted_runs<K: radsort::Key + Copy + Eq + Send>(
+    grid: &VoxelGrid,
+    cloud: &PointCloud,
+    narrow: impl Fn(u64) -> K + Sync,
+) -> (Vec<u32>, Vec<u32>) {
+    let mut order: Vec<(K, u32)> = cloud
+        .positions()
+        .par_iter()
         .enumerate()
-        .map(|(i, k)| (k, i as u32))
+        .map(|(i, p)| (narrow(grid.key(*p)), i as u32))
         .collect();
     radsort::sort_by_key(&mut order, |o| o.0);
-    let mut runs: Vec<(usize, usize)> = Vec::new();
-    let mut start = 0;
-    for i in 1..=order.len() {
-        if i == order.len() || order[i].0 != order[start].0 {
-            runs.push((start, i));
-            start = i;
+    let mut starts: Vec<u32> = Vec::with_capacity(order.len() / 2 + 2);
+    starts.push(0);
+    for i in 1..order.len() {
+        if order[i].0 != order[i - 1].0 {
+            starts.push(i as u32);
         }
     }
-    (order.into_iter().map(|o| o.1).collect(), runs)
+    starts.push(order.len() as u32);
+    (order.into_iter().map(|o| o.1).collect(), starts)
 }
 
 /// `x.floor()`, without a libm call on the x86-64 baseline (which has no rounding instruction):
@@ -144,46 +162,75 @@ fn floor(x: f64) -> f64 {
     }
 }
 
-/// Linear voxel keys `ix + nx * (iy + ny * iz)` over the bounding grid of occupied indices, and
-/// the number of voxels in that grid.
-fn voxel_keys(cloud: &PointCloud, voxel: f64) -> Result<(Vec<u64>, u64), Error> {
-    let origin = cloud.origin();
-    let inv = 1.0 / voxel;
-    let idx: Vec<DVec3> = cloud
-        .positions()
-        .par_iter()
-        .map(|p| ((origin + p.as_dvec3()) * inv).to_array().map(floor).into())
-        .collect();
-    let (lo, hi) = idx
-        .iter()
-        .fold((idx[0], idx[0]), |(lo, hi), c| (lo.min(*c), hi.max(*c)));
-    if !(lo.is_finite() && hi.is_finite())
-        || lo.min_element() < -MAX_INDEX
-        || hi.max_element() > MAX_INDEX
-    {
-        let corner = |v: DVec3| format!("({}, {}, {})", v.x, v.y, v.z);
-        return Err(Error::InvalidInput(format!(
-            "voxel size {voxel:?} is too small: voxel indices of the cloud (world bounds {} to {}) overflow 64 bits",
-            corner(origin + cloud.bounds().map_or(Vec3::ZERO, |b| b.0).as_dvec3()),
-            corner(origin + cloud.bounds().map_or(Vec3::ZERO, |b| b.1).as_dvec3()),
-        )));
-    }
-    let dims = (hi - lo) + DVec3::ONE;
-    let (nx, ny, nz) = (dims.x as u64, dims.y as u64, dims.z as u64);
-    let Some(cells) = nx.checked_mul(ny).and_then(|v| v.checked_mul(nz)) else {
-        return Err(Error::InvalidInput(format!(
-            "voxel size {voxel:?} is too small: the grid of {nx}x{ny}x{nz} voxels overflows a 64-bit key"
-        )));
-    };
-    let ilo = lo.as_i64vec3();
-    let keys = idx
-        .par_iter()
-        .map(|c| {
-            let d = c.as_i64vec3() - ilo;
-            d.x as u64 + nx * (d.y as u64 + ny * d.z as u64)
+/// The bounding grid of a cloud's occupied voxels: linear keys `ix + nx * (iy + ny * iz)`
+/// relative to its lowest corner, and the number of voxels in it.
+struct VoxelGrid {
+    origin: DVec3,
+    inv: f64,
+    lo: glam::I64Vec3,
+    nx: u64,
+    ny: u64,
+    cells: u64,
+}
+
+impl VoxelGrid {
+    /// The grid of `cloud`'s voxels of side `voxel`; an error when its indices or its number
+    /// of voxels would overflow 64 bits.
+    fn of(cloud: &PointCloud, voxel: f64) -> Result<Self, Error> {
+        let origin = cloud.origin();
+        let inv = 1.0 / voxel;
+        let index = |p: Vec3| DVec3::from(((origin + p.as_dvec3()) * inv).to_array().map(floor));
+        // The index is non-decreasing in each coordinate (the f32 to f64 conversion is exact;
+        // the sum, the product by a positive factor and the floor are monotonic), so the
+        // lowest and highest indices are those of the bounding box's corners: one floor per
+        // axis instead of one per point.
+        let (lo, hi) = cloud.bounds().unwrap_or_default();
+        let (lo, hi) = (index(lo), index(hi));
+        if !(lo.is_finite() && hi.is_finite())
+            || lo.min_element() < -MAX_INDEX
+            || hi.max_element() > MAX_INDEX
+        {
+            let corner = |v: DVec3| format!("({}, {}, {})", v.x, v.y, v.z);
+            return Err(Error::InvalidInput(format!(
+                "voxel size {voxel:?} is too small: voxel indices of the cloud (world bounds {} to {}) overflow 64 bits",
+                corner(origin + cloud.bounds().map_or(Vec3::ZERO, |b| b.0).as_dvec3()),
+                corner(origin + cloud.bounds().map_or(Vec3::ZERO, |b| b.1).as_dvec3()),
+            )));
+        }
+        let dims = (hi - lo) + DVec3::ONE;
+        let (nx, ny, nz) = (dims.x as u64, dims.y as u64, dims.z as u64);
+        let Some(cells) = nx.checked_mul(ny).and_then(|v| v.checked_mul(nz)) else {
+            return Err(Error::InvalidInput(format!(
+                "voxel size {voxel:?} is too small: the grid of {nx}x{ny}x{nz} voxels overflows a 64-bit key"
+            )));
+        };
+        Ok(Self {
+            origin,
+            inv,
+            lo: lo.as_i64vec3(),
+            nx,
+            ny,
+            cells,
         })
-        .collect();
-    Ok((keys, cells))
+    }
+
+    /// The key of the voxel holding the working position `p`.
+    #[inline]
+    fn key(&self, p: Vec3) -> u64 {
+        let c = (self.origin + p.as_dvec3()) * self.inv;
+        let d = [c.x, c.y, c.z].map(floor_i64);
+        let d = (d[0] - self.lo.x, d[1] - self.lo.y, d[2] - self.lo.z);
+        d.0 as u64 + self.nx * (d.1 as u64 + self.ny * d.2 as u64)
+    }
+}
+
+/// `x.floor() as i64` for a finite `x` below 2^63 in magnitude (what a key's coordinate is,
+/// once [`VoxelGrid::of`] has checked the bounds), without a branch: the truncation is exact
+/// for integral values (every `x` from 2^52 on) and one too high for negative fractions.
+#[inline]
+fn floor_i64(x: f64) -> i64 {
+    let t = x as i64;
+    t - ((t as f64) > x) as i64
 }
 
 #[cfg(test)]
@@ -212,10 +259,25 @@ mod tests {
             assert_eq!(floor(x).to_bits(), x.floor().to_bits(), "{x}");
         }
         assert!(floor(f64::NAN).is_nan());
+        for &x in &[
+            0.0,
+            -0.0,
+            0.5,
+            -0.5,
+            -1.0,
+            2.999_999,
+            -2.000_001,
+            1e15 + 0.5,
+            -4.6e18,
+            9e18,
+        ] {
+            assert_eq!(floor_i64(x), x.floor() as i64, "{x}");
+        }
         let mut v = 0.123_f64;
         for _ in 0..10_000 {
             v = (v * 7919.0 + 0.37) % 2e6 - 1e6;
             assert_eq!(floor(v).to_bits(), v.floor().to_bits(), "{v}");
+            assert_eq!(floor_i64(v), v.floor() as i64, "{v}");
         }
     }
 }
