@@ -10,8 +10,9 @@ use crate::cpu::linearize::{self, LinearSystem, LinearizeParams};
 use crate::error::Error;
 use crate::field::{FieldOptions, Model, SquaredDistanceField};
 
-/// Pools of up to this many threads per CPU are kept for the process (see [`thread_pool`]).
-const CACHED_POOL_THREADS_PER_CPU: usize = 1;
+/// Pools of up to this many threads, or as many as the machine has CPUs if that is more, are
+/// kept for the process (see [`thread_pool`]).
+const CACHED_POOL_THREADS: usize = 64;
 
 /// The pools made so far, by thread count.
 static POOLS: std::sync::Mutex<Vec<(usize, Arc<rayon::ThreadPool>)>> =
@@ -20,11 +21,12 @@ static POOLS: std::sync::Mutex<Vec<(usize, Arc<rayon::ThreadPool>)>> =
 /// A rayon pool of `threads` threads, or `None` (the caller's current pool: rayon's global pool,
 /// or the pool the caller runs in) for `None`; zero threads is an error naming the value.
 ///
-/// Pools of at most as many threads as the machine has CPUs are made once per thread count and
-/// kept for the process: every registration with the same `threads` (its setup, the CPU
-/// backend's stages, a funnel's or a global search's parts) then runs on the same threads, so
-/// the bound holds across them, and a call pays no thread start-up. Larger pools are made per
-/// call and end with it. The pools' threads are named `d2reg-N-i` (N threads, the i-th).
+/// Pools of at most 64 threads (or as many as the machine has CPUs, if more) are made once per
+/// thread count and kept for the process: every registration with the same `threads` (its
+/// setup, the CPU backend's stages, a funnel's or a global search's parts) then runs on the
+/// same threads, so the bound holds across them, and a call pays no thread start-up. Larger
+/// pools are made per call and end with it. The pools' threads are named `d2reg-N-i` (N
+/// threads, the i-th).
 pub fn thread_pool(threads: Option<usize>) -> Result<Option<Arc<rayon::ThreadPool>>, Error> {
     let n = match threads {
         None => return Ok(None),
@@ -36,7 +38,7 @@ pub fn thread_pool(threads: Option<usize>) -> Result<Option<Arc<rayon::ThreadPoo
         Some(n) => n,
     };
     let cpus = std::thread::available_parallelism().map_or(1, |c| c.get());
-    let cached = n <= CACHED_POOL_THREADS_PER_CPU * cpus;
+    let cached = n <= CACHED_POOL_THREADS.max(cpus);
     // A poisoned lock only means another thread panicked while holding it; the list itself is
     // still consistent (entries are pushed whole).
     let mut pools = POOLS.lock().unwrap_or_else(|e| e.into_inner());
@@ -57,8 +59,14 @@ pub fn thread_pool(threads: Option<usize>) -> Result<Option<Arc<rayon::ThreadPoo
 
 /// Runs `f` on [`thread_pool`]`(threads)`: every rayon call inside it (parallel iterators,
 /// `join`) uses at most `threads` threads. `None` runs `f` on the calling thread's current pool.
-/// Called from inside that pool already, `f` runs at once on the calling thread.
+/// Called from inside a pool of that many threads already (a registration's own nested calls),
+/// `f` runs at once on the calling thread.
 pub fn in_pool<R: Send>(threads: Option<usize>, f: impl FnOnce() -> R + Send) -> Result<R, Error> {
+    if let Some(n) = threads.filter(|&n| n > 0) {
+        if rayon::current_thread_index().is_some() && rayon::current_num_threads() == n {
+            return Ok(f());
+        }
+    }
     Ok(match thread_pool(threads)? {
         Some(p) => p.install(f),
         None => f(),
@@ -227,6 +235,29 @@ mod tests {
         assert!(be.residual_norms(&field, &p(999)).is_err());
         assert!(be.linearize_batch(&field, &[p(1000), p(999)]).is_err());
         assert!(be.set_data_with_subset(&data, data.len() + 1).is_err());
+    }
+
+    #[test]
+    fn pools_are_kept_per_size_and_nested_calls_run_in_place() {
+        assert!(matches!(thread_pool(Some(0)), Err(Error::InvalidInput(m)) if m.contains("got 0")));
+        assert!(thread_pool(None).unwrap().is_none());
+        let (a, b) = (thread_pool(Some(2)).unwrap(), thread_pool(Some(2)).unwrap());
+        assert!(Arc::ptr_eq(&a.unwrap(), &b.unwrap()), "one pool per size");
+        // A registration's nested calls (register → register_prepared → register_with) stay on
+        // the outer call's pool and thread.
+        let (outer, inner) = in_pool(Some(2), || {
+            let outer = std::thread::current().id();
+            let inner = in_pool(Some(2), || {
+                assert_eq!(rayon::current_num_threads(), 2);
+                std::thread::current().id()
+            })
+            .unwrap();
+            (outer, inner)
+        })
+        .unwrap();
+        assert_eq!(outer, inner);
+        let name = in_pool(Some(1), || std::thread::current().name().map(String::from)).unwrap();
+        assert_eq!(name.as_deref(), Some("d2reg-1-0"));
     }
 
     #[test]
