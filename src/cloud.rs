@@ -291,21 +291,27 @@ impl PointCloud {
 
     /// A new cloud with the points at `indices` (in that order), every attribute carried along.
     pub fn select(&self, indices: &[usize]) -> PointCloud {
-        let pick3 = |v: &Vec<Vec3>| indices.iter().map(|&i| v[i]).collect::<Vec<_>>();
+        // In parallel (a gather per array, in order): the zero filter and the spatial sorts
+        // select whole scans, and each gather is a pass over megabytes.
+        fn pick<T: Copy + Send + Sync>(v: &[T], indices: &[usize]) -> Vec<T> {
+            use rayon::prelude::*;
+            indices
+                .par_iter()
+                .with_min_len(4096)
+                .map(|&i| v[i])
+                .collect()
+        }
         PointCloud {
             origin: self.origin,
-            positions: pick3(&self.positions),
-            normals: self.normals.as_ref().map(pick3),
-            curvatures: self
-                .curvatures
-                .as_ref()
-                .map(|c| indices.iter().map(|&i| c[i]).collect()),
+            positions: pick(&self.positions, indices),
+            normals: self.normals.as_ref().map(|n| pick(n, indices)),
+            curvatures: self.curvatures.as_ref().map(|c| pick(c, indices)),
             attributes: self
                 .attributes
                 .iter()
                 .map(|a| Attribute {
                     name: a.name.clone(),
-                    values: indices.iter().map(|&i| a.values[i]).collect(),
+                    values: pick(&a.values, indices),
                 })
                 .collect(),
             viewpoint: self.viewpoint,

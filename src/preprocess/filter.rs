@@ -10,7 +10,11 @@ use crate::cloud::PointCloud;
 /// Exact zeros, not a small radius: a real return can lie near the sensor origin, a driver's
 /// "no return" marker is bit-exact zero.
 pub fn remove_zeros(cloud: &PointCloud) -> (PointCloud, usize) {
+    use rayon::prelude::*;
+    // In parallel, in order (a scan of tens of thousands of points is a pass of its own).
     let keep: Vec<usize> = (0..cloud.len())
+        .into_par_iter()
+        .with_min_len(4096)
         .filter(|&i| cloud.world(i) != DVec3::ZERO)
         .collect();
     let removed = cloud.len() - keep.len();
