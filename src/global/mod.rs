@@ -2,16 +2,21 @@
 //! offsets), followed by the ordinary refinement in the field.
 //!
 //! ```text
-//! source, target ─ voxel downsample ─ normals (toward each cloud's centroid) ─┬─ FPFH ─ mutual NN ─ RANSAC (3-point Kabsch) ─┐
-//!                                                                              └─ SO(3) grid scored in one batch on the field ┴─ candidates
-//! candidates ─ coarse refinement on the downsampled clouds (parallel) ─ best fitness ─ refinement on the full clouds (register_with)
+//! source, target ─ voxel downsample (about 4,000 points) ─ normals (toward each cloud's centroid)
+//!   ─┬─ FPFH ─ matches both ways ─┬─ SC² consensus sets (default) ──┐
+//!    │                            └─ RANSAC, 3-point Kabsch ────────┤ hypotheses
+//!    └─ SO(3) grid scored in one batch on the field ─────────────────┘
+//! hypotheses ─ verified in the target's field, all in one batched call
+//!   ─ the best (field share × matches explained) refined coarsely on the downsampled clouds
+//!   ─ the winner by the same evidence after refinement ─ refinement on the full clouds
 //! ```
 //! The result says which stage produced the winning initial pose ([`InitialFrom`]).
 //!
 //! **Determinism.** Downsampling, normals and FPFH depend only on each point's neighbourhood;
-//! RANSAC draws iteration `i` from ChaCha8 stream `i` of the seed; every parallel map is gathered
-//! in order and every ranking breaks ties by index. So the same inputs, options and seed give
-//! bit-identical results on the same backend, whatever the thread count of the CPU backend.
+//! SC² sums in a fixed order; RANSAC draws iteration `i` from ChaCha8 stream `i` of the seed;
+//! every parallel map is gathered in order and every ranking breaks ties by index. So the same
+//! inputs, options and seed give bit-identical results on the same backend, whatever the thread
+//! count of the CPU backend.
 
 pub mod fpfh;
 pub mod matching;
@@ -136,7 +141,8 @@ pub struct GlobalOptions {
     pub inlier_distance_voxels: f64,
     /// Rotations of the multi-start grid.
     pub rotations: usize,
-    /// Candidates kept from each search for the field verification.
+    /// Candidates kept from RANSAC and from the multi-start for the field verification (SC²
+    /// hands over every distinct hypothesis, one per seed at most).
     pub candidates: usize,
     /// Verified candidates refined coarsely (the best by truncated cost in the field).
     pub refine: usize,
@@ -438,7 +444,7 @@ fn register_global_here(
         log::warn!(
             "global search on {} source and {} target points (voxel {voxel}): this can take \
              a long time; a larger global voxel (the default leaves about \
-             {GLOBAL_TARGET_POINTS} target points) is faster",
+             {GLOBAL_TARGET_POINTS} points per cloud) is faster",
             src_d.len(),
             tgt_d.len()
         );
