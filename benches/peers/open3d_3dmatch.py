@@ -2,8 +2,10 @@
 """Open3D's global pipeline (FPFH + RANSAC + point-to-plane ICP) on the 3DMatch / 3DLoMatch
 pairs that `d2reg eval 3dmatch DIR --limit N` picks, as a peer for BENCHMARKS.md.
 
-    /work/venv-o3d/bin/python benches/peers/open3d_3dmatch.py ../shared/data/3dmatch \\
+    python benches/peers/open3d_3dmatch.py ../shared/data/3dmatch \\
         --limit 10 --threads 2 --json /tmp/o3d.json
+
+(python: a virtual environment with `pip install open3d numpy`; Open3D 0.20.0 was measured.)
 
 DIR has fragments/<scene>/cloud_bin_<k>.ply and benchmarks/<3DMatch|3DLoMatch>/<scene>/gt.log,
 whose entries (`i j n` then a 4x4 matrix) map fragment j into fragment i's frame: the pair

@@ -281,7 +281,7 @@ mod tests {
         let mutual = m.iter().filter(|x| x.mutual).count();
         assert_eq!(m.len(), 300 + 250 - mutual);
         // Mutual first, then by ratio.
-        assert!(m.windows(2).all(|w| w[0].mutual > w[1].mutual
+        assert!(m.windows(2).all(|w| (w[0].mutual && !w[1].mutual)
             || (w[0].mutual == w[1].mutual && w[0].ratio <= w[1].ratio)));
     }
 

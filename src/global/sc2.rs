@@ -344,13 +344,12 @@ mod tests {
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
+    /// Source points, target points, the true motion and the count of right correspondences.
+    type Problem = (Vec<Point3<f64>>, Vec<Point3<f64>>, Isometry3<f64>, usize);
+
     /// `n` correspondences of which a share `outliers` are wrong: source points in a 2 m
     /// box, inliers mapped by `t` with ±1 cm noise, outliers mapped to random target points.
-    fn problem(
-        n: usize,
-        outliers: f64,
-        seed: u64,
-    ) -> (Vec<Point3<f64>>, Vec<Point3<f64>>, Isometry3<f64>, usize) {
+    fn problem(n: usize, outliers: f64, seed: u64) -> Problem {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let t = Isometry3::from_parts(
             Translation3::new(0.7, -1.2, 0.4),
