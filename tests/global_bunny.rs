@@ -23,7 +23,7 @@ fn load(rel: &str) -> PointCloud {
 use d2reg::funnel::random_motion;
 
 /// Starts per pair: 6 in CI (`D2REG_GLOBAL_STARTS` sets more; the benchmark runs 50), and
-/// `D2REG_GLOBAL_METHOD` (both, fpfh, multistart) picks the searches.
+/// `D2REG_GLOBAL_METHOD` (both, sc2, fpfh, multistart, all) picks the searches.
 fn starts() -> usize {
     std::env::var("D2REG_GLOBAL_STARTS")
         .ok()

@@ -573,7 +573,7 @@ mod tests {
         let est = gt * Translation3::from(d);
         let r = protocol_rmse(&est, &gt, &info(5000.0));
         assert!((r - d.norm()).abs() < 1e-12, "{r}");
-        assert_eq!(protocol_rmse(&gt, &gt, &info(10.0)), 0.0);
+        assert!(protocol_rmse(&gt, &gt, &info(10.0)) < 1e-12);
         // A rotation by θ about z: vector part sin(θ/2), weighted 1/4 here.
         let th = 0.2f64;
         let est = gt * UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.0, th));

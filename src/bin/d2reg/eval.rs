@@ -60,7 +60,8 @@ pub struct ThreeDMatchArgs {
     /// Threads of the CPU backend (default: all CPUs).
     #[arg(long)]
     pub threads: Option<usize>,
-    /// Global searches: both, sc2, fpfh, multistart or all.
+    /// Global searches: both (FPFH + SC², and the SO(3) multi-start), sc2, fpfh (FPFH + RANSAC),
+    /// multistart or all.
     #[arg(long, default_value = "both")]
     pub global_method: GlobalMethod,
     /// Voxel size of the global searches (default: the voxel that leaves about 4,000 points of

@@ -71,7 +71,8 @@ pub struct RegisterArgs {
     /// then ignored). The JSON gains a "global" object whose "initial_from" says which produced it.
     #[arg(long)]
     pub global: bool,
-    /// Global searches: both, fpfh or multistart.
+    /// Global searches: both (FPFH + SC², and the SO(3) multi-start), sc2, fpfh (FPFH + RANSAC),
+    /// multistart or all.
     #[arg(long, default_value = "both", requires = "global")]
     pub global_method: d2reg::global::GlobalMethod,
     /// Voxel size of the global searches (default: the voxel that leaves about 4,000 points of
