@@ -68,7 +68,7 @@ pub fn ransac(
             .filter(|&&(i, j)| (t * source[i as usize] - target[j as usize]).norm_squared() <= eps2)
             .count()
     };
-    let mut found: Vec<Hypothesis> = (0..opts.iterations)
+    let found: Vec<Hypothesis> = (0..opts.iterations)
         .into_par_iter()
         .filter_map(|it| {
             let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
@@ -98,6 +98,20 @@ pub fn ransac(
             })
         })
         .collect();
+    Ok(best_distinct(found, opts.keep, opts.inlier_distance, |h| {
+        refit(source, target, corr, h, eps2)
+    }))
+}
+
+/// Up to `keep` hypotheses of `found`, best first (most inliers, then the earliest sample or
+/// seed), each passed through `finish` (a refit) and kept only if it is more than 5° or 5
+/// inlier distances from every one kept before it: RANSAC and SC² both end so.
+pub(crate) fn best_distinct(
+    mut found: Vec<Hypothesis>,
+    keep: usize,
+    inlier_distance: f64,
+    mut finish: impl FnMut(Hypothesis) -> Hypothesis,
+) -> Vec<Hypothesis> {
     found.sort_by(|x, y| {
         y.inliers
             .cmp(&x.inliers)
@@ -105,19 +119,19 @@ pub fn ransac(
     });
     let mut out: Vec<Hypothesis> = Vec::new();
     for h in found {
-        if out.len() >= opts.keep {
+        if out.len() >= keep {
             break;
         }
-        let h = refit(source, target, corr, h, eps2);
+        let h = finish(h);
         let distinct = out.iter().all(|o| {
             let (dr, dt) = se3::distance(&o.transform, &h.transform);
-            dr > 5f64.to_radians() || dt > 5.0 * opts.inlier_distance
+            dr > 5f64.to_radians() || dt > 5.0 * inlier_distance
         });
         if distinct {
             out.push(h);
         }
     }
-    Ok(out)
+    out
 }
 
 /// [`Error::InvalidInput`] naming the first correspondence whose index is beyond its cloud.

@@ -35,7 +35,6 @@ use rayon::prelude::*;
 use super::ransac::Hypothesis;
 use crate::error::Error;
 use crate::kabsch::kabsch;
-use crate::se3;
 
 /// Options of [`sc2`].
 #[derive(Clone, Debug, PartialEq)]
@@ -272,7 +271,7 @@ pub fn sc2(
     }
 
     let k1 = opts.consensus.max(3);
-    let mut found: Vec<Hypothesis> = seeds
+    let found: Vec<Hypothesis> = seeds
         .par_iter()
         .enumerate()
         .filter_map(|(rank, &s)| {
@@ -316,30 +315,13 @@ pub fn sc2(
             })
         })
         .collect();
-    found.sort_by(|x, y| {
-        y.inliers
-            .cmp(&x.inliers)
-            .then(x.iteration.cmp(&y.iteration))
-    });
-    let mut out: Vec<Hypothesis> = Vec::new();
-    for h in found {
-        if out.len() >= opts.keep {
-            break;
-        }
-        let distinct = out.iter().all(|o| {
-            let (dr, dt) = se3::distance(&o.transform, &h.transform);
-            dr > 5f64.to_radians() || dt > 5.0 * tau
-        });
-        if distinct {
-            out.push(h);
-        }
-    }
-    Ok(out)
+    Ok(super::ransac::best_distinct(found, opts.keep, tau, |h| h))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::se3;
     use nalgebra::{Translation3, UnitQuaternion, Vector3};
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
