@@ -33,6 +33,7 @@ pub mod qp;
 pub mod registration;
 pub mod se3;
 pub mod solver;
+pub mod stats;
 pub mod synthetic;
 
 pub use backend::{make_backend, Backend, BackendChoice, BackendReport};

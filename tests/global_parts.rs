@@ -4,7 +4,7 @@
 
 use d2reg::cpu::CpuBackend;
 use d2reg::global::{
-    compute_fpfh, match_descriptors, prepare_features_cloud, ransac, register_global, so3_grid,
+    compute_fpfh, match_features, prepare_features_cloud, ransac, register_global, so3_grid,
     GlobalOptions, RansacOptions,
 };
 use d2reg::{io, se3, PointCloud};
@@ -84,8 +84,15 @@ fn fpfh_is_invariant_to_a_rigid_motion() {
     assert!(median < 0.5 && max < 15.0, "median {median}, max {max}");
     // Descriptors are informative: matching the cloud to its moved copy pairs most points
     // with themselves.
-    let corr = match_descriptors(&a, &b, 30);
-    let right = corr.iter().filter(|(i, j)| i == j).count();
+    let corr = match_features(
+        &a,
+        &b,
+        &d2reg::global::MatchOptions {
+            max: usize::MAX,
+            mutual_only: true,
+        },
+    );
+    let right = corr.iter().filter(|m| m.source == m.target).count();
     assert!(right * 10 >= cloud.len() * 9, "{right} of {}", cloud.len());
 }
 

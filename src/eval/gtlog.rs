@@ -113,38 +113,32 @@ fn row<const N: usize>(path: &Path, line: usize, text: &str) -> Result<[f64; N],
     Ok(out)
 }
 
-/// Reads a `gt.log`.
-///
-/// # Errors
-/// [`EvalError::Io`] if it cannot be read, [`EvalError::Parse`] naming the line for a
-/// malformed header or row, a truncated entry or a matrix that is not rigid, and
-/// [`EvalError::Empty`] for a file without pairs.
-pub fn read_gt_log(path: &Path) -> Result<Vec<GtPair>, EvalError> {
+/// One entry of a ground-truth file: `(i, j, line of the header, rows)`.
+type Entry<const N: usize> = (usize, usize, usize, Vec<[f64; N]>);
+
+/// The entries of a ground-truth file: each a header `i j n` and `rows` rows of `N` numbers.
+fn read_entries<const N: usize>(path: &Path, rows: usize) -> Result<Vec<Entry<N>>, EvalError> {
     let text = read(path)?;
     let ls = lines(&text);
     let mut out = Vec::new();
-    for chunk in ls.chunks(5) {
+    for chunk in ls.chunks(rows + 1) {
         let (hl, h) = chunk[0];
         let (i, j) = header(path, hl, h)?;
-        if chunk.len() < 5 {
+        if chunk.len() < rows + 1 {
             return Err(parse_err(
                 path,
                 hl,
                 format!(
-                    "pair ({i}, {j}) has {} of its 4 matrix rows",
+                    "pair ({i}, {j}) has {} of its {rows} matrix rows",
                     chunk.len() - 1
                 ),
             ));
         }
-        let mut m = [[0.0; 4]; 4];
-        for (r, &(l, t)) in chunk[1..].iter().enumerate() {
-            m[r] = row::<4>(path, l, t)?;
-        }
-        // The published poses come from reconstructions and are rigid only to about 1e-4
-        // (determinant 0.9999 on some): accept them to 5e-3 and use the nearest rotation.
-        let transform = se3::from_matrix(&m, 5e-3)
-            .map_err(|e| parse_err(path, hl, format!("pair ({i}, {j}): {e}")))?;
-        out.push(GtPair { i, j, transform });
+        let m = chunk[1..]
+            .iter()
+            .map(|&(l, t)| row::<N>(path, l, t))
+            .collect::<Result<Vec<_>, _>>()?;
+        out.push((i, j, hl, m));
     }
     if out.is_empty() {
         return Err(EvalError::Empty {
@@ -154,37 +148,37 @@ pub fn read_gt_log(path: &Path) -> Result<Vec<GtPair>, EvalError> {
     Ok(out)
 }
 
+/// Reads a `gt.log`.
+///
+/// # Errors
+/// [`EvalError::Io`] if it cannot be read, [`EvalError::Parse`] naming the line for a
+/// malformed header or row, a truncated entry or a matrix that is not rigid, and
+/// [`EvalError::Empty`] for a file without pairs.
+pub fn read_gt_log(path: &Path) -> Result<Vec<GtPair>, EvalError> {
+    read_entries::<4>(path, 4)?
+        .into_iter()
+        .map(|(i, j, hl, rows)| {
+            let m = [rows[0], rows[1], rows[2], rows[3]];
+            // The published poses come from reconstructions and are rigid only to about 1e-4
+            // (determinant 0.9999 on some): accept them to 5e-3 and use the nearest rotation.
+            let transform = se3::from_matrix(&m, 5e-3)
+                .map_err(|e| parse_err(path, hl, format!("pair ({i}, {j}): {e}")))?;
+            Ok(GtPair { i, j, transform })
+        })
+        .collect()
+}
+
 /// Reads a `gt.info`.
 ///
 /// # Errors
 /// As [`read_gt_log`], for entries of a header and six rows of six numbers.
 pub fn read_gt_info(path: &Path) -> Result<Vec<GtInfo>, EvalError> {
-    let text = read(path)?;
-    let ls = lines(&text);
-    let mut out = Vec::new();
-    for chunk in ls.chunks(7) {
-        let (hl, h) = chunk[0];
-        let (i, j) = header(path, hl, h)?;
-        if chunk.len() < 7 {
-            return Err(parse_err(
-                path,
-                hl,
-                format!(
-                    "pair ({i}, {j}) has {} of its 6 matrix rows",
-                    chunk.len() - 1
-                ),
-            ));
-        }
-        let mut information = [[0.0; 6]; 6];
-        for (r, &(l, t)) in chunk[1..].iter().enumerate() {
-            information[r] = row::<6>(path, l, t)?;
-        }
-        out.push(GtInfo { i, j, information });
-    }
-    if out.is_empty() {
-        return Err(EvalError::Empty {
-            file: path.display().to_string(),
-        });
-    }
-    Ok(out)
+    Ok(read_entries::<6>(path, 6)?
+        .into_iter()
+        .map(|(i, j, _, rows)| GtInfo {
+            i,
+            j,
+            information: std::array::from_fn(|r| rows[r]),
+        })
+        .collect())
 }

@@ -33,6 +33,7 @@ use thiserror::Error;
 use crate::backend::Backend;
 use crate::error::Error;
 use crate::global::{register_global, GlobalOptions, GlobalTimings, InitialFrom};
+use crate::stats::median;
 pub use gtlog::{read_gt_info, read_gt_log, GtInfo, GtPair};
 
 /// Errors of the benchmark's files and layout, each naming the file (and line).
@@ -493,19 +494,6 @@ pub struct Summary {
     pub median_match_inlier_ratio: f64,
     /// Pairs that failed to run.
     pub errors: usize,
-}
-
-fn median(mut v: Vec<f64>) -> Option<f64> {
-    if v.is_empty() {
-        return None;
-    }
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    Some(if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    })
 }
 
 fn summary(scene: &str, benchmark: Benchmark, rs: &[&PairResult], criteria: &Criteria) -> Summary {

@@ -47,7 +47,7 @@ use crate::se3;
 /// of the two counts).
 pub const GLOBAL_POINTS_WARN: usize = 10_000;
 
-pub use fpfh::{compute_fpfh, match_descriptors, Fpfh};
+pub use fpfh::{compute_fpfh, Fpfh};
 pub use matching::{match_features, Match, MatchOptions};
 pub use multistart::{score_poses, score_rotations, so3_grid};
 pub use ransac::{ransac, Hypothesis, RansacOptions};
