@@ -28,6 +28,8 @@ pub mod icp;
 pub mod io;
 pub mod kabsch;
 pub mod metric;
+pub mod pipeline;
+pub mod prepared;
 pub mod preprocess;
 pub mod qp;
 pub mod registration;
@@ -41,6 +43,7 @@ pub use cloud::{Attribute, Curvature, FiniteReport, PointCloud};
 pub use error::{Error, Result};
 pub use field::SquaredDistanceField;
 pub use metric::{Metric, RobustKernel};
+pub use prepared::{PoseScore, PreparedTarget};
 pub use registration::{
     register, register_prepared, register_with, Registration, RegistrationOptions, StopReason,
 };

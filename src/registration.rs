@@ -475,6 +475,18 @@ pub(crate) struct Setup {
     pub pose: Isometry3<f64>,
 }
 
+/// The target's half of a [`Setup`]: what depends only on the target and the options (the
+/// packed model, the schedule, the field frame), so that a [`crate::PreparedTarget`] derives it
+/// once for any number of sources.
+#[derive(Clone)]
+pub(crate) struct TargetSetup {
+    pub model: Arc<Model>,
+    pub extent: f64,
+    pub fine_cell: f64,
+    pub stages: Vec<f64>,
+    pub world_of_field: Isometry3<f64>,
+}
+
 /// Validates the inputs and options and derives the schedule and frames.
 pub(crate) fn setup(
     source: &PointCloud,
@@ -482,6 +494,21 @@ pub(crate) fn setup(
     opts: &RegistrationOptions,
 ) -> Result<Setup, Error> {
     check_cloud(source, "source")?;
+    // The model's packing and the source's Z-order sort are independent; each has serial
+    // parts (the key sorts), so running them side by side keeps a second thread busy.
+    let (ts, (sorted, _)) = rayon::join(
+        || setup_target(target, opts),
+        || crate::preprocess::spatial_sort(source),
+    );
+    ts?.with_source(source, &sorted, opts)
+}
+
+/// Validates the target and the options that do not concern the source, packs the model and
+/// derives the schedule.
+pub(crate) fn setup_target(
+    target: &PointCloud,
+    opts: &RegistrationOptions,
+) -> Result<TargetSetup, Error> {
     check_cloud(target, "target")?;
     if opts.metric != Metric::Point && target.normals().is_none() {
         return Err(Error::InvalidInput(format!(
@@ -532,12 +559,6 @@ pub(crate) fn setup(
             }
         }
     }
-    check_pose(&opts.initial, "initial pose")?;
-    if opts.coarse_stride == Some(0) {
-        return Err(Error::InvalidInput(
-            "coarse stride must be at least 1, got 0".into(),
-        ));
-    }
     for (name, v) in [
         ("rotation tolerance", opts.rotation_tolerance),
         ("translation tolerance", opts.translation_tolerance),
@@ -560,25 +581,7 @@ pub(crate) fn setup(
             opts.stage_ratio
         )));
     }
-    if let Some(stride) = opts.coarse_stride {
-        let n = source.len();
-        let most = (n / COARSE_MIN_POINTS_GIVEN).max(1);
-        if stride > most {
-            return Err(Error::InvalidInput(format!(
-                "coarse stride {stride} leaves {} of the {n} source points to the coarse \
-                 stages; at most {most} (the coarse stages need at least \
-                 {COARSE_MIN_POINTS_GIVEN} points, or all of them)",
-                n.div_ceil(stride)
-            )));
-        }
-    }
-    // The model's packing and the source's Z-order sort are independent; each has serial
-    // parts (the key sorts), so running them side by side keeps a second thread busy.
-    let (model, (sorted, _)) = rayon::join(
-        || Model::from_cloud(target),
-        || crate::preprocess::spatial_sort(source),
-    );
-    let model = Arc::new(model?);
+    let model = Arc::new(Model::from_cloud(target)?);
     let (lo, hi) = target.bounds().unwrap_or_default();
     let extent = (hi - lo).length() as f64;
     // The grid's cells derive from the extent and spacing in f32: a cloud too small for them
@@ -598,17 +601,8 @@ pub(crate) fn setup(
     let first = opts
         .initial_max_distance
         .unwrap_or((0.1 * extent).min(30.0 * spacing).max(last));
-    // Data frame: source working coordinates minus the source centroid, in Z-order so that
-    // consecutive points look up neighbouring cells (the sums do not depend on the order).
-    let cs = source.centroid().unwrap_or(Vec3::ZERO);
-    let stride = opts
-        .coarse_stride
-        .unwrap_or_else(|| auto_coarse_stride(sorted.len()));
-    let (data, coarse) = coarse_first(sorted.positions(), cs, stride);
-    let world_of_field = translation(target.origin() + model.center.as_dvec3());
-    let world_of_data = translation(source.origin() + cs.as_dvec3());
-    let pose = world_of_field.inverse() * opts.initial * world_of_data;
-    Ok(Setup {
+    Ok(TargetSetup {
+        world_of_field: translation(target.origin() + model.center.as_dvec3()),
         model,
         extent,
         // Twice the median spacing, but no finer than a thousandth of the extent: a LiDAR sweep's
@@ -617,12 +611,59 @@ pub(crate) fn setup(
         // sample makes the foot points exact whatever the cell).
         fine_cell: opts.cell.unwrap_or((2.0 * spacing).max(extent / 1000.0)),
         stages: schedule(first, last, opts.stage_ratio),
-        data,
-        coarse,
-        world_of_field,
-        world_of_data,
-        pose,
     })
+}
+
+impl TargetSetup {
+    /// The whole [`Setup`] for `source`, whose points `sorted` holds in Z-order
+    /// ([`crate::preprocess::spatial_sort`]) and which [`check_cloud`] has accepted; validates
+    /// the options that concern the source (initial pose, coarse stride).
+    pub(crate) fn with_source(
+        &self,
+        source: &PointCloud,
+        sorted: &PointCloud,
+        opts: &RegistrationOptions,
+    ) -> Result<Setup, Error> {
+        check_pose(&opts.initial, "initial pose")?;
+        if opts.coarse_stride == Some(0) {
+            return Err(Error::InvalidInput(
+                "coarse stride must be at least 1, got 0".into(),
+            ));
+        }
+        if let Some(stride) = opts.coarse_stride {
+            let n = source.len();
+            let most = (n / COARSE_MIN_POINTS_GIVEN).max(1);
+            if stride > most {
+                return Err(Error::InvalidInput(format!(
+                    "coarse stride {stride} leaves {} of the {n} source points to the coarse \
+                     stages; at most {most} (the coarse stages need at least \
+                     {COARSE_MIN_POINTS_GIVEN} points, or all of them)",
+                    n.div_ceil(stride)
+                )));
+            }
+        }
+        // Data frame: source working coordinates minus the source centroid, in Z-order so
+        // that consecutive points look up neighbouring cells (the sums do not depend on the
+        // order).
+        let cs = source.centroid().unwrap_or(Vec3::ZERO);
+        let stride = opts
+            .coarse_stride
+            .unwrap_or_else(|| auto_coarse_stride(sorted.len()));
+        let (data, coarse) = coarse_first(sorted.positions(), cs, stride);
+        let world_of_data = translation(source.origin() + cs.as_dvec3());
+        let pose = self.world_of_field.inverse() * opts.initial * world_of_data;
+        Ok(Setup {
+            model: self.model.clone(),
+            extent: self.extent,
+            fine_cell: self.fine_cell,
+            stages: self.stages.clone(),
+            data,
+            coarse,
+            world_of_field: self.world_of_field,
+            world_of_data,
+            pose,
+        })
+    }
 }
 
 /// `pts − c` reordered as every `stride`-th point (the coarse subset, a strided sample of the
@@ -668,11 +709,12 @@ impl Setup {
     /// rest). The last stage gets the fine cell, whatever its band, so that a tiny cell asked for
     /// is honoured (or refused as too large).
     pub(crate) fn stage_cell(&self, si: usize) -> f64 {
-        if si + 1 == self.stages.len() {
-            self.fine_cell
-        } else {
-            self.fine_cell.max(self.stages[0] / 3.0)
-        }
+        stage_cell(&self.stages, self.fine_cell, si)
+    }
+
+    /// The field-frame pose (field ← data) of the world pose `t` (`T_target_source`).
+    pub(crate) fn field_pose(&self, t: &Isometry3<f64>) -> Isometry3<f64> {
+        self.world_of_field.inverse() * t * self.world_of_data
     }
 
     /// The result, in world coordinates.
@@ -843,6 +885,30 @@ pub(crate) fn field_plan(stages: &[(f64, f64)], max_bytes: u64) -> (Vec<FieldOpt
         stage_field.push(k);
     }
     (wanted, stage_field)
+}
+
+/// [`Setup::stage_cell`] for a schedule `stages` whose finest cell is `fine_cell`.
+fn stage_cell(stages: &[f64], fine_cell: f64, si: usize) -> f64 {
+    if si + 1 == stages.len() {
+        fine_cell
+    } else {
+        fine_cell.max(stages[0] / 3.0)
+    }
+}
+
+impl TargetSetup {
+    /// The stages as (maximum distance, cell) pairs, as [`stage_plan`] gives them for a
+    /// [`Setup`] made from this.
+    pub(crate) fn plan(&self) -> Vec<(f64, f64)> {
+        (0..self.stages.len())
+            .map(|si| {
+                (
+                    self.stages[si],
+                    stage_cell(&self.stages, self.fine_cell, si),
+                )
+            })
+            .collect()
+    }
 }
 
 /// The stages of `su` as (maximum distance, cell) pairs.

@@ -6,8 +6,6 @@ use std::time::Instant;
 
 use d2reg::global::{register_global, GlobalOptions, GlobalRegistration};
 use d2reg::io::{self, PcdEncoding};
-use d2reg::preprocess::{remove_zeros, voxel_downsample};
-use d2reg::registration::prepare_target;
 use d2reg::{se3, BackendChoice, Error, Metric, PointCloud, Registration, RegistrationOptions};
 use serde_json::json;
 
@@ -198,40 +196,20 @@ pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
                 Metric::Quadric => "normals and curvatures",
             }
         );
-        // The source's and the target's preparation are independent: side by side they keep a
-        // second thread busy through each other's serial parts.
-        let prepare = |cloud: &PointCloud, target: bool| -> Result<PointCloud, Error> {
-            let mut c = if args.keep_zeros {
-                cloud.clone()
-            } else {
-                let (kept, removed) = remove_zeros(cloud);
-                if kept.len() < 3 && removed > 0 {
-                    let (role, path) = if target {
-                        ("target", &args.target)
-                    } else {
-                        ("source", &args.source)
-                    };
-                    return Err(Error::InvalidInput(format!(
-                        "{role} {}: {removed} of its {} points are at exactly (0, 0, 0), the \
-                         mark of invalid LiDAR returns, and are dropped, leaving {}; \
-                         --keep-zeros keeps them",
-                        path.display(),
-                        cloud.len(),
-                        kept.len()
-                    )));
-                }
-                kept
-            };
-            if let Some(v) = args.voxel {
-                c = voxel_downsample(&c, v)?;
-            }
-            if target {
-                prepare_target(&mut c, args.metric)?;
-            }
-            Ok(c)
-        };
-        let (source, target) = rayon::join(|| prepare(&source_full, false), || prepare(&target, true));
-        let (source, target) = (source?, target?);
+        let names = [
+            format!("source {}", args.source.display()),
+            format!("target {}", args.target.display()),
+        ];
+        let pair = d2reg::pipeline::prepare_pair(
+            &source_full,
+            &target,
+            args.metric,
+            &d2reg::pipeline::PairPreparation::default()
+                .keep_zeros(args.keep_zeros)
+                .voxel(args.voxel),
+            [&names[0], &names[1]],
+        )?;
+        let (source, target) = (pair.source, pair.target);
         eprintln!(
             "preprocessed: {} source and {} target points",
             source.len(),

@@ -1,0 +1,153 @@
+//! NumPy arrays in and out: `(N, 3)` points of either float dtype and any memory order, 4x4
+//! poses, and the matrices and vectors of the results. Shapes and dtypes are checked here, with
+//! messages that name the argument and what it got.
+
+use nalgebra::Isometry3;
+use numpy::ndarray::{Array2, ArrayView2};
+use numpy::prelude::*;
+use numpy::{PyArray2, PyReadonlyArray2, PyReadonlyArray3, PyUntypedArray};
+use pyo3::prelude::*;
+
+use crate::errors::invalid;
+
+/// Points of an `(N, 3)` array, in the dtype they came in (converted to the library's types
+/// without a second copy: a C-ordered array is read in place).
+pub enum Points {
+    /// float64 points (world coordinates of any magnitude).
+    F64(Vec<[f64; 3]>),
+    /// float32 points.
+    F32(Vec<[f32; 3]>),
+}
+
+/// A shape as Python prints it: `(5, 2)`.
+fn shape(a: &Bound<'_, PyUntypedArray>) -> String {
+    let dims: Vec<String> = a.shape().iter().map(|d| d.to_string()).collect();
+    match dims.len() {
+        1 => format!("({},)", dims[0]),
+        _ => format!("({})", dims.join(", ")),
+    }
+}
+
+/// `obj` as a NumPy array (`numpy.asarray` for lists and other array-likes), without a copy
+/// when it already is one.
+fn as_ndarray<'py>(obj: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyUntypedArray>> {
+    if let Ok(a) = obj.cast::<PyUntypedArray>() {
+        return Ok(a.clone());
+    }
+    let a = obj.py().import("numpy")?.call_method1("asarray", (obj,))?;
+    Ok(a.cast_into::<PyUntypedArray>()?)
+}
+
+fn dtype_name(a: &Bound<'_, PyUntypedArray>) -> String {
+    a.dtype().to_string()
+}
+
+/// Reads an `(N, 3)` float array named `what` ("points", "normals").
+pub fn points(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Points> {
+    let a = as_ndarray(obj)
+        .map_err(|e| invalid(format!("{what} must be an (N, 3) float array: {e}")))?;
+    if a.ndim() != 2 || a.shape()[1] != 3 {
+        return Err(invalid(format!(
+            "{what} must have shape (N, 3), got {}",
+            shape(&a)
+        )));
+    }
+    let dtype = a.dtype();
+    if dtype.kind() != b'f' || !matches!(dtype.itemsize(), 4 | 8) {
+        return Err(invalid(format!(
+            "{what} must be a float32 or float64 array, got dtype {}",
+            dtype_name(&a)
+        )));
+    }
+    let out = if dtype.itemsize() == 8 {
+        let r: PyReadonlyArray2<f64> = a.extract()?;
+        Points::F64(rows(r.as_array(), what)?)
+    } else {
+        let r: PyReadonlyArray2<f32> = a.extract()?;
+        Points::F32(rows(r.as_array(), what)?)
+    };
+    Ok(out)
+}
+
+/// The rows of a `(N, 3)` view, refusing a non-finite one by index and value. A contiguous
+/// view is copied as one slice; any other layout (Fortran order, a strided view) row by row.
+fn rows<T: Copy + Into<f64> + std::fmt::Debug + Default>(
+    v: ArrayView2<'_, T>,
+    what: &str,
+) -> PyResult<Vec<[T; 3]>> {
+    let out: Vec<[T; 3]> = match v.as_slice() {
+        Some(flat) => flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+        None => v.rows().into_iter().map(|r| [r[0], r[1], r[2]]).collect(),
+    };
+    if let Some(i) = out
+        .iter()
+        .position(|p| p.iter().any(|&x| !Into::<f64>::into(x).is_finite()))
+    {
+        return Err(invalid(format!("{what}[{i}] = {:?} is not finite", out[i])));
+    }
+    Ok(out)
+}
+
+/// A 4x4 rigid transform named `what`, as an isometry (the rotation block checked as in the
+/// library's `se3::from_matrix`).
+pub fn pose(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Isometry3<f64>> {
+    let a = as_ndarray(obj).map_err(|e| invalid(format!("{what} must be a 4x4 array: {e}")))?;
+    if a.shape() != [4, 4] {
+        return Err(invalid(format!(
+            "{what} must have shape (4, 4), got {}",
+            shape(&a)
+        )));
+    }
+    let a = a.call_method1("astype", ("float64",))?;
+    let r: PyReadonlyArray2<f64> = a.extract()?;
+    let v = r.as_array();
+    let m: [[f64; 4]; 4] = std::array::from_fn(|i| std::array::from_fn(|j| v[[i, j]]));
+    matrix_pose(&m, what)
+}
+
+fn matrix_pose(m: &[[f64; 4]; 4], what: &str) -> PyResult<Isometry3<f64>> {
+    if let Some(v) = m.iter().flatten().find(|v| !v.is_finite()) {
+        return Err(invalid(format!("{what} holds a non-finite entry ({v})")));
+    }
+    d2reg::se3::from_matrix(m, 1e-4).map_err(|e| invalid(format!("{what}: {e}")))
+}
+
+/// `K` 4x4 transforms from a `(K, 4, 4)` array (or one `(4, 4)`).
+pub fn poses(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec<Isometry3<f64>>> {
+    let a =
+        as_ndarray(obj).map_err(|e| invalid(format!("{what} must be a (K, 4, 4) array: {e}")))?;
+    if a.ndim() == 2 {
+        return Ok(vec![pose(a.as_any(), what)?]);
+    }
+    if a.ndim() != 3 || a.shape()[1..] != [4, 4] {
+        return Err(invalid(format!(
+            "{what} must have shape (K, 4, 4), got {}",
+            shape(&a)
+        )));
+    }
+    let a = a.call_method1("astype", ("float64",))?;
+    let r: PyReadonlyArray3<f64> = a.extract()?;
+    let v = r.as_array();
+    (0..v.shape()[0])
+        .map(|k| {
+            let m: [[f64; 4]; 4] = std::array::from_fn(|i| std::array::from_fn(|j| v[[k, i, j]]));
+            matrix_pose(&m, &format!("{what}[{k}]"))
+        })
+        .collect()
+}
+
+/// A 4x4 float64 array of `t`.
+pub fn matrix4<'py>(py: Python<'py>, t: &Isometry3<f64>) -> Bound<'py, PyArray2<f64>> {
+    let m = d2reg::se3::to_matrix(t);
+    let a = Array2::from_shape_fn((4, 4), |(i, j)| m[i][j]);
+    PyArray2::from_owned_array(py, a)
+}
+
+/// An `n x m` float64 array from a row accessor.
+pub fn matrix<'py>(
+    py: Python<'py>,
+    shape: (usize, usize),
+    at: impl Fn(usize, usize) -> f64,
+) -> Bound<'py, PyArray2<f64>> {
+    PyArray2::from_owned_array(py, Array2::from_shape_fn(shape, |(i, j)| at(i, j)))
+}
