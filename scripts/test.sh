@@ -78,3 +78,34 @@ elif [ "$embed" != 0 ]; then
   echo "== examples/embed failed (exit status $embed)"
   exit 1
 fi
+
+# The Python package: the extension crate is linted, built into a wheel (maturin, dev profile
+# with the library optimised; see Cargo.toml), installed into a virtual environment with pytest,
+# and tested against the command line built above; then the wheel alone is installed into a
+# second, fresh environment, where the README's example runs.
+echo "== Python package (python/): clippy, wheel, pytest, fresh-environment install"
+if ! python3 -c 'import venv, ensurepip' >/dev/null 2>&1; then
+  apt_install python3-venv "the Python package's tests"
+fi
+py_env=target/py-test
+if [ ! -x "$py_env/bin/python" ]; then
+  python3 -m venv "$py_env"
+fi
+"$py_env/bin/python" -m pip install --quiet --upgrade pip
+"$py_env/bin/python" -m pip install --quiet "maturin>=1.9,<2" "pytest>=7" "numpy>=1.21"
+export PYO3_PYTHON="$PWD/$py_env/bin/python"
+cargo clippy -p d2reg-python --all-targets --quiet -- -D warnings
+rm -rf target/wheels
+(cd python && "../$py_env/bin/maturin" build --quiet --profile dev --interpreter "../$py_env/bin/python" --out ../target/wheels)
+wheel=$(ls target/wheels/d2reg-*.whl)
+"$py_env/bin/python" -m pip install --quiet --force-reinstall --no-deps "$wheel"
+D2REG_CLI="$PWD/target/debug/d2reg" "$py_env/bin/python" -m pytest -q python/tests
+fresh=target/py-fresh
+rm -rf "$fresh"
+python3 -m venv "$fresh"
+"$fresh/bin/python" -m pip install --quiet "$wheel"
+# The first ```python block of python/README.md, run as a new user would, from the checkout's
+# root (its paths are relative to it).
+awk '/^```python$/{on=1; next} /^```$/{if (on) exit} on' python/README.md > target/readme_example.py
+"$fresh/bin/python" target/readme_example.py
+echo "== Python package: ok ($wheel)"
