@@ -120,3 +120,21 @@ def register(
     seed: Optional[int] = None,
     keep_zeros: bool = False,
 ) -> Registration: ...
+def funnel(
+    source: CloudLike,
+    target: CloudLike,
+    truth: npt.ArrayLike,
+    *,
+    metrics: Optional[Sequence[str]] = None,
+    sweep: str = "xz-ry",
+    grid: int = 15,
+    angles: Optional[Sequence[float]] = None,
+    max_translation: float = 0.05,
+    starts: Optional[int] = None,
+    seed: int = 0,
+    rotation_tolerance: float = 0.5,
+    translation_tolerance: float = 0.001,
+    backend: str = "cpu",
+    threads: Optional[int] = None,
+    voxel: Optional[float] = None,
+) -> Dict[str, Any]: ...

@@ -13,6 +13,7 @@
 mod arrays;
 mod cloud;
 mod errors;
+mod funnel;
 mod objects;
 mod register;
 
@@ -28,5 +29,6 @@ fn _d2reg(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(cloud::read, m)?)?;
     m.add_function(wrap_pyfunction!(cloud::write, m)?)?;
     m.add_function(wrap_pyfunction!(register::register, m)?)?;
+    m.add_function(wrap_pyfunction!(funnel::funnel, m)?)?;
     Ok(())
 }

@@ -279,3 +279,18 @@ def test_repr_reads_as_a_summary(bunny):
     assert set(r.timings_ms) >= {"preprocess", "field", "register", "total"}
     assert len(r.history) == r.iterations
     assert r.degeneracy["condition"] > 1
+
+
+def test_funnel_counts_the_starts_that_reach_the_truth(bunny):
+    truth = np.linalg.inv(bunny_pose("bun000.ply")) @ bunny_pose("bun045.ply")
+    f = d2reg.funnel(
+        bunny["bun045.ply"], bunny["bun000.ply"], truth, metrics=["plane"], grid=3, angles=[10.0],
+        max_translation=0.01, threads=2,
+    )
+    (plane,) = f["metrics"]
+    assert plane["metric"] == "plane" and len(f["starts"]) == 3 * 3 * 2
+    assert len(plane["results"]) == len(f["starts"])
+    # Starts within 10 degrees and 1 cm of the truth on the bunny: all of them converge to it.
+    assert plane["successes"] == len(f["starts"]), plane["results"]
+    with pytest.raises(d2reg.InvalidInput, match="sweep"):
+        d2reg.funnel(bunny["bun045.ply"], bunny["bun000.ply"], truth, sweep="spiral")
