@@ -28,6 +28,7 @@ pub mod icp;
 pub mod io;
 pub mod kabsch;
 pub mod metric;
+pub mod multiway;
 pub mod pipeline;
 pub mod prepared;
 pub mod preprocess;

@@ -58,6 +58,12 @@ def main():
         r = d2reg.register(src_cloud, tgt_cloud, voxel=0.1, metric="plane", backend="cpu", threads=t)
         return r.transform, r.timings_ms["total"]
 
+    def conversion():
+        # What a Rust caller holding the same arrays pays too: PointCloud::from_world of both.
+        d2reg.PointCloud(src)
+        d2reg.PointCloud(tgt)
+        return np.eye(4), None
+
     calls["d2reg (arrays)"] = d2reg_arrays
     calls["d2reg (PointClouds)"] = d2reg_clouds
     try:
@@ -94,6 +100,7 @@ def main():
     except ImportError:
         print("open3d not installed: its row is left out")
 
+    calls["PointCloud(src), PointCloud(tgt) (the conversion alone)"] = conversion
     wall = {k: [] for k in calls}
     inner = {k: [] for k in calls}
     errs = {}
@@ -108,13 +115,14 @@ def main():
             wall[k].append(dt)
             if rust_ms is not None:
                 inner[k].append(dt - rust_ms)
-            errs[k] = rotation_error_deg(m, truth)
+            errs[k] = None if calls[k] is conversion else rotation_error_deg(m, truth)
     print(f"LiDAR pair, {args.reps} interleaved rounds, {t} threads, medians")
     print("| call | wall ms | Python overhead ms (wall - Rust total) | rotation error deg |")
     print("|---|---|---|---|")
     for k in calls:
         over = f"{statistics.median(inner[k]):.3f}" if inner[k] else "-"
-        print(f"| {k} | {statistics.median(wall[k]):.1f} | {over} | {errs[k]:.3f} |")
+        err = "-" if errs[k] is None else f"{errs[k]:.3f}"
+        print(f"| {k} | {statistics.median(wall[k]):.1f} | {over} | {err} |")
 
 
 if __name__ == "__main__":

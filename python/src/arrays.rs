@@ -10,15 +10,6 @@ use pyo3::prelude::*;
 
 use crate::errors::invalid;
 
-/// Points of an `(N, 3)` array, in the dtype they came in (converted to the library's types
-/// without a second copy: a C-ordered array is read in place).
-pub enum Points {
-    /// float64 points (world coordinates of any magnitude).
-    F64(Vec<[f64; 3]>),
-    /// float32 points.
-    F32(Vec<[f32; 3]>),
-}
-
 /// A shape as Python prints it: `(5, 2)`.
 fn shape(a: &Bound<'_, PyUntypedArray>) -> String {
     let dims: Vec<String> = a.shape().iter().map(|d| d.to_string()).collect();
@@ -42,8 +33,8 @@ fn dtype_name(a: &Bound<'_, PyUntypedArray>) -> String {
     a.dtype().to_string()
 }
 
-/// Reads an `(N, 3)` float array named `what` ("points", "normals").
-pub fn points(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Points> {
+/// A validated `(N, 3)` float array named `what` ("points", "normals").
+fn float_rows<'py>(obj: &Bound<'py, PyAny>, what: &str) -> PyResult<Bound<'py, PyUntypedArray>> {
     let a = as_ndarray(obj)
         .map_err(|e| invalid(format!("{what} must be an (N, 3) float array: {e}")))?;
     if a.ndim() != 2 || a.shape()[1] != 3 {
@@ -59,33 +50,90 @@ pub fn points(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Points> {
             dtype_name(&a)
         )));
     }
-    let out = if dtype.itemsize() == 8 {
-        let r: PyReadonlyArray2<f64> = a.extract()?;
-        Points::F64(rows(r.as_array(), what)?)
-    } else {
-        let r: PyReadonlyArray2<f32> = a.extract()?;
-        Points::F32(rows(r.as_array(), what)?)
-    };
-    Ok(out)
+    Ok(a)
 }
 
-/// The rows of a `(N, 3)` view, refusing a non-finite one by index and value. A contiguous
-/// view is copied as one slice; any other layout (Fortran order, a strided view) row by row.
-fn rows<T: Copy + Into<f64> + std::fmt::Debug + Default>(
+/// The rows of a view as `[T; 3]`: a C-ordered array in place (no copy), any other layout
+/// (Fortran order, a strided view) copied row by row.
+fn with_rows<T: bytemuck::Pod + numpy::Element, R>(
     v: ArrayView2<'_, T>,
-    what: &str,
-) -> PyResult<Vec<[T; 3]>> {
-    let out: Vec<[T; 3]> = match v.as_slice() {
-        Some(flat) => flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
-        None => v.rows().into_iter().map(|r| [r[0], r[1], r[2]]).collect(),
-    };
-    if let Some(i) = out
-        .iter()
-        .position(|p| p.iter().any(|&x| !Into::<f64>::into(x).is_finite()))
+    f: impl FnOnce(&[[T; 3]]) -> R,
+) -> R {
+    // `as_slice` is the whole array in row-major order (C order), 3 values per row.
+    if let Some(rows) = v
+        .as_slice()
+        .and_then(|flat| bytemuck::try_cast_slice(flat).ok())
     {
-        return Err(invalid(format!("{what}[{i}] = {:?} is not finite", out[i])));
+        return f(rows);
     }
-    Ok(out)
+    let rows: Vec<[T; 3]> = v.rows().into_iter().map(|r| [r[0], r[1], r[2]]).collect();
+    f(&rows)
+}
+
+/// The cloud of an `(N, 3)` float array named `what`. Every row must be a point the library
+/// keeps (finite, within ±`MAX_COORD`): one that is not is refused by index and value, never
+/// dropped silently.
+pub fn cloud(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<d2reg::PointCloud> {
+    let a = float_rows(obj, what)?;
+    let n = a.shape()[0];
+    let (cloud, first_bad) = if a.dtype().itemsize() == 8 {
+        let r: PyReadonlyArray2<f64> = a.extract()?;
+        with_rows(r.as_array(), |rows| {
+            let (c, kept, _) = d2reg::PointCloud::from_world(rows);
+            let bad = first_missing(&kept, n).map(|i| format!("{:?}", rows[i]));
+            (c, bad.map(|v| (first_missing(&kept, n).unwrap_or(0), v)))
+        })
+    } else {
+        let r: PyReadonlyArray2<f32> = a.extract()?;
+        with_rows(r.as_array(), |rows| {
+            let (c, kept, _) = d2reg::PointCloud::from_f32_filtered(rows);
+            let bad = first_missing(&kept, n).map(|i| format!("{:?}", rows[i]));
+            (c, bad.map(|v| (first_missing(&kept, n).unwrap_or(0), v)))
+        })
+    };
+    if let Some((i, value)) = first_bad {
+        return Err(invalid(format!(
+            "{what}[{i}] = {value} is not finite or beyond +-{:e}, the largest coordinate \
+             d2reg accepts",
+            d2reg::io::MAX_COORD
+        )));
+    }
+    Ok(cloud)
+}
+
+/// The first index in `0..n` that the ascending `kept` lacks.
+fn first_missing(kept: &[usize], n: usize) -> Option<usize> {
+    if kept.len() == n {
+        return None;
+    }
+    Some(
+        kept.iter()
+            .enumerate()
+            .find(|(k, &i)| *k != i)
+            .map_or(kept.len(), |(k, _)| k),
+    )
+}
+
+/// `(N, 3)` normals named `what`, all finite.
+pub fn normals(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec<glam::Vec3>> {
+    let a = float_rows(obj, what)?;
+    let v: Vec<glam::Vec3> = if a.dtype().itemsize() == 8 {
+        let r: PyReadonlyArray2<f64> = a.extract()?;
+        with_rows(r.as_array(), |rows| {
+            rows.iter()
+                .map(|p| glam::DVec3::from(*p).as_vec3())
+                .collect()
+        })
+    } else {
+        let r: PyReadonlyArray2<f32> = a.extract()?;
+        with_rows(r.as_array(), |rows| {
+            rows.iter().map(|p| glam::Vec3::from(*p)).collect()
+        })
+    };
+    if let Some(i) = v.iter().position(|p| !p.is_finite()) {
+        return Err(invalid(format!("{what}[{i}] = {:?} is not finite", v[i])));
+    }
+    Ok(v)
 }
 
 /// A 4x4 rigid transform named `what`, as an isometry (the rotation block checked as in the

@@ -1,19 +1,21 @@
 //! `d2reg.PointCloud`, `d2reg.read` and `d2reg.write`.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 
 use numpy::ndarray::Array2;
 use numpy::PyArray2;
 use pyo3::prelude::*;
 
-use crate::arrays::{self, Points};
+use crate::arrays;
 use crate::errors::{invalid, IntoPy};
 
 /// A point cloud: float64 world coordinates (kept as float32 offsets from a float64 origin, so
 /// georeferenced scans keep their precision), with optional normals.
 #[pyclass(name = "PointCloud", module = "d2reg", frozen)]
 pub struct PointCloud {
-    pub inner: d2reg::PointCloud,
+    /// Shared, so that passing a cloud to a call does not copy it.
+    pub inner: Arc<d2reg::PointCloud>,
 }
 
 impl PointCloud {
@@ -22,36 +24,21 @@ impl PointCloud {
         points: &Bound<'_, PyAny>,
         normals: Option<&Bound<'_, PyAny>>,
     ) -> PyResult<Self> {
-        let pts = arrays::points(points, "points")?;
-        let n = match &pts {
-            Points::F64(p) => p.len(),
-            Points::F32(p) => p.len(),
-        };
-        let normals = normals
-            .map(|nrm| -> PyResult<Vec<glam::Vec3>> {
-                let v: Vec<glam::Vec3> = match arrays::points(nrm, "normals")? {
-                    Points::F64(v) => v.iter().map(|r| glam::DVec3::from(*r).as_vec3()).collect(),
-                    Points::F32(v) => v.iter().map(|r| glam::Vec3::from(*r)).collect(),
-                };
-                if v.len() != n {
-                    return Err(invalid(format!(
-                        "normals has {} rows but points has {n}",
-                        v.len()
-                    )));
-                }
-                Ok(v)
-            })
-            .transpose()?;
-        // Every value is finite (checked above), so nothing is dropped and the i-th point of
-        // the cloud is the i-th row.
-        let (mut cloud, _, _) = match &pts {
-            Points::F64(p) => d2reg::PointCloud::from_world(p),
-            Points::F32(p) => d2reg::PointCloud::from_f32_filtered(p),
-        };
-        if let Some(v) = normals {
+        let mut cloud = arrays::cloud(points, "points")?;
+        if let Some(nrm) = normals {
+            let v = arrays::normals(nrm, "normals")?;
+            if v.len() != cloud.len() {
+                return Err(invalid(format!(
+                    "normals has {} rows but points has {}",
+                    v.len(),
+                    cloud.len()
+                )));
+            }
             cloud.set_normals(Some(v)).py()?;
         }
-        Ok(Self { inner: cloud })
+        Ok(Self {
+            inner: Arc::new(cloud),
+        })
     }
 }
 
@@ -123,14 +110,14 @@ pub fn cloud_arg(
     py: Python<'_>,
     obj: &Bound<'_, PyAny>,
     what: &str,
-) -> PyResult<d2reg::PointCloud> {
+) -> PyResult<Arc<d2reg::PointCloud>> {
     if let Ok(c) = obj.cast::<PointCloud>() {
         return Ok(c.get().inner.clone());
     }
     if obj.is_instance_of::<pyo3::types::PyString>() || obj.hasattr("__fspath__")? {
         let path = path_arg(obj).ok_or_else(|| invalid(format!("{what}: not a path")))?;
         return py
-            .detach(|| d2reg::io::read(&path).map(|l| l.cloud))
+            .detach(|| d2reg::io::read(&path).map(|l| Arc::new(l.cloud)))
             .map_err(|e| crate::errors::to_py(e.into()));
     }
     PointCloud::from_arrays(obj, None)
@@ -146,7 +133,7 @@ pub fn read(py: Python<'_>, path: PathBuf) -> PyResult<PointCloud> {
         .detach(|| d2reg::io::read(&path))
         .map_err(|e| crate::errors::to_py(e.into()))?;
     Ok(PointCloud {
-        inner: loaded.cloud,
+        inner: Arc::new(loaded.cloud),
     })
 }
 

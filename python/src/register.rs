@@ -459,7 +459,7 @@ impl Target {
     #[getter]
     fn cloud(&self) -> crate::cloud::PointCloud {
         crate::cloud::PointCloud {
-            inner: self.lock().target().clone(),
+            inner: std::sync::Arc::new(self.lock().target().clone()),
         }
     }
 

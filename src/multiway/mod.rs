@@ -1,0 +1,566 @@
+//! Multiway registration: many scans into one consistent map.
+//!
+//! ```text
+//! scans ─prepare (zeros, voxel, normals, curvatures; once per scan)─▶ pairs (odometry k→k+1,
+//!   loops: all pairs) ─register each pair (global search, or local from the initial poses)─▶
+//!   edges kept by fitness ─cycles of three that do not close─▶ rejected edges
+//!   ─components─▶ per component: spanning-tree initial poses ─pose graph (LM, line process on
+//!   loops)─▶ poses, with the edges switched off reported
+//! ```
+//! The pairwise stage ([`register_pair`]) is independent per pair: [`register_scans`] runs it
+//! here, one pair after another (each with every thread); a cluster runs it elsewhere and
+//! hands the edges to [`solve`] (the Python package's Ray executor, `d2reg batch`).
+
+pub mod posegraph;
+
+use nalgebra::Isometry3;
+use serde::{Deserialize, Serialize};
+
+use crate::cloud::PointCloud;
+use crate::error::Error;
+use crate::global::{register_global, GlobalOptions};
+use crate::pipeline::{prepare_cloud, PairPreparation};
+use crate::registration::prepare_target;
+use crate::se3;
+use crate::RegistrationOptions;
+pub use posegraph::{Edge, EdgeKind, GraphOptions, GraphReport};
+
+/// Which pairs besides the consecutive ones are registered.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Loops {
+    /// Every pair (n(n−1)/2 registrations).
+    All,
+    /// Pairs whose bounding boxes overlap under the initial poses (needs initial poses).
+    Overlap,
+    /// Consecutive scans only.
+    None,
+}
+
+impl std::str::FromStr for Loops {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self, Error> {
+        match s {
+            "all" => Ok(Self::All),
+            "overlap" => Ok(Self::Overlap),
+            "none" => Ok(Self::None),
+            _ => Err(Error::InvalidInput(format!(
+                "unknown loop selection '{s}' (expected all, overlap or none)"
+            ))),
+        }
+    }
+}
+
+/// Options of [`register_scans`].
+#[derive(Clone, Debug)]
+#[non_exhaustive]
+pub struct MultiwayOptions {
+    /// Which loop pairs to register.
+    pub loops: Loops,
+    /// `T_world_scan` of every scan to start from (local registrations); `None`: every pair
+    /// by the global search.
+    pub initial_poses: Option<Vec<Isometry3<f64>>>,
+    /// Zero filter and voxel size applied to every scan first.
+    pub preparation: PairPreparation,
+    /// An edge is kept when its registration converged with at least this fitness (share of
+    /// source points within the final correspondence distance).
+    pub min_fitness: f64,
+    /// Distance scale of the line process and of the cycle test (world units); `None`: the
+    /// median final correspondence distance of the kept edges.
+    pub tau: Option<f64>,
+    /// Options of each pairwise registration (metric, backend, threads, ...).
+    pub registration: RegistrationOptions,
+    /// Seed of the global searches.
+    pub seed: u64,
+    /// Rounds of refinement: every kept edge registered again, locally, from the relative pose
+    /// the graph gives its two scans, then the graph solved again from its poses. A pairwise
+    /// result that sits in a nearby wrong minimum (a low-overlap pair pulled by its boundary)
+    /// is moved to the one consistent with the other scans.
+    pub refine: usize,
+}
+
+impl Default for MultiwayOptions {
+    fn default() -> Self {
+        Self {
+            loops: Loops::All,
+            initial_poses: None,
+            preparation: PairPreparation::default(),
+            min_fitness: 0.3,
+            tau: None,
+            registration: RegistrationOptions::default(),
+            seed: 0,
+            refine: 1,
+        }
+    }
+}
+
+/// One registered pair, kept or not.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct PairEdge {
+    /// Target scan.
+    pub i: usize,
+    /// Source scan.
+    pub j: usize,
+    /// Consecutive scans.
+    pub odometry: bool,
+    /// `T_i_j` as a row-major 4x4 matrix.
+    pub transform: [[f64; 4]; 4],
+    /// The 6x6 information about frame i's origin, row-major.
+    pub information: [[f64; 6]; 6],
+    /// Whether the registration converged.
+    pub converged: bool,
+    /// Its fitness.
+    pub fitness: f64,
+    /// Its inlier RMSE.
+    pub rmse: f64,
+    /// Source points within the final correspondence distance.
+    pub inliers: f64,
+    /// The final correspondence distance.
+    pub max_distance: f64,
+    /// Milliseconds of the registration.
+    pub ms: f64,
+}
+
+/// What became of an edge.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EdgeFate {
+    /// In the final graph.
+    Kept,
+    /// Its registration did not converge or fell below the fitness threshold.
+    LowFitness,
+    /// A cycle of three through it does not close while the other two edges are vouched for.
+    Cycle,
+    /// The line process switched it off.
+    LineProcess,
+}
+
+/// An edge and its fate.
+#[derive(Clone, Debug, Serialize)]
+pub struct EdgeReport {
+    /// The pairwise result.
+    #[serde(flatten)]
+    pub edge: PairEdge,
+    /// What became of it.
+    pub fate: EdgeFate,
+    /// RMS displacement of its points to agree with the result (world units), for edges in
+    /// the final optimisation.
+    pub residual: Option<f64>,
+}
+
+/// The result of [`register_scans`] or [`solve`].
+#[derive(Clone, Debug, Serialize)]
+pub struct Multiway {
+    /// `T_world_scan` of every scan (world: the frame of its component's first scan), `None`
+    /// for a scan no kept edge links to any other.
+    #[serde(serialize_with = "ser_poses")]
+    pub poses: Vec<Option<Isometry3<f64>>>,
+    /// Connected components of the kept edges, each ascending, the largest first; scans
+    /// alone in theirs are in `left_out`.
+    pub components: Vec<Vec<usize>>,
+    /// Scans that overlap no other (no kept edge).
+    pub left_out: Vec<usize>,
+    /// Every registered pair and its fate.
+    pub edges: Vec<EdgeReport>,
+    /// The distance scale used.
+    pub tau: f64,
+    /// Milliseconds: preparing the scans, the pairwise stage, the graph.
+    pub timings: MultiwayTimings,
+}
+
+/// Milliseconds per phase of a multiway registration.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct MultiwayTimings {
+    /// Filtering, downsampling, normals and curvatures of every scan.
+    pub prepare: f64,
+    /// Every pairwise registration.
+    pub pairs: f64,
+    /// Cycle test and pose graph.
+    pub graph: f64,
+}
+
+fn ser_poses<S: serde::Serializer>(p: &[Option<Isometry3<f64>>], s: S) -> Result<S::Ok, S::Error> {
+    let m: Vec<Option<[[f64; 4]; 4]>> = p.iter().map(|t| t.as_ref().map(se3::to_matrix)).collect();
+    m.serialize(s)
+}
+
+/// The pairs [`register_scans`] registers for `n` scans: `(k, k+1)` for every k, then the loop
+/// pairs `loops` asks for (`(i, j)` with `i < j`, not consecutive), in order.
+pub fn pairs(
+    scans: &[PointCloud],
+    loops: Loops,
+    initial: Option<&[Isometry3<f64>]>,
+) -> Result<Vec<(usize, usize)>, Error> {
+    let n = scans.len();
+    let mut out: Vec<(usize, usize)> = (1..n).map(|k| (k - 1, k)).collect();
+    match loops {
+        Loops::None => {}
+        Loops::All => {
+            for i in 0..n {
+                for j in i + 2..n {
+                    out.push((i, j));
+                }
+            }
+        }
+        Loops::Overlap => {
+            let initial = initial.ok_or_else(|| {
+                Error::InvalidInput(
+                    "loops = overlap compares the scans' bounding boxes under the initial \
+                     poses: give initial poses, or use loops = all"
+                        .into(),
+                )
+            })?;
+            let boxes: Vec<Option<([f64; 3], [f64; 3])>> = scans
+                .iter()
+                .zip(initial)
+                .map(|(c, t)| world_box(c, t))
+                .collect();
+            for i in 0..n {
+                for j in i + 2..n {
+                    if let (Some(a), Some(b)) = (boxes[i], boxes[j]) {
+                        if (0..3).all(|k| a.0[k] <= b.1[k] && b.0[k] <= a.1[k]) {
+                            out.push((i, j));
+                        }
+                    }
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// The axis-aligned box of `cloud`'s bounding box corners moved by `t`.
+fn world_box(cloud: &PointCloud, t: &Isometry3<f64>) -> Option<([f64; 3], [f64; 3])> {
+    let (lo, hi) = cloud.bounds()?;
+    let o = cloud.origin();
+    let mut bmin = [f64::INFINITY; 3];
+    let mut bmax = [f64::NEG_INFINITY; 3];
+    for c in 0..8 {
+        let p = nalgebra::Point3::new(
+            o.x + if c & 1 == 0 { lo.x } else { hi.x } as f64,
+            o.y + if c & 2 == 0 { lo.y } else { hi.y } as f64,
+            o.z + if c & 4 == 0 { lo.z } else { hi.z } as f64,
+        );
+        let q = t * p;
+        for k in 0..3 {
+            bmin[k] = bmin[k].min(q[k]);
+            bmax[k] = bmax[k].max(q[k]);
+        }
+    }
+    Some((bmin, bmax))
+}
+
+/// Prepares every scan once (the zero filter and voxel of `opts.preparation`, then the
+/// normals and curvatures the metric needs), so that each serves as source and target.
+pub fn prepare_scans(
+    scans: &[PointCloud],
+    opts: &MultiwayOptions,
+) -> Result<Vec<PointCloud>, Error> {
+    scans
+        .iter()
+        .enumerate()
+        .map(|(k, c)| {
+            let (mut c, _) = prepare_cloud(c, &opts.preparation, &format!("scan {k}"))?;
+            prepare_target(&mut c, opts.registration.metric)?;
+            Ok(c)
+        })
+        .collect()
+}
+
+/// Registers scan `j` (source) to scan `i` (target), both prepared ([`prepare_scans`]): from
+/// `T_i⁻¹ T_j` of the initial poses when given, else by the global search.
+pub fn register_pair(
+    prepared: &[PointCloud],
+    i: usize,
+    j: usize,
+    opts: &MultiwayOptions,
+) -> Result<PairEdge, Error> {
+    let t = std::time::Instant::now();
+    let (source, target) = (&prepared[j], &prepared[i]);
+    let r = match &opts.initial_poses {
+        Some(p) => {
+            let mut o = opts.registration.clone();
+            o.initial = p[i].inverse() * p[j];
+            crate::register_prepared(source, target, &o)?
+        }
+        None => {
+            let mut backend =
+                crate::make_backend(opts.registration.backend, opts.registration.threads)?;
+            let g = GlobalOptions {
+                seed: opts.seed,
+                registration: opts.registration.clone(),
+                ..Default::default()
+            };
+            register_global(backend.as_mut(), source, target, &g)?.registration
+        }
+    };
+    let h = r.information_about([0.0, 0.0, 0.0]);
+    Ok(PairEdge {
+        i,
+        j,
+        odometry: j == i + 1,
+        transform: se3::to_matrix(&r.transform),
+        information: std::array::from_fn(|a| std::array::from_fn(|b| h[(a, b)])),
+        converged: r.converged,
+        fitness: r.fitness,
+        rmse: r.rmse,
+        inliers: r.fitness * source.len() as f64,
+        max_distance: r.stages.last().map_or(0.0, |s| s.max_distance),
+        ms: t.elapsed().as_secs_f64() * 1e3,
+    })
+}
+
+/// Connected components of `n` nodes under `edges`, each ascending, the largest first (ties by
+/// their first node).
+pub fn components(n: usize, edges: impl IntoIterator<Item = (usize, usize)>) -> Vec<Vec<usize>> {
+    let mut parent: Vec<usize> = (0..n).collect();
+    fn find(p: &mut [usize], mut x: usize) -> usize {
+        while p[x] != x {
+            p[x] = p[p[x]];
+            x = p[x];
+        }
+        x
+    }
+    for (a, b) in edges {
+        if a < n && b < n {
+            let (ra, rb) = (find(&mut parent, a), find(&mut parent, b));
+            if ra != rb {
+                parent[ra.max(rb)] = ra.min(rb);
+            }
+        }
+    }
+    let mut groups: std::collections::BTreeMap<usize, Vec<usize>> = Default::default();
+    for k in 0..n {
+        let r = find(&mut parent, k);
+        groups.entry(r).or_default().push(k);
+    }
+    let mut out: Vec<Vec<usize>> = groups.into_values().collect();
+    out.sort_by(|a, b| b.len().cmp(&a.len()).then(a[0].cmp(&b[0])));
+    out
+}
+
+/// Registers `scans` into one map (see the module docs); `progress` is told after each pair
+/// (pairs done, pairs in all).
+pub fn register_scans(
+    scans: &[PointCloud],
+    opts: &MultiwayOptions,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<Multiway, Error> {
+    if scans.len() < 2 {
+        return Err(Error::InvalidInput(format!(
+            "multiway registration needs at least 2 scans, got {}",
+            scans.len()
+        )));
+    }
+    if let Some(p) = &opts.initial_poses {
+        if p.len() != scans.len() {
+            return Err(Error::InvalidInput(format!(
+                "{} initial poses for {} scans",
+                p.len(),
+                scans.len()
+            )));
+        }
+        for t in p {
+            crate::registration::check_pose(t, "initial pose")?;
+        }
+    }
+    let t = std::time::Instant::now();
+    let prepared = crate::cpu::in_pool(opts.registration.threads, || prepare_scans(scans, opts))??;
+    let prepare = t.elapsed().as_secs_f64() * 1e3;
+    let t = std::time::Instant::now();
+    let todo = pairs(&prepared, opts.loops, opts.initial_poses.as_deref())?;
+    let mut edges = Vec::with_capacity(todo.len());
+    for (k, &(i, j)) in todo.iter().enumerate() {
+        edges.push(crate::cpu::in_pool(opts.registration.threads, || {
+            register_pair(&prepared, i, j, opts)
+        })??);
+        progress(k + 1, todo.len());
+    }
+    let mut m = solve(scans.len(), edges.clone(), opts)?;
+    for _ in 0..opts.refine {
+        let Some(graph_poses) = complete(&m.poses) else {
+            break;
+        };
+        let mut local = opts.clone();
+        local.initial_poses = Some(graph_poses);
+        // The graph's relative poses are within a few correspondence distances of the answer:
+        // a short schedule keeps the refinement in that basin.
+        local.registration.initial_max_distance = Some(3.0 * m.tau);
+        for (k, e) in m.edges.iter().enumerate() {
+            if e.fate == EdgeFate::Kept {
+                let (i, j) = (e.edge.i, e.edge.j);
+                edges[k] = crate::cpu::in_pool(opts.registration.threads, || {
+                    register_pair(&prepared, i, j, &local)
+                })??;
+            }
+        }
+        let mut tau_fixed = local.clone();
+        tau_fixed.tau = Some(opts.tau.unwrap_or(m.tau));
+        m = solve(scans.len(), edges.clone(), &tau_fixed)?;
+    }
+    let pairs_ms = t.elapsed().as_secs_f64() * 1e3;
+    m.timings.prepare = prepare;
+    m.timings.pairs = pairs_ms;
+    Ok(m)
+}
+
+/// Every pose, when no scan was left out (a refinement needs a relative pose for every edge).
+fn complete(poses: &[Option<Isometry3<f64>>]) -> Option<Vec<Isometry3<f64>>> {
+    poses.iter().copied().collect()
+}
+
+/// The graph half of [`register_scans`]: from registered pairs (from here, a cluster, or
+/// `d2reg batch` files) to poses.
+pub fn solve(n: usize, edges: Vec<PairEdge>, opts: &MultiwayOptions) -> Result<Multiway, Error> {
+    let t = std::time::Instant::now();
+    let mut fate: Vec<EdgeFate> = Vec::with_capacity(edges.len());
+    let mut graph: Vec<Edge> = Vec::new();
+    let mut graph_edge: Vec<usize> = Vec::new();
+    for (k, e) in edges.iter().enumerate() {
+        if e.i >= n || e.j >= n || e.i == e.j {
+            return Err(Error::InvalidInput(format!(
+                "edge {k} joins scans {} and {} of {n}",
+                e.i, e.j
+            )));
+        }
+        let measurement = se3::from_matrix(&e.transform, 1e-4)
+            .map_err(|m| Error::InvalidInput(format!("edge {k} ({}, {}): {m}", e.i, e.j)))?;
+        if !(e.converged && e.fitness >= opts.min_fitness) {
+            fate.push(EdgeFate::LowFitness);
+            continue;
+        }
+        fate.push(EdgeFate::Kept);
+        graph.push(Edge {
+            i: e.i,
+            j: e.j,
+            measurement,
+            information: nalgebra::Matrix6::from_fn(|a, b| e.information[a][b]),
+            points: e.inliers.max(1.0),
+            kind: if e.odometry {
+                EdgeKind::Odometry
+            } else {
+                EdgeKind::Loop
+            },
+        });
+        graph_edge.push(k);
+    }
+    let tau = match opts.tau {
+        Some(t) if t > 0.0 && t.is_finite() => t,
+        Some(t) => {
+            return Err(Error::InvalidInput(format!(
+                "tau must be positive and finite, got {t}"
+            )))
+        }
+        None => {
+            let d: Vec<f64> = graph_edge.iter().map(|&k| edges[k].max_distance).collect();
+            crate::stats::median(d).filter(|m| *m > 0.0).unwrap_or(1.0)
+        }
+    };
+    // Cycles of three that do not close. The radius turns a rotation into a displacement: the
+    // median scan's bounding radius is unknown here (edges only), so the correspondence
+    // distance's 30-fold (about the schedule's first stage) stands in for it.
+    let rejected = posegraph::reject_by_cycles(&graph, tau, 30.0 * tau);
+    for &g in rejected.iter().rev() {
+        fate[graph_edge[g]] = EdgeFate::Cycle;
+        graph.remove(g);
+        graph_edge.remove(g);
+    }
+    let comps = components(n, graph.iter().map(|e| (e.i, e.j)));
+    let mut poses: Vec<Option<Isometry3<f64>>> = vec![None; n];
+    let mut residual: Vec<Option<f64>> = vec![None; edges.len()];
+    let mut left_out = Vec::new();
+    let mut kept_components = Vec::new();
+    for comp in comps {
+        if comp.len() == 1 {
+            left_out.push(comp[0]);
+            continue;
+        }
+        // The component's nodes renumbered 0.., its edges, and initial poses.
+        let index = |k: usize| comp.binary_search(&k).ok();
+        let sub: Vec<(usize, Edge)> = graph
+            .iter()
+            .enumerate()
+            .filter_map(|(g, e)| {
+                let (i, j) = (index(e.i)?, index(e.j)?);
+                Some((g, Edge { i, j, ..e.clone() }))
+            })
+            .collect();
+        let sub_edges: Vec<Edge> = sub.iter().map(|(_, e)| e.clone()).collect();
+        let mut p = match &opts.initial_poses {
+            Some(init) => {
+                let base = init[comp[0]].inverse();
+                comp.iter().map(|&k| base * init[k]).collect()
+            }
+            None => spanning_tree_poses(comp.len(), &sub_edges),
+        };
+        let report = posegraph::optimize(
+            &mut p,
+            &sub_edges,
+            &GraphOptions {
+                tau,
+                ..Default::default()
+            },
+        )?;
+        for &s in &report.switched_off {
+            fate[graph_edge[sub[s].0]] = EdgeFate::LineProcess;
+        }
+        for (s, (g, _)) in sub.iter().enumerate() {
+            residual[graph_edge[*g]] = Some(report.residuals[s]);
+        }
+        for (local, &k) in comp.iter().enumerate() {
+            poses[k] = Some(p[local]);
+        }
+        kept_components.push(comp);
+    }
+    let reports = edges
+        .into_iter()
+        .zip(fate)
+        .zip(residual)
+        .map(|((edge, fate), residual)| EdgeReport {
+            edge,
+            fate,
+            residual,
+        })
+        .collect();
+    Ok(Multiway {
+        poses,
+        components: kept_components,
+        left_out,
+        edges: reports,
+        tau,
+        timings: MultiwayTimings {
+            graph: t.elapsed().as_secs_f64() * 1e3,
+            ..Default::default()
+        },
+    })
+}
+
+/// Initial poses of a connected graph from a spanning tree grown from node 0 along the edges
+/// with the most inlier points first (odometry before loops at equal counts).
+fn spanning_tree_poses(n: usize, edges: &[Edge]) -> Vec<Isometry3<f64>> {
+    let mut order: Vec<usize> = (0..edges.len()).collect();
+    order.sort_by(|&a, &b| {
+        let key = |e: &Edge| (e.kind == EdgeKind::Odometry, e.points);
+        let (ka, kb) = (key(&edges[a]), key(&edges[b]));
+        kb.1.total_cmp(&ka.1).then(kb.0.cmp(&ka.0)).then(a.cmp(&b))
+    });
+    let mut pose: Vec<Option<Isometry3<f64>>> = vec![None; n];
+    pose[0] = Some(Isometry3::identity());
+    // Prim-like: repeatedly take the best edge with one end placed.
+    loop {
+        let next = order.iter().copied().find(|&k| {
+            let e = &edges[k];
+            pose[e.i].is_some() != pose[e.j].is_some()
+        });
+        let Some(k) = next else { break };
+        let e = &edges[k];
+        match (pose[e.i], pose[e.j]) {
+            (Some(ti), None) => pose[e.j] = Some(ti * e.measurement),
+            (None, Some(tj)) => pose[e.i] = Some(tj * e.measurement.inverse()),
+            _ => {}
+        }
+    }
+    pose.into_iter()
+        .map(|p| p.unwrap_or_else(Isometry3::identity))
+        .collect()
+}
