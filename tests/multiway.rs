@@ -179,7 +179,11 @@ fn isolated_scans_and_components_are_reported() {
 #[test]
 fn bad_inputs_are_typed_errors() {
     let cloud = d2reg::synthetic::model(20);
-    let one = multiway::register_scans(&[cloud.clone()], &MultiwayOptions::default(), &|_, _| {});
+    let one = multiway::register_scans(
+        std::slice::from_ref(&cloud),
+        &MultiwayOptions::default(),
+        &|_, _| {},
+    );
     assert!(matches!(&one, Err(Error::InvalidInput(m)) if m.contains("at least 2 scans")));
     let mut opts = MultiwayOptions::default();
     opts.initial_poses = Some(vec![Isometry3::identity()]);

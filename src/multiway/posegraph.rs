@@ -569,7 +569,11 @@ mod tests {
             kind: EdgeKind::Odometry,
         };
         assert!(matches!(
-            optimize(&mut poses, std::slice::from_ref(&e), &GraphOptions::default()),
+            optimize(
+                &mut poses,
+                std::slice::from_ref(&e),
+                &GraphOptions::default()
+            ),
             Err(Error::InvalidInput(_))
         ));
         // Node 2 reached by no edge.
