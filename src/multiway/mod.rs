@@ -268,19 +268,20 @@ pub fn prepare_scans(
 }
 
 /// Registers scan `j` (source) to scan `i` (target), both prepared ([`prepare_scans`]): from
-/// `T_i⁻¹ T_j` of the initial poses when given, else by the global search.
+/// `initial` (`T_i_j`, see [`initial_of`]) when given, else by the global search.
 pub fn register_pair(
     prepared: &[PointCloud],
     i: usize,
     j: usize,
+    initial: Option<Isometry3<f64>>,
     opts: &MultiwayOptions,
 ) -> Result<PairEdge, Error> {
     let t = std::time::Instant::now();
     let (source, target) = (&prepared[j], &prepared[i]);
-    let r = match &opts.initial_poses {
-        Some(p) => {
+    let r = match initial {
+        Some(t_ij) => {
             let mut o = opts.registration.clone();
-            o.initial = p[i].inverse() * p[j];
+            o.initial = t_ij;
             crate::register_prepared(source, target, &o)?
         }
         None => {
@@ -371,42 +372,68 @@ pub fn register_scans(
     let todo = pairs(&prepared, opts.loops, opts.initial_poses.as_deref())?;
     let mut edges = Vec::with_capacity(todo.len());
     for (k, &(i, j)) in todo.iter().enumerate() {
+        let initial = initial_of(opts, i, j);
         edges.push(crate::cpu::in_pool(opts.registration.threads, || {
-            register_pair(&prepared, i, j, opts)
+            register_pair(&prepared, i, j, initial, opts)
         })??);
         progress(k + 1, todo.len());
     }
     let mut m = solve(scans.len(), edges.clone(), opts)?;
     for _ in 0..opts.refine {
-        let Some(graph_poses) = complete(&m.poses) else {
-            break;
-        };
-        let mut local = opts.clone();
-        local.initial_poses = Some(graph_poses);
-        // The graph's relative poses are within a few correspondence distances of the answer:
-        // a short schedule keeps the refinement in that basin.
-        local.registration.initial_max_distance = Some(3.0 * m.tau);
-        for (k, e) in m.edges.iter().enumerate() {
-            if e.fate == EdgeFate::Kept {
-                let (i, j) = (e.edge.i, e.edge.j);
-                edges[k] = crate::cpu::in_pool(opts.registration.threads, || {
-                    register_pair(&prepared, i, j, &local)
-                })??;
-            }
+        let r = refinement(&m, opts);
+        for &(k, t_ij) in &r.pairs {
+            let (i, j) = (edges[k].i, edges[k].j);
+            edges[k] = crate::cpu::in_pool(opts.registration.threads, || {
+                register_pair(&prepared, i, j, Some(t_ij), &r.options)
+            })??;
         }
-        let mut tau_fixed = local.clone();
-        tau_fixed.tau = Some(opts.tau.unwrap_or(m.tau));
-        m = solve(scans.len(), edges.clone(), &tau_fixed)?;
+        m = solve(scans.len(), edges.clone(), &r.options)?;
     }
-    let pairs_ms = t.elapsed().as_secs_f64() * 1e3;
     m.timings.prepare = prepare;
-    m.timings.pairs = pairs_ms;
+    m.timings.pairs = t.elapsed().as_secs_f64() * 1e3 - m.timings.graph;
     Ok(m)
 }
 
-/// Every pose, when no scan was left out (a refinement needs a relative pose for every edge).
-fn complete(poses: &[Option<Isometry3<f64>>]) -> Option<Vec<Isometry3<f64>>> {
-    poses.iter().copied().collect()
+/// The initial `T_i_j` of pair `(i, j)` from `opts.initial_poses`, if any.
+pub fn initial_of(opts: &MultiwayOptions, i: usize, j: usize) -> Option<Isometry3<f64>> {
+    opts.initial_poses.as_ref().map(|p| p[i].inverse() * p[j])
+}
+
+/// A refinement round ([`MultiwayOptions::refine`]): the options to register and solve with,
+/// and the edges to register again with their initial `T_i_j` from the graph.
+#[derive(Clone, Debug)]
+pub struct Refinement {
+    /// The options of the round: the graph's poses as initial poses (identity for scans left
+    /// out), a first stage of 3 τ, and τ kept at the first solve's.
+    pub options: MultiwayOptions,
+    /// (edge index, initial `T_i_j`) of every kept edge.
+    pub pairs: Vec<(usize, Isometry3<f64>)>,
+}
+
+/// The refinement round after the solve `m` under `opts`.
+pub fn refinement(m: &Multiway, opts: &MultiwayOptions) -> Refinement {
+    let mut options = opts.clone();
+    options.initial_poses = Some(
+        m.poses
+            .iter()
+            .map(|p| p.unwrap_or_else(Isometry3::identity))
+            .collect(),
+    );
+    // The graph's relative poses are within a few correspondence distances of the answer: a
+    // short schedule keeps the registration in that basin.
+    options.registration.initial_max_distance = Some(3.0 * m.tau);
+    options.tau = Some(m.tau);
+    let pairs = m
+        .edges
+        .iter()
+        .enumerate()
+        .filter(|(_, e)| e.fate == EdgeFate::Kept)
+        .filter_map(|(k, e)| {
+            let (pi, pj) = (m.poses[e.edge.i]?, m.poses[e.edge.j]?);
+            Some((k, pi.inverse() * pj))
+        })
+        .collect();
+    Refinement { options, pairs }
 }
 
 /// The graph half of [`register_scans`]: from registered pairs (from here, a cluster, or

@@ -1,4 +1,5 @@
-//! The `d2reg` command line: `info`, `register`, `demo`, `funnel`, `cameras`, `fit`, `eval`.
+//! The `d2reg` command line: `info`, `register`, `demo`, `funnel`, `cameras`, `fit`, `eval`,
+//! `multiway`, `batch`.
 
 mod cameras;
 mod demo;
@@ -6,6 +7,7 @@ mod eval;
 mod fit;
 mod funnel;
 mod info;
+mod multiway;
 mod register;
 
 use std::path::{Path, PathBuf};
@@ -42,6 +44,12 @@ enum Command {
     /// Benchmarks with ground truth: `eval 3dmatch DIR` runs global registration over the
     /// 3DMatch / 3DLoMatch pair lists.
     Eval(eval::EvalArgs),
+    /// Register many scans into one map: pairwise registrations, cycle checks and a robust pose
+    /// graph; poses as JSON or a .log trajectory, a merged cloud.
+    Multiway(multiway::MultiwayArgs),
+    /// Register one shard of a pairs file (`multiway --pairs-out`) into an edges file, for job
+    /// arrays; `multiway --edges` assembles them.
+    Batch(multiway::BatchArgs),
 }
 
 /// `p` made absolute and free of `.`, `..` and links as far as it exists: the file itself, or
@@ -194,6 +202,8 @@ fn main() -> ExitCode {
         Command::Cameras(args) => cameras::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Fit(args) => fit::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Eval(args) => eval::run(&args).map(|()| ExitCode::SUCCESS),
+        Command::Multiway(args) => multiway::run(&args),
+        Command::Batch(args) => multiway::run_batch(&args),
     };
     // The backends are gone; destroy the shared GPU device before the process exits rather
     // than leave it to the driver's exit handlers.
