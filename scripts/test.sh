@@ -92,14 +92,15 @@ if [ ! -x "$py_env/bin/python" ]; then
   python3 -m venv "$py_env"
 fi
 "$py_env/bin/python" -m pip install --quiet --upgrade pip
-"$py_env/bin/python" -m pip install --quiet "maturin>=1.9,<2" "pytest>=7" "numpy>=1.21"
+"$py_env/bin/python" -m pip install --quiet "maturin>=1.9,<2" "pytest>=7" "numpy>=1.21" "ray>=2.9"
 export PYO3_PYTHON="$PWD/$py_env/bin/python"
 cargo clippy -p d2reg-python --all-targets --quiet -- -D warnings
 rm -rf target/wheels
 (cd python && "../$py_env/bin/maturin" build --quiet --profile dev --interpreter "../$py_env/bin/python" --out ../target/wheels)
 wheel=$(ls target/wheels/d2reg-*.whl)
 "$py_env/bin/python" -m pip install --quiet --force-reinstall --no-deps "$wheel"
-D2REG_CLI="$PWD/target/debug/d2reg" "$py_env/bin/python" -m pytest -q python/tests
+# Ray runs locally in the multiway test (ray.init(num_cpus=2)); required here, not skipped.
+D2REG_REQUIRE_RAY=1 D2REG_CLI="$PWD/target/debug/d2reg" "$py_env/bin/python" -m pytest -q python/tests
 fresh=target/py-fresh
 rm -rf "$fresh"
 python3 -m venv "$fresh"

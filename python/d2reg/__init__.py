@@ -11,7 +11,9 @@ works. Errors are ``d2reg.Error`` subclasses: ``ReadError``, ``WriteError``, ``I
 """
 
 from ._errors import Error, GpuError, InvalidInput, ReadError, WriteError
+from ._multiway import multiway
 from ._d2reg import (
+    MultiwayResult,
     PointCloud,
     Registration,
     Scores,
@@ -27,6 +29,7 @@ __all__ = [
     "Error",
     "GpuError",
     "InvalidInput",
+    "MultiwayResult",
     "PointCloud",
     "ReadError",
     "Registration",
@@ -35,6 +38,7 @@ __all__ = [
     "WriteError",
     "__version__",
     "funnel",
+    "multiway",
     "read",
     "register",
     "write",

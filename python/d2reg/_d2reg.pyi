@@ -101,6 +101,25 @@ class Target:
     @property
     def timings_ms(self) -> Dict[str, float]: ...
 
+class MultiwayResult:
+    """The result of a multiway registration."""
+
+    @property
+    def poses(self) -> List[Optional[npt.NDArray[np.float64]]]: ...
+    @property
+    def components(self) -> List[List[int]]: ...
+    @property
+    def left_out(self) -> List[int]: ...
+    @property
+    def edges(self) -> List[Dict[str, Any]]: ...
+    @property
+    def tau(self) -> float: ...
+    @property
+    def timings_ms(self) -> Dict[str, float]: ...
+    def to_dict(self) -> Dict[str, Any]: ...
+    def refinement_jobs(self, paths: Sequence[PathLike]) -> List[str]: ...
+    def solve_refined(self, edges: Sequence[str]) -> "MultiwayResult": ...
+
 def read(path: PathLike) -> PointCloud: ...
 def write(path: PathLike, cloud: CloudLike) -> None: ...
 def register(
@@ -138,3 +157,50 @@ def funnel(
     threads: Optional[int] = None,
     voxel: Optional[float] = None,
 ) -> Dict[str, Any]: ...
+def multiway(
+    scans: Sequence[CloudLike],
+    *,
+    loops: str = "all",
+    initial_poses: Optional[npt.ArrayLike] = None,
+    voxel: Optional[float] = None,
+    min_fitness: float = 0.3,
+    refine: int = 1,
+    metric: str = "quadric",
+    backend: str = "auto",
+    threads: Optional[int] = None,
+    seed: int = 0,
+    tau: Optional[float] = None,
+    keep_zeros: bool = False,
+) -> MultiwayResult: ...
+def multiway_jobs(
+    paths: Sequence[PathLike],
+    *,
+    loops: str = "all",
+    initial_poses: Optional[npt.ArrayLike] = None,
+    voxel: Optional[float] = None,
+    min_fitness: float = 0.3,
+    refine: int = 1,
+    metric: str = "quadric",
+    backend: str = "auto",
+    threads: Optional[int] = None,
+    seed: int = 0,
+    tau: Optional[float] = None,
+    keep_zeros: bool = False,
+) -> List[str]: ...
+def run_job(job: str, threads: Optional[int] = None) -> str: ...
+def multiway_solve(
+    n: int,
+    edges: Sequence[str],
+    *,
+    loops: str = "all",
+    initial_poses: Optional[npt.ArrayLike] = None,
+    voxel: Optional[float] = None,
+    min_fitness: float = 0.3,
+    refine: int = 1,
+    metric: str = "quadric",
+    backend: str = "auto",
+    threads: Optional[int] = None,
+    seed: int = 0,
+    tau: Optional[float] = None,
+    keep_zeros: bool = False,
+) -> MultiwayResult: ...

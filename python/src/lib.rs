@@ -14,6 +14,7 @@ mod arrays;
 mod cloud;
 mod errors;
 mod funnel;
+mod multiway;
 mod objects;
 mod register;
 
@@ -30,5 +31,10 @@ fn _d2reg(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(cloud::write, m)?)?;
     m.add_function(wrap_pyfunction!(register::register, m)?)?;
     m.add_function(wrap_pyfunction!(funnel::funnel, m)?)?;
+    m.add_class::<multiway::MultiwayResult>()?;
+    m.add_function(wrap_pyfunction!(multiway::multiway, m)?)?;
+    m.add_function(wrap_pyfunction!(multiway::multiway_jobs, m)?)?;
+    m.add_function(wrap_pyfunction!(multiway::run_job, m)?)?;
+    m.add_function(wrap_pyfunction!(multiway::multiway_solve, m)?)?;
     Ok(())
 }

@@ -11,7 +11,6 @@ use std::process::ExitCode;
 
 use d2reg::multiway::{self, EdgeFate, Loops, Multiway, MultiwayOptions, PairEdge};
 use d2reg::{io, se3, BackendChoice, Error, Metric, PointCloud};
-use serde::{Deserialize, Serialize};
 
 /// Arguments of `d2reg multiway`.
 #[derive(clap::Args)]
@@ -87,21 +86,6 @@ pub struct BatchArgs {
     /// CPU threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
-}
-
-/// One line of a pairs file: a pair and everything needed to register it anywhere.
-#[derive(Serialize, Deserialize)]
-struct PairJob {
-    i: usize,
-    j: usize,
-    target: PathBuf,
-    source: PathBuf,
-    /// Initial T_i_j, if the multiway run had initial poses.
-    initial: Option<[[f64; 4]; 4]>,
-    metric: String,
-    backend: String,
-    voxel: Option<f64>,
-    seed: u64,
 }
 
 fn scans_of(args: &MultiwayArgs) -> Result<Vec<PathBuf>, Error> {
@@ -268,20 +252,9 @@ pub fn run(args: &MultiwayArgs) -> Result<ExitCode, Error> {
     let work = || -> Result<Option<Multiway>, Error> {
         if let Some(out) = &args.pairs_out {
             let scans = load(&paths)?;
-            let pairs = multiway::pairs(&scans, opts.loops, opts.initial_poses.as_deref())?;
+            let absolute: Vec<PathBuf> = paths.iter().map(|p| crate::resolved(p)).collect();
             let mut text = String::new();
-            for (i, j) in pairs {
-                let job = PairJob {
-                    i,
-                    j,
-                    target: crate::resolved(&paths[i]),
-                    source: crate::resolved(&paths[j]),
-                    initial: multiway::initial_of(&opts, i, j).map(|t| se3::to_matrix(&t)),
-                    metric: args.metric.to_string(),
-                    backend: crate::label(&args.backend),
-                    voxel: args.voxel,
-                    seed: args.seed,
-                };
+            for job in multiway::jobs(&absolute, &scans, &opts)? {
                 text +=
                     &serde_json::to_string(&job).map_err(|e| Error::InvalidInput(e.to_string()))?;
                 text.push('\n');
@@ -426,57 +399,28 @@ pub fn run_batch(args: &BatchArgs) -> Result<ExitCode, Error> {
     crate::check_outputs(&[("--out", &args.out)], &[&args.pairs])?;
     let text = std::fs::read_to_string(&args.pairs)
         .map_err(|e| Error::InvalidInput(format!("{}: {e}", args.pairs.display())))?;
-    let jobs: Vec<(usize, PairJob)> = text
+    let jobs: Vec<multiway::PairJob> = text
         .lines()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty())
         .map(|(line, l)| {
-            serde_json::from_str(l).map(|j| (line, j)).map_err(|e| {
+            serde_json::from_str(l).map_err(|e| {
                 Error::InvalidInput(format!("{} line {}: {e}", args.pairs.display(), line + 1))
             })
         })
         .collect::<Result<_, _>>()?;
-    let mine: Vec<&PairJob> = jobs
+    let mine: Vec<&multiway::PairJob> = jobs
         .iter()
         .enumerate()
         .filter(|(idx, _)| idx % n == k - 1)
-        .map(|(_, (_, j))| j)
+        .map(|(_, j)| j)
         .collect();
-    let pool = d2reg::cpu::backend::thread_pool(threads)?;
-    let work = || -> Result<String, Error> {
-        let mut out = String::new();
-        for job in &mine {
-            let mut opts = MultiwayOptions::default();
-            opts.preparation.voxel = job.voxel;
-            opts.seed = job.seed;
-            opts.registration.metric = job
-                .metric
-                .parse()
-                .map_err(|e| Error::InvalidInput(format!("metric {:?}: {e}", job.metric)))?;
-            opts.registration.backend = job
-                .backend
-                .parse()
-                .map_err(|e| Error::InvalidInput(format!("backend {:?}: {e}", job.backend)))?;
-            opts.registration.threads = threads;
-            let clouds = [io::read(&job.target)?.cloud, io::read(&job.source)?.cloud];
-            let prepared = multiway::prepare_scans(&clouds, &opts)?;
-            let initial = job
-                .initial
-                .map(|m| se3::from_matrix(&m, 1e-4).map_err(|e| Error::InvalidInput(e.to_string())))
-                .transpose()?;
-            let mut edge = multiway::register_pair(&prepared, 0, 1, initial, &opts)?;
-            edge.i = job.i;
-            edge.j = job.j;
-            edge.odometry = job.j == job.i + 1;
-            out += &serde_json::to_string(&edge).map_err(|e| Error::InvalidInput(e.to_string()))?;
-            out.push('\n');
-        }
-        Ok(out)
-    };
-    let out = match &pool {
-        Some(p) => p.install(work)?,
-        None => work()?,
-    };
+    let mut out = String::new();
+    for job in &mine {
+        let edge = multiway::run_job(job, threads)?;
+        out += &serde_json::to_string(&edge).map_err(|e| Error::InvalidInput(e.to_string()))?;
+        out.push('\n');
+    }
     io::write_file_atomic(&args.out, out.as_bytes())?;
     eprintln!(
         "shard {k}/{n}: {} of {} pairs registered into {}",
