@@ -1512,3 +1512,51 @@ fn global_verification_scores_poses_as_the_cpu_does() {
         );
     }
 }
+
+/// A prepared target on the GPU (fields built once on the device) registers and scores as on
+/// the CPU: the same pose to f32 precision, the same inliers and costs to f32 sums.
+#[test]
+fn prepared_target_registers_and_scores_as_the_cpu_does() {
+    let Some(ctx) = gpu_common::gpu("prepared_target") else {
+        return;
+    };
+    let target = d2reg::synthetic::model(60);
+    let motion = se3::exp(&Vector6::new(0.05, -0.02, 0.03, 0.03, 0.01, 0.0));
+    let source = d2reg::synthetic::scan(3000, -0.5, 0.0, &motion, 4);
+    let mut cpu_opts = d2reg::RegistrationOptions::default();
+    cpu_opts.backend = d2reg::BackendChoice::Cpu;
+    let mut cpu = d2reg::PreparedTarget::new(&target, &cpu_opts).unwrap();
+    // The GPU target from the CPU one's prepared cloud, so both see the same normals.
+    let mut gpu = d2reg::PreparedTarget::with_backend(
+        Box::new(GpuBackend::new(ctx)),
+        cpu.target(),
+        &cpu_opts,
+    )
+    .unwrap();
+    assert_eq!(gpu.backend().kind, "gpu");
+    let a = cpu.register(&source, &Isometry3::identity()).unwrap();
+    let b = gpu.register(&source, &Isometry3::identity()).unwrap();
+    let (rot, trans) = se3::distance(&a.transform, &b.transform);
+    assert!(rot < 1e-4 && trans < 1e-4, "{rot} {trans}");
+    let poses: Vec<Isometry3<f64>> = (0..8)
+        .map(|k| {
+            se3::exp(&Vector6::new(
+                0.01 * k as f64,
+                0.0,
+                0.0,
+                0.0,
+                0.005 * k as f64,
+                0.0,
+            )) * a.transform
+        })
+        .collect();
+    let sa = cpu.score(&source, &poses).unwrap();
+    let sb = gpu.score(&source, &poses).unwrap();
+    for (x, y) in sa.iter().zip(&sb) {
+        assert!(x.inliers.abs_diff(y.inliers) <= 2, "{x:?} {y:?}");
+        assert!(
+            (x.cost - y.cost).abs() <= 1e-3 * x.cost.abs().max(1e-9),
+            "{x:?} {y:?}"
+        );
+    }
+}
