@@ -1523,8 +1523,10 @@ fn prepared_target_registers_and_scores_as_the_cpu_does() {
     let target = d2reg::synthetic::model(60);
     let motion = se3::exp(&Vector6::new(0.05, -0.02, 0.03, 0.03, 0.01, 0.0));
     let source = d2reg::synthetic::scan(3000, -0.5, 0.0, &motion, 4);
-    let mut cpu_opts = d2reg::RegistrationOptions::default();
-    cpu_opts.backend = d2reg::BackendChoice::Cpu;
+    let cpu_opts = d2reg::RegistrationOptions {
+        backend: d2reg::BackendChoice::Cpu,
+        ..Default::default()
+    };
     let mut cpu = d2reg::PreparedTarget::new(&target, &cpu_opts).unwrap();
     // The GPU target from the CPU one's prepared cloud, so both see the same normals.
     let mut gpu = d2reg::PreparedTarget::with_backend(
