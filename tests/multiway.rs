@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use d2reg::multiway::{self, EdgeFate, Loops, MultiwayOptions, PairEdge};
 use d2reg::{io, se3, Error, PointCloud};
-use nalgebra::{Isometry3, Matrix6, Quaternion, Translation3, UnitQuaternion, Vector3, Vector6};
+use nalgebra::{Isometry3, Matrix6, Translation3, UnitQuaternion, Vector3, Vector6};
 use rand::{Rng, SeedableRng};
 
 fn rng(seed: u64) -> rand_chacha::ChaCha8Rng {
@@ -197,6 +197,12 @@ fn bad_inputs_are_typed_errors() {
     assert!(matches!(&e, Err(Error::InvalidInput(m)) if m.contains("initial poses")));
     let z = Isometry3::identity();
     let e = multiway::solve(2, vec![edge(0, 2, z, information(10, 3), 10.0)], &opts);
+    assert!(matches!(&e, Err(Error::InvalidInput(m)) if m.contains("1 initial poses for 2 scans")));
+    let e = multiway::solve(
+        2,
+        vec![edge(0, 2, z, information(10, 3), 10.0)],
+        &MultiwayOptions::default(),
+    );
     assert!(matches!(&e, Err(Error::InvalidInput(m)) if m.contains("scans 0 and 2 of 2")));
 }
 
@@ -204,20 +210,11 @@ fn data(rel: &str) -> PathBuf {
     PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data")).join(rel)
 }
 
-/// `T_common_scan` from `bun.conf` (quaternion (−qx, −qy, −qz, qw), see the data README).
+/// `T_common_scan` from `bun.conf` (the library's reader, which the funnel's truth uses).
 fn bunny_pose(name: &str) -> Isometry3<f64> {
-    let conf = std::fs::read_to_string(data("stanford_bunny/bun.conf")).unwrap();
-    let line = conf
-        .lines()
-        .find(|l| l.starts_with("bmesh") && l.contains(name))
-        .unwrap();
-    let v: Vec<f64> = line
-        .split_whitespace()
-        .skip(2)
-        .map(|t| t.parse().unwrap())
-        .collect();
-    let q = UnitQuaternion::from_quaternion(Quaternion::new(v[6], -v[3], -v[4], -v[5]));
-    Isometry3::from_parts(Translation3::new(v[0], v[1], v[2]), q)
+    let path = data("stanford_bunny/bun.conf");
+    let conf = std::fs::read_to_string(&path).unwrap();
+    d2reg::funnel::bunny_conf_pose(&conf, &path, name).unwrap()
 }
 
 #[test]

@@ -172,35 +172,6 @@ def multiway(
     tau: Optional[float] = None,
     keep_zeros: bool = False,
 ) -> MultiwayResult: ...
-def multiway_jobs(
-    paths: Sequence[PathLike],
-    *,
-    loops: str = "all",
-    initial_poses: Optional[npt.ArrayLike] = None,
-    voxel: Optional[float] = None,
-    min_fitness: float = 0.3,
-    refine: int = 1,
-    metric: str = "quadric",
-    backend: str = "auto",
-    threads: Optional[int] = None,
-    seed: int = 0,
-    tau: Optional[float] = None,
-    keep_zeros: bool = False,
-) -> List[str]: ...
+def multiway_jobs(paths: Sequence[PathLike], **options: Any) -> List[str]: ...
 def run_job(job: str, threads: Optional[int] = None) -> str: ...
-def multiway_solve(
-    n: int,
-    edges: Sequence[str],
-    *,
-    loops: str = "all",
-    initial_poses: Optional[npt.ArrayLike] = None,
-    voxel: Optional[float] = None,
-    min_fitness: float = 0.3,
-    refine: int = 1,
-    metric: str = "quadric",
-    backend: str = "auto",
-    threads: Optional[int] = None,
-    seed: int = 0,
-    tau: Optional[float] = None,
-    keep_zeros: bool = False,
-) -> MultiwayResult: ...
+def multiway_solve(n: int, edges: Sequence[str], **options: Any) -> MultiwayResult: ...

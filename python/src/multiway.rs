@@ -7,6 +7,7 @@
 use std::path::PathBuf;
 
 use pyo3::prelude::*;
+use pyo3::types::PyDict;
 
 use d2reg::multiway::{self as mw, Loops, Multiway, MultiwayOptions, PairEdge};
 use d2reg::{BackendChoice, Metric};
@@ -215,41 +216,79 @@ pub fn multiway(
     Ok(MultiwayResult { inner, opts })
 }
 
-/// The first round's pairwise jobs over the scan files `paths` (JSON strings for `run_job`).
+/// The options of the internal calls (`multiway_jobs`, `multiway_solve`) from the keywords
+/// `d2reg.multiway` was given, with its defaults; an unknown keyword is refused.
+fn options_from(kw: Option<&Bound<'_, PyDict>>) -> PyResult<MultiwayOptions> {
+    const KEYS: [&str; 11] = [
+        "loops",
+        "initial_poses",
+        "voxel",
+        "min_fitness",
+        "refine",
+        "metric",
+        "backend",
+        "threads",
+        "seed",
+        "tau",
+        "keep_zeros",
+    ];
+    let get = |k: &str| -> PyResult<Option<Bound<'_, PyAny>>> {
+        match kw {
+            Some(d) => Ok(d.get_item(k)?.filter(|v| !v.is_none())),
+            None => Ok(None),
+        }
+    };
+    if let Some(d) = kw {
+        for k in d.keys() {
+            let k: String = k.extract()?;
+            if !KEYS.contains(&k.as_str()) {
+                return Err(invalid(format!(
+                    "unknown option {k:?} (expected one of {KEYS:?})"
+                )));
+            }
+        }
+    }
+    let s = |k: &str, default: &str| -> PyResult<String> {
+        Ok(get(k)?
+            .map(|v| v.extract())
+            .transpose()?
+            .unwrap_or_else(|| default.into()))
+    };
+    let initial = get("initial_poses")?;
+    options(
+        &s("loops", "all")?,
+        initial.as_ref(),
+        get("voxel")?.map(|v| v.extract()).transpose()?,
+        get("min_fitness")?
+            .map(|v| v.extract())
+            .transpose()?
+            .unwrap_or(0.3),
+        get("refine")?
+            .map(|v| v.extract())
+            .transpose()?
+            .unwrap_or(1),
+        &s("metric", "quadric")?,
+        &s("backend", "auto")?,
+        get("threads")?.map(|v| v.extract()).transpose()?,
+        get("seed")?.map(|v| v.extract()).transpose()?.unwrap_or(0),
+        get("tau")?.map(|v| v.extract()).transpose()?,
+        get("keep_zeros")?
+            .map(|v| v.extract())
+            .transpose()?
+            .unwrap_or(false),
+    )
+}
+
+/// The first round's pairwise jobs over the scan files `paths` (JSON strings for `run_job`),
+/// for the keywords of `d2reg.multiway`.
 #[pyfunction]
-#[pyo3(signature = (
-    paths, *, loops = "all", initial_poses = None, voxel = None, min_fitness = 0.3, refine = 1,
-    metric = "quadric", backend = "auto", threads = None, seed = 0, tau = None, keep_zeros = false
-))]
-#[allow(clippy::too_many_arguments)]
+#[pyo3(signature = (paths, **options))]
 pub fn multiway_jobs(
     py: Python<'_>,
     paths: Vec<PathBuf>,
-    loops: &str,
-    initial_poses: Option<&Bound<'_, PyAny>>,
-    voxel: Option<f64>,
-    min_fitness: f64,
-    refine: usize,
-    metric: &str,
-    backend: &str,
-    threads: Option<usize>,
-    seed: u64,
-    tau: Option<f64>,
-    keep_zeros: bool,
+    options: Option<&Bound<'_, PyDict>>,
 ) -> PyResult<Vec<String>> {
-    let opts = options(
-        loops,
-        initial_poses,
-        voxel,
-        min_fitness,
-        refine,
-        metric,
-        backend,
-        threads,
-        seed,
-        tau,
-        keep_zeros,
-    )?;
+    let opts = options_from(options)?;
     // Only `Loops::Overlap` looks at the clouds (their bounds); the others need none read.
     let clouds = if opts.loops == Loops::Overlap {
         py.detach(|| {
@@ -260,15 +299,9 @@ pub fn multiway_jobs(
         })
         .map_err(|e| crate::errors::to_py(e.into()))?
     } else {
-        Vec::new()
+        vec![d2reg::PointCloud::default(); paths.len()]
     };
-    let jobs = if clouds.is_empty() {
-        let dummy: Vec<d2reg::PointCloud> = vec![d2reg::PointCloud::default(); paths.len()];
-        mw::jobs(&paths, &dummy, &opts)
-    } else {
-        mw::jobs(&paths, &clouds, &opts)
-    }
-    .py()?;
+    let jobs = mw::jobs(&paths, &clouds, &opts).py()?;
     jobs.iter().map(to_json).collect()
 }
 
@@ -283,43 +316,16 @@ pub fn run_job(py: Python<'_>, job: &str, threads: Option<usize>) -> PyResult<St
 }
 
 /// Solves the pose graph of `n` scans over `edges` (JSON strings from `run_job`, in the jobs'
-/// order).
+/// order), for the keywords of `d2reg.multiway`.
 #[pyfunction]
-#[pyo3(signature = (
-    n, edges, *, loops = "all", initial_poses = None, voxel = None, min_fitness = 0.3,
-    refine = 1, metric = "quadric", backend = "auto", threads = None, seed = 0, tau = None,
-    keep_zeros = false
-))]
-#[allow(clippy::too_many_arguments)]
+#[pyo3(signature = (n, edges, **options))]
 pub fn multiway_solve(
     py: Python<'_>,
     n: usize,
     edges: Vec<String>,
-    loops: &str,
-    initial_poses: Option<&Bound<'_, PyAny>>,
-    voxel: Option<f64>,
-    min_fitness: f64,
-    refine: usize,
-    metric: &str,
-    backend: &str,
-    threads: Option<usize>,
-    seed: u64,
-    tau: Option<f64>,
-    keep_zeros: bool,
+    options: Option<&Bound<'_, PyDict>>,
 ) -> PyResult<MultiwayResult> {
-    let opts = options(
-        loops,
-        initial_poses,
-        voxel,
-        min_fitness,
-        refine,
-        metric,
-        backend,
-        threads,
-        seed,
-        tau,
-        keep_zeros,
-    )?;
+    let opts = options_from(options)?;
     let edges = parse_edges(&edges)?;
     let inner = py.detach(|| mw::solve(n, edges, &opts)).py()?;
     Ok(MultiwayResult { inner, opts })

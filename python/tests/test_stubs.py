@@ -25,6 +25,8 @@ def params(fn):
         out.append((arg.arg, "positional", None if d is None else ast.literal_eval(d)))
     for arg, d in zip(a.kwonlyargs, a.kw_defaults):
         out.append((arg.arg, "keyword", None if d is None else ast.literal_eval(d)))
+    if a.kwarg is not None:
+        out.append((a.kwarg.arg, "varkw", None))
     return [p for p in out if p[0] != "self"]
 
 
@@ -33,7 +35,7 @@ def runtime_params(obj):
     for p in inspect.signature(obj).parameters.values():
         if p.name == "self":
             continue
-        kind = "keyword" if p.kind == p.KEYWORD_ONLY else "positional"
+        kind = {p.KEYWORD_ONLY: "keyword", p.VAR_KEYWORD: "varkw"}.get(p.kind, "positional")
         default = None if p.default is p.empty else p.default
         out.append((p.name, kind, default))
     return out
