@@ -36,6 +36,15 @@ pub mod solver;
 pub mod stats;
 pub mod synthetic;
 
+/// The vector crate of the point types: [`PointCloud`] stores [`glam::Vec3`] working
+/// coordinates and a [`glam::DVec3`] origin. Re-exported so that a user's crate names the same
+/// version d2reg was built with (`d2reg::glam::Vec3`) without a dependency of its own.
+pub use glam;
+/// The linear algebra crate of the poses: registrations return [`nalgebra::Isometry3`]
+/// (`T_target_source`) and take initial guesses as one. Re-exported, like [`glam`], so that a
+/// user's crate uses the version d2reg was built with (`d2reg::nalgebra::Isometry3`).
+pub use nalgebra;
+
 pub use backend::{make_backend, Backend, BackendChoice, BackendReport};
 pub use cloud::{Attribute, Curvature, FiniteReport, PointCloud};
 pub use error::{Error, Result};

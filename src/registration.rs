@@ -291,6 +291,12 @@ pub struct Registration {
 }
 
 impl Registration {
+    /// [`Self::transform`] as a row-major 4x4 matrix (`[row][column]`, last row `0 0 0 1`),
+    /// for callers that keep poses as plain arrays rather than nalgebra types.
+    pub fn matrix(&self) -> [[f64; 4]; 4] {
+        se3::to_matrix(&self.transform)
+    }
+
     /// [`Self::information`] for left increments about the world point `center` (world axes),
     /// as a pose graph needs it in its own frame: `center = [0, 0, 0]` gives the increments of
     /// `T_target_source` itself, `T ← Exp(ξ) T`. Far from the data (georeferenced coordinates,
