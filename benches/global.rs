@@ -15,7 +15,7 @@ fn data(rel: &str) -> PathBuf {
 }
 
 fn load(n: &str) -> PointCloud {
-    io::read(&data(&format!("stanford_bunny/{n}")))
+    io::read(data(&format!("stanford_bunny/{n}")))
         .unwrap()
         .cloud
 }

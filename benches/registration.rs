@@ -18,7 +18,7 @@ fn data(rel: &str) -> PathBuf {
 }
 
 fn load(rel: &str) -> PointCloud {
-    remove_zeros(&io::read(&data(rel)).expect("shared data").cloud).0
+    remove_zeros(&io::read(data(rel)).expect("shared data").cloud).0
 }
 
 fn pool(n: usize) -> rayon::ThreadPool {

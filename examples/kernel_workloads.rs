@@ -28,13 +28,13 @@ fn data(rel: &str) -> std::path::PathBuf {
 }
 
 fn read(rel: &str) -> PointCloud {
-    d2reg::io::read(&data(rel))
+    d2reg::io::read(data(rel))
         .unwrap_or_else(|e| panic!("{e}"))
         .cloud
 }
 
 fn gt_pose(log: &str, i: usize, j: usize) -> Isometry3<f64> {
-    d2reg::eval::read_gt_log(&data(log))
+    d2reg::eval::read_gt_log(data(log))
         .unwrap()
         .into_iter()
         .find(|p| p.i == i && p.j == j)
@@ -120,7 +120,7 @@ fn main() {
         .and_then(|s| s.parse().ok())
         .unwrap_or(50)
         .max(1);
-    let m = d2reg::io::read_matrix4(&data("small_gicp/T_target_source.txt")).unwrap();
+    let m = d2reg::io::read_matrix4(data("small_gicp/T_target_source.txt")).unwrap();
     let lidar = d2reg::se3::from_matrix(&m, 1e-3).unwrap();
     run(
         "lidar",

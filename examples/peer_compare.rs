@@ -159,9 +159,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()?;
-    let src0 = drop_near_origin(&io::read(&data("fast_gicp/251371071.pcd"))?.cloud);
-    let tgt0 = drop_near_origin(&io::read(&data("fast_gicp/251370668.pcd"))?.cloud);
-    let m = io::read_matrix4(&data("fast_gicp/relative.txt"))?;
+    let src0 = drop_near_origin(&io::read(data("fast_gicp/251371071.pcd"))?.cloud);
+    let tgt0 = drop_near_origin(&io::read(data("fast_gicp/251370668.pcd"))?.cloud);
+    let m = io::read_matrix4(data("fast_gicp/relative.txt"))?;
     // The shipped matrix has about 6 significant digits: project onto SO(3) as peers.py does.
     let r = nalgebra::Matrix3::from_fn(|i, j| m[i][j]);
     let svd = r.svd(true, true);

@@ -776,7 +776,12 @@ fn summarize(
 /// # Errors
 /// [`Error::InvalidInput`] naming the file and line when the scan is missing or its line is
 /// malformed.
-pub fn bunny_conf_pose(conf: &str, file: &Path, name: &str) -> Result<Isometry3<f64>, Error> {
+pub fn bunny_conf_pose(
+    conf: &str,
+    file: impl AsRef<Path>,
+    name: &str,
+) -> Result<Isometry3<f64>, Error> {
+    let file = file.as_ref();
     let (ln, line) = conf
         .lines()
         .enumerate()

@@ -61,7 +61,7 @@ fn register_lidar_pair_prints_json_with_the_documented_keys() {
     assert_eq!(v["converged"], true);
     // Against the reference matrix: the translation is about 0.5 m along x.
     let t = &v["transform"];
-    let truth = d2reg::io::read_matrix4(&data("small_gicp/T_target_source.txt")).unwrap();
+    let truth = d2reg::io::read_matrix4(data("small_gicp/T_target_source.txt")).unwrap();
     for i in 0..3 {
         let d = t[i][3].as_f64().unwrap() - truth[i][3];
         assert!(d.abs() < 0.05, "translation {i} off by {d}");

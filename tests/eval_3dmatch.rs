@@ -53,7 +53,7 @@ fn fixture(dir: &Path) -> [Isometry3<f64>; 2] {
     std::fs::create_dir_all(&frag).unwrap();
     for (k, m) in motions.iter().enumerate() {
         d2reg::io::write_ply(
-            &frag.join(format!("cloud_bin_{k}.ply")),
+            frag.join(format!("cloud_bin_{k}.ply")),
             &scan.transformed(m),
         )
         .unwrap();

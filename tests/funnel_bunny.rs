@@ -18,7 +18,7 @@ fn data(rel: &str) -> PathBuf {
 
 fn pair() -> (PointCloud, PointCloud, nalgebra::Isometry3<f64>) {
     let load = |n: &str| {
-        let c = io::read(&data(&format!("stanford_bunny/{n}")))
+        let c = io::read(data(&format!("stanford_bunny/{n}")))
             .unwrap()
             .cloud;
         voxel_downsample(&c, 0.003).unwrap()

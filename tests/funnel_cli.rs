@@ -154,7 +154,7 @@ fn funnel_cli_per_metric_runs_equal_one_library_call_over_all_metrics() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("funnel: metric quadric (3 of 3)"));
     let cli: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let read = |n: &str| {
-        let c = remove_zeros(&d2reg::io::read(bunny(n).as_ref()).unwrap().cloud).0;
+        let c = remove_zeros(&d2reg::io::read(bunny(n)).unwrap().cloud).0;
         voxel_downsample(&c, 0.004).unwrap()
     };
     let truth = bunny_conf_truth(bunny("bun.conf").as_ref(), "bun045.ply", "bun000.ply").unwrap();

@@ -17,7 +17,7 @@ fn data(rel: &str) -> PathBuf {
 }
 
 fn load(rel: &str) -> PointCloud {
-    io::read(&data(rel)).unwrap_or_else(|e| panic!("{e}")).cloud
+    io::read(data(rel)).unwrap_or_else(|e| panic!("{e}")).cloud
 }
 
 use d2reg::funnel::random_motion;

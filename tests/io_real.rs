@@ -24,7 +24,7 @@ fn stanford_bunny_scans_have_readme_counts() {
         ("top3", 36023),
     ];
     for (name, n) in expected {
-        let l = read(&data(&format!("stanford_bunny/{name}.ply"))).unwrap();
+        let l = read(data(&format!("stanford_bunny/{name}.ply"))).unwrap();
         assert_eq!(l.format, Format::PlyAscii, "{name}");
         assert_eq!(l.cloud.len(), n, "{name}");
         assert_eq!(l.dropped, 0, "{name}");
@@ -63,7 +63,7 @@ fn bunny_first_and_last_vertex_match_the_text() {
 
 #[test]
 fn pcl_bunnies() {
-    let b0 = read(&data("pcl/bun0.pcd")).unwrap();
+    let b0 = read(data("pcl/bun0.pcd")).unwrap();
     assert_eq!(b0.format, Format::PcdAscii);
     assert_eq!(b0.cloud.len(), 397);
     let normals = b0.cloud.normals().expect("bun0 has normals");
@@ -81,7 +81,7 @@ fn pcl_bunnies() {
     }
     assert_eq!(b0.cloud.viewpoint(), Some(glam::DVec3::ZERO));
 
-    let b4 = read(&data("pcl/bun4.pcd")).unwrap();
+    let b4 = read(data("pcl/bun4.pcd")).unwrap();
     assert_eq!(b4.cloud.len(), 361);
     assert_eq!(b4.fields, ["x", "y", "z"]);
     assert!(b4.cloud.normals().is_none());
@@ -112,8 +112,8 @@ fn lidar_pairs_have_readme_counts_and_agree_point_for_point() {
             5032,
         ),
     ] {
-        let a = read(&data(ply)).unwrap();
-        let b = read(&data(pcd)).unwrap();
+        let a = read(data(ply)).unwrap();
+        let b = read(data(pcd)).unwrap();
         assert_eq!(a.format, Format::PlyBinaryLe);
         assert_eq!(b.format, Format::PcdBinary);
         assert_eq!(a.cloud.len(), n, "{ply}");
@@ -141,8 +141,8 @@ fn lidar_pairs_have_readme_counts_and_agree_point_for_point() {
 
 #[test]
 fn reference_matrices_read_and_agree_roughly() {
-    let a = read_matrix4(&data("small_gicp/T_target_source.txt")).unwrap();
-    let b = read_matrix4(&data("fast_gicp/relative.txt")).unwrap();
+    let a = read_matrix4(data("small_gicp/T_target_source.txt")).unwrap();
+    let b = read_matrix4(data("fast_gicp/relative.txt")).unwrap();
     assert_eq!(a[0], [0.999925, 0.0121483, -0.00177009, 0.488882]);
     assert_eq!(b[3], [0.0, 0.0, 0.0, 1.0]);
     // README: the two disagree by about 2 cm.

@@ -126,7 +126,7 @@ fn writes_are_atomic_and_replace_the_target() {
     assert!(e.to_string().contains("two words"), "{e}");
     assert_eq!(read(&p).unwrap().cloud.len(), 50, "old file untouched");
     // Writing into a missing folder is an I/O error, not a panic.
-    assert!(write_pcd(&dir.path().join("no/such/dir.pcd"), &c, PcdEncoding::Ascii).is_err());
+    assert!(write_pcd(dir.path().join("no/such/dir.pcd"), &c, PcdEncoding::Ascii).is_err());
     // A directory and a read-only file are refused, and no temporary file is left.
     let sub = dir.path().join("sub");
     std::fs::create_dir(&sub).unwrap();

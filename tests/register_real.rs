@@ -13,7 +13,7 @@ fn data(rel: &str) -> PathBuf {
 }
 
 fn load(rel: &str) -> PointCloud {
-    io::read(&data(rel)).unwrap_or_else(|e| panic!("{e}")).cloud
+    io::read(data(rel)).unwrap_or_else(|e| panic!("{e}")).cloud
 }
 
 /// `T_common_scan` from `bun.conf`: p_common = R p_scan + t with R the rotation of the
@@ -126,7 +126,7 @@ fn bun315_lands_on_bun000() {
 
 fn lidar_truth() -> Isometry3<f64> {
     se3::from_matrix(
-        &io::read_matrix4(&data("small_gicp/T_target_source.txt")).unwrap(),
+        &io::read_matrix4(data("small_gicp/T_target_source.txt")).unwrap(),
         1e-4,
     )
     .unwrap()

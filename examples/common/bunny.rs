@@ -68,7 +68,7 @@ pub fn voxel_arg() -> Option<f64> {
 
 /// A bunny scan, downsampled to `voxel` when given.
 pub fn load(name: &str, voxel: Option<f64>) -> Result<PointCloud, d2reg::Error> {
-    let c = d2reg::io::read(&data(name))?.cloud;
+    let c = d2reg::io::read(data(name))?.cloud;
     Ok(match voxel {
         Some(v) => d2reg::preprocess::voxel_downsample(&c, v)?,
         None => c,

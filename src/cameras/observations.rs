@@ -234,7 +234,8 @@ impl Observations {
     ///
     /// # Errors
     /// [`CamerasError::Io`] when it cannot be read, and those of [`Self::parse`].
-    pub fn read(path: &Path, n_cameras: Option<usize>) -> Result<Self, CamerasError> {
+    pub fn read(path: impl AsRef<Path>, n_cameras: Option<usize>) -> Result<Self, CamerasError> {
+        let path = path.as_ref();
         let file = path.display().to_string();
         let text = std::fs::read_to_string(path).map_err(|e| CamerasError::Io {
             file: file.clone(),

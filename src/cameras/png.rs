@@ -10,7 +10,8 @@ use crate::error::Error;
 ///
 /// # Errors
 /// [`Error::InvalidInput`] when no font is found or the drawing fails.
-pub fn render_table(results: &[CellResult], path: &Path) -> Result<(), Error> {
+pub fn render_table(results: &[CellResult], path: impl AsRef<Path>) -> Result<(), Error> {
+    let path = path.as_ref();
     crate::funnel::png::ensure_font()?;
     let done = crate::io::replace_file(path, Some("png"), |tmp, file| {
         drop(file);

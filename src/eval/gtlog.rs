@@ -154,7 +154,8 @@ fn read_entries<const N: usize>(path: &Path, rows: usize) -> Result<Vec<Entry<N>
 /// [`EvalError::Io`] if it cannot be read, [`EvalError::Parse`] naming the line for a
 /// malformed header or row, a truncated entry or a matrix that is not rigid, and
 /// [`EvalError::Empty`] for a file without pairs.
-pub fn read_gt_log(path: &Path) -> Result<Vec<GtPair>, EvalError> {
+pub fn read_gt_log(path: impl AsRef<Path>) -> Result<Vec<GtPair>, EvalError> {
+    let path = path.as_ref();
     read_entries::<4>(path, 4)?
         .into_iter()
         .map(|(i, j, hl, rows)| {
@@ -172,7 +173,8 @@ pub fn read_gt_log(path: &Path) -> Result<Vec<GtPair>, EvalError> {
 ///
 /// # Errors
 /// As [`read_gt_log`], for entries of a header and six rows of six numbers.
-pub fn read_gt_info(path: &Path) -> Result<Vec<GtInfo>, EvalError> {
+pub fn read_gt_info(path: impl AsRef<Path>) -> Result<Vec<GtInfo>, EvalError> {
+    let path = path.as_ref();
     Ok(read_entries::<6>(path, 6)?
         .into_iter()
         .map(|(i, j, _, rows)| GtInfo {

@@ -230,7 +230,8 @@ fn subdirs(dir: &Path) -> Result<Vec<String>, EvalError> {
 /// [`EvalError::Layout`] when `benchmarks/` is missing, an asked-for scene or list is not
 /// there, or nothing is left; the errors of [`read_gt_log`] and [`read_gt_info`]; and
 /// [`EvalError::MissingFragment`] for a fragment a pair names that is not there.
-pub fn discover(dir: &Path, selection: &Selection) -> Result<Vec<PairSpec>, EvalError> {
+pub fn discover(dir: impl AsRef<Path>, selection: &Selection) -> Result<Vec<PairSpec>, EvalError> {
+    let dir = dir.as_ref();
     let layout = |why: String| EvalError::Layout {
         dir: dir.display().to_string(),
         why,

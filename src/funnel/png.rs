@@ -56,7 +56,8 @@ pub(crate) fn ensure_font() -> Result<(), Error> {
 /// that). The picture is drawn into a temporary file beside `path` and renamed over it once
 /// complete, as the cloud writers do: a failed drawing leaves no partial file, and other hard
 /// links to a replaced file keep their contents.
-pub fn render_png(result: &FunnelResult, path: &Path) -> Result<(), Error> {
+pub fn render_png(result: &FunnelResult, path: impl AsRef<Path>) -> Result<(), Error> {
+    let path = path.as_ref();
     ensure_font()?;
     let err = |e: String| Error::InvalidInput(format!("cannot draw {}: {e}", path.display()));
     // Drawn into a temporary file that keeps `path`'s extension, since the image encoder

@@ -162,7 +162,8 @@ fn detect(path: &Path, bytes: &[u8]) -> Result<Family, ReadErrorKind> {
 /// println!("{} points ({})", loaded.cloud.len(), loaded.format);
 /// # Ok::<(), d2reg::io::ReadError>(())
 /// ```
-pub fn read(path: &Path) -> Result<Loaded, ReadError> {
+pub fn read(path: impl AsRef<Path>) -> Result<Loaded, ReadError> {
+    let path = path.as_ref();
     let err = |kind| ReadError::new(path, kind);
     let bytes = read_checked(path).map_err(err)?;
     read_bytes(path, bytes).map_err(err)
@@ -214,7 +215,8 @@ fn read_checked(path: &Path) -> Result<Vec<u8>, ReadErrorKind> {
 
 /// Like [`read`], from bytes already in memory; `name` is used for format detection by
 /// extension and in error messages.
-pub fn read_from_bytes(name: &Path, bytes: Vec<u8>) -> Result<Loaded, ReadError> {
+pub fn read_from_bytes(name: impl AsRef<Path>, bytes: Vec<u8>) -> Result<Loaded, ReadError> {
+    let name = name.as_ref();
     read_bytes(name, bytes).map_err(|kind| ReadError::new(name, kind))
 }
 
@@ -256,7 +258,8 @@ fn read_bytes(path: &Path, bytes: Vec<u8>) -> Result<Loaded, ReadErrorKind> {
 /// # Errors
 /// [`ReadErrorKind::WrongValueCount`], [`ReadErrorKind::BadValue`],
 /// [`ReadErrorKind::NonFinite`] with the line, or [`ReadErrorKind::WrongRowCount`].
-pub fn read_matrix4(path: &Path) -> Result<[[f64; 4]; 4], ReadError> {
+pub fn read_matrix4(path: impl AsRef<Path>) -> Result<[[f64; 4]; 4], ReadError> {
+    let path = path.as_ref();
     let err = |kind| ReadError::new(path, kind);
     let bytes = read_small_text(path, SMALL_TEXT_LIMIT).map_err(err)?;
     text::read_matrix4(&bytes).map_err(err)
@@ -272,7 +275,8 @@ pub const SMALL_TEXT_LIMIT: u64 = 1 << 20;
 ///
 /// # Errors
 /// [`ReadErrorKind::Io`]: the file cannot be read, is a device or socket, or is too long.
-pub fn read_small_text(path: &Path, limit: u64) -> Result<Vec<u8>, ReadErrorKind> {
+pub fn read_small_text(path: impl AsRef<Path>, limit: u64) -> Result<Vec<u8>, ReadErrorKind> {
+    let path = path.as_ref();
     use std::io::Read;
     metadata_not_device(path, "a text file")?;
     let mut bytes = Vec::new();
@@ -401,7 +405,8 @@ fn check_names(path: &Path, cloud: &PointCloud, normal_names: [&str; 3]) -> Resu
 /// file; other hard links to a replaced file keep their contents; a symbolic link stays a link
 /// (the file it names is replaced); an existing file keeps its permissions, and a read-only one
 /// is refused.
-pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<(), WriteError> {
+pub fn write_file_atomic(path: impl AsRef<Path>, bytes: &[u8]) -> Result<(), WriteError> {
+    let path = path.as_ref();
     write_atomic(path, |w| w.write_all(bytes))
 }
 
@@ -519,7 +524,8 @@ pub(crate) fn replace_file(
 /// # Errors
 /// [`WriteErrorKind::BadName`] for an attribute name a header cannot hold, or
 /// [`WriteErrorKind::Io`].
-pub fn write_ply(path: &Path, cloud: &PointCloud) -> Result<(), WriteError> {
+pub fn write_ply(path: impl AsRef<Path>, cloud: &PointCloud) -> Result<(), WriteError> {
+    let path = path.as_ref();
     check_names(path, cloud, ["nx", "ny", "nz"])?;
     write_atomic(path, |w| ply::write(w, cloud))
 }
@@ -530,7 +536,12 @@ pub fn write_ply(path: &Path, cloud: &PointCloud) -> Result<(), WriteError> {
 ///
 /// # Errors
 /// As [`write_ply`].
-pub fn write_pcd(path: &Path, cloud: &PointCloud, encoding: PcdEncoding) -> Result<(), WriteError> {
+pub fn write_pcd(
+    path: impl AsRef<Path>,
+    cloud: &PointCloud,
+    encoding: PcdEncoding,
+) -> Result<(), WriteError> {
+    let path = path.as_ref();
     check_names(path, cloud, ["normal_x", "normal_y", "normal_z"])?;
     write_atomic(path, |w| pcd::write(w, cloud, encoding))
 }
