@@ -138,7 +138,8 @@ fn start_pose(
 ) -> Result<Isometry3<f64>, String> {
     match delta {
         None => Ok(Isometry3::identity()),
-        Some(d) => Ok(reference * se3::from_matrix(d, 1e-6).map_err(|e| format!("{label}: {e}"))?),
+        Some(d) => Ok(reference
+            * se3::from_matrix(d, 1e-6).map_err(|e| format!("{label}: {}", e.message()))?),
     }
 }
 

@@ -61,13 +61,15 @@ pub enum BackendChoice {
 }
 
 impl std::str::FromStr for BackendChoice {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = crate::error::Error;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
         match s {
             "auto" => Ok(Self::Auto),
             "cpu" => Ok(Self::Cpu),
             "gpu" => Ok(Self::Gpu),
-            _ => Err(format!("unknown backend '{s}' (expected auto, cpu or gpu)")),
+            _ => Err(crate::error::Error::InvalidInput(format!(
+                "unknown backend '{s}' (expected auto, cpu or gpu)"
+            ))),
         }
     }
 }

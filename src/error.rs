@@ -52,6 +52,30 @@ pub enum Error {
     Degenerate(String),
 }
 
+impl Error {
+    /// The error with `what` (the argument or file the value came from) before its message, for
+    /// [`Error::InvalidInput`] and [`Error::Degenerate`]: `"invalid input: --init m.txt: the
+    /// last row is ..."`. Other variants already name their file, device or option and are
+    /// returned as they are.
+    pub fn context(self, what: impl std::fmt::Display) -> Self {
+        match self {
+            Error::InvalidInput(m) => Error::InvalidInput(format!("{what}: {m}")),
+            Error::Degenerate(m) => Error::Degenerate(format!("{what}: {m}")),
+            e => e,
+        }
+    }
+
+    /// The message without the `"invalid input: "` or `"degenerate input: "` that
+    /// [`Display`](std::fmt::Display) puts before it (every other variant as displayed), for a
+    /// caller that puts it into an error of its own.
+    pub fn message(&self) -> String {
+        match self {
+            Error::InvalidInput(m) | Error::Degenerate(m) => m.clone(),
+            e => e.to_string(),
+        }
+    }
+}
+
 /// Shorthand for `Result<T, d2reg::Error>`.
 pub type Result<T> = std::result::Result<T, Error>;
 

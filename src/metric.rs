@@ -36,15 +36,15 @@ impl Metric {
 }
 
 impl std::str::FromStr for Metric {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = crate::error::Error;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
         match s {
             "point" => Ok(Metric::Point),
             "plane" => Ok(Metric::Plane),
             "quadric" => Ok(Metric::Quadric),
-            _ => Err(format!(
+            _ => Err(crate::error::Error::InvalidInput(format!(
                 "unknown metric '{s}' (expected point, plane or quadric)"
-            )),
+            ))),
         }
     }
 }
@@ -94,17 +94,17 @@ impl RobustKernel {
 }
 
 impl std::str::FromStr for RobustKernel {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = crate::error::Error;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
         match s {
             "none" => Ok(Self::None),
             "huber" => Ok(Self::Huber),
             "tukey" => Ok(Self::Tukey),
             "cauchy" => Ok(Self::Cauchy),
             "geman-mcclure" | "gm" => Ok(Self::GemanMcClure),
-            _ => Err(format!(
+            _ => Err(crate::error::Error::InvalidInput(format!(
                 "unknown robust kernel '{s}' (expected none, huber, tukey, cauchy, geman-mcclure)"
-            )),
+            ))),
         }
     }
 }
@@ -169,6 +169,24 @@ pub(crate) fn robust_weight_cost_lanes<T: Lane>(kernel: u32, e: T, s: T) -> (T, 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn unknown_names_are_invalid_input_naming_the_value() {
+        assert_eq!("plane".parse::<Metric>().unwrap(), Metric::Plane);
+        assert_eq!(
+            "gm".parse::<RobustKernel>().unwrap(),
+            RobustKernel::GemanMcClure
+        );
+        for e in [
+            "planar".parse::<Metric>().unwrap_err(),
+            "planar".parse::<RobustKernel>().unwrap_err(),
+        ] {
+            assert!(
+                matches!(&e, crate::Error::InvalidInput(m) if m.contains("'planar'")),
+                "{e}"
+            );
+        }
+    }
 
     #[test]
     fn weights_are_the_derivative_of_the_cost() {

@@ -8,6 +8,7 @@
 //! `∂r/∂ξ = [ (x × a)ᵀ  aᵀ ]`. Every Jacobian in d2reg (CPU and WGSL) follows this, and the tests
 //! check it against finite differences.
 
+use crate::error::Error;
 use nalgebra::{Isometry3, Matrix3, Matrix6, Translation3, UnitQuaternion, Vector3, Vector6};
 
 /// The SE(3) exponential of `ξ = (ω, v)` (rotation first), as an isometry.
@@ -67,31 +68,39 @@ pub fn distance(a: &Isometry3<f64>, b: &Isometry3<f64>) -> (f64, f64) {
 
 /// An isometry from a row-major 4x4 matrix, checking that it is rigid: finite, the rotation
 /// block orthonormal with determinant +1 (to `tol`), and the last row (0, 0, 0, 1).
-pub fn from_matrix(m: &[[f64; 4]; 4], tol: f64) -> Result<Isometry3<f64>, String> {
+///
+/// # Errors
+/// [`Error::InvalidInput`] saying which of these the matrix fails.
+pub fn from_matrix(m: &[[f64; 4]; 4], tol: f64) -> Result<Isometry3<f64>, Error> {
     if m.iter().flatten().any(|v| !v.is_finite()) {
-        return Err("the matrix has a NaN or infinite entry".into());
+        return Err(Error::InvalidInput(
+            "the matrix has a NaN or infinite entry".into(),
+        ));
     }
     if m[3][0].abs() > tol
         || m[3][1].abs() > tol
         || m[3][2].abs() > tol
         || (m[3][3] - 1.0).abs() > tol
     {
-        return Err(format!("the last row is {:?}, not (0, 0, 0, 1)", m[3]));
+        return Err(Error::InvalidInput(format!(
+            "the last row is {:?}, not (0, 0, 0, 1)",
+            m[3]
+        )));
     }
     let r = Matrix3::new(
         m[0][0], m[0][1], m[0][2], m[1][0], m[1][1], m[1][2], m[2][0], m[2][1], m[2][2],
     );
     let ortho = (r.transpose() * r - Matrix3::identity()).abs().max();
     if ortho > tol {
-        return Err(format!(
+        return Err(Error::InvalidInput(format!(
             "the rotation block is not orthonormal (|RᵀR − I| = {ortho:.3e})"
-        ));
+        )));
     }
     let det = r.determinant();
     if (det - 1.0).abs() > tol {
-        return Err(format!(
+        return Err(Error::InvalidInput(format!(
             "the rotation block has determinant {det:.6}, not +1"
-        ));
+        )));
     }
     let rot = UnitQuaternion::from_matrix(&r);
     Ok(Isometry3::from_parts(
@@ -190,10 +199,16 @@ mod tests {
         let mut m = to_matrix(&exp(&Vector6::new(0.1, 0.2, 0.3, 1.0, 2.0, 3.0)));
         assert!(from_matrix(&m, 1e-6).is_ok());
         m[0][0] *= 1.1;
-        assert!(from_matrix(&m, 1e-6).unwrap_err().contains("orthonormal"));
+        assert!(from_matrix(&m, 1e-6)
+            .unwrap_err()
+            .to_string()
+            .contains("orthonormal"));
         let mut n = to_matrix(&Isometry3::identity());
         n[1][1] = -1.0; // reflection
-        assert!(from_matrix(&n, 1e-6).unwrap_err().contains("determinant"));
+        assert!(from_matrix(&n, 1e-6)
+            .unwrap_err()
+            .to_string()
+            .contains("determinant"));
         let mut p = to_matrix(&Isometry3::identity());
         p[2][3] = f64::NAN;
         assert!(from_matrix(&p, 1e-6).is_err());

@@ -116,7 +116,8 @@ impl Truth {
             .iter()
             .enumerate()
             .map(|(k, m)| {
-                crate::se3::from_matrix(m, 1e-6).map_err(|e| bad(format!("cameras[{k}]: {e}")))
+                crate::se3::from_matrix(m, 1e-6)
+                    .map_err(|e| bad(format!("cameras[{k}]: {}", e.message())))
             })
             .collect::<Result<Vec<_>, _>>()?;
         Ok(Self {

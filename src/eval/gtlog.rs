@@ -163,7 +163,7 @@ pub fn read_gt_log(path: impl AsRef<Path>) -> Result<Vec<GtPair>, EvalError> {
             // The published poses come from reconstructions and are rigid only to about 1e-4
             // (determinant 0.9999 on some): accept them to 5e-3 and use the nearest rotation.
             let transform = se3::from_matrix(&m, 5e-3)
-                .map_err(|e| parse_err(path, hl, format!("pair ({i}, {j}): {e}")))?;
+                .map_err(|e| parse_err(path, hl, format!("pair ({i}, {j}): {}", e.message())))?;
             Ok(GtPair { i, j, transform })
         })
         .collect()

@@ -198,13 +198,15 @@ pub enum Method {
 }
 
 impl std::str::FromStr for Method {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = crate::error::Error;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
         match s {
             "pdm" => Ok(Self::Pdm),
             "tdm" => Ok(Self::Tdm),
             "sdm" => Ok(Self::Sdm),
-            _ => Err(format!("unknown method '{s}' (expected sdm, tdm or pdm)")),
+            _ => Err(crate::error::Error::InvalidInput(format!(
+                "unknown method '{s}' (expected sdm, tdm or pdm)"
+            ))),
         }
     }
 }
@@ -233,14 +235,14 @@ pub enum Enclose {
 }
 
 impl std::str::FromStr for Enclose {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = crate::error::Error;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
         match s {
             "outer" | "below" => Ok(Self::Outer),
             "inner" | "above" => Ok(Self::Inner),
-            _ => Err(format!(
+            _ => Err(crate::error::Error::InvalidInput(format!(
                 "unknown side '{s}' (expected outer or inner; below or above for surfaces)"
-            )),
+            ))),
         }
     }
 }

@@ -93,8 +93,8 @@ impl GlobalMethod {
 }
 
 impl std::str::FromStr for GlobalMethod {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = crate::error::Error;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
         match s {
             "both" => Ok(Self::Both),
             // `fpfh_ransac` is how the JSON and the text output name it.
@@ -102,9 +102,9 @@ impl std::str::FromStr for GlobalMethod {
             "multistart" => Ok(Self::Multistart),
             "sc2" => Ok(Self::Sc2),
             "all" => Ok(Self::All),
-            _ => Err(format!(
+            _ => Err(crate::error::Error::InvalidInput(format!(
                 "unknown global method '{s}' (expected both, sc2, fpfh, multistart or all)"
-            )),
+            ))),
         }
     }
 }

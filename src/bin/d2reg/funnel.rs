@@ -93,7 +93,7 @@ pub fn run(args: &FunnelArgs) -> Result<(), Error> {
     crate::check_outputs(&outputs, &inputs)?;
     let truth = match (&args.truth, &args.truth_bunny_conf) {
         (Some(p), _) => se3::from_matrix(&io::read_matrix4(p)?, 1e-4)
-            .map_err(|e| Error::InvalidInput(format!("--truth {}: {e}", p.display())))?,
+            .map_err(|e| e.context(format!("--truth {}", p.display())))?,
         (None, Some(conf)) => {
             bunny_conf_truth(conf, &file_name(&args.source)?, &file_name(&args.target)?)?
         }

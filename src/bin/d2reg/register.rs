@@ -158,8 +158,7 @@ pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
                     io::MAX_COORD
                 )));
             }
-            se3::from_matrix(&m, 1e-4)
-                .map_err(|e| Error::InvalidInput(format!("--init {}: {e}", p.display())))?
+            se3::from_matrix(&m, 1e-4).map_err(|e| e.context(format!("--init {}", p.display())))?
         }
     };
     if args.global && args.init.is_some() {
