@@ -47,7 +47,7 @@ fn load_lidar_target() -> PointCloud {
         .chunks_exact(16)
         .map(|r| [f(r, 0), f(r, 1), f(r, 2)])
         .collect();
-    let (cloud, _, _) = PointCloud::from_world(&pts);
+    let cloud = PointCloud::from_world(&pts).cloud;
     remove_zeros(&cloud).0
 }
 

@@ -36,7 +36,7 @@ fn drop_near_origin(c: &PointCloud) -> PointCloud {
     let keep: Vec<usize> = (0..c.len())
         .filter(|&i| c.world(i).length_squared() >= 1e-3)
         .collect();
-    c.select(&keep)
+    c.select(&keep).expect("indices from 0..len")
 }
 
 /// CPU ticks busy on the whole machine (user, nice, system, irq, softirq, steal) and used by

@@ -87,6 +87,20 @@ pub struct FiniteReport {
     pub dropped: usize,
 }
 
+/// What the filtering constructors ([`PointCloud::from_world`],
+/// [`PointCloud::from_f32_filtered`]) return: the cloud of the points kept, where each came
+/// from, and how many were dropped.
+#[derive(Clone, Debug)]
+pub struct Filtered {
+    /// The points kept.
+    pub cloud: PointCloud,
+    /// For each point of [`Self::cloud`], its index in the input (ascending), so that callers
+    /// can carry other per-point data along.
+    pub kept: Vec<usize>,
+    /// How many points were dropped.
+    pub report: FiniteReport,
+}
+
 impl PointCloud {
     /// A cloud from working coordinates relative to `origin`.
     ///
@@ -129,9 +143,9 @@ impl PointCloud {
     /// keep no useful precision), are dropped and counted; the origin is chosen as the rounded
     /// centroid of the kept points so that the f32 working coordinates stay small.
     ///
-    /// Returns the cloud and the indices (into `points`) of the points kept, so that callers can
-    /// carry other per-point data along.
-    pub fn from_world(points: &[[f64; 3]]) -> (Self, Vec<usize>, FiniteReport) {
+    /// Returns the cloud, the indices (into `points`) of the points kept, so that callers can
+    /// carry other per-point data along, and the count dropped.
+    pub fn from_world(points: &[[f64; 3]]) -> Filtered {
         let limit = crate::io::MAX_COORD;
         let kept: Vec<usize> = (0..points.len())
             .filter(|&i| points[i].iter().all(|c| c.is_finite() && c.abs() <= limit))
@@ -144,21 +158,21 @@ impl PointCloud {
         let report = FiniteReport {
             dropped: points.len() - kept.len(),
         };
-        (
-            Self {
+        Filtered {
+            cloud: Self {
                 origin,
                 positions,
                 ..Default::default()
             },
             kept,
             report,
-        )
+        }
     }
 
     /// A cloud from f32 coordinates that are already in working units (origin zero), dropping
     /// points with a non-finite coordinate or one beyond ±[`crate::io::MAX_COORD`]. Returns the
     /// kept indices and the count dropped.
-    pub fn from_f32_filtered(points: &[[f32; 3]]) -> (Self, Vec<usize>, FiniteReport) {
+    pub fn from_f32_filtered(points: &[[f32; 3]]) -> Filtered {
         let limit = crate::io::MAX_COORD as f32;
         let kept: Vec<usize> = (0..points.len())
             .filter(|&i| points[i].iter().all(|c| c.is_finite() && c.abs() <= limit))
@@ -167,14 +181,14 @@ impl PointCloud {
         let report = FiniteReport {
             dropped: points.len() - kept.len(),
         };
-        (
-            Self {
+        Filtered {
+            cloud: Self {
                 positions,
                 ..Default::default()
             },
             kept,
             report,
-        )
+        }
     }
 
     /// Number of points.
@@ -290,7 +304,23 @@ impl PointCloud {
     }
 
     /// A new cloud with the points at `indices` (in that order), every attribute carried along.
-    pub fn select(&self, indices: &[usize]) -> PointCloud {
+    /// An index may repeat.
+    ///
+    /// # Errors
+    /// [`Error::InvalidInput`] naming the first index that is not below [`Self::len`].
+    pub fn select(&self, indices: &[usize]) -> Result<PointCloud, Error> {
+        if let Some((k, &i)) = indices.iter().enumerate().find(|(_, &i)| i >= self.len()) {
+            return Err(Error::InvalidInput(format!(
+                "select: index {i} (entry {k}) is out of range for a cloud of {} points",
+                self.len()
+            )));
+        }
+        Ok(self.gather(indices))
+    }
+
+    /// [`Self::select`] for indices the caller derived from this cloud's own range (filters,
+    /// sorts, samples), which need no check; panics on an index out of range.
+    pub(crate) fn gather(&self, indices: &[usize]) -> PointCloud {
         // In parallel (a gather per array, in order): the zero filter and the spatial sorts
         // select whole scans, and each gather is a pass over megabytes.
         fn pick<T: Copy + Send + Sync>(v: &[T], indices: &[usize]) -> Vec<T> {
@@ -432,11 +462,16 @@ mod tests {
     fn coordinates_beyond_max_coord_are_refused_or_dropped_not_made_infinite() {
         // Finite in f64 but not in f32 (1e39), or f32 values whose differences overflow (3e38):
         // the extent turned infinite and the error later named a cell size nobody gave.
-        let (c, kept, report) =
-            PointCloud::from_world(&[[1e39, 0.0, 0.0], [-1e39, 0.0, 0.0], [0.0, 1.0, 0.0]]);
+        let Filtered {
+            cloud: c,
+            kept,
+            report,
+        } = PointCloud::from_world(&[[1e39, 0.0, 0.0], [-1e39, 0.0, 0.0], [0.0, 1.0, 0.0]]);
         assert_eq!((c.len(), kept, report.dropped), (1, vec![2], 2));
         assert!(c.positions().iter().all(|p| p.is_finite()));
-        let (c, _, report) = PointCloud::from_f32_filtered(&[[3e38, 0.0, 0.0], [1.0, 2.0, 3.0]]);
+        let Filtered {
+            cloud: c, report, ..
+        } = PointCloud::from_f32_filtered(&[[3e38, 0.0, 0.0], [1.0, 2.0, 3.0]]);
         assert_eq!((c.len(), report.dropped), (1, 1));
         let e = PointCloud::new(DVec3::ZERO, vec![Vec3::ZERO, Vec3::new(3e38, 0.0, 0.0)])
             .unwrap_err()
@@ -466,7 +501,11 @@ mod tests {
                 ]
             })
             .collect();
-        let (cloud, kept, rep) = PointCloud::from_world(&pts);
+        let Filtered {
+            cloud,
+            kept,
+            report: rep,
+        } = PointCloud::from_world(&pts);
         assert_eq!(rep.dropped, 0);
         assert_eq!(kept.len(), 100);
         for (i, p) in pts.iter().enumerate() {
@@ -486,7 +525,11 @@ mod tests {
             [1.0, f64::INFINITY, 0.0],
             [1.0, 2.0, 3.0],
         ];
-        let (cloud, kept, rep) = PointCloud::from_world(&pts);
+        let Filtered {
+            cloud,
+            kept,
+            report: rep,
+        } = PointCloud::from_world(&pts);
         assert_eq!(rep.dropped, 2);
         assert_eq!(kept, vec![0, 3]);
         assert_eq!(cloud.len(), 2);
@@ -499,9 +542,14 @@ mod tests {
         c.set_attribute("intensity", vec![1.0, 2.0, 3.0]).unwrap();
         c.set_normals(Some(vec![Vec3::Z; 3])).unwrap();
         assert!(c.set_attribute("bad", vec![1.0]).is_err());
-        let s = c.select(&[2, 0]);
+        let s = c.select(&[2, 0]).unwrap();
         assert_eq!(s.positions(), &[Vec3::Z, Vec3::X]);
         assert_eq!(s.attribute("intensity").unwrap(), &[3.0, 1.0]);
         assert_eq!(s.normals().unwrap().len(), 2);
+        let e = c.select(&[0, 3]).unwrap_err();
+        assert!(
+            matches!(&e, Error::InvalidInput(m) if m.contains("index 3") && m.contains("3 points")),
+            "{e}"
+        );
     }
 }

@@ -46,7 +46,7 @@ pub use glam;
 pub use nalgebra;
 
 pub use backend::{make_backend, Backend, BackendChoice, BackendReport};
-pub use cloud::{Attribute, Curvature, FiniteReport, PointCloud};
+pub use cloud::{Attribute, Curvature, Filtered, FiniteReport, PointCloud};
 pub use error::{Error, Result};
 pub use field::SquaredDistanceField;
 pub use metric::{Metric, RobustKernel};

@@ -1179,7 +1179,7 @@ pub fn prepare_target(target: &mut PointCloud, metric: Metric) -> Result<f64, Er
                     !drop
                 })
                 .collect();
-            *target = target.select(&keep);
+            *target = target.gather(&keep);
         } else {
             log::warn!("{problem}: estimating the target's {what}s from its points instead");
             if what == "normal" {
@@ -1308,7 +1308,7 @@ pub struct Evaluation {
 /// # Example
 /// ```
 /// use d2reg::registration::evaluate;
-/// let (cloud, _, _) = d2reg::PointCloud::from_world(&[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]);
+/// let cloud = d2reg::PointCloud::from_world(&[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]).cloud;
 /// let e = evaluate(&cloud, &cloud, &nalgebra::Isometry3::identity(), 0.1)?;
 /// assert_eq!((e.fitness, e.rmse, e.inliers), (1.0, 0.0, 3));
 /// # Ok::<(), d2reg::Error>(())
@@ -1358,8 +1358,8 @@ pub struct Correspondence {
 /// # Example
 /// ```
 /// use d2reg::registration::correspondences;
-/// let (target, _, _) = d2reg::PointCloud::from_world(&[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]);
-/// let (source, _, _) = d2reg::PointCloud::from_world(&[[1.0, 0.05, 0.0], [5.0, 0.0, 0.0]]);
+/// let target = d2reg::PointCloud::from_world(&[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]).cloud;
+/// let source = d2reg::PointCloud::from_world(&[[1.0, 0.05, 0.0], [5.0, 0.0, 0.0]]).cloud;
 /// let c = correspondences(&source, &target, &nalgebra::Isometry3::identity(), 0.1)?;
 /// assert_eq!(c.len(), 1);
 /// assert_eq!((c[0].source, c[0].target), (0, 1));

@@ -16,7 +16,7 @@ fn corpus() -> &'static Vec<(String, Vec<u8>)> {
         let mut v: Vec<(String, Vec<u8>)> = Vec::new();
         let pts: Vec<[f64; 3]> =
             (0..20).map(|i| [i as f64 * 0.3, (i * i) as f64 * 0.01, 5.0 - i as f64]).collect();
-        let (mut c, _, _) = PointCloud::from_world(&pts);
+        let mut c = PointCloud::from_world(&pts).cloud;
         c.set_normals(Some(vec![Vec3::Z; 20])).unwrap();
         c.set_attribute("intensity", (0..20).map(|i| i as f32).collect()).unwrap();
         let dir = tempfile::tempdir().unwrap();

@@ -9,7 +9,7 @@ use d2reg::{Curvature, PointCloud};
 use glam::{DVec3, Vec3};
 
 fn sample(world: &[[f64; 3]]) -> PointCloud {
-    let (mut c, _, _) = PointCloud::from_world(world);
+    let mut c = PointCloud::from_world(world).cloud;
     let n = c.len();
     c.set_normals(Some(
         (0..n)

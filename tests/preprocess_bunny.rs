@@ -39,7 +39,7 @@ fn load_bunny(name: &str) -> PointCloud {
         })
         .collect();
     assert_eq!(pts.len(), n);
-    PointCloud::from_world(&pts).0
+    PointCloud::from_world(&pts).cloud
 }
 
 #[test]

@@ -20,7 +20,7 @@ fn random_cloud(n: usize, seed: u64) -> PointCloud {
             ]
         })
         .collect();
-    let mut c = PointCloud::from_world(&pts).0;
+    let mut c = PointCloud::from_world(&pts).cloud;
     let ids: Vec<f32> = (0..n).map(|i| i as f32).collect();
     c.set_attribute("id", ids).unwrap();
     c
@@ -64,7 +64,7 @@ fn voxel_centroids_and_attribute_means_are_exact_on_a_hand_built_cloud() {
 fn voxel_grid_is_aligned_to_world_coordinates_not_the_origin() {
     // The same world points with two different origins give the same voxels.
     let world = [[100.2, 5.1, 0.3], [100.4, 5.3, 0.1], [100.6, 5.1, 0.3]];
-    let a = PointCloud::from_world(&world).0;
+    let a = PointCloud::from_world(&world).cloud;
     let shifted: Vec<Vec3> = world
         .iter()
         .map(|p| (DVec3::from(*p) - DVec3::new(100.0, 5.0, 0.0)).as_vec3())
@@ -213,7 +213,7 @@ fn outlier_removal_removes_injected_far_points_only() {
             0.5 + rng.random::<f64>(),
         ]);
     }
-    let mut c = PointCloud::from_world(&pts).0;
+    let mut c = PointCloud::from_world(&pts).cloud;
     c.set_attribute("id", (0..pts.len()).map(|i| i as f32).collect())
         .unwrap();
     let (kept, removed) = statistical_outlier_removal(&c, 10, 2.0).unwrap();

@@ -32,7 +32,7 @@ fn sphere(n: usize, r: f64, c: DVec3, sigma: f64, seed: u64) -> PointCloud {
     let pts: Vec<[f64; 3]> = (0..n)
         .map(|_| (c + unit(&mut rng) * (r + sigma * gauss(&mut rng))).to_array())
         .collect();
-    PointCloud::from_world(&pts).0
+    PointCloud::from_world(&pts).cloud
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -210,7 +210,7 @@ fn cylinder_has_curvatures_one_over_r_and_zero_with_e2_along_the_axis() {
             [r * t.cos(), r * t.sin(), z]
         })
         .collect();
-    let mut cloud = PointCloud::from_world(&pts).0;
+    let mut cloud = PointCloud::from_world(&pts).cloud;
     let nopts = NormalOptions {
         neighborhood: Neighborhood::Auto,
         orientation: Orientation::None,
@@ -272,7 +272,7 @@ fn plane(m: usize, h: f64, c: DVec3, n: DVec3, sigma: f64, seed: u64) -> PointCl
             (c + a * u + b * v + n * sigma * gauss(&mut rng)).to_array()
         })
         .collect();
-    PointCloud::from_world(&pts).0
+    PointCloud::from_world(&pts).cloud
 }
 
 #[test]
@@ -472,7 +472,7 @@ fn bad_options_are_typed_errors() {
         assert!(m.contains("Spacings("), "{m}");
     }
     // Two coincident points have no positive spacing to take a radius from.
-    let (mut twin, _, _) = PointCloud::from_world(&[[1.0, 2.0, 3.0], [1.0, 2.0, 3.0]]);
+    let mut twin = PointCloud::from_world(&[[1.0, 2.0, 3.0], [1.0, 2.0, 3.0]]).cloud;
     let m = err(estimate_normals(
         &mut twin,
         &NormalOptions {

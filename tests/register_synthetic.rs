@@ -555,8 +555,8 @@ fn evaluate_scores_a_pose_with_exact_nearest_neighbours() {
         .flat_map(|i| (0..30).map(move |j| [i as f64 * s, j as f64 * s, 0.0]))
         .collect();
     let lifted: Vec<[f64; 3]> = grid.iter().map(|p| [p[0], p[1], p[2] + h]).collect();
-    let (target, _, _) = PointCloud::from_world(&grid);
-    let (source, _, _) = PointCloud::from_world(&lifted);
+    let target = PointCloud::from_world(&grid).cloud;
+    let source = PointCloud::from_world(&lifted).cloud;
     let e = evaluate(&source, &target, &Isometry3::identity(), 2.0 * h).unwrap();
     assert_eq!((e.fitness, e.inliers), (1.0, 900));
     assert!((e.rmse - h).abs() < 1e-6, "{}", e.rmse);
@@ -573,7 +573,7 @@ fn evaluate_scores_a_pose_with_exact_nearest_neighbours() {
             [t.sin(), (1.3 * t).cos(), (0.7 * t).sin() * 0.5]
         })
         .collect();
-    let (cloud, _, _) = PointCloud::from_world(&pts);
+    let cloud = PointCloud::from_world(&pts).cloud;
     let m = motion(0.02, -0.01, 0.03, 0.01, 0.02, -0.01);
     let (max_d, e) = (0.05, evaluate(&cloud, &cloud, &m, 0.05).unwrap());
     let d2: Vec<f64> = pts
@@ -610,8 +610,8 @@ fn correspondences_are_the_brute_force_nearest_pairs() {
             .collect()
     };
     let (src, tgt) = (cloud(300, 0.77), cloud(500, 0.41));
-    let (source, _, _) = PointCloud::from_world(&src);
-    let (target, _, _) = PointCloud::from_world(&tgt);
+    let source = PointCloud::from_world(&src).cloud;
+    let target = PointCloud::from_world(&tgt).cloud;
     let m = motion(0.02, -0.01, 0.03, 0.01, 0.02, -0.01);
     let max_d = 0.08;
     let got = correspondences(&source, &target, &m, max_d).unwrap();

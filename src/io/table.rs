@@ -248,6 +248,10 @@ fn from_world(world: Vec<[f64; 3]>) -> Result<(PointCloud, Option<Vec<usize>>), 
             });
         }
     }
-    let (cloud, kept, report) = PointCloud::from_world(&world);
+    let crate::cloud::Filtered {
+        cloud,
+        kept,
+        report,
+    } = PointCloud::from_world(&world);
     Ok((cloud, (report.dropped > 0).then_some(kept)))
 }

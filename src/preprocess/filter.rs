@@ -21,7 +21,7 @@ pub fn remove_zeros(cloud: &PointCloud) -> (PointCloud, usize) {
     if removed == 0 {
         return (cloud.clone(), 0);
     }
-    (cloud.select(&keep), removed)
+    (cloud.gather(&keep), removed)
 }
 
 #[cfg(test)]
@@ -30,8 +30,8 @@ mod tests {
 
     #[test]
     fn exact_zeros_go_and_near_zeros_stay() {
-        let (c, _, _) =
-            PointCloud::from_world(&[[0.0; 3], [1e-7, 0.0, 0.0], [0.0; 3], [1.0, 2.0, 3.0]]);
+        let c =
+            PointCloud::from_world(&[[0.0; 3], [1e-7, 0.0, 0.0], [0.0; 3], [1.0, 2.0, 3.0]]).cloud;
         let (f, removed) = remove_zeros(&c);
         assert_eq!(removed, 2);
         assert_eq!(f.len(), 2);

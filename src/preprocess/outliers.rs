@@ -62,5 +62,5 @@ pub fn statistical_outlier_removal(
     let keep: Vec<usize> = (0..n).filter(|&i| mean_dist[i] <= threshold).collect();
     let removed = n - keep.len();
     log::debug!("outlier removal: k={k} std_ratio={std_ratio} threshold={threshold:.4} removed {removed} of {n}");
-    Ok((cloud.select(&keep), removed))
+    Ok((cloud.gather(&keep), removed))
 }

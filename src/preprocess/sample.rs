@@ -35,5 +35,5 @@ pub fn random_subsample(cloud: &PointCloud, count: usize, seed: u64) -> PointClo
     }
     idx.truncate(count);
     idx.sort_unstable();
-    cloud.select(&idx)
+    cloud.gather(&idx)
 }

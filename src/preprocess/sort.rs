@@ -71,7 +71,7 @@ pub(crate) fn morton_order(points: &[Vec3], cell: f32) -> Vec<usize> {
 pub fn spatial_sort(cloud: &PointCloud) -> (PointCloud, Vec<usize>) {
     // A zero cell is replaced by the smallest cell that covers the extent.
     let perm = morton_order(cloud.positions(), 0.0);
-    (cloud.select(&perm), perm)
+    (cloud.gather(&perm), perm)
 }
 
 /// [`spatial_sort`] with an explicit cell size (working units).
@@ -87,7 +87,7 @@ pub fn spatial_sort_with_cell(
         )));
     }
     let perm = morton_order(cloud.positions(), cell);
-    Ok((cloud.select(&perm), perm))
+    Ok((cloud.gather(&perm), perm))
 }
 
 #[cfg(test)]
