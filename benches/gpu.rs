@@ -80,14 +80,7 @@ fn bench(c: &mut Criterion) {
     group.throughput(Throughput::Elements(N as u64));
     group.sample_size(10);
     for metric in [Metric::Point, Metric::Quadric] {
-        let p = LinearizeParams::new(
-            &pose,
-            0.03,
-            metric.code(),
-            RobustKernel::Huber.code(),
-            0.01,
-            N as u32,
-        );
+        let p = LinearizeParams::new(&pose, 0.03, metric, RobustKernel::Huber, 0.01, N as u32);
         let mut cpu = CpuBackend::new(None).unwrap();
         cpu.set_data(&data).unwrap();
         group.bench_function(format!("cpu/{metric}"), |b| {

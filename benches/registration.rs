@@ -118,8 +118,8 @@ fn bench_linearize(c: &mut Criterion) {
             let params = LinearizeParams::new(
                 &Isometry3::identity(),
                 3.0 * s,
-                metric.code(),
-                0,
+                metric,
+                d2reg::RobustKernel::None,
                 1.0,
                 pts.len() as u32,
             );

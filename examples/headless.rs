@@ -93,8 +93,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let p = LinearizeParams::new(
             &Isometry3::identity(),
             0.03,
-            metric.code(),
-            RobustKernel::Huber.code(),
+            metric,
+            RobustKernel::Huber,
             0.01,
             n as u32,
         );

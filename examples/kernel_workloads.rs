@@ -84,8 +84,8 @@ fn run(
         let p = LinearizeParams::new(
             &Isometry3::identity(),
             max_d as f32,
-            metric.code(),
-            0,
+            metric,
+            d2reg::RobustKernel::None,
             1.0,
             pts.len() as u32,
         );

@@ -43,8 +43,8 @@ fn main() {
     let p = d2reg::cpu::linearize::LinearizeParams::new(
         &nalgebra::Isometry3::identity(),
         3.0 * s,
-        mode.min(2),
-        0,
+        d2reg::Metric::from_code(mode.min(2)).expect("codes 0 to 2 are metrics"),
+        d2reg::RobustKernel::None,
         1.0,
         pts.len() as u32,
     );

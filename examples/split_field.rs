@@ -137,8 +137,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let p = LinearizeParams::new(
             &pose,
             6.0 * step,
-            metric.code(),
-            RobustKernel::Huber.code(),
+            metric,
+            RobustKernel::Huber,
             step,
             n_data as u32,
         );

@@ -68,8 +68,8 @@ fn main() -> Result<(), d2reg::Error> {
             let params = LinearizeParams::new(
                 &pose,
                 max_distance,
-                metric.code(),
-                RobustKernel::None.code(),
+                metric,
+                RobustKernel::None,
                 1.0,
                 points.len() as u32,
             );

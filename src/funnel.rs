@@ -170,8 +170,8 @@ impl Prepared {
                             let p = LinearizeParams::new(
                                 &poses[i],
                                 dmax as f32,
-                                opts.metric.code(),
-                                0,
+                                opts.metric,
+                                crate::metric::RobustKernel::None,
                                 1.0,
                                 n as u32,
                             );
@@ -185,8 +185,8 @@ impl Prepared {
                 LinearizeParams::new(
                     t,
                     dmax as f32,
-                    opts.metric.code(),
-                    opts.kernel.code(),
+                    opts.metric,
+                    opts.kernel,
                     scales[i],
                     n as u32,
                 )
@@ -199,7 +199,7 @@ impl Prepared {
                 .zip(systems)
                 .map(|(&i, sys)| {
                     let outlier_cost =
-                        robust_weight_cost(opts.kernel.code(), dmax as f32, scales[i]).1 as f64;
+                        robust_weight_cost(opts.kernel, dmax as f32, scales[i]).1 as f64;
                     (
                         i,
                         StageRun::new(

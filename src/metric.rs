@@ -31,6 +31,11 @@ impl Metric {
         }
     }
 
+    /// The metric of a shader code ([`Self::code`]), `None` for a code no metric has.
+    pub fn from_code(code: u32) -> Option<Self> {
+        Self::ALL.into_iter().find(|m| m.code() == code)
+    }
+
     /// All metrics, in order point, plane, quadric.
     pub const ALL: [Metric; 3] = [Metric::Point, Metric::Plane, Metric::Quadric];
 }
@@ -91,6 +96,20 @@ impl RobustKernel {
             RobustKernel::GemanMcClure => 4,
         }
     }
+
+    /// All kernels, in code order.
+    pub const ALL: [RobustKernel; 5] = [
+        RobustKernel::None,
+        RobustKernel::Huber,
+        RobustKernel::Tukey,
+        RobustKernel::Cauchy,
+        RobustKernel::GemanMcClure,
+    ];
+
+    /// The kernel of a shader code ([`Self::code`]), `None` for a code no kernel has.
+    pub fn from_code(code: u32) -> Option<Self> {
+        Self::ALL.into_iter().find(|k| k.code() == code)
+    }
 }
 
 impl std::str::FromStr for RobustKernel {
@@ -106,6 +125,19 @@ impl std::str::FromStr for RobustKernel {
                 "unknown robust kernel '{s}' (expected none, huber, tukey, cauchy, geman-mcclure)"
             ))),
         }
+    }
+}
+
+impl std::fmt::Display for RobustKernel {
+    /// The name [`FromStr`](std::str::FromStr) reads and the JSON output writes.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::None => "none",
+            Self::Huber => "huber",
+            Self::Tukey => "tukey",
+            Self::Cauchy => "cauchy",
+            Self::GemanMcClure => "geman-mcclure",
+        })
     }
 }
 
@@ -126,8 +158,8 @@ pub(crate) fn quadric_lambda_lanes<T: Lane>(d: T, kappa: T) -> T {
 
 /// IRLS weight `w(e)` and cost `ρ(e)` of a residual norm `e ≥ 0` under `kernel` with scale `s`.
 #[inline]
-pub fn robust_weight_cost(kernel: u32, e: f32, s: f32) -> (f32, f32) {
-    robust_weight_cost_lanes(kernel, e, s)
+pub fn robust_weight_cost(kernel: RobustKernel, e: f32, s: f32) -> (f32, f32) {
+    robust_weight_cost_lanes(kernel.code(), e, s)
 }
 
 /// [`robust_weight_cost`] in lanes. Both branches of a kernel are evaluated and one is selected,
@@ -191,7 +223,7 @@ mod tests {
     #[test]
     fn weights_are_the_derivative_of_the_cost() {
         // w(e) = ρ'(e) / (2e), checked by central differences for every kernel.
-        for kernel in 0..5 {
+        for kernel in RobustKernel::ALL {
             for &e in &[0.05f32, 0.3, 0.9, 1.7, 4.0] {
                 let s = 1.0;
                 let h = 1e-3;

@@ -761,22 +761,21 @@ pub(crate) fn run_schedule(
             (RobustKernel::None, _) => 1.0,
             (_, Some(s)) => s,
             _ => {
-                let p =
-                    LinearizeParams::new(&pose, dmax as f32, opts.metric.code(), 0, 1.0, n as u32);
+                let p = LinearizeParams::new(
+                    &pose,
+                    dmax as f32,
+                    opts.metric,
+                    crate::metric::RobustKernel::None,
+                    1.0,
+                    n as u32,
+                );
                 mad_scale(&src.residual_norms(&p)?).unwrap_or(dmax / 3.0)
             }
         } as f32;
         let params = |t: &Isometry3<f64>| {
-            LinearizeParams::new(
-                t,
-                dmax as f32,
-                opts.metric.code(),
-                opts.kernel.code(),
-                scale,
-                n as u32,
-            )
+            LinearizeParams::new(t, dmax as f32, opts.metric, opts.kernel, scale, n as u32)
         };
-        let outlier_cost = robust_weight_cost(opts.kernel.code(), dmax as f32, scale).1 as f64;
+        let outlier_cost = robust_weight_cost(opts.kernel, dmax as f32, scale).1 as f64;
         let tol = stage_tolerance(opts, su.extent, dmax, is_last);
         let mut lin = |t: &Isometry3<f64>| src.linearize(&params(t));
         let (r, sys, iters) = run_stage(

@@ -95,8 +95,8 @@ pub fn degeneracy(h: &Matrix6<f64>, mask: &DofMask, extent: f64, weak_ratio: f64
 /// use d2reg::cpu::{linearize::LinearizeParams, CpuBackend};
 /// use d2reg::field::{FieldOptions, Model};
 /// use d2reg::solver::{solve_step, DofMask};
-/// use d2reg::{se3, synthetic, Backend, Metric};
-/// use nalgebra::{Isometry3, Translation3, Vector6};
+/// use d2reg::nalgebra::{Isometry3, Translation3, Vector6};
+/// use d2reg::{se3, synthetic, Backend, Metric, RobustKernel};
 ///
 /// let target = synthetic::model(60);
 /// let motion = se3::exp(&Vector6::new(0.03, 0.0, 0.02, 0.02, 0.0, 0.0));
@@ -105,7 +105,7 @@ pub fn degeneracy(h: &Matrix6<f64>, mask: &DofMask, extent: f64, weak_ratio: f64
 /// // same frame, so the pose maps data-frame points into the field frame.
 /// let model = Arc::new(Model::from_cloud(&target)?);
 /// let c = target.origin() + model.center.as_dvec3();
-/// let points: Vec<glam::Vec3> =
+/// let points: Vec<d2reg::glam::Vec3> =
 ///     (0..source.len()).map(|i| (source.world(i) - c).as_vec3()).collect();
 /// let mut backend = CpuBackend::new(None)?;
 /// backend.set_data(&points)?;
@@ -119,7 +119,8 @@ pub fn degeneracy(h: &Matrix6<f64>, mask: &DofMask, extent: f64, weak_ratio: f64
 /// let mut pose = Isometry3::identity();
 /// for _ in 0..30 {
 ///     let n = points.len() as u32;
-///     let params = LinearizeParams::new(&pose, max_distance, Metric::Plane.code(), 0, 1.0, n);
+///     let params =
+///         LinearizeParams::new(&pose, max_distance, Metric::Plane, RobustKernel::None, 1.0, n);
 ///     let system = backend.linearize(&field, &params)?;
 ///     pose = se3::retract(&pose, &solve_step(&system, &DofMask::ALL, 1e-6));
 /// }

@@ -177,14 +177,7 @@ fn linearize_matches_cpu_for_every_metric_and_kernel() {
         for kernel in KERNELS {
             for _ in 0..2 {
                 let pose = random_pose(&mut rng, 0.02, 0.02);
-                let p = LinearizeParams::new(
-                    &pose,
-                    0.08,
-                    metric.code(),
-                    kernel.code(),
-                    0.03,
-                    data.len() as u32,
-                );
+                let p = LinearizeParams::new(&pose, 0.08, metric, kernel, 0.03, data.len() as u32);
                 let cpu = linearize::linearize(&field, &data, &p);
                 assert!(
                     cpu.inliers > 10_000,
@@ -211,8 +204,8 @@ fn both_reductions_match_cpu() {
     let p = LinearizeParams::new(
         &Isometry3::identity(),
         0.05,
-        Metric::Plane.code(),
-        1,
+        Metric::Plane,
+        d2reg::RobustKernel::Huber,
         0.01,
         data.len() as u32,
     );
@@ -260,8 +253,8 @@ fn data_larger_than_a_storage_binding_is_split_by_the_limit() {
         let p = LinearizeParams::new(
             &Isometry3::identity(),
             0.08,
-            metric.code(),
-            0,
+            metric,
+            d2reg::RobustKernel::None,
             1.0,
             data.len() as u32,
         );
@@ -285,8 +278,8 @@ fn chunked_data_matches_unchunked() {
     let p = LinearizeParams::new(
         &Isometry3::identity(),
         0.08,
-        Metric::Quadric.code(),
-        0,
+        Metric::Quadric,
+        d2reg::RobustKernel::None,
         1.0,
         data.len() as u32,
     );
@@ -320,7 +313,14 @@ fn a_data_subset_matches_cpu_on_the_same_prefix() {
         nalgebra::UnitQuaternion::from_euler_angles(0.01, 0.0, -0.01),
     );
     for n in [subset, data.len()] {
-        let p = LinearizeParams::new(&pose, 0.08, Metric::Plane.code(), 0, 1.0, n as u32);
+        let p = LinearizeParams::new(
+            &pose,
+            0.08,
+            Metric::Plane,
+            d2reg::RobustKernel::None,
+            1.0,
+            n as u32,
+        );
         let cpu = linearize::linearize(&field, &data[..n], &p);
         assert!(
             cpu.inliers as usize > n / 2,
@@ -333,12 +333,33 @@ fn a_data_subset_matches_cpu_on_the_same_prefix() {
         let batch = gpu.linearize_batch(&field, &[p, p]).unwrap();
         assert_systems_close(&batch[1], &cpu, "subset, batched");
     }
-    let p = LinearizeParams::new(&pose, 0.08, Metric::Plane.code(), 0, 1.0, 5_000);
+    let p = LinearizeParams::new(
+        &pose,
+        0.08,
+        Metric::Plane,
+        d2reg::RobustKernel::None,
+        1.0,
+        5_000,
+    );
     assert!(gpu.linearize(&field, &p).is_err());
     assert!(gpu.residual_norms(&field, &p).is_err());
     // One batch, two point counts: refused (one dispatch covers one set of chunks).
-    let all = LinearizeParams::new(&pose, 0.08, Metric::Plane.code(), 0, 1.0, 10_001);
-    let sub = LinearizeParams::new(&pose, 0.08, Metric::Plane.code(), 0, 1.0, subset as u32);
+    let all = LinearizeParams::new(
+        &pose,
+        0.08,
+        Metric::Plane,
+        d2reg::RobustKernel::None,
+        1.0,
+        10_001,
+    );
+    let sub = LinearizeParams::new(
+        &pose,
+        0.08,
+        Metric::Plane,
+        d2reg::RobustKernel::None,
+        1.0,
+        subset as u32,
+    );
     assert!(gpu.linearize_batch(&field, &[all, sub]).is_err());
     assert!(gpu.set_data_with_subset(&data, data.len() + 1).is_err());
 }
@@ -355,8 +376,8 @@ fn second_level_gpu_reduction_matches_cpu() {
     let p = LinearizeParams::new(
         &Isometry3::identity(),
         0.08,
-        Metric::Quadric.code(),
-        2,
+        Metric::Quadric,
+        d2reg::RobustKernel::Tukey,
         0.03,
         data.len() as u32,
     );
@@ -365,8 +386,8 @@ fn second_level_gpu_reduction_matches_cpu() {
     let moved = LinearizeParams::new(
         &random_pose(&mut rng, 0.02, 0.01),
         0.08,
-        Metric::Quadric.code(),
-        2,
+        Metric::Quadric,
+        d2reg::RobustKernel::Tukey,
         0.03,
         data.len() as u32,
     );
@@ -393,8 +414,8 @@ fn second_level_gpu_reduction_matches_cpu() {
     let p = LinearizeParams::new(
         &Isometry3::identity(),
         0.08,
-        Metric::Plane.code(),
-        0,
+        Metric::Plane,
+        d2reg::RobustKernel::None,
         1.0,
         big.len() as u32,
     );
@@ -444,8 +465,8 @@ fn residual_norms_match_cpu_in_the_callers_order() {
         let p = LinearizeParams::new(
             &Isometry3::identity(),
             0.03,
-            metric.code(),
-            0,
+            metric,
+            d2reg::RobustKernel::None,
             1.0,
             data.len() as u32,
         );
@@ -471,7 +492,14 @@ fn batched_hypotheses_match_one_by_one() {
     let poses: Vec<LinearizeParams> = (0..17)
         .map(|_| {
             let t = random_pose(&mut rng, 0.05, 0.05);
-            LinearizeParams::new(&t, 0.08, Metric::Quadric.code(), 3, 0.02, data.len() as u32)
+            LinearizeParams::new(
+                &t,
+                0.08,
+                Metric::Quadric,
+                d2reg::RobustKernel::Cauchy,
+                0.02,
+                data.len() as u32,
+            )
         })
         .collect();
     let mut gpu = GpuBackend::new(ctx);
@@ -591,7 +619,14 @@ fn dispatches_wrapped_into_two_dimensions_match_cpu() {
     let poses: Vec<LinearizeParams> = (0..5)
         .map(|_| {
             let t = random_pose(&mut rng, 0.05, 0.05);
-            LinearizeParams::new(&t, 0.08, Metric::Quadric.code(), 3, 0.02, data.len() as u32)
+            LinearizeParams::new(
+                &t,
+                0.08,
+                Metric::Quadric,
+                d2reg::RobustKernel::Cauchy,
+                0.02,
+                data.len() as u32,
+            )
         })
         .collect();
     let single = gpu.linearize(&field, &poses[0]).unwrap();
@@ -717,7 +752,14 @@ fn stages_match_cpu_on_a_real_lidar_scan() {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(16);
     for _ in 0..3 {
         let pose = random_pose(&mut rng, 0.01, 0.1) * to_field;
-        let p = LinearizeParams::new(&pose, 1.0, Metric::Point.code(), 1, 0.3, data.len() as u32);
+        let p = LinearizeParams::new(
+            &pose,
+            1.0,
+            Metric::Point,
+            d2reg::RobustKernel::Huber,
+            0.3,
+            data.len() as u32,
+        );
         let cpu = linearize::linearize(&cpu_field, &data, &p);
         assert!(cpu.inliers > 30_000, "{} inliers", cpu.inliers);
         let g = gpu.linearize(&gpu_field, &p).unwrap();
@@ -1031,14 +1073,7 @@ fn quadric_stages_and_registration_match_cpu_on_the_real_pair() {
     gpu.set_data(&data).unwrap();
     for metric in [Metric::Plane, Metric::Quadric] {
         for kernel in [RobustKernel::None, RobustKernel::Tukey] {
-            let p = LinearizeParams::new(
-                &to_field,
-                0.6,
-                metric.code(),
-                kernel.code(),
-                0.3,
-                data.len() as u32,
-            );
+            let p = LinearizeParams::new(&to_field, 0.6, metric, kernel, 0.3, data.len() as u32);
             let cpu = linearize::linearize(&field, &data, &p);
             assert!(cpu.inliers > 30_000, "{} inliers", cpu.inliers);
             let g = gpu.linearize(&field, &p).unwrap();
@@ -1184,8 +1219,8 @@ fn fields_larger_than_one_binding_are_split_and_match_cpu() {
                 let p = LinearizeParams::new(
                     &pose,
                     4.0 * noise,
-                    metric.code(),
-                    kernel.code(),
+                    metric,
+                    kernel,
                     noise,
                     data.len() as u32,
                 );
@@ -1210,8 +1245,8 @@ fn fields_larger_than_one_binding_are_split_and_match_cpu() {
         let p = LinearizeParams::new(
             &Isometry3::identity(),
             2.0 * noise,
-            Metric::Quadric.code(),
-            0,
+            Metric::Quadric,
+            d2reg::RobustKernel::None,
             1.0,
             data.len() as u32,
         );
@@ -1231,7 +1266,14 @@ fn fields_larger_than_one_binding_are_split_and_match_cpu() {
             &tree.residual_norms(&field, &p).unwrap(),
             &linearize::residual_norms(&field, &data, &p),
         );
-        let q = LinearizeParams::new(&Isometry3::identity(), 4.0 * noise, 2, 1, noise, p.n_points);
+        let q = LinearizeParams::new(
+            &Isometry3::identity(),
+            4.0 * noise,
+            d2reg::Metric::Quadric,
+            d2reg::RobustKernel::Huber,
+            noise,
+            p.n_points,
+        );
         assert_systems_close(
             &tree.linearize(&field, &q).unwrap(),
             &linearize::linearize(&field, &data, &q),
@@ -1245,7 +1287,14 @@ fn fields_larger_than_one_binding_are_split_and_match_cpu() {
         let poses: Vec<LinearizeParams> = (0..5)
             .map(|_| {
                 let t = random_pose(&mut rng, 0.002, 0.2 * noise as f64);
-                LinearizeParams::new(&t, 4.0 * noise, 2, 1, noise, data.len() as u32)
+                LinearizeParams::new(
+                    &t,
+                    4.0 * noise,
+                    d2reg::Metric::Quadric,
+                    d2reg::RobustKernel::Huber,
+                    noise,
+                    data.len() as u32,
+                )
             })
             .collect();
         for (i, (g, p)) in gpu
@@ -1303,7 +1352,14 @@ fn fields_larger_than_one_binding_are_split_and_match_cpu() {
         for metric in Metric::ALL {
             let pose = random_pose(&mut rng, 0.002, 0.2 * noise as f64);
             let n = data.len() as u32;
-            let p = LinearizeParams::new(&pose, 4.0 * noise, metric.code(), 1, noise, n);
+            let p = LinearizeParams::new(
+                &pose,
+                4.0 * noise,
+                metric,
+                d2reg::RobustKernel::Huber,
+                noise,
+                n,
+            );
             let cpu = linearize::linearize(&field, &data, &p);
             assert_systems_close(
                 &gpu.linearize(&built, &p).unwrap(),
@@ -1392,8 +1448,8 @@ fn a_field_beyond_four_bindings_is_a_typed_error_naming_the_array() {
     let p = LinearizeParams::new(
         &Isometry3::identity(),
         0.08,
-        Metric::Point.code(),
-        0,
+        Metric::Point,
+        d2reg::RobustKernel::None,
         1.0,
         data.len() as u32,
     );

@@ -108,6 +108,7 @@ impl CpuBackend {
 
     /// The points a call with `p.n_points` covers: all of them or the subset.
     fn points_for(&self, p: &LinearizeParams) -> Result<&[Vec3], Error> {
+        p.check()?;
         let n = p.n_points as usize;
         covers(n, self.points.len(), self.subset).map_err(Error::InvalidInput)?;
         Ok(&self.points[..n])
@@ -222,7 +223,16 @@ mod tests {
             .collect();
         let mut be = CpuBackend::new(Some(1)).unwrap();
         be.set_data_with_subset(&data, 1000).unwrap();
-        let p = |n: usize| LinearizeParams::new(&Isometry3::identity(), 0.1, 1, 0, 1.0, n as u32);
+        let p = |n: usize| {
+            LinearizeParams::new(
+                &Isometry3::identity(),
+                0.1,
+                crate::metric::Metric::Plane,
+                crate::metric::RobustKernel::None,
+                1.0,
+                n as u32,
+            )
+        };
         for n in [1000, data.len()] {
             let got = be.linearize(&field, &p(n)).unwrap();
             let want = linearize::linearize(&field, &data[..n], &p(n));
@@ -235,6 +245,19 @@ mod tests {
         assert!(be.residual_norms(&field, &p(999)).is_err());
         assert!(be.linearize_batch(&field, &[p(1000), p(999)]).is_err());
         assert!(be.set_data_with_subset(&data, data.len() + 1).is_err());
+        // Codes written field by field that name no metric or kernel are refused, not run as
+        // the quadric (or no kernel).
+        let mut bad = p(1000);
+        bad.metric = 3;
+        let e = be.linearize(&field, &bad).unwrap_err();
+        assert!(
+            matches!(&e, Error::InvalidInput(m) if m.contains("metric code 3")),
+            "{e}"
+        );
+        let mut bad = p(1000);
+        bad.kernel = 5;
+        assert!(be.residual_norms(&field, &bad).is_err());
+        assert!(be.linearize_batch(&field, &[p(1000), bad]).is_err());
     }
 
     #[test]

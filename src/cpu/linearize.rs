@@ -17,11 +17,14 @@ use nalgebra::{Isometry3, Matrix6, Vector6};
 use rayon::prelude::*;
 
 use crate::cpu::lanes::{Lane, F8, LANES, V3};
+use crate::error::Error;
 use crate::field::{
     descend, descend_step, lookup, lookup_lanes, ModelPoint, NeighborRow, SquaredDistanceField,
     MAX_DESCENT,
 };
-use crate::metric::{quadric_lambda, quadric_lambda_lanes, robust_weight_cost_lanes};
+use crate::metric::{
+    quadric_lambda, quadric_lambda_lanes, robust_weight_cost_lanes, Metric, RobustKernel,
+};
 
 /// Data points per CPU work item. Small enough that a registration's 16k source points make 16
 /// work items, so two threads stay balanced when some regions' descents are longer (4096 left
@@ -32,6 +35,12 @@ pub const CHUNK: usize = 1024;
 pub const PARTIAL_LEN: usize = 32;
 
 /// The per-iteration uniform of the linearize stage (80 bytes; WGSL `LinearizeParams`).
+///
+/// The fields are public because this is the shader boundary: the struct is uploaded as it is
+/// (`Pod`), and `tests/gpu_layout.rs` checks each field's offset against the WGSL struct.
+/// Make it with [`LinearizeParams::new`], which takes the [`Metric`] and [`RobustKernel`]
+/// enums; the `u32` codes exist only for the shader. Both backends refuse a value whose codes
+/// name no metric or kernel ([`LinearizeParams::check`]) rather than run a default.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
 pub struct LinearizeParams {
@@ -41,23 +50,26 @@ pub struct LinearizeParams {
     pub max_dist2: f32,
     /// Robust kernel scale.
     pub scale: f32,
-    /// [`crate::metric::Metric::code`].
+    /// [`Metric::code`] of the metric ([`LinearizeParams::metric`] reads it back).
     pub metric: u32,
-    /// [`crate::metric::RobustKernel::code`].
+    /// [`RobustKernel::code`] of the kernel ([`LinearizeParams::kernel`] reads it back).
     pub kernel: u32,
     /// Number of data points.
     pub n_points: u32,
-    /// Padding to 16 bytes.
+    /// Padding to the WGSL struct's 16-byte size multiple: always zero, read by nobody. (Public
+    /// only so that the layout test can take its offset.)
     pub pad: [u32; 3],
 }
 
 impl LinearizeParams {
-    /// Parameters for pose `t` (field frame ← data frame).
+    /// Parameters for pose `t` (field frame ← data frame): correspondences within `max_dist`,
+    /// rows of `metric`, weights of `kernel` at scale `scale`, over the first `n_points` data
+    /// points.
     pub fn new(
         t: &Isometry3<f64>,
         max_dist: f32,
-        metric: u32,
-        kernel: u32,
+        metric: Metric,
+        kernel: RobustKernel,
         scale: f32,
         n_points: u32,
     ) -> Self {
@@ -75,11 +87,45 @@ impl LinearizeParams {
             rows: [row(0), row(1), row(2)],
             max_dist2: max_dist * max_dist,
             scale,
-            metric,
-            kernel,
+            metric: metric.code(),
+            kernel: kernel.code(),
             n_points,
             pad: [0; 3],
         }
+    }
+
+    /// The metric whose code [`Self::metric`](field@Self::metric) holds, if any.
+    pub fn metric(&self) -> Option<Metric> {
+        Metric::from_code(self.metric)
+    }
+
+    /// The kernel whose code [`Self::kernel`](field@Self::kernel) holds, if any.
+    pub fn kernel(&self) -> Option<RobustKernel> {
+        RobustKernel::from_code(self.kernel)
+    }
+
+    /// `Ok` if the codes name a metric and a kernel. The stages themselves (both twins) treat
+    /// any other metric code as the quadric and any other kernel code as none, as the shader's
+    /// `switch` defaults do; the backends call this first so that a value written field by
+    /// field with a wrong code is an error, not a silent quadric.
+    ///
+    /// # Errors
+    /// [`Error::InvalidInput`] naming the code.
+    pub fn check(&self) -> Result<(), Error> {
+        if self.metric().is_none() {
+            return Err(Error::InvalidInput(format!(
+                "linearize parameters: metric code {} names no metric (0 point, 1 plane, 2 \
+                 quadric)",
+                self.metric
+            )));
+        }
+        if self.kernel().is_none() {
+            return Err(Error::InvalidInput(format!(
+                "linearize parameters: kernel code {} names no robust kernel (0 to 4)",
+                self.kernel
+            )));
+        }
+        Ok(())
     }
 }
 
@@ -672,11 +718,18 @@ pub(crate) mod tests {
     fn frozen_cost(
         f: &SquaredDistanceField,
         pts: &[Vec3],
-        metric: u32,
+        metric: Metric,
         t0: &Isometry3<f64>,
         t: &Isometry3<f64>,
     ) -> f64 {
-        let p0 = LinearizeParams::new(t0, 0.1, metric, 0, 1.0, pts.len() as u32);
+        let p0 = LinearizeParams::new(
+            t0,
+            0.1,
+            metric,
+            crate::metric::RobustKernel::None,
+            1.0,
+            pts.len() as u32,
+        );
         let mut total = 0.0;
         for &q in pts {
             let x0 = transform(&p0, q);
@@ -687,7 +740,7 @@ pub(crate) mod tests {
                 continue;
             }
             let mut rows = [(Vec3::ZERO, 0.0f32); 3];
-            let n = metric_rows(metric, m, d0, &mut rows);
+            let n = metric_rows(metric.code(), m, d0, &mut rows);
             let x = t * nalgebra::Point3::new(q.x as f64, q.y as f64, q.z as f64);
             for (a, s) in &rows[..n] {
                 let d = [
@@ -708,7 +761,14 @@ pub(crate) mod tests {
         let pts = data(&f.model);
         let t0 = se3::exp(&Vector6::new(0.01, -0.02, 0.015, 0.003, 0.002, -0.004));
         for metric in Metric::ALL {
-            let p = LinearizeParams::new(&t0, 0.1, metric.code(), 0, 1.0, pts.len() as u32);
+            let p = LinearizeParams::new(
+                &t0,
+                0.1,
+                metric,
+                crate::metric::RobustKernel::None,
+                1.0,
+                pts.len() as u32,
+            );
             let sys = linearize(&f, &pts, &p);
             assert!(sys.inliers > 1000, "{metric}: {} inliers", sys.inliers);
             // d cost / dξ = 2 b, from central differences of the frozen-correspondence cost.
@@ -716,8 +776,8 @@ pub(crate) mod tests {
             for k in 0..6 {
                 let mut e = Vector6::zeros();
                 e[k] = h;
-                let cp = frozen_cost(&f, &pts, metric.code(), &t0, &se3::retract(&t0, &e));
-                let cm = frozen_cost(&f, &pts, metric.code(), &t0, &se3::retract(&t0, &(-e)));
+                let cp = frozen_cost(&f, &pts, metric, &t0, &se3::retract(&t0, &e));
+                let cm = frozen_cost(&f, &pts, metric, &t0, &se3::retract(&t0, &(-e)));
                 let num = (cp - cm) / (2.0 * h);
                 let ana = 2.0 * sys.b[k];
                 assert!(
@@ -737,9 +797,12 @@ pub(crate) mod tests {
         let pts: Vec<Vec3> = data(&f.model).into_iter().step_by(97).collect();
         let t0 = se3::exp(&Vector6::new(0.02, -0.01, 0.03, 0.004, 0.002, -0.003));
         for metric in Metric::ALL {
-            for kernel in [0u32, 1, 4] {
-                let p =
-                    LinearizeParams::new(&t0, 0.1, metric.code(), kernel, 0.01, pts.len() as u32);
+            for kernel in [
+                RobustKernel::None,
+                RobustKernel::Huber,
+                RobustKernel::GemanMcClure,
+            ] {
+                let p = LinearizeParams::new(&t0, 0.1, metric, kernel, 0.01, pts.len() as u32);
                 let sys = linearize(&f, &pts, &p);
                 // Reference: every row's Jacobian by central differences (rows frozen at t0),
                 // weighted by the kernel of the point's residual norm, summed in f64.
@@ -797,7 +860,14 @@ pub(crate) mod tests {
         let f = field();
         let mut pts = data(&f.model);
         let t0 = se3::exp(&Vector6::new(0.01, 0.0, 0.0, 0.0, 0.01, 0.0));
-        let p = LinearizeParams::new(&t0, 0.1, Metric::Quadric.code(), 1, 0.01, pts.len() as u32);
+        let p = LinearizeParams::new(
+            &t0,
+            0.1,
+            Metric::Quadric,
+            crate::metric::RobustKernel::Huber,
+            0.01,
+            pts.len() as u32,
+        );
         let a = linearize(&f, &pts, &p);
         pts.reverse();
         pts.rotate_left(777);
@@ -813,7 +883,14 @@ pub(crate) mod tests {
         let f = field();
         let pts = data(&f.model);
         let t0 = Isometry3::identity();
-        let p = LinearizeParams::new(&t0, 0.02, Metric::Point.code(), 0, 1.0, pts.len() as u32);
+        let p = LinearizeParams::new(
+            &t0,
+            0.02,
+            Metric::Point,
+            crate::metric::RobustKernel::None,
+            1.0,
+            pts.len() as u32,
+        );
         let sys = linearize(&f, &pts, &p);
         let e = residual_norms(&f, &pts, &p);
         let inl = e.iter().filter(|&&v| v >= 0.0).count() as u64;
@@ -869,13 +946,13 @@ pub(crate) mod tests {
                 k1: g(&|c| c.k1),
                 k2: g(&|c| c.k2),
             };
-            for metric in 0..3 {
-                for kernel in 0..5 {
+            for metric in Metric::ALL {
+                for kernel in RobustKernel::ALL {
                     let p =
                         LinearizeParams::new(&Isometry3::identity(), 1.0, metric, kernel, 0.01, 8);
-                    let (h8, c8v) = point_terms(metric, &p, &c8);
+                    let (h8, c8v) = point_terms(metric.code(), &p, &c8);
                     for (l, c) in lanes.iter().enumerate() {
-                        let (h, cost) = point_terms(metric, &p, c);
+                        let (h, cost) = point_terms(metric.code(), &p, c);
                         for t in 0..TERMS {
                             assert_eq!(
                                 h8[t].0[l].to_bits(),
@@ -901,7 +978,14 @@ pub(crate) mod tests {
             .collect();
         let t0 = se3::exp(&Vector6::new(0.01, -0.02, 0.015, 0.003, 0.002, -0.004));
         for metric in Metric::ALL {
-            let p = LinearizeParams::new(&t0, 0.1, metric.code(), 1, 0.01, pts.len() as u32);
+            let p = LinearizeParams::new(
+                &t0,
+                0.1,
+                metric,
+                crate::metric::RobustKernel::Huber,
+                0.01,
+                pts.len() as u32,
+            );
             let sys = linearize(&f, &pts, &p);
             let mut acc = [0.0f64; PARTIAL_LEN];
             let mut matched = 0;

@@ -19,7 +19,7 @@ use crate::backend::Backend;
 use crate::cpu::linearize::LinearizeParams;
 use crate::error::Error;
 use crate::field::{FieldOptions, Model};
-use crate::metric::{robust_weight_cost, Metric};
+use crate::metric::{robust_weight_cost, Metric, RobustKernel};
 
 /// `ψ` of the super-Fibonacci spiral: the real root of `ψ⁴ = ψ + 4` above 1.
 const PSI: f64 = 1.533_751_168_755_204_3;
@@ -121,11 +121,18 @@ pub fn score_poses(
         .iter()
         .map(|t| {
             let f = Translation3::from(-target_centroid) * t * Translation3::from(source_centroid);
-            LinearizeParams::new(&f, max_distance as f32, Metric::Point.code(), 0, 1.0, n)
+            LinearizeParams::new(
+                &f,
+                max_distance as f32,
+                Metric::Point,
+                crate::metric::RobustKernel::None,
+                1.0,
+                n,
+            )
         })
         .collect();
     let systems = backend.linearize_batch(&field, &params)?;
-    let outlier = robust_weight_cost(0, max_distance as f32, 1.0).1 as f64;
+    let outlier = robust_weight_cost(RobustKernel::None, max_distance as f32, 1.0).1 as f64;
     let mut out: Vec<Scored> = systems
         .iter()
         .zip(poses)

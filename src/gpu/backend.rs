@@ -1272,6 +1272,7 @@ impl Backend for GpuBackend {
         field: &SquaredDistanceField,
         params: &LinearizeParams,
     ) -> Result<LinearSystem, Error> {
+        params.check()?;
         let mut v = self.linearize_hypotheses(field, std::slice::from_ref(params))?;
         v.pop().ok_or_else(|| {
             Error::Gpu(GpuError::Internal {
@@ -1286,6 +1287,7 @@ impl Backend for GpuBackend {
         field: &SquaredDistanceField,
         params: &LinearizeParams,
     ) -> Result<Vec<f32>, Error> {
+        params.check()?;
         Ok(self.residual_norms_gpu(field, params)?)
     }
 
@@ -1294,6 +1296,9 @@ impl Backend for GpuBackend {
         field: &SquaredDistanceField,
         params: &[LinearizeParams],
     ) -> Result<Vec<LinearSystem>, Error> {
+        for p in params {
+            p.check()?;
+        }
         Ok(self.linearize_hypotheses(field, params)?)
     }
 }
