@@ -36,13 +36,8 @@ fn bench(c: &mut Criterion) {
         g.bench_function(format!("register_global_bun045_{metric}"), |b| {
             b.iter(|| {
                 let mut be = CpuBackend::new(None).unwrap();
-                let opts = GlobalOptions {
-                    registration: RegistrationOptions {
-                        metric,
-                        ..Default::default()
-                    },
-                    ..Default::default()
-                };
+                let opts = GlobalOptions::default()
+                    .registration(RegistrationOptions::default().metric(metric));
                 register_global(&mut be, &src, &tgt, &opts).unwrap()
             })
         });

@@ -135,10 +135,7 @@ fn bench_end_to_end(c: &mut Criterion) {
             let src = voxel_downsample(&src0, 0.1).expect("voxel");
             let mut tgt = voxel_downsample(&tgt0, 0.1).expect("voxel");
             prepare_target(&mut tgt, metric).expect("normals");
-            let opts = RegistrationOptions {
-                metric,
-                ..Default::default()
-            };
+            let opts = RegistrationOptions::default().metric(metric);
             register_with(backend, &src, &tgt, &opts).expect("registration")
         };
         group.bench_function(format!("cpu/{metric}"), |b| {

@@ -153,10 +153,7 @@ fn bench_end_to_end(c: &mut Criterion) {
                             let mut tgt = voxel_downsample(&tgt0, 0.1).expect("voxel");
                             prepare_target(&mut tgt, metric).expect("normals");
                             let mut be = CpuBackend::new(None).expect("backend");
-                            let opts = RegistrationOptions {
-                                metric,
-                                ..Default::default()
-                            };
+                            let opts = RegistrationOptions::default().metric(metric);
                             register_with(&mut be, &src, &tgt, &opts).expect("registration")
                         })
                     })

@@ -172,12 +172,10 @@ fn main() -> Result<(), d2reg::Error> {
                 let mut t = Tally::default();
                 for init in starts {
                     let mut be = CpuBackend::new(None)?;
-                    let opts = RegistrationOptions {
-                        metric: v.metric(),
-                        initial: *init,
-                        max_iterations: 100,
-                        ..Default::default()
-                    };
+                    let opts = RegistrationOptions::default()
+                        .metric(v.metric())
+                        .initial(*init)
+                        .max_iterations(100);
                     t.add(&register_with(&mut be, &source, target, &opts)?, &truth);
                 }
                 let (ok, cap, med) = (t.ok, t.cap, t.median());

@@ -87,10 +87,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let source = PointCloud::new(DVec3::ZERO, src)?;
 
     let mut backend = GpuBackend::new(ctx);
-    let opts = RegistrationOptions {
-        metric: Metric::Plane,
-        ..Default::default()
-    };
+    let opts = RegistrationOptions::default().metric(Metric::Plane);
     let result = d2reg::register_with(&mut backend, &source, &target, &opts)?;
     let (rot, tr) = se3::magnitude(&(truth.inverse() * result.transform));
     println!("T_target_source =\n{}", result.transform.to_homogeneous());

@@ -147,12 +147,10 @@ fn main() -> Result<(), Error> {
                 for projected_foot in [false, true] {
                     let mut t = Tally::default();
                     for init in &starts {
-                        let opts = RegistrationOptions {
-                            metric,
-                            initial: *init,
-                            max_iterations: 100,
-                            ..Default::default()
-                        };
+                        let opts = RegistrationOptions::default()
+                            .metric(metric)
+                            .initial(*init)
+                            .max_iterations(100);
                         let r = if projected_foot {
                             let mut be = ProjectedFoot {
                                 cpu: CpuBackend::new(None)?,

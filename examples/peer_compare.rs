@@ -121,12 +121,10 @@ fn run_once(
     );
     let (src, tgt) = (src?, tgt?);
     let mut be = d2reg::cpu::CpuBackend::new(None)?;
-    let opts = RegistrationOptions {
-        metric,
-        initial,
-        coarse_stride,
-        ..Default::default()
-    };
+    let opts = RegistrationOptions::default()
+        .metric(metric)
+        .initial(initial)
+        .coarse_stride(coarse_stride);
     register_with(&mut be, &src, &tgt, &opts)
 }
 

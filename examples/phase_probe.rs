@@ -39,10 +39,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             prepare_target(&mut tgt, Metric::Plane)?;
             let t3 = Instant::now();
             let mut be = d2reg::cpu::CpuBackend::new(None)?;
-            let opts = RegistrationOptions {
-                metric: Metric::Plane,
-                ..Default::default()
-            };
+            let opts = RegistrationOptions::default().metric(Metric::Plane);
             let r = d2reg::register_with(&mut be, &src, &tgt, &opts)?;
             let t4 = Instant::now();
             let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;

@@ -28,10 +28,7 @@ fn main() -> Result<(), d2reg::Error> {
     let r = register(
         &src,
         &tgt,
-        &RegistrationOptions {
-            metric: Metric::Quadric,
-            ..Default::default()
-        },
+        &RegistrationOptions::default().metric(Metric::Quadric),
     )?;
     let (rot, trans) = se3::magnitude(&r.transform);
     println!("T_target_source = {:?}", se3::to_matrix(&r.transform));

@@ -101,11 +101,9 @@ fn main() -> Result<(), d2reg::Error> {
     let reference = register(
         &src,
         &tgt,
-        &RegistrationOptions {
-            metric,
-            backend: BackendChoice::Cpu,
-            ..Default::default()
-        },
+        &RegistrationOptions::default()
+            .metric(metric)
+            .backend(BackendChoice::Cpu),
     )?;
     let (rot, trans) = se3::distance(&mine, &reference.transform);
     println!(

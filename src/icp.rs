@@ -88,7 +88,7 @@ impl StageSource for TreeSource<'_> {
 /// let target = synthetic::model(60);
 /// let motion = se3::exp(&nalgebra::Vector6::new(0.03, 0.0, 0.02, 0.02, 0.0, 0.0));
 /// let source = synthetic::scan(2000, -0.5, 0.0, &motion, 2);
-/// let r = icp::register_icp(&source, &target, &RegistrationOptions { metric: Metric::Plane, ..Default::default() })?;
+/// let r = icp::register_icp(&source, &target, &RegistrationOptions::default().metric(Metric::Plane))?;
 /// let (rot, trans) = se3::distance(&r.transform, &motion.inverse());
 /// assert!(r.converged && rot < 1e-3 && trans < 1e-3);
 /// # Ok::<(), d2reg::Error>(())

@@ -28,6 +28,7 @@ pub mod icp;
 pub mod io;
 pub mod kabsch;
 pub mod metric;
+mod options;
 pub mod preprocess;
 pub mod qp;
 pub mod registration;

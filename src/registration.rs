@@ -30,7 +30,21 @@ use crate::se3;
 use crate::solver::{degeneracy, solve_step, Degeneracy, DofMask};
 
 /// Options of a registration. `Default` derives everything from the data.
+///
+/// `#[non_exhaustive]`, so that options can be added without breaking callers: outside d2reg
+/// start from `RegistrationOptions::default()` and either chain the setters, one per field,
+/// ```
+/// use d2reg::{BackendChoice, Metric, RegistrationOptions};
+/// let opts = RegistrationOptions::default()
+///     .metric(Metric::Plane)
+///     .backend(BackendChoice::Cpu)
+///     .max_distance(0.05);
+/// assert_eq!(opts.max_distance, Some(0.05));
+/// ```
+/// or assign the public fields of a mutable value (`opts.threads = Some(2)`). The setters of
+/// the `Option` fields take the value or `None` (`.max_distance(0.05)`, `.cell(None)`).
 #[derive(Clone, Debug)]
+#[non_exhaustive]
 pub struct RegistrationOptions {
     /// The error form to minimise.
     pub metric: Metric,
@@ -172,6 +186,45 @@ impl Default for RegistrationOptions {
             coarse_stride: None,
             on_stage: None,
         }
+    }
+}
+
+crate::options::setters!(RegistrationOptions {
+    metric: Metric,
+    kernel: RobustKernel,
+    initial: Isometry3<f64>,
+    stage_ratio: f64,
+    max_iterations: usize,
+    rotation_tolerance: f64,
+    translation_tolerance: f64,
+    cost_tolerance: f64,
+    mask: DofMask,
+    max_field_bytes: u64,
+    backend: BackendChoice,
+} optional {
+    kernel_scale: f64,
+    max_distance: f64,
+    initial_max_distance: f64,
+    cell: f64,
+    threads: usize,
+    coarse_stride: usize,
+    on_stage: OnStage,
+});
+
+impl RegistrationOptions {
+    /// Sets [`initial`](field@Self::initial) from a row-major 4x4 matrix (`[row][column]`),
+    /// checked to be rigid to `1e-6` ([`se3::from_matrix`]).
+    ///
+    /// # Errors
+    /// [`Error::InvalidInput`] if the matrix is not rigid.
+    pub fn initial_matrix(self, m: &[[f64; 4]; 4]) -> Result<Self, Error> {
+        Ok(self.initial(se3::from_matrix(m, 1e-6)?))
+    }
+
+    /// Sets [`on_stage`](field@Self::on_stage) to call `f` after each stage.
+    #[must_use]
+    pub fn on_stage_fn(self, f: impl Fn(&StageProgress) + Send + Sync + 'static) -> Self {
+        self.on_stage(OnStage::new(f))
     }
 }
 
@@ -1227,7 +1280,7 @@ pub fn prepare_target_with(
 /// let target = synthetic::model(60);
 /// let motion = se3::exp(&nalgebra::Vector6::new(0.05, 0.0, 0.02, 0.03, 0.0, 0.0));
 /// let source = synthetic::scan(3000, -0.5, 0.0, &motion, 1);
-/// let opts = RegistrationOptions { metric: Metric::Plane, backend: BackendChoice::Cpu, ..Default::default() };
+/// let opts = RegistrationOptions::default().metric(Metric::Plane).backend(BackendChoice::Cpu);
 /// let r = register(&source, &target, &opts)?;
 /// let (rot, trans) = se3::distance(&r.transform, &motion.inverse());
 /// assert!(r.converged && rot < 1e-3 && trans < 1e-3);
@@ -1532,11 +1585,9 @@ mod tests {
         assert_eq!(iters, 3);
         assert!(h.iter().all(|r| r.accepted && r.translation_step > 0.1));
         // The rule counts relative changes: the same curve under a tolerance below them runs on.
-        let opts = RegistrationOptions {
-            cost_tolerance: 1e-12,
-            max_iterations: 6,
-            ..Default::default()
-        };
+        let opts = RegistrationOptions::default()
+            .cost_tolerance(1e-12)
+            .max_iterations(6);
         let (reason, iters, _, _) = stage_with(0.5, flat, (1e-9, 1e-9), &opts);
         assert_eq!((reason, iters), (StopReason::IterationCap, 6));
     }
@@ -1545,10 +1596,7 @@ mod tests {
     fn the_iteration_cap_stops_a_stage_that_still_descends() {
         // A tenth of the way to t = 0 per step: the cost falls by 19% each time, so only the cap
         // ends the stage, which is then not converged.
-        let opts = RegistrationOptions {
-            max_iterations: 5,
-            ..Default::default()
-        };
+        let opts = RegistrationOptions::default().max_iterations(5);
         let (reason, iters, h, t) = stage_with(0.1, |t| t * t, (1e-9, 1e-9), &opts);
         assert_eq!(reason, StopReason::IterationCap);
         assert!(!reason.converged());
@@ -1565,16 +1613,14 @@ mod tests {
         let source = crate::synthetic::scan(5_000, -0.6, 0.0, &motion, 3);
         let seen = Arc::new(Mutex::new(Vec::new()));
         let log = seen.clone();
-        let opts = RegistrationOptions {
-            metric: Metric::Plane,
-            on_stage: Some(OnStage::new(move |p: &StageProgress| {
+        let opts = RegistrationOptions::default()
+            .metric(Metric::Plane)
+            .on_stage(Some(OnStage::new(move |p: &StageProgress| {
                 let s = p.report;
                 log.lock()
                     .unwrap()
                     .push((p.index, p.count, s.iterations, s.reason));
-            })),
-            ..Default::default()
-        };
+            })));
         let r =
             register_with(&mut CpuBackend::new(None).unwrap(), &source, &target, &opts).unwrap();
         let seen = seen.lock().unwrap();
@@ -1593,11 +1639,9 @@ mod tests {
         let motion = se3::exp(&nalgebra::Vector6::new(0.1, 0.0, 0.05, 0.02, 0.0, 0.0));
         let source = crate::synthetic::scan(5_000, -0.6, 0.0, &motion, 3);
         let run = |max_iterations: usize| {
-            let opts = RegistrationOptions {
-                metric: Metric::Plane,
-                max_iterations,
-                ..Default::default()
-            };
+            let opts = RegistrationOptions::default()
+                .metric(Metric::Plane)
+                .max_iterations(max_iterations);
             register_with(&mut CpuBackend::new(None).unwrap(), &source, &target, &opts).unwrap()
         };
         let capped = run(1);
@@ -1675,11 +1719,9 @@ mod tests {
         ));
         let source = crate::synthetic::scan(20_000, -0.6, 0.0, &motion, 3);
         let run = |stride: Option<usize>| {
-            let opts = RegistrationOptions {
-                metric: Metric::Plane,
-                coarse_stride: stride,
-                ..Default::default()
-            };
+            let opts = RegistrationOptions::default()
+                .metric(Metric::Plane)
+                .coarse_stride(stride);
             register_with(&mut CpuBackend::new(None).unwrap(), &source, &target, &opts).unwrap()
         };
         let auto = run(None);
@@ -1707,20 +1749,14 @@ mod tests {
             assert!(r.converged && rot < 1e-4 && tr < 1e-4, "{rot} {tr}");
             assert!(r.fitness > 0.9, "fitness {}", r.fitness);
         }
-        let bad = RegistrationOptions {
-            coarse_stride: Some(0),
-            ..Default::default()
-        };
+        let bad = RegistrationOptions::default().coarse_stride(0);
         let e = register_with(&mut CpuBackend::new(None).unwrap(), &source, &target, &bad);
         assert!(matches!(e, Err(Error::InvalidInput(m)) if m.contains("coarse stride")));
         // A stride that would leave the coarse stages a handful of points is refused by name,
         // rather than ending the schedule in a coarse stage without correspondences.
         let n = source.len();
         let most = n / COARSE_MIN_POINTS_GIVEN;
-        let sparse = |stride| RegistrationOptions {
-            coarse_stride: Some(stride),
-            ..Default::default()
-        };
+        let sparse = |stride| RegistrationOptions::default().coarse_stride(stride);
         let e = register_with(
             &mut CpuBackend::new(None).unwrap(),
             &source,

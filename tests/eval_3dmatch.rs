@@ -82,13 +82,8 @@ fn fixture(dir: &Path) -> [Isometry3<f64>; 2] {
 }
 
 fn opts() -> GlobalOptions {
-    GlobalOptions {
-        registration: RegistrationOptions {
-            backend: d2reg::BackendChoice::Cpu,
-            ..Default::default()
-        },
-        ..Default::default()
-    }
+    GlobalOptions::default()
+        .registration(RegistrationOptions::default().backend(d2reg::BackendChoice::Cpu))
 }
 
 #[test]

@@ -32,10 +32,7 @@ fn cpu_lockstep_batch_is_bit_identical_to_one_run_per_start() {
     let (source, target, starts) = setup();
     for metric in Metric::ALL {
         let mut be = CpuBackend::new(None).unwrap();
-        let opts = RegistrationOptions {
-            metric,
-            ..Default::default()
-        };
+        let opts = RegistrationOptions::default().metric(metric);
         let prepared = Prepared::new(&mut be, &source, &target, &opts).unwrap();
         let batch = prepared.register_batch(&mut be, &starts).unwrap();
         assert_eq!(batch.len(), starts.len());
@@ -71,10 +68,7 @@ fn gpu_lockstep_batch_agrees_with_the_cpu() {
         return;
     };
     let (source, target, starts) = setup();
-    let opts = RegistrationOptions {
-        metric: Metric::Quadric,
-        ..Default::default()
-    };
+    let opts = RegistrationOptions::default().metric(Metric::Quadric);
     let mut cpu = CpuBackend::new(None).unwrap();
     let prepared_cpu = Prepared::new(&mut cpu, &source, &target, &opts).unwrap();
     let reference = prepared_cpu.register_batch(&mut cpu, &starts).unwrap();

@@ -126,11 +126,9 @@ fn a_prepared_run_equals_register_with_and_the_funnel_ignores_thread_count() {
     let (src, mut tgt, truth) = pair();
     prepare_target(&mut tgt, Metric::Quadric).unwrap();
     let init = se3::exp(&nalgebra::Vector6::new(0.1, -0.2, 0.05, 0.01, 0.0, -0.01)) * truth;
-    let opts = RegistrationOptions {
-        metric: Metric::Quadric,
-        initial: init,
-        ..Default::default()
-    };
+    let opts = RegistrationOptions::default()
+        .metric(Metric::Quadric)
+        .initial(init);
     let mut be = CpuBackend::new(None).unwrap();
     let direct = register_with(&mut be, &src, &tgt, &opts).unwrap();
     let prepared = Prepared::new(&mut be, &src, &tgt, &opts).unwrap();

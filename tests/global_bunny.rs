@@ -48,15 +48,10 @@ fn check(source: &str, seed: u64) {
             .ok()
             .map(|m| m.parse().unwrap())
             .unwrap_or_default();
-        let opts = GlobalOptions {
-            method,
-            registration: RegistrationOptions {
-                metric: Metric::Plane,
-                ..Default::default()
-            },
-            seed: k as u64,
-            ..Default::default()
-        };
+        let opts = GlobalOptions::default()
+            .method(method)
+            .registration(RegistrationOptions::default().metric(Metric::Plane))
+            .seed(k as u64);
         let g = register_global(&mut be, &moved, &tgt, &opts).unwrap();
         let (dr, dt) = se3::distance(&g.registration.transform, &truth_k);
         let success = dr.to_degrees() < 0.5 && dt < 1e-3;

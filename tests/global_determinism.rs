@@ -23,15 +23,10 @@ fn run(src: &PointCloud, tgt: &PointCloud, threads: usize, seed: u64) -> GlobalR
         .unwrap();
     pool.install(|| {
         let mut be = CpuBackend::new(Some(threads)).unwrap();
-        let opts = GlobalOptions {
-            method: GlobalMethod::Both,
-            seed,
-            registration: RegistrationOptions {
-                metric: Metric::Plane,
-                ..Default::default()
-            },
-            ..Default::default()
-        };
+        let opts = GlobalOptions::default()
+            .method(GlobalMethod::Both)
+            .seed(seed)
+            .registration(RegistrationOptions::default().metric(Metric::Plane));
         register_global(&mut be, src, tgt, &opts).unwrap()
     })
 }

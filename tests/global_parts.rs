@@ -156,25 +156,10 @@ fn global_options_are_checked() {
     let c = bunny();
     let mut be = CpuBackend::new(None).unwrap();
     for (opts, what) in [
+        (GlobalOptions::default().voxel(Some(-1.0)), "voxel"),
+        (GlobalOptions::default().candidates(0), "candidate"),
         (
-            GlobalOptions {
-                voxel: Some(-1.0),
-                ..Default::default()
-            },
-            "voxel",
-        ),
-        (
-            GlobalOptions {
-                candidates: 0,
-                ..Default::default()
-            },
-            "candidate",
-        ),
-        (
-            GlobalOptions {
-                feature_radius_voxels: f64::NAN,
-                ..Default::default()
-            },
+            GlobalOptions::default().feature_radius_voxels(f64::NAN),
             "feature radius",
         ),
     ] {

@@ -32,11 +32,9 @@ fn problem() -> (PointCloud, PointCloud) {
 }
 
 fn opts(backend: BackendChoice) -> RegistrationOptions {
-    RegistrationOptions {
-        metric: Metric::Plane,
-        backend,
-        ..Default::default()
-    }
+    RegistrationOptions::default()
+        .metric(Metric::Plane)
+        .backend(backend)
 }
 
 /// Registers with `fault` armed after `after` submissions; returns the result and whether the

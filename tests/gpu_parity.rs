@@ -847,10 +847,8 @@ fn registration_on_gpu_matches_cpu_on_the_bunny_pairs() {
             "bun000.ply",
         )
         .unwrap();
-        let opts = d2reg::RegistrationOptions {
-            initial: random_pose(&mut rng, 0.15, 0.01) * truth,
-            ..Default::default()
-        };
+        let opts = d2reg::RegistrationOptions::default()
+            .initial(random_pose(&mut rng, 0.15, 0.01) * truth);
         let (cpu, gpu) = register_both(&ctx, &source, &target, &opts, None);
         let (rot, tr) = se3::magnitude(&(gpu.transform.inverse() * cpu.transform));
         eprintln!("{name}: gpu vs cpu {rot:.2e} rad {tr:.2e} m (extent {extent:.3} m)");
@@ -888,11 +886,9 @@ fn registration_on_gpu_matches_cpu_on_a_moved_real_scan() {
         })
         .collect();
     let source = gpu_common::cloud(src);
-    let opts = d2reg::RegistrationOptions {
-        metric: Metric::Point,
-        cell: Some(0.1),
-        ..Default::default()
-    };
+    let opts = d2reg::RegistrationOptions::default()
+        .metric(Metric::Point)
+        .cell(0.1);
     let (cpu, gpu) = register_both(&ctx, &source, &target, &opts, None);
     let (rot, tr) = se3::magnitude(&(gpu.transform.inverse() * cpu.transform));
     eprintln!(
@@ -925,13 +921,11 @@ fn registration_on_gpu_matches_cpu_on_the_real_pair() {
     let extent = (hi - lo).length() as f64;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(17);
     let initial = random_pose(&mut rng, 0.02, 0.2) * gt;
-    let opts = d2reg::RegistrationOptions {
-        metric: Metric::Point,
-        initial,
+    let opts = d2reg::RegistrationOptions::default()
+        .metric(Metric::Point)
+        .initial(initial)
         // A fixed 10 cm cell; the quadric test below runs the default cell.
-        cell: Some(0.1),
-        ..Default::default()
-    };
+        .cell(0.1);
     // Fields built by the same function on the CPU (the default on a CPU adapter), linearize
     // on the GPU: the strict bound.
     let (cpu, gpu) = register_both(&ctx, &source, &target, &opts, Some(false));
@@ -1001,10 +995,7 @@ fn two_threads_register_on_one_context_at_the_same_time() {
                     for _ in 0..2 {
                         let motion = random_pose(&mut rng, 0.04, 0.05);
                         let (source, target) = moved_surface(&motion);
-                        let opts = d2reg::RegistrationOptions {
-                            metric: Metric::Plane,
-                            ..Default::default()
-                        };
+                        let opts = d2reg::RegistrationOptions::default().metric(Metric::Plane);
                         let mut backend = GpuBackend::new(ctx.clone());
                         backend.set_field_build_on_gpu(true);
                         let r = d2reg::register_with(&mut backend, &source, &target, &opts)
@@ -1082,13 +1073,9 @@ fn quadric_stages_and_registration_match_cpu_on_the_real_pair() {
     }
 
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
-    let opts = d2reg::RegistrationOptions {
-        metric: Metric::Quadric,
-        initial: random_pose(&mut rng, 0.02, 0.2) * gt,
-        // The default cell: since main @ b070029 no finer than a thousandth of the extent, so
-        // the field's top grid fits lavapipe's 128 MiB storage binding.
-        ..Default::default()
-    };
+    let opts = d2reg::RegistrationOptions::default()
+        .metric(Metric::Quadric)
+        .initial(random_pose(&mut rng, 0.02, 0.2) * gt);
     let (cpu, gpu) = register_both(&ctx, &source, &target, &opts, None);
     let (rot, tr) = se3::magnitude(&(gpu.transform.inverse() * cpu.transform));
     eprintln!(
@@ -1405,10 +1392,7 @@ fn registration_on_split_fields_matches_cpu() {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(27);
     let motion = random_pose(&mut rng, 0.04, 0.05);
     let (source, target) = moved_surface(&motion);
-    let opts = d2reg::RegistrationOptions {
-        metric: Metric::Plane,
-        ..Default::default()
-    };
+    let opts = d2reg::RegistrationOptions::default().metric(Metric::Plane);
     let mut cpu_backend = CpuBackend::new(None).unwrap();
     let cpu = d2reg::register_with(&mut cpu_backend, &source, &target, &opts).unwrap();
     // 14,400 model points (691 KB) in 256 KiB bindings: 3 parts, the neighbour graph 2.

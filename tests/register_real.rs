@@ -76,11 +76,7 @@ fn check_from_starts(
     for metric in [Metric::Plane, Metric::Quadric] {
         for (k, init) in starts.iter().enumerate() {
             let mut be = CpuBackend::new(None).unwrap();
-            let opts = RegistrationOptions {
-                metric,
-                initial: *init,
-                ..Default::default()
-            };
+            let opts = RegistrationOptions::default().metric(metric).initial(*init);
             let r = register_with(&mut be, src, tgt, &opts).unwrap();
             let (dr, dt) = se3::distance(&r.transform, truth);
             eprintln!(
@@ -150,11 +146,9 @@ fn classic_icp_reference_agrees_with_the_field_method_on_bun045() {
     prepare_target(&mut tgt, Metric::Plane).unwrap();
     let truth = bunny_truth("bun045.ply");
     for metric in [Metric::Point, Metric::Plane] {
-        let opts = RegistrationOptions {
-            metric,
-            max_iterations: 100,
-            ..Default::default()
-        };
+        let opts = RegistrationOptions::default()
+            .metric(metric)
+            .max_iterations(100);
         let icp = d2reg::icp::register_icp(&src, &tgt, &opts).unwrap();
         assert_eq!(icp.backend.kind, "cpu-icp");
         let mut be = CpuBackend::new(None).unwrap();
@@ -205,12 +199,10 @@ fn plane_and_quadric_settle_3x_faster_than_point() {
         let (mut ok, mut its) = (0, Vec::new());
         for init in &starts {
             let mut be = CpuBackend::new(None).unwrap();
-            let opts = RegistrationOptions {
-                metric,
-                initial: *init,
-                max_iterations: 100,
-                ..Default::default()
-            };
+            let opts = RegistrationOptions::default()
+                .metric(metric)
+                .initial(*init)
+                .max_iterations(100);
             let r = register_with(&mut be, &src, &tgt, &opts).unwrap();
             let (dr, dt) = se3::distance(&r.transform, &truth);
             ok += (dr.to_degrees() < 1.0 && dt < 2e-3) as usize;
@@ -301,11 +293,7 @@ fn the_basins_differ_by_direction_and_no_metric_is_widest_everywhere() {
         let got: Vec<bool> = Metric::ALL
             .iter()
             .map(|&metric| {
-                let opts = RegistrationOptions {
-                    metric,
-                    initial: init,
-                    ..Default::default()
-                };
+                let opts = RegistrationOptions::default().metric(metric).initial(init);
                 let r =
                     register_with(&mut CpuBackend::new(None).unwrap(), &src, &tgt, &opts).unwrap();
                 let (dr, dt) = se3::distance(&r.transform, &truth);

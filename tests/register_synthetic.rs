@@ -14,10 +14,7 @@ fn motion(rx: f64, ry: f64, rz: f64, tx: f64, ty: f64, tz: f64) -> Isometry3<f64
 
 fn run(source: &PointCloud, target: &PointCloud, metric: Metric) -> d2reg::Registration {
     let mut be = CpuBackend::new(None).unwrap();
-    let opts = RegistrationOptions {
-        metric,
-        ..Default::default()
-    };
+    let opts = RegistrationOptions::default().metric(metric);
     register_with(&mut be, source, target, &opts).unwrap()
 }
 
@@ -126,10 +123,7 @@ fn bad_inputs_are_rejected_with_a_message() {
     let mut line_target = line.clone();
     line_target.set_normals(Some(vec![Vec3::Z; 50])).unwrap();
     for metric in Metric::ALL {
-        let o = RegistrationOptions {
-            metric,
-            ..Default::default()
-        };
+        let o = RegistrationOptions::default().metric(metric);
         let e = register_with(&mut be, &target, &line_target, &o).unwrap_err();
         assert!(matches!(e, Error::Degenerate(_)), "{metric}: {e}");
         assert!(
@@ -141,29 +135,17 @@ fn bad_inputs_are_rejected_with_a_message() {
     let e = register_with(&mut be, &target, &empty, &RegistrationOptions::default()).unwrap_err();
     assert!(e.to_string().contains("target"), "{e}");
     for bad in [0.0, -1.0, f64::NAN] {
-        let o = RegistrationOptions {
-            max_distance: Some(bad),
-            ..Default::default()
-        };
+        let o = RegistrationOptions::default().max_distance(bad);
         let e = register_with(&mut be, &target, &target, &o).unwrap_err();
         assert!(e.to_string().contains("max distance"), "{e}");
-        let o = RegistrationOptions {
-            cell: Some(bad),
-            ..Default::default()
-        };
+        let o = RegistrationOptions::default().cell(bad);
         assert!(register_with(&mut be, &target, &target, &o).is_err());
     }
-    let o = RegistrationOptions {
-        cell: Some(1e-9),
-        ..Default::default()
-    };
+    let o = RegistrationOptions::default().cell(1e-9);
     let e = register_with(&mut be, &target, &target, &o).unwrap_err();
     assert!(matches!(e, Error::GridTooLarge { .. }), "{e}");
     // A distance finite in f64 but not in the f32 the field works in.
-    let o = RegistrationOptions {
-        max_distance: Some(1e300),
-        ..Default::default()
-    };
+    let o = RegistrationOptions::default().max_distance(1e300);
     let e = register_with(&mut be, &target, &target, &o).unwrap_err();
     assert!(
         e.to_string().contains("is an f32") && e.to_string().contains("1e300"),
@@ -175,31 +157,19 @@ fn bad_inputs_are_rejected_with_a_message() {
     for (name, o) in [
         (
             "max distance",
-            RegistrationOptions {
-                max_distance: Some(1e-50),
-                ..Default::default()
-            },
+            RegistrationOptions::default().max_distance(1e-50),
         ),
         (
             "max distance",
-            RegistrationOptions {
-                max_distance: Some(1e20),
-                ..Default::default()
-            },
+            RegistrationOptions::default().max_distance(1e20),
         ),
         (
             "kernel scale",
-            RegistrationOptions {
-                kernel_scale: Some(1e-25),
-                ..Default::default()
-            },
+            RegistrationOptions::default().kernel_scale(1e-25),
         ),
         (
             "kernel scale",
-            RegistrationOptions {
-                kernel_scale: Some(2e19),
-                ..Default::default()
-            },
+            RegistrationOptions::default().kernel_scale(2e19),
         ),
     ] {
         let e = register_with(&mut be, &target, &target, &o).unwrap_err();
@@ -209,10 +179,7 @@ fn bad_inputs_are_rejected_with_a_message() {
         );
     }
     // The largest distance allowed still registers.
-    let o = RegistrationOptions {
-        max_distance: Some(1e19),
-        ..Default::default()
-    };
+    let o = RegistrationOptions::default().max_distance(1e19);
     let r = register_with(&mut be, &target, &target, &o).unwrap();
     assert!(r.transform.to_homogeneous().iter().all(|v| v.is_finite()));
     // An initial pose that is not finite, or beyond any coordinate, is refused rather than
@@ -227,10 +194,7 @@ fn bad_inputs_are_rejected_with_a_message() {
         ),
         (Isometry3::translation(0.0, 1e13, 0.0), "largest coordinate"),
     ] {
-        let o = RegistrationOptions {
-            initial: init,
-            ..Default::default()
-        };
+        let o = RegistrationOptions::default().initial(init);
         let e = register_with(&mut be, &target, &target, &o).unwrap_err();
         assert!(e.to_string().contains(needle), "{e}");
     }
@@ -246,10 +210,7 @@ fn bad_inputs_are_rejected_with_a_message() {
     assert!(e.to_string().contains("too small a region"), "{e}");
     // Normals missing for the plane metric.
     let bare = PointCloud::new(DVec3::ZERO, target.positions().to_vec()).unwrap();
-    let o = RegistrationOptions {
-        metric: Metric::Plane,
-        ..Default::default()
-    };
+    let o = RegistrationOptions::default().metric(Metric::Plane);
     assert!(register_with(&mut be, &target, &bare, &o)
         .unwrap_err()
         .to_string()
@@ -264,10 +225,10 @@ fn unusable_target_normals_are_refused_or_handled() {
     let target = synthetic::model(60);
     let m = motion(0.05, -0.04, 0.03, 0.02, 0.01, -0.02);
     let source = synthetic::scan(3000, -0.5, 0.0, &m, 3);
-    let cpu = |metric| RegistrationOptions {
-        metric,
-        backend: d2reg::BackendChoice::Cpu,
-        ..Default::default()
+    let cpu = |metric| {
+        RegistrationOptions::default()
+            .metric(metric)
+            .backend(d2reg::BackendChoice::Cpu)
     };
     let recovers = |r: &d2reg::Registration| {
         let (dr, dt) = se3::distance(&r.transform, &m.inverse());
@@ -407,12 +368,10 @@ fn robust_kernels_with_mad_scale_resist_gross_outliers() {
     let truth = m.inverse();
     let err = |kernel| {
         let mut be = CpuBackend::new(None).unwrap();
-        let opts = RegistrationOptions {
-            metric: Metric::Plane,
-            kernel,
-            max_distance: Some(0.15),
-            ..Default::default()
-        };
+        let opts = RegistrationOptions::default()
+            .metric(Metric::Plane)
+            .kernel(kernel)
+            .max_distance(0.15);
         let r = register_with(&mut be, &source, &target, &opts).unwrap();
         se3::distance(&r.transform, &truth)
     };
@@ -448,11 +407,9 @@ fn planar_mask_estimates_only_theta_tx_ty() {
     let m = motion(0.0, 0.0, 0.12, 0.04, -0.03, 0.0);
     let source = synthetic::scan(5000, -0.6, 0.0, &m, 5);
     let mut be = CpuBackend::new(None).unwrap();
-    let opts = RegistrationOptions {
-        metric: Metric::Plane,
-        mask: DofMask::PLANAR,
-        ..Default::default()
-    };
+    let opts = RegistrationOptions::default()
+        .metric(Metric::Plane)
+        .mask(DofMask::PLANAR);
     let r = register_with(&mut be, &source, &target, &opts).unwrap();
     let (dr, dt) = se3::distance(&r.transform, &m.inverse());
     assert!(dr < 1e-4 && dt < 1e-4, "{dr} {dt}");
@@ -478,10 +435,7 @@ fn a_plane_is_reported_degenerate_without_nan() {
     )
     .unwrap();
     let mut be = CpuBackend::new(None).unwrap();
-    let opts = RegistrationOptions {
-        metric: Metric::Plane,
-        ..Default::default()
-    };
+    let opts = RegistrationOptions::default().metric(Metric::Plane);
     let r = register_with(&mut be, &source, &target, &opts).unwrap();
     assert!(r.transform.to_homogeneous().iter().all(|v| v.is_finite()));
     assert!(
@@ -507,40 +461,26 @@ fn options_that_cannot_mean_anything_are_refused() {
         assert!(e.contains(needle), "{e}");
     };
     check(
-        RegistrationOptions {
-            rotation_tolerance: -1.0,
-            ..Default::default()
-        },
+        RegistrationOptions::default().rotation_tolerance(-1.0),
         "rotation tolerance",
     );
     check(
-        RegistrationOptions {
-            translation_tolerance: f64::NAN,
-            ..Default::default()
-        },
+        RegistrationOptions::default().translation_tolerance(f64::NAN),
         "translation tolerance",
     );
     check(
-        RegistrationOptions {
-            cost_tolerance: -5.0,
-            ..Default::default()
-        },
+        RegistrationOptions::default().cost_tolerance(-5.0),
         "cost tolerance",
     );
     check(
-        RegistrationOptions {
-            mask: d2reg::solver::DofMask([false; 6]),
-            ..Default::default()
-        },
+        RegistrationOptions::default().mask(d2reg::solver::DofMask([false; 6])),
         "frees no parameter",
     );
     // Zero tolerances are allowed (run to the cap or to no decrease).
-    let o = RegistrationOptions {
-        rotation_tolerance: 0.0,
-        translation_tolerance: 0.0,
-        cost_tolerance: 0.0,
-        ..Default::default()
-    };
+    let o = RegistrationOptions::default()
+        .rotation_tolerance(0.0)
+        .translation_tolerance(0.0)
+        .cost_tolerance(0.0);
     assert!(register_with(&mut be, &target, &target, &o).is_ok());
 }
 
@@ -654,11 +594,9 @@ fn information_about_a_point_is_the_sum_of_its_jacobians_there() {
     // left-perturbation Jacobian of a point, se3's convention). Checked in the field frame
     // (p = field_center, which is what `information` is) and about two other points.
     let cloud = synthetic::model(40);
-    let o = RegistrationOptions {
-        metric: Metric::Point,
-        backend: d2reg::BackendChoice::Cpu,
-        ..Default::default()
-    };
+    let o = RegistrationOptions::default()
+        .metric(Metric::Point)
+        .backend(d2reg::BackendChoice::Cpu);
     let r = d2reg::register(&cloud, &cloud, &o).unwrap();
     assert!(
         r.converged && r.fitness == 1.0,

@@ -114,11 +114,9 @@ fn threads_bound_every_parallel_section_of_a_registration() {
         .expect("the global pool is made first, here");
     let (source, target) = pair();
     for n in [1, 2] {
-        let opts = RegistrationOptions {
-            threads: Some(n),
-            backend: BackendChoice::Cpu,
-            ..Default::default()
-        };
+        let opts = RegistrationOptions::default()
+            .threads(n)
+            .backend(BackendChoice::Cpu);
         check("register", n, || {
             let r = register(&source, &target, &opts).unwrap();
             assert!(r.converged, "{:?}", r.reason);
@@ -133,19 +131,14 @@ fn threads_bound_every_parallel_section_of_a_registration() {
             register_with(&mut be, &source, &prepared, &opts).unwrap();
         });
         check("register_icp", n, || {
-            let point = RegistrationOptions {
-                metric: Metric::Point,
-                ..opts.clone()
-            };
+            let point = opts.clone().metric(Metric::Point);
             d2reg::icp::register_icp(&source, &prepared, &point).unwrap();
         });
         check("register_global", n, || {
             let mut be = CpuBackend::new(Some(n)).unwrap();
-            let g = GlobalOptions {
-                method: GlobalMethod::Multistart,
-                registration: opts.clone(),
-                ..Default::default()
-            };
+            let g = GlobalOptions::default()
+                .method(GlobalMethod::Multistart)
+                .registration(opts.clone());
             register_global(&mut be, &source, &prepared, &g).unwrap();
         });
     }

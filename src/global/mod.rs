@@ -122,7 +122,12 @@ pub enum InitialFrom {
 }
 
 /// Options of [`register_global`].
+///
+/// `#[non_exhaustive]` like [`RegistrationOptions`]: outside d2reg start from
+/// `GlobalOptions::default()` and chain the setters (`.method(GlobalMethod::Sc2).voxel(0.05)`)
+/// or assign the public fields.
 #[derive(Clone, Debug)]
+#[non_exhaustive]
 pub struct GlobalOptions {
     /// The searches to run.
     pub method: GlobalMethod,
@@ -170,6 +175,22 @@ impl Default for GlobalOptions {
         }
     }
 }
+
+crate::options::setters!(GlobalOptions {
+    method: GlobalMethod,
+    feature_radius_voxels: f64,
+    max_matches: usize,
+    seeds: usize,
+    ransac_iterations: usize,
+    inlier_distance_voxels: f64,
+    rotations: usize,
+    candidates: usize,
+    refine: usize,
+    seed: u64,
+    registration: RegistrationOptions,
+} optional {
+    voxel: f64,
+});
 
 /// A candidate initial pose, its score in the field and what its coarse refinement gave.
 #[derive(Clone, Debug, Serialize)]

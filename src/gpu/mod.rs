@@ -25,7 +25,7 @@
 //! let ctx = GpuContext::new_headless()?;
 //! println!("{:?}", ctx.adapter_report());
 //! let mut backend = GpuBackend::new(ctx);
-//! let opts = d2reg::RegistrationOptions { metric: d2reg::Metric::Point, ..Default::default() };
+//! let opts = d2reg::RegistrationOptions::default().metric(d2reg::Metric::Point);
 //! let result = d2reg::register_with(&mut backend, &source, &target, &opts)?;
 //! # Ok(()) }
 //! ```

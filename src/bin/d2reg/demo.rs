@@ -61,10 +61,7 @@ pub fn run(args: &DemoArgs) -> Result<(), d2reg::Error> {
     let mut outcomes = Vec::new();
     for metric in Metric::ALL {
         let mut backend = CpuBackend::new(None)?;
-        let opts = RegistrationOptions {
-            metric,
-            ..Default::default()
-        };
+        let opts = RegistrationOptions::default().metric(metric);
         let r = d2reg::register_with(&mut backend, &scan, &model, &opts)?;
         let (dr, dt) = se3::distance(&r.transform, &truth);
         // Near the truth: within a tenth of a degree and a thousandth of the size, widened

@@ -143,22 +143,20 @@ fn three_d_match(args: &ThreeDMatchArgs) -> Result<(), Error> {
     let pairs = eval::discover(&args.dir, &selection)?;
     let criteria = Criteria::default();
     let d = GlobalOptions::default();
-    let opts = GlobalOptions {
-        feature_radius_voxels: args.feature_radius.unwrap_or(d.feature_radius_voxels),
-        inlier_distance_voxels: args.inlier_distance.unwrap_or(d.inlier_distance_voxels),
-        refine: args.refine.unwrap_or(d.refine),
-        max_matches: args.max_matches.unwrap_or(d.max_matches),
-        seeds: args.seeds.unwrap_or(d.seeds),
-        method: args.global_method,
-        voxel: args.global_voxel,
-        seed: args.seed,
-        registration: RegistrationOptions {
-            backend: args.backend,
-            threads,
-            ..Default::default()
-        },
-        ..Default::default()
-    };
+    let opts = GlobalOptions::default()
+        .feature_radius_voxels(args.feature_radius.unwrap_or(d.feature_radius_voxels))
+        .inlier_distance_voxels(args.inlier_distance.unwrap_or(d.inlier_distance_voxels))
+        .refine(args.refine.unwrap_or(d.refine))
+        .max_matches(args.max_matches.unwrap_or(d.max_matches))
+        .seeds(args.seeds.unwrap_or(d.seeds))
+        .method(args.global_method)
+        .voxel(args.global_voxel)
+        .seed(args.seed)
+        .registration(
+            RegistrationOptions::default()
+                .backend(args.backend)
+                .threads(threads),
+        );
     let pool = d2reg::cpu::backend::thread_pool(threads)?;
     let work = || -> Result<Vec<PairResult>, Error> {
         let mut backend = d2reg::make_backend(args.backend, threads)?;

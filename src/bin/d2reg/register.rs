@@ -237,19 +237,19 @@ pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
             target.len()
         );
         let pre = ms(t);
-        let opts = RegistrationOptions {
-            metric: args.metric,
-            kernel: args.kernel,
-            kernel_scale: args.kernel_scale,
-            initial,
-            max_distance: args.max_distance,
-            cell: args.cell,
-            max_iterations: args.max_iterations,
-            backend: args.backend,
-            threads,
-            coarse_stride: args.coarse_stride,
+        let opts = RegistrationOptions::default()
+            .metric(args.metric)
+            .kernel(args.kernel)
+            .kernel_scale(args.kernel_scale)
+            .initial(initial)
+            .max_distance(args.max_distance)
+            .cell(args.cell)
+            .max_iterations(args.max_iterations)
+            .backend(args.backend)
+            .threads(threads)
+            .coarse_stride(args.coarse_stride)
             // A line per stage of the schedule on stderr, as each ends.
-            on_stage: Some(d2reg::registration::OnStage::new(
+            .on_stage(Some(d2reg::registration::OnStage::new(
                 |p: &d2reg::registration::StageProgress| {
                     let s = p.report;
                     eprintln!(
@@ -263,9 +263,7 @@ pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
                         crate::label(&s.reason)
                     )
                 },
-            )),
-            ..Default::default()
-        };
+            )));
         eprintln!("registering ({} metric)", args.metric);
         if args.global {
             let mut backend = d2reg::make_backend(args.backend, threads)?;
@@ -274,13 +272,11 @@ pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
                 backend.as_mut(),
                 &source,
                 &target,
-                &GlobalOptions {
-                    method: args.global_method,
-                    voxel: args.global_voxel,
-                    seed: args.seed,
-                    registration: opts,
-                    ..Default::default()
-                },
+                &GlobalOptions::default()
+                    .method(args.global_method)
+                    .voxel(args.global_voxel)
+                    .seed(args.seed)
+                    .registration(opts),
             )?;
             return Ok((g.registration.clone(), Some(g), source_full, load, pre));
         }
