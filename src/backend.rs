@@ -6,9 +6,9 @@ use std::sync::Arc;
 use glam::Vec3;
 use serde::Serialize;
 
-use crate::cpu::linearize::{LinearSystem, LinearizeParams};
 use crate::error::Error;
 use crate::field::{FieldOptions, Model, SquaredDistanceField};
+use crate::stage::{LinearSystem, LinearizeParams};
 
 /// Which data points a call with `n_points` covers under [`Backend::set_data_with_subset`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

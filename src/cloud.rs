@@ -61,6 +61,9 @@ pub struct PointCloud {
 /// estimation found them: the registration's model needs exactly that graph, and finding it again
 /// cost as much as the rest of the model's packing. Derived data: it takes no part in equality,
 /// and anything that moves or reorders the positions drops it.
+///
+/// (The one place `cloud` names `field`: the graph's width is the model's. Kept rather than
+/// moving the constant, since the cache exists only to hand the model its graph.)
 #[derive(Clone, Default)]
 pub(crate) struct NeighborCache(pub Option<Arc<Vec<[u32; crate::field::MODEL_NEIGHBORS]>>>);
 
@@ -79,11 +82,17 @@ impl std::fmt::Debug for NeighborCache {
     }
 }
 
+/// Largest coordinate magnitude accepted, by the cloud's constructors and the readers
+/// ([`crate::io::MAX_COORD`] is the same constant): Earth-centred coordinates in millimetres stay
+/// well inside, and f64 still resolves 0.1 mm here. Beyond it a centroid origin would leave the
+/// f32 working coordinates without precision or overflow them.
+pub const MAX_COORD: f64 = 1.0e12;
+
 /// How many points a constructor dropped because a coordinate was NaN or infinite.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct FiniteReport {
     /// Points dropped for a non-finite coordinate (or, where the constructor says so, one
-    /// beyond ±[`crate::io::MAX_COORD`]).
+    /// beyond ±[`MAX_COORD`]).
     pub dropped: usize,
 }
 
@@ -121,7 +130,7 @@ impl PointCloud {
         // The readers' limit on world coordinates (`io::MAX_COORD`): beyond it the f32 working
         // coordinates keep no useful precision, and near f32::MAX their differences (extents,
         // bounds, grid keys) overflow.
-        let limit = crate::io::MAX_COORD;
+        let limit = MAX_COORD;
         if let Some(i) = positions
             .iter()
             .position(|p| (origin + p.as_dvec3()).abs().max_element() > limit)
@@ -139,14 +148,14 @@ impl PointCloud {
     }
 
     /// A cloud from f64 world coordinates. Points with a non-finite coordinate, or one beyond
-    /// ±[`crate::io::MAX_COORD`] (the readers' limit, past which the f32 working coordinates
+    /// ±[`MAX_COORD`] (the readers' limit, past which the f32 working coordinates
     /// keep no useful precision), are dropped and counted; the origin is chosen as the rounded
     /// centroid of the kept points so that the f32 working coordinates stay small.
     ///
     /// Returns the cloud, the indices (into `points`) of the points kept, so that callers can
     /// carry other per-point data along, and the count dropped.
     pub fn from_world(points: &[[f64; 3]]) -> Filtered {
-        let limit = crate::io::MAX_COORD;
+        let limit = MAX_COORD;
         let kept: Vec<usize> = (0..points.len())
             .filter(|&i| points[i].iter().all(|c| c.is_finite() && c.abs() <= limit))
             .collect();
@@ -170,10 +179,10 @@ impl PointCloud {
     }
 
     /// A cloud from f32 coordinates that are already in working units (origin zero), dropping
-    /// points with a non-finite coordinate or one beyond ±[`crate::io::MAX_COORD`]. Returns the
+    /// points with a non-finite coordinate or one beyond ±[`MAX_COORD`]. Returns the
     /// kept indices and the count dropped.
     pub fn from_f32_filtered(points: &[[f32; 3]]) -> Filtered {
-        let limit = crate::io::MAX_COORD as f32;
+        let limit = MAX_COORD as f32;
         let kept: Vec<usize> = (0..points.len())
             .filter(|&i| points[i].iter().all(|c| c.is_finite() && c.abs() <= limit))
             .collect();

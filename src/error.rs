@@ -1,5 +1,9 @@
 //! The crate-wide error type. Each area has its own error enum (reading files, the GPU), and
 //! [`Error`](enum@Error) wraps them so that one `?` works across areas.
+//!
+//! That makes `error` and each area (`io`, `gpu`, `fit`, ...) name each other, a cycle kept by
+//! design: the area's own error enum has no arrow back to this module, only the functions
+//! that return [`Error`](enum@Error) do.
 
 use thiserror::Error;
 

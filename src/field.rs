@@ -24,7 +24,7 @@ use bytemuck::{Pod, Zeroable};
 use glam::{DVec3, Vec3};
 
 use crate::cloud::PointCloud;
-use crate::cpu::lanes::{Lane, F8, LANES};
+use crate::lanes::{Lane, F8, LANES};
 use crate::error::{f32_as_f64, Error};
 use crate::metric::{quadric_lambda, Metric};
 
@@ -545,6 +545,10 @@ pub fn lookup_lanes(
 
 impl SquaredDistanceField {
     /// Builds the field of `model` on the CPU (see [`crate::cpu::field_build`]).
+    ///
+    /// Left here although it makes `field` call into `cpu` (which depends on `field` for the
+    /// grid and the lookup): it is the one-line way to get a field without a backend, which
+    /// tests, examples and users rely on, and the call is the only arrow from `field` to `cpu`.
     pub fn build(model: Arc<Model>, opts: &FieldOptions) -> Result<Self, Error> {
         crate::cpu::field_build::build(model, opts)
     }

@@ -27,6 +27,7 @@ pub mod gpu;
 pub mod icp;
 pub mod io;
 pub mod kabsch;
+pub mod lanes;
 pub mod metric;
 mod options;
 pub mod preprocess;
@@ -34,6 +35,7 @@ pub mod qp;
 pub mod registration;
 pub mod se3;
 pub mod solver;
+pub mod stage;
 pub mod stats;
 pub mod synthetic;
 
@@ -55,3 +57,4 @@ pub use registration::{
     register, register_prepared, register_with, Registration, RegistrationOptions, StopReason,
 };
 pub use solver::DofMask;
+pub use stage::{LinearSystem, LinearizeParams};

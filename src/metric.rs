@@ -5,7 +5,7 @@
 //! point-to-plane (`a = n`, `λ = 1`) and the curvature-aware quadric (`a = e1, e2, n` with
 //! `λ_j = |dκ_j| / (1 + |dκ_j|)` where `dκ_j ≤ 0`, else 0, and `λ_n = 1`).
 
-use crate::cpu::lanes::Lane;
+use crate::lanes::Lane;
 use serde::Serialize;
 
 /// Which approximation of the squared distance field `F` to minimise.

@@ -22,12 +22,12 @@ use serde::Serialize;
 use crate::backend::{make_backend, recoverable_on_cpu, Backend, BackendChoice, BackendReport};
 use crate::cloud::PointCloud;
 use crate::cpu::backend::in_pool;
-use crate::cpu::linearize::{LinearSystem, LinearizeParams};
 use crate::error::Error;
 use crate::field::{FieldOptions, Model, SquaredDistanceField};
 use crate::metric::{robust_weight_cost, Metric, RobustKernel};
 use crate::se3;
 use crate::solver::{degeneracy, solve_step, Degeneracy, DofMask};
+use crate::stage::{LinearSystem, LinearizeParams};
 
 /// Options of a registration. `Default` derives everything from the data.
 ///

@@ -4,7 +4,7 @@
 use nalgebra::{DMatrix, DVector, Matrix6, SymmetricEigen, Vector6};
 use serde::Serialize;
 
-use crate::cpu::linearize::LinearSystem;
+use crate::stage::LinearSystem;
 
 /// Which of the six degrees of freedom `(ωx, ωy, ωz, vx, vy, vz)` are estimated.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
@@ -92,11 +92,11 @@ pub fn degeneracy(h: &Matrix6<f64>, mask: &DofMask, extent: f64, weak_ratio: f64
 /// backend, then linearize, solve and retract until the pose settles.
 /// ```
 /// use std::sync::Arc;
-/// use d2reg::cpu::{linearize::LinearizeParams, CpuBackend};
+/// use d2reg::cpu::CpuBackend;
 /// use d2reg::field::{FieldOptions, Model};
 /// use d2reg::solver::{solve_step, DofMask};
 /// use d2reg::nalgebra::{Isometry3, Translation3, Vector6};
-/// use d2reg::{se3, synthetic, Backend, Metric, RobustKernel};
+/// use d2reg::{se3, synthetic, Backend, LinearizeParams, Metric, RobustKernel};
 ///
 /// let target = synthetic::model(60);
 /// let motion = se3::exp(&Vector6::new(0.03, 0.0, 0.02, 0.02, 0.0, 0.0));

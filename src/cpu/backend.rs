@@ -6,9 +6,10 @@ use glam::Vec3;
 use rayon::prelude::*;
 
 use crate::backend::{check_subset, covers, Backend, BackendReport};
-use crate::cpu::linearize::{self, LinearSystem, LinearizeParams};
+use crate::cpu::linearize;
 use crate::error::Error;
 use crate::field::{FieldOptions, Model, SquaredDistanceField};
+use crate::stage::{LinearSystem, LinearizeParams};
 
 /// Pools of up to this many threads, or as many as the machine has CPUs if that is more, are
 /// kept for the process (see [`thread_pool`]).

@@ -12,7 +12,7 @@ use std::sync::Arc;
 use glam::Vec3;
 use rayon::prelude::*;
 
-use crate::cpu::lanes::{Lane, F8, LANES};
+use crate::lanes::{Lane, F8, LANES};
 use crate::error::{f32_as_f64, Error};
 use crate::field::{
     FieldOptions, GridParams, Model, ModelPoint, SquaredDistanceField, BRICK, BRICK_CELLS, EMPTY,

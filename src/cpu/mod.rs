@@ -4,7 +4,9 @@
 
 pub mod backend;
 pub mod field_build;
-pub mod lanes;
+// The lanes moved to `crate::lanes` (the field's lookup and the metric use them too, and
+// neither should depend on the CPU backend); kept reachable at their old path.
+pub use crate::lanes;
 pub mod linearize;
 
 pub use backend::{in_pool, thread_pool, CpuBackend};

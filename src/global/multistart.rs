@@ -16,10 +16,10 @@ use std::sync::Arc;
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 
 use crate::backend::Backend;
-use crate::cpu::linearize::LinearizeParams;
 use crate::error::Error;
 use crate::field::{FieldOptions, Model};
 use crate::metric::{robust_weight_cost, Metric, RobustKernel};
+use crate::stage::LinearizeParams;
 
 /// `ψ` of the super-Fibonacci spiral: the real root of `ψ⁴ = ψ + 4` above 1.
 const PSI: f64 = 1.533_751_168_755_204_3;

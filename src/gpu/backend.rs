@@ -54,12 +54,15 @@ use super::buffers::{map_and_copy, upload_storage, upload_uniform, zeroed};
 use super::shaders::ShaderModuleId;
 use super::{GpuContext, GpuError};
 use crate::backend::{check_subset, covers, Backend, BackendReport, Covers};
+// The GPU field build bins the model with the CPU twin's planner (one definition of the grid's
+// layout for both), and builds a field with the CPU twin where the device cannot hold it: the
+// one arrow from `gpu` to `cpu`, an implementation one. The stage interface is `crate::stage`.
 use crate::cpu::field_build::plan_and_bin;
-use crate::cpu::linearize::{LinearSystem, LinearizeParams, PARTIAL_LEN};
 use crate::error::Error;
 use crate::field::{
     next_field_id, FieldOptions, Model, SquaredDistanceField, BRICK_CELLS, MODEL_NEIGHBORS,
 };
+use crate::stage::{LinearSystem, LinearizeParams, PARTIAL_LEN};
 
 /// Invocations per workgroup of every d2reg shader.
 const WG: u32 = 256;

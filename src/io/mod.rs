@@ -26,7 +26,8 @@ use glam::DVec3;
 
 pub use error::{Location, ReadError, ReadErrorKind, WriteError, WriteErrorKind};
 pub use pcd::PcdEncoding;
-pub use table::MAX_COORD;
+// Defined with the cloud, whose constructors enforce it (the cloud does not depend on `io`).
+pub use crate::cloud::MAX_COORD;
 
 use crate::cloud::PointCloud;
 use table::{Column, CURVATURE_NAMES};

@@ -5,7 +5,7 @@
 use glam::{DVec3, Vec3};
 
 use super::error::ReadErrorKind;
-use crate::cloud::{Curvature, PointCloud};
+use crate::cloud::{Curvature, PointCloud, MAX_COORD};
 
 /// One column of values, kept in the narrowest type that holds the file's values exactly.
 #[derive(Debug)]
@@ -56,10 +56,6 @@ pub(crate) const CURVATURE_NAMES: [&str; 8] =
 /// non-zero origin (same threshold as `PointCloud::from_world`).
 const LARGE: f32 = 1.0e4;
 
-/// Largest coordinate magnitude accepted: Earth-centred coordinates in millimetres stay well
-/// inside, and f64 still resolves 0.1 mm here. Beyond it a centroid origin would leave the f32
-/// working coordinates without precision or overflow them.
-pub const MAX_COORD: f64 = 1.0e12;
 
 /// Builds the cloud from columns (all of the same length). Returns the cloud and the number of
 /// points dropped for a non-finite coordinate.
