@@ -24,8 +24,8 @@ use bytemuck::{Pod, Zeroable};
 use glam::{DVec3, Vec3};
 
 use crate::cloud::PointCloud;
-use crate::lanes::{Lane, F8, LANES};
 use crate::error::{f32_as_f64, Error};
+use crate::lanes::{Lane, F8, LANES};
 use crate::metric::{quadric_lambda, Metric};
 
 /// Cells per brick side.

@@ -12,11 +12,11 @@ use std::sync::Arc;
 use glam::Vec3;
 use rayon::prelude::*;
 
-use crate::lanes::{Lane, F8, LANES};
 use crate::error::{f32_as_f64, Error};
 use crate::field::{
     FieldOptions, GridParams, Model, ModelPoint, SquaredDistanceField, BRICK, BRICK_CELLS, EMPTY,
 };
+use crate::lanes::{Lane, F8, LANES};
 
 /// Model points binned into cells (see the module docs).
 #[derive(Clone, Debug)]

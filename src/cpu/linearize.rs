@@ -14,11 +14,11 @@
 use glam::Vec3;
 use rayon::prelude::*;
 
-use crate::lanes::{Lane, F8, LANES, V3};
 use crate::field::{
     descend, descend_step, lookup, lookup_lanes, ModelPoint, NeighborRow, SquaredDistanceField,
     MAX_DESCENT,
 };
+use crate::lanes::{Lane, F8, LANES, V3};
 use crate::metric::{quadric_lambda, quadric_lambda_lanes, robust_weight_cost_lanes};
 // The stage interface lives in `crate::stage` (the backends and the loop share it); re-exported
 // here, where it was before 0.2, so that `cpu::linearize::LinearizeParams` keeps working.
@@ -518,13 +518,13 @@ pub fn residual_norms(
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::metric::{Metric, RobustKernel};
-    use nalgebra::{Isometry3, Vector6};
     use crate::field::{FieldOptions, Model};
     use crate::metric::robust_weight_cost;
+    use crate::metric::{Metric, RobustKernel};
     use crate::se3;
     use crate::PointCloud;
     use glam::DVec3;
+    use nalgebra::{Isometry3, Vector6};
     use std::sync::Arc;
 
     /// A wavy surface z = 0.1 sin(3x) cos(2y) with exact normals and curvature frames.

@@ -56,7 +56,6 @@ pub(crate) const CURVATURE_NAMES: [&str; 8] =
 /// non-zero origin (same threshold as `PointCloud::from_world`).
 const LARGE: f32 = 1.0e4;
 
-
 /// Builds the cloud from columns (all of the same length). Returns the cloud and the number of
 /// points dropped for a non-finite coordinate.
 pub(crate) fn assemble(
