@@ -7,6 +7,7 @@
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use d2reg::cameras::filter::{pair_input, to_particle};
+#[cfg(feature = "gpu")]
 use d2reg::cameras::gpu::GpuLikelihood;
 use d2reg::cameras::pose_likelihood::{log_likelihoods, LikelihoodParams};
 use d2reg::cameras::{
@@ -115,6 +116,7 @@ fn likelihood(c: &mut Criterion) {
             b.iter(|| p.install(|| log_likelihoods(&particles, &inputs, &params)))
         });
     }
+    #[cfg(feature = "gpu")]
     match d2reg::gpu::GpuContext::shared() {
         Ok(ctx) => {
             let name = ctx.adapter_report().name;
@@ -126,6 +128,8 @@ fn likelihood(c: &mut Criterion) {
         }
         Err(e) => eprintln!("no GPU adapter, GPU likelihood not measured: {e}"),
     }
+    #[cfg(not(feature = "gpu"))]
+    eprintln!("built without the gpu feature: GPU likelihood not measured");
     g.finish();
 }
 

@@ -1,5 +1,6 @@
 //! The backend interface: the stages the registration loop runs, executed on the CPU
-//! ([`crate::cpu::CpuBackend`]) or the GPU ([`crate::gpu`]). The loop does not know which.
+//! ([`crate::cpu::CpuBackend`]) or the GPU ([`crate::gpu`], the `gpu` feature). The loop does
+//! not know which.
 
 use std::sync::Arc;
 
@@ -158,18 +159,26 @@ pub trait Backend: Send {
 
 /// A backend for `choice`: `Cpu` → [`crate::cpu::CpuBackend`] (with `threads`); `Gpu` →
 /// [`crate::gpu::GpuBackend`] on the process's shared headless context
-/// ([`crate::gpu::GpuContext::shared`]), or the error that says why there is none;
-/// `Auto` → the GPU on a hardware adapter ([`crate::gpu::GpuContext::shared_hardware`]), else
+/// (`gpu::GpuContext::shared`), or the error that says why there is none;
+/// `Auto` → the GPU on a hardware adapter (`gpu::GpuContext::shared_hardware`), else
 /// the CPU, with the reason each adapter was passed over in [`BackendReport::fallback`].
+///
+/// Built without the `gpu` feature, `Auto` is the CPU and `Gpu` is
+/// [`GpuError::NotBuilt`](crate::gpu::GpuError::NotBuilt).
 pub fn make_backend(
     choice: BackendChoice,
     threads: Option<usize>,
 ) -> Result<Box<dyn Backend>, Error> {
     use crate::cpu::CpuBackend;
+    #[cfg(feature = "gpu")]
     use crate::gpu::{GpuBackend, GpuContext};
     match choice {
         BackendChoice::Cpu => Ok(Box::new(CpuBackend::new(threads)?)),
+        #[cfg(feature = "gpu")]
         BackendChoice::Gpu => Ok(Box::new(GpuBackend::new(GpuContext::shared()?))),
+        #[cfg(not(feature = "gpu"))]
+        BackendChoice::Gpu => Err(Error::Gpu(crate::gpu::GpuError::NotBuilt)),
+        #[cfg(feature = "gpu")]
         BackendChoice::Auto => match GpuContext::shared_hardware() {
             Ok(ctx) => Ok(Box::new(GpuBackend::new(ctx))),
             Err(e) => {
@@ -179,6 +188,10 @@ pub fn make_backend(
                 ))
             }
         },
+        // No fallback note: without the feature there is no GPU to pass over, so the report
+        // of a CPU run looks the same as under `Cpu`.
+        #[cfg(not(feature = "gpu"))]
+        BackendChoice::Auto => Ok(Box::new(CpuBackend::new(threads)?)),
     }
 }
 
@@ -193,4 +206,38 @@ pub fn recoverable_on_cpu(e: &Error) -> bool {
             GpuError::OutOfMemory { .. } | GpuError::DeviceLost(_) | GpuError::TooLarge { .. }
         )
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Without the `gpu` feature the CPU runs `Auto` and asking for the GPU says why it cannot.
+    #[cfg(not(feature = "gpu"))]
+    #[test]
+    fn without_the_gpu_feature_auto_is_the_cpu_and_gpu_an_error_naming_the_feature() {
+        let auto = make_backend(BackendChoice::Auto, Some(1)).unwrap();
+        assert_eq!(auto.report().kind, "cpu");
+        let e = make_backend(BackendChoice::Gpu, Some(1)).err().unwrap();
+        assert!(
+            matches!(e, Error::Gpu(crate::gpu::GpuError::NotBuilt)),
+            "{e}"
+        );
+        assert!(e.to_string().contains("`gpu` feature"), "{e}");
+        let e = crate::cameras::engine_for(BackendChoice::Gpu)
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("`gpu` feature"), "{e}");
+    }
+
+    #[test]
+    fn the_cpu_is_always_there() {
+        assert_eq!(
+            make_backend(BackendChoice::Cpu, Some(1))
+                .unwrap()
+                .report()
+                .kind,
+            "cpu"
+        );
+    }
 }

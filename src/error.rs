@@ -16,7 +16,8 @@ pub enum Error {
     /// Writing a point cloud failed.
     #[error(transparent)]
     Write(#[from] crate::io::WriteError),
-    /// The GPU backend failed (no adapter, out of memory, device lost, validation).
+    /// The GPU backend failed (no adapter, out of memory, device lost, validation), or was asked
+    /// for in a build without the `gpu` feature.
     #[error(transparent)]
     Gpu(#[from] crate::gpu::GpuError),
     /// A curve or surface fit cannot start or go on (see [`crate::fit::FitError`]).

@@ -2,10 +2,12 @@
 //! are bit-identical to one registration per start; on the GPU backend (lavapipe in CI) they
 //! agree with the CPU within f32 accuracy.
 
+#[cfg(feature = "gpu")]
 mod gpu_common;
 
 use d2reg::cpu::CpuBackend;
 use d2reg::funnel::Prepared;
+#[cfg(feature = "gpu")]
 use d2reg::gpu::GpuBackend;
 use d2reg::{se3, synthetic, Metric, RegistrationOptions};
 use nalgebra::{Isometry3, Vector6};
@@ -62,6 +64,7 @@ fn cpu_lockstep_batch_is_bit_identical_to_one_run_per_start() {
     }
 }
 
+#[cfg(feature = "gpu")]
 #[test]
 fn gpu_lockstep_batch_agrees_with_the_cpu() {
     let Some(ctx) = gpu_common::gpu("gpu_lockstep_batch_agrees_with_the_cpu") else {

@@ -138,7 +138,8 @@ impl FilterOptions {
 pub enum LikelihoodEngine {
     /// The CPU twin ([`pose_likelihood::log_likelihoods`]).
     Cpu,
-    /// The GPU (`shaders/pose_likelihood.wgsl`).
+    /// The GPU (`shaders/pose_likelihood.wgsl`; the `gpu` feature).
+    #[cfg(feature = "gpu")]
     Gpu(super::gpu::GpuLikelihood),
 }
 
@@ -147,6 +148,7 @@ impl LikelihoodEngine {
     pub fn kind(&self) -> &'static str {
         match self {
             LikelihoodEngine::Cpu => "cpu",
+            #[cfg(feature = "gpu")]
             LikelihoodEngine::Gpu(_) => "gpu",
         }
     }
@@ -161,6 +163,7 @@ impl LikelihoodEngine {
             LikelihoodEngine::Cpu => {
                 Ok(pose_likelihood::log_likelihoods(particles, inputs, params))
             }
+            #[cfg(feature = "gpu")]
             LikelihoodEngine::Gpu(g) => Ok(g.log_likelihoods(particles, inputs, params)?),
         }
     }

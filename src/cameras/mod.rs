@@ -20,6 +20,7 @@
 pub mod error;
 pub mod eval;
 pub mod filter;
+#[cfg(feature = "gpu")]
 pub mod gpu;
 pub mod ml;
 pub mod observations;
@@ -69,16 +70,23 @@ impl RelativePose {
 pub fn engine_for(
     choice: crate::BackendChoice,
 ) -> Result<(LikelihoodEngine, Option<String>), crate::Error> {
+    #[cfg(feature = "gpu")]
     use crate::gpu::GpuContext;
     match choice {
         crate::BackendChoice::Cpu => Ok((LikelihoodEngine::Cpu, None)),
+        #[cfg(feature = "gpu")]
         crate::BackendChoice::Gpu => Ok((
             LikelihoodEngine::Gpu(gpu::GpuLikelihood::new(GpuContext::shared()?)),
             None,
         )),
+        #[cfg(not(feature = "gpu"))]
+        crate::BackendChoice::Gpu => Err(crate::gpu::GpuError::NotBuilt.into()),
+        #[cfg(feature = "gpu")]
         crate::BackendChoice::Auto => match GpuContext::shared_hardware() {
             Ok(ctx) => Ok((LikelihoodEngine::Gpu(gpu::GpuLikelihood::new(ctx)), None)),
             Err(e) => Ok((LikelihoodEngine::Cpu, Some(e.to_string()))),
         },
+        #[cfg(not(feature = "gpu"))]
+        crate::BackendChoice::Auto => Ok((LikelihoodEngine::Cpu, None)),
     }
 }

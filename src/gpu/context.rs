@@ -13,48 +13,12 @@
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
-use serde::Serialize;
-
 use super::shaders::ShaderModuleId;
-use super::GpuError;
+use super::{AdapterReport, GpuError, SkippedAdapter};
 
 /// The smallest `max_compute_invocations_per_workgroup` d2reg's shaders need (they use 256
 /// invocations per workgroup).
 pub const REQUIRED_INVOCATIONS: u32 = 256;
-
-/// An adapter that [`GpuContext::new_headless`] did not use, and why.
-#[derive(Clone, Debug, Serialize, PartialEq, Eq)]
-pub struct SkippedAdapter {
-    /// The adapter's name.
-    pub name: String,
-    /// The wgpu backend it was found on (`Vulkan`, `Metal`, `Dx12`).
-    pub backend: String,
-    /// Why it was not used.
-    pub reason: String,
-}
-
-/// Which adapter a [`GpuContext`] runs on. Serializable, so the CLI and
-/// registration results can report it.
-#[derive(Clone, Debug, Serialize, PartialEq, Eq)]
-pub struct AdapterReport {
-    /// Adapter name (`llvmpipe (LLVM 15.0.6, 256 bits)` for lavapipe).
-    pub name: String,
-    /// Driver name, if the backend reports one.
-    pub driver: String,
-    /// Driver version and details, if the backend reports them.
-    pub driver_info: String,
-    /// The wgpu backend (`Vulkan`, `Metal`, `Dx12`).
-    pub backend: String,
-    /// Device type: `DiscreteGpu`, `IntegratedGpu`, `VirtualGpu`, `Cpu` or `Other`.
-    pub device_type: String,
-    /// Whether subgroup operations are enabled on the device (faster reductions).
-    pub subgroups: bool,
-    /// True when the context wraps a host application's device
-    /// ([`GpuContext::from_device`]).
-    pub host_device: bool,
-    /// Adapters found but not used, with the reason (empty for a host device).
-    pub skipped: Vec<SkippedAdapter>,
-}
 
 struct Inner {
     device: wgpu::Device,

@@ -1,4 +1,5 @@
-//! The GPU backend on wgpu.
+//! The GPU backend on wgpu (the `gpu` feature, on by default; without it only [`GpuError`]
+//! and [`AdapterReport`] are here, and asking for the GPU is [`GpuError::NotBuilt`]).
 //!
 //! Layout of this module:
 //! - [`context`]: [`GpuContext`], the device and queue d2reg works on (borrowed from a host
@@ -34,85 +35,27 @@
 //! operations where the adapter offers them) into one partial per workgroup, and the partials are
 //! added on the host in `f64`.
 
+// Everything that talks to wgpu is behind the `gpu` feature (on by default); the error and
+// the adapter report are plain types and always present.
+#[cfg(feature = "gpu")]
 pub mod backend;
+#[cfg(feature = "gpu")]
 pub mod buffers;
+#[cfg(feature = "gpu")]
 pub mod context;
+#[cfg(feature = "gpu")]
 pub mod reduce;
+mod report;
+#[cfg(feature = "gpu")]
 pub mod shaders;
+#[cfg(feature = "gpu")]
 #[doc(hidden)]
 pub mod testing;
 
+#[cfg(feature = "gpu")]
 pub use backend::GpuBackend;
-pub use context::{is_hardware, AdapterReport, GpuContext, SkippedAdapter};
+#[cfg(feature = "gpu")]
+pub use context::{is_hardware, GpuContext};
+#[cfg(feature = "gpu")]
 pub use reduce::column_sums;
-
-use thiserror::Error;
-
-/// GPU failures.
-///
-/// Validation errors from wgpu are caught with error scopes around pipeline creation and every
-/// dispatch, and carry the name of the shader (or operation) that caused them.
-#[derive(Debug, Error)]
-pub enum GpuError {
-    /// No usable adapter; the message lists every adapter found and why it was skipped.
-    #[error("no GPU adapter: {0}")]
-    NoAdapter(String),
-    /// The adapter refused to create a device.
-    #[error("requesting a device failed: {0}")]
-    RequestDevice(String),
-    /// The device lacks a limit or feature that d2reg's shaders need.
-    #[error("the GPU device is unsupported: {0}")]
-    Unsupported(String),
-    /// A buffer (or other allocation) did not fit in GPU memory: wgpu's out-of-memory error
-    /// scope caught an error around the allocation or submission.
-    #[error("out of GPU memory in {what}{}", byte_note(*.bytes))]
-    OutOfMemory {
-        /// What was being allocated (a buffer's label) or submitted (a shader's name).
-        what: String,
-        /// How many bytes were asked for (0 for a submission).
-        bytes: u64,
-    },
-    /// The device was lost (driver reset, device destroyed, ...).
-    #[error("GPU device lost: {0}")]
-    DeviceLost(String),
-    /// wgpu reported a validation error; `shader` names the shader or operation.
-    #[error("GPU validation error in {shader}: {message}")]
-    Validation {
-        /// The shader (or operation) whose pipeline creation or dispatch failed.
-        shader: String,
-        /// wgpu's description of the error.
-        message: String,
-    },
-    /// wgpu reported an internal error (driver or system limit).
-    #[error("GPU internal error in {what}: {message}")]
-    Internal {
-        /// The operation that failed.
-        what: String,
-        /// wgpu's description of the error.
-        message: String,
-    },
-    /// Mapping a buffer for read-back, or waiting for the device, failed.
-    #[error("GPU buffer mapping failed: {0}")]
-    Map(String),
-    /// A buffer would exceed the device's limits.
-    #[error("{what} needs {bytes} bytes, more than the device's limit of {limit} bytes")]
-    TooLarge {
-        /// What the buffer holds.
-        what: String,
-        /// Bytes needed.
-        bytes: u64,
-        /// The limit in force (`max_storage_buffer_binding_size` or `max_buffer_size`).
-        limit: u64,
-    },
-    /// An argument is unusable (empty input, mismatched lengths, ...).
-    #[error("invalid GPU input: {0}")]
-    InvalidInput(String),
-}
-
-fn byte_note(bytes: u64) -> String {
-    if bytes == 0 {
-        String::new()
-    } else {
-        format!(" ({bytes} bytes)")
-    }
-}
+pub use report::{AdapterReport, GpuError, SkippedAdapter};
