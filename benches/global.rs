@@ -29,7 +29,7 @@ fn bench(c: &mut Criterion) {
     let mut tgt = load("bun000.ply");
     prepare_target(&mut tgt, Metric::Quadric).unwrap();
     let truth =
-        bunny_conf_truth(&data("stanford_bunny/bun.conf"), "bun045.ply", "bun000.ply").unwrap();
+        bunny_conf_truth(data("stanford_bunny/bun.conf"), "bun045.ply", "bun000.ply").unwrap();
     let mut g = c.benchmark_group("global");
     g.sample_size(10);
     for metric in [Metric::Plane, Metric::Quadric] {

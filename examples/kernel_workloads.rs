@@ -143,7 +143,7 @@ fn main() {
         passes,
     );
     let bunny = d2reg::funnel::bunny_conf_truth(
-        &data("stanford_bunny/bun.conf"),
+        data("stanford_bunny/bun.conf"),
         "bun045.ply",
         "bun000.ply",
     )

@@ -821,10 +821,11 @@ pub fn bunny_conf_pose(
 
 /// `T_target_source` of two scans of a `bun.conf` (`T_common_target⁻¹ T_common_source`).
 pub fn bunny_conf_truth(
-    conf_path: &Path,
+    conf_path: impl AsRef<Path>,
     source_name: &str,
     target_name: &str,
 ) -> Result<Isometry3<f64>, Error> {
+    let conf_path = conf_path.as_ref();
     let cannot = |e: &dyn std::fmt::Display| {
         Error::InvalidInput(format!("cannot read {}: {e}", conf_path.display()))
     };

@@ -24,7 +24,7 @@ fn pair() -> (PointCloud, PointCloud, nalgebra::Isometry3<f64>) {
         voxel_downsample(&c, 0.003).unwrap()
     };
     let truth =
-        bunny_conf_truth(&data("stanford_bunny/bun.conf"), "bun045.ply", "bun000.ply").unwrap();
+        bunny_conf_truth(data("stanford_bunny/bun.conf"), "bun045.ply", "bun000.ply").unwrap();
     (load("bun045.ply"), load("bun000.ply"), truth)
 }
 

@@ -157,7 +157,7 @@ fn funnel_cli_per_metric_runs_equal_one_library_call_over_all_metrics() {
         let c = remove_zeros(&d2reg::io::read(bunny(n)).unwrap().cloud).0;
         voxel_downsample(&c, 0.004).unwrap()
     };
-    let truth = bunny_conf_truth(bunny("bun.conf").as_ref(), "bun045.ply", "bun000.ply").unwrap();
+    let truth = bunny_conf_truth(bunny("bun.conf"), "bun045.ply", "bun000.ply").unwrap();
     let opts = FunnelOptions {
         metrics: d2reg::Metric::ALL.to_vec(),
         sweep: Sweep::XzRy {

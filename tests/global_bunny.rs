@@ -35,7 +35,7 @@ fn check(source: &str, seed: u64) {
     let src = load(&format!("stanford_bunny/{source}"));
     let mut tgt = load("stanford_bunny/bun000.ply");
     prepare_target(&mut tgt, Metric::Plane).unwrap();
-    let truth = bunny_conf_truth(&data("stanford_bunny/bun.conf"), source, "bun000.ply").unwrap();
+    let truth = bunny_conf_truth(data("stanford_bunny/bun.conf"), source, "bun000.ply").unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let n = starts();
     let mut ok = 0;

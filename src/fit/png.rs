@@ -18,8 +18,9 @@ pub fn render_curve_png<const D: usize>(
     obstacles: &[&dyn Obstacle<D>],
     title: &str,
     offset: [f64; 2],
-    path: &Path,
+    path: impl AsRef<Path>,
 ) -> Result<(), Error> {
+    let path = path.as_ref();
     crate::funnel::png::ensure_font()?;
     let err = |e: String| Error::InvalidInput(format!("cannot draw {}: {e}", path.display()));
     let xy = |p: &SVector<f64, D>| (p[0] + offset[0], if D > 1 { p[1] } else { 0.0 } + offset[1]);
@@ -152,8 +153,9 @@ pub fn render_surface_png(
     points: &[SVector<f64, 3>],
     surface: &super::BSplineSurface,
     title: &str,
-    path: &Path,
+    path: impl AsRef<Path>,
 ) -> Result<(), Error> {
+    let path = path.as_ref();
     crate::funnel::png::ensure_font()?;
     let err = |e: String| Error::InvalidInput(format!("cannot draw {}: {e}", path.display()));
     let (ul, uh) = surface.knots_u.domain();
