@@ -80,7 +80,8 @@ fn byte_note(bytes: u64) -> String {
     }
 }
 
-/// An adapter that [`GpuContext::new_headless`] did not use, and why.
+/// An adapter that [`GpuContext::new_headless`](crate::gpu::GpuContext::new_headless) did not
+/// use, and why.
 #[derive(Clone, Debug, Serialize, PartialEq, Eq)]
 pub struct SkippedAdapter {
     /// The adapter's name.
@@ -91,7 +92,7 @@ pub struct SkippedAdapter {
     pub reason: String,
 }
 
-/// Which adapter a [`GpuContext`] runs on. Serializable, so the CLI and
+/// Which adapter a [`GpuContext`](crate::gpu::GpuContext) runs on. Serializable, so the CLI and
 /// registration results can report it.
 #[derive(Clone, Debug, Serialize, PartialEq, Eq)]
 pub struct AdapterReport {
@@ -108,7 +109,7 @@ pub struct AdapterReport {
     /// Whether subgroup operations are enabled on the device (faster reductions).
     pub subgroups: bool,
     /// True when the context wraps a host application's device
-    /// ([`GpuContext::from_device`]).
+    /// ([`GpuContext::from_device`](crate::gpu::GpuContext::from_device)).
     pub host_device: bool,
     /// Adapters found but not used, with the reason (empty for a host device).
     pub skipped: Vec<SkippedAdapter>,
