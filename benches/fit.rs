@@ -47,20 +47,13 @@ fn bench_curve_step(c: &mut Criterion) {
     // Start one step into the fit from a circle: the next step is accepted at once (on a
     // converged curve every trial is rejected and the step control retries with growing μ).
     let start = init::circle(Vector2::zeros(), 3.0, 64, 3).unwrap();
-    let opts = FitOptions {
-        max_iterations: 1,
-        ..FitOptions::default()
-    };
+    let opts = FitOptions::default().max_iterations(1);
     let warm = fit::fit_curve(&pts, &start, &[], &opts).unwrap().curve;
     let check = fit::fit_curve(
         &pts,
         &warm,
         &[],
-        &FitOptions {
-            max_iterations: 1,
-            tolerance: 0.0,
-            ..FitOptions::default()
-        },
+        &FitOptions::default().max_iterations(1).tolerance(0.0),
     )
     .unwrap();
     eprintln!(
@@ -71,11 +64,7 @@ fn bench_curve_step(c: &mut Criterion) {
     for threads in [1, 2] {
         let p = pool(threads);
         for steps in [0usize, 1] {
-            let o = FitOptions {
-                max_iterations: steps,
-                tolerance: 0.0,
-                ..FitOptions::default()
-            };
+            let o = FitOptions::default().max_iterations(steps).tolerance(0.0);
             g.bench_with_input(
                 BenchmarkId::new(format!("sdm_{steps}_steps"), threads),
                 &threads,
@@ -101,26 +90,14 @@ fn wave(count: usize, seed: u64) -> Vec<Vector3<f64>> {
 fn bench_surface_step(c: &mut Criterion) {
     let pts = wave(50_000, 2);
     let patch = init::plane_patch(&pts, 16, 16, 3).unwrap();
-    let warm = fit::fit_surface(
-        &pts,
-        &patch,
-        &[],
-        &FitOptions {
-            max_iterations: 1,
-            ..FitOptions::default()
-        },
-    )
-    .unwrap()
-    .surface;
+    let warm = fit::fit_surface(&pts, &patch, &[], &FitOptions::default().max_iterations(1))
+        .unwrap()
+        .surface;
     let mut g = c.benchmark_group("fit_surface_50k_16x16");
     g.sample_size(10);
     let p = pool(2);
     for steps in [0usize, 1] {
-        let o = FitOptions {
-            max_iterations: steps,
-            tolerance: 0.0,
-            ..FitOptions::default()
-        };
+        let o = FitOptions::default().max_iterations(steps).tolerance(0.0);
         g.bench_function(format!("sdm_{steps}_steps_2_threads"), |b| {
             b.iter(|| p.install(|| fit::fit_surface(&pts, &warm, &[], &o).unwrap()))
         });
@@ -133,22 +110,12 @@ fn bench_surface_step(c: &mut Criterion) {
 fn fit_qp(ctrl: usize, count: usize) -> OwnedQp {
     let pts = band(count, 4);
     let start = init::circle(Vector2::zeros(), 3.0, ctrl, 3).unwrap();
-    let near = fit::fit_curve(
-        &pts,
-        &start,
-        &[],
-        &FitOptions {
-            max_iterations: 4,
-            ..FitOptions::default()
-        },
-    )
-    .unwrap()
-    .curve;
-    let opts = FitOptions {
-        enclose: Some(Enclose::Outer),
-        method: Method::Sdm,
-        ..FitOptions::default()
-    };
+    let near = fit::fit_curve(&pts, &start, &[], &FitOptions::default().max_iterations(4))
+        .unwrap()
+        .curve;
+    let opts = FitOptions::default()
+        .enclose(Some(Enclose::Outer))
+        .method(Method::Sdm);
     fit::curve_step_qp(&pts, &near, &[], &opts).unwrap()
 }
 

@@ -48,16 +48,14 @@ fn bench(c: &mut Criterion) {
         g.bench_function(format!("funnel_16_starts_bun045_{metric}"), |b| {
             b.iter(|| {
                 let mut be = CpuBackend::new(None).unwrap();
-                let opts = FunnelOptions {
-                    metrics: vec![metric],
-                    sweep: Sweep::XzRy {
+                let opts = FunnelOptions::default()
+                    .metrics(vec![metric])
+                    .sweep(Sweep::XzRy {
                         n: 4,
                         max_translation: 0.03,
                         max_angle_deg: 30.0,
                         directions: 1,
-                    },
-                    ..Default::default()
-                };
+                    });
                 run_funnel(&mut be, &src, &tgt, &truth, &opts).unwrap()
             })
         });

@@ -55,10 +55,9 @@ fn bench(c: &mut Criterion) {
     let cloud = load_lidar_target();
     eprintln!("LiDAR target: {} points after dropping zeros", cloud.len());
     // The sensor is at the scan's origin.
-    let nopts = NormalOptions {
-        neighborhood: Neighborhood::Auto,
-        orientation: Orientation::Viewpoint(DVec3::ZERO),
-    };
+    let nopts = NormalOptions::default()
+        .neighborhood(Neighborhood::Auto)
+        .orientation(Orientation::Viewpoint(DVec3::ZERO));
     let copts = CurvatureOptions::default();
     for threads in [1, 2] {
         let pool = rayon::ThreadPoolBuilder::new()
@@ -85,13 +84,8 @@ fn bench(c: &mut Criterion) {
             },
         );
         // Normals and curvatures from one shared 20-NN search (Auto uses 20 and 30).
-        let n20 = NormalOptions {
-            neighborhood: Neighborhood::Knn(20),
-            ..nopts
-        };
-        let c20 = CurvatureOptions {
-            neighborhood: Neighborhood::Knn(20),
-        };
+        let n20 = nopts.neighborhood(Neighborhood::Knn(20));
+        let c20 = CurvatureOptions::default().neighborhood(Neighborhood::Knn(20));
         c.bench_function(
             &format!("normals_and_curvatures_knn20/lidar_target/{threads}t"),
             |b| {

@@ -64,7 +64,7 @@ fn target_for(
     let report = match variant {
         Variant::Estimated(neighborhood) => Some(estimate_curvatures(
             &mut t,
-            &CurvatureOptions { neighborhood },
+            &CurvatureOptions::default().neighborhood(neighborhood),
         )?),
         Variant::Zero => {
             // The frames are kept from the default estimate: with κ = 0 their weights are zero,

@@ -27,10 +27,7 @@ fn main() {
         .num_threads(1)
         .build()
         .expect("pool");
-    let nopts = NormalOptions {
-        orientation: Orientation::Viewpoint(DVec3::ZERO),
-        ..Default::default()
-    };
+    let nopts = NormalOptions::default().orientation(Orientation::Viewpoint(DVec3::ZERO));
     let mut times = Vec::new();
     let mut sink = 0usize;
     for _ in 0..reps {

@@ -340,7 +340,11 @@ pub enum Sweep {
 }
 
 /// Options of [`run_funnel`].
+///
+/// `#[non_exhaustive]`: outside d2reg start from `FunnelOptions::default()`
+/// and chain the setters (one per field) or assign the public fields.
 #[derive(Clone, Debug)]
+#[non_exhaustive]
 pub struct FunnelOptions {
     /// The metrics to sweep, each with the same starts.
     pub metrics: Vec<Metric>,
@@ -376,6 +380,16 @@ impl Default for FunnelOptions {
         }
     }
 }
+
+crate::options::setters!(FunnelOptions {
+    metrics: Vec<Metric>,
+    sweep: Sweep,
+    rotation_tolerance_deg: f64,
+    translation_tolerance: f64,
+    registration: RegistrationOptions,
+} optional {
+    threads: usize,
+});
 
 /// One starting pose.
 #[derive(Clone, Debug, PartialEq, Serialize)]

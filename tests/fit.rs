@@ -87,11 +87,9 @@ fn band(count: usize, w: f64, seed: u64) -> (Vec<Vector2<f64>>, Vec<f64>) {
 }
 
 fn options(method: Method, iterations: usize) -> FitOptions {
-    FitOptions {
-        method,
-        max_iterations: iterations,
-        ..FitOptions::default()
-    }
+    FitOptions::default()
+        .method(method)
+        .max_iterations(iterations)
 }
 
 /// The fitted curve's samples as a closed polygon.
@@ -189,10 +187,7 @@ fn enclose_check(side: Enclose, start_radius: f64) {
         .sqrt();
     let start = init::circle(Vector2::zeros(), start_radius, 16, 3).unwrap();
     // 8 fitting steps and up to 2 projection steps: 10 in all.
-    let opts = FitOptions {
-        enclose: Some(side),
-        ..options(Method::Sdm, 8)
-    };
+    let opts = options(Method::Sdm, 8).enclose(Some(side));
     let fit = fit_curve(&pts, &start, &[], &opts).unwrap();
     let last = fit.history.last().unwrap();
     if std::env::var("FIT_DEBUG").is_ok() {
@@ -270,11 +265,9 @@ fn a_disc_obstacle_keeps_the_curve_out() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(1e-7);
-    let opts = FitOptions {
-        obstacle_margin: 0.1,
-        smoothing,
-        ..options(Method::Sdm, 15)
-    };
+    let opts = options(Method::Sdm, 15)
+        .obstacle_margin(0.1)
+        .smoothing(smoothing);
     let fit = fit_curve(&pts, &start, &obstacles, &opts).unwrap();
     let last = fit.history.last().unwrap();
     // The constraint samples (samples_per_span per span) and, as an independent check, 4x as
@@ -377,10 +370,7 @@ fn qp_solver_agrees_with_clarabel_on_fitting_qps() {
     for (ctrl, count) in [(16usize, 800usize), (50, 5000)] {
         let (pts, _) = band(count, 0.1, 4);
         let start = init::circle(Vector2::zeros(), 3.0, ctrl, 3).unwrap();
-        let opts = FitOptions {
-            enclose: Some(Enclose::Outer),
-            ..FitOptions::default()
-        };
+        let opts = FitOptions::default().enclose(Some(Enclose::Outer));
         let owned = curve_step_qp(&pts, &start, &[], &opts).unwrap();
         let qp = owned.as_qp();
         let ours = qp::solve(&qp, &QpOptions::default()).unwrap();
@@ -557,10 +547,7 @@ fn bad_inputs_are_typed_errors() {
         ),
     }
     // Options out of range.
-    let neg = FitOptions {
-        smoothing: -1.0,
-        ..FitOptions::default()
-    };
+    let neg = FitOptions::default().smoothing(-1.0);
     assert!(matches!(
         fit_err(&pts, &start, &neg),
         FitError::BadOption {

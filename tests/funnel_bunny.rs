@@ -31,18 +31,16 @@ fn pair() -> (PointCloud, PointCloud, nalgebra::Isometry3<f64>) {
 #[test]
 fn funnel_succeeds_near_the_truth_and_fails_far_from_it() {
     let (src, tgt, truth) = pair();
-    let opts = FunnelOptions {
+    let opts = FunnelOptions::default()
         // (Point-to-point on 3 mm voxel centroids is biased by about 1° even from the truth,
         // so it is not asked to succeed here; the full-resolution funnels are in the benchmark.)
-        metrics: vec![Metric::Plane, Metric::Quadric],
-        sweep: Sweep::XzRy {
+        .metrics(vec![Metric::Plane, Metric::Quadric])
+        .sweep(Sweep::XzRy {
             n: 3,
             max_translation: 0.01,
             max_angle_deg: 170.0,
             directions: 1,
-        },
-        ..Default::default()
-    };
+        });
     let mut be = CpuBackend::new(None).unwrap();
     let r = run_funnel(&mut be, &src, &tgt, &truth, &opts).unwrap();
     assert_eq!(r.starts.len(), 9);
@@ -139,16 +137,16 @@ fn a_prepared_run_equals_register_with_and_the_funnel_ignores_thread_count() {
     );
     assert_eq!(direct.iterations, shared.iterations);
 
-    let fopts = |threads| FunnelOptions {
-        metrics: vec![Metric::Plane],
-        sweep: Sweep::So3 {
-            angles_deg: vec![30.0, 60.0],
-            starts: 3,
-            max_translation: 0.03,
-            seed: 4,
-        },
-        threads: Some(threads),
-        ..Default::default()
+    let fopts = |threads| {
+        FunnelOptions::default()
+            .metrics(vec![Metric::Plane])
+            .sweep(Sweep::So3 {
+                angles_deg: vec![30.0, 60.0],
+                starts: 3,
+                max_translation: 0.03,
+                seed: 4,
+            })
+            .threads(Some(threads))
     };
     let one = run_funnel(&mut be, &src, &tgt, &truth, &fopts(1)).unwrap();
     let two = run_funnel(&mut be, &src, &tgt, &truth, &fopts(2)).unwrap();
@@ -163,11 +161,7 @@ fn bad_funnel_inputs_are_refused_with_their_values() {
     let (src, tgt, truth) = pair();
     let mut be = CpuBackend::new(None).unwrap();
     let run = |sweep, metrics: Vec<Metric>, be: &mut CpuBackend| {
-        let opts = FunnelOptions {
-            metrics,
-            sweep,
-            ..Default::default()
-        };
+        let opts = FunnelOptions::default().metrics(metrics).sweep(sweep);
         run_funnel(be, &src, &tgt, &truth, &opts)
             .unwrap_err()
             .to_string()

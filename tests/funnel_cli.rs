@@ -158,19 +158,18 @@ fn funnel_cli_per_metric_runs_equal_one_library_call_over_all_metrics() {
         voxel_downsample(&c, 0.004).unwrap()
     };
     let truth = bunny_conf_truth(bunny("bun.conf"), "bun045.ply", "bun000.ply").unwrap();
-    let opts = FunnelOptions {
-        metrics: d2reg::Metric::ALL.to_vec(),
-        sweep: Sweep::XzRy {
+    let opts = FunnelOptions::default()
+        .metrics(d2reg::Metric::ALL.to_vec())
+        .sweep(Sweep::XzRy {
             n: 2,
             max_translation: 0.01,
             max_angle_deg: 20.0,
             directions: 1,
-        },
-        rotation_tolerance_deg: 0.5,
-        translation_tolerance: 1e-3,
-        registration: Default::default(),
-        threads: Some(1),
-    };
+        })
+        .rotation_tolerance_deg(0.5)
+        .translation_tolerance(1e-3)
+        .registration(Default::default())
+        .threads(Some(1));
     let mut backend = d2reg::make_backend(d2reg::BackendChoice::Cpu, Some(1)).unwrap();
     let lib = run_funnel(
         backend.as_mut(),

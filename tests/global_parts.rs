@@ -60,10 +60,9 @@ fn fpfh_is_invariant_to_a_rigid_motion() {
         let ctr = d.centroid().unwrap().as_dvec3() + d.origin();
         d2reg::preprocess::estimate_normals(
             &mut d,
-            &d2reg::preprocess::NormalOptions {
-                neighborhood: d2reg::preprocess::Neighborhood::Auto,
-                orientation: d2reg::preprocess::Orientation::Viewpoint(ctr),
-            },
+            &d2reg::preprocess::NormalOptions::default()
+                .neighborhood(d2reg::preprocess::Neighborhood::Auto)
+                .orientation(d2reg::preprocess::Orientation::Viewpoint(ctr)),
         )
         .unwrap();
         d

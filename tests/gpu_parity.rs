@@ -1033,10 +1033,8 @@ fn quadric_stages_and_registration_match_cpu_on_the_real_pair() {
     let source = gpu_common::cloud(src);
     let mut target = gpu_common::cloud(tgt);
     // A LiDAR sweep: the sensor sits at the origin of its own frame.
-    let normal_opts = d2reg::preprocess::NormalOptions {
-        orientation: d2reg::preprocess::Orientation::Viewpoint(DVec3::ZERO),
-        ..Default::default()
-    };
+    let normal_opts = d2reg::preprocess::NormalOptions::default()
+        .orientation(d2reg::preprocess::Orientation::Viewpoint(DVec3::ZERO));
     d2reg::preprocess::estimate_normals_and_curvatures(
         &mut target,
         &normal_opts,

@@ -47,10 +47,9 @@ fn bunny_normals_face_the_scanner_and_the_convex_body_curves_away_from_them() {
     let mut cloud = load_bunny("bun000.ply");
     assert_eq!(cloud.len(), 40256);
     // The scanner looks down -z: +z is outward for this front view.
-    let nopts = NormalOptions {
-        neighborhood: Neighborhood::Auto,
-        orientation: Orientation::Direction(Vec3::Z),
-    };
+    let nopts = NormalOptions::default()
+        .neighborhood(Neighborhood::Auto)
+        .orientation(Orientation::Direction(Vec3::Z));
     let (nrep, crep) =
         estimate_normals_and_curvatures(&mut cloud, &nopts, &CurvatureOptions::default()).unwrap();
     eprintln!("bun000: {nrep:?}\n{crep:?}");
@@ -88,19 +87,17 @@ fn bunny_knn_and_radius_normals_agree() {
     let orient = Orientation::Direction(Vec3::Z);
     estimate_normals(
         &mut a,
-        &NormalOptions {
-            neighborhood: Neighborhood::Knn(20),
-            orientation: orient,
-        },
+        &NormalOptions::default()
+            .neighborhood(Neighborhood::Knn(20))
+            .orientation(orient),
     )
     .unwrap();
     // About 2.5 spacings of 0.5 mm + margin: a similar neighbourhood chosen by radius.
     let rb = estimate_normals(
         &mut b,
-        &NormalOptions {
-            neighborhood: Neighborhood::Radius(0.0015),
-            orientation: orient,
-        },
+        &NormalOptions::default()
+            .neighborhood(Neighborhood::Radius(0.0015))
+            .orientation(orient),
     )
     .unwrap();
     let agree = a

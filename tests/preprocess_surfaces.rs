@@ -57,10 +57,9 @@ fn check_frames(c: &[Curvature], n: &[Vec3]) {
 fn noise_free_sphere_has_curvature_one_over_r_toward_inward_normals() {
     let (r, c) = (2.0, DVec3::new(10.0, -3.0, 5.0));
     let mut cloud = sphere(20_000, r, c, 0.0, 1);
-    let nopts = NormalOptions {
-        neighborhood: Neighborhood::Auto,
-        orientation: Orientation::Viewpoint(c),
-    };
+    let nopts = NormalOptions::default()
+        .neighborhood(Neighborhood::Auto)
+        .orientation(Orientation::Viewpoint(c));
     let (nrep, crep) =
         estimate_normals_and_curvatures(&mut cloud, &nopts, &CurvatureOptions::default()).unwrap();
     assert_eq!(nrep.degenerate, 0);
@@ -117,10 +116,9 @@ fn noise_free_sphere_has_curvature_one_over_r_toward_inward_normals() {
 fn outward_normals_flip_the_sign_of_the_curvature() {
     let r = 0.5;
     let mut cloud = sphere(10_000, r, DVec3::ZERO, 0.0, 2);
-    let nopts = NormalOptions {
-        neighborhood: Neighborhood::Knn(20),
-        orientation: Orientation::Viewpoint(DVec3::ZERO),
-    };
+    let nopts = NormalOptions::default()
+        .neighborhood(Neighborhood::Knn(20))
+        .orientation(Orientation::Viewpoint(DVec3::ZERO));
     estimate_normals(&mut cloud, &nopts).unwrap();
     let outward: Vec<Vec3> = cloud.normals().unwrap().iter().map(|n| -*n).collect();
     for (i, n) in outward.iter().enumerate() {
@@ -129,9 +127,7 @@ fn outward_normals_flip_the_sign_of_the_curvature() {
     cloud.set_normals(Some(outward)).unwrap();
     estimate_curvatures(
         &mut cloud,
-        &CurvatureOptions {
-            neighborhood: Neighborhood::Knn(30),
-        },
+        &CurvatureOptions::default().neighborhood(Neighborhood::Knn(30)),
     )
     .unwrap();
     let curv = cloud.curvatures().unwrap();
@@ -148,10 +144,9 @@ fn noisy_sphere_within_ten_percent_with_a_neighbourhood_sized_for_the_noise() {
     let r = 1.0;
     let mut clean = sphere(20_000, r, DVec3::ZERO, 0.0, 3);
     let base = sphere(20_000, r, DVec3::ZERO, 0.005 * r, 3);
-    let nopts = NormalOptions {
-        neighborhood: Neighborhood::Auto,
-        orientation: Orientation::Viewpoint(DVec3::ZERO),
-    };
+    let nopts = NormalOptions::default()
+        .neighborhood(Neighborhood::Auto)
+        .orientation(Orientation::Viewpoint(DVec3::ZERO));
     let (_, clean_rep) =
         estimate_normals_and_curvatures(&mut clean, &nopts, &CurvatureOptions::default()).unwrap();
     // The automatic 30 neighbours reach about 0.075 r here. Curvature noise grows like
@@ -173,9 +168,7 @@ fn noisy_sphere_within_ten_percent_with_a_neighbourhood_sized_for_the_noise() {
     let spacing = point_spacing(base.positions()).unwrap();
     assert!((spacing - 0.0135).abs() < 0.002, "spacing {spacing}");
     let mut noisy = base.clone();
-    let copts = CurvatureOptions {
-        neighborhood: Neighborhood::Spacings(15.0),
-    };
+    let copts = CurvatureOptions::default().neighborhood(Neighborhood::Spacings(15.0));
     let (_, rep) = estimate_normals_and_curvatures(&mut noisy, &nopts, &copts).unwrap();
     let curv = noisy.curvatures().unwrap();
     let k1 = median(curv.iter().map(|c| c.k1 as f64).collect());
@@ -211,10 +204,9 @@ fn cylinder_has_curvatures_one_over_r_and_zero_with_e2_along_the_axis() {
         })
         .collect();
     let mut cloud = PointCloud::from_world(&pts).cloud;
-    let nopts = NormalOptions {
-        neighborhood: Neighborhood::Auto,
-        orientation: Orientation::None,
-    };
+    let nopts = NormalOptions::default()
+        .neighborhood(Neighborhood::Auto)
+        .orientation(Orientation::None);
     estimate_normals(&mut cloud, &nopts).unwrap();
     // Orient toward the axis by hand (no single viewpoint does it for a cylinder).
     let inward: Vec<Vec3> = cloud
@@ -281,10 +273,9 @@ fn noisy_plane_normals_within_one_degree_and_curvature_near_zero() {
     let h = 0.01;
     // Noise of 5% of the spacing (0.5 mm at 1 cm spacing: a good scanner).
     let mut cloud = plane(150, h, DVec3::new(1.0, 2.0, 3.0), n_true, 0.05 * h, 5);
-    let nopts = NormalOptions {
-        neighborhood: Neighborhood::Auto,
-        orientation: Orientation::Direction(n_true.as_vec3()),
-    };
+    let nopts = NormalOptions::default()
+        .neighborhood(Neighborhood::Auto)
+        .orientation(Orientation::Direction(n_true.as_vec3()));
     let (nrep, crep) =
         estimate_normals_and_curvatures(&mut cloud, &nopts, &CurvatureOptions::default()).unwrap();
     let ang: Vec<f64> = cloud
@@ -352,10 +343,9 @@ fn viewpoint_orientation_is_respected_and_file_viewpoint_is_used() {
     let below = DVec3::new(0.3, 0.2, -5.0);
     estimate_normals(
         &mut cloud,
-        &NormalOptions {
-            neighborhood: Neighborhood::Knn(12),
-            orientation: Orientation::Viewpoint(below),
-        },
+        &NormalOptions::default()
+            .neighborhood(Neighborhood::Knn(12))
+            .orientation(Orientation::Viewpoint(below)),
     )
     .unwrap();
     for (i, n) in cloud.normals().unwrap().iter().enumerate() {
@@ -366,10 +356,9 @@ fn viewpoint_orientation_is_respected_and_file_viewpoint_is_used() {
     cloud.set_viewpoint(Some(DVec3::new(0.0, 0.0, 3.0)));
     estimate_normals(
         &mut cloud,
-        &NormalOptions {
-            neighborhood: Neighborhood::Radius(0.06),
-            orientation: Orientation::FileViewpoint,
-        },
+        &NormalOptions::default()
+            .neighborhood(Neighborhood::Radius(0.06))
+            .orientation(Orientation::FileViewpoint),
     )
     .unwrap();
     assert!(cloud.normals().unwrap().iter().all(|n| n.z > 0.99));
@@ -385,10 +374,9 @@ fn results_do_not_depend_on_the_thread_count() {
             .unwrap();
         pool.install(|| {
             let mut c = base.clone();
-            let nopts = NormalOptions {
-                neighborhood: Neighborhood::Auto,
-                orientation: Orientation::Viewpoint(DVec3::ZERO),
-            };
+            let nopts = NormalOptions::default()
+                .neighborhood(Neighborhood::Auto)
+                .orientation(Orientation::Viewpoint(DVec3::ZERO));
             let reps =
                 estimate_normals_and_curvatures(&mut c, &nopts, &CurvatureOptions::default())
                     .unwrap();
@@ -404,13 +392,10 @@ fn results_do_not_depend_on_the_thread_count() {
 #[test]
 fn separate_and_combined_passes_agree() {
     let base = sphere(4_000, 1.0, DVec3::ZERO, 0.0, 9);
-    let nopts = NormalOptions {
-        neighborhood: Neighborhood::Knn(15),
-        orientation: Orientation::Viewpoint(DVec3::ZERO),
-    };
-    let copts = CurvatureOptions {
-        neighborhood: Neighborhood::Knn(25),
-    };
+    let nopts = NormalOptions::default()
+        .neighborhood(Neighborhood::Knn(15))
+        .orientation(Orientation::Viewpoint(DVec3::ZERO));
+    let copts = CurvatureOptions::default().neighborhood(Neighborhood::Knn(25));
     let mut a = base.clone();
     estimate_normals_and_curvatures(&mut a, &nopts, &copts).unwrap();
     let mut b = base.clone();
@@ -444,29 +429,26 @@ fn bad_options_are_typed_errors() {
     assert!(m.contains("normals"), "{m}");
     let m = err(estimate_normals(
         &mut cloud,
-        &NormalOptions {
-            neighborhood: Neighborhood::Knn(2),
-            orientation: Orientation::None,
-        },
+        &NormalOptions::default()
+            .neighborhood(Neighborhood::Knn(2))
+            .orientation(Orientation::None),
     )
     .map(|_| ()));
     assert!(m.contains("Knn(2)"), "{m}");
     let m = err(estimate_normals(
         &mut cloud,
-        &NormalOptions {
-            neighborhood: Neighborhood::Radius(-1.0),
-            orientation: Orientation::None,
-        },
+        &NormalOptions::default()
+            .neighborhood(Neighborhood::Radius(-1.0))
+            .orientation(Orientation::None),
     )
     .map(|_| ()));
     assert!(m.contains("-1"), "{m}");
     for f in [0.0, -2.0, f32::NAN] {
         let m = err(estimate_normals(
             &mut cloud,
-            &NormalOptions {
-                neighborhood: Neighborhood::Spacings(f),
-                orientation: Orientation::None,
-            },
+            &NormalOptions::default()
+                .neighborhood(Neighborhood::Spacings(f))
+                .orientation(Orientation::None),
         )
         .map(|_| ()));
         assert!(m.contains("Spacings("), "{m}");
@@ -475,44 +457,38 @@ fn bad_options_are_typed_errors() {
     let mut twin = PointCloud::from_world(&[[1.0, 2.0, 3.0], [1.0, 2.0, 3.0]]).cloud;
     let m = err(estimate_normals(
         &mut twin,
-        &NormalOptions {
-            neighborhood: Neighborhood::Spacings(4.0),
-            orientation: Orientation::None,
-        },
+        &NormalOptions::default()
+            .neighborhood(Neighborhood::Spacings(4.0))
+            .orientation(Orientation::None),
     )
     .map(|_| ()));
     assert!(m.contains("spacing"), "{m}");
     let m = err(estimate_normals(
         &mut cloud,
-        &NormalOptions {
-            neighborhood: Neighborhood::Auto,
-            orientation: Orientation::FileViewpoint,
-        },
+        &NormalOptions::default()
+            .neighborhood(Neighborhood::Auto)
+            .orientation(Orientation::FileViewpoint),
     )
     .map(|_| ()));
     assert!(m.contains("viewpoint"), "{m}");
     let m = err(estimate_normals(
         &mut cloud,
-        &NormalOptions {
-            neighborhood: Neighborhood::Auto,
-            orientation: Orientation::Direction(Vec3::ZERO),
-        },
+        &NormalOptions::default()
+            .neighborhood(Neighborhood::Auto)
+            .orientation(Orientation::Direction(Vec3::ZERO)),
     )
     .map(|_| ()));
     assert!(m.contains("direction"), "{m}");
     estimate_normals(
         &mut cloud,
-        &NormalOptions {
-            neighborhood: Neighborhood::Auto,
-            orientation: Orientation::None,
-        },
+        &NormalOptions::default()
+            .neighborhood(Neighborhood::Auto)
+            .orientation(Orientation::None),
     )
     .unwrap();
     let m = err(estimate_curvatures(
         &mut cloud,
-        &CurvatureOptions {
-            neighborhood: Neighborhood::Knn(5),
-        },
+        &CurvatureOptions::default().neighborhood(Neighborhood::Knn(5)),
     )
     .map(|_| ()));
     assert!(m.contains("Knn(5)"), "{m}");

@@ -248,7 +248,11 @@ impl std::str::FromStr for Enclose {
 }
 
 /// Settings of [`fit_curve`] and [`fit_surface`].
+///
+/// `#[non_exhaustive]`: outside d2reg start from `FitOptions::default()`
+/// and chain the setters (one per field) or assign the public fields.
 #[derive(Clone, Debug, Serialize)]
+#[non_exhaustive]
 pub struct FitOptions {
     /// The error term.
     pub method: Method,
@@ -296,6 +300,20 @@ impl Default for FitOptions {
         }
     }
 }
+
+crate::options::setters!(FitOptions {
+    method: Method,
+    smoothing: f64,
+    smoothing_decay: f64,
+    max_iterations: usize,
+    tolerance: f64,
+    enclose_warmup: bool,
+    obstacle_margin: f64,
+    samples_per_span: usize,
+    violation_tolerance: f64,
+} optional {
+    enclose: Enclose,
+});
 
 impl FitOptions {
     pub(crate) fn check(&self) -> Result<(), FitError> {

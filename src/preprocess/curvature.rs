@@ -28,7 +28,11 @@ pub const AUTO_CURVATURE_K: usize = 30;
 const STABILITY_SAMPLES: usize = 4096;
 
 /// Options of [`estimate_curvatures`].
+///
+/// `#[non_exhaustive]`: outside d2reg start from `CurvatureOptions::default()`
+/// and chain the setters (one per field) or assign the public fields.
 #[derive(Clone, Copy, Debug, PartialEq)]
+#[non_exhaustive]
 pub struct CurvatureOptions {
     /// Neighbours of each point the quadric is fitted to (at least 6).
     pub neighborhood: Neighborhood,
@@ -42,6 +46,11 @@ impl Default for CurvatureOptions {
         }
     }
 }
+
+crate::options::setters!(CurvatureOptions {
+    neighborhood: Neighborhood,
+} optional {
+});
 
 /// What [`estimate_curvatures`] did and how trustworthy the result is.
 ///

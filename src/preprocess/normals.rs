@@ -66,7 +66,11 @@ pub enum Orientation {
 }
 
 /// Options of [`estimate_normals`].
+///
+/// `#[non_exhaustive]`: outside d2reg start from `NormalOptions::default()`
+/// and chain the setters (one per field) or assign the public fields.
 #[derive(Clone, Copy, Debug, PartialEq)]
+#[non_exhaustive]
 pub struct NormalOptions {
     /// Neighbours of each point.
     pub neighborhood: Neighborhood,
@@ -84,6 +88,12 @@ impl Default for NormalOptions {
         }
     }
 }
+
+crate::options::setters!(NormalOptions {
+    neighborhood: Neighborhood,
+    orientation: Orientation,
+} optional {
+});
 
 /// What [`estimate_normals`] did.
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -228,15 +228,13 @@ fn rms_radius(p: &[DVec3], c: DVec3) -> f64 {
 
 /// The fit's options from the command line.
 fn options(c: &Common, scale: f64) -> FitOptions {
-    FitOptions {
-        method: c.method,
-        smoothing: c.smoothing,
-        smoothing_decay: c.smoothing_decay,
-        max_iterations: c.max_iterations,
-        enclose: c.enclose,
-        obstacle_margin: c.obstacle_margin.unwrap_or(0.02 * scale),
-        ..FitOptions::default()
-    }
+    FitOptions::default()
+        .method(c.method)
+        .smoothing(c.smoothing)
+        .smoothing_decay(c.smoothing_decay)
+        .max_iterations(c.max_iterations)
+        .enclose(c.enclose)
+        .obstacle_margin(c.obstacle_margin.unwrap_or(0.02 * scale))
 }
 
 /// Obstacles from the files, in the fit's frame (world minus `origin`, the kept axes).

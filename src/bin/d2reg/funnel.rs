@@ -159,14 +159,13 @@ pub fn run(args: &FunnelArgs) -> Result<(), Error> {
         source = voxel_downsample(&source, v)?;
         target = voxel_downsample(&target, v)?;
     }
-    let opts = FunnelOptions {
-        metrics,
-        sweep,
-        rotation_tolerance_deg: args.rotation_tolerance,
-        translation_tolerance: args.translation_tolerance,
-        registration: RegistrationOptions::default(),
-        threads,
-    };
+    let opts = FunnelOptions::default()
+        .metrics(metrics)
+        .sweep(sweep)
+        .rotation_tolerance_deg(args.rotation_tolerance)
+        .translation_tolerance(args.translation_tolerance)
+        .registration(RegistrationOptions::default())
+        .threads(threads);
     let mut backend = d2reg::make_backend(args.backend, threads)?;
     // One metric at a time, so that a run of minutes says where it is; the results are those of
     // one call over every metric (tests/funnel_cli.rs). The target is prepared for every metric
@@ -181,10 +180,7 @@ pub fn run(args: &FunnelArgs) -> Result<(), Error> {
             k + 1,
             opts.metrics.len()
         );
-        let one = FunnelOptions {
-            metrics: vec![metric],
-            ..opts.clone()
-        };
+        let one = opts.clone().metrics(vec![metric]);
         let r = run_funnel(backend.as_mut(), &source, &target, &truth, &one)?;
         match &mut result {
             None => result = Some(r),
