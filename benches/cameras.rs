@@ -21,13 +21,9 @@ const NOISE: Noise = Noise {
 };
 
 fn room(steps: usize) -> Observations {
-    simulate(&SimOptions {
-        steps,
-        noise: NOISE,
-        seed: 1,
-    })
-    .unwrap()
-    .0
+    simulate(&SimOptions::default().steps(steps).noise(NOISE).seed(1))
+        .unwrap()
+        .0
 }
 
 fn pool(threads: usize) -> rayon::ThreadPool {
@@ -41,10 +37,7 @@ fn pool(threads: usize) -> rayon::ThreadPool {
 fn warmed(obs: &Observations, warm: usize) -> (ParticleFilter, usize) {
     let mut pf = ParticleFilter::new(
         4,
-        FilterOptions {
-            noise: NOISE,
-            ..Default::default()
-        },
+        FilterOptions::default().noise(NOISE),
         LikelihoodEngine::Cpu,
     )
     .unwrap();
@@ -135,10 +128,7 @@ fn likelihood(c: &mut Criterion) {
 
 fn ml_solve(c: &mut Criterion) {
     let obs = room(1000);
-    let opts = MlOptions {
-        noise: NOISE,
-        ..Default::default()
-    };
+    let opts = MlOptions::default().noise(NOISE);
     let mut g = c.benchmark_group("cameras_ml");
     g.sample_size(20);
     for threads in [1, 2] {

@@ -16,15 +16,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         sigma_image: si,
         sigma_depth: sd,
     };
-    let (obs, truth) = simulate(&SimOptions { steps, noise, seed })?;
+    let (obs, truth) = simulate(&SimOptions::default().steps(steps).noise(noise).seed(seed))?;
     let t0 = std::time::Instant::now();
-    let sol = ml::estimate(
-        &obs,
-        &MlOptions {
-            noise,
-            ..Default::default()
-        },
-    )?;
+    let sol = ml::estimate(&obs, &MlOptions::default().noise(noise))?;
     let ml_ms = t0.elapsed().as_secs_f64() * 1e3;
     let init: Vec<_> = sol.initial.iter().map(|p| Some(*p)).collect();
     let poses: Vec<_> = sol.poses.iter().map(|p| Some(*p)).collect();
@@ -37,13 +31,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for beta in [0.01, 0.0] {
         let mut pf = d2reg::cameras::ParticleFilter::new(
             4,
-            FilterOptions {
-                noise,
-                beta,
-                seed,
-                particles,
-                ..Default::default()
-            },
+            FilterOptions::default()
+                .noise(noise)
+                .beta(beta)
+                .seed(seed)
+                .particles(particles),
             LikelihoodEngine::Cpu,
         )?;
         let t0 = std::time::Instant::now();

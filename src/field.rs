@@ -333,6 +333,10 @@ pub struct GridParams {
 }
 
 /// How to build a field.
+///
+/// Left exhaustive (a struct literal, no setters), unlike the registration's options: it has
+/// no `Default`, since the cell and the band depend on the data and must be given, and the
+/// stage API's callers (tests, examples, `Backend::build_field`) always name all three fields.
 #[derive(Clone, Copy, Debug)]
 pub struct FieldOptions {
     /// Cell size (model units).

@@ -29,20 +29,9 @@ fn ml_recovers_every_relative_pose_at_low_noise() {
     let mut pos = Vec::new();
     let mut rot = Vec::new();
     for seed in 1..=5 {
-        let (obs, truth) = simulate(&SimOptions {
-            steps: 500,
-            noise: LOW,
-            seed,
-        })
-        .unwrap();
-        let sol = ml::estimate(
-            &obs,
-            &MlOptions {
-                noise: LOW,
-                ..Default::default()
-            },
-        )
-        .unwrap();
+        let (obs, truth) =
+            simulate(&SimOptions::default().steps(500).noise(LOW).seed(seed)).unwrap();
+        let sol = ml::estimate(&obs, &MlOptions::default().noise(LOW)).unwrap();
         assert!(sol.converged);
         for (j, e) in ml_errors(&sol, &truth).into_iter().enumerate() {
             let c = sol.relative(0, j + 1).covariance;
@@ -81,20 +70,9 @@ fn the_ml_covariance_matches_the_errors_over_seeds() {
     };
     let mut nees = Vec::new();
     for seed in 1..=8 {
-        let (obs, truth) = simulate(&SimOptions {
-            steps: 400,
-            noise,
-            seed,
-        })
-        .unwrap();
-        let sol = ml::estimate(
-            &obs,
-            &MlOptions {
-                noise,
-                ..Default::default()
-            },
-        )
-        .unwrap();
+        let (obs, truth) =
+            simulate(&SimOptions::default().steps(400).noise(noise).seed(seed)).unwrap();
+        let sol = ml::estimate(&obs, &MlOptions::default().noise(noise)).unwrap();
         for (i, j) in [(0, 1), (0, 2), (0, 3), (1, 2), (2, 3)] {
             let r = sol.relative(i, j);
             let xi = d2reg::se3::log(&(truth.relative(i, j) * r.transform.inverse()));
@@ -120,17 +98,8 @@ fn run_filter(obs: &d2reg::cameras::Observations, opts: FilterOptions) -> Partic
 fn the_filter_recovers_the_poses_at_low_noise_and_the_constraint_is_what_makes_it() {
     // Issue 22: the filter within 50 mm and 1° at low noise, 500 steps; and without the
     // three-camera constraint (β = 0) the same filter, N = 2000, does worse.
-    let (obs, truth) = simulate(&SimOptions {
-        steps: 500,
-        noise: LOW,
-        seed: 1,
-    })
-    .unwrap();
-    let opts = FilterOptions {
-        noise: LOW,
-        seed: 1,
-        ..Default::default()
-    };
+    let (obs, truth) = simulate(&SimOptions::default().steps(500).noise(LOW).seed(1)).unwrap();
+    let opts = FilterOptions::default().noise(LOW).seed(1);
     let pf = run_filter(&obs, opts);
     let with = eval::mean_error(&pf.poses_from_zero(), &truth).unwrap();
     for j in 1..4 {
@@ -138,7 +107,7 @@ fn the_filter_recovers_the_poses_at_low_noise_and_the_constraint_is_what_makes_i
         eprintln!("filter 0<-{j}: {e:?}");
         assert!(e.position_mm < 50.0 && e.rotation_deg < 1.0, "{e:?}");
     }
-    let without = run_filter(&obs, FilterOptions { beta: 0.0, ..opts });
+    let without = run_filter(&obs, opts.beta(0.0));
     let without = eval::mean_error(&without.poses_from_zero(), &truth).unwrap();
     eprintln!("with the constraint {with:?}, without {without:?}");
     assert!(
@@ -151,10 +120,7 @@ fn the_filter_recovers_the_poses_at_low_noise_and_the_constraint_is_what_makes_i
         .into_iter()
         .map(|p| p.unwrap())
         .collect();
-    let mo = MlOptions {
-        noise: LOW,
-        ..Default::default()
-    };
+    let mo = MlOptions::default().noise(LOW);
     let refined = ml::refine(&obs, &init, &mo).unwrap();
     let direct = ml::estimate(&obs, &mo).unwrap();
     assert!(
@@ -167,20 +133,17 @@ fn the_filter_recovers_the_poses_at_low_noise_and_the_constraint_is_what_makes_i
 
 #[test]
 fn a_rerun_with_the_same_seed_is_bit_identical_whatever_the_thread_count() {
-    let (obs, _) = simulate(&SimOptions {
-        steps: 60,
-        noise: Noise {
-            sigma_image: 0.05,
-            sigma_depth: 0.2,
-        },
-        seed: 4,
-    })
+    let (obs, _) = simulate(
+        &SimOptions::default()
+            .steps(60)
+            .noise(Noise {
+                sigma_image: 0.05,
+                sigma_depth: 0.2,
+            })
+            .seed(4),
+    )
     .unwrap();
-    let opts = FilterOptions {
-        particles: 500,
-        seed: 9,
-        ..Default::default()
-    };
+    let opts = FilterOptions::default().particles(500).seed(9);
     let on = |threads: usize| {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
@@ -192,7 +155,7 @@ fn a_rerun_with_the_same_seed_is_bit_identical_whatever_the_thread_count() {
     assert_eq!(a, on(2));
     assert_eq!(a, on(1));
     // Another seed draws other particles.
-    let b = run_filter(&obs, FilterOptions { seed: 10, ..opts }).estimates();
+    let b = run_filter(&obs, opts.seed(10)).estimates();
     assert_ne!(a, b);
 }
 
@@ -204,12 +167,8 @@ fn robust_kernels_resist_outliers_that_pull_the_gaussian_solution() {
         sigma_image: 0.01,
         sigma_depth: 0.05,
     };
-    let (mut obs, truth) = simulate(&SimOptions {
-        steps: 300,
-        noise,
-        seed: 5,
-    })
-    .unwrap();
+    let (mut obs, truth) =
+        simulate(&SimOptions::default().steps(300).noise(noise).seed(5)).unwrap();
     let mut k = 0usize;
     for row in &mut obs.at {
         for m in row.iter_mut().flatten() {
@@ -221,15 +180,7 @@ fn robust_kernels_resist_outliers_that_pull_the_gaussian_solution() {
         }
     }
     let solve = |robust| {
-        let sol = ml::estimate(
-            &obs,
-            &MlOptions {
-                noise,
-                robust,
-                ..Default::default()
-            },
-        )
-        .unwrap();
+        let sol = ml::estimate(&obs, &MlOptions::default().noise(noise).robust(robust)).unwrap();
         let poses: Vec<_> = sol.poses.iter().map(|p| Some(*p)).collect();
         eval::mean_error(&poses, &truth).unwrap()
     };
@@ -275,16 +226,8 @@ fn bad_truth_files_and_unusable_starting_poses_are_typed_errors() {
         sigma_image: 0.05,
         sigma_depth: 0.2,
     };
-    let (obs, truth) = simulate(&SimOptions {
-        steps: 100,
-        noise,
-        seed: 1,
-    })
-    .unwrap();
-    let mo = MlOptions {
-        noise,
-        ..Default::default()
-    };
+    let (obs, truth) = simulate(&SimOptions::default().steps(100).noise(noise).seed(1)).unwrap();
+    let mo = MlOptions::default().noise(noise);
     let e = ml::refine(&obs, &[Isometry3::identity(); 3], &mo).unwrap_err();
     assert!(
         e.to_string().contains("3 initial poses for 4 cameras"),

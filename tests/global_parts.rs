@@ -86,10 +86,9 @@ fn fpfh_is_invariant_to_a_rigid_motion() {
     let corr = match_features(
         &a,
         &b,
-        &d2reg::global::MatchOptions {
-            max: usize::MAX,
-            mutual_only: true,
-        },
+        &d2reg::global::MatchOptions::default()
+            .max(usize::MAX)
+            .mutual_only(true),
     );
     let right = corr.iter().filter(|m| m.source == m.target).count();
     assert!(right * 10 >= cloud.len() * 9, "{right} of {}", cloud.len());

@@ -103,17 +103,8 @@ fn the_filter_on_the_gpu_is_as_accurate_as_on_the_cpu_and_repeats_itself() {
         sigma_image: 0.005,
         sigma_depth: 0.02,
     };
-    let (obs, truth) = simulate(&SimOptions {
-        steps: 300,
-        noise,
-        seed: 1,
-    })
-    .unwrap();
-    let opts = FilterOptions {
-        noise,
-        seed: 1,
-        ..Default::default()
-    };
+    let (obs, truth) = simulate(&SimOptions::default().steps(300).noise(noise).seed(1)).unwrap();
+    let opts = FilterOptions::default().noise(noise).seed(1);
     let run = |engine| {
         let mut pf = ParticleFilter::new(4, opts, engine).unwrap();
         pf.run(&obs).unwrap();
@@ -141,18 +132,8 @@ fn under_auto_a_gpu_that_runs_out_of_memory_hands_the_filter_to_the_cpu() {
         sigma_image: 0.05,
         sigma_depth: 0.2,
     };
-    let (obs, _) = simulate(&SimOptions {
-        steps: 40,
-        noise,
-        seed: 2,
-    })
-    .unwrap();
-    let opts = FilterOptions {
-        particles: 200,
-        noise,
-        seed: 3,
-        ..Default::default()
-    };
+    let (obs, _) = simulate(&SimOptions::default().steps(40).noise(noise).seed(2)).unwrap();
+    let opts = FilterOptions::default().particles(200).noise(noise).seed(3);
     let cpu = {
         let mut pf = ParticleFilter::new(4, opts, LikelihoodEngine::Cpu).unwrap();
         pf.run(&obs).unwrap();

@@ -71,7 +71,11 @@ pub const KERNEL_BANDWIDTH: f64 = 0.3;
 const ELITE_MIN: usize = 20;
 
 /// Options of the particle filter (the paper's values by default).
+///
+/// `#[non_exhaustive]`: outside d2reg start from `FilterOptions::default()`
+/// and chain the setters (one per field) or assign the public fields.
 #[derive(Clone, Copy, Debug, PartialEq)]
+#[non_exhaustive]
 pub struct FilterOptions {
     /// Particles per pair (the paper: 2000).
     pub particles: usize,
@@ -105,6 +109,17 @@ impl Default for FilterOptions {
         }
     }
 }
+
+crate::options::setters!(FilterOptions {
+    particles: usize,
+    alpha: f64,
+    beta: f64,
+    perturb_degrees: f64,
+    perturb_metres: f64,
+    noise: Noise,
+    seed: u64,
+} optional {
+});
 
 impl FilterOptions {
     fn check(&self) -> Result<(), CamerasError> {

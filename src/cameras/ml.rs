@@ -70,7 +70,11 @@ impl Robust {
 }
 
 /// Options of the maximum-likelihood solve.
+///
+/// `#[non_exhaustive]`: outside d2reg start from `MlOptions::default()`
+/// and chain the setters (one per field) or assign the public fields.
 #[derive(Clone, Copy, Debug, PartialEq)]
+#[non_exhaustive]
 pub struct MlOptions {
     /// The noise model.
     pub noise: Noise,
@@ -95,6 +99,14 @@ impl Default for MlOptions {
         }
     }
 }
+
+crate::options::setters!(MlOptions {
+    noise: Noise,
+    robust: Robust,
+    max_iterations: usize,
+    tolerance: f64,
+} optional {
+});
 
 /// The solution.
 #[derive(Clone, Debug)]

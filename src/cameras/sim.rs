@@ -29,7 +29,11 @@ use super::observations::Observations;
 use super::sensor::{project, Measurement, Noise};
 
 /// Options of [`simulate`].
+///
+/// `#[non_exhaustive]`: outside d2reg start from `SimOptions::default()`
+/// and chain the setters (one per field) or assign the public fields.
 #[derive(Clone, Copy, Debug, PartialEq)]
+#[non_exhaustive]
 pub struct SimOptions {
     /// Steps of the robot's walk (the paper: 1000).
     pub steps: usize,
@@ -51,6 +55,13 @@ impl Default for SimOptions {
         }
     }
 }
+
+crate::options::setters!(SimOptions {
+    steps: usize,
+    noise: Noise,
+    seed: u64,
+} optional {
+});
 
 /// What a simulation knows: the cameras' poses (`world_from_camera`, camera 0 first), the noise,
 /// and the object's true path.

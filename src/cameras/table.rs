@@ -21,7 +21,11 @@ pub const SIGMA_IMAGES: [f64; 3] = [0.05, 0.1, 0.2];
 pub const CHECKPOINTS: [usize; 4] = [250, 500, 750, 1000];
 
 /// What to run.
+///
+/// `#[non_exhaustive]`: outside d2reg start from `TableOptions::default()`
+/// and chain the setters (one per field) or assign the public fields.
 #[derive(Clone, Debug, PartialEq)]
+#[non_exhaustive]
 pub struct TableOptions {
     /// Seeds per cell for the two filters (seeds 1..=K).
     pub filter_seeds: usize,
@@ -49,6 +53,16 @@ impl Default for TableOptions {
         }
     }
 }
+
+crate::options::setters!(TableOptions {
+    filter_seeds: usize,
+    ml_seeds: usize,
+    particles: usize,
+    sigma_depths: Vec<f64>,
+    sigma_images: Vec<f64>,
+    checkpoints: Vec<usize>,
+} optional {
+});
 
 /// The estimators of the table.
 pub const ESTIMATORS: [&str; 4] = ["pf", "pf_no_constraint", "ml", "kabsch"];

@@ -41,6 +41,11 @@ pub fn transform(p: &LinearizeParams, q: Vec3) -> Vec3 {
 
 /// The residual rows of one correspondence: up to three `(a_k, √λ_k)` pairs and the point's
 /// residual norm. Returns the number of rows used.
+///
+/// Takes the metric's `u32` code ([`crate::Metric::code`]), not the enum, because it is the
+/// twin of the WGSL function of the same name and runs per point on the code the uniform
+/// carries: as in the shader, a code that names no metric gives the quadric's rows. The
+/// backends refuse such codes before any point is linearized ([`LinearizeParams::check`]).
 #[inline(always)]
 pub fn metric_rows(metric: u32, m: &ModelPoint, d: Vec3, rows: &mut [(Vec3, f32); 3]) -> usize {
     let n = Vec3::from(m.n);
@@ -463,6 +468,9 @@ pub(crate) fn leading<'a, T>(data: &'a [T], p: &LinearizeParams) -> &'a [T] {
 }
 
 /// Linearizes every data point (rayon over fixed chunks) and reduces to one [`LinearSystem`].
+///
+/// The stage twin itself: it does not call [`LinearizeParams::check`] (the backends do), so
+/// that it stays the shader's arithmetic and nothing else.
 pub fn linearize(
     field: &SquaredDistanceField,
     points: &[Vec3],

@@ -35,7 +35,11 @@ pub struct Match {
 }
 
 /// Options of [`match_features`].
+///
+/// `#[non_exhaustive]`: outside d2reg start from `MatchOptions::default()`
+/// and chain the setters (one per field) or assign the public fields.
 #[derive(Clone, Debug, PartialEq)]
+#[non_exhaustive]
 pub struct MatchOptions {
     /// The most matches returned.
     pub max: usize,
@@ -51,6 +55,12 @@ impl Default for MatchOptions {
         }
     }
 }
+
+crate::options::setters!(MatchOptions {
+    max: usize,
+    mutual_only: bool,
+} optional {
+});
 
 /// The two nearest of one query: (index, squared distance) of the first and the second
 /// distance; index `u32::MAX` while empty.

@@ -17,6 +17,10 @@ use crate::kabsch::kabsch;
 use crate::se3;
 
 /// Options of [`ransac`].
+///
+/// Left exhaustive, with no `Default`: the inlier distance and the edge bounds are in the data's
+/// units, so [`crate::global::register_global`] derives every field from its voxel and a direct
+/// caller must give them all.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RansacOptions {
     /// Samples drawn.

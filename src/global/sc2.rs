@@ -37,7 +37,11 @@ use crate::error::Error;
 use crate::kabsch::kabsch;
 
 /// Options of [`sc2`].
+///
+/// `#[non_exhaustive]`: outside d2reg start from `Sc2Options::default()`
+/// and chain the setters (one per field) or assign the public fields.
 #[derive(Clone, Debug, PartialEq)]
+#[non_exhaustive]
 pub struct Sc2Options {
     /// Compatibility threshold and inlier distance `τ` (world units).
     pub inlier_distance: f64,
@@ -63,6 +67,15 @@ impl Default for Sc2Options {
         }
     }
 }
+
+crate::options::setters!(Sc2Options {
+    inlier_distance: f64,
+    seeds: usize,
+    seed_spacing: f64,
+    consensus: usize,
+    keep: usize,
+} optional {
+});
 
 /// The compatibility matrix as bit rows: bit `j` of row `i` is `C_ij`.
 struct BitMatrix {

@@ -98,7 +98,11 @@ pub enum QpError {
 }
 
 /// Settings of [`solve`].
+///
+/// `#[non_exhaustive]`: outside d2reg start from `QpOptions::default()`
+/// and chain the setters (one per field) or assign the public fields.
 #[derive(Clone, Debug)]
+#[non_exhaustive]
 pub struct QpOptions {
     /// A constraint counts as violated when `(aᵀx − b)/|a| > feasibility_tol · (1 + |b|/|a|)`.
     pub feasibility_tol: f64,
@@ -117,6 +121,13 @@ impl Default for QpOptions {
         }
     }
 }
+
+crate::options::setters!(QpOptions {
+    feasibility_tol: f64,
+    max_iterations: usize,
+    warm_start: Vec<usize>,
+} optional {
+});
 
 /// A QP `min ½xᵀHx + gᵀx s.t. Ax ≤ b`, borrowed. Matrices are dense and row-major.
 #[derive(Clone, Copy, Debug)]

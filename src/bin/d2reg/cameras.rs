@@ -171,11 +171,12 @@ fn run_simulate(a: &SimulateArgs) -> Result<(), Error> {
         sigma_image: a.sigma_image,
         sigma_depth: a.sigma_depth,
     };
-    let (obs, truth) = simulate(&SimOptions {
-        steps: a.steps,
-        noise,
-        seed: a.seed,
-    })?;
+    let (obs, truth) = simulate(
+        &SimOptions::default()
+            .steps(a.steps)
+            .noise(noise)
+            .seed(a.seed),
+    )?;
     write(&a.out, &obs.to_csv())?;
     write(&truth_path, &truth.to_json())?;
     let rows: usize = obs.at.iter().map(|r| r.iter().flatten().count()).sum();
@@ -264,11 +265,7 @@ fn run_estimate(a: &EstimateArgs) -> Result<(), Error> {
             )))
         }
     };
-    let mo = MlOptions {
-        noise,
-        robust,
-        ..Default::default()
-    };
+    let mo = MlOptions::default().noise(noise).robust(robust);
     let n = obs.n_cameras;
     eprintln!(
         "{}: {} cameras, {} steps with observations",
@@ -295,13 +292,11 @@ fn run_estimate(a: &EstimateArgs) -> Result<(), Error> {
         "pf" | "pf+ml" => {
             let (engine, why) = d2reg::cameras::engine_for(a.backend)?;
             backend = serde_json::json!({"kind": engine.kind(), "fallback": why});
-            let fo = FilterOptions {
-                particles: a.particles,
-                beta: if a.no_constraint { 0.0 } else { 0.01 },
-                noise,
-                seed: a.seed,
-                ..Default::default()
-            };
+            let fo = FilterOptions::default()
+                .particles(a.particles)
+                .beta(if a.no_constraint { 0.0 } else { 0.01 })
+                .noise(noise)
+                .seed(a.seed);
             let mut pf = ParticleFilter::new(n, fo, engine)?;
             if a.backend == BackendChoice::Auto {
                 pf = pf.with_cpu_fallback();
@@ -511,13 +506,11 @@ fn run_table(a: &TableArgs) -> Result<(), Error> {
             a.steps
         )));
     }
-    let opts = table::TableOptions {
-        filter_seeds: a.seeds,
-        ml_seeds: a.ml_seeds,
-        particles: a.particles,
-        checkpoints: (1..=4).map(|k| a.steps * k / 4).collect(),
-        ..Default::default()
-    };
+    let opts = table::TableOptions::default()
+        .filter_seeds(a.seeds)
+        .ml_seeds(a.ml_seeds)
+        .particles(a.particles)
+        .checkpoints((1..=4).map(|k| a.steps * k / 4).collect());
     let t0 = std::time::Instant::now();
     let results = table::run_table(&opts, &|done, all| {
         eprintln!(
