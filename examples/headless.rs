@@ -7,10 +7,10 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use d2reg::backend::Backend;
-use d2reg::cpu::linearize::LinearizeParams;
 use d2reg::field::{FieldOptions, Model, SquaredDistanceField};
 use d2reg::gpu::{GpuBackend, GpuContext};
 use d2reg::metric::{Metric, RobustKernel};
+use d2reg::stage::LinearizeParams;
 use d2reg::{Curvature, PointCloud};
 use glam::{DVec3, Vec3};
 use nalgebra::Isometry3;

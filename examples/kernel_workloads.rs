@@ -16,8 +16,8 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use d2reg::backend::Backend;
-use d2reg::cpu::linearize::LinearizeParams;
 use d2reg::field::{FieldOptions, Model};
+use d2reg::stage::LinearizeParams;
 use d2reg::{Metric, PointCloud};
 use nalgebra::{Isometry3, Point3};
 

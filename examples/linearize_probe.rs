@@ -40,7 +40,7 @@ fn main() {
     };
     let mode = arg(1, 2) as u32;
     let passes = arg(2, 3).max(1);
-    let p = d2reg::cpu::linearize::LinearizeParams::new(
+    let p = d2reg::stage::LinearizeParams::new(
         &nalgebra::Isometry3::identity(),
         3.0 * s,
         d2reg::Metric::from_code(mode.min(2)).expect("codes 0 to 2 are metrics"),

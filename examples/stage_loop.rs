@@ -14,13 +14,13 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use d2reg::cpu::linearize::LinearizeParams;
 use d2reg::cpu::CpuBackend;
 use d2reg::field::{FieldOptions, Model};
 use d2reg::metric::RobustKernel;
 use d2reg::preprocess::remove_zeros;
 use d2reg::registration::prepare_target;
 use d2reg::solver::{solve_step, DofMask};
+use d2reg::stage::LinearizeParams;
 use d2reg::{io, register, se3, Backend, BackendChoice, Metric, RegistrationOptions};
 use nalgebra::{Isometry3, Translation3};
 

@@ -124,7 +124,7 @@ crate::options::setters!(FilterOptions {
 impl FilterOptions {
     fn check(&self) -> Result<(), CamerasError> {
         let bad = |m: String| Err(CamerasError::InvalidParameter(m));
-        self.noise.check().map_err(CamerasError::InvalidParameter)?;
+        self.noise.check()?;
         if self.particles < 10 || self.particles > 1 << 22 {
             return bad(format!(
                 "particles = {}: must be between 10 and {}",

@@ -223,7 +223,7 @@ fn pair_kabsch(
 /// # Errors
 /// Those of [`initial_poses`] and [`refine`].
 pub fn estimate(obs: &Observations, opts: &MlOptions) -> Result<MlSolution, CamerasError> {
-    opts.noise.check().map_err(CamerasError::InvalidParameter)?;
+    opts.noise.check()?;
     let init = initial_poses(obs, &opts.noise)?;
     refine(obs, &init, opts)
 }
@@ -437,7 +437,7 @@ pub fn refine(
     initial: &[Isometry3<f64>],
     opts: &MlOptions,
 ) -> Result<MlSolution, CamerasError> {
-    opts.noise.check().map_err(CamerasError::InvalidParameter)?;
+    opts.noise.check()?;
     obs.check_connected()?;
     let n = obs.n_cameras;
     if initial.len() != n {

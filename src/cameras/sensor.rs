@@ -33,16 +33,28 @@ pub struct Noise {
 
 impl Noise {
     /// `Err` naming the field when a standard deviation is not finite and positive.
-    pub fn check(&self) -> Result<(), String> {
+    ///
+    /// # Errors
+    /// [`CamerasError::InvalidParameter`](crate::cameras::CamerasError::InvalidParameter).
+    pub fn check(&self) -> Result<(), crate::cameras::CamerasError> {
+        match self.problem() {
+            Some(m) => Err(crate::cameras::CamerasError::InvalidParameter(m)),
+            None => Ok(()),
+        }
+    }
+
+    /// What [`Self::check`] refuses, in words, for callers that report it in an error of their
+    /// own (a truth file's).
+    pub(crate) fn problem(&self) -> Option<String> {
         for (name, v) in [
             ("sigma_image", self.sigma_image),
             ("sigma_depth", self.sigma_depth),
         ] {
             if !(v.is_finite() && v > 0.0) {
-                return Err(format!("{name} = {v}: must be finite and positive"));
+                return Some(format!("{name} = {v}: must be finite and positive"));
             }
         }
-        Ok(())
+        None
     }
 }
 

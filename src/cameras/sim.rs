@@ -115,7 +115,9 @@ impl Truth {
             sigma_image: f.sigma_image,
             sigma_depth: f.sigma_depth,
         };
-        noise.check().map_err(bad)?;
+        if let Some(problem) = noise.problem() {
+            return Err(bad(problem));
+        }
         if f.cameras.len() < 2 {
             return Err(bad(format!(
                 "{} camera(s); at least 2 are needed",
@@ -224,9 +226,7 @@ fn reflect(mut v: f64, lo: f64, hi: f64) -> f64 {
 /// # Errors
 /// [`CamerasError::InvalidParameter`] for a non-positive noise or zero steps.
 pub fn simulate(opts: &SimOptions) -> Result<(Observations, Truth), CamerasError> {
-    opts.noise
-        .check()
-        .map_err(|e| CamerasError::InvalidParameter(e.to_string()))?;
+    opts.noise.check()?;
     if opts.steps == 0 {
         return Err(CamerasError::InvalidParameter(
             "steps = 0: the simulation needs at least one step".into(),

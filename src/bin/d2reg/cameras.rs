@@ -252,7 +252,7 @@ fn run_estimate(a: &EstimateArgs) -> Result<(), Error> {
             ))
         }
     };
-    noise.check().map_err(CamerasError::InvalidParameter)?;
+    noise.check()?;
     let obs = Observations::read(&a.obs, truth.as_ref().map(|t| t.cameras.len()))?;
     obs.check_connected()?;
     let robust = match a.robust.as_str() {
