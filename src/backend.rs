@@ -52,12 +52,15 @@ pub(crate) fn covers(n_points: usize, all: usize, subset: usize) -> Result<Cover
 pub enum BackendChoice {
     /// A hardware GPU (discrete, integrated or virtual) if one is present, else the CPU. A
     /// software adapter (lavapipe) is used only when `D2REG_ADAPTER` names it: on such a
-    /// machine the CPU backend runs the same stages faster on the same cores.
+    /// machine the CPU backend runs the same stages faster on the same cores. Built without
+    /// the `gpu` feature: the CPU.
     #[default]
     Auto,
     /// The CPU (rayon).
     Cpu,
-    /// The GPU, a software adapter (lavapipe) included; an error if there is no adapter.
+    /// The GPU, a software adapter (lavapipe) included; an error if there is no adapter, or
+    /// ([`GpuError::NotBuilt`](crate::gpu::GpuError::NotBuilt)) if d2reg was built without its
+    /// `gpu` feature.
     Gpu,
 }
 

@@ -231,6 +231,13 @@ impl PointCloud {
         self.origin + self.positions[i].as_dvec3()
     }
 
+    /// Every point's world (f64) coordinates as plain arrays, the inverse of
+    /// [`Self::from_world`] (up to the f32 rounding of the working coordinates), for callers
+    /// that keep points as `[f64; 3]` rather than glam vectors.
+    pub fn world_points(&self) -> Vec<[f64; 3]> {
+        (0..self.len()).map(|i| self.world(i).to_array()).collect()
+    }
+
     /// Unit normals, if present.
     pub fn normals(&self) -> Option<&[Vec3]> {
         self.normals.as_deref()
@@ -517,6 +524,12 @@ mod tests {
         } = PointCloud::from_world(&pts);
         assert_eq!(rep.dropped, 0);
         assert_eq!(kept.len(), 100);
+        let back = cloud.world_points();
+        assert_eq!(back.len(), 100);
+        assert!(back
+            .iter()
+            .zip(&pts)
+            .all(|(b, p)| (0..3).all(|k| (b[k] - p[k]).abs() < 1e-4)));
         for (i, p) in pts.iter().enumerate() {
             let w = cloud.world(i);
             assert!(
