@@ -200,3 +200,45 @@ impl RegistrationOptions {
         self.on_stage(OnStage::new(f))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn setters_set_their_field_and_option_setters_take_a_value_or_none() {
+        let opts = RegistrationOptions::default()
+            .metric(Metric::Point)
+            .kernel(RobustKernel::Huber)
+            .cell(0.02)
+            .threads(2)
+            .max_iterations(7);
+        assert_eq!(opts.metric, Metric::Point);
+        assert_eq!(opts.kernel, RobustKernel::Huber);
+        assert_eq!(
+            (opts.cell, opts.threads, opts.max_iterations),
+            (Some(0.02), Some(2), 7)
+        );
+        let cleared = opts.cell(None).threads(None);
+        assert_eq!((cleared.cell, cleared.threads), (None, None));
+        // The untouched fields keep their defaults.
+        let d = RegistrationOptions::default();
+        assert_eq!(cleared.stage_ratio, d.stage_ratio);
+        assert_eq!(cleared.backend, d.backend);
+    }
+
+    #[test]
+    fn an_initial_matrix_must_be_rigid() {
+        let mut m = se3::to_matrix(&Isometry3::translation(1.0, 2.0, 3.0));
+        let opts = RegistrationOptions::default().initial_matrix(&m).unwrap();
+        assert_eq!(opts.initial.translation.vector.z, 3.0);
+        m[0][0] = 2.0;
+        let e = RegistrationOptions::default()
+            .initial_matrix(&m)
+            .unwrap_err();
+        assert!(
+            matches!(&e, Error::InvalidInput(s) if s.contains("orthonormal")),
+            "{e}"
+        );
+    }
+}
