@@ -7,6 +7,7 @@
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use d2reg::cameras::filter::{pair_input, to_particle};
+#[cfg(feature = "gpu")]
 use d2reg::cameras::gpu::GpuLikelihood;
 use d2reg::cameras::pose_likelihood::{log_likelihoods, LikelihoodParams};
 use d2reg::cameras::{
@@ -20,13 +21,9 @@ const NOISE: Noise = Noise {
 };
 
 fn room(steps: usize) -> Observations {
-    simulate(&SimOptions {
-        steps,
-        noise: NOISE,
-        seed: 1,
-    })
-    .unwrap()
-    .0
+    simulate(&SimOptions::default().steps(steps).noise(NOISE).seed(1))
+        .unwrap()
+        .0
 }
 
 fn pool(threads: usize) -> rayon::ThreadPool {
@@ -40,10 +37,7 @@ fn pool(threads: usize) -> rayon::ThreadPool {
 fn warmed(obs: &Observations, warm: usize) -> (ParticleFilter, usize) {
     let mut pf = ParticleFilter::new(
         4,
-        FilterOptions {
-            noise: NOISE,
-            ..Default::default()
-        },
+        FilterOptions::default().noise(NOISE),
         LikelihoodEngine::Cpu,
     )
     .unwrap();
@@ -115,6 +109,7 @@ fn likelihood(c: &mut Criterion) {
             b.iter(|| p.install(|| log_likelihoods(&particles, &inputs, &params)))
         });
     }
+    #[cfg(feature = "gpu")]
     match d2reg::gpu::GpuContext::shared() {
         Ok(ctx) => {
             let name = ctx.adapter_report().name;
@@ -126,15 +121,14 @@ fn likelihood(c: &mut Criterion) {
         }
         Err(e) => eprintln!("no GPU adapter, GPU likelihood not measured: {e}"),
     }
+    #[cfg(not(feature = "gpu"))]
+    eprintln!("built without the gpu feature: GPU likelihood not measured");
     g.finish();
 }
 
 fn ml_solve(c: &mut Criterion) {
     let obs = room(1000);
-    let opts = MlOptions {
-        noise: NOISE,
-        ..Default::default()
-    };
+    let opts = MlOptions::default().noise(NOISE);
     let mut g = c.benchmark_group("cameras_ml");
     g.sample_size(20);
     for threads in [1, 2] {

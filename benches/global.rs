@@ -15,7 +15,7 @@ fn data(rel: &str) -> PathBuf {
 }
 
 fn load(n: &str) -> PointCloud {
-    io::read(&data(&format!("stanford_bunny/{n}")))
+    io::read(data(&format!("stanford_bunny/{n}")))
         .unwrap()
         .cloud
 }
@@ -29,20 +29,15 @@ fn bench(c: &mut Criterion) {
     let mut tgt = load("bun000.ply");
     prepare_target(&mut tgt, Metric::Quadric).unwrap();
     let truth =
-        bunny_conf_truth(&data("stanford_bunny/bun.conf"), "bun045.ply", "bun000.ply").unwrap();
+        bunny_conf_truth(data("stanford_bunny/bun.conf"), "bun045.ply", "bun000.ply").unwrap();
     let mut g = c.benchmark_group("global");
     g.sample_size(10);
     for metric in [Metric::Plane, Metric::Quadric] {
         g.bench_function(format!("register_global_bun045_{metric}"), |b| {
             b.iter(|| {
                 let mut be = CpuBackend::new(None).unwrap();
-                let opts = GlobalOptions {
-                    registration: RegistrationOptions {
-                        metric,
-                        ..Default::default()
-                    },
-                    ..Default::default()
-                };
+                let opts = GlobalOptions::default()
+                    .registration(RegistrationOptions::default().metric(metric));
                 register_global(&mut be, &src, &tgt, &opts).unwrap()
             })
         });
@@ -53,16 +48,14 @@ fn bench(c: &mut Criterion) {
         g.bench_function(format!("funnel_16_starts_bun045_{metric}"), |b| {
             b.iter(|| {
                 let mut be = CpuBackend::new(None).unwrap();
-                let opts = FunnelOptions {
-                    metrics: vec![metric],
-                    sweep: Sweep::XzRy {
+                let opts = FunnelOptions::default()
+                    .metrics(vec![metric])
+                    .sweep(Sweep::XzRy {
                         n: 4,
                         max_translation: 0.03,
                         max_angle_deg: 30.0,
                         directions: 1,
-                    },
-                    ..Default::default()
-                };
+                    });
                 run_funnel(&mut be, &src, &tgt, &truth, &opts).unwrap()
             })
         });

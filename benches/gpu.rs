@@ -80,14 +80,7 @@ fn bench(c: &mut Criterion) {
     group.throughput(Throughput::Elements(N as u64));
     group.sample_size(10);
     for metric in [Metric::Point, Metric::Quadric] {
-        let p = LinearizeParams::new(
-            &pose,
-            0.03,
-            metric.code(),
-            RobustKernel::Huber.code(),
-            0.01,
-            N as u32,
-        );
+        let p = LinearizeParams::new(&pose, 0.03, metric, RobustKernel::Huber, 0.01, N as u32);
         let mut cpu = CpuBackend::new(None).unwrap();
         cpu.set_data(&data).unwrap();
         group.bench_function(format!("cpu/{metric}"), |b| {
@@ -142,10 +135,7 @@ fn bench_end_to_end(c: &mut Criterion) {
             let src = voxel_downsample(&src0, 0.1).expect("voxel");
             let mut tgt = voxel_downsample(&tgt0, 0.1).expect("voxel");
             prepare_target(&mut tgt, metric).expect("normals");
-            let opts = RegistrationOptions {
-                metric,
-                ..Default::default()
-            };
+            let opts = RegistrationOptions::default().metric(metric);
             register_with(backend, &src, &tgt, &opts).expect("registration")
         };
         group.bench_function(format!("cpu/{metric}"), |b| {

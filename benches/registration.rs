@@ -18,7 +18,7 @@ fn data(rel: &str) -> PathBuf {
 }
 
 fn load(rel: &str) -> PointCloud {
-    remove_zeros(&io::read(&data(rel)).expect("shared data").cloud).0
+    remove_zeros(&io::read(data(rel)).expect("shared data").cloud).0
 }
 
 fn pool(n: usize) -> rayon::ThreadPool {
@@ -118,8 +118,8 @@ fn bench_linearize(c: &mut Criterion) {
             let params = LinearizeParams::new(
                 &Isometry3::identity(),
                 3.0 * s,
-                metric.code(),
-                0,
+                metric,
+                d2reg::RobustKernel::None,
                 1.0,
                 pts.len() as u32,
             );
@@ -153,10 +153,7 @@ fn bench_end_to_end(c: &mut Criterion) {
                             let mut tgt = voxel_downsample(&tgt0, 0.1).expect("voxel");
                             prepare_target(&mut tgt, metric).expect("normals");
                             let mut be = CpuBackend::new(None).expect("backend");
-                            let opts = RegistrationOptions {
-                                metric,
-                                ..Default::default()
-                            };
+                            let opts = RegistrationOptions::default().metric(metric);
                             register_with(&mut be, &src, &tgt, &opts).expect("registration")
                         })
                     })

@@ -64,7 +64,7 @@ fn target_for(
     let report = match variant {
         Variant::Estimated(neighborhood) => Some(estimate_curvatures(
             &mut t,
-            &CurvatureOptions { neighborhood },
+            &CurvatureOptions::default().neighborhood(neighborhood),
         )?),
         Variant::Zero => {
             // The frames are kept from the default estimate: with κ = 0 their weights are zero,
@@ -172,12 +172,10 @@ fn main() -> Result<(), d2reg::Error> {
                 let mut t = Tally::default();
                 for init in starts {
                     let mut be = CpuBackend::new(None)?;
-                    let opts = RegistrationOptions {
-                        metric: v.metric(),
-                        initial: *init,
-                        max_iterations: 100,
-                        ..Default::default()
-                    };
+                    let opts = RegistrationOptions::default()
+                        .metric(v.metric())
+                        .initial(*init)
+                        .max_iterations(100);
                     t.add(&register_with(&mut be, &source, target, &opts)?, &truth);
                 }
                 let (ok, cap, med) = (t.ok, t.cap, t.median());

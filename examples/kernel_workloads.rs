@@ -16,8 +16,8 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use d2reg::backend::Backend;
-use d2reg::cpu::linearize::LinearizeParams;
 use d2reg::field::{FieldOptions, Model};
+use d2reg::stage::LinearizeParams;
 use d2reg::{Metric, PointCloud};
 use nalgebra::{Isometry3, Point3};
 
@@ -28,13 +28,13 @@ fn data(rel: &str) -> std::path::PathBuf {
 }
 
 fn read(rel: &str) -> PointCloud {
-    d2reg::io::read(&data(rel))
+    d2reg::io::read(data(rel))
         .unwrap_or_else(|e| panic!("{e}"))
         .cloud
 }
 
 fn gt_pose(log: &str, i: usize, j: usize) -> Isometry3<f64> {
-    d2reg::eval::read_gt_log(&data(log))
+    d2reg::eval::read_gt_log(data(log))
         .unwrap()
         .into_iter()
         .find(|p| p.i == i && p.j == j)
@@ -84,8 +84,8 @@ fn run(
         let p = LinearizeParams::new(
             &Isometry3::identity(),
             max_d as f32,
-            metric.code(),
-            0,
+            metric,
+            d2reg::RobustKernel::None,
             1.0,
             pts.len() as u32,
         );
@@ -120,7 +120,7 @@ fn main() {
         .and_then(|s| s.parse().ok())
         .unwrap_or(50)
         .max(1);
-    let m = d2reg::io::read_matrix4(&data("small_gicp/T_target_source.txt")).unwrap();
+    let m = d2reg::io::read_matrix4(data("small_gicp/T_target_source.txt")).unwrap();
     let lidar = d2reg::se3::from_matrix(&m, 1e-3).unwrap();
     run(
         "lidar",
@@ -143,7 +143,7 @@ fn main() {
         passes,
     );
     let bunny = d2reg::funnel::bunny_conf_truth(
-        &data("stanford_bunny/bun.conf"),
+        data("stanford_bunny/bun.conf"),
         "bun045.ply",
         "bun000.ply",
     )

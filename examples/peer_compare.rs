@@ -36,7 +36,7 @@ fn drop_near_origin(c: &PointCloud) -> PointCloud {
     let keep: Vec<usize> = (0..c.len())
         .filter(|&i| c.world(i).length_squared() >= 1e-3)
         .collect();
-    c.select(&keep)
+    c.select(&keep).expect("indices from 0..len")
 }
 
 /// CPU ticks busy on the whole machine (user, nice, system, irq, softirq, steal) and used by
@@ -121,12 +121,10 @@ fn run_once(
     );
     let (src, tgt) = (src?, tgt?);
     let mut be = d2reg::cpu::CpuBackend::new(None)?;
-    let opts = RegistrationOptions {
-        metric,
-        initial,
-        coarse_stride,
-        ..Default::default()
-    };
+    let opts = RegistrationOptions::default()
+        .metric(metric)
+        .initial(initial)
+        .coarse_stride(coarse_stride);
     register_with(&mut be, &src, &tgt, &opts)
 }
 
@@ -138,7 +136,8 @@ fn start_pose(
 ) -> Result<Isometry3<f64>, String> {
     match delta {
         None => Ok(Isometry3::identity()),
-        Some(d) => Ok(reference * se3::from_matrix(d, 1e-6).map_err(|e| format!("{label}: {e}"))?),
+        Some(d) => Ok(reference
+            * se3::from_matrix(d, 1e-6).map_err(|e| format!("{label}: {}", e.message()))?),
     }
 }
 
@@ -159,9 +158,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()?;
-    let src0 = drop_near_origin(&io::read(&data("fast_gicp/251371071.pcd"))?.cloud);
-    let tgt0 = drop_near_origin(&io::read(&data("fast_gicp/251370668.pcd"))?.cloud);
-    let m = io::read_matrix4(&data("fast_gicp/relative.txt"))?;
+    let src0 = drop_near_origin(&io::read(data("fast_gicp/251371071.pcd"))?.cloud);
+    let tgt0 = drop_near_origin(&io::read(data("fast_gicp/251370668.pcd"))?.cloud);
+    let m = io::read_matrix4(data("fast_gicp/relative.txt"))?;
     // The shipped matrix has about 6 significant digits: project onto SO(3) as peers.py does.
     let r = nalgebra::Matrix3::from_fn(|i, j| m[i][j]);
     let svd = r.svd(true, true);

@@ -14,13 +14,13 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use d2reg::cpu::linearize::LinearizeParams;
 use d2reg::cpu::CpuBackend;
 use d2reg::field::{FieldOptions, Model};
 use d2reg::metric::RobustKernel;
 use d2reg::preprocess::remove_zeros;
 use d2reg::registration::prepare_target;
 use d2reg::solver::{solve_step, DofMask};
+use d2reg::stage::LinearizeParams;
 use d2reg::{io, register, se3, Backend, BackendChoice, Metric, RegistrationOptions};
 use nalgebra::{Isometry3, Translation3};
 
@@ -68,8 +68,8 @@ fn main() -> Result<(), d2reg::Error> {
             let params = LinearizeParams::new(
                 &pose,
                 max_distance,
-                metric.code(),
-                RobustKernel::None.code(),
+                metric,
+                RobustKernel::None,
                 1.0,
                 points.len() as u32,
             );
@@ -101,11 +101,9 @@ fn main() -> Result<(), d2reg::Error> {
     let reference = register(
         &src,
         &tgt,
-        &RegistrationOptions {
-            metric,
-            backend: BackendChoice::Cpu,
-            ..Default::default()
-        },
+        &RegistrationOptions::default()
+            .metric(metric)
+            .backend(BackendChoice::Cpu),
     )?;
     let (rot, trans) = se3::distance(&mine, &reference.transform);
     println!(

@@ -1,5 +1,9 @@
 //! The crate-wide error type. Each area has its own error enum (reading files, the GPU), and
 //! [`Error`](enum@Error) wraps them so that one `?` works across areas.
+//!
+//! That makes `error` and each area (`io`, `gpu`, `fit`, ...) name each other, a cycle kept by
+//! design: the area's own error enum has no arrow back to this module, only the functions
+//! that return [`Error`](enum@Error) do.
 
 use thiserror::Error;
 
@@ -12,7 +16,8 @@ pub enum Error {
     /// Writing a point cloud failed.
     #[error(transparent)]
     Write(#[from] crate::io::WriteError),
-    /// The GPU backend failed (no adapter, out of memory, device lost, validation).
+    /// The GPU backend failed (no adapter, out of memory, device lost, validation), or was asked
+    /// for in a build without the `gpu` feature.
     #[error(transparent)]
     Gpu(#[from] crate::gpu::GpuError),
     /// A curve or surface fit cannot start or go on (see [`crate::fit::FitError`]).
@@ -50,6 +55,30 @@ pub enum Error {
     /// The geometry does not determine the answer (too few points, collinear points, ...).
     #[error("degenerate input: {0}")]
     Degenerate(String),
+}
+
+impl Error {
+    /// The error with `what` (the argument or file the value came from) before its message, for
+    /// [`Error::InvalidInput`] and [`Error::Degenerate`]: `"invalid input: --init m.txt: the
+    /// last row is ..."`. Other variants already name their file, device or option and are
+    /// returned as they are.
+    pub fn context(self, what: impl std::fmt::Display) -> Self {
+        match self {
+            Error::InvalidInput(m) => Error::InvalidInput(format!("{what}: {m}")),
+            Error::Degenerate(m) => Error::Degenerate(format!("{what}: {m}")),
+            e => e,
+        }
+    }
+
+    /// The message without the `"invalid input: "` or `"degenerate input: "` that
+    /// [`Display`](std::fmt::Display) puts before it (every other variant as displayed), for a
+    /// caller that puts it into an error of its own.
+    pub fn message(&self) -> String {
+        match self {
+            Error::InvalidInput(m) | Error::Degenerate(m) => m.clone(),
+            e => e.to_string(),
+        }
+    }
 }
 
 /// Shorthand for `Result<T, d2reg::Error>`.

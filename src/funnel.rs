@@ -170,8 +170,8 @@ impl Prepared {
                             let p = LinearizeParams::new(
                                 &poses[i],
                                 dmax as f32,
-                                opts.metric.code(),
-                                0,
+                                opts.metric,
+                                crate::metric::RobustKernel::None,
                                 1.0,
                                 n as u32,
                             );
@@ -185,8 +185,8 @@ impl Prepared {
                 LinearizeParams::new(
                     t,
                     dmax as f32,
-                    opts.metric.code(),
-                    opts.kernel.code(),
+                    opts.metric,
+                    opts.kernel,
                     scales[i],
                     n as u32,
                 )
@@ -199,7 +199,7 @@ impl Prepared {
                 .zip(systems)
                 .map(|(&i, sys)| {
                     let outlier_cost =
-                        robust_weight_cost(opts.kernel.code(), dmax as f32, scales[i]).1 as f64;
+                        robust_weight_cost(opts.kernel, dmax as f32, scales[i]).1 as f64;
                     (
                         i,
                         StageRun::new(
@@ -340,7 +340,11 @@ pub enum Sweep {
 }
 
 /// Options of [`run_funnel`].
+///
+/// `#[non_exhaustive]`: outside d2reg start from `FunnelOptions::default()`
+/// and chain the setters (one per field) or assign the public fields.
 #[derive(Clone, Debug)]
+#[non_exhaustive]
 pub struct FunnelOptions {
     /// The metrics to sweep, each with the same starts.
     pub metrics: Vec<Metric>,
@@ -376,6 +380,16 @@ impl Default for FunnelOptions {
         }
     }
 }
+
+crate::options::setters!(FunnelOptions {
+    metrics: Vec<Metric>,
+    sweep: Sweep,
+    rotation_tolerance_deg: f64,
+    translation_tolerance: f64,
+    registration: RegistrationOptions,
+} optional {
+    threads: usize,
+});
 
 /// One starting pose.
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -776,7 +790,12 @@ fn summarize(
 /// # Errors
 /// [`Error::InvalidInput`] naming the file and line when the scan is missing or its line is
 /// malformed.
-pub fn bunny_conf_pose(conf: &str, file: &Path, name: &str) -> Result<Isometry3<f64>, Error> {
+pub fn bunny_conf_pose(
+    conf: &str,
+    file: impl AsRef<Path>,
+    name: &str,
+) -> Result<Isometry3<f64>, Error> {
+    let file = file.as_ref();
     let (ln, line) = conf
         .lines()
         .enumerate()
@@ -816,10 +835,11 @@ pub fn bunny_conf_pose(conf: &str, file: &Path, name: &str) -> Result<Isometry3<
 
 /// `T_target_source` of two scans of a `bun.conf` (`T_common_target⁻¹ T_common_source`).
 pub fn bunny_conf_truth(
-    conf_path: &Path,
+    conf_path: impl AsRef<Path>,
     source_name: &str,
     target_name: &str,
 ) -> Result<Isometry3<f64>, Error> {
+    let conf_path = conf_path.as_ref();
     let cannot = |e: &dyn std::fmt::Display| {
         Error::InvalidInput(format!("cannot read {}: {e}", conf_path.display()))
     };

@@ -5,7 +5,7 @@
 //! point-to-plane (`a = n`, `λ = 1`) and the curvature-aware quadric (`a = e1, e2, n` with
 //! `λ_j = |dκ_j| / (1 + |dκ_j|)` where `dκ_j ≤ 0`, else 0, and `λ_n = 1`).
 
-use crate::cpu::lanes::Lane;
+use crate::lanes::Lane;
 use serde::Serialize;
 
 /// Which approximation of the squared distance field `F` to minimise.
@@ -31,20 +31,25 @@ impl Metric {
         }
     }
 
+    /// The metric of a shader code ([`Self::code`]), `None` for a code no metric has.
+    pub fn from_code(code: u32) -> Option<Self> {
+        Self::ALL.into_iter().find(|m| m.code() == code)
+    }
+
     /// All metrics, in order point, plane, quadric.
     pub const ALL: [Metric; 3] = [Metric::Point, Metric::Plane, Metric::Quadric];
 }
 
 impl std::str::FromStr for Metric {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = crate::error::Error;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
         match s {
             "point" => Ok(Metric::Point),
             "plane" => Ok(Metric::Plane),
             "quadric" => Ok(Metric::Quadric),
-            _ => Err(format!(
+            _ => Err(crate::error::Error::InvalidInput(format!(
                 "unknown metric '{s}' (expected point, plane or quadric)"
-            )),
+            ))),
         }
     }
 }
@@ -91,21 +96,48 @@ impl RobustKernel {
             RobustKernel::GemanMcClure => 4,
         }
     }
+
+    /// All kernels, in code order.
+    pub const ALL: [RobustKernel; 5] = [
+        RobustKernel::None,
+        RobustKernel::Huber,
+        RobustKernel::Tukey,
+        RobustKernel::Cauchy,
+        RobustKernel::GemanMcClure,
+    ];
+
+    /// The kernel of a shader code ([`Self::code`]), `None` for a code no kernel has.
+    pub fn from_code(code: u32) -> Option<Self> {
+        Self::ALL.into_iter().find(|k| k.code() == code)
+    }
 }
 
 impl std::str::FromStr for RobustKernel {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = crate::error::Error;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
         match s {
             "none" => Ok(Self::None),
             "huber" => Ok(Self::Huber),
             "tukey" => Ok(Self::Tukey),
             "cauchy" => Ok(Self::Cauchy),
             "geman-mcclure" | "gm" => Ok(Self::GemanMcClure),
-            _ => Err(format!(
+            _ => Err(crate::error::Error::InvalidInput(format!(
                 "unknown robust kernel '{s}' (expected none, huber, tukey, cauchy, geman-mcclure)"
-            )),
+            ))),
         }
+    }
+}
+
+impl std::fmt::Display for RobustKernel {
+    /// The name [`FromStr`](std::str::FromStr) reads and the JSON output writes.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::None => "none",
+            Self::Huber => "huber",
+            Self::Tukey => "tukey",
+            Self::Cauchy => "cauchy",
+            Self::GemanMcClure => "geman-mcclure",
+        })
     }
 }
 
@@ -126,8 +158,8 @@ pub(crate) fn quadric_lambda_lanes<T: Lane>(d: T, kappa: T) -> T {
 
 /// IRLS weight `w(e)` and cost `ρ(e)` of a residual norm `e ≥ 0` under `kernel` with scale `s`.
 #[inline]
-pub fn robust_weight_cost(kernel: u32, e: f32, s: f32) -> (f32, f32) {
-    robust_weight_cost_lanes(kernel, e, s)
+pub fn robust_weight_cost(kernel: RobustKernel, e: f32, s: f32) -> (f32, f32) {
+    robust_weight_cost_lanes(kernel.code(), e, s)
 }
 
 /// [`robust_weight_cost`] in lanes. Both branches of a kernel are evaluated and one is selected,
@@ -171,9 +203,27 @@ mod tests {
     use super::*;
 
     #[test]
+    fn unknown_names_are_invalid_input_naming_the_value() {
+        assert_eq!("plane".parse::<Metric>().unwrap(), Metric::Plane);
+        assert_eq!(
+            "gm".parse::<RobustKernel>().unwrap(),
+            RobustKernel::GemanMcClure
+        );
+        for e in [
+            "planar".parse::<Metric>().unwrap_err(),
+            "planar".parse::<RobustKernel>().unwrap_err(),
+        ] {
+            assert!(
+                matches!(&e, crate::Error::InvalidInput(m) if m.contains("'planar'")),
+                "{e}"
+            );
+        }
+    }
+
+    #[test]
     fn weights_are_the_derivative_of_the_cost() {
         // w(e) = ρ'(e) / (2e), checked by central differences for every kernel.
-        for kernel in 0..5 {
+        for kernel in RobustKernel::ALL {
             for &e in &[0.05f32, 0.3, 0.9, 1.7, 4.0] {
                 let s = 1.0;
                 let h = 1e-3;

@@ -11,7 +11,6 @@ use nalgebra::Isometry3;
 use crate::backend::{make_backend, recoverable_on_cpu, Backend, BackendChoice, BackendReport};
 use crate::cloud::PointCloud;
 use crate::cpu::backend::in_pool;
-use crate::cpu::linearize::{LinearSystem, LinearizeParams};
 use crate::error::Error;
 use crate::field::SquaredDistanceField;
 use crate::metric::{robust_weight_cost, RobustKernel};
@@ -19,6 +18,7 @@ use crate::registration::{
     check_cloud, check_pose, field_plan, prepare_target, run_schedule, setup_target, Registration,
     RegistrationOptions, Setup, StageSource, TargetSetup, Timings,
 };
+use crate::stage::{LinearSystem, LinearizeParams};
 
 /// A target ready for any number of registrations with the same options (see the module
 /// docs). On the CPU backend a registration gives bit for bit what [`crate::register`] gives
@@ -29,7 +29,7 @@ use crate::registration::{
 /// use d2reg::{se3, synthetic, BackendChoice, PreparedTarget, RegistrationOptions};
 /// let target = synthetic::model(60);
 /// let motion = se3::exp(&nalgebra::Vector6::new(0.05, 0.0, 0.02, 0.03, 0.0, 0.0));
-/// let opts = RegistrationOptions { backend: BackendChoice::Cpu, ..Default::default() };
+/// let opts = RegistrationOptions::default().backend(BackendChoice::Cpu);
 /// let mut prepared = PreparedTarget::new(&target, &opts)?;
 /// for seed in 1..3 {
 ///     let source = synthetic::scan(3000, -0.5, 0.0, &motion, seed);
@@ -264,12 +264,19 @@ impl PreparedTarget {
             .iter()
             .map(|t| {
                 let field_pose = su.field_pose(t);
-                LinearizeParams::new(&field_pose, dmax, self.opts.metric.code(), 0, 1.0, n as u32)
+                LinearizeParams::new(
+                    &field_pose,
+                    dmax,
+                    self.opts.metric,
+                    RobustKernel::None,
+                    1.0,
+                    n as u32,
+                )
             })
             .collect();
         let field = &self.fields[self.stage_field[last]];
         let systems = self.backend.linearize_batch(field, &params)?;
-        let outlier = robust_weight_cost(RobustKernel::None.code(), dmax, 1.0).1 as f64;
+        let outlier = robust_weight_cost(RobustKernel::None, dmax, 1.0).1 as f64;
         Ok(systems
             .iter()
             .map(|s: &LinearSystem| PoseScore {

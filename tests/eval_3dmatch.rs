@@ -53,7 +53,7 @@ fn fixture(dir: &Path) -> [Isometry3<f64>; 2] {
     std::fs::create_dir_all(&frag).unwrap();
     for (k, m) in motions.iter().enumerate() {
         d2reg::io::write_ply(
-            &frag.join(format!("cloud_bin_{k}.ply")),
+            frag.join(format!("cloud_bin_{k}.ply")),
             &scan.transformed(m),
         )
         .unwrap();
@@ -82,13 +82,8 @@ fn fixture(dir: &Path) -> [Isometry3<f64>; 2] {
 }
 
 fn opts() -> GlobalOptions {
-    GlobalOptions {
-        registration: RegistrationOptions {
-            backend: d2reg::BackendChoice::Cpu,
-            ..Default::default()
-        },
-        ..Default::default()
-    }
+    GlobalOptions::default()
+        .registration(RegistrationOptions::default().backend(d2reg::BackendChoice::Cpu))
 }
 
 #[test]

@@ -2,10 +2,12 @@
 //! are bit-identical to one registration per start; on the GPU backend (lavapipe in CI) they
 //! agree with the CPU within f32 accuracy.
 
+#[cfg(feature = "gpu")]
 mod gpu_common;
 
 use d2reg::cpu::CpuBackend;
 use d2reg::funnel::Prepared;
+#[cfg(feature = "gpu")]
 use d2reg::gpu::GpuBackend;
 use d2reg::{se3, synthetic, Metric, RegistrationOptions};
 use nalgebra::{Isometry3, Vector6};
@@ -32,10 +34,7 @@ fn cpu_lockstep_batch_is_bit_identical_to_one_run_per_start() {
     let (source, target, starts) = setup();
     for metric in Metric::ALL {
         let mut be = CpuBackend::new(None).unwrap();
-        let opts = RegistrationOptions {
-            metric,
-            ..Default::default()
-        };
+        let opts = RegistrationOptions::default().metric(metric);
         let prepared = Prepared::new(&mut be, &source, &target, &opts).unwrap();
         let batch = prepared.register_batch(&mut be, &starts).unwrap();
         assert_eq!(batch.len(), starts.len());
@@ -65,16 +64,14 @@ fn cpu_lockstep_batch_is_bit_identical_to_one_run_per_start() {
     }
 }
 
+#[cfg(feature = "gpu")]
 #[test]
 fn gpu_lockstep_batch_agrees_with_the_cpu() {
     let Some(ctx) = gpu_common::gpu("gpu_lockstep_batch_agrees_with_the_cpu") else {
         return;
     };
     let (source, target, starts) = setup();
-    let opts = RegistrationOptions {
-        metric: Metric::Quadric,
-        ..Default::default()
-    };
+    let opts = RegistrationOptions::default().metric(Metric::Quadric);
     let mut cpu = CpuBackend::new(None).unwrap();
     let prepared_cpu = Prepared::new(&mut cpu, &source, &target, &opts).unwrap();
     let reference = prepared_cpu.register_batch(&mut cpu, &starts).unwrap();

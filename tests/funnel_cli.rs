@@ -154,23 +154,22 @@ fn funnel_cli_per_metric_runs_equal_one_library_call_over_all_metrics() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("funnel: metric quadric (3 of 3)"));
     let cli: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let read = |n: &str| {
-        let c = remove_zeros(&d2reg::io::read(bunny(n).as_ref()).unwrap().cloud).0;
+        let c = remove_zeros(&d2reg::io::read(bunny(n)).unwrap().cloud).0;
         voxel_downsample(&c, 0.004).unwrap()
     };
-    let truth = bunny_conf_truth(bunny("bun.conf").as_ref(), "bun045.ply", "bun000.ply").unwrap();
-    let opts = FunnelOptions {
-        metrics: d2reg::Metric::ALL.to_vec(),
-        sweep: Sweep::XzRy {
+    let truth = bunny_conf_truth(bunny("bun.conf"), "bun045.ply", "bun000.ply").unwrap();
+    let opts = FunnelOptions::default()
+        .metrics(d2reg::Metric::ALL.to_vec())
+        .sweep(Sweep::XzRy {
             n: 2,
             max_translation: 0.01,
             max_angle_deg: 20.0,
             directions: 1,
-        },
-        rotation_tolerance_deg: 0.5,
-        translation_tolerance: 1e-3,
-        registration: Default::default(),
-        threads: Some(1),
-    };
+        })
+        .rotation_tolerance_deg(0.5)
+        .translation_tolerance(1e-3)
+        .registration(Default::default())
+        .threads(Some(1));
     let mut backend = d2reg::make_backend(d2reg::BackendChoice::Cpu, Some(1)).unwrap();
     let lib = run_funnel(
         backend.as_mut(),

@@ -17,7 +17,7 @@ fn data(rel: &str) -> PathBuf {
 }
 
 fn load(rel: &str) -> PointCloud {
-    io::read(&data(rel)).unwrap_or_else(|e| panic!("{e}")).cloud
+    io::read(data(rel)).unwrap_or_else(|e| panic!("{e}")).cloud
 }
 
 use d2reg::funnel::random_motion;
@@ -35,7 +35,7 @@ fn check(source: &str, seed: u64) {
     let src = load(&format!("stanford_bunny/{source}"));
     let mut tgt = load("stanford_bunny/bun000.ply");
     prepare_target(&mut tgt, Metric::Plane).unwrap();
-    let truth = bunny_conf_truth(&data("stanford_bunny/bun.conf"), source, "bun000.ply").unwrap();
+    let truth = bunny_conf_truth(data("stanford_bunny/bun.conf"), source, "bun000.ply").unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let n = starts();
     let mut ok = 0;
@@ -48,15 +48,10 @@ fn check(source: &str, seed: u64) {
             .ok()
             .map(|m| m.parse().unwrap())
             .unwrap_or_default();
-        let opts = GlobalOptions {
-            method,
-            registration: RegistrationOptions {
-                metric: Metric::Plane,
-                ..Default::default()
-            },
-            seed: k as u64,
-            ..Default::default()
-        };
+        let opts = GlobalOptions::default()
+            .method(method)
+            .registration(RegistrationOptions::default().metric(Metric::Plane))
+            .seed(k as u64);
         let g = register_global(&mut be, &moved, &tgt, &opts).unwrap();
         let (dr, dt) = se3::distance(&g.registration.transform, &truth_k);
         let success = dr.to_degrees() < 0.5 && dt < 1e-3;

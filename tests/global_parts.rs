@@ -60,10 +60,9 @@ fn fpfh_is_invariant_to_a_rigid_motion() {
         let ctr = d.centroid().unwrap().as_dvec3() + d.origin();
         d2reg::preprocess::estimate_normals(
             &mut d,
-            &d2reg::preprocess::NormalOptions {
-                neighborhood: d2reg::preprocess::Neighborhood::Auto,
-                orientation: d2reg::preprocess::Orientation::Viewpoint(ctr),
-            },
+            &d2reg::preprocess::NormalOptions::default()
+                .neighborhood(d2reg::preprocess::Neighborhood::Auto)
+                .orientation(d2reg::preprocess::Orientation::Viewpoint(ctr)),
         )
         .unwrap();
         d
@@ -87,10 +86,9 @@ fn fpfh_is_invariant_to_a_rigid_motion() {
     let corr = match_features(
         &a,
         &b,
-        &d2reg::global::MatchOptions {
-            max: usize::MAX,
-            mutual_only: true,
-        },
+        &d2reg::global::MatchOptions::default()
+            .max(usize::MAX)
+            .mutual_only(true),
     );
     let right = corr.iter().filter(|m| m.source == m.target).count();
     assert!(right * 10 >= cloud.len() * 9, "{right} of {}", cloud.len());
@@ -156,25 +154,10 @@ fn global_options_are_checked() {
     let c = bunny();
     let mut be = CpuBackend::new(None).unwrap();
     for (opts, what) in [
+        (GlobalOptions::default().voxel(Some(-1.0)), "voxel"),
+        (GlobalOptions::default().candidates(0), "candidate"),
         (
-            GlobalOptions {
-                voxel: Some(-1.0),
-                ..Default::default()
-            },
-            "voxel",
-        ),
-        (
-            GlobalOptions {
-                candidates: 0,
-                ..Default::default()
-            },
-            "candidate",
-        ),
-        (
-            GlobalOptions {
-                feature_radius_voxels: f64::NAN,
-                ..Default::default()
-            },
+            GlobalOptions::default().feature_radius_voxels(f64::NAN),
             "feature radius",
         ),
     ] {

@@ -177,14 +177,7 @@ fn linearize_matches_cpu_for_every_metric_and_kernel() {
         for kernel in KERNELS {
             for _ in 0..2 {
                 let pose = random_pose(&mut rng, 0.02, 0.02);
-                let p = LinearizeParams::new(
-                    &pose,
-                    0.08,
-                    metric.code(),
-                    kernel.code(),
-                    0.03,
-                    data.len() as u32,
-                );
+                let p = LinearizeParams::new(&pose, 0.08, metric, kernel, 0.03, data.len() as u32);
                 let cpu = linearize::linearize(&field, &data, &p);
                 assert!(
                     cpu.inliers > 10_000,
@@ -211,8 +204,8 @@ fn both_reductions_match_cpu() {
     let p = LinearizeParams::new(
         &Isometry3::identity(),
         0.05,
-        Metric::Plane.code(),
-        1,
+        Metric::Plane,
+        d2reg::RobustKernel::Huber,
         0.01,
         data.len() as u32,
     );
@@ -260,8 +253,8 @@ fn data_larger_than_a_storage_binding_is_split_by_the_limit() {
         let p = LinearizeParams::new(
             &Isometry3::identity(),
             0.08,
-            metric.code(),
-            0,
+            metric,
+            d2reg::RobustKernel::None,
             1.0,
             data.len() as u32,
         );
@@ -285,8 +278,8 @@ fn chunked_data_matches_unchunked() {
     let p = LinearizeParams::new(
         &Isometry3::identity(),
         0.08,
-        Metric::Quadric.code(),
-        0,
+        Metric::Quadric,
+        d2reg::RobustKernel::None,
         1.0,
         data.len() as u32,
     );
@@ -320,7 +313,14 @@ fn a_data_subset_matches_cpu_on_the_same_prefix() {
         nalgebra::UnitQuaternion::from_euler_angles(0.01, 0.0, -0.01),
     );
     for n in [subset, data.len()] {
-        let p = LinearizeParams::new(&pose, 0.08, Metric::Plane.code(), 0, 1.0, n as u32);
+        let p = LinearizeParams::new(
+            &pose,
+            0.08,
+            Metric::Plane,
+            d2reg::RobustKernel::None,
+            1.0,
+            n as u32,
+        );
         let cpu = linearize::linearize(&field, &data[..n], &p);
         assert!(
             cpu.inliers as usize > n / 2,
@@ -333,12 +333,33 @@ fn a_data_subset_matches_cpu_on_the_same_prefix() {
         let batch = gpu.linearize_batch(&field, &[p, p]).unwrap();
         assert_systems_close(&batch[1], &cpu, "subset, batched");
     }
-    let p = LinearizeParams::new(&pose, 0.08, Metric::Plane.code(), 0, 1.0, 5_000);
+    let p = LinearizeParams::new(
+        &pose,
+        0.08,
+        Metric::Plane,
+        d2reg::RobustKernel::None,
+        1.0,
+        5_000,
+    );
     assert!(gpu.linearize(&field, &p).is_err());
     assert!(gpu.residual_norms(&field, &p).is_err());
     // One batch, two point counts: refused (one dispatch covers one set of chunks).
-    let all = LinearizeParams::new(&pose, 0.08, Metric::Plane.code(), 0, 1.0, 10_001);
-    let sub = LinearizeParams::new(&pose, 0.08, Metric::Plane.code(), 0, 1.0, subset as u32);
+    let all = LinearizeParams::new(
+        &pose,
+        0.08,
+        Metric::Plane,
+        d2reg::RobustKernel::None,
+        1.0,
+        10_001,
+    );
+    let sub = LinearizeParams::new(
+        &pose,
+        0.08,
+        Metric::Plane,
+        d2reg::RobustKernel::None,
+        1.0,
+        subset as u32,
+    );
     assert!(gpu.linearize_batch(&field, &[all, sub]).is_err());
     assert!(gpu.set_data_with_subset(&data, data.len() + 1).is_err());
 }
@@ -355,8 +376,8 @@ fn second_level_gpu_reduction_matches_cpu() {
     let p = LinearizeParams::new(
         &Isometry3::identity(),
         0.08,
-        Metric::Quadric.code(),
-        2,
+        Metric::Quadric,
+        d2reg::RobustKernel::Tukey,
         0.03,
         data.len() as u32,
     );
@@ -365,8 +386,8 @@ fn second_level_gpu_reduction_matches_cpu() {
     let moved = LinearizeParams::new(
         &random_pose(&mut rng, 0.02, 0.01),
         0.08,
-        Metric::Quadric.code(),
-        2,
+        Metric::Quadric,
+        d2reg::RobustKernel::Tukey,
         0.03,
         data.len() as u32,
     );
@@ -393,8 +414,8 @@ fn second_level_gpu_reduction_matches_cpu() {
     let p = LinearizeParams::new(
         &Isometry3::identity(),
         0.08,
-        Metric::Plane.code(),
-        0,
+        Metric::Plane,
+        d2reg::RobustKernel::None,
         1.0,
         big.len() as u32,
     );
@@ -444,8 +465,8 @@ fn residual_norms_match_cpu_in_the_callers_order() {
         let p = LinearizeParams::new(
             &Isometry3::identity(),
             0.03,
-            metric.code(),
-            0,
+            metric,
+            d2reg::RobustKernel::None,
             1.0,
             data.len() as u32,
         );
@@ -471,7 +492,14 @@ fn batched_hypotheses_match_one_by_one() {
     let poses: Vec<LinearizeParams> = (0..17)
         .map(|_| {
             let t = random_pose(&mut rng, 0.05, 0.05);
-            LinearizeParams::new(&t, 0.08, Metric::Quadric.code(), 3, 0.02, data.len() as u32)
+            LinearizeParams::new(
+                &t,
+                0.08,
+                Metric::Quadric,
+                d2reg::RobustKernel::Cauchy,
+                0.02,
+                data.len() as u32,
+            )
         })
         .collect();
     let mut gpu = GpuBackend::new(ctx);
@@ -591,7 +619,14 @@ fn dispatches_wrapped_into_two_dimensions_match_cpu() {
     let poses: Vec<LinearizeParams> = (0..5)
         .map(|_| {
             let t = random_pose(&mut rng, 0.05, 0.05);
-            LinearizeParams::new(&t, 0.08, Metric::Quadric.code(), 3, 0.02, data.len() as u32)
+            LinearizeParams::new(
+                &t,
+                0.08,
+                Metric::Quadric,
+                d2reg::RobustKernel::Cauchy,
+                0.02,
+                data.len() as u32,
+            )
         })
         .collect();
     let single = gpu.linearize(&field, &poses[0]).unwrap();
@@ -717,7 +752,14 @@ fn stages_match_cpu_on_a_real_lidar_scan() {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(16);
     for _ in 0..3 {
         let pose = random_pose(&mut rng, 0.01, 0.1) * to_field;
-        let p = LinearizeParams::new(&pose, 1.0, Metric::Point.code(), 1, 0.3, data.len() as u32);
+        let p = LinearizeParams::new(
+            &pose,
+            1.0,
+            Metric::Point,
+            d2reg::RobustKernel::Huber,
+            0.3,
+            data.len() as u32,
+        );
         let cpu = linearize::linearize(&cpu_field, &data, &p);
         assert!(cpu.inliers > 30_000, "{} inliers", cpu.inliers);
         let g = gpu.linearize(&gpu_field, &p).unwrap();
@@ -805,10 +847,8 @@ fn registration_on_gpu_matches_cpu_on_the_bunny_pairs() {
             "bun000.ply",
         )
         .unwrap();
-        let opts = d2reg::RegistrationOptions {
-            initial: random_pose(&mut rng, 0.15, 0.01) * truth,
-            ..Default::default()
-        };
+        let opts = d2reg::RegistrationOptions::default()
+            .initial(random_pose(&mut rng, 0.15, 0.01) * truth);
         let (cpu, gpu) = register_both(&ctx, &source, &target, &opts, None);
         let (rot, tr) = se3::magnitude(&(gpu.transform.inverse() * cpu.transform));
         eprintln!("{name}: gpu vs cpu {rot:.2e} rad {tr:.2e} m (extent {extent:.3} m)");
@@ -846,11 +886,9 @@ fn registration_on_gpu_matches_cpu_on_a_moved_real_scan() {
         })
         .collect();
     let source = gpu_common::cloud(src);
-    let opts = d2reg::RegistrationOptions {
-        metric: Metric::Point,
-        cell: Some(0.1),
-        ..Default::default()
-    };
+    let opts = d2reg::RegistrationOptions::default()
+        .metric(Metric::Point)
+        .cell(0.1);
     let (cpu, gpu) = register_both(&ctx, &source, &target, &opts, None);
     let (rot, tr) = se3::magnitude(&(gpu.transform.inverse() * cpu.transform));
     eprintln!(
@@ -883,13 +921,11 @@ fn registration_on_gpu_matches_cpu_on_the_real_pair() {
     let extent = (hi - lo).length() as f64;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(17);
     let initial = random_pose(&mut rng, 0.02, 0.2) * gt;
-    let opts = d2reg::RegistrationOptions {
-        metric: Metric::Point,
-        initial,
+    let opts = d2reg::RegistrationOptions::default()
+        .metric(Metric::Point)
+        .initial(initial)
         // A fixed 10 cm cell; the quadric test below runs the default cell.
-        cell: Some(0.1),
-        ..Default::default()
-    };
+        .cell(0.1);
     // Fields built by the same function on the CPU (the default on a CPU adapter), linearize
     // on the GPU: the strict bound.
     let (cpu, gpu) = register_both(&ctx, &source, &target, &opts, Some(false));
@@ -959,10 +995,7 @@ fn two_threads_register_on_one_context_at_the_same_time() {
                     for _ in 0..2 {
                         let motion = random_pose(&mut rng, 0.04, 0.05);
                         let (source, target) = moved_surface(&motion);
-                        let opts = d2reg::RegistrationOptions {
-                            metric: Metric::Plane,
-                            ..Default::default()
-                        };
+                        let opts = d2reg::RegistrationOptions::default().metric(Metric::Plane);
                         let mut backend = GpuBackend::new(ctx.clone());
                         backend.set_field_build_on_gpu(true);
                         let r = d2reg::register_with(&mut backend, &source, &target, &opts)
@@ -1000,10 +1033,8 @@ fn quadric_stages_and_registration_match_cpu_on_the_real_pair() {
     let source = gpu_common::cloud(src);
     let mut target = gpu_common::cloud(tgt);
     // A LiDAR sweep: the sensor sits at the origin of its own frame.
-    let normal_opts = d2reg::preprocess::NormalOptions {
-        orientation: d2reg::preprocess::Orientation::Viewpoint(DVec3::ZERO),
-        ..Default::default()
-    };
+    let normal_opts = d2reg::preprocess::NormalOptions::default()
+        .orientation(d2reg::preprocess::Orientation::Viewpoint(DVec3::ZERO));
     d2reg::preprocess::estimate_normals_and_curvatures(
         &mut target,
         &normal_opts,
@@ -1031,14 +1062,7 @@ fn quadric_stages_and_registration_match_cpu_on_the_real_pair() {
     gpu.set_data(&data).unwrap();
     for metric in [Metric::Plane, Metric::Quadric] {
         for kernel in [RobustKernel::None, RobustKernel::Tukey] {
-            let p = LinearizeParams::new(
-                &to_field,
-                0.6,
-                metric.code(),
-                kernel.code(),
-                0.3,
-                data.len() as u32,
-            );
+            let p = LinearizeParams::new(&to_field, 0.6, metric, kernel, 0.3, data.len() as u32);
             let cpu = linearize::linearize(&field, &data, &p);
             assert!(cpu.inliers > 30_000, "{} inliers", cpu.inliers);
             let g = gpu.linearize(&field, &p).unwrap();
@@ -1047,13 +1071,9 @@ fn quadric_stages_and_registration_match_cpu_on_the_real_pair() {
     }
 
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
-    let opts = d2reg::RegistrationOptions {
-        metric: Metric::Quadric,
-        initial: random_pose(&mut rng, 0.02, 0.2) * gt,
-        // The default cell: since main @ b070029 no finer than a thousandth of the extent, so
-        // the field's top grid fits lavapipe's 128 MiB storage binding.
-        ..Default::default()
-    };
+    let opts = d2reg::RegistrationOptions::default()
+        .metric(Metric::Quadric)
+        .initial(random_pose(&mut rng, 0.02, 0.2) * gt);
     let (cpu, gpu) = register_both(&ctx, &source, &target, &opts, None);
     let (rot, tr) = se3::magnitude(&(gpu.transform.inverse() * cpu.transform));
     eprintln!(
@@ -1184,8 +1204,8 @@ fn fields_larger_than_one_binding_are_split_and_match_cpu() {
                 let p = LinearizeParams::new(
                     &pose,
                     4.0 * noise,
-                    metric.code(),
-                    kernel.code(),
+                    metric,
+                    kernel,
                     noise,
                     data.len() as u32,
                 );
@@ -1210,8 +1230,8 @@ fn fields_larger_than_one_binding_are_split_and_match_cpu() {
         let p = LinearizeParams::new(
             &Isometry3::identity(),
             2.0 * noise,
-            Metric::Quadric.code(),
-            0,
+            Metric::Quadric,
+            d2reg::RobustKernel::None,
             1.0,
             data.len() as u32,
         );
@@ -1231,7 +1251,14 @@ fn fields_larger_than_one_binding_are_split_and_match_cpu() {
             &tree.residual_norms(&field, &p).unwrap(),
             &linearize::residual_norms(&field, &data, &p),
         );
-        let q = LinearizeParams::new(&Isometry3::identity(), 4.0 * noise, 2, 1, noise, p.n_points);
+        let q = LinearizeParams::new(
+            &Isometry3::identity(),
+            4.0 * noise,
+            d2reg::Metric::Quadric,
+            d2reg::RobustKernel::Huber,
+            noise,
+            p.n_points,
+        );
         assert_systems_close(
             &tree.linearize(&field, &q).unwrap(),
             &linearize::linearize(&field, &data, &q),
@@ -1245,7 +1272,14 @@ fn fields_larger_than_one_binding_are_split_and_match_cpu() {
         let poses: Vec<LinearizeParams> = (0..5)
             .map(|_| {
                 let t = random_pose(&mut rng, 0.002, 0.2 * noise as f64);
-                LinearizeParams::new(&t, 4.0 * noise, 2, 1, noise, data.len() as u32)
+                LinearizeParams::new(
+                    &t,
+                    4.0 * noise,
+                    d2reg::Metric::Quadric,
+                    d2reg::RobustKernel::Huber,
+                    noise,
+                    data.len() as u32,
+                )
             })
             .collect();
         for (i, (g, p)) in gpu
@@ -1303,7 +1337,14 @@ fn fields_larger_than_one_binding_are_split_and_match_cpu() {
         for metric in Metric::ALL {
             let pose = random_pose(&mut rng, 0.002, 0.2 * noise as f64);
             let n = data.len() as u32;
-            let p = LinearizeParams::new(&pose, 4.0 * noise, metric.code(), 1, noise, n);
+            let p = LinearizeParams::new(
+                &pose,
+                4.0 * noise,
+                metric,
+                d2reg::RobustKernel::Huber,
+                noise,
+                n,
+            );
             let cpu = linearize::linearize(&field, &data, &p);
             assert_systems_close(
                 &gpu.linearize(&built, &p).unwrap(),
@@ -1349,10 +1390,7 @@ fn registration_on_split_fields_matches_cpu() {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(27);
     let motion = random_pose(&mut rng, 0.04, 0.05);
     let (source, target) = moved_surface(&motion);
-    let opts = d2reg::RegistrationOptions {
-        metric: Metric::Plane,
-        ..Default::default()
-    };
+    let opts = d2reg::RegistrationOptions::default().metric(Metric::Plane);
     let mut cpu_backend = CpuBackend::new(None).unwrap();
     let cpu = d2reg::register_with(&mut cpu_backend, &source, &target, &opts).unwrap();
     // 14,400 model points (691 KB) in 256 KiB bindings: 3 parts, the neighbour graph 2.
@@ -1392,8 +1430,8 @@ fn a_field_beyond_four_bindings_is_a_typed_error_naming_the_array() {
     let p = LinearizeParams::new(
         &Isometry3::identity(),
         0.08,
-        Metric::Point.code(),
-        0,
+        Metric::Point,
+        d2reg::RobustKernel::None,
         1.0,
         data.len() as u32,
     );
@@ -1523,10 +1561,7 @@ fn prepared_target_registers_and_scores_as_the_cpu_does() {
     let target = d2reg::synthetic::model(60);
     let motion = se3::exp(&Vector6::new(0.05, -0.02, 0.03, 0.03, 0.01, 0.0));
     let source = d2reg::synthetic::scan(3000, -0.5, 0.0, &motion, 4);
-    let cpu_opts = d2reg::RegistrationOptions {
-        backend: d2reg::BackendChoice::Cpu,
-        ..Default::default()
-    };
+    let cpu_opts = d2reg::RegistrationOptions::default().backend(d2reg::BackendChoice::Cpu);
     let mut cpu = d2reg::PreparedTarget::new(&target, &cpu_opts).unwrap();
     // The GPU target from the CPU one's prepared cloud, so both see the same normals.
     let mut gpu = d2reg::PreparedTarget::with_backend(

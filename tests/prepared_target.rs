@@ -4,11 +4,9 @@ use d2reg::{register, se3, synthetic, BackendChoice, Error, PreparedTarget, Regi
 use nalgebra::{Isometry3, Vector6};
 
 fn cpu() -> RegistrationOptions {
-    RegistrationOptions {
-        backend: BackendChoice::Cpu,
-        threads: Some(2),
-        ..Default::default()
-    }
+    RegistrationOptions::default()
+        .backend(BackendChoice::Cpu)
+        .threads(2)
 }
 
 fn motion() -> Isometry3<f64> {
@@ -25,15 +23,7 @@ fn registrations_equal_register_bit_for_bit_for_every_source() {
     for seed in [1, 2, 3] {
         let source = synthetic::scan(2500, -0.5, 0.0, &motion(), seed);
         let got = prepared.register(&source, &start).unwrap();
-        let want = register(
-            &source,
-            &target,
-            &RegistrationOptions {
-                initial: start,
-                ..cpu()
-            },
-        )
-        .unwrap();
+        let want = register(&source, &target, &cpu().initial(start)).unwrap();
         assert_eq!(
             se3::to_matrix(&got.transform),
             se3::to_matrix(&want.transform),
@@ -91,7 +81,7 @@ fn batched_scores_equal_single_scores_and_rank_the_truth_first() {
 fn bad_inputs_are_typed_errors() {
     let target = synthetic::model(40);
     let mut prepared = PreparedTarget::new(&target, &cpu()).unwrap();
-    let (tiny, _, _) = d2reg::PointCloud::from_world(&[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]);
+    let tiny = d2reg::PointCloud::from_world(&[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]).cloud;
     let e = prepared
         .register(&tiny, &Isometry3::identity())
         .unwrap_err();
@@ -107,12 +97,13 @@ fn bad_inputs_are_typed_errors() {
         matches!(&e, Error::InvalidInput(m) if m.contains("non-finite")),
         "{e}"
     );
-    let (line, _, _) = d2reg::PointCloud::from_world(&[
+    let line = d2reg::PointCloud::from_world(&[
         [0.0, 0.0, 0.0],
         [1.0, 0.0, 0.0],
         [2.0, 0.0, 0.0],
         [3.0, 0.0, 0.0],
-    ]);
+    ])
+    .cloud;
     assert!(matches!(
         PreparedTarget::new(&line, &cpu()),
         Err(Error::Degenerate(_))

@@ -79,14 +79,15 @@ pub fn cloud(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<d2reg::PointCloud> 
     let (cloud, first_bad) = if a.dtype().itemsize() == 8 {
         let r: PyReadonlyArray2<f64> = a.extract()?;
         with_rows(r.as_array(), |rows| {
-            let (c, kept, _) = d2reg::PointCloud::from_world(rows);
+            let d2reg::cloud::Filtered { cloud: c, kept, .. } = d2reg::PointCloud::from_world(rows);
             let bad = first_missing(&kept, n).map(|i| format!("{:?}", rows[i]));
             (c, bad.map(|v| (first_missing(&kept, n).unwrap_or(0), v)))
         })
     } else {
         let r: PyReadonlyArray2<f32> = a.extract()?;
         with_rows(r.as_array(), |rows| {
-            let (c, kept, _) = d2reg::PointCloud::from_f32_filtered(rows);
+            let d2reg::cloud::Filtered { cloud: c, kept, .. } =
+                d2reg::PointCloud::from_f32_filtered(rows);
             let bad = first_missing(&kept, n).map(|i| format!("{:?}", rows[i]));
             (c, bad.map(|v| (first_missing(&kept, n).unwrap_or(0), v)))
         })
@@ -157,7 +158,7 @@ fn matrix_pose(m: &[[f64; 4]; 4], what: &str) -> PyResult<Isometry3<f64>> {
     if let Some(v) = m.iter().flatten().find(|v| !v.is_finite()) {
         return Err(invalid(format!("{what} holds a non-finite entry ({v})")));
     }
-    d2reg::se3::from_matrix(m, 1e-4).map_err(|e| invalid(format!("{what}: {e}")))
+    d2reg::se3::from_matrix(m, 1e-4).map_err(|e| invalid(format!("{what}: {}", e.message())))
 }
 
 /// `K` 4x4 transforms from a `(K, 4, 4)` array (or one `(4, 4)`).

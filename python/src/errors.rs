@@ -14,7 +14,8 @@ import_exception!(d2reg._errors, GpuError);
 /// The exception for a library error, with the library's message.
 pub fn to_py(e: d2reg::Error) -> PyErr {
     use d2reg::Error as E;
-    let message = e.to_string();
+    // The exception's class says "invalid input" already: the message without that prefix.
+    let message = e.message();
     match e {
         E::Read(_) => ReadError::new_err(message),
         E::Write(_) => WriteError::new_err(message),

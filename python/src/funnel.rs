@@ -50,7 +50,7 @@ pub fn funnel<'py>(
         .iter()
         .map(|m| {
             m.parse::<Metric>()
-                .map_err(|e| invalid(format!("metrics: {m:?}: {e}")))
+                .map_err(|e| invalid(format!("metrics: {m:?}: {}", e.message())))
         })
         .collect::<PyResult<Vec<Metric>>>()?;
     if let Some(a) = angles.iter().find(|a| !(a.is_finite() && **a >= 0.0)) {
@@ -87,7 +87,7 @@ pub fn funnel<'py>(
     };
     let choice: BackendChoice = backend
         .parse()
-        .map_err(|e| invalid(format!("backend={backend:?}: {e}")))?;
+        .map_err(|e: d2reg::Error| invalid(format!("backend={backend:?}: {}", e.message())))?;
     if threads == Some(0) {
         return Err(invalid("threads must be at least 1, got 0"));
     }

@@ -34,7 +34,7 @@ fn options(
     let mut o = MultiwayOptions::default();
     o.loops = loops
         .parse::<Loops>()
-        .map_err(|e| invalid(format!("loops={loops:?}: {e}")))?;
+        .map_err(|e| invalid(format!("loops={loops:?}: {}", e.message())))?;
     if let Some(p) = initial_poses {
         o.initial_poses = Some(arrays::poses(p, "initial_poses")?);
     }
@@ -49,10 +49,10 @@ fn options(
     o.refine = refine;
     o.registration.metric = metric
         .parse::<Metric>()
-        .map_err(|e| invalid(format!("metric={metric:?}: {e}")))?;
+        .map_err(|e| invalid(format!("metric={metric:?}: {}", e.message())))?;
     o.registration.backend = backend
         .parse::<BackendChoice>()
-        .map_err(|e| invalid(format!("backend={backend:?}: {e}")))?;
+        .map_err(|e| invalid(format!("backend={backend:?}: {}", e.message())))?;
     if threads == Some(0) {
         return Err(invalid("threads must be at least 1, got 0"));
     }

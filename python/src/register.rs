@@ -23,13 +23,10 @@ struct Options {
     preparation: PairPreparation,
 }
 
-fn parse<T: std::str::FromStr>(value: &str, what: &str) -> PyResult<T>
-where
-    T::Err: std::fmt::Display,
-{
+fn parse<T: std::str::FromStr<Err = d2reg::Error>>(value: &str, what: &str) -> PyResult<T> {
     value
         .parse()
-        .map_err(|e| invalid(format!("{what}={value:?}: {e}")))
+        .map_err(|e: d2reg::Error| invalid(format!("{what}={value:?}: {}", e.message())))
 }
 
 fn positive(v: Option<f64>, what: &str) -> PyResult<Option<f64>> {

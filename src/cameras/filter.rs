@@ -71,7 +71,11 @@ pub const KERNEL_BANDWIDTH: f64 = 0.3;
 const ELITE_MIN: usize = 20;
 
 /// Options of the particle filter (the paper's values by default).
+///
+/// `#[non_exhaustive]`: outside d2reg start from `FilterOptions::default()`
+/// and chain the setters (one per field) or assign the public fields.
 #[derive(Clone, Copy, Debug, PartialEq)]
+#[non_exhaustive]
 pub struct FilterOptions {
     /// Particles per pair (the paper: 2000).
     pub particles: usize,
@@ -106,10 +110,21 @@ impl Default for FilterOptions {
     }
 }
 
+crate::options::setters!(FilterOptions {
+    particles: usize,
+    alpha: f64,
+    beta: f64,
+    perturb_degrees: f64,
+    perturb_metres: f64,
+    noise: Noise,
+    seed: u64,
+} optional {
+});
+
 impl FilterOptions {
     fn check(&self) -> Result<(), CamerasError> {
         let bad = |m: String| Err(CamerasError::InvalidParameter(m));
-        self.noise.check().map_err(CamerasError::InvalidParameter)?;
+        self.noise.check()?;
         if self.particles < 10 || self.particles > 1 << 22 {
             return bad(format!(
                 "particles = {}: must be between 10 and {}",
@@ -138,7 +153,8 @@ impl FilterOptions {
 pub enum LikelihoodEngine {
     /// The CPU twin ([`pose_likelihood::log_likelihoods`]).
     Cpu,
-    /// The GPU (`shaders/pose_likelihood.wgsl`).
+    /// The GPU (`shaders/pose_likelihood.wgsl`; the `gpu` feature).
+    #[cfg(feature = "gpu")]
     Gpu(super::gpu::GpuLikelihood),
 }
 
@@ -147,6 +163,7 @@ impl LikelihoodEngine {
     pub fn kind(&self) -> &'static str {
         match self {
             LikelihoodEngine::Cpu => "cpu",
+            #[cfg(feature = "gpu")]
             LikelihoodEngine::Gpu(_) => "gpu",
         }
     }
@@ -161,6 +178,7 @@ impl LikelihoodEngine {
             LikelihoodEngine::Cpu => {
                 Ok(pose_likelihood::log_likelihoods(particles, inputs, params))
             }
+            #[cfg(feature = "gpu")]
             LikelihoodEngine::Gpu(g) => Ok(g.log_likelihoods(particles, inputs, params)?),
         }
     }

@@ -70,7 +70,11 @@ impl Robust {
 }
 
 /// Options of the maximum-likelihood solve.
+///
+/// `#[non_exhaustive]`: outside d2reg start from `MlOptions::default()`
+/// and chain the setters (one per field) or assign the public fields.
 #[derive(Clone, Copy, Debug, PartialEq)]
+#[non_exhaustive]
 pub struct MlOptions {
     /// The noise model.
     pub noise: Noise,
@@ -95,6 +99,14 @@ impl Default for MlOptions {
         }
     }
 }
+
+crate::options::setters!(MlOptions {
+    noise: Noise,
+    robust: Robust,
+    max_iterations: usize,
+    tolerance: f64,
+} optional {
+});
 
 /// The solution.
 #[derive(Clone, Debug)]
@@ -211,7 +223,7 @@ fn pair_kabsch(
 /// # Errors
 /// Those of [`initial_poses`] and [`refine`].
 pub fn estimate(obs: &Observations, opts: &MlOptions) -> Result<MlSolution, CamerasError> {
-    opts.noise.check().map_err(CamerasError::InvalidParameter)?;
+    opts.noise.check()?;
     let init = initial_poses(obs, &opts.noise)?;
     refine(obs, &init, opts)
 }
@@ -425,7 +437,7 @@ pub fn refine(
     initial: &[Isometry3<f64>],
     opts: &MlOptions,
 ) -> Result<MlSolution, CamerasError> {
-    opts.noise.check().map_err(CamerasError::InvalidParameter)?;
+    opts.noise.check()?;
     obs.check_connected()?;
     let n = obs.n_cameras;
     if initial.len() != n {

@@ -29,7 +29,11 @@ use super::observations::Observations;
 use super::sensor::{project, Measurement, Noise};
 
 /// Options of [`simulate`].
+///
+/// `#[non_exhaustive]`: outside d2reg start from `SimOptions::default()`
+/// and chain the setters (one per field) or assign the public fields.
 #[derive(Clone, Copy, Debug, PartialEq)]
+#[non_exhaustive]
 pub struct SimOptions {
     /// Steps of the robot's walk (the paper: 1000).
     pub steps: usize,
@@ -51,6 +55,13 @@ impl Default for SimOptions {
         }
     }
 }
+
+crate::options::setters!(SimOptions {
+    steps: usize,
+    noise: Noise,
+    seed: u64,
+} optional {
+});
 
 /// What a simulation knows: the cameras' poses (`world_from_camera`, camera 0 first), the noise,
 /// and the object's true path.
@@ -104,7 +115,9 @@ impl Truth {
             sigma_image: f.sigma_image,
             sigma_depth: f.sigma_depth,
         };
-        noise.check().map_err(bad)?;
+        if let Some(problem) = noise.problem() {
+            return Err(bad(problem));
+        }
         if f.cameras.len() < 2 {
             return Err(bad(format!(
                 "{} camera(s); at least 2 are needed",
@@ -116,7 +129,8 @@ impl Truth {
             .iter()
             .enumerate()
             .map(|(k, m)| {
-                crate::se3::from_matrix(m, 1e-6).map_err(|e| bad(format!("cameras[{k}]: {e}")))
+                crate::se3::from_matrix(m, 1e-6)
+                    .map_err(|e| bad(format!("cameras[{k}]: {}", e.message())))
             })
             .collect::<Result<Vec<_>, _>>()?;
         Ok(Self {
@@ -212,9 +226,7 @@ fn reflect(mut v: f64, lo: f64, hi: f64) -> f64 {
 /// # Errors
 /// [`CamerasError::InvalidParameter`] for a non-positive noise or zero steps.
 pub fn simulate(opts: &SimOptions) -> Result<(Observations, Truth), CamerasError> {
-    opts.noise
-        .check()
-        .map_err(|e| CamerasError::InvalidParameter(e.to_string()))?;
+    opts.noise.check()?;
     if opts.steps == 0 {
         return Err(CamerasError::InvalidParameter(
             "steps = 0: the simulation needs at least one step".into(),

@@ -11,115 +11,23 @@
 //! [`CHUNK`] points, then added in chunk order, so the result depends neither on the thread
 //! count nor (beyond f64 rounding) on the order of the points.
 
-use bytemuck::{Pod, Zeroable};
 use glam::Vec3;
-use nalgebra::{Isometry3, Matrix6, Vector6};
 use rayon::prelude::*;
 
-use crate::cpu::lanes::{Lane, F8, LANES, V3};
 use crate::field::{
     descend, descend_step, lookup, lookup_lanes, ModelPoint, NeighborRow, SquaredDistanceField,
     MAX_DESCENT,
 };
+use crate::lanes::{Lane, F8, LANES, V3};
 use crate::metric::{quadric_lambda, quadric_lambda_lanes, robust_weight_cost_lanes};
+// The stage interface lives in `crate::stage` (the backends and the loop share it); re-exported
+// here, where it was before 0.2, so that `cpu::linearize::LinearizeParams` keeps working.
+pub use crate::stage::{LinearSystem, LinearizeParams, PARTIAL_LEN};
 
 /// Data points per CPU work item. Small enough that a registration's 16k source points make 16
 /// work items, so two threads stay balanced when some regions' descents are longer (4096 left
 /// them 8% slower per iteration at 2 threads on the LiDAR pair).
 pub const CHUNK: usize = 1024;
-/// Floats in one partial sum (WGSL `PARTIAL_LEN`): 21 (H, upper triangle row-major) + 6 (b) +
-/// cost + inliers + Σ|x − f|² + 2 padding.
-pub const PARTIAL_LEN: usize = 32;
-
-/// The per-iteration uniform of the linearize stage (80 bytes; WGSL `LinearizeParams`).
-#[repr(C)]
-#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
-pub struct LinearizeParams {
-    /// Rows of `[R | t]`: `x_i = rows[i].xyz · q + rows[i].w`.
-    pub rows: [[f32; 4]; 3],
-    /// Squared maximum correspondence distance.
-    pub max_dist2: f32,
-    /// Robust kernel scale.
-    pub scale: f32,
-    /// [`crate::metric::Metric::code`].
-    pub metric: u32,
-    /// [`crate::metric::RobustKernel::code`].
-    pub kernel: u32,
-    /// Number of data points.
-    pub n_points: u32,
-    /// Padding to 16 bytes.
-    pub pad: [u32; 3],
-}
-
-impl LinearizeParams {
-    /// Parameters for pose `t` (field frame ← data frame).
-    pub fn new(
-        t: &Isometry3<f64>,
-        max_dist: f32,
-        metric: u32,
-        kernel: u32,
-        scale: f32,
-        n_points: u32,
-    ) -> Self {
-        let r = t.rotation.to_rotation_matrix();
-        let tr = t.translation.vector;
-        let row = |i: usize| {
-            [
-                r[(i, 0)] as f32,
-                r[(i, 1)] as f32,
-                r[(i, 2)] as f32,
-                tr[i] as f32,
-            ]
-        };
-        Self {
-            rows: [row(0), row(1), row(2)],
-            max_dist2: max_dist * max_dist,
-            scale,
-            metric,
-            kernel,
-            n_points,
-            pad: [0; 3],
-        }
-    }
-}
-
-/// The reduced normal equations of one iteration, in f64.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct LinearSystem {
-    /// `Σ w JᵀJ` (symmetric).
-    pub h: Matrix6<f64>,
-    /// `Σ w Jᵀ r`.
-    pub b: Vector6<f64>,
-    /// `Σ ρ(e)` over inliers.
-    pub cost: f64,
-    /// Number of data points with a correspondence within the maximum distance.
-    pub inliers: u64,
-    /// `Σ |x − f|²` over inliers (for the inlier RMSE).
-    pub sq_dist: f64,
-}
-
-impl LinearSystem {
-    /// Unpacks a reduced partial-sum vector (the layout of [`PARTIAL_LEN`]).
-    pub fn from_partial(p: &[f64; PARTIAL_LEN]) -> Self {
-        let mut h = Matrix6::zeros();
-        let mut k = 0;
-        for i in 0..6 {
-            for j in i..6 {
-                h[(i, j)] = p[k];
-                h[(j, i)] = p[k];
-                k += 1;
-            }
-        }
-        Self {
-            h,
-            b: Vector6::from_column_slice(&p[21..27]),
-            cost: p[27],
-            inliers: p[28].round() as u64,
-            sq_dist: p[29],
-        }
-    }
-}
-
 /// Transforms `q` by the pose rows (twin of `transform` in WGSL).
 #[inline(always)]
 pub fn transform(p: &LinearizeParams, q: Vec3) -> Vec3 {
@@ -133,6 +41,11 @@ pub fn transform(p: &LinearizeParams, q: Vec3) -> Vec3 {
 
 /// The residual rows of one correspondence: up to three `(a_k, √λ_k)` pairs and the point's
 /// residual norm. Returns the number of rows used.
+///
+/// Takes the metric's `u32` code ([`crate::Metric::code`]), not the enum, because it is the
+/// twin of the WGSL function of the same name and runs per point on the code the uniform
+/// carries: as in the shader, a code that names no metric gives the quadric's rows. The
+/// backends refuse such codes before any point is linearized ([`LinearizeParams::check`]).
 #[inline(always)]
 pub fn metric_rows(metric: u32, m: &ModelPoint, d: Vec3, rows: &mut [(Vec3, f32); 3]) -> usize {
     let n = Vec3::from(m.n);
@@ -555,6 +468,9 @@ pub(crate) fn leading<'a, T>(data: &'a [T], p: &LinearizeParams) -> &'a [T] {
 }
 
 /// Linearizes every data point (rayon over fixed chunks) and reduces to one [`LinearSystem`].
+///
+/// The stage twin itself: it does not call [`LinearizeParams::check`] (the backends do), so
+/// that it stays the shader's arithmetic and nothing else.
 pub fn linearize(
     field: &SquaredDistanceField,
     points: &[Vec3],
@@ -612,10 +528,11 @@ pub(crate) mod tests {
     use super::*;
     use crate::field::{FieldOptions, Model};
     use crate::metric::robust_weight_cost;
-    use crate::metric::Metric;
+    use crate::metric::{Metric, RobustKernel};
     use crate::se3;
     use crate::PointCloud;
     use glam::DVec3;
+    use nalgebra::{Isometry3, Vector6};
     use std::sync::Arc;
 
     /// A wavy surface z = 0.1 sin(3x) cos(2y) with exact normals and curvature frames.
@@ -672,11 +589,18 @@ pub(crate) mod tests {
     fn frozen_cost(
         f: &SquaredDistanceField,
         pts: &[Vec3],
-        metric: u32,
+        metric: Metric,
         t0: &Isometry3<f64>,
         t: &Isometry3<f64>,
     ) -> f64 {
-        let p0 = LinearizeParams::new(t0, 0.1, metric, 0, 1.0, pts.len() as u32);
+        let p0 = LinearizeParams::new(
+            t0,
+            0.1,
+            metric,
+            crate::metric::RobustKernel::None,
+            1.0,
+            pts.len() as u32,
+        );
         let mut total = 0.0;
         for &q in pts {
             let x0 = transform(&p0, q);
@@ -687,7 +611,7 @@ pub(crate) mod tests {
                 continue;
             }
             let mut rows = [(Vec3::ZERO, 0.0f32); 3];
-            let n = metric_rows(metric, m, d0, &mut rows);
+            let n = metric_rows(metric.code(), m, d0, &mut rows);
             let x = t * nalgebra::Point3::new(q.x as f64, q.y as f64, q.z as f64);
             for (a, s) in &rows[..n] {
                 let d = [
@@ -708,7 +632,14 @@ pub(crate) mod tests {
         let pts = data(&f.model);
         let t0 = se3::exp(&Vector6::new(0.01, -0.02, 0.015, 0.003, 0.002, -0.004));
         for metric in Metric::ALL {
-            let p = LinearizeParams::new(&t0, 0.1, metric.code(), 0, 1.0, pts.len() as u32);
+            let p = LinearizeParams::new(
+                &t0,
+                0.1,
+                metric,
+                crate::metric::RobustKernel::None,
+                1.0,
+                pts.len() as u32,
+            );
             let sys = linearize(&f, &pts, &p);
             assert!(sys.inliers > 1000, "{metric}: {} inliers", sys.inliers);
             // d cost / dξ = 2 b, from central differences of the frozen-correspondence cost.
@@ -716,8 +647,8 @@ pub(crate) mod tests {
             for k in 0..6 {
                 let mut e = Vector6::zeros();
                 e[k] = h;
-                let cp = frozen_cost(&f, &pts, metric.code(), &t0, &se3::retract(&t0, &e));
-                let cm = frozen_cost(&f, &pts, metric.code(), &t0, &se3::retract(&t0, &(-e)));
+                let cp = frozen_cost(&f, &pts, metric, &t0, &se3::retract(&t0, &e));
+                let cm = frozen_cost(&f, &pts, metric, &t0, &se3::retract(&t0, &(-e)));
                 let num = (cp - cm) / (2.0 * h);
                 let ana = 2.0 * sys.b[k];
                 assert!(
@@ -737,9 +668,12 @@ pub(crate) mod tests {
         let pts: Vec<Vec3> = data(&f.model).into_iter().step_by(97).collect();
         let t0 = se3::exp(&Vector6::new(0.02, -0.01, 0.03, 0.004, 0.002, -0.003));
         for metric in Metric::ALL {
-            for kernel in [0u32, 1, 4] {
-                let p =
-                    LinearizeParams::new(&t0, 0.1, metric.code(), kernel, 0.01, pts.len() as u32);
+            for kernel in [
+                RobustKernel::None,
+                RobustKernel::Huber,
+                RobustKernel::GemanMcClure,
+            ] {
+                let p = LinearizeParams::new(&t0, 0.1, metric, kernel, 0.01, pts.len() as u32);
                 let sys = linearize(&f, &pts, &p);
                 // Reference: every row's Jacobian by central differences (rows frozen at t0),
                 // weighted by the kernel of the point's residual norm, summed in f64.
@@ -797,7 +731,14 @@ pub(crate) mod tests {
         let f = field();
         let mut pts = data(&f.model);
         let t0 = se3::exp(&Vector6::new(0.01, 0.0, 0.0, 0.0, 0.01, 0.0));
-        let p = LinearizeParams::new(&t0, 0.1, Metric::Quadric.code(), 1, 0.01, pts.len() as u32);
+        let p = LinearizeParams::new(
+            &t0,
+            0.1,
+            Metric::Quadric,
+            crate::metric::RobustKernel::Huber,
+            0.01,
+            pts.len() as u32,
+        );
         let a = linearize(&f, &pts, &p);
         pts.reverse();
         pts.rotate_left(777);
@@ -813,7 +754,14 @@ pub(crate) mod tests {
         let f = field();
         let pts = data(&f.model);
         let t0 = Isometry3::identity();
-        let p = LinearizeParams::new(&t0, 0.02, Metric::Point.code(), 0, 1.0, pts.len() as u32);
+        let p = LinearizeParams::new(
+            &t0,
+            0.02,
+            Metric::Point,
+            crate::metric::RobustKernel::None,
+            1.0,
+            pts.len() as u32,
+        );
         let sys = linearize(&f, &pts, &p);
         let e = residual_norms(&f, &pts, &p);
         let inl = e.iter().filter(|&&v| v >= 0.0).count() as u64;
@@ -869,13 +817,13 @@ pub(crate) mod tests {
                 k1: g(&|c| c.k1),
                 k2: g(&|c| c.k2),
             };
-            for metric in 0..3 {
-                for kernel in 0..5 {
+            for metric in Metric::ALL {
+                for kernel in RobustKernel::ALL {
                     let p =
                         LinearizeParams::new(&Isometry3::identity(), 1.0, metric, kernel, 0.01, 8);
-                    let (h8, c8v) = point_terms(metric, &p, &c8);
+                    let (h8, c8v) = point_terms(metric.code(), &p, &c8);
                     for (l, c) in lanes.iter().enumerate() {
-                        let (h, cost) = point_terms(metric, &p, c);
+                        let (h, cost) = point_terms(metric.code(), &p, c);
                         for t in 0..TERMS {
                             assert_eq!(
                                 h8[t].0[l].to_bits(),
@@ -901,7 +849,14 @@ pub(crate) mod tests {
             .collect();
         let t0 = se3::exp(&Vector6::new(0.01, -0.02, 0.015, 0.003, 0.002, -0.004));
         for metric in Metric::ALL {
-            let p = LinearizeParams::new(&t0, 0.1, metric.code(), 1, 0.01, pts.len() as u32);
+            let p = LinearizeParams::new(
+                &t0,
+                0.1,
+                metric,
+                crate::metric::RobustKernel::Huber,
+                0.01,
+                pts.len() as u32,
+            );
             let sys = linearize(&f, &pts, &p);
             let mut acc = [0.0f64; PARTIAL_LEN];
             let mut matched = 0;

@@ -198,13 +198,15 @@ pub enum Method {
 }
 
 impl std::str::FromStr for Method {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = crate::error::Error;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
         match s {
             "pdm" => Ok(Self::Pdm),
             "tdm" => Ok(Self::Tdm),
             "sdm" => Ok(Self::Sdm),
-            _ => Err(format!("unknown method '{s}' (expected sdm, tdm or pdm)")),
+            _ => Err(crate::error::Error::InvalidInput(format!(
+                "unknown method '{s}' (expected sdm, tdm or pdm)"
+            ))),
         }
     }
 }
@@ -233,20 +235,24 @@ pub enum Enclose {
 }
 
 impl std::str::FromStr for Enclose {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = crate::error::Error;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
         match s {
             "outer" | "below" => Ok(Self::Outer),
             "inner" | "above" => Ok(Self::Inner),
-            _ => Err(format!(
+            _ => Err(crate::error::Error::InvalidInput(format!(
                 "unknown side '{s}' (expected outer or inner; below or above for surfaces)"
-            )),
+            ))),
         }
     }
 }
 
 /// Settings of [`fit_curve`] and [`fit_surface`].
+///
+/// `#[non_exhaustive]`: outside d2reg start from `FitOptions::default()`
+/// and chain the setters (one per field) or assign the public fields.
 #[derive(Clone, Debug, Serialize)]
+#[non_exhaustive]
 pub struct FitOptions {
     /// The error term.
     pub method: Method,
@@ -294,6 +300,20 @@ impl Default for FitOptions {
         }
     }
 }
+
+crate::options::setters!(FitOptions {
+    method: Method,
+    smoothing: f64,
+    smoothing_decay: f64,
+    max_iterations: usize,
+    tolerance: f64,
+    enclose_warmup: bool,
+    obstacle_margin: f64,
+    samples_per_span: usize,
+    violation_tolerance: f64,
+} optional {
+    enclose: Enclose,
+});
 
 impl FitOptions {
     pub(crate) fn check(&self) -> Result<(), FitError> {

@@ -54,12 +54,15 @@ use super::buffers::{map_and_copy, upload_storage, upload_uniform, zeroed};
 use super::shaders::ShaderModuleId;
 use super::{GpuContext, GpuError};
 use crate::backend::{check_subset, covers, Backend, BackendReport, Covers};
+// The GPU field build bins the model with the CPU twin's planner (one definition of the grid's
+// layout for both), and builds a field with the CPU twin where the device cannot hold it: the
+// one arrow from `gpu` to `cpu`, an implementation one. The stage interface is `crate::stage`.
 use crate::cpu::field_build::plan_and_bin;
-use crate::cpu::linearize::{LinearSystem, LinearizeParams, PARTIAL_LEN};
 use crate::error::Error;
 use crate::field::{
     next_field_id, FieldOptions, Model, SquaredDistanceField, BRICK_CELLS, MODEL_NEIGHBORS,
 };
+use crate::stage::{LinearSystem, LinearizeParams, PARTIAL_LEN};
 
 /// Invocations per workgroup of every d2reg shader.
 const WG: u32 = 256;
@@ -1272,6 +1275,7 @@ impl Backend for GpuBackend {
         field: &SquaredDistanceField,
         params: &LinearizeParams,
     ) -> Result<LinearSystem, Error> {
+        params.check()?;
         let mut v = self.linearize_hypotheses(field, std::slice::from_ref(params))?;
         v.pop().ok_or_else(|| {
             Error::Gpu(GpuError::Internal {
@@ -1286,6 +1290,7 @@ impl Backend for GpuBackend {
         field: &SquaredDistanceField,
         params: &LinearizeParams,
     ) -> Result<Vec<f32>, Error> {
+        params.check()?;
         Ok(self.residual_norms_gpu(field, params)?)
     }
 
@@ -1294,6 +1299,9 @@ impl Backend for GpuBackend {
         field: &SquaredDistanceField,
         params: &[LinearizeParams],
     ) -> Result<Vec<LinearSystem>, Error> {
+        for p in params {
+            p.check()?;
+        }
         Ok(self.linearize_hypotheses(field, params)?)
     }
 }

@@ -5,7 +5,7 @@
 use glam::{DVec3, Vec3};
 
 use super::error::ReadErrorKind;
-use crate::cloud::{Curvature, PointCloud};
+use crate::cloud::{Curvature, PointCloud, MAX_COORD};
 
 /// One column of values, kept in the narrowest type that holds the file's values exactly.
 #[derive(Debug)]
@@ -55,11 +55,6 @@ pub(crate) const CURVATURE_NAMES: [&str; 8] =
 /// Coordinates at or beyond this magnitude go through the f64 path so that the cloud gets a
 /// non-zero origin (same threshold as `PointCloud::from_world`).
 const LARGE: f32 = 1.0e4;
-
-/// Largest coordinate magnitude accepted: Earth-centred coordinates in millimetres stay well
-/// inside, and f64 still resolves 0.1 mm here. Beyond it a centroid origin would leave the f32
-/// working coordinates without precision or overflow them.
-pub const MAX_COORD: f64 = 1.0e12;
 
 /// Builds the cloud from columns (all of the same length). Returns the cloud and the number of
 /// points dropped for a non-finite coordinate.
@@ -248,6 +243,10 @@ fn from_world(world: Vec<[f64; 3]>) -> Result<(PointCloud, Option<Vec<usize>>), 
             });
         }
     }
-    let (cloud, kept, report) = PointCloud::from_world(&world);
+    let crate::cloud::Filtered {
+        cloud,
+        kept,
+        report,
+    } = PointCloud::from_world(&world);
     Ok((cloud, (report.dropped > 0).then_some(kept)))
 }

@@ -79,6 +79,18 @@ pub struct MultiwayOptions {
     pub refine: usize,
 }
 
+crate::options::setters!(MultiwayOptions {
+    loops: Loops,
+    preparation: PairPreparation,
+    min_fitness: f64,
+    registration: RegistrationOptions,
+    seed: u64,
+    refine: usize,
+} optional {
+    initial_poses: Vec<Isometry3<f64>>,
+    tau: f64,
+});
+
 impl Default for MultiwayOptions {
     fn default() -> Self {
         Self {
@@ -450,11 +462,11 @@ pub fn run_job(job: &PairJob, threads: Option<usize>) -> Result<PairEdge, Error>
     opts.registration.metric = job
         .metric
         .parse()
-        .map_err(|e| Error::InvalidInput(format!("job metric {:?}: {e}", job.metric)))?;
+        .map_err(|e: Error| e.context(format!("job metric {:?}", job.metric)))?;
     opts.registration.backend = job
         .backend
         .parse()
-        .map_err(|e| Error::InvalidInput(format!("job backend {:?}: {e}", job.backend)))?;
+        .map_err(|e: Error| e.context(format!("job backend {:?}", job.backend)))?;
     opts.registration.threads = threads;
     opts.registration.initial_max_distance = job.initial_max_distance;
     crate::cpu::in_pool(threads, || {
@@ -619,7 +631,7 @@ pub fn solve(n: usize, edges: Vec<PairEdge>, opts: &MultiwayOptions) -> Result<M
             )));
         }
         let measurement = se3::from_matrix(&e.transform, 1e-4)
-            .map_err(|m| Error::InvalidInput(format!("edge {k} ({}, {}): {m}", e.i, e.j)))?;
+            .map_err(|m| m.context(format!("edge {k} ({}, {})", e.i, e.j)))?;
         if !(e.converged && e.fitness >= opts.min_fitness) {
             fate.push(EdgeFate::LowFitness);
             continue;

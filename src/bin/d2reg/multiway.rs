@@ -173,9 +173,8 @@ fn read_poses(path: &Path, n: usize) -> Result<Vec<nalgebra::Isometry3<f64>>, Er
         m.iter()
             .enumerate()
             .map(|(k, m)| {
-                se3::from_matrix(m, 1e-4).map_err(|e| {
-                    Error::InvalidInput(format!("--initial-poses {} [{k}]: {e}", path.display()))
-                })
+                se3::from_matrix(m, 1e-4)
+                    .map_err(|e| e.context(format!("--initial-poses {} [{k}]", path.display())))
             })
             .collect::<Result<Vec<_>, Error>>()?
     };
@@ -369,7 +368,7 @@ fn write_outputs(args: &MultiwayArgs, m: &Multiway, paths: &[PathBuf]) -> Result
                 world.push([w.x, w.y, w.z]);
             }
         }
-        let (mut merged, _, _) = PointCloud::from_world(&world);
+        let mut merged = PointCloud::from_world(&world).cloud;
         if let Some(v) = voxel {
             merged = d2reg::preprocess::voxel_downsample(&merged, v)?;
         }

@@ -156,8 +156,7 @@ pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
                     io::MAX_COORD
                 )));
             }
-            se3::from_matrix(&m, 1e-4)
-                .map_err(|e| Error::InvalidInput(format!("--init {}: {e}", p.display())))?
+            se3::from_matrix(&m, 1e-4).map_err(|e| e.context(format!("--init {}", p.display())))?
         }
     };
     if args.global && args.init.is_some() {
@@ -216,19 +215,19 @@ pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
             target.len()
         );
         let pre = ms(t);
-        let opts = RegistrationOptions {
-            metric: args.metric,
-            kernel: args.kernel,
-            kernel_scale: args.kernel_scale,
-            initial,
-            max_distance: args.max_distance,
-            cell: args.cell,
-            max_iterations: args.max_iterations,
-            backend: args.backend,
-            threads,
-            coarse_stride: args.coarse_stride,
+        let opts = RegistrationOptions::default()
+            .metric(args.metric)
+            .kernel(args.kernel)
+            .kernel_scale(args.kernel_scale)
+            .initial(initial)
+            .max_distance(args.max_distance)
+            .cell(args.cell)
+            .max_iterations(args.max_iterations)
+            .backend(args.backend)
+            .threads(threads)
+            .coarse_stride(args.coarse_stride)
             // A line per stage of the schedule on stderr, as each ends.
-            on_stage: Some(d2reg::registration::OnStage::new(
+            .on_stage(Some(d2reg::registration::OnStage::new(
                 |p: &d2reg::registration::StageProgress| {
                     let s = p.report;
                     eprintln!(
@@ -242,9 +241,7 @@ pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
                         crate::label(&s.reason)
                     )
                 },
-            )),
-            ..Default::default()
-        };
+            )));
         eprintln!("registering ({} metric)", args.metric);
         if args.global {
             let mut backend = d2reg::make_backend(args.backend, threads)?;
@@ -253,13 +250,11 @@ pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
                 backend.as_mut(),
                 &source,
                 &target,
-                &GlobalOptions {
-                    method: args.global_method,
-                    voxel: args.global_voxel,
-                    seed: args.seed,
-                    registration: opts,
-                    ..Default::default()
-                },
+                &GlobalOptions::default()
+                    .method(args.global_method)
+                    .voxel(args.global_voxel)
+                    .seed(args.seed)
+                    .registration(opts),
             )?;
             return Ok((g.registration.clone(), Some(g), source_full, load, pre));
         }
