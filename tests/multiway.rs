@@ -234,7 +234,7 @@ fn the_ten_bunny_scans_from_no_initial_poses() {
     let scans: Vec<PointCloud> = names
         .iter()
         .map(|n| {
-            io::read(&data(&format!("stanford_bunny/{n}")))
+            io::read(data(&format!("stanford_bunny/{n}")))
                 .unwrap()
                 .cloud
         })
