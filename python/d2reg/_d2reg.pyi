@@ -175,3 +175,16 @@ def multiway(
 def multiway_jobs(paths: Sequence[PathLike], **options: Any) -> List[str]: ...
 def run_job(job: str, threads: Optional[int] = None) -> str: ...
 def multiway_solve(n: int, edges: Sequence[str], **options: Any) -> MultiwayResult: ...
+def fit_closed_curve(
+    points: npt.ArrayLike,
+    *,
+    control_points: int = 24,
+    degree: int = 3,
+    method: str = "sdm",
+    enclose: Optional[str] = None,
+    smoothing: Optional[float] = None,
+    max_iterations: Optional[int] = None,
+    init_shape: str = "ellipse",
+    scale: float = 1.2,
+    samples: int = 400,
+) -> Dict[str, Any]: ...

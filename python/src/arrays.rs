@@ -137,6 +137,34 @@ pub fn normals(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec<glam::Vec3>> 
     Ok(v)
 }
 
+/// `(N, 2)` finite float points named `what` (planar data: a section, a floor plan slice).
+pub fn planar(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec<nalgebra::Vector2<f64>>> {
+    let a = as_ndarray(obj)
+        .map_err(|e| invalid(format!("{what} must be an (N, 2) float array: {e}")))?;
+    if a.ndim() != 2 || a.shape()[1] != 2 || a.dtype().kind() != b'f' {
+        return Err(invalid(format!(
+            "{what} must be an (N, 2) float array, got shape {} dtype {}",
+            shape(&a),
+            dtype_name(&a)
+        )));
+    }
+    let a = a.call_method1("astype", ("float64",))?;
+    let r: PyReadonlyArray2<f64> = a.extract()?;
+    let v = r.as_array();
+    let out: Vec<nalgebra::Vector2<f64>> = v
+        .rows()
+        .into_iter()
+        .map(|r| nalgebra::Vector2::new(r[0], r[1]))
+        .collect();
+    if let Some(i) = out
+        .iter()
+        .position(|p| !(p.x.is_finite() && p.y.is_finite()))
+    {
+        return Err(invalid(format!("{what}[{i}] = {:?} is not finite", out[i])));
+    }
+    Ok(out)
+}
+
 /// A 4x4 rigid transform named `what`, as an isometry (the rotation block checked as in the
 /// library's `se3::from_matrix`).
 pub fn pose(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Isometry3<f64>> {

@@ -13,6 +13,7 @@
 mod arrays;
 mod cloud;
 mod errors;
+mod fit;
 mod funnel;
 mod multiway;
 mod objects;
@@ -31,6 +32,7 @@ fn _d2reg(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(cloud::write, m)?)?;
     m.add_function(wrap_pyfunction!(register::register, m)?)?;
     m.add_function(wrap_pyfunction!(funnel::funnel, m)?)?;
+    m.add_function(wrap_pyfunction!(fit::fit_closed_curve, m)?)?;
     m.add_class::<multiway::MultiwayResult>()?;
     m.add_function(wrap_pyfunction!(multiway::multiway, m)?)?;
     m.add_function(wrap_pyfunction!(multiway::multiway_jobs, m)?)?;

@@ -294,3 +294,34 @@ def test_funnel_counts_the_starts_that_reach_the_truth(bunny):
     assert plane["successes"] == len(f["starts"]), plane["results"]
     with pytest.raises(d2reg.InvalidInput, match="sweep"):
         d2reg.funnel(bunny["bun045.ply"], bunny["bun000.ply"], truth, sweep="spiral")
+
+
+def test_fit_closed_curve_to_an_ellipse_and_enclose_it():
+    t = np.linspace(0, 2 * np.pi, 300, endpoint=False)
+    rng = np.random.default_rng(5)
+    pts = np.stack([2.0 * np.cos(t), np.sin(t)], axis=1) + rng.normal(scale=0.01, size=(300, 2))
+    f = d2reg.fit_closed_curve(pts, control_points=16)
+    assert f["control"].shape == (16, 2) and f["samples"].shape == (400, 2)
+    # The noise is 1 cm: the fit lies within it.
+    assert f["rms_distance"] < 0.02, f["rms_distance"]
+    # Enclosing: every point inside the curve (the samples' polygon contains them).
+    e = d2reg.fit_closed_curve(pts, control_points=16, enclose="outer")
+    poly = e["samples"]
+    x, y = pts[:, 0], pts[:, 1]
+    inside = np.zeros(len(pts), dtype=bool)
+    for k in range(len(poly)):
+        (x1, y1), (x2, y2) = poly[k], poly[(k + 1) % len(poly)]
+        crosses = (y1 > y) != (y2 > y)
+        inside ^= crosses & (x < (x2 - x1) * (y - y1) / (y2 - y1 + 1e-300) + x1)
+    # A point outside the samples' polygon must lie on the curve (active constraints touch
+    # it): within 1 mm of the polygon, against 1 cm of noise.
+    seg_a, seg_b = poly, np.roll(poly, -1, axis=0)
+    d = seg_b - seg_a
+    t = np.clip(((pts[:, None, :] - seg_a) * d).sum(-1) / (d * d).sum(-1), 0, 1)
+    dist = np.linalg.norm(pts[:, None, :] - (seg_a + t[..., None] * d), axis=-1).min(axis=1)
+    assert np.all(inside | (dist < 1e-3)), dist[~inside].max()
+    assert inside.mean() > 0.5
+    with pytest.raises(d2reg.InvalidInput, match=r"\(N, 2\)"):
+        d2reg.fit_closed_curve(np.zeros((5, 3)))
+    with pytest.raises(d2reg.InvalidInput, match="method"):
+        d2reg.fit_closed_curve(pts, method="lsq")
