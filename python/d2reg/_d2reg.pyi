@@ -188,3 +188,11 @@ def fit_closed_curve(
     scale: float = 1.2,
     samples: int = 400,
 ) -> Dict[str, Any]: ...
+def estimate_cameras(
+    observations: PathLike,
+    *,
+    sigma_depth: float,
+    sigma_image: float,
+    robust: str = "none",
+    robust_scale: float = 3.0,
+) -> Dict[str, Any]: ...

@@ -11,6 +11,7 @@
 #![allow(clippy::field_reassign_with_default)]
 
 mod arrays;
+mod cameras;
 mod cloud;
 mod errors;
 mod fit;
@@ -33,6 +34,7 @@ fn _d2reg(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(register::register, m)?)?;
     m.add_function(wrap_pyfunction!(funnel::funnel, m)?)?;
     m.add_function(wrap_pyfunction!(fit::fit_closed_curve, m)?)?;
+    m.add_function(wrap_pyfunction!(cameras::estimate_cameras, m)?)?;
     m.add_class::<multiway::MultiwayResult>()?;
     m.add_function(wrap_pyfunction!(multiway::multiway, m)?)?;
     m.add_function(wrap_pyfunction!(multiway::multiway_jobs, m)?)?;

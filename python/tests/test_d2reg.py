@@ -325,3 +325,26 @@ def test_fit_closed_curve_to_an_ellipse_and_enclose_it():
         d2reg.fit_closed_curve(np.zeros((5, 3)))
     with pytest.raises(d2reg.InvalidInput, match="method"):
         d2reg.fit_closed_curve(pts, method="lsq")
+
+
+def test_estimate_cameras_equals_the_cli(tmp_path):
+    obs = tmp_path / "obs.csv"
+    subprocess.run([cli(), "cameras", "simulate", "--steps", "300", "--seed", "3", "--out", str(obs)],
+                   check=True, capture_output=True)
+    out = subprocess.run(
+        [cli(), "cameras", "estimate", str(obs), "--method", "ml", "--sigma-depth", "0.2",
+         "--sigma-image", "0.05", "--json", "-"],
+        check=True, capture_output=True, text=True,
+    )
+    want = json.loads(out.stdout)
+    got = d2reg.estimate_cameras(obs, sigma_depth=0.2, sigma_image=0.05)
+    rows = {(r["i"], r["j"]): r for r in want["relative_poses"]}
+    assert len(got["relative"]) == len(rows) > 0
+    for r in got["relative"]:
+        assert r["transform"].tolist() == rows[(r["i"], r["j"])]["transform"]
+        assert r["covariance"].tolist() == rows[(r["i"], r["j"])]["covariance"]
+    assert got["converged"]
+    with pytest.raises(d2reg.InvalidInput, match="sigma"):
+        d2reg.estimate_cameras(obs, sigma_depth=-1.0, sigma_image=0.05)
+    with pytest.raises(d2reg.Error):
+        d2reg.estimate_cameras(tmp_path / "missing.csv", sigma_depth=0.2, sigma_image=0.05)
