@@ -353,7 +353,7 @@ impl Scores {
 pub struct Target {
     prepared: Mutex<d2reg::PreparedTarget>,
     preparation: PairPreparation,
-    /// The options' initial pose is per call; kept for `__repr__`.
+    /// Points of the prepared target (for `__repr__`, without taking the lock's data).
     points: usize,
 }
 
