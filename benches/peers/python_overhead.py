@@ -8,6 +8,8 @@ wraps, and beside small_gicp's and Open3D's Python calls on the same arrays, for
 Pair: fast_gicp 251371071 -> 251370668 (`../shared/data/fast_gicp`), read once as float64
 arrays; every call starts from those arrays (the identity start), downsamples both clouds at
 0.10 m and registers them, with `threads` threads.
+- d2reg with its defaults: `d2reg.register(src, tgt, voxel=0.1, threads=t)` (quadric, `auto`),
+  and the ratio of its wall time to small_gicp's in the same round (issue 21 item 3).
 - d2reg: `d2reg.register(src, tgt, voxel=0.1, metric="plane", backend="cpu", threads=t)`. The
   overhead is the call's wall time minus the library's own `timings_ms["total"]` (the Rust
   pipeline: preparation and registration, timed inside the call): argument parsing, the arrays'
@@ -64,6 +66,12 @@ def main():
         d2reg.PointCloud(tgt)
         return np.eye(4), None
 
+    def d2reg_defaults():
+        # What a user gets with no options but the voxel: the quadric metric, backend auto.
+        r = d2reg.register(src, tgt, voxel=0.1, threads=t)
+        return r.transform, r.timings_ms["total"]
+
+    calls["d2reg defaults (quadric, auto)"] = d2reg_defaults
     calls["d2reg (arrays)"] = d2reg_arrays
     calls["d2reg (PointClouds)"] = d2reg_clouds
     try:
@@ -117,6 +125,11 @@ def main():
                 inner[k].append(dt - rust_ms)
             errs[k] = None if calls[k] is conversion else rotation_error_deg(m, truth)
     print(f"LiDAR pair, {args.reps} interleaved rounds, {t} threads, medians")
+    sg = wall.get("small_gicp align (GICP)")
+    if sg:
+        for k in ("d2reg defaults (quadric, auto)", "d2reg (arrays)"):
+            ratios = [a / b for a, b in zip(wall[k], sg)]
+            print(f"{k} / small_gicp, per round: median {statistics.median(ratios):.3f}")
     print("| call | wall ms | Python overhead ms (wall - Rust total) | rotation error deg |")
     print("|---|---|---|---|")
     for k in calls:

@@ -265,6 +265,12 @@ pub fn register(
         threads,
         keep_zeros,
     )?;
+    if global_search && init.is_some() {
+        return Err(invalid(
+            "init and global_search=True: the global search finds its own initial pose (the \
+             command line warns and ignores --init; here the call is refused)",
+        ));
+    }
     let source = cloud_arg(py, source, "source")?;
     let target = cloud_arg(py, target, "target")?;
     let (inner, global) = py
