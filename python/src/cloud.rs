@@ -126,12 +126,23 @@ pub fn cloud_arg(
 }
 
 /// Reads a point cloud file (PLY, PCD, XYZ/CSV text, LAS/LAZ), with its normals when it has
-/// them. Points with a non-finite coordinate are left out.
+/// them. Points with a non-finite coordinate are left out, with a `UserWarning` that counts
+/// them (as the command line warns).
 #[pyfunction]
 pub fn read(py: Python<'_>, path: PathBuf) -> PyResult<PointCloud> {
     let loaded = py
         .detach(|| d2reg::io::read(&path))
         .map_err(|e| crate::errors::to_py(e.into()))?;
+    if loaded.dropped > 0 {
+        let message = format!(
+            "{}: {} points with a non-finite coordinate are left out",
+            path.display(),
+            loaded.dropped
+        );
+        let message = std::ffi::CString::new(message).unwrap_or_default();
+        let category = py.get_type::<pyo3::exceptions::PyUserWarning>();
+        PyErr::warn(py, category.as_any(), &message, 1)?;
+    }
     Ok(PointCloud {
         inner: Arc::new(loaded.cloud),
     })

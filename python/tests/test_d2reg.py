@@ -349,3 +349,11 @@ def test_estimate_cameras_equals_the_cli(tmp_path):
         d2reg.estimate_cameras(obs, sigma_depth=-1.0, sigma_image=0.05)
     with pytest.raises(d2reg.Error):
         d2reg.estimate_cameras(tmp_path / "missing.csv", sigma_depth=0.2, sigma_image=0.05)
+
+
+def test_read_warns_of_dropped_points(tmp_path):
+    p = tmp_path / "nan.xyz"
+    p.write_text("0 0 0\n1 0 0\nnan 1 0\n0 1 0\n")
+    with pytest.warns(UserWarning, match="1 points with a non-finite coordinate"):
+        c = d2reg.read(p)
+    assert len(c) == 3
