@@ -359,8 +359,6 @@ impl Scores {
 pub struct Target {
     prepared: Mutex<d2reg::PreparedTarget>,
     preparation: PairPreparation,
-    /// Points of the prepared target (for `__repr__`, without taking the lock's data).
-    points: usize,
 }
 
 impl Target {
@@ -416,11 +414,9 @@ impl Target {
                 })?
             })
             .py()?;
-        let points = prepared.target().len();
         Ok(Self {
             prepared: Mutex::new(prepared),
             preparation: o.preparation,
-            points,
         })
     }
 
@@ -484,7 +480,7 @@ impl Target {
         let p = self.lock();
         format!(
             "Target({} points, metric={:?}, backend={:?}, {:.1} MiB of fields)",
-            self.points,
+            p.target().len(),
             p.options().metric.to_string(),
             p.backend().kind,
             p.field_bytes() as f64 / (1024.0 * 1024.0)
