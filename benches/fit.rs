@@ -75,6 +75,44 @@ fn bench_curve_step(c: &mut Criterion) {
     g.finish();
 }
 
+/// The foot-point pass alone on 10,000 points and 64 control points: the CPU pass (2 threads)
+/// against the GPU stage (`fit::gpu`, on whatever adapter `GpuContext::shared` finds: lavapipe
+/// here), raw f32 records and polished as the fitting loop uses them (one SDM step with
+/// `backend = Gpu`, minus none, as in `bench_curve_step`).
+fn bench_foot_points(c: &mut Criterion) {
+    let pts = ellipse_noisy(10_000, 0.02, 1);
+    let start = init::circle(Vector2::zeros(), 3.0, 64, 3).unwrap();
+    let warm = fit::fit_curve(&pts, &start, &[], &FitOptions::default().max_iterations(1))
+        .unwrap()
+        .curve;
+    let mut g = c.benchmark_group("foot_points_10k_64");
+    let p = pool(2);
+    g.bench_function("cpu_2_threads", |b| {
+        b.iter(|| p.install(|| fit::curve_foot_forms(&warm, &pts, Method::Sdm, 16)))
+    });
+    #[cfg(feature = "gpu")]
+    match d2reg::gpu::GpuContext::shared() {
+        Ok(ctx) => {
+            eprintln!("foot points on the GPU: {}", ctx.adapter_report().name);
+            let stage = fit::gpu::GpuFootPoints::new(ctx, &pts).unwrap();
+            g.bench_function("gpu_records", |b| {
+                b.iter(|| stage.records(&warm, Method::Sdm, 16).unwrap())
+            });
+            for steps in [0usize, 1] {
+                let o = FitOptions::default()
+                    .max_iterations(steps)
+                    .tolerance(0.0)
+                    .backend(d2reg::BackendChoice::Gpu);
+                g.bench_function(format!("gpu_fit_sdm_{steps}_steps_2_threads"), |b| {
+                    b.iter(|| p.install(|| fit::fit_curve(&pts, &warm, &[], &o).unwrap()))
+                });
+            }
+        }
+        Err(e) => eprintln!("foot_points_10k_64: no GPU adapter, GPU rows skipped: {e}"),
+    }
+    g.finish();
+}
+
 fn wave(count: usize, seed: u64) -> Vec<Vector3<f64>> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     (0..count)
@@ -160,5 +198,11 @@ fn bench_qp(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, bench_curve_step, bench_surface_step, bench_qp);
+criterion_group!(
+    benches,
+    bench_curve_step,
+    bench_foot_points,
+    bench_surface_step,
+    bench_qp
+);
 criterion_main!(benches);

@@ -317,6 +317,42 @@ fn pose_likelihood_structs_and_constants_match() {
 }
 
 #[test]
+fn fit_foot_points_structs_and_constants_match() {
+    use d2reg::fit::gpu as fg;
+    let id = ShaderModuleId::FitFootPoints;
+    assert_layout!(
+        id,
+        "FootParams",
+        fg::FootParams,
+        [
+            n_points,
+            n_samples,
+            degree,
+            n_ctrl,
+            n_knots,
+            periodic,
+            method,
+            dim,
+            lo,
+            hi,
+            max_step,
+            normal_sign
+        ]
+    );
+    assert_layout!(
+        id,
+        "FootRecord",
+        fg::FootRecord,
+        [x, normal, a0, a1, w0, w1]
+    );
+    assert_eq!(wgsl_u32_const(id, "FOOT_WG"), fg::FOOT_WG);
+    assert_eq!(
+        wgsl_u32_const(id, "MAX_ORDER") as usize,
+        d2reg::fit::bspline::MAX_DEGREE + 1
+    );
+}
+
+#[test]
 fn the_layout_check_can_fail() {
     // A Rust struct with a different field order must not pass.
     #[repr(C)]

@@ -11,6 +11,7 @@ use super::{
 };
 use crate::error::Error;
 use crate::qp::{self, Qp, QpOptions};
+use crate::BackendReport;
 
 /// A fitted curve and how the fit went.
 #[derive(Clone, Debug)]
@@ -21,6 +22,8 @@ pub struct CurveFit<const D: usize> {
     pub history: Vec<IterationReport>,
     /// Why it stopped.
     pub stop: StopReason,
+    /// What computed the foot points ([`FitOptions::backend`]).
+    pub backend: BackendReport,
 }
 
 /// A fitted surface and how the fit went.
@@ -32,6 +35,8 @@ pub struct SurfaceFit {
     pub history: Vec<IterationReport>,
     /// Why it stopped.
     pub stop: StopReason,
+    /// What computed the foot points (the CPU: the GPU stage takes curves only).
+    pub backend: BackendReport,
 }
 
 /// Fits `initial` to `points` (2D or 3D curves, open or closed).
@@ -67,12 +72,74 @@ pub fn fit_curve<const D: usize>(
     if initial.is_closed() {
         check_spread(points, "closed curve")?;
     }
+    #[cfg(feature = "gpu")]
+    if let Some(gpu) = gpu_stage(options.backend, points)? {
+        let (shape, history, stop) = run(
+            super::gpu::GpuCurve::new(initial.clone(), gpu),
+            points,
+            obstacles,
+            options,
+        )?;
+        if let Some(e) = shape.take_fatal() {
+            return Err(e.into());
+        }
+        let backend = shape.report();
+        return Ok(CurveFit {
+            curve: shape.curve,
+            history,
+            stop,
+            backend,
+        });
+    }
     let (curve, history, stop) = run(initial.clone(), points, obstacles, options)?;
     Ok(CurveFit {
         curve,
         history,
         stop,
+        backend: cpu_report(options.backend, "curve"),
     })
+}
+
+/// The GPU foot-point stage for `choice` (`None`: the CPU pass).
+#[cfg(feature = "gpu")]
+fn gpu_stage<const D: usize>(
+    choice: crate::BackendChoice,
+    points: &[SVector<f64, D>],
+) -> Result<Option<super::gpu::GpuFootPoints<D>>, Error> {
+    use crate::gpu::GpuContext;
+    use crate::BackendChoice;
+    let ctx = match choice {
+        BackendChoice::Cpu => return Ok(None),
+        BackendChoice::Gpu => GpuContext::shared()?,
+        // `cpu_report` says why the CPU ran.
+        BackendChoice::Auto => match GpuContext::shared_hardware() {
+            Ok(ctx) if (2..=3).contains(&D) => ctx,
+            _ => return Ok(None),
+        },
+    };
+    Ok(Some(super::gpu::GpuFootPoints::new(ctx, points)?))
+}
+
+/// The report of a fit whose foot points ran on the CPU, with why the GPU did not run where
+/// `choice` allowed it.
+fn cpu_report(choice: crate::BackendChoice, what: &str) -> BackendReport {
+    let fallback = match choice {
+        crate::BackendChoice::Cpu => None,
+        _ if what == "surface" => Some("the GPU foot-point stage takes curves only".to_string()),
+        #[cfg(feature = "gpu")]
+        _ => Some(match crate::gpu::GpuContext::shared_hardware() {
+            Err(e) => e.to_string(),
+            Ok(_) => "the GPU foot-point stage takes 2D and 3D curves only".to_string(),
+        }),
+        #[cfg(not(feature = "gpu"))]
+        _ => None,
+    };
+    BackendReport {
+        kind: "cpu".into(),
+        threads: Some(rayon::current_num_threads()),
+        fallback,
+        ..BackendReport::default()
+    }
 }
 
 /// Fits the surface `initial` to `points` (see [`fit_curve`]).
@@ -92,11 +159,20 @@ pub fn fit_surface(
     }
     check_points(points, initial.control.len())?;
     check_spread(points, "surface")?;
+    if options.backend == crate::BackendChoice::Gpu {
+        return Err(FitError::BadOption {
+            name: "backend",
+            value: "gpu".into(),
+            why: "the GPU foot-point stage takes curves only; surfaces run on the CPU",
+        }
+        .into());
+    }
     let (surface, history, stop) = run(initial.clone(), points, obstacles, options)?;
     Ok(SurfaceFit {
         surface,
         history,
         stop,
+        backend: cpu_report(options.backend, "surface"),
     })
 }
 
@@ -128,6 +204,47 @@ pub fn curve_foot_points<const D: usize>(
             point: f.x,
             distance: (p - f.x).norm(),
         })
+        .collect()
+}
+
+/// A data point's foot point with its error form: the point contributes
+/// `(x_c(u) − p)ᵀ form (x_c(u) − p)` to a fitting step.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FootForm<const D: usize> {
+    /// Parameter (`[u, 0]` on curves).
+    pub param: [f64; 2],
+    /// The foot point `x(u)`.
+    pub point: SVector<f64, D>,
+    /// The error form of the method (symmetric, positive semidefinite).
+    pub form: nalgebra::SMatrix<f64, D, D>,
+    /// Unit normal used by enclosing constraints (outward on closed planar curves; zero on
+    /// space curves).
+    pub normal: SVector<f64, D>,
+}
+
+impl<const D: usize> From<&Foot<D>> for FootForm<D> {
+    fn from(f: &Foot<D>) -> Self {
+        Self {
+            param: f.param,
+            point: f.x,
+            form: f.a,
+            normal: f.normal,
+        }
+    }
+}
+
+/// The foot points of `points` on `curve` with the error forms of `method` (what a fitting
+/// step assembles), on the CPU.
+pub fn curve_foot_forms<const D: usize>(
+    curve: &BSplineCurve<D>,
+    points: &[SVector<f64, D>],
+    method: super::Method,
+    samples_per_span: usize,
+) -> Vec<FootForm<D>> {
+    curve
+        .foot_points(points, method, samples_per_span.max(2))
+        .iter()
+        .map(FootForm::from)
         .collect()
 }
 

@@ -5,7 +5,9 @@
 //! A fit starts from an initial curve or surface ([`init`]) and repeats one *step*:
 //! 1. **foot points** `fₖ = x(uₖ)` of every data point `pₖ`: the nearest of a dense sample of
 //!    the curve (k-d tree), then Newton on `|x(u) − pₖ|²` with the parameter clamped to the
-//!    domain (wrapped on closed curves), in parallel;
+//!    domain (wrapped on closed curves), in parallel; for curves optionally on the GPU
+//!    ([`FitOptions::backend`], [`gpu`]: the search in f32 there, each foot point polished in
+//!    f64 on the host);
 //! 2. **error terms** per data point, each a quadratic form `(x_c(uₖ) − pₖ)ᵀ Aₖ (x_c(uₖ) − pₖ)`
 //!    in the control-point displacements `c` (see [`Method`]);
 //! 3. **smoothing** `w_s ∫|x_c''|²` (thin-plate energy for surfaces), exact through the Gram
@@ -48,6 +50,8 @@
 
 pub mod bspline;
 mod engine;
+#[cfg(feature = "gpu")]
+pub mod gpu;
 pub mod init;
 pub mod obstacle;
 #[cfg(feature = "png")]
@@ -61,8 +65,8 @@ pub use bspline::{
     BSplineCurve, BSplineSurface, CurvePoint, KnotVector, PrincipalFrame, SurfacePoint,
 };
 pub use engine::{
-    curve_foot_points, curve_step_qp, fit_curve, fit_surface, surface_foot_points, CurveFit,
-    FootPoint, SurfaceFit,
+    curve_foot_forms, curve_foot_points, curve_step_qp, fit_curve, fit_surface,
+    surface_foot_points, CurveFit, FootForm, FootPoint, SurfaceFit,
 };
 pub use obstacle::{AaBox, Ball, Obstacle, ObstacleFoot, PointObstacle, Polygon};
 #[cfg(feature = "png")]
@@ -282,6 +286,13 @@ pub struct FitOptions {
     /// Constraint violation tolerated by the step control and the convergence test, relative
     /// to the data's RMS radius about their centroid.
     pub violation_tolerance: f64,
+    /// Where curve foot points are computed: the CPU pass, or the GPU stage
+    /// (`shaders/fit_foot_points.wgsl`, [`gpu`]; curves only). `Auto` takes a hardware GPU
+    /// when there is one, as the registration does. The default is the CPU: the GPU stage has
+    /// been measured only on lavapipe, where it is slower than the CPU pass on the same cores
+    /// (BENCHMARKS.md, "Curve and surface fitting"), and not yet on a hardware GPU, so there
+    /// is no measured case in which it is the faster choice.
+    pub backend: crate::BackendChoice,
 }
 
 impl Default for FitOptions {
@@ -297,6 +308,7 @@ impl Default for FitOptions {
             obstacle_margin: 0.05,
             samples_per_span: 16,
             violation_tolerance: 1e-9,
+            backend: crate::BackendChoice::Cpu,
         }
     }
 }
@@ -311,6 +323,7 @@ crate::options::setters!(FitOptions {
     obstacle_margin: f64,
     samples_per_span: usize,
     violation_tolerance: f64,
+    backend: crate::BackendChoice,
 } optional {
     enclose: Enclose,
 });

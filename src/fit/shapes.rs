@@ -155,6 +155,88 @@ fn curve_newton<const D: usize>(
     (u, b)
 }
 
+/// The samples the foot-point search starts from, and what every foot point of one pass shares.
+pub(crate) struct SearchSamples<const D: usize> {
+    /// Sample parameters: `per_span` uniform ones per knot span (and the end of open curves).
+    pub params: Vec<f64>,
+    /// The curve at those parameters.
+    pub x: Vec<SVector<f64, D>>,
+    /// Newton's step limit: the longest span.
+    pub max_step: f64,
+    /// Planar curves: `+1` when the left normal is the one reported (`-1`: the right normal,
+    /// outward on a counter-clockwise closed curve); `1` otherwise.
+    pub normal_sign: f64,
+}
+
+impl<const D: usize> BSplineCurve<D> {
+    /// The foot-point search's samples (shared by the CPU pass and the GPU stage).
+    pub(crate) fn search_samples(&self, per_span: usize) -> SearchSamples<D> {
+        let spans = self.knots.spans();
+        let mut params = Vec::with_capacity(spans.len() * per_span + 1);
+        for &(_, a, b) in &spans {
+            for s in 0..per_span {
+                params.push(a + (b - a) * s as f64 / per_span as f64);
+            }
+        }
+        if !self.is_closed() {
+            params.push(self.knots.domain().1);
+        }
+        let x: Vec<SVector<f64, D>> = params.iter().map(|&u| self.eval(u).x).collect();
+        let max_step = spans
+            .iter()
+            .map(|s| s.2 - s.1)
+            .fold(0.0, f64::max)
+            .max(1e-300);
+        // Orientation of a closed planar curve: counter-clockwise when the signed area of the
+        // sample polygon is positive; the outward normal is then the right normal.
+        let ccw = D == 2 && self.is_closed() && {
+            let n = x.len();
+            let a: f64 = (0..n)
+                .map(|i| {
+                    let (p, q) = (&x[i], &x[(i + 1) % n]);
+                    p[0] * q[1] - p[1] * q[0]
+                })
+                .sum();
+            a >= 0.0
+        };
+        SearchSamples {
+            params,
+            x,
+            max_step,
+            normal_sign: if ccw { -1.0 } else { 1.0 },
+        }
+    }
+
+    /// The foot point of `p` by Newton from `u0`, and its error form.
+    pub(crate) fn foot_from(
+        &self,
+        p: &SVector<f64, D>,
+        u0: f64,
+        method: Method,
+        search: &SearchSamples<D>,
+    ) -> Foot<D> {
+        let (u, b) = curve_newton(self, p, u0, search.max_step);
+        let cp = self.combine(&b);
+        let s2 = cp.d1.norm_squared();
+        let t = cp.d1 / s2.sqrt();
+        // κd = (p − f)·x''/|x'|² (see the module docs).
+        let kappa_d = (p - cp.x).dot(&cp.d2) / s2;
+        let mut normal = SVector::<f64, D>::zeros();
+        if D == 2 {
+            // Left normal (−t_y, t_x), or the right one (outward on a ccw closed curve).
+            normal[0] = -t[1] * search.normal_sign;
+            normal[1] = t[0] * search.normal_sign;
+        }
+        Foot {
+            param: [u, 0.0],
+            x: cp.x,
+            a: curve_form(method, &t, kappa_d),
+            normal,
+            basis: Basis::from_curve(&self.knots, &b),
+        }
+    }
+}
+
 impl<const D: usize> Shape<D> for BSplineCurve<D> {
     fn control(&self) -> &[SVector<f64, D>] {
         &self.control
@@ -169,63 +251,16 @@ impl<const D: usize> Shape<D> for BSplineCurve<D> {
         method: Method,
         per_span: usize,
     ) -> Vec<Foot<D>> {
-        let spans = self.knots.spans();
-        let mut params = Vec::with_capacity(spans.len() * per_span + 1);
-        for &(_, a, b) in &spans {
-            for s in 0..per_span {
-                params.push(a + (b - a) * s as f64 / per_span as f64);
-            }
-        }
-        if !self.is_closed() {
-            params.push(self.knots.domain().1);
-        }
-        let pos: Vec<glam::Vec3> = params.iter().map(|&u| to_vec3(&self.eval(u).x)).collect();
+        let search = self.search_samples(per_span);
+        let pos: Vec<glam::Vec3> = search.x.iter().map(to_vec3).collect();
         let tree = KdTree::new(&pos);
-        let max_step = spans
-            .iter()
-            .map(|s| s.2 - s.1)
-            .fold(0.0, f64::max)
-            .max(1e-300);
-        // Orientation of a closed planar curve: counter-clockwise when the signed area of the
-        // sample polygon is positive; the outward normal is then the right normal.
-        let ccw = if D == 2 && self.is_closed() {
-            let n = pos.len();
-            let a: f64 = (0..n)
-                .map(|i| {
-                    let (p, q) = (pos[i], pos[(i + 1) % n]);
-                    (p.x * q.y - p.y * q.x) as f64
-                })
-                .sum();
-            a >= 0.0
-        } else {
-            true
-        };
         points
             .par_iter()
             .map(|p| {
                 let u0 = tree
                     .nearest(to_vec3(p))
-                    .map_or(params[0], |nb| params[nb.index]);
-                let (u, b) = curve_newton(self, p, u0, max_step);
-                let cp = self.combine(&b);
-                let s2 = cp.d1.norm_squared();
-                let t = cp.d1 / s2.sqrt();
-                // κd = (p − f)·x''/|x'|² (see the module docs).
-                let kappa_d = (p - cp.x).dot(&cp.d2) / s2;
-                let mut normal = SVector::<f64, D>::zeros();
-                if D == 2 {
-                    // Left normal (−t_y, t_x); outward on a closed curve.
-                    let sign = if self.is_closed() && ccw { -1.0 } else { 1.0 };
-                    normal[0] = -t[1] * sign;
-                    normal[1] = t[0] * sign;
-                }
-                Foot {
-                    param: [u, 0.0],
-                    x: cp.x,
-                    a: curve_form(method, &t, kappa_d),
-                    normal,
-                    basis: Basis::from_curve(&self.knots, &b),
-                }
+                    .map_or(search.params[0], |nb| search.params[nb.index]);
+                self.foot_from(p, u0, method, &search)
             })
             .collect()
     }

@@ -37,6 +37,7 @@ pub const FILES: &[ShaderFile] = &[
     shader_file!("linearize_reduce_tree.wgsl"),
     shader_file!("reduce.wgsl"),
     shader_file!("pose_likelihood.wgsl"),
+    shader_file!("fit_foot_points.wgsl"),
 ];
 
 /// A shader module d2reg compiles: which files it concatenates and what it needs.
@@ -63,6 +64,8 @@ pub enum ShaderModuleId {
     Reduce,
     /// The multi-camera particle filter's likelihood (`pose_likelihood.wgsl`).
     PoseLikelihood,
+    /// The curve fit's foot points and error forms (`fit_foot_points.wgsl`).
+    FitFootPoints,
 }
 
 impl ShaderModuleId {
@@ -76,6 +79,7 @@ impl ShaderModuleId {
         ShaderModuleId::LinearizeTreeSplit,
         ShaderModuleId::Reduce,
         ShaderModuleId::PoseLikelihood,
+        ShaderModuleId::FitFootPoints,
     ];
 
     /// The module's name (used as its label and in error messages).
@@ -93,6 +97,7 @@ impl ShaderModuleId {
             }
             ShaderModuleId::Reduce => "reduce",
             ShaderModuleId::PoseLikelihood => "pose_likelihood",
+            ShaderModuleId::FitFootPoints => "fit_foot_points",
         }
     }
 
@@ -137,6 +142,7 @@ impl ShaderModuleId {
             ],
             ShaderModuleId::Reduce => &["reduce.wgsl"],
             ShaderModuleId::PoseLikelihood => &["pose_likelihood.wgsl"],
+            ShaderModuleId::FitFootPoints => &["fit_foot_points.wgsl"],
         }
     }
 

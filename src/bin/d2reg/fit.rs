@@ -72,6 +72,11 @@ pub struct Common {
     /// Write the result as JSON to this file, or `-` for standard output.
     #[arg(long)]
     pub json: Option<String>,
+    /// Where curve foot points are computed: cpu, gpu (the GPU stage, a software adapter
+    /// included) or auto (a hardware GPU if there is one). Surfaces run on the CPU. The CPU is
+    /// the default: the GPU stage has not been measured faster anywhere yet (BENCHMARKS.md).
+    #[arg(long, default_value = "cpu")]
+    pub backend: d2reg::BackendChoice,
 }
 
 /// Arguments of `d2reg fit curve`.
@@ -235,6 +240,16 @@ fn options(c: &Common, scale: f64) -> FitOptions {
         .max_iterations(c.max_iterations)
         .enclose(c.enclose)
         .obstacle_margin(c.obstacle_margin.unwrap_or(0.02 * scale))
+        .backend(c.backend)
+}
+
+/// One line naming what computed the foot points, and why the GPU did not where it could.
+fn print_backend(b: &d2reg::BackendReport) {
+    match (&b.adapter, &b.fallback) {
+        (Some(a), None) => println!("backend: {} on {a}", b.kind),
+        (_, Some(why)) => println!("backend: {} ({why})", b.kind),
+        (None, None) => println!("backend: {}", b.kind),
+    }
 }
 
 /// Obstacles from the files, in the fit's frame (world minus `origin`, the kept axes).
@@ -556,6 +571,7 @@ fn finish_curve<const D: usize>(
             a.common.method
         );
         print_history(&result.history, result.stop);
+        print_backend(&result.backend);
     }
     let control_world: Vec<[f64; 3]> = curve
         .control
@@ -582,6 +598,7 @@ fn finish_curve<const D: usize>(
         "obstacle_violation": last.as_ref().map(|l| l.obstacle_violation),
         "obstacles": refs.iter().map(|o| o.describe()).collect::<Vec<_>>(),
         "iterations": history_json(&result.history),
+        "backend": result.backend,
     });
     write_json(&a.common, &doc)?;
     if let Some(png) = &a.png {
@@ -687,6 +704,7 @@ fn run_surface(a: &SurfaceArgs) -> Result<(), Error> {
             c.method
         );
         print_history(&result.history, result.stop);
+        print_backend(&result.backend);
     }
     let from_local = |v: &Vector3<f64>| origin + DVec3::new(v.x, v.y, v.z);
     let doc = json!({
@@ -706,6 +724,7 @@ fn run_surface(a: &SurfaceArgs) -> Result<(), Error> {
         "enclose_violation": last.as_ref().map(|l| l.enclose_violation),
         "obstacle_violation": last.as_ref().map(|l| l.obstacle_violation),
         "iterations": history_json(&result.history),
+        "backend": result.backend,
     });
     write_json(c, &doc)?;
     if let Some(png) = &a.png {
