@@ -68,7 +68,7 @@ pub use engine::{
     curve_foot_forms, curve_foot_points, curve_step_qp, fit_curve, fit_surface,
     surface_foot_points, CurveFit, FootForm, FootPoint, SurfaceFit,
 };
-pub use obstacle::{AaBox, Ball, Obstacle, ObstacleFoot, PointObstacle, Polygon};
+pub use obstacle::{AaBox, Ball, FieldObstacle, Obstacle, ObstacleFoot, PointObstacle, Polygon};
 #[cfg(feature = "png")]
 pub use png::{render_curve_png, render_surface_png};
 

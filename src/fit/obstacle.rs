@@ -10,6 +10,7 @@
 use nalgebra::{SVector, Vector2};
 
 use super::FitError;
+use crate::field::{Model, SquaredDistanceField};
 use crate::preprocess::KdTree;
 
 /// The nearest boundary point of an obstacle.
@@ -316,6 +317,140 @@ impl<const D: usize> PointObstacle<D> {
             tree,
             radius,
         })
+    }
+}
+
+/// Another point cloud as obstacle through d2reg's own squared distance field: the cloud's
+/// surface, thickened by `radius`, is forbidden. The cloud's normals and principal curvatures
+/// are estimated, a [`SquaredDistanceField`] is built over it once, and a query is answered
+/// from the field's quadric approximant `F` of the squared distance to the *surface* (the
+/// registration's metric): distance `√F − radius`, normal `∇F/|∇F|`, foot `x − distance·normal`.
+/// Between the samples this follows the surface, where [`PointObstacle`] sees a string of
+/// balls: on a sphere sampled every 5.6 cm the field's distances err by 0.8 mm, the nearest
+/// sample's by 34 mm (`tests/fit_field_obstacle.rs`). 3D only: the normals and curvatures of
+/// a surface need three dimensions.
+///
+/// Outside the field's band (`band`, at least the fit's obstacle margin plus `radius`) the
+/// distance is reported as the band's width, which no constraint reacts to.
+pub struct FieldObstacle {
+    field: SquaredDistanceField,
+    /// The cloud's f64 origin plus the field frame's centre.
+    origin: nalgebra::Vector3<f64>,
+    radius: f64,
+    band: f64,
+    count: usize,
+    outline: Vec<Vec<[f64; 2]>>,
+}
+
+impl FieldObstacle {
+    /// The obstacle of `points` (at least 10 finite points spread over a surface), thickened by
+    /// `radius ≥ 0`, answering exactly within `band` of the surface (the field's band; pass at
+    /// least the fit's obstacle margin plus `radius`).
+    ///
+    /// # Errors
+    /// [`FitError::BadObstacle`] for too few or non-finite points, a bad radius or band, or a
+    /// cloud whose normals cannot be estimated (e.g. all on a line).
+    pub fn new(
+        points: &[nalgebra::Vector3<f64>],
+        radius: f64,
+        band: f64,
+    ) -> Result<Self, FitError> {
+        let bad = |why: String| FitError::BadObstacle { why };
+        if points.len() < 10 {
+            return Err(bad(format!(
+                "a field obstacle needs at least 10 points, got {}",
+                points.len()
+            )));
+        }
+        if !(radius >= 0.0 && radius.is_finite()) {
+            return Err(bad(format!("field obstacle radius {radius}")));
+        }
+        if !(band > 0.0 && band.is_finite()) {
+            return Err(bad(format!("field obstacle band {band}")));
+        }
+        let world: Vec<[f64; 3]> = points.iter().map(|p| [p.x, p.y, p.z]).collect();
+        let filtered = crate::PointCloud::from_world(&world);
+        if let Some(i) = (0..points.len()).find(|&i| !filtered.kept.contains(&i)) {
+            return Err(bad(format!("obstacle point {i} is not finite")));
+        }
+        let mut cloud = filtered.cloud;
+        crate::preprocess::estimate_normals_and_curvatures(
+            &mut cloud,
+            &crate::preprocess::NormalOptions::default()
+                .orientation(crate::preprocess::Orientation::None),
+            &crate::preprocess::CurvatureOptions::default(),
+        )
+        .map_err(|e| bad(format!("field obstacle: {e}")))?;
+        let spacing = crate::preprocess::point_spacing(cloud.positions())
+            .ok_or_else(|| bad("field obstacle: no point spacing (duplicate points?)".into()))?;
+        let model = std::sync::Arc::new(
+            Model::from_cloud(&cloud).map_err(|e| bad(format!("field obstacle: {e}")))?,
+        );
+        // Cells of two spacings, as the registration's finest stage; coarser when the band
+        // would need more cells than a field allows.
+        let cell = (2.0 * spacing).max(band as f32 / crate::field::MAX_BAND_CELLS as f32);
+        let field = SquaredDistanceField::build(
+            model.clone(),
+            &crate::field::FieldOptions {
+                cell,
+                band: band as f32,
+                max_bytes: 1 << 31,
+            },
+        )
+        .map_err(|e| bad(format!("field obstacle: {e}")))?;
+        let c = model.origin + model.center.as_dvec3();
+        let outline = points.iter().map(|p| vec![[p.x, p.y]]).collect();
+        Ok(Self {
+            field,
+            origin: nalgebra::Vector3::new(c.x, c.y, c.z),
+            radius,
+            band,
+            count: points.len(),
+            outline,
+        })
+    }
+}
+
+impl Obstacle<3> for FieldObstacle {
+    fn closest(&self, x: &nalgebra::Vector3<f64>) -> ObstacleFoot<3> {
+        let local = x - self.origin;
+        let q = glam::Vec3::new(local.x as f32, local.y as f32, local.z as f32);
+        let far = ObstacleFoot {
+            distance: self.band - self.radius,
+            foot: *x,
+            normal: nalgebra::Vector3::z(),
+        };
+        let Some(i) = self.field.nearest(q) else {
+            return far;
+        };
+        let m = self.field.model.points[i as usize];
+        let v = |a: [f32; 3]| nalgebra::Vector3::new(a[0] as f64, a[1] as f64, a[2] as f64);
+        let (n, e1) = (v(m.n), v(m.e1));
+        let e2 = n.cross(&e1);
+        let d = local - v(m.p);
+        let dn = d.dot(&n);
+        let l1 = crate::metric::quadric_lambda(dn as f32, m.k1) as f64;
+        let l2 = crate::metric::quadric_lambda(dn as f32, m.k2) as f64;
+        let (a1, a2) = (d.dot(&e1), d.dot(&e2));
+        let f = l1 * a1 * a1 + l2 * a2 * a2 + dn * dn;
+        // ½∇F; at the surface itself (F = 0) the normal is the sample's.
+        let g = e1 * (l1 * a1) + e2 * (l2 * a2) + n * dn;
+        let normal = if g.norm() > 0.0 { g / g.norm() } else { n };
+        let distance = f.max(0.0).sqrt() - self.radius;
+        ObstacleFoot {
+            distance,
+            foot: x - normal * distance,
+            normal,
+        }
+    }
+    fn describe(&self) -> String {
+        format!(
+            "{} points through their squared distance field, radius {}",
+            self.count, self.radius
+        )
+    }
+    fn outline(&self) -> Vec<Vec<[f64; 2]>> {
+        self.outline.clone()
     }
 }
 

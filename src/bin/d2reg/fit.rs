@@ -4,8 +4,8 @@
 use std::path::{Path, PathBuf};
 
 use d2reg::fit::{
-    self, init, AaBox, BSplineCurve, BSplineSurface, Ball, Enclose, FitOptions, IterationReport,
-    KnotVector, Method, Obstacle, PointObstacle, Polygon, StopReason,
+    self, init, AaBox, BSplineCurve, BSplineSurface, Ball, Enclose, FieldObstacle, FitOptions,
+    IterationReport, KnotVector, Method, Obstacle, PointObstacle, Polygon, StopReason,
 };
 use d2reg::Error;
 use glam::DVec3;
@@ -53,10 +53,11 @@ pub struct Common {
     pub enclose: Option<Enclose>,
     /// A forbidden region: a JSON file of shapes ({"discs": [{"centre": [x, y], "radius":
     /// r}], "boxes": [{"lo": [..], "hi": [..]}], "polygons": [[[x, y], ...]]}) or a point cloud
-    /// file (each point a ball of --obstacle-radius). Repeatable.
+    /// file: in 2D each point a ball of --obstacle-radius; in 3D the cloud's surface through its
+    /// squared distance field, thickened by --obstacle-radius. Repeatable.
     #[arg(long)]
     pub obstacle: Vec<PathBuf>,
-    /// Radius of each point of a point-cloud obstacle.
+    /// Radius of each point (2D) or thickness of the surface (3D) of a point-cloud obstacle.
     #[arg(long, default_value_t = 0.0)]
     pub obstacle_radius: f64,
     /// Samples closer than this to an obstacle get a constraint (default: 2% of the data's
@@ -259,6 +260,7 @@ fn obstacles<const D: usize>(
     origin: DVec3,
     axes: [usize; D],
     polygon: &dyn Fn(Vec<Vector2<f64>>) -> Result<Box<dyn Obstacle<D>>, Error>,
+    cloud: &dyn Fn(Vec<SVector<f64, D>>) -> Result<Box<dyn Obstacle<D>>, Error>,
 ) -> Result<Vec<Box<dyn Obstacle<D>>>, Error> {
     let mut out: Vec<Box<dyn Obstacle<D>>> = Vec::new();
     for path in &c.obstacle {
@@ -317,10 +319,27 @@ fn obstacles<const D: usize>(
         } else {
             let pts = read_points(path)?;
             let local: Vec<SVector<f64, D>> = pts.iter().map(|&p| to_local(p)).collect();
-            out.push(Box::new(PointObstacle::new(local, c.obstacle_radius)?));
+            out.push(cloud(local).map_err(|e| bad(format!("--obstacle {}: {e}", path.display())))?);
         }
     }
     Ok(out)
+}
+
+/// A cloud obstacle of a 2D fit: each point a ball of `--obstacle-radius`.
+fn ball_cloud(c: &Common) -> impl Fn(Vec<Vector2<f64>>) -> Result<Box<dyn Obstacle<2>>, Error> {
+    let radius = c.obstacle_radius;
+    move |v| Ok(Box::new(PointObstacle::new(v, radius)?))
+}
+
+/// A cloud obstacle of a 3D fit: the cloud's surface through its squared distance field,
+/// thickened by `--obstacle-radius`, exact within the obstacle margin.
+fn field_cloud(
+    c: &Common,
+    opts: &FitOptions,
+) -> impl Fn(Vec<Vector3<f64>>) -> Result<Box<dyn Obstacle<3>>, Error> {
+    let radius = c.obstacle_radius;
+    let band = 1.5 * (opts.obstacle_margin + radius);
+    move |v| Ok(Box::new(FieldObstacle::new(&v, radius, band)?))
 }
 
 /// Polygons are planar: refused for 3D fits.
@@ -435,7 +454,7 @@ fn run_curve(a: &CurveArgs) -> Result<(), Error> {
             let poly = |v: Vec<Vector2<f64>>| -> Result<Box<dyn Obstacle<2>>, Error> {
                 Ok(Box::new(Polygon::new(v)?))
             };
-            let obs = obstacles::<2>(c, &to_local, origin, ax, &poly)?;
+            let obs = obstacles::<2>(c, &to_local, origin, ax, &poly, &ball_cloud(c))?;
             let start = if a.closed {
                 init::closed_curve_from_data(
                     &pts,
@@ -459,7 +478,14 @@ fn run_curve(a: &CurveArgs) -> Result<(), Error> {
             let to_local =
                 move |p: DVec3| Vector3::new(p.x - origin.x, p.y - origin.y, p.z - origin.z);
             let pts: Vec<Vector3<f64>> = world.iter().map(|&p| to_local(p)).collect();
-            let obs = obstacles::<3>(c, &to_local, origin, [0, 1, 2], &no_polygons)?;
+            let obs = obstacles::<3>(
+                c,
+                &to_local,
+                origin,
+                [0, 1, 2],
+                &no_polygons,
+                &field_cloud(c, &opts),
+            )?;
             let start = if a.closed {
                 closed_start_3d(&pts, a.control_points, c.degree)?
             } else {
@@ -689,10 +715,17 @@ fn run_surface(a: &SurfaceArgs) -> Result<(), Error> {
     let scale = rms_radius(&world, origin);
     let to_local = move |p: DVec3| Vector3::new(p.x - origin.x, p.y - origin.y, p.z - origin.z);
     let pts: Vec<Vector3<f64>> = world.iter().map(|&p| to_local(p)).collect();
-    let obs = obstacles::<3>(c, &to_local, origin, [0, 1, 2], &no_polygons)?;
+    let opts = options(c, scale);
+    let obs = obstacles::<3>(
+        c,
+        &to_local,
+        origin,
+        [0, 1, 2],
+        &no_polygons,
+        &field_cloud(c, &opts),
+    )?;
     let refs: Vec<&dyn Obstacle<3>> = obs.iter().map(|b| b.as_ref()).collect();
     let start = init::plane_patch(&pts, nu, nv, c.degree)?;
-    let opts = options(c, scale);
     let result = fit::fit_surface(&pts, &start, &refs, &opts)?;
     let s: &BSplineSurface = &result.surface;
     let last = result.history.last().cloned();
@@ -723,6 +756,7 @@ fn run_surface(a: &SurfaceArgs) -> Result<(), Error> {
         "max_distance": last.as_ref().map(|l| l.max_distance),
         "enclose_violation": last.as_ref().map(|l| l.enclose_violation),
         "obstacle_violation": last.as_ref().map(|l| l.obstacle_violation),
+        "obstacles": refs.iter().map(|o| o.describe()).collect::<Vec<_>>(),
         "iterations": history_json(&result.history),
         "backend": result.backend,
     });
