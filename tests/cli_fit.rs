@@ -194,3 +194,81 @@ fn bad_inputs_are_errors_that_name_the_problem() {
     let e = curve_error(&input, &["--slice", "z=5", "--thickness", "0.1"]);
     assert!(e.contains("no point of the 300 lies in the slice"), "{e}");
 }
+
+#[test]
+fn a_fit_continues_from_its_own_json_and_from_a_hand_written_net() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = ellipse_file(dir.path(), "e.xy", 400);
+    let run = |extra: &[&str]| -> serde_json::Value {
+        let mut args = vec!["fit", "curve", input.to_str().unwrap(), "--json", "-"];
+        args.extend_from_slice(extra);
+        let o = d2reg(&args);
+        assert!(o.status.success(), "{extra:?}: {}", stderr(&o));
+        serde_json::from_slice(&o.stdout).unwrap()
+    };
+    // Three steps from the default start, then the rest from the written JSON: the second fit
+    // starts where the first stopped (same RMS at its iteration 0) and improves on it.
+    let first = run(&[
+        "--closed",
+        "--control-points",
+        "12",
+        "--max-iterations",
+        "1",
+    ]);
+    let saved = dir.path().join("first.json");
+    std::fs::write(&saved, serde_json::to_vec(&first).unwrap()).unwrap();
+    let second = run(&["--initial", saved.to_str().unwrap()]);
+    let rms =
+        |v: &serde_json::Value, i: usize| v["iterations"][i]["rms_distance"].as_f64().unwrap();
+    let first_last = first["rms_distance"].as_f64().unwrap();
+    assert!(
+        (rms(&second, 0) - first_last).abs() <= 1e-12 * first_last,
+        "{} vs {first_last}",
+        rms(&second, 0)
+    );
+    assert!(second["rms_distance"].as_f64().unwrap() < first_last);
+    assert_eq!(second["control_points"].as_array().unwrap().len(), 12);
+    assert_eq!(second["closed"], true);
+    // A hand-written net: an open quadratic with uniform knots over the upper half.
+    let hand = dir.path().join("hand.json");
+    std::fs::write(
+        &hand,
+        r#"{"degree": 2, "control_points": [[2, 0], [2, 1], [0, 1.5], [-2, 1], [-2, 0]]}"#,
+    )
+    .unwrap();
+    let h = run(&["--initial", hand.to_str().unwrap()]);
+    assert_eq!(h["closed"], false);
+    assert_eq!(h["degree"], 2);
+    // Bad nets name the problem.
+    for (text, what) in [
+        (
+            r#"{"degree": 3, "closed": true, "control_points": [[0, 0], [1, 0]]}"#,
+            "control points",
+        ),
+        (
+            r#"{"degree": 2, "knots": [0, 1], "control_points": [[0, 0], [1, 0], [1, 1]]}"#,
+            "\"knots\" has 2 values",
+        ),
+        (
+            r#"{"degree": 2, "control_points": [[0, 0], [1, "a"], [1, 1]]}"#,
+            "control_points[1][1]",
+        ),
+        (
+            r#"{"kind": "surface", "degree": 2, "control_points": []}"#,
+            "a surface, not a curve",
+        ),
+        ("not json", "--initial"),
+    ] {
+        std::fs::write(&hand, text).unwrap();
+        let o = d2reg(&[
+            "fit",
+            "curve",
+            input.to_str().unwrap(),
+            "--initial",
+            hand.to_str().unwrap(),
+        ]);
+        assert!(!o.status.success(), "{text}");
+        let e = stderr(&o);
+        assert!(e.contains(what) && e.contains("hand.json"), "{text}: {e}");
+    }
+}

@@ -73,6 +73,14 @@ pub struct Common {
     /// Write the result as JSON to this file, or `-` for standard output.
     #[arg(long)]
     pub json: Option<String>,
+    /// Start from this control net instead of the default start: the JSON that --json writes
+    /// (to refine or continue a fit), or `{"degree": 3, "closed": true, "control_points":
+    /// [[x, y, z], ...]}` (curves; `"knots"` optional) / `{"degree": [3, 3],
+    /// "control_points_shape": [nu, nv], "control_points": [...]}` (surfaces), in world
+    /// coordinates. Its degree, size and closedness replace --degree, --control-points and
+    /// --closed.
+    #[arg(long)]
+    pub initial: Option<PathBuf>,
     /// Where curve foot points are computed: cpu, gpu (the GPU stage, a software adapter
     /// included) or auto (a hardware GPU if there is one). Surfaces run on the CPU. The CPU is
     /// the default: the GPU stage has not been measured faster anywhere yet (BENCHMARKS.md).
@@ -146,6 +154,7 @@ fn check_common_outputs<'a>(
     }
     let mut inputs: Vec<&Path> = vec![c.points.as_path()];
     inputs.extend(c.obstacle.iter().map(|p| p.as_path()));
+    inputs.extend(c.initial.as_deref());
     crate::check_outputs(&outputs, &inputs)
 }
 
@@ -455,7 +464,9 @@ fn run_curve(a: &CurveArgs) -> Result<(), Error> {
                 Ok(Box::new(Polygon::new(v)?))
             };
             let obs = obstacles::<2>(c, &to_local, origin, ax, &poly, &ball_cloud(c))?;
-            let start = if a.closed {
+            let start = if let Some(path) = &c.initial {
+                crate::fit_initial::curve::<2>(path, &to_local)?
+            } else if a.closed {
                 init::closed_curve_from_data(
                     &pts,
                     init::InitShape::Ellipse,
@@ -486,7 +497,9 @@ fn run_curve(a: &CurveArgs) -> Result<(), Error> {
                 &no_polygons,
                 &field_cloud(c, &opts),
             )?;
-            let start = if a.closed {
+            let start = if let Some(path) = &c.initial {
+                crate::fit_initial::curve::<3>(path, &to_local)?
+            } else if a.closed {
                 closed_start_3d(&pts, a.control_points, c.degree)?
             } else {
                 open_start(&pts, a.control_points, c.degree)?
@@ -725,7 +738,11 @@ fn run_surface(a: &SurfaceArgs) -> Result<(), Error> {
         &field_cloud(c, &opts),
     )?;
     let refs: Vec<&dyn Obstacle<3>> = obs.iter().map(|b| b.as_ref()).collect();
-    let start = init::plane_patch(&pts, nu, nv, c.degree)?;
+    let start = match &c.initial {
+        Some(path) => crate::fit_initial::surface(path, &to_local)?,
+        None => init::plane_patch(&pts, nu, nv, c.degree)?,
+    };
+    let (nu, nv) = start.size();
     let result = fit::fit_surface(&pts, &start, &refs, &opts)?;
     let s: &BSplineSurface = &result.surface;
     let last = result.history.last().cloned();

@@ -5,6 +5,7 @@ mod cameras;
 mod demo;
 mod eval;
 mod fit;
+mod fit_initial;
 mod funnel;
 mod info;
 mod multiway;
