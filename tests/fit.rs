@@ -562,3 +562,143 @@ fn bad_inputs_are_typed_errors() {
         Err(FitError::Collinear { .. })
     ));
 }
+
+/// The best RMS orthogonal distance a closed uniform cubic with 16 control points can reach on
+/// the noisy ellipse of the SDM test, by an independent minimiser: Levenberg–Marquardt on the
+/// orthogonal distance regression `min Σ |x(uₖ; c) − pₖ|²` over the control points *and* every
+/// foot parameter jointly (the foot parameters eliminated by their Schur complement: each is a
+/// scalar block), started from SDM's fit after 10 steps. At its minimum the `uₖ` are stationary
+/// (foot points), and the global foot-point search confirms they are the nearest.
+fn orthogonal_distance_regression(
+    pts: &[Vector2<f64>],
+    start: &fit::BSplineCurve<2>,
+    iterations: usize,
+) -> fit::BSplineCurve<2> {
+    let mut curve = start.clone();
+    let n = curve.control.len();
+    let nv = 2 * n;
+    let mut u: Vec<f64> = fit::curve_foot_points(&curve, pts, 64)
+        .iter()
+        .map(|f| f.param[0])
+        .collect();
+    let cost = |c: &fit::BSplineCurve<2>, u: &[f64]| -> f64 {
+        pts.iter()
+            .zip(u)
+            .map(|(p, &uk)| (c.eval(uk).x - p).norm_squared())
+            .sum()
+    };
+    let mut f = cost(&curve, &u);
+    let mut lambda = 1e-6;
+    for _ in 0..iterations {
+        // Normal equations [[Jc'Jc, Jc'Ju], [Ju'Jc, diag]] (x) = -[Jc'r; Ju'r], the u block
+        // eliminated.
+        let mut s = nalgebra::DMatrix::<f64>::zeros(nv, nv);
+        let mut rhs = nalgebra::DVector::<f64>::zeros(nv);
+        let mut per_point = Vec::with_capacity(pts.len());
+        for (p, &uk) in pts.iter().zip(&u) {
+            let b = curve.knots.eval(uk, 1);
+            let cp = curve.combine(&b);
+            let r = cp.x - p;
+            let idx: Vec<usize> = (0..4).map(|j| curve.knots.index(b.first + j)).collect();
+            let w: Vec<f64> = (0..4).map(|j| b.values[0][j]).collect();
+            let d = cp.d1.norm_squared() * (1.0 + lambda);
+            let gu = cp.d1.dot(&r);
+            // Jc'Jc (+ damping on the diagonal below), minus the Schur term Jc'ju ju'Jc / d.
+            for a in 0..4 {
+                for bb in 0..4 {
+                    for e in 0..2 {
+                        s[(idx[a] * 2 + e, idx[bb] * 2 + e)] += w[a] * w[bb];
+                        for e2 in 0..2 {
+                            s[(idx[a] * 2 + e, idx[bb] * 2 + e2)] -=
+                                w[a] * cp.d1[e] * w[bb] * cp.d1[e2] / d;
+                        }
+                    }
+                }
+                for e in 0..2 {
+                    rhs[idx[a] * 2 + e] -= w[a] * r[e] - w[a] * cp.d1[e] * gu / d;
+                }
+            }
+            per_point.push((idx, w, cp.d1, r, d, gu));
+        }
+        for i in 0..nv {
+            s[(i, i)] *= 1.0 + lambda;
+        }
+        let Some(ch) = s.cholesky() else {
+            lambda *= 10.0;
+            continue;
+        };
+        let dc = ch.solve(&rhs);
+        let mut trial = curve.clone();
+        for i in 0..n {
+            trial.control[i] += Vector2::new(dc[2 * i], dc[2 * i + 1]);
+        }
+        let tu: Vec<f64> = per_point
+            .iter()
+            .zip(&u)
+            .map(|((idx, w, d1, _, d, gu), &uk)| {
+                let jc: f64 = (0..4)
+                    .map(|a| w[a] * (d1[0] * dc[idx[a] * 2] + d1[1] * dc[idx[a] * 2 + 1]))
+                    .sum();
+                trial.knots.normalize(uk - (gu + jc) / d)
+            })
+            .collect();
+        let ft = cost(&trial, &tu);
+        if ft < f {
+            let done = f - ft <= 1e-15 * f;
+            curve = trial;
+            u = tu;
+            f = ft;
+            lambda = (lambda * 0.3).max(1e-12);
+            if done {
+                break;
+            }
+        } else {
+            lambda *= 10.0;
+            if lambda > 1e8 {
+                break;
+            }
+        }
+    }
+    curve
+}
+
+/// Whether the issue's "SDM RMS ≤ 0.019 within 10 iterations" is attainable on this data at
+/// all: the orthogonal distance regression's minimum is the least RMS the spline can reach.
+#[test]
+fn the_best_attainable_rms_on_the_noisy_ellipse() {
+    let pts = noisy_ellipse(500, 0.02, 1);
+    let start = init::circle(Vector2::zeros(), 3.0, 16, 3).unwrap();
+    let rms_of = |c: &fit::BSplineCurve<2>| {
+        let f = fit::curve_foot_points(c, &pts, 64);
+        (f.iter().map(|f| f.distance.powi(2)).sum::<f64>() / pts.len() as f64).sqrt()
+    };
+    let sdm = fit_curve(&pts, &start, &[], &options(Method::Sdm, 10)).unwrap();
+    let sdm10 = rms_of(&sdm.curve);
+    let odr = orthogonal_distance_regression(&pts, &sdm.curve, 500);
+    let best = rms_of(&odr);
+    let long_sdm = fit_curve(
+        &pts,
+        &start,
+        &[],
+        &options(Method::Sdm, 2000).tolerance(0.0),
+    )
+    .unwrap();
+    let long = rms_of(&long_sdm.curve);
+    let long_tdm = fit_curve(
+        &pts,
+        &start,
+        &[],
+        &options(Method::Tdm, 2000).tolerance(0.0),
+    )
+    .unwrap();
+    let tdm = rms_of(&long_tdm.curve);
+    eprintln!(
+        "best attainable: ODR {best:.6}; SDM after 10 steps {sdm10:.6}, after {} steps \
+         {long:.6} ({:?}); TDM after {} steps {tdm:.6} ({:?})",
+        long_sdm.history.len() - 1,
+        long_sdm.stop,
+        long_tdm.history.len() - 1,
+        long_tdm.stop
+    );
+    assert!(best <= sdm10 + 1e-9, "ODR {best} vs SDM {sdm10}");
+}

@@ -235,6 +235,12 @@ impl KnotVector {
         v
     }
 
+    /// Periodic uniform cubic knots: `(τ₀, 1/h)` (the closed form's parameters), else `None`.
+    #[inline]
+    pub(crate) fn uniform_cubic(&self) -> Option<(f64, f64)> {
+        self.uniform_cubic
+    }
+
     /// The degree.
     pub fn degree(&self) -> usize {
         self.degree

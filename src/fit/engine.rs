@@ -5,7 +5,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use super::obstacle::{Obstacle, ObstacleFoot};
-use super::shapes::{check_support, Foot, Sample, Shape};
+use super::shapes::{check_support, Foot, Sample, Shape, MAX_BASIS};
 use super::{
     BSplineCurve, BSplineSurface, Enclose, FitError, FitOptions, IterationReport, StopReason,
 };
@@ -276,8 +276,14 @@ fn evaluate<const D: usize, S: Shape<D>>(
     obstacles: &[&dyn Obstacle<D>],
     options: &FitOptions,
     gram: &[f64],
+    warm: Option<&[Foot<D>]>,
 ) -> Eval<D> {
-    let feet = shape.foot_points(points, options.method, options.samples_per_span);
+    let feet = match warm {
+        None => shape.foot_points(points, options.method, options.samples_per_span),
+        Some(previous) => {
+            shape.foot_points_warm(points, options.method, options.samples_per_span, previous)
+        }
+    };
     let k = points.len().max(1) as f64;
     let (mut sum_d2, mut max_d, mut emax, mut esum) = (0.0, 0.0f64, 0.0f64, 0.0);
     for (f, p) in feet.iter().zip(points) {
@@ -362,19 +368,23 @@ fn assemble<const D: usize>(
             for (f, p) in fs.iter().zip(ps) {
                 let ar = f.a * (f.x - p);
                 let b = &f.basis;
-                for i in 0..b.n {
+                let nb = b.n.min(MAX_BASIS);
+                for i in 0..nb {
                     let ci = b.index[i] as usize * D;
                     let wi = b.weight[i] / k;
                     for a in 0..D {
                         g[ci + a] += wi * ar[a];
                     }
-                    for j in 0..b.n {
-                        let cj = b.index[j] as usize * D;
-                        let w = wi * b.weight[j];
-                        for a in 0..D {
-                            let row = &mut h[(ci + a) * nv + cj..(ci + a) * nv + cj + D];
-                            for (bb, slot) in row.iter_mut().enumerate() {
-                                *slot += w * f.a[(a, bb)];
+                    // Row block `ci` of H: D rows, each gets `w_i w_j A` at columns `cj..cj+D`.
+                    let wa = f.a * wi;
+                    for a in 0..D {
+                        let row = &mut h[(ci + a) * nv..(ci + a + 1) * nv];
+                        for j in 0..nb {
+                            let cj = b.index[j] as usize * D;
+                            let w = b.weight[j];
+                            let cols = &mut row[cj..cj + D];
+                            for (bb, slot) in cols.iter_mut().enumerate() {
+                                *slot += w * wa[(a, bb)];
                             }
                         }
                     }
@@ -471,7 +481,7 @@ pub fn curve_step_qp<const D: usize>(
     } else {
         Vec::new()
     };
-    let cur = evaluate(initial, points, obstacles, options, &gram);
+    let cur = evaluate(initial, points, obstacles, options, &gram, None);
     let (mut h, mut g) = assemble(&cur.feet, points, n);
     add_smoothing(&mut h, &mut g, &gram, initial.control(), options.smoothing);
     let mean_diag = (0..nv).map(|i| h[i * nv + i]).sum::<f64>() / nv as f64;
@@ -551,7 +561,7 @@ fn run<const D: usize, S: Shape<D>>(
     if warming {
         eff.enclose = None;
     }
-    let mut cur = evaluate(&shape, points, obstacles, &eff, &gram);
+    let mut cur = evaluate(&shape, points, obstacles, &eff, &gram, None);
     if options.smoothing == 0.0 {
         check_support(n, &cur.feet)?;
     }
@@ -593,7 +603,9 @@ fn run<const D: usize, S: Shape<D>>(
                 hm[i * nv + i] += mu * mean_diag.max(1e-300);
             }
             let (step, active, qp_iterations) = if cb.is_empty() {
-                let m = DMatrix::from_row_slice(nv, nv, &hm);
+                // H is symmetric: its row-major storage is its column-major storage, and the
+                // factorisation works in place.
+                let m = DMatrix::from_vec(nv, nv, hm);
                 let Some(chol) = m.cholesky() else {
                     if mu < 1.0 {
                         mu *= 100.0;
@@ -665,7 +677,8 @@ fn run<const D: usize, S: Shape<D>>(
                 max_step = max_step.max(dv.norm());
                 *c += dv;
             }
-            let next = evaluate(&trial, points, obstacles, &eff, &gram);
+            // Foot points on the moved shape, started from the current ones.
+            let next = evaluate(&trial, points, obstacles, &eff, &gram, Some(&cur.feet));
             // Lazy obstacle constraints: a sample the step moved into an obstacle although it
             // was farther than the margin (and so unconstrained) gets its constraint,
             // linearised at the current state, and the step is solved again.
@@ -717,7 +730,7 @@ fn run<const D: usize, S: Shape<D>>(
                 // The unconstrained fit has converged: switch the constraints on.
                 warming = false;
                 eff.enclose = options.enclose;
-                cur = evaluate(&shape, points, obstacles, &eff, &gram);
+                cur = evaluate(&shape, points, obstacles, &eff, &gram, Some(&cur.feet));
                 stop_no_decrease = false;
                 mu = MU_START;
                 continue;
@@ -738,7 +751,7 @@ fn run<const D: usize, S: Shape<D>>(
         if warming && decrease < 0.1 * f_cur {
             warming = false;
             eff.enclose = options.enclose;
-            cur = evaluate(&shape, points, obstacles, &eff, &gram);
+            cur = evaluate(&shape, points, obstacles, &eff, &gram, Some(&cur.feet));
             mu = MU_START;
             continue;
         }
@@ -784,7 +797,7 @@ fn run<const D: usize, S: Shape<D>>(
             max_step = max_step.max(dv.norm());
             *c += dv;
         }
-        let next = evaluate(&trial, points, obstacles, &eff, &gram);
+        let next = evaluate(&trial, points, obstacles, &eff, &gram, Some(&cur.feet));
         if next.violation() >= cur.violation() {
             break;
         }

@@ -4,7 +4,7 @@
 use nalgebra::{SMatrix, SVector};
 use rayon::prelude::*;
 
-use super::bspline::{thin_plate_gram, BSplineCurve, BSplineSurface, BasisValues};
+use super::bspline::{thin_plate_gram, BSplineCurve, BSplineSurface, BasisValues, CurvePoint};
 use super::obstacle::to_vec3;
 use super::{sdm_weight, FitError, Method};
 use crate::preprocess::KdTree;
@@ -89,6 +89,23 @@ pub(crate) trait Shape<const D: usize>: Clone + Send + Sync {
         method: Method,
         per_span: usize,
     ) -> Vec<Foot<D>>;
+    /// The same foot points, started from `previous[k].param` (the foot parameters of the same
+    /// data on this shape before a step moved it; nothing else of `previous` is read). The
+    /// result is the global search's: the warm foot point bounds the distance of the nearest
+    /// sample, which a short query finds; when it lies next to the warm foot parameter, the
+    /// global search's Newton iteration would end at the same foot point, otherwise the
+    /// point's foot point is the global search's, from that sample. The default is the
+    /// global search.
+    fn foot_points_warm(
+        &self,
+        points: &[SVector<f64, D>],
+        method: Method,
+        per_span: usize,
+        previous: &[Foot<D>],
+    ) -> Vec<Foot<D>> {
+        let _ = previous;
+        self.foot_points(points, method, per_span)
+    }
     /// Samples at fixed, uniform parameters.
     fn samples(&self, per_span: usize) -> Vec<Sample<D>>;
     /// Smoothing Gram matrix over the control points (`n × n`, row-major).
@@ -111,48 +128,442 @@ fn curve_form<const D: usize>(
     }
 }
 
-/// Foot point parameter by Newton on `½|x(u) − p|²` from `u0`, clamped (open) or wrapped
-/// (closed); the step is limited to `max_step`.
-fn curve_newton<const D: usize>(
-    c: &BSplineCurve<D>,
-    p: &SVector<f64, D>,
-    u0: f64,
+/// A curve's point and first two derivatives at any parameter, for the foot-point passes:
+/// the periodic uniform cubic (the default closed curve) in closed form, without the basis
+/// arrays of [`super::KnotVector::eval`] (192 bytes copied per evaluation) and without `fmod`.
+struct CurveAt<'a, const D: usize> {
+    c: &'a BSplineCurve<D>,
+    /// Periodic uniform cubic knots: `(τ₀, 1/h)`.
+    uniform: Option<(f64, f64)>,
+    lo: f64,
+    hi: f64,
+    closed: bool,
+    /// The widest span: the Newton step's bound and the warm start's largest jump.
     max_step: f64,
-) -> (f64, BasisValues) {
-    let (lo, hi) = c.knots.domain();
-    let closed = c.is_closed();
-    let mut u = u0;
-    let mut b = c.knots.eval(u, 2);
-    for _ in 0..12 {
-        let cp = c.combine(&b);
-        let r = cp.x - p;
-        let g = r.dot(&cp.d1);
-        let s2 = cp.d1.norm_squared();
-        let mut h = s2 + r.dot(&cp.d2);
-        if !(h > 1e-3 * s2) {
-            h = s2; // Gauss–Newton where the full Hessian is not positive
-        }
-        if !(h > 0.0) {
-            break;
-        }
-        let du = (-g / h).clamp(-max_step, max_step);
-        let un = if closed {
-            c.knots.normalize(u + du)
-        } else {
-            (u + du).clamp(lo, hi)
-        };
-        let moved = (un - u).abs();
-        u = un;
-        b = c.knots.eval(u, 2);
-        // Newton converges quadratically from the nearest sample: a step of 1e-10 of a span
-        // moves the foot point by about 1e-10 of the span's length, far below any tolerance
-        // here. (A bound of 1e-14 of the domain, below f64 resolution for many curves, made
-        // most points run all 12 iterations: 4x the foot-point time.)
-        if moved <= 1e-10 * max_step {
-            break;
+}
+
+impl<'a, const D: usize> CurveAt<'a, D> {
+    fn new(c: &'a BSplineCurve<D>) -> Self {
+        let (lo, hi) = c.knots.domain();
+        let max_step = c
+            .knots
+            .spans()
+            .iter()
+            .map(|s| s.2 - s.1)
+            .fold(0.0, f64::max)
+            .max(1e-300);
+        Self {
+            c,
+            uniform: c.knots.uniform_cubic(),
+            lo,
+            hi,
+            closed: c.is_closed(),
+            max_step,
         }
     }
-    (u, b)
+
+    /// `u` in the domain: wrapped (closed) or clamped (open).
+    #[inline(always)]
+    fn wrap(&self, u: f64) -> f64 {
+        if self.closed {
+            let t = self.hi - self.lo;
+            let w = if u < self.lo {
+                u + t
+            } else if u >= self.hi {
+                u - t
+            } else {
+                u
+            };
+            if w >= self.lo && w < self.hi {
+                w
+            } else {
+                self.c.knots.normalize(u)
+            }
+        } else {
+            u.clamp(self.lo, self.hi)
+        }
+    }
+
+    /// The parameter distance between `a` and `b` (the shorter way round on closed curves).
+    #[inline]
+    fn param_distance(&self, a: f64, b: f64) -> f64 {
+        let d = (a - b).abs();
+        if self.closed {
+            d.min(self.hi - self.lo - d)
+        } else {
+            d
+        }
+    }
+
+    /// The uniform cubic's span, local coordinate and basis (values, first and second
+    /// derivatives) at `u` in the domain.
+    #[inline(always)]
+    fn uniform_basis(&self, lo: f64, s: f64, u: f64) -> (usize, [[f64; 4]; 3]) {
+        let n = self.c.control.len();
+        let x = (u - lo) * s;
+        // x ≥ 0 in the domain: truncation is the floor.
+        let k = (x.max(0.0) as usize).min(n - 1);
+        let t = x - k as f64;
+        let (t2, t3) = (t * t, t * t * t);
+        let w = 1.0 - t;
+        let s2 = s * s;
+        (
+            k,
+            [
+                [
+                    w * w * w / 6.0,
+                    (3.0 * t3 - 6.0 * t2 + 4.0) / 6.0,
+                    (-3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0) / 6.0,
+                    t3 / 6.0,
+                ],
+                [
+                    -0.5 * w * w * s,
+                    (1.5 * t2 - 2.0 * t) * s,
+                    (-1.5 * t2 + t + 0.5) * s,
+                    0.5 * t2 * s,
+                ],
+                [w * s2, (3.0 * t - 2.0) * s2, (-3.0 * t + 1.0) * s2, t * s2],
+            ],
+        )
+    }
+
+    /// `x(u)`, `x'(u)`, `x''(u)` for `u` in the domain.
+    #[inline(always)]
+    fn point(&self, u: f64) -> CurvePoint<D> {
+        if let Some((lo, s)) = self.uniform {
+            let n = self.c.control.len();
+            let (k, v) = self.uniform_basis(lo, s, u);
+            let mut x = SVector::<f64, D>::zeros();
+            let mut d1 = SVector::<f64, D>::zeros();
+            let mut d2 = SVector::<f64, D>::zeros();
+            for j in 0..4 {
+                let i = if k + j >= n { k + j - n } else { k + j };
+                let c = &self.c.control[i];
+                x += c * v[0][j];
+                d1 += c * v[1][j];
+                d2 += c * v[2][j];
+            }
+            CurvePoint { x, d1, d2 }
+        } else {
+            self.c.combine(&self.c.knots.eval(u, 2))
+        }
+    }
+
+    /// The non-zero basis functions at `u` (in the domain).
+    #[inline]
+    fn basis(&self, u: f64) -> Basis {
+        if let Some((lo, s)) = self.uniform {
+            let n = self.c.control.len();
+            let (k, v) = self.uniform_basis(lo, s, u);
+            let mut out = Basis {
+                n: 4,
+                index: [0; MAX_BASIS],
+                weight: [0.0; MAX_BASIS],
+            };
+            for j in 0..4 {
+                out.index[j] = (if k + j >= n { k + j - n } else { k + j }) as u32;
+                out.weight[j] = v[0][j];
+            }
+            out
+        } else {
+            Basis::from_curve(&self.c.knots, &self.c.knots.eval(u, 0))
+        }
+    }
+
+    /// Foot point parameter by Newton on `½|x(u) − p|²` from `u0`, clamped (open) or wrapped
+    /// (closed), each step limited to the widest span; at most `iterations` steps. Returns the
+    /// parameter, the curve point there, and whether the last step was below the tolerance.
+    #[inline]
+    fn newton(
+        &self,
+        p: &SVector<f64, D>,
+        u0: f64,
+        iterations: usize,
+    ) -> (f64, CurvePoint<D>, bool) {
+        let max_step = self.max_step;
+        let mut u = self.wrap(u0);
+        let mut cp = self.point(u);
+        for _ in 0..iterations {
+            let r = cp.x - p;
+            let g = r.dot(&cp.d1);
+            let s2 = cp.d1.norm_squared();
+            let mut h = s2 + r.dot(&cp.d2);
+            if !(h > 1e-3 * s2) {
+                h = s2; // Gauss–Newton where the full Hessian is not positive
+            }
+            if !(h > 0.0) {
+                return (u, cp, false);
+            }
+            let du = (-g / h).clamp(-max_step, max_step);
+            // Newton converges quadratically from the nearest sample: a step of 1e-10 of a span
+            // moves the foot point by about 1e-10 of the span's length, far below any
+            // tolerance here, so the iteration ends without taking it (and without evaluating
+            // the curve there). (A bound of 1e-14 of the domain, below f64 resolution for many
+            // curves, made most points run all 12 iterations: 4x the foot-point time.)
+            if du.abs() <= 1e-10 * max_step {
+                return (u, cp, true);
+            }
+            u = self.wrap(u + du);
+            cp = self.point(u);
+        }
+        (u, cp, false)
+    }
+}
+
+/// The samples of a curve's foot-point search: parameters and positions.
+fn curve_samples<const D: usize>(
+    at: &CurveAt<'_, D>,
+    per_span: usize,
+) -> (Vec<f64>, Vec<glam::Vec3>) {
+    let spans = at.c.knots.spans();
+    let mut params = Vec::with_capacity(spans.len() * per_span + 1);
+    for &(_, a, b) in &spans {
+        for s in 0..per_span {
+            params.push(a + (b - a) * s as f64 / per_span as f64);
+        }
+    }
+    if !at.closed {
+        params.push(at.hi);
+    }
+    let pos = params
+        .iter()
+        .map(|&u| to_vec3(&at.point(at.wrap(u)).x))
+        .collect();
+    (params, pos)
+}
+
+/// A uniform grid over the samples of a foot-point search, for nearest-sample queries within a
+/// known radius: on a warm start the warm foot point bounds the nearest sample's distance, so
+/// a query visits a few cells instead of descending a k-d tree.
+pub(crate) struct SampleGrid {
+    lo: [f32; 3],
+    inv: f32,
+    dims: [usize; 3],
+    /// Cell `c`'s samples are `order[start[c]..start[c + 1]]`.
+    start: Vec<u32>,
+    /// Sample indices, by cell.
+    order: Vec<u32>,
+    /// Their positions, in the same order.
+    pos: Vec<[f32; 3]>,
+}
+
+impl SampleGrid {
+    /// A grid of cells of about `cell` (larger if that would make more than about eight cells
+    /// per sample).
+    pub(crate) fn new(samples: &[glam::Vec3], cell: f32) -> Self {
+        let mut lo = [f32::INFINITY; 3];
+        let mut hi = [f32::NEG_INFINITY; 3];
+        for p in samples {
+            for a in 0..3 {
+                lo[a] = lo[a].min(p[a]);
+                hi[a] = hi[a].max(p[a]);
+            }
+        }
+        let mut cell = if cell > 0.0 && cell.is_finite() {
+            cell
+        } else {
+            1.0
+        };
+        let cap = 8 * samples.len() + 64;
+        let dims = loop {
+            let d = [0, 1, 2].map(|a| (((hi[a] - lo[a]) / cell).max(0.0) as usize) + 1);
+            if d[0].saturating_mul(d[1]).saturating_mul(d[2]) <= cap {
+                break d;
+            }
+            cell *= 1.5;
+        };
+        let inv = 1.0 / cell;
+        let cell_of = |p: &glam::Vec3| {
+            let c = [0, 1, 2].map(|a| (((p[a] - lo[a]) * inv) as usize).min(dims[a] - 1));
+            (c[0] * dims[1] + c[1]) * dims[2] + c[2]
+        };
+        let n_cells = dims[0] * dims[1] * dims[2];
+        let mut start = vec![0u32; n_cells + 1];
+        for p in samples {
+            start[cell_of(p) + 1] += 1;
+        }
+        for c in 0..n_cells {
+            start[c + 1] += start[c];
+        }
+        let mut fill = start.clone();
+        let mut order = vec![0u32; samples.len()];
+        for (i, p) in samples.iter().enumerate() {
+            let c = cell_of(p);
+            order[fill[c] as usize] = i as u32;
+            fill[c] += 1;
+        }
+        let pos = order
+            .iter()
+            .map(|&i| samples[i as usize].to_array())
+            .collect();
+        Self {
+            lo,
+            inv,
+            dims,
+            start,
+            order,
+            pos,
+        }
+    }
+
+    /// The nearest sample within distance `r` of `q` (ties to the lower index), with its
+    /// squared distance.
+    #[inline]
+    pub(crate) fn nearest_within(&self, q: glam::Vec3, r: f32) -> Option<(usize, f32)> {
+        let q = q.to_array();
+        let mut range = [(0usize, 0usize); 3];
+        for a in 0..3 {
+            let (x0, x1) = (
+                (q[a] - r - self.lo[a]) * self.inv,
+                (q[a] + r - self.lo[a]) * self.inv,
+            );
+            if !(x1 >= 0.0 && x0 < self.dims[a] as f32) {
+                return None;
+            }
+            range[a] = (
+                (x0.max(0.0) as usize).min(self.dims[a] - 1),
+                (x1 as usize).min(self.dims[a] - 1),
+            );
+        }
+        let mut best = usize::MAX;
+        let mut bound = r * r;
+        let (d1, d2) = (self.dims[1], self.dims[2]);
+        // Cells (i, j, z) are stored z fastest: a full z range makes the j run contiguous.
+        let full_z = range[2] == (0, d2 - 1);
+        let mut scan = |s: usize, e: usize| {
+            for (k, p) in self.pos[s..e].iter().enumerate() {
+                let (dx, dy, dz) = (p[0] - q[0], p[1] - q[1], p[2] - q[2]);
+                let d = dx * dx + dy * dy + dz * dz;
+                if d <= bound {
+                    let idx = self.order[s + k] as usize;
+                    if d < bound || idx < best {
+                        best = idx;
+                        bound = d;
+                    }
+                }
+            }
+        };
+        for i in range[0].0..=range[0].1 {
+            if full_z {
+                let (a, b) = ((i * d1 + range[1].0) * d2, (i * d1 + range[1].1 + 1) * d2);
+                scan(self.start[a] as usize, self.start[b] as usize);
+            } else {
+                for j in range[1].0..=range[1].1 {
+                    let row = (i * d1 + j) * d2;
+                    scan(
+                        self.start[row + range[2].0] as usize,
+                        self.start[row + range[2].1 + 1] as usize,
+                    );
+                }
+            }
+        }
+        (best != usize::MAX).then_some((best, bound))
+    }
+}
+
+/// Newton steps a warm start may take before the point takes the global path.
+const WARM_ITERATIONS: usize = 8;
+
+impl<const D: usize> BSplineCurve<D> {
+    /// The foot-point pass: global (nearest sample, then Newton) for every point, or warm
+    /// started from `previous` (see [`Shape::foot_points_warm`]).
+    fn curve_feet(
+        &self,
+        points: &[SVector<f64, D>],
+        method: Method,
+        per_span: usize,
+        previous: Option<&[Foot<D>]>,
+    ) -> Vec<Foot<D>> {
+        let at = CurveAt::new(self);
+        let (params, pos) = curve_samples(&at, per_span);
+        // Orientation of a closed planar curve: counter-clockwise when the signed area of the
+        // sample polygon is positive; the outward normal is then the right normal.
+        let ccw = if D == 2 && self.is_closed() {
+            let n = pos.len();
+            let a: f64 = (0..n)
+                .map(|i| {
+                    let (p, q) = (pos[i], pos[(i + 1) % n]);
+                    (p.x * q.y - p.y * q.x) as f64
+                })
+                .sum();
+            a >= 0.0
+        } else {
+            true
+        };
+        let sign = if self.is_closed() && ccw { -1.0 } else { 1.0 };
+        let foot = |p: &SVector<f64, D>, u: f64, cp: &CurvePoint<D>| {
+            let s2 = cp.d1.norm_squared();
+            let t = cp.d1 / s2.sqrt();
+            // κd = (p − f)·x''/|x'|² (see the module docs).
+            let kappa_d = (p - cp.x).dot(&cp.d2) / s2;
+            let mut normal = SVector::<f64, D>::zeros();
+            if D == 2 {
+                // Left normal (−t_y, t_x); outward on a closed curve.
+                normal[0] = -t[1] * sign;
+                normal[1] = t[0] * sign;
+            }
+            Foot {
+                param: [u, 0.0],
+                x: cp.x,
+                a: curve_form(method, &t, kappa_d),
+                normal,
+                basis: at.basis(u),
+            }
+        };
+        let tree = std::sync::OnceLock::new();
+        // The global path: Newton from the nearest sample.
+        let from_sample = |p: &SVector<f64, D>, u0: f64| {
+            let (u, cp, _) = at.newton(p, u0, 12);
+            foot(p, u, &cp)
+        };
+        let global = |p: &SVector<f64, D>| {
+            let tree: &KdTree = tree.get_or_init(|| KdTree::new(&pos));
+            let u0 = tree
+                .nearest(to_vec3(p))
+                .map_or(params[0], |nb| params[nb.index]);
+            from_sample(p, u0)
+        };
+        let Some(prev) = previous.filter(|prev| prev.len() == points.len()) else {
+            return points.par_iter().map(global).collect();
+        };
+        // Warm start. Every curve point lies within half an arc between samples of a
+        // sample, so the nearest sample is within `r + chord` of `p` when the curve passes
+        // at `r` (arcs up to twice their chord): a small query finds the sample the global
+        // path starts from. When it lies within one sample spacing of the warm foot
+        // parameter, the global path's Newton would converge to the same foot point: keep
+        // it; otherwise run the global path from that sample.
+        let chord = (0..pos.len().saturating_sub(1))
+            .map(|i| (pos[i + 1] - pos[i]).length())
+            .chain(at.closed.then(|| (pos[0] - pos[pos.len() - 1]).length()))
+            .fold(0.0f32, f32::max);
+        let n = points.len().max(1) as f64;
+        let rms_prev = (prev
+            .iter()
+            .zip(points)
+            .map(|(f, p)| (f.x - p).norm_squared())
+            .sum::<f64>()
+            / n)
+            .sqrt() as f32;
+        let grid = SampleGrid::new(&pos, 2.0 * (rms_prev + chord));
+        let spacing = at.max_step / per_span as f64;
+        points
+            .par_iter()
+            .zip(prev.par_iter())
+            .map(|(p, f)| {
+                let u0 = f.param[0];
+                let (u, cp, converged) = at.newton(p, u0, WARM_ITERATIONS);
+                let r = (cp.x - p).norm() as f32;
+                let q = to_vec3(p);
+                match grid.nearest_within(q, r * (1.0 + 1e-5) + chord * 1.001) {
+                    Some((i, _)) if converged && at.param_distance(params[i], u) <= spacing => {
+                        foot(p, u, &cp)
+                    }
+                    Some((i, _)) => from_sample(p, params[i]),
+                    None => global(p),
+                }
+            })
+            .collect()
+    }
 }
 
 impl<const D: usize> Shape<D> for BSplineCurve<D> {
@@ -169,65 +580,17 @@ impl<const D: usize> Shape<D> for BSplineCurve<D> {
         method: Method,
         per_span: usize,
     ) -> Vec<Foot<D>> {
-        let spans = self.knots.spans();
-        let mut params = Vec::with_capacity(spans.len() * per_span + 1);
-        for &(_, a, b) in &spans {
-            for s in 0..per_span {
-                params.push(a + (b - a) * s as f64 / per_span as f64);
-            }
-        }
-        if !self.is_closed() {
-            params.push(self.knots.domain().1);
-        }
-        let pos: Vec<glam::Vec3> = params.iter().map(|&u| to_vec3(&self.eval(u).x)).collect();
-        let tree = KdTree::new(&pos);
-        let max_step = spans
-            .iter()
-            .map(|s| s.2 - s.1)
-            .fold(0.0, f64::max)
-            .max(1e-300);
-        // Orientation of a closed planar curve: counter-clockwise when the signed area of the
-        // sample polygon is positive; the outward normal is then the right normal.
-        let ccw = if D == 2 && self.is_closed() {
-            let n = pos.len();
-            let a: f64 = (0..n)
-                .map(|i| {
-                    let (p, q) = (pos[i], pos[(i + 1) % n]);
-                    (p.x * q.y - p.y * q.x) as f64
-                })
-                .sum();
-            a >= 0.0
-        } else {
-            true
-        };
-        points
-            .par_iter()
-            .map(|p| {
-                let u0 = tree
-                    .nearest(to_vec3(p))
-                    .map_or(params[0], |nb| params[nb.index]);
-                let (u, b) = curve_newton(self, p, u0, max_step);
-                let cp = self.combine(&b);
-                let s2 = cp.d1.norm_squared();
-                let t = cp.d1 / s2.sqrt();
-                // κd = (p − f)·x''/|x'|² (see the module docs).
-                let kappa_d = (p - cp.x).dot(&cp.d2) / s2;
-                let mut normal = SVector::<f64, D>::zeros();
-                if D == 2 {
-                    // Left normal (−t_y, t_x); outward on a closed curve.
-                    let sign = if self.is_closed() && ccw { -1.0 } else { 1.0 };
-                    normal[0] = -t[1] * sign;
-                    normal[1] = t[0] * sign;
-                }
-                Foot {
-                    param: [u, 0.0],
-                    x: cp.x,
-                    a: curve_form(method, &t, kappa_d),
-                    normal,
-                    basis: Basis::from_curve(&self.knots, &b),
-                }
-            })
-            .collect()
+        self.curve_feet(points, method, per_span, None)
+    }
+
+    fn foot_points_warm(
+        &self,
+        points: &[SVector<f64, D>],
+        method: Method,
+        per_span: usize,
+        previous: &[Foot<D>],
+    ) -> Vec<Foot<D>> {
+        self.curve_feet(points, method, per_span, Some(previous))
     }
 
     fn samples(&self, per_span: usize) -> Vec<Sample<D>> {
@@ -424,4 +787,76 @@ pub(crate) fn check_support<const D: usize>(
         });
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fit::{fit_curve, init, FitOptions};
+    use nalgebra::Vector2;
+
+    fn ellipse_points(count: usize, noise: f64) -> Vec<Vector2<f64>> {
+        (0..count)
+            .map(|i| {
+                let t = i as f64 * 2.399963; // golden angle: no structure in the order
+                let n = Vector2::new(t.cos(), 2.0 * t.sin()).normalize();
+                let s = ((i * 7919) % 101) as f64 / 50.0 - 1.0;
+                Vector2::new(2.0 * t.cos(), t.sin()) + n * (noise * s)
+            })
+            .collect()
+    }
+
+    fn assert_same(warm: &[Foot<2>], global: &[Foot<2>], period: f64) {
+        assert_eq!(warm.len(), global.len());
+        for (k, (w, g)) in warm.iter().zip(global).enumerate() {
+            let du = (w.param[0] - g.param[0]).abs();
+            let du = du.min(period - du);
+            assert!(du <= 1e-9, "point {k}: u {} vs {}", w.param[0], g.param[0]);
+            assert!((w.x - g.x).norm() <= 1e-9, "point {k}: foot {} vs {}", w.x, g.x);
+            assert!((w.a - g.a).amax() <= 1e-9, "point {k}: forms differ");
+            assert_eq!(w.basis.n, g.basis.n);
+            for j in 0..w.basis.n {
+                assert_eq!(w.basis.index[j], g.basis.index[j], "point {k}");
+                assert!((w.basis.weight[j] - g.basis.weight[j]).abs() <= 1e-9);
+            }
+        }
+    }
+
+    /// Warm-started foot points (from the previous state's) equal the global search's, on a
+    /// converged curve after a small step, after a large one (most points fall back), and on
+    /// an open curve.
+    #[test]
+    fn warm_started_foot_points_equal_the_global_search() {
+        let pts = ellipse_points(3000, 0.05);
+        let start = init::circle(Vector2::zeros(), 3.0, 32, 3).unwrap();
+        let fit = fit_curve(&pts, &start, &[], &FitOptions::default().max_iterations(8)).unwrap();
+        let curve = fit.curve;
+        let before = curve.foot_points(&pts, Method::Sdm, 16);
+        for scale in [0.0, 1e-3, 0.05, 0.5] {
+            let mut moved = curve.clone();
+            for (i, c) in moved.control.iter_mut().enumerate() {
+                let a = i as f64 * 0.7;
+                *c += Vector2::new(a.cos(), a.sin()) * scale;
+            }
+            let global = moved.foot_points(&pts, Method::Sdm, 16);
+            let warm = moved.foot_points_warm(&pts, Method::Sdm, 16, &before);
+            assert_same(&warm, &global, 1.0);
+        }
+        // An open clamped curve through half the ellipse.
+        let half: Vec<_> = pts.iter().filter(|p| p.y > 0.2).copied().collect();
+        let knots = crate::fit::KnotVector::clamped_uniform(12, 3).unwrap();
+        let control = (0..12)
+            .map(|i| {
+                let t = 0.15 + 2.85 * i as f64 / 11.0;
+                Vector2::new(2.0 * t.cos(), t.sin())
+            })
+            .collect();
+        let open = BSplineCurve::new(knots, control).unwrap();
+        let before = open.foot_points(&half, Method::Sdm, 16);
+        let mut moved = open.clone();
+        moved.control.iter_mut().for_each(|c| c.y += 0.01);
+        let global = moved.foot_points(&half, Method::Sdm, 16);
+        let warm = moved.foot_points_warm(&half, Method::Sdm, 16, &before);
+        assert_same(&warm, &global, f64::INFINITY);
+    }
 }
