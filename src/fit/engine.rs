@@ -358,7 +358,16 @@ fn assemble<const D: usize>(
 ) -> (Vec<f64>, Vec<f64>) {
     let nv = n_ctrl * D;
     let k = feet.len().max(1) as f64;
-    let chunk = (feet.len().div_ceil(16)).max(2048);
+    // At most 16 chunks of at least 2048 points, and at most 32 MB of partial sums (a 768 x 768
+    // H is 4.7 MB: 16 partials were 75 MB to allocate, fault in and add up).
+    let max_parts = (32 << 20) / (nv * nv * 8).max(1);
+    let parts_n = feet
+        .len()
+        .div_ceil(2048)
+        .min(16)
+        .min(max_parts.max(2))
+        .max(1);
+    let chunk = feet.len().div_ceil(parts_n).max(1);
     let parts: Vec<(Vec<f64>, Vec<f64>)> = feet
         .par_chunks(chunk)
         .zip(points.par_chunks(chunk))
@@ -400,6 +409,54 @@ fn assemble<const D: usize>(
         g.iter_mut().zip(&pg).for_each(|(a, b)| *a += b);
     }
     (h, g)
+}
+
+/// Systems of at least this many unknowns are factored sparse when sparse enough.
+const SPARSE_MIN: usize = 256;
+
+/// `H x = −g` for the symmetric positive definite `H` (row-major, `n × n`), or `None` when
+/// it has no Cholesky factor. Small or dense systems: nalgebra's dense Cholesky, in place (64
+/// curve control points: 128 unknowns). Large sparse ones (a 16 x 16 surface net: 768
+/// unknowns, each coupled with at most 7 x 7 control points, 6% of the entries): the sparse
+/// Cholesky of `nalgebra-sparse` in the given order. The net's `u`-major numbering makes `H`
+/// banded (half bandwidth `(p_v + 1 + p_u n_v) D`), so the factor fills in only within the
+/// band; a dense factorisation was 95% of a surface step.
+fn solve_spd(n: usize, h: Vec<f64>, g: &[f64]) -> Option<Vec<f64>> {
+    let nnz = if n >= SPARSE_MIN {
+        h.iter().filter(|v| **v != 0.0).count()
+    } else {
+        n * n
+    };
+    let x = if nnz * 5 > n * n {
+        // H is symmetric: its row-major storage is its column-major storage.
+        let chol = DMatrix::from_vec(n, n, h).cholesky()?;
+        chol.solve(&(-DVector::from_column_slice(g)))
+            .as_slice()
+            .to_vec()
+    } else {
+        let (mut offsets, mut rows, mut values) = (
+            Vec::with_capacity(n + 1),
+            Vec::with_capacity(nnz),
+            Vec::with_capacity(nnz),
+        );
+        offsets.push(0);
+        // Column j of the symmetric H is its row j.
+        for j in 0..n {
+            for (i, &v) in h[j * n..(j + 1) * n].iter().enumerate() {
+                if v != 0.0 {
+                    rows.push(i);
+                    values.push(v);
+                }
+            }
+            offsets.push(rows.len());
+        }
+        let csc =
+            nalgebra_sparse::CscMatrix::try_from_csc_data(n, n, offsets, rows, values).ok()?;
+        let chol = nalgebra_sparse::factorization::CscCholesky::factor(&csc).ok()?;
+        let x = chol.solve(&(-DVector::from_column_slice(g)));
+        x.as_slice().to_vec()
+    };
+    x.iter().all(|v| v.is_finite()).then_some(x)
 }
 
 /// Constraint rows `a·c ≤ b` with stable ids (enclosing: the data point's index; obstacles:
@@ -605,8 +662,7 @@ fn run<const D: usize, S: Shape<D>>(
             let (step, active, qp_iterations) = if cb.is_empty() {
                 // H is symmetric: its row-major storage is its column-major storage, and the
                 // factorisation works in place.
-                let m = DMatrix::from_vec(nv, nv, hm);
-                let Some(chol) = m.cholesky() else {
+                let Some(x) = solve_spd(nv, hm, &g) else {
                     if mu < 1.0 {
                         mu *= 100.0;
                         continue;
@@ -617,8 +673,7 @@ fn run<const D: usize, S: Shape<D>>(
                     }
                     .into());
                 };
-                let x = chol.solve(&(-DVector::from_column_slice(&g)));
-                (x.as_slice().to_vec(), Vec::new(), 0)
+                (x, Vec::new(), 0)
             } else {
                 let warm: Vec<usize> = ids
                     .iter()
@@ -838,4 +893,44 @@ struct Extra {
     proximal: f64,
     trials: usize,
     step: f64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The sparse path of `solve_spd` (a banded 300 x 300 system, like a surface net's) agrees
+    /// with the dense Cholesky, and both refuse an indefinite matrix.
+    #[test]
+    fn sparse_and_dense_solves_agree() {
+        let n = 300;
+        let band = 20;
+        let mut h = vec![0.0; n * n];
+        for i in 0..n {
+            for j in i.saturating_sub(band)..(i + band + 1).min(n) {
+                let v = if i == j {
+                    4.0 + (i % 7) as f64
+                } else {
+                    0.1 * (((i * 31 + j * 17) % 13) as f64 / 13.0 - 0.5)
+                };
+                h[i * n + j] = v;
+                h[j * n + i] = v;
+            }
+        }
+        let g: Vec<f64> = (0..n).map(|i| ((i * 7) % 11) as f64 - 5.0).collect();
+        let sparse = solve_spd(n, h.clone(), &g).unwrap();
+        let dense = DMatrix::from_row_slice(n, n, &h)
+            .cholesky()
+            .unwrap()
+            .solve(&(-DVector::from_column_slice(&g)));
+        let diff = sparse
+            .iter()
+            .zip(dense.iter())
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(diff < 1e-12, "{diff}");
+        let mut bad = h;
+        bad[5 * n + 5] = -1.0;
+        assert!(solve_spd(n, bad, &g).is_none());
+    }
 }
