@@ -812,7 +812,12 @@ mod tests {
             let du = (w.param[0] - g.param[0]).abs();
             let du = du.min(period - du);
             assert!(du <= 1e-9, "point {k}: u {} vs {}", w.param[0], g.param[0]);
-            assert!((w.x - g.x).norm() <= 1e-9, "point {k}: foot {} vs {}", w.x, g.x);
+            assert!(
+                (w.x - g.x).norm() <= 1e-9,
+                "point {k}: foot {} vs {}",
+                w.x,
+                g.x
+            );
             assert!((w.a - g.a).amax() <= 1e-9, "point {k}: forms differ");
             assert_eq!(w.basis.n, g.basis.n);
             for j in 0..w.basis.n {
