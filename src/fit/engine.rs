@@ -5,7 +5,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use super::obstacle::{Obstacle, ObstacleFoot};
-use super::shapes::{check_support, Foot, Sample, Shape};
+use super::shapes::{check_support, Foot, Sample, Shape, MAX_BASIS};
 use super::{
     BSplineCurve, BSplineSurface, Enclose, FitError, FitOptions, IterationReport, StopReason,
 };
@@ -393,8 +393,14 @@ fn evaluate<const D: usize, S: Shape<D>>(
     obstacles: &[&dyn Obstacle<D>],
     options: &FitOptions,
     gram: &[f64],
+    warm: Option<&[Foot<D>]>,
 ) -> Eval<D> {
-    let feet = shape.foot_points(points, options.method, options.samples_per_span);
+    let feet = match warm {
+        None => shape.foot_points(points, options.method, options.samples_per_span),
+        Some(previous) => {
+            shape.foot_points_warm(points, options.method, options.samples_per_span, previous)
+        }
+    };
     let k = points.len().max(1) as f64;
     let (mut sum_d2, mut max_d, mut emax, mut esum) = (0.0, 0.0f64, 0.0f64, 0.0);
     for (f, p) in feet.iter().zip(points) {
@@ -469,7 +475,16 @@ fn assemble<const D: usize>(
 ) -> (Vec<f64>, Vec<f64>) {
     let nv = n_ctrl * D;
     let k = feet.len().max(1) as f64;
-    let chunk = (feet.len().div_ceil(16)).max(2048);
+    // At most 16 chunks of at least 2048 points, and at most 32 MB of partial sums (a 768 x 768
+    // H is 4.7 MB: 16 partials were 75 MB to allocate, fault in and add up).
+    let max_parts = (32 << 20) / (nv * nv * 8).max(1);
+    let parts_n = feet
+        .len()
+        .div_ceil(2048)
+        .min(16)
+        .min(max_parts.max(2))
+        .max(1);
+    let chunk = feet.len().div_ceil(parts_n).max(1);
     let parts: Vec<(Vec<f64>, Vec<f64>)> = feet
         .par_chunks(chunk)
         .zip(points.par_chunks(chunk))
@@ -479,19 +494,23 @@ fn assemble<const D: usize>(
             for (f, p) in fs.iter().zip(ps) {
                 let ar = f.a * (f.x - p);
                 let b = &f.basis;
-                for i in 0..b.n {
+                let nb = b.n.min(MAX_BASIS);
+                for i in 0..nb {
                     let ci = b.index[i] as usize * D;
                     let wi = b.weight[i] / k;
                     for a in 0..D {
                         g[ci + a] += wi * ar[a];
                     }
-                    for j in 0..b.n {
-                        let cj = b.index[j] as usize * D;
-                        let w = wi * b.weight[j];
-                        for a in 0..D {
-                            let row = &mut h[(ci + a) * nv + cj..(ci + a) * nv + cj + D];
-                            for (bb, slot) in row.iter_mut().enumerate() {
-                                *slot += w * f.a[(a, bb)];
+                    // Row block `ci` of H: D rows, each gets `w_i w_j A` at columns `cj..cj+D`.
+                    let wa = f.a * wi;
+                    for a in 0..D {
+                        let row = &mut h[(ci + a) * nv..(ci + a + 1) * nv];
+                        for j in 0..nb {
+                            let cj = b.index[j] as usize * D;
+                            let w = b.weight[j];
+                            let cols = &mut row[cj..cj + D];
+                            for (bb, slot) in cols.iter_mut().enumerate() {
+                                *slot += w * wa[(a, bb)];
                             }
                         }
                     }
@@ -507,6 +526,54 @@ fn assemble<const D: usize>(
         g.iter_mut().zip(&pg).for_each(|(a, b)| *a += b);
     }
     (h, g)
+}
+
+/// Systems of at least this many unknowns are factored sparse when sparse enough.
+const SPARSE_MIN: usize = 256;
+
+/// `H x = −g` for the symmetric positive definite `H` (row-major, `n × n`), or `None` when
+/// it has no Cholesky factor. Small or dense systems: nalgebra's dense Cholesky, in place (64
+/// curve control points: 128 unknowns). Large sparse ones (a 16 x 16 surface net: 768
+/// unknowns, each coupled with at most 7 x 7 control points, 6% of the entries): the sparse
+/// Cholesky of `nalgebra-sparse` in the given order. The net's `u`-major numbering makes `H`
+/// banded (half bandwidth `(p_v + 1 + p_u n_v) D`), so the factor fills in only within the
+/// band; a dense factorisation was 95% of a surface step.
+fn solve_spd(n: usize, h: Vec<f64>, g: &[f64]) -> Option<Vec<f64>> {
+    let nnz = if n >= SPARSE_MIN {
+        h.iter().filter(|v| **v != 0.0).count()
+    } else {
+        n * n
+    };
+    let x = if nnz * 5 > n * n {
+        // H is symmetric: its row-major storage is its column-major storage.
+        let chol = DMatrix::from_vec(n, n, h).cholesky()?;
+        chol.solve(&(-DVector::from_column_slice(g)))
+            .as_slice()
+            .to_vec()
+    } else {
+        let (mut offsets, mut rows, mut values) = (
+            Vec::with_capacity(n + 1),
+            Vec::with_capacity(nnz),
+            Vec::with_capacity(nnz),
+        );
+        offsets.push(0);
+        // Column j of the symmetric H is its row j.
+        for j in 0..n {
+            for (i, &v) in h[j * n..(j + 1) * n].iter().enumerate() {
+                if v != 0.0 {
+                    rows.push(i);
+                    values.push(v);
+                }
+            }
+            offsets.push(rows.len());
+        }
+        let csc =
+            nalgebra_sparse::CscMatrix::try_from_csc_data(n, n, offsets, rows, values).ok()?;
+        let chol = nalgebra_sparse::factorization::CscCholesky::factor(&csc).ok()?;
+        let x = chol.solve(&(-DVector::from_column_slice(g)));
+        x.as_slice().to_vec()
+    };
+    x.iter().all(|v| v.is_finite()).then_some(x)
 }
 
 /// Constraint rows `a·c ≤ b` with stable ids (enclosing: the data point's index; obstacles:
@@ -588,7 +655,7 @@ pub fn curve_step_qp<const D: usize>(
     } else {
         Vec::new()
     };
-    let cur = evaluate(initial, points, obstacles, options, &gram);
+    let cur = evaluate(initial, points, obstacles, options, &gram, None);
     let (mut h, mut g) = assemble(&cur.feet, points, n);
     add_smoothing(&mut h, &mut g, &gram, initial.control(), options.smoothing);
     let mean_diag = (0..nv).map(|i| h[i * nv + i]).sum::<f64>() / nv as f64;
@@ -668,7 +735,7 @@ fn run<const D: usize, S: Shape<D>>(
     if warming {
         eff.enclose = None;
     }
-    let mut cur = evaluate(&shape, points, obstacles, &eff, &gram);
+    let mut cur = evaluate(&shape, points, obstacles, &eff, &gram, None);
     if options.smoothing == 0.0 {
         check_support(n, &cur.feet)?;
     }
@@ -710,8 +777,9 @@ fn run<const D: usize, S: Shape<D>>(
                 hm[i * nv + i] += mu * mean_diag.max(1e-300);
             }
             let (step, active, qp_iterations) = if cb.is_empty() {
-                let m = DMatrix::from_row_slice(nv, nv, &hm);
-                let Some(chol) = m.cholesky() else {
+                // H is symmetric: its row-major storage is its column-major storage, and the
+                // factorisation works in place.
+                let Some(x) = solve_spd(nv, hm, &g) else {
                     if mu < 1.0 {
                         mu *= 100.0;
                         continue;
@@ -722,8 +790,7 @@ fn run<const D: usize, S: Shape<D>>(
                     }
                     .into());
                 };
-                let x = chol.solve(&(-DVector::from_column_slice(&g)));
-                (x.as_slice().to_vec(), Vec::new(), 0)
+                (x, Vec::new(), 0)
             } else {
                 let warm: Vec<usize> = ids
                     .iter()
@@ -782,7 +849,8 @@ fn run<const D: usize, S: Shape<D>>(
                 max_step = max_step.max(dv.norm());
                 *c += dv;
             }
-            let next = evaluate(&trial, points, obstacles, &eff, &gram);
+            // Foot points on the moved shape, started from the current ones.
+            let next = evaluate(&trial, points, obstacles, &eff, &gram, Some(&cur.feet));
             // Lazy obstacle constraints: a sample the step moved into an obstacle although it
             // was farther than the margin (and so unconstrained) gets its constraint,
             // linearised at the current state, and the step is solved again.
@@ -834,7 +902,7 @@ fn run<const D: usize, S: Shape<D>>(
                 // The unconstrained fit has converged: switch the constraints on.
                 warming = false;
                 eff.enclose = options.enclose;
-                cur = evaluate(&shape, points, obstacles, &eff, &gram);
+                cur = evaluate(&shape, points, obstacles, &eff, &gram, Some(&cur.feet));
                 stop_no_decrease = false;
                 mu = MU_START;
                 continue;
@@ -855,7 +923,7 @@ fn run<const D: usize, S: Shape<D>>(
         if warming && decrease < 0.1 * f_cur {
             warming = false;
             eff.enclose = options.enclose;
-            cur = evaluate(&shape, points, obstacles, &eff, &gram);
+            cur = evaluate(&shape, points, obstacles, &eff, &gram, Some(&cur.feet));
             mu = MU_START;
             continue;
         }
@@ -901,7 +969,7 @@ fn run<const D: usize, S: Shape<D>>(
             max_step = max_step.max(dv.norm());
             *c += dv;
         }
-        let next = evaluate(&trial, points, obstacles, &eff, &gram);
+        let next = evaluate(&trial, points, obstacles, &eff, &gram, Some(&cur.feet));
         if next.violation() >= cur.violation() {
             break;
         }
@@ -942,4 +1010,44 @@ struct Extra {
     proximal: f64,
     trials: usize,
     step: f64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The sparse path of `solve_spd` (a banded 300 x 300 system, like a surface net's) agrees
+    /// with the dense Cholesky, and both refuse an indefinite matrix.
+    #[test]
+    fn sparse_and_dense_solves_agree() {
+        let n = 300;
+        let band = 20;
+        let mut h = vec![0.0; n * n];
+        for i in 0..n {
+            for j in i.saturating_sub(band)..(i + band + 1).min(n) {
+                let v = if i == j {
+                    4.0 + (i % 7) as f64
+                } else {
+                    0.1 * (((i * 31 + j * 17) % 13) as f64 / 13.0 - 0.5)
+                };
+                h[i * n + j] = v;
+                h[j * n + i] = v;
+            }
+        }
+        let g: Vec<f64> = (0..n).map(|i| ((i * 7) % 11) as f64 - 5.0).collect();
+        let sparse = solve_spd(n, h.clone(), &g).unwrap();
+        let dense = DMatrix::from_row_slice(n, n, &h)
+            .cholesky()
+            .unwrap()
+            .solve(&(-DVector::from_column_slice(&g)));
+        let diff = sparse
+            .iter()
+            .zip(dense.iter())
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(diff < 1e-12, "{diff}");
+        let mut bad = h;
+        bad[5 * n + 5] = -1.0;
+        assert!(solve_spd(n, bad, &g).is_none());
+    }
 }

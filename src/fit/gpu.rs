@@ -16,7 +16,6 @@
 //! unpolished through [`GpuFootPoints::records`].
 
 use nalgebra::SVector;
-use rayon::prelude::*;
 
 use super::bspline::BSplineCurve;
 use super::engine::{FootForm, FootPoint};
@@ -269,11 +268,8 @@ impl<const D: usize> GpuFootPoints<D> {
         }
         let search = curve.search_samples(samples_per_span);
         let records = self.run(curve, method, &search)?;
-        Ok(points
-            .par_iter()
-            .zip(records.par_iter())
-            .map(|(p, r)| curve.foot_from(p, r.param() as f64, method, &search))
-            .collect())
+        let starts: Vec<f64> = records.iter().map(|r| r.param() as f64).collect();
+        Ok(curve.feet_from(points, &starts, method, &search))
     }
 
     /// Every data point's foot point with its error form and normal, from the f32 records
