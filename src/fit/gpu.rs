@@ -142,8 +142,8 @@ impl<const D: usize> GpuFootPoints<D> {
     /// Uploads `points` (relative to their centroid) for the foot-point passes of one fit.
     ///
     /// # Errors
-    /// [`GpuError::InvalidInput`] unless `D` is 2 or 3; out of memory; a point count past the
-    /// device's dispatch limits ([`GpuError::TooLarge`]).
+    /// [`GpuError::InvalidInput`] unless `D` is 2 or 3; out of memory. Points beyond one
+    /// binding or one dispatch are split into several.
     pub fn new(ctx: GpuContext, points: &[SVector<f64, D>]) -> Result<Self, GpuError> {
         if !(2..=3).contains(&D) {
             return Err(GpuError::InvalidInput(format!(
@@ -156,22 +156,19 @@ impl<const D: usize> GpuFootPoints<D> {
             points.iter().sum::<SVector<f64, D>>() / points.len() as f64
         };
         let rec = std::mem::size_of::<FootRecord>();
-        let max_binding = ctx.limits().max_storage_buffer_binding_size;
+        // A chunk is one dispatch: at most one binding of records and one dimension of
+        // workgroups.
+        let max_groups = ctx.limits().max_compute_workgroups_per_dimension as u64;
+        let max_bytes = ctx
+            .limits()
+            .max_storage_buffer_binding_size
+            .min(max_groups * FOOT_WG as u64 * rec as u64);
         let mut chunks = Vec::new();
-        for range in chunk_ranges(points.len(), rec, FOOT_WG as usize, max_binding)? {
+        for range in chunk_ranges(points.len(), rec, FOOT_WG as usize, max_bytes)? {
             let local: Vec<[f32; 4]> = points[range.clone()]
                 .iter()
                 .map(|p| to_f32x4(&(p - origin)))
                 .collect();
-            let groups = (range.len() as u32).div_ceil(FOOT_WG);
-            let max = ctx.limits().max_compute_workgroups_per_dimension;
-            if groups > max {
-                return Err(GpuError::TooLarge {
-                    what: format!("fit_foot_points: {} points in one dispatch", range.len()),
-                    bytes: groups as u64,
-                    limit: max as u64,
-                });
-            }
             let p = upload_storage(
                 &ctx,
                 "fit_foot_points points",

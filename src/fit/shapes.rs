@@ -317,7 +317,9 @@ pub(crate) struct SearchSamples<const D: usize> {
     pub params: Vec<f64>,
     /// The curve at those parameters.
     pub x: Vec<SVector<f64, D>>,
-    /// Newton's step limit: the widest span.
+    /// Newton's step limit: the widest span (the GPU stage's uniform; the CPU pass reads it
+    /// from its `CurveAt`).
+    #[cfg_attr(not(feature = "gpu"), allow(dead_code))]
     pub max_step: f64,
     /// Planar curves: `+1` when the left normal is the one reported, `-1` for the right one
     /// (outward on a counter-clockwise closed curve); `1` otherwise.
@@ -589,6 +591,7 @@ impl<const D: usize> BSplineCurve<D> {
     }
 }
 
+#[cfg(feature = "gpu")]
 impl<const D: usize> BSplineCurve<D> {
     /// The foot-point search's samples (what the GPU stage uploads).
     pub(crate) fn search_samples(&self, per_span: usize) -> SearchSamples<D> {
