@@ -292,7 +292,7 @@ fn pose_likelihood_structs_and_constants_match() {
     use d2reg::cameras::pose_likelihood as pl;
     let id = ShaderModuleId::PoseLikelihood;
     assert_layout!(id, "Particle", pl::Particle, [q, t]);
-    assert_layout!(id, "PairInput", pl::PairInput, [sigma, zj]);
+    assert_layout!(id, "PairInput", pl::PairInput, [sigma, zj, zi]);
     assert_layout!(
         id,
         "LikelihoodParams",

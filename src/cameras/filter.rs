@@ -4,7 +4,8 @@
 //! Each step at which both cameras of a pair see the object:
 //! 1. **Weighting** (eqs 25-27): every particle's weight is multiplied by
 //!    `p(ζ_j | ζ_i, T)` through seven sigma points ([`super::pose_likelihood`]; on the GPU with
-//!    `shaders/pose_likelihood.wgsl`, all pairs in one dispatch).
+//!    `shaders/pose_likelihood.wgsl`, all pairs in one dispatch), tempered where one step's
+//!    likelihood is too narrow for the set (below).
 //! 2. **Estimate**: the weighted mean (translation mean, rotation by the weighted quaternion
 //!    average: the leading eigenvector of `Σ wₙ qₙ qₙᵀ`), and the weighted covariance of the
 //!    particles' offsets from it in the tangent space of [`crate::se3`].
@@ -30,16 +31,35 @@
 //!   translation with each component uniform in ±5° and ±0.05 m. The resampled particles get a
 //!   Gaussian kernel (a regularised particle filter: a static parameter's particles would
 //!   otherwise collapse onto copies of a few), whose spread is [`KERNEL_BANDWIDTH`] times the
-//!   spread of the best 5% of the particles by weight, clamped to [0.01°, 5°] and
+//!   spread of the best `⌈ESS⌉` particles by weight (at least 20), clamped to [0.01°, 5°] and
 //!   [0.1 mm, 0.05 m] (the weighted spread itself is zero when one particle takes all the
 //!   weight, which low noise makes common), after shrinking them towards the mean by
 //!   `√(1 − h²)` (Liu and West) so that the kernel does not inflate the set at every
-//!   resampling.
-//! - *When to resample*: when the effective sample size falls below 90% of the set
-//!   ([`RESAMPLE_ESS`]; at low noise nearly every step, at high noise the weights carry a few
-//!   steps' evidence between resamplings). The bandwidth (0.3) and this threshold were chosen
-//!   on the low-noise acceptance case (σ_depth 0.02 m, σ_image 0.005, seeds 1-3: 12-17 mm
-//!   against 27-33 mm with 0.5 and half the set); BENCHMARKS.md gives the grid they produce.
+//!   resampling. (A kernel with the spread's full 6x6 covariance, rotation and translation
+//!   correlated, was tried: no better at high noise, and 60-85 mm instead of 12-21 mm at low
+//!   noise on seeds 1-3.)
+//! - *When to resample*: when the effective sample size falls below half the set
+//!   ([`RESAMPLE_ESS`]). At high noise one step's likelihood barely separates the particles (at
+//!   σ_depth 1.0 m, σ_image 0.05 the posterior after 1000 steps is about 1°, so one step's is
+//!   about 30° wide), and resampling at 90% of the set, as before, redrew the set (with the
+//!   kernel and the α and β particles) every step or two: the fresh α and β particles, 2% of the
+//!   set each time, then survived long enough to hold the set's spread at 8-20° and the kernel
+//!   at its 5° cap, and the set never narrowed (`examples/cameras_diag.rs`, seed 1). At half the
+//!   set the weights carry several steps' evidence between resamplings and the spread falls to
+//!   the posterior's, about 1° and 60 mm at 1000 steps there.
+//! - *Tempering* (the paper is silent): a step whose likelihood alone would leave fewer than
+//!   [`TEMPER_ESS`] of the set effective particles (at low noise early in a run, when the set is
+//!   still far wider than one step's likelihood) enters with its log-likelihood scaled by the
+//!   largest `φ ≤ 1` that keeps that many (bisection): the set cannot represent a likelihood
+//!   narrower than its spacing, and without the scaling it collapsed onto the one particle that
+//!   happened to be nearest, 60-120 mm off at σ_depth 0.02 m, from where the kernel's steps,
+//!   tied to the collapsed spread, crawled. The evidence so left out is not recovered; at low
+//!   noise there is plenty (ML is within 3-4 mm), and at high noise `φ` is 1 on almost every
+//!   step.
+//! - *The likelihood*: the seven sigma points as an iterated unscented transform, with no
+//!   normalisation that depends on the particle ([`super::pose_likelihood`] says why: the
+//!   mixture of the seven points that this filter used before has its maximum metres from the
+//!   truth at high noise).
 //! - *Randomness*: each pair has its own ChaCha8 stream (seeded from the filter's seed and the
 //!   pair), and pairs are processed in parallel only where nothing depends on order, so a rerun
 //!   with the same seed is bit-identical on the same backend, whatever the thread count.
@@ -60,7 +80,11 @@ use super::RelativePose;
 
 /// Resampling happens when the effective sample size `1 / Σ w²` falls below this fraction of the
 /// set.
-pub const RESAMPLE_ESS: f64 = 0.9;
+pub const RESAMPLE_ESS: f64 = 0.5;
+
+/// A step whose likelihood alone would leave fewer effective particles than this fraction of
+/// the set is tempered: its log-likelihood is scaled by the largest `φ ≤ 1` that keeps this many.
+pub const TEMPER_ESS: f64 = 0.1;
 
 /// Bandwidth of the regularisation kernel relative to the particles' spread; the particles are
 /// first shrunk towards the mean by `√(1 − h²)` (Liu and West 2001), so that the kernel keeps
@@ -371,21 +395,8 @@ impl ParticleFilter {
             .filter_map(|(k, s)| slot_of[k].map(|slot| (slot, s)))
             .for_each(|(slot, s)| {
                 let l = &ll[slot * n..(slot + 1) * n];
-                let logw: Vec<f64> = s
-                    .weights
-                    .iter()
-                    .zip(l)
-                    .map(|(w, &l)| w.ln() + f64::from(l))
-                    .collect();
-                let top = logw.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-                let mut sum = 0.0;
-                for (w, lw) in s.weights.iter_mut().zip(&logw) {
-                    *w = (lw - top).exp();
-                    sum += *w;
-                }
-                for w in &mut s.weights {
-                    *w /= sum;
-                }
+                let phi = temper(&s.weights, l, TEMPER_ESS * n as f64);
+                s.weights = reweigh(&s.weights, l, phi);
                 s.updates += 1;
                 s.estimate = Some(weighted_mean(&s.poses, &s.weights));
             });
@@ -447,6 +458,15 @@ impl ParticleFilter {
         }
     }
 
+    /// The particle set of pair `(min(i, j), max(i, j))`: poses `ⁱT_j` for `i < j` and their
+    /// normalised weights; `None` before the pair has started.
+    pub fn particles(&self, i: usize, j: usize) -> Option<(&[Isometry3<f64>], &[f64])> {
+        let (a, b) = (i.min(j), i.max(j));
+        let s = self.sets.iter().find(|s| s.i == a && s.j == b)?;
+        s.started
+            .then_some((s.poses.as_slice(), s.weights.as_slice()))
+    }
+
     /// The estimate of every pair `(i, j)`, `i < j`, camera 0 first (`None` where a pair never
     /// saw the object together).
     pub fn estimates(&self) -> Vec<(usize, usize, Option<RelativePose>)> {
@@ -473,12 +493,52 @@ impl ParticleFilter {
     }
 }
 
+/// The weights `w ∝ w · exp(φ l)`, normalised.
+fn reweigh(weights: &[f64], l: &[f32], phi: f64) -> Vec<f64> {
+    let logw: Vec<f64> = weights
+        .iter()
+        .zip(l)
+        .map(|(w, &l)| w.ln() + phi * f64::from(l))
+        .collect();
+    let top = logw.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    let mut out: Vec<f64> = logw.iter().map(|lw| (lw - top).exp()).collect();
+    let sum: f64 = out.iter().sum();
+    for w in &mut out {
+        *w /= sum;
+    }
+    out
+}
+
+fn ess_of(w: &[f64]) -> f64 {
+    1.0 / w.iter().map(|x| x * x).sum::<f64>()
+}
+
+/// The tempering exponent of one step (see the module docs): 1 when the step's likelihood
+/// leaves at least `target` effective particles, else the largest `φ` (bisection, 12 halvings)
+/// for which `w · exp(φ l)` does.
+fn temper(weights: &[f64], l: &[f32], target: f64) -> f64 {
+    if ess_of(&reweigh(weights, l, 1.0)) >= target {
+        return 1.0;
+    }
+    let (mut lo, mut hi) = (0.0, 1.0);
+    for _ in 0..12 {
+        let mid = 0.5 * (lo + hi);
+        if ess_of(&reweigh(weights, l, mid)) >= target {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    lo.max(1.0 / 4096.0)
+}
+
 /// The stage input of one pair: camera i's sigma points (with log-weights) and camera j's
 /// measurement, in f32.
 pub fn pair_input(zi: &Measurement, zj: &Measurement, noise: &Noise) -> PairInput {
     let sig = sigma_points(zi, noise);
     let mut input = PairInput {
         zj: [zj.x as f32, zj.y as f32, zj.depth as f32, 0.0],
+        zi: [zi.x as f32, zi.y as f32, zi.depth as f32, 0.0],
         ..Default::default()
     };
     for k in 0..7 {
@@ -486,7 +546,7 @@ pub fn pair_input(zi: &Measurement, zj: &Measurement, noise: &Noise) -> PairInpu
             sig[k].x as f32,
             sig[k].y as f32,
             sig[k].z as f32,
-            SIGMA_WEIGHTS[k].ln() as f32,
+            SIGMA_WEIGHTS[k] as f32,
         ];
     }
     input
