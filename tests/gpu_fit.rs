@@ -316,3 +316,38 @@ fn the_cli_fits_on_the_gpu_when_asked_and_says_so() {
     assert!((a - b).abs() <= 1e-9 * b, "rms {a} (gpu) vs {b} (cpu)");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_gpu_failure_mid_fit_finishes_on_the_cpu_and_says_so() {
+    use d2reg::gpu::testing::{clear_fault, faults_fired, inject_fault, Fault};
+    let Some(_) = gpu_common::gpu("a_gpu_failure_mid_fit_finishes_on_the_cpu_and_says_so") else {
+        return;
+    };
+    let pts = ellipse(500, 0.02, 8);
+    let start = init::circle(Vector2::new(10.0, -5.0), 3.0, 16, 3).unwrap();
+    let opts = FitOptions::default().max_iterations(6);
+    let cpu = fit::fit_curve(&pts, &start, &[], &opts).unwrap();
+    // The first foot-point pass runs on the GPU, a later submission runs out of memory.
+    let fired = faults_fired();
+    inject_fault(Fault::OutOfMemory, 3);
+    let gpu = fit::fit_curve(&pts, &start, &[], &opts.clone().backend(BackendChoice::Gpu));
+    let unfired = clear_fault();
+    let gpu = gpu.unwrap();
+    assert!(
+        unfired.is_none() && faults_fired() == fired + 1,
+        "the fault did not fire"
+    );
+    assert_eq!(gpu.backend.kind, "cpu", "{:?}", gpu.backend);
+    let why = gpu.backend.fallback.as_deref().unwrap_or("");
+    assert!(
+        why.contains("GPU failed") && why.contains("memory"),
+        "{why}"
+    );
+    // The same fit as on the CPU throughout (the GPU's passes are polished to the CPU's).
+    assert_eq!(gpu.history.len(), cpu.history.len());
+    let (a, b) = (
+        gpu.history.last().unwrap().rms_distance,
+        cpu.history.last().unwrap().rms_distance,
+    );
+    assert!((a - b).abs() <= 1e-9 * b, "rms {a} vs {b}");
+}
