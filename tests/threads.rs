@@ -55,6 +55,10 @@ fn this_thread() -> u32 {
 /// the caller's own CPU time in it.
 fn workers(f: impl FnOnce()) -> (Vec<String>, u64) {
     let me = this_thread();
+    // A pool's workers spin for a while after their last job before they sleep (rayon's idle
+    // rounds): let the previous check's pool settle first, or its spinning is counted as this
+    // call's work (seen once in CI: `d2reg-1-0` busy during the 2-thread check).
+    std::thread::sleep(std::time::Duration::from_millis(50));
     let before = cpu_times();
     f();
     let after = cpu_times();
