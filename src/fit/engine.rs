@@ -72,68 +72,83 @@ pub fn fit_curve<const D: usize>(
     if initial.is_closed() {
         check_spread(points, "closed curve")?;
     }
-    #[cfg(feature = "gpu")]
-    if let Some(gpu) = gpu_stage(options.backend, points)? {
-        let (shape, history, stop) = run(
-            super::gpu::GpuCurve::new(initial.clone(), gpu),
-            points,
-            obstacles,
-            options,
-        )?;
-        if let Some(e) = shape.take_fatal() {
-            return Err(e.into());
+    // Without the `gpu` feature the stage's `Ok` is uninhabited and only `Err` remains.
+    #[cfg_attr(not(feature = "gpu"), allow(clippy::infallible_destructuring_match))]
+    let fallback = match gpu_stage(options.backend, points)? {
+        #[cfg(feature = "gpu")]
+        Ok(gpu) => {
+            let (shape, history, stop) = run(
+                super::gpu::GpuCurve::new(initial.clone(), gpu),
+                points,
+                obstacles,
+                options,
+            )?;
+            if let Some(e) = shape.take_fatal() {
+                return Err(e.into());
+            }
+            let backend = shape.report();
+            return Ok(CurveFit {
+                curve: shape.curve,
+                history,
+                stop,
+                backend,
+            });
         }
-        let backend = shape.report();
-        return Ok(CurveFit {
-            curve: shape.curve,
-            history,
-            stop,
-            backend,
-        });
-    }
+        Err(why) => why,
+    };
     let (curve, history, stop) = run(initial.clone(), points, obstacles, options)?;
     Ok(CurveFit {
         curve,
         history,
         stop,
-        backend: cpu_report(options.backend, "curve"),
+        backend: cpu_report(fallback),
     })
 }
 
-/// The GPU foot-point stage for `choice` (`None`: the CPU pass).
+/// The GPU foot-point stage for `choice`, or why the CPU pass runs instead (`None`: it was
+/// asked for).
 #[cfg(feature = "gpu")]
+type GpuStage<const D: usize> = Result<super::gpu::GpuFootPoints<D>, Option<String>>;
+/// Without the `gpu` feature there is no stage: `Ok` cannot occur.
+#[cfg(not(feature = "gpu"))]
+type GpuStage<const D: usize> = Result<std::convert::Infallible, Option<String>>;
+
 fn gpu_stage<const D: usize>(
     choice: crate::BackendChoice,
     points: &[SVector<f64, D>],
-) -> Result<Option<super::gpu::GpuFootPoints<D>>, Error> {
-    use crate::gpu::GpuContext;
+) -> Result<GpuStage<D>, Error> {
     use crate::BackendChoice;
-    let ctx = match choice {
-        BackendChoice::Cpu => return Ok(None),
-        BackendChoice::Gpu => GpuContext::shared()?,
-        // `cpu_report` says why the CPU ran.
-        BackendChoice::Auto => match GpuContext::shared_hardware() {
-            Ok(ctx) if (2..=3).contains(&D) => ctx,
-            _ => return Ok(None),
-        },
-    };
-    Ok(Some(super::gpu::GpuFootPoints::new(ctx, points)?))
+    #[cfg(feature = "gpu")]
+    {
+        use crate::gpu::GpuContext;
+        let ctx = match choice {
+            BackendChoice::Cpu => return Ok(Err(None)),
+            BackendChoice::Gpu => GpuContext::shared()?,
+            BackendChoice::Auto => match GpuContext::shared_hardware() {
+                Ok(_) if !(2..=3).contains(&D) => {
+                    return Ok(Err(Some(
+                        "the GPU foot-point stage takes 2D and 3D curves only".into(),
+                    )))
+                }
+                Ok(ctx) => ctx,
+                Err(e) => return Ok(Err(Some(e.to_string()))),
+            },
+        };
+        Ok(Ok(super::gpu::GpuFootPoints::new(ctx, points)?))
+    }
+    #[cfg(not(feature = "gpu"))]
+    {
+        let _ = points;
+        match choice {
+            BackendChoice::Gpu => Err(crate::gpu::GpuError::NotBuilt.into()),
+            _ => Ok(Err(None)),
+        }
+    }
 }
 
 /// The report of a fit whose foot points ran on the CPU, with why the GPU did not run where
-/// `choice` allowed it.
-fn cpu_report(choice: crate::BackendChoice, what: &str) -> BackendReport {
-    let fallback = match choice {
-        crate::BackendChoice::Cpu => None,
-        _ if what == "surface" => Some("the GPU foot-point stage takes curves only".to_string()),
-        #[cfg(feature = "gpu")]
-        _ => Some(match crate::gpu::GpuContext::shared_hardware() {
-            Err(e) => e.to_string(),
-            Ok(_) => "the GPU foot-point stage takes 2D and 3D curves only".to_string(),
-        }),
-        #[cfg(not(feature = "gpu"))]
-        _ => None,
-    };
+/// the options allowed it.
+fn cpu_report(fallback: Option<String>) -> BackendReport {
     BackendReport {
         kind: "cpu".into(),
         threads: Some(rayon::current_num_threads()),
@@ -172,7 +187,10 @@ pub fn fit_surface(
         surface,
         history,
         stop,
-        backend: cpu_report(options.backend, "surface"),
+        backend: cpu_report(
+            (options.backend == crate::BackendChoice::Auto)
+                .then(|| "the GPU foot-point stage takes curves only".to_string()),
+        ),
     })
 }
 

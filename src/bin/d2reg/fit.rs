@@ -351,6 +351,23 @@ fn field_cloud(
     move |v| Ok(Box::new(FieldObstacle::new(&v, radius, band)?))
 }
 
+/// The obstacles of a 3D fit (no polygons; clouds through their fields).
+fn obstacles_3d(
+    c: &Common,
+    to_local: &dyn Fn(DVec3) -> Vector3<f64>,
+    origin: DVec3,
+    opts: &FitOptions,
+) -> Result<Vec<Box<dyn Obstacle<3>>>, Error> {
+    obstacles::<3>(
+        c,
+        to_local,
+        origin,
+        [0, 1, 2],
+        &no_polygons,
+        &field_cloud(c, opts),
+    )
+}
+
 /// Polygons are planar: refused for 3D fits.
 fn no_polygons(_: Vec<Vector2<f64>>) -> Result<Box<dyn Obstacle<3>>, Error> {
     Err(bad("polygons need a 2D fit (XY data or --slice)".into()))
@@ -489,14 +506,7 @@ fn run_curve(a: &CurveArgs) -> Result<(), Error> {
             let to_local =
                 move |p: DVec3| Vector3::new(p.x - origin.x, p.y - origin.y, p.z - origin.z);
             let pts: Vec<Vector3<f64>> = world.iter().map(|&p| to_local(p)).collect();
-            let obs = obstacles::<3>(
-                c,
-                &to_local,
-                origin,
-                [0, 1, 2],
-                &no_polygons,
-                &field_cloud(c, &opts),
-            )?;
+            let obs = obstacles_3d(c, &to_local, origin, &opts)?;
             let start = if let Some(path) = &c.initial {
                 crate::fit_initial::curve::<3>(path, &to_local)?
             } else if a.closed {
@@ -729,14 +739,7 @@ fn run_surface(a: &SurfaceArgs) -> Result<(), Error> {
     let to_local = move |p: DVec3| Vector3::new(p.x - origin.x, p.y - origin.y, p.z - origin.z);
     let pts: Vec<Vector3<f64>> = world.iter().map(|&p| to_local(p)).collect();
     let opts = options(c, scale);
-    let obs = obstacles::<3>(
-        c,
-        &to_local,
-        origin,
-        [0, 1, 2],
-        &no_polygons,
-        &field_cloud(c, &opts),
-    )?;
+    let obs = obstacles_3d(c, &to_local, origin, &opts)?;
     let refs: Vec<&dyn Obstacle<3>> = obs.iter().map(|b| b.as_ref()).collect();
     let start = match &c.initial {
         Some(path) => crate::fit_initial::surface(path, &to_local)?,
