@@ -634,8 +634,20 @@ fn auto_runs_on_a_hardware_gpu_only_and_says_why_it_passed_over_the_others() {
     }
     let backend = run(None);
     match here.as_ref().map(|c| c.adapter_report()) {
-        // Only a software adapter here (CI's lavapipe): the CPU ran, and the report names the
-        // adapter and why it was passed over.
+        // Linux without a GPU device node (CI's VM): no hardware GPU can be there, so auto
+        // chose the CPU without loading the Vulkan drivers, and says so; lavapipe is still
+        // taken when named.
+        Some(a) if d2reg::gpu::linux_gpu_device_node().is_none() && cfg!(target_os = "linux") => {
+            assert_eq!(backend["kind"], "cpu", "{backend}");
+            let why = backend["fallback"].as_str().unwrap_or_default();
+            assert!(why.contains("no GPU device node"), "{why}");
+            assert!(why.contains("--backend gpu"), "{why}");
+            let named = run(Some(&a.name));
+            assert_eq!(named["kind"], "gpu", "{named}");
+            assert_eq!(named["software"], a.device_type == "Cpu", "{named}");
+        }
+        // Only a software adapter here, beside a device node: the CPU ran, and the report
+        // names the adapter and why it was passed over.
         Some(a) if a.device_type == "Cpu" || a.device_type == "Other" => {
             assert_eq!(backend["kind"], "cpu", "{backend}");
             let why = backend["fallback"].as_str().unwrap_or_default();

@@ -283,6 +283,10 @@ impl GpuContext {
     /// is software (lavapipe) no device is created at all. With `D2REG_ADAPTER` set, the adapter
     /// it names is taken whatever its type: the user asked for it.
     ///
+    /// On Linux, a machine with no GPU device node (no DRM render node, no NVIDIA, WSL2, Adreno
+    /// or Mali node) has no hardware GPU, and the answer comes without creating an instance,
+    /// which would load every installed Vulkan driver for nothing.
+    ///
     /// The answer "no hardware GPU" is remembered for the process (per `D2REG_ADAPTER` value;
     /// [`Self::release_shared`] forgets it), so that a program registering many pairs on such a
     /// machine enumerates the adapters once.
@@ -297,6 +301,14 @@ impl GpuContext {
         if let Some((f, why)) = none.as_ref() {
             if *f == filter {
                 return Err(GpuError::NoAdapter(why.clone()));
+            }
+        }
+        // No GPU device node: no hardware adapter can exist, and creating an instance only to
+        // find lavapipe would load every Vulkan driver (28-37 ms on the 2-core VM).
+        if filter.is_none() {
+            if let Some(why) = super::device_nodes::no_gpu_here() {
+                *none = Some((filter, why.clone()));
+                return Err(GpuError::NoAdapter(why));
             }
         }
         let mut slot = lock_shared();

@@ -44,6 +44,8 @@ pub mod buffers;
 #[cfg(feature = "gpu")]
 pub mod context;
 #[cfg(feature = "gpu")]
+mod device_nodes;
+#[cfg(feature = "gpu")]
 pub mod reduce;
 mod report;
 #[cfg(feature = "gpu")]
@@ -56,6 +58,8 @@ pub mod testing;
 pub use backend::GpuBackend;
 #[cfg(feature = "gpu")]
 pub use context::{is_hardware, GpuContext};
+#[cfg(feature = "gpu")]
+pub use device_nodes::linux_gpu_device_node;
 #[cfg(feature = "gpu")]
 pub use reduce::column_sums;
 pub use report::{AdapterReport, GpuError, SkippedAdapter};
