@@ -1,11 +1,14 @@
-//! Global registration and funnel throughput on the bunny pair bun045 → bun000.
+//! Global registration and funnel throughput on the bunny pair bun045 → bun000, and the FPFH
+//! descriptors of a 3DMatch fragment as the global search computes them.
 
 use std::path::PathBuf;
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use d2reg::cpu::CpuBackend;
 use d2reg::funnel::{bunny_conf_truth, run_funnel, FunnelOptions, Sweep};
-use d2reg::global::{register_global, GlobalOptions};
+use d2reg::global::{
+    compute_fpfh, default_voxel, prepare_features_cloud, register_global, GlobalOptions,
+};
 use d2reg::registration::prepare_target;
 use d2reg::{io, Metric, PointCloud, RegistrationOptions};
 use nalgebra::{Isometry3, Vector3};
@@ -32,6 +35,18 @@ fn bench(c: &mut Criterion) {
         bunny_conf_truth(data("stanford_bunny/bun.conf"), "bun045.ply", "bun000.ply").unwrap();
     let mut g = c.benchmark_group("global");
     g.sample_size(10);
+    // redkitchen's first fragment at the data-derived voxel (3,523 points), radius 5 voxels and
+    // at most 100 neighbours, the global search's settings; on the current thread pool.
+    let frag = io::read(data(
+        "3dmatch/fragments/7-scenes-redkitchen/cloud_bin_0.ply",
+    ))
+    .unwrap()
+    .cloud;
+    let voxel = default_voxel(&frag).unwrap();
+    let frag = prepare_features_cloud(&frag, voxel).unwrap();
+    g.bench_function("fpfh_3dmatch_redkitchen_0", |b| {
+        b.iter(|| compute_fpfh(&frag, (5.0 * voxel) as f32, 100).unwrap())
+    });
     for metric in [Metric::Plane, Metric::Quadric] {
         g.bench_function(format!("register_global_bun045_{metric}"), |b| {
             b.iter(|| {

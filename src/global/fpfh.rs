@@ -57,9 +57,28 @@ pub fn pair_features(ps: Vec3, ns: Vec3, pt: Vec3, nt: Vec3) -> Option<[f32; 3]>
     Some([v.dot(n2), phi, w.dot(n2).atan2(u.dot(n2))])
 }
 
+/// The bin of `x` in `[lo, hi)`, values outside in the first or last bin. Truncation, not
+/// `floor`: the two agree for every value this can be given (non-negative after the clamp,
+/// NaN to the first bin), and without SSE4.1 `floor` is a call into libm, which took 5% of the
+/// features' time.
+#[inline]
 fn bin(x: f32, lo: f32, hi: f32) -> usize {
-    let t = ((x - lo) / (hi - lo) * BINS as f32).floor();
+    let t = (x - lo) / (hi - lo) * BINS as f32;
     (t.max(0.0) as usize).min(BINS - 1)
+}
+
+/// `h += w · y`, element by element, in fixed rows of eight that the compiler keeps in vector
+/// registers (over the whole 33 it emitted one scalar operation per bin).
+#[inline]
+fn add_scaled(h: &mut Fpfh, y: &Fpfh, w: f32) {
+    let (hr, ht) = h.split_at_mut(32);
+    let (yr, yt) = y.split_at(32);
+    for (hc, yc) in hr.chunks_exact_mut(8).zip(yr.chunks_exact(8)) {
+        for l in 0..8 {
+            hc[l] += w * yc[l];
+        }
+    }
+    ht[0] += w * yt[0];
 }
 
 fn normalize(h: &mut Fpfh) {
@@ -95,25 +114,50 @@ pub fn compute_fpfh(
     }
     let pts = cloud.positions();
     let tree = KdTree::new(pts);
-    let neigh: Vec<Vec<(usize, f32)>> = pts
-        .par_iter()
-        .enumerate()
-        .map(|(i, &p)| {
-            let mut v: Vec<(usize, f32)> = tree
-                .within_radius(p, radius)
-                .into_iter()
-                .filter(|n| n.index != i)
-                .map(|n| (n.index, n.dist2.sqrt()))
-                .collect();
-            v.truncate(max_neighbors.max(1));
-            v
+    let keep = max_neighbors.max(1);
+    // Each point's nearest `keep` others within the radius, with their distances, in one flat
+    // list (`start[i]..start[i + 1]`): chunks of points search with one reused buffer, where
+    // a vector per point cost an allocation each.
+    let chunks: Vec<(Vec<u32>, Vec<(u32, f32)>)> = (0..pts.len())
+        .collect::<Vec<_>>()
+        .par_chunks(64)
+        .map_init(Vec::new, |keys: &mut Vec<u64>, chunk| {
+            let mut counts = Vec::with_capacity(chunk.len());
+            let mut list = Vec::with_capacity(chunk.len() * keep);
+            for &i in chunk {
+                keys.clear();
+                tree.within_radius_keys(pts[i], radius, keys);
+                // Nearest first, ties by index (the key order), as `within_radius` gives them.
+                keys.sort_unstable();
+                let before = list.len();
+                list.extend(
+                    keys.iter()
+                        .map(|&k| ((k & 0xffff_ffff) as u32, f32::from_bits((k >> 32) as u32)))
+                        .filter(|&(j, _)| j as usize != i)
+                        .take(keep)
+                        .map(|(j, d2)| (j, d2.sqrt())),
+                );
+                counts.push((list.len() - before) as u32);
+            }
+            (counts, list)
         })
         .collect();
+    let mut start = Vec::with_capacity(pts.len() + 1);
+    start.push(0usize);
+    let mut neigh = Vec::with_capacity(chunks.iter().map(|c| c.1.len()).sum());
+    for (counts, list) in chunks {
+        for c in counts {
+            start.push(start[start.len() - 1] + c as usize);
+        }
+        neigh.extend(list);
+    }
+    let of = |i: usize| &neigh[start[i]..start[i + 1]];
     let spfh: Vec<Fpfh> = (0..pts.len())
         .into_par_iter()
         .map(|i| {
             let mut h = [0.0f32; FPFH_LEN];
-            for &(j, _) in &neigh[i] {
+            for &(j, _) in of(i) {
+                let j = j as usize;
                 if let Some([a, phi, theta]) = pair_features(pts[i], normals[i], pts[j], normals[j])
                 {
                     h[bin(a, -1.0, 1.0)] += 1.0;
@@ -129,17 +173,111 @@ pub fn compute_fpfh(
         .into_par_iter()
         .map(|i| {
             let mut h = spfh[i];
-            let k = neigh[i].len();
-            if k > 0 {
-                for &(j, d) in &neigh[i] {
-                    let w = 1.0 / (k as f32 * d.max(1e-6 * radius));
-                    for (x, y) in h.iter_mut().zip(&spfh[j]) {
-                        *x += w * y;
-                    }
-                }
+            let nb = of(i);
+            let k = nb.len();
+            for &(j, d) in nb {
+                let w = 1.0 / (k as f32 * d.max(1e-6 * radius));
+                add_scaled(&mut h, &spfh[j as usize], w);
             }
             normalize(&mut h);
             h
         })
         .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::DVec3;
+
+    /// The descriptors straight from the module docs' formulas: every other point within the
+    /// radius by brute force, nearest first (ties by index), the nearest `max` of them.
+    fn naive_fpfh(pts: &[Vec3], normals: &[Vec3], radius: f32, max: usize) -> Vec<Fpfh> {
+        let neigh: Vec<Vec<(usize, f32)>> = (0..pts.len())
+            .map(|i| {
+                let mut v: Vec<(f32, usize)> = (0..pts.len())
+                    .filter(|&j| j != i)
+                    .map(|j| (pts[i].distance_squared(pts[j]), j))
+                    .filter(|&(d2, _)| d2 <= radius * radius)
+                    .collect();
+                v.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                v.into_iter()
+                    .take(max)
+                    .map(|(d2, j)| (j, d2.sqrt()))
+                    .collect()
+            })
+            .collect();
+        let spfh: Vec<Fpfh> = (0..pts.len())
+            .map(|i| {
+                let mut h = [0.0f32; FPFH_LEN];
+                for &(j, _) in &neigh[i] {
+                    if let Some(f) = pair_features(pts[i], normals[i], pts[j], normals[j]) {
+                        let pi = std::f32::consts::PI;
+                        for (k, (x, lo, hi)) in
+                            [(f[0], -1.0, 1.0), (f[1], -1.0, 1.0), (f[2], -pi, pi)]
+                                .into_iter()
+                                .enumerate()
+                        {
+                            let b = (((x - lo) / (hi - lo) * BINS as f32).floor().max(0.0)
+                                as usize)
+                                .min(BINS - 1);
+                            h[k * BINS + b] += 1.0;
+                        }
+                    }
+                }
+                normalize(&mut h);
+                h
+            })
+            .collect();
+        (0..pts.len())
+            .map(|i| {
+                let mut h = spfh[i];
+                let k = neigh[i].len() as f32;
+                for &(j, d) in &neigh[i] {
+                    let w = 1.0 / (k * d.max(1e-6 * radius));
+                    for (x, y) in h.iter_mut().zip(&spfh[j]) {
+                        *x += w * y;
+                    }
+                }
+                normalize(&mut h);
+                h
+            })
+            .collect()
+    }
+
+    #[test]
+    fn descriptors_equal_the_formulas_evaluated_by_brute_force() {
+        // A wavy sheet with normals, a duplicate point (distance 0, a pair without a frame)
+        // and a radius that holds more neighbours than `max` for most points, so that the
+        // truncation to the nearest is exercised.
+        let mut pts = Vec::new();
+        let mut normals = Vec::new();
+        for i in 0..30 {
+            for j in 0..30 {
+                let (x, y) = (i as f32 * 0.1, j as f32 * 0.1 + 0.013 * (i % 3) as f32);
+                let z = 0.2 * (1.3 * x).sin() * (0.7 * y).cos();
+                let (dx, dy) = (
+                    0.26 * (1.3 * x).cos() * (0.7 * y).cos(),
+                    -0.14 * (1.3 * x).sin() * (0.7 * y).sin(),
+                );
+                pts.push(Vec3::new(x, y, z));
+                normals.push(Vec3::new(-dx, -dy, 1.0).normalize());
+            }
+        }
+        pts.push(pts[100]);
+        normals.push(normals[100]);
+        let mut cloud = PointCloud::new(DVec3::ZERO, pts.clone()).unwrap();
+        cloud.set_normals(Some(normals.clone())).unwrap();
+        for (radius, max) in [(0.35, 100), (0.35, 12), (0.15, 100)] {
+            let got = compute_fpfh(&cloud, radius, max).unwrap();
+            let want = naive_fpfh(&pts, &normals, radius, max);
+            for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                assert_eq!(
+                    g.map(f32::to_bits),
+                    w.map(f32::to_bits),
+                    "point {i}, radius {radius}, max {max}"
+                );
+            }
+        }
+    }
 }

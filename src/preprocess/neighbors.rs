@@ -371,17 +371,32 @@ impl KdTree {
 
     /// All points within `radius` of `q` (inclusive), nearest first (ties by index).
     pub fn within_radius(&self, q: Vec3, radius: f32) -> Vec<Neighbor> {
-        let mut out = Vec::new();
+        let mut keys = Vec::new();
+        self.within_radius_keys(q, radius, &mut keys);
+        // Distance bits, then index: the order of (distance, index) for non-negative
+        // distances, and an integer sort is about twice as fast as one by comparator.
+        keys.sort_unstable();
+        keys.into_iter()
+            .map(|k| {
+                let (dist2, index) = unkey(k);
+                Neighbor { index, dist2 }
+            })
+            .collect()
+    }
+
+    /// The points within `radius` of `q` (inclusive) appended to `out` in no particular order,
+    /// each as `(squared distance bits << 32) | original index`: sorted, they are nearest first
+    /// with ties by index, as [`Self::within_radius`] returns them. For callers that reuse one
+    /// buffer over many queries.
+    pub fn within_radius_keys(&self, q: Vec3, radius: f32, out: &mut Vec<u64>) {
         if self.is_empty() || radius.is_nan() || radius < 0.0 {
-            return out;
+            return;
         }
         let mut v = RadiusVisit {
             r2: radius * radius,
-            out: &mut out,
+            out,
         };
         self.visit(0, q, &mut v, 0.0, &mut [0.0; 3]);
-        out.sort_unstable_by(|a, b| a.dist2.total_cmp(&b.dist2).then(a.index.cmp(&b.index)));
-        out
     }
 }
 
@@ -587,10 +602,10 @@ impl Visit for GatherVisit<'_> {
     }
 }
 
-/// Every point within squared distance `r2`, with its original index.
+/// Every point within squared distance `r2`, as a [`key`] of its original index.
 struct RadiusVisit<'a> {
     r2: f32,
-    out: &'a mut Vec<Neighbor>,
+    out: &'a mut Vec<u64>,
 }
 
 impl Visit for RadiusVisit<'_> {
@@ -602,10 +617,7 @@ impl Visit for RadiusVisit<'_> {
     fn leaf(&mut self, t: &KdTree, q: Vec3, s: usize, e: usize) {
         for (j, &d) in t.leaf_distances(q, s, e)[..e - s].iter().enumerate() {
             if d <= self.r2 {
-                self.out.push(Neighbor {
-                    index: t.ids[s + j] as usize,
-                    dist2: d,
-                });
+                self.out.push(key(d, t.ids[s + j]));
             }
         }
     }
