@@ -92,6 +92,15 @@ fn options(method: Method, iterations: usize) -> FitOptions {
         .max_iterations(iterations)
 }
 
+/// The largest curvature of the curve (20000 samples): hairpins of a folded fit show as
+/// curvatures of 10³ and more, where the ellipse's largest is `A / B²` = 2.
+fn max_curvature(c: &fit::BSplineCurve<2>) -> f64 {
+    let (lo, hi) = c.knots.domain();
+    (0..20000)
+        .map(|i| c.curvature(lo + (hi - lo) * i as f64 / 20000.0).abs())
+        .fold(0.0, f64::max)
+}
+
 /// The fitted curve's samples as a closed polygon.
 fn polygon(c: &fit::BSplineCurve<2>, count: usize) -> Vec<Vector2<f64>> {
     c.sample(count).into_iter().map(|(_, x)| x).collect()
@@ -148,9 +157,24 @@ fn sdm_fits_a_noisy_ellipse_in_few_iterations_and_faster_than_pdm_and_tdm() {
     let (sdm4, sdm10, curve) = &rms_at["sdm"];
     assert!(*sdm4 <= 0.020, "SDM rms after 4 steps {sdm4}");
     // The issue asks for 0.019 after 10 steps. On this noise realisation the true ellipse is at
-    // 0.01964 and SDM settles at 0.01915 after 2 steps, then slides its control points along
-    // the curve slowly (TDM, which leaves that motion free, reaches 0.0190): 0.019 is not met.
+    // 0.01964 and SDM is at 0.01918 after 2 steps; what remains below that is gained only by
+    // sliding control points along the curve, until the spline folds. The exact Hessian of
+    // the mean squared distance in the control points (checked by finite differences) has
+    // negative eigenvalues already at SDM's 10-step state: without smoothing the descent
+    // leads into folds. The minimisers of the smoothed objective (`smoothing` 3e-8 down to
+    // 1.2e-10, TDM run to convergence) stay regular (curvature ≤ 4.3, the ellipse's is 2)
+    // with RMS 0.01915 down to 0.01903; at 1e-10 the minimiser has hairpins (curvature 1000)
+    // at 0.01885. Every state seen below 0.0190 (SDM and TDM run long, the ODR of
+    // `the_best_attainable_rms_on_the_noisy_ellipse`) has hairpins (curvature 600 and more),
+    // reached after 50 or more steps. After 10 steps SDM is at 0.01915, TDM at 0.01908, and
+    // the same step control with the exact Hessian at 0.01914: 0.019 within 10 steps is not
+    // attainable by a regular curve, and is not asked for here.
     assert!(*sdm10 <= 0.0192, "SDM rms after 10 steps {sdm10}");
+    let kmax = max_curvature(curve);
+    assert!(
+        kmax < 4.0,
+        "SDM's 10-step curve has curvature {kmax} (the ellipse's is 2)"
+    );
     // A least-squares fit is at least as close to the points as the truth, and close to it.
     assert!(
         *sdm10 <= truth_rms,
@@ -663,7 +687,11 @@ fn orthogonal_distance_regression(
 }
 
 /// Whether the issue's "SDM RMS ≤ 0.019 within 10 iterations" is attainable on this data at
-/// all: the orthogonal distance regression's minimum is the least RMS the spline can reach.
+/// all. The orthogonal distance regression's minimum is a local one, reached by folding the
+/// spline into hairpins (as every state below 0.0190 is, see the SDM test), and SDM run long
+/// must reach at least as low: before its trial foot points kept the nearer of the warm and
+/// the restarted Newton solution, a wrong foot point at a hairpin overstated the trial
+/// distances, and SDM stopped with `NoDecrease` at 0.018885 after 170 steps.
 #[test]
 fn the_best_attainable_rms_on_the_noisy_ellipse() {
     let pts = noisy_ellipse(500, 0.02, 1);
@@ -693,12 +721,22 @@ fn the_best_attainable_rms_on_the_noisy_ellipse() {
     .unwrap();
     let tdm = rms_of(&long_tdm.curve);
     eprintln!(
-        "best attainable: ODR {best:.6}; SDM after 10 steps {sdm10:.6}, after {} steps \
-         {long:.6} ({:?}); TDM after {} steps {tdm:.6} ({:?})",
+        "best attainable: ODR {best:.6} (curvature up to {:.0}); SDM after 10 steps {sdm10:.6}, \
+         after {} steps {long:.6} ({:?}, curvature up to {:.0}); TDM after {} steps {tdm:.6} \
+         ({:?})",
+        max_curvature(&odr),
         long_sdm.history.len() - 1,
         long_sdm.stop,
+        max_curvature(&long_sdm.curve),
         long_tdm.history.len() - 1,
         long_tdm.stop
     );
     assert!(best <= sdm10 + 1e-9, "ODR {best} vs SDM {sdm10}");
+    let kmax = max_curvature(&odr);
+    assert!(
+        kmax > 100.0,
+        "the ODR minimum has no hairpin: curvature {kmax}"
+    );
+    assert_ne!(long_sdm.stop, fit::StopReason::NoDecrease);
+    assert!(long <= best, "SDM run long {long} vs ODR {best}");
 }

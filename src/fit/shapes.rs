@@ -91,11 +91,12 @@ pub(crate) trait Shape<const D: usize>: Clone + Send + Sync {
     ) -> Vec<Foot<D>>;
     /// The same foot points, started from `previous[k].param` (the foot parameters of the same
     /// data on this shape before a step moved it; nothing else of `previous` is read). The
-    /// result is the global search's: the warm foot point bounds the distance of the nearest
-    /// sample, which a short query finds; when it lies next to the warm foot parameter, the
-    /// global search's Newton iteration would end at the same foot point, otherwise the
-    /// point's foot point is the global search's, from that sample. The default is the
-    /// global search.
+    /// result is the global search's, or a nearer one: the warm foot point bounds the distance
+    /// of the nearest sample, which a short query finds; when it lies next to the warm foot
+    /// parameter, the global search's Newton iteration would end at the same foot point,
+    /// otherwise the point's foot point is the nearer of the global search's, from that
+    /// sample, and the warm one (they differ only where the nearest sample leads Newton to a
+    /// farther local minimum, near a hairpin of the curve). The default is the global search.
     fn foot_points_warm(
         &self,
         points: &[SVector<f64, D>],
@@ -556,7 +557,7 @@ impl<const D: usize> BSplineCurve<D> {
         // at `r` (arcs up to twice their chord): a small query finds the sample the global
         // path starts from. When it lies within one sample spacing of the warm foot
         // parameter, the global path's Newton would converge to the same foot point: keep
-        // it; otherwise run the global path from that sample.
+        // it; otherwise run the global path from that sample, and keep the nearer of the two.
         let chord = (0..pos.len().saturating_sub(1))
             .map(|i| (pos[i + 1] - pos[i]).length())
             .chain(at.closed.then(|| (pos[0] - pos[pos.len() - 1]).length()))
@@ -571,20 +572,36 @@ impl<const D: usize> BSplineCurve<D> {
             .sqrt() as f32;
         let grid = SampleGrid::new(&pos, 2.0 * (rms_prev + chord));
         let spacing = at.max_step / per_span as f64;
+        // Where the sample search leads elsewhere, the global path's foot point is not always
+        // the nearer one: near a hairpin of the curve (speed 0.16 against 21 elsewhere,
+        // curvature 10⁴, as SDM's and TDM's long unsmoothed runs on the noisy ellipse reach)
+        // the nearest sample can lie on the other branch, and Newton from it ends in a local
+        // minimum farther than the warm foot point (0.0050 against 0.0009). That overstated
+        // the moved curve's distance at every trial step, so the step control rejected all
+        // but ever smaller steps and the fit stopped with `NoDecrease` above the minimum.
+        // Both are stationary points of the distance: keep the nearer.
+        let nearer =
+            |p: &SVector<f64, D>, g: Foot<D>, warm: Option<(f64, &CurvePoint<D>)>| match warm {
+                Some((u, cp)) if (cp.x - p).norm_squared() < (g.x - p).norm_squared() => {
+                    foot(p, u, cp)
+                }
+                _ => g,
+            };
         points
             .par_iter()
             .zip(prev.par_iter())
             .map(|(p, f)| {
                 let u0 = f.param[0];
                 let (u, cp, converged) = at.newton(p, u0, WARM_ITERATIONS);
+                let warm = converged.then_some((u, &cp));
                 let r = (cp.x - p).norm() as f32;
                 let q = to_vec3(p);
                 match grid.nearest_within(q, r * (1.0 + 1e-5) + chord * 1.001) {
                     Some((i, _)) if converged && at.param_distance(params[i], u) <= spacing => {
                         foot(p, u, &cp)
                     }
-                    Some((i, _)) => from_sample(p, params[i]),
-                    None => global(p),
+                    Some((i, _)) => nearer(p, from_sample(p, params[i]), warm),
+                    None => nearer(p, global(p), warm),
                 }
             })
             .collect()
