@@ -81,6 +81,48 @@ fn add_scaled(h: &mut Fpfh, y: &Fpfh, w: f32) {
     ht[0] += w * yt[0];
 }
 
+/// [`pair_features`] of `(ps, ns)` with eight partners at once, in the same operations and
+/// order (glam's scalar `Vec3` sums `x, y, z` left to right, and SIMD arithmetic rounds as
+/// scalar does), so every lane equals the scalar result bit for bit; the loops over the lanes
+/// compile to vector instructions, where the scalar function ran one pair at a time (a quarter
+/// of the features' time). Returns `(α, φ, w·n₂, u·n₂)` per lane and whether the lane has a
+/// frame; `θ = atan2(w·n₂, u·n₂)` is left to the caller (libm's, per lane).
+#[inline]
+fn pair_features_lanes(
+    ps: Vec3,
+    ns: Vec3,
+    pt: &[[f32; 8]; 3],
+    nt: &[[f32; 8]; 3],
+) -> ([[f32; 8]; 4], [bool; 8]) {
+    let mut out = [[0.0f32; 8]; 4];
+    let mut ok = [false; 8];
+    for l in 0..8 {
+        let (dx, dy, dz) = (pt[0][l] - ps.x, pt[1][l] - ps.y, pt[2][l] - ps.z);
+        let len = (dx * dx + dy * dy + dz * dz).sqrt();
+        let (dnx, dny, dnz) = (dx / len, dy / len, dz / len);
+        let (ntx, nty, ntz) = (nt[0][l], nt[1][l], nt[2][l]);
+        let a1 = ns.x * dnx + ns.y * dny + ns.z * dnz;
+        let a2 = ntx * dnx + nty * dny + ntz * dnz;
+        let src = a1.abs() >= a2.abs();
+        let pick = |a: f32, b: f32| if src { a } else { b };
+        let (ux, uy, uz) = (pick(ns.x, ntx), pick(ns.y, nty), pick(ns.z, ntz));
+        let (mx, my, mz) = (pick(ntx, ns.x), pick(nty, ns.y), pick(ntz, ns.z));
+        let (rx, ry, rz) = (pick(dnx, -dnx), pick(dny, -dny), pick(dnz, -dnz));
+        let phi = pick(a1, -a2);
+        // v = dir × u, normalised; w = u × v.
+        let (vx, vy, vz) = (ry * uz - uy * rz, rz * ux - uz * rx, rx * uy - ux * ry);
+        let vl = (vx * vx + vy * vy + vz * vz).sqrt();
+        let (vx, vy, vz) = (vx / vl, vy / vl, vz / vl);
+        let (wx, wy, wz) = (uy * vz - vy * uz, uz * vx - vz * ux, ux * vy - vx * uy);
+        out[0][l] = vx * mx + vy * my + vz * mz;
+        out[1][l] = phi;
+        out[2][l] = wx * mx + wy * my + wz * mz;
+        out[3][l] = ux * mx + uy * my + uz * mz;
+        ok[l] = len > 0.0 && vl > 1e-7;
+    }
+    (out, ok)
+}
+
 fn normalize(h: &mut Fpfh) {
     for k in 0..3 {
         let s: f32 = h[k * BINS..(k + 1) * BINS].iter().sum();
@@ -156,12 +198,26 @@ pub fn compute_fpfh(
         .into_par_iter()
         .map(|i| {
             let mut h = [0.0f32; FPFH_LEN];
-            for &(j, _) in of(i) {
-                let j = j as usize;
-                if let Some([a, phi, theta]) = pair_features(pts[i], normals[i], pts[j], normals[j])
-                {
-                    h[bin(a, -1.0, 1.0)] += 1.0;
-                    h[BINS + bin(phi, -1.0, 1.0)] += 1.0;
+            // Eight partners at a time; a short last group repeats its first partner in the
+            // spare lanes, which are then skipped.
+            for group in of(i).chunks(8) {
+                let mut pt = [[0.0f32; 8]; 3];
+                let mut nt = [[0.0f32; 8]; 3];
+                for l in 0..8 {
+                    let j = group[if l < group.len() { l } else { 0 }].0 as usize;
+                    for a in 0..3 {
+                        pt[a][l] = pts[j][a];
+                        nt[a][l] = normals[j][a];
+                    }
+                }
+                let ([alpha, phi, wn, un], ok) = pair_features_lanes(pts[i], normals[i], &pt, &nt);
+                for l in 0..group.len() {
+                    if !ok[l] {
+                        continue;
+                    }
+                    let theta = wn[l].atan2(un[l]);
+                    h[bin(alpha[l], -1.0, 1.0)] += 1.0;
+                    h[BINS + bin(phi[l], -1.0, 1.0)] += 1.0;
                     h[2 * BINS + bin(theta, -std::f32::consts::PI, std::f32::consts::PI)] += 1.0;
                 }
             }
@@ -243,6 +299,63 @@ mod tests {
                 h
             })
             .collect()
+    }
+
+    #[test]
+    fn eight_lanes_equal_the_scalar_pair_features_bit_for_bit() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let mut unit = |rng: &mut rand_chacha::ChaCha8Rng| {
+            Vec3::new(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+            )
+            .normalize()
+        };
+        for case in 0..2000 {
+            let ps = Vec3::new(
+                rng.random_range(-1.0..1.0),
+                0.3,
+                rng.random_range(-1.0..1.0),
+            );
+            let ns = unit(&mut rng);
+            let mut pt = [[0.0f32; 8]; 3];
+            let mut nt = [[0.0f32; 8]; 3];
+            let mut pairs = Vec::new();
+            for l in 0..8 {
+                // Degenerate partners too: the point itself, a normal along the line, the
+                // same normal, equal angles on both ends.
+                let (p, n) = match (case + l) % 11 {
+                    0 => (ps, ns),
+                    1 => (ps + ns * 0.5, ns),
+                    2 => (ps + Vec3::new(0.1, 0.2, 0.3), ns),
+                    3 => (ps + Vec3::X, Vec3::Z),
+                    _ => (
+                        ps + unit(&mut rng) * rng.random_range(0.01..1.0),
+                        unit(&mut rng),
+                    ),
+                };
+                let ns = if (case + l) % 11 == 3 { Vec3::Z } else { ns };
+                for a in 0..3 {
+                    pt[a][l] = p[a];
+                    nt[a][l] = n[a];
+                }
+                pairs.push((ns, p, n));
+            }
+            for (l, &(ns_l, p, n)) in pairs.iter().enumerate() {
+                let ([alpha, phi, wn, un], ok) = pair_features_lanes(ps, ns_l, &pt, &nt);
+                let want = pair_features(ps, ns_l, p, n);
+                assert_eq!(ok[l], want.is_some(), "case {case} lane {l}");
+                if let Some([a, f, t]) = want {
+                    assert_eq!(
+                        [alpha[l], phi[l], wn[l].atan2(un[l])].map(f32::to_bits),
+                        [a, f, t].map(f32::to_bits),
+                        "case {case} lane {l}"
+                    );
+                }
+            }
+        }
     }
 
     #[test]
