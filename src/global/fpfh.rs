@@ -160,7 +160,9 @@ pub fn compute_fpfh(
     // Each point's nearest `keep` others within the radius, with their distances, in one flat
     // list (`start[i]..start[i + 1]`): chunks of points search with one reused buffer, where
     // a vector per point cost an allocation each.
-    let chunks: Vec<(Vec<u32>, Vec<(u32, f32)>)> = (0..pts.len())
+    // Per chunk: each point's neighbour count, and the neighbours (index, distance).
+    type Chunk = (Vec<u32>, Vec<(u32, f32)>);
+    let chunks: Vec<Chunk> = (0..pts.len())
         .collect::<Vec<_>>()
         .par_chunks(64)
         .map_init(Vec::new, |keys: &mut Vec<u64>, chunk| {
@@ -305,7 +307,7 @@ mod tests {
     fn eight_lanes_equal_the_scalar_pair_features_bit_for_bit() {
         use rand::{Rng, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
-        let mut unit = |rng: &mut rand_chacha::ChaCha8Rng| {
+        let unit = |rng: &mut rand_chacha::ChaCha8Rng| {
             Vec3::new(
                 rng.random_range(-1.0..1.0),
                 rng.random_range(-1.0..1.0),
