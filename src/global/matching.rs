@@ -99,6 +99,18 @@ impl Best2 {
             self.d2 = self.d2.min(later.d1);
         }
     }
+    /// Merges the result over another set of candidates, in any order of indices: the same
+    /// two distances as [`Self::merge`], and of equal nearest distances the lower index.
+    fn merge_any(&mut self, other: &Best2) {
+        if other.d1 < self.d1 || (other.d1 == self.d1 && other.i < self.i) {
+            self.d2 = self.d1.min(other.d2);
+            self.d1 = other.d1;
+            self.i = other.i;
+        } else {
+            self.d2 = self.d2.min(other.d1);
+        }
+    }
+
     /// (nearest, ratio of distances), or `None` when nothing was offered.
     fn result(&self) -> Option<(u32, f32)> {
         (self.i != u32::MAX).then(|| {
@@ -134,6 +146,102 @@ fn pack(d: &[Fpfh]) -> Packed {
     Packed { rows, norms, index }
 }
 
+/// The two nearest of every column, one array per field, so that offering a whole row is one
+/// pass of selects over plain arrays; with a [`Best2::offer`] per entry of the block the scan,
+/// not the product, was most of the matching's time (a quarter fewer cycles for the matching
+/// of two 3DMatch fragments this way, one thread).
+struct Cols {
+    i: Vec<u32>,
+    d1: Vec<f32>,
+    d2: Vec<f32>,
+}
+
+impl Cols {
+    fn new(n: usize) -> Self {
+        Self {
+            i: vec![u32::MAX; n],
+            d1: vec![f32::INFINITY; n],
+            d2: vec![f32::INFINITY; n],
+        }
+    }
+
+    /// [`Best2::offer`] of row `r`'s distance `d[j]` to every column `j`.
+    fn offer_row(&mut self, r: u32, d: &[f32]) {
+        // Selects only, over zipped slices (no bounds checks). Without a new nearest, `x < d2`
+        // picks the new second, as `Best2::offer` does.
+        let cols = self
+            .i
+            .iter_mut()
+            .zip(self.d1.iter_mut())
+            .zip(self.d2.iter_mut());
+        for (((i, d1), d2), &x) in cols.zip(d) {
+            let lt1 = x < *d1;
+            let second = if x < *d2 { x } else { *d2 };
+            *d2 = if lt1 { *d1 } else { second };
+            *d1 = if lt1 { x } else { *d1 };
+            *i = if lt1 { r } else { *i };
+        }
+    }
+
+    fn into_best2(self) -> Vec<Best2> {
+        (0..self.i.len())
+            .map(|j| Best2 {
+                i: self.i[j],
+                d1: self.d1[j],
+                d2: self.d2[j],
+            })
+            .collect()
+    }
+}
+
+/// The [`Best2`] of offering `d[0], d[1], ...` in order: eight interleaved lanes (lane `l`
+/// sees `j ≡ l mod 8`, in order), merged with ties to the lower index, which is what the
+/// sequential offers keep.
+fn two_nearest(d: &[f32]) -> Best2 {
+    let full = d.len() / 8 * 8;
+    let (mut i1, mut d1, mut d2) = ([u32::MAX; 8], [f32::INFINITY; 8], [f32::INFINITY; 8]);
+    for (c, chunk) in d[..full].chunks_exact(8).enumerate() {
+        for l in 0..8 {
+            let x = chunk[l];
+            let lt1 = x < d1[l];
+            let second = if x < d2[l] { x } else { d2[l] };
+            d2[l] = if lt1 { d1[l] } else { second };
+            d1[l] = if lt1 { x } else { d1[l] };
+            i1[l] = if lt1 { (c * 8 + l) as u32 } else { i1[l] };
+        }
+    }
+    let mut lane: [Best2; 8] = std::array::from_fn(|l| Best2 {
+        i: i1[l],
+        d1: d1[l],
+        d2: d2[l],
+    });
+    for (l, &x) in d[full..].iter().enumerate() {
+        lane[l].offer((full + l) as u32, x);
+    }
+    let mut best = Best2::EMPTY;
+    for b in &lane {
+        best.merge_any(b);
+    }
+    best
+}
+
+/// The two nearest of every row and every column of one block: `dots[r * nb + j]` is row
+/// `r0 + r`'s dot product with column `j`, `row_norms` and `col_norms` the squared norms.
+fn scan_block(dots: &[f32], row_norms: &[f32], col_norms: &[f32], r0: u32) -> (Vec<Best2>, Cols) {
+    let nb = col_norms.len();
+    let mut rows = Vec::with_capacity(row_norms.len());
+    let mut cols = Cols::new(nb);
+    let mut d = vec![0.0f32; nb];
+    for (r, (row, &nr)) in dots.chunks_exact(nb).zip(row_norms).enumerate() {
+        for ((x, &dot), &n) in d.iter_mut().zip(row).zip(col_norms) {
+            *x = nr + n - 2.0 * dot;
+        }
+        rows.push(two_nearest(&d));
+        cols.offer_row(r0 + r as u32, &d);
+    }
+    (rows, cols)
+}
+
 /// Rows of `a` per block of the product.
 const BLOCK: usize = 128;
 
@@ -167,16 +275,8 @@ fn nearest_both_ways(a: &Packed, b: &Packed) -> (Vec<Best2>, Vec<Best2>) {
                     1,
                 );
             }
-            let mut rows = vec![Best2::EMPTY; m];
-            let mut cols = vec![Best2::EMPTY; nb];
-            for (r, (row, best)) in g.chunks_exact(nb).zip(&mut rows).enumerate() {
-                let nr = a.norms[r0 + r];
-                for (j, (&dot, col)) in row.iter().zip(&mut cols).enumerate() {
-                    let d = nr + b.norms[j] - 2.0 * dot;
-                    best.offer(j as u32, d);
-                    col.offer((r0 + r) as u32, d);
-                }
-            }
+            let (rows, cols) = scan_block(&g, &a.norms[r0..r0 + m], &b.norms, r0 as u32);
+            let cols = cols.into_best2();
             (rows, cols)
         })
         .collect();
@@ -274,6 +374,32 @@ mod tests {
         (0..d.len())
             .min_by(|&a, &b| d2(q, &d[a]).total_cmp(&d2(q, &d[b])).then(a.cmp(&b)))
             .unwrap() as u32
+    }
+
+    #[test]
+    fn lane_scans_equal_the_sequential_offers_ties_included() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        for len in [1usize, 2, 7, 8, 9, 17, 64, 203] {
+            for _ in 0..50 {
+                // Few distinct values, so that ties (first and second equal, repeated minima
+                // in different lanes) are common.
+                let d: Vec<f32> = (0..len).map(|_| rng.random_range(0..6) as f32).collect();
+                let mut want = Best2::EMPTY;
+                for (j, &x) in d.iter().enumerate() {
+                    want.offer(j as u32, x);
+                }
+                let got = two_nearest(&d);
+                assert_eq!((got.i, got.d1, got.d2), (want.i, want.d1, want.d2), "{d:?}");
+                // The same values offered to columns, one row each.
+                let mut cols = Cols::new(1);
+                for (r, &x) in d.iter().enumerate() {
+                    cols.offer_row(r as u32, &[x]);
+                }
+                let c = cols.into_best2()[0];
+                assert_eq!((c.i, c.d1, c.d2), (want.i, want.d1, want.d2), "{d:?}");
+            }
+        }
     }
 
     #[test]
