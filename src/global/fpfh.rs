@@ -92,6 +92,9 @@ fn normalize(h: &mut Fpfh) {
     }
 }
 
+/// One chunk of points' neighbour counts and their (index, distance) lists.
+type NeighbourChunk = (Vec<u32>, Vec<(u32, f32)>);
+
 /// FPFH descriptors of every point of `cloud` (which must carry normals) from its neighbours
 /// within `radius`, at most `max_neighbors` of them (the nearest). A point with no usable pair
 /// gets an all-zero descriptor. Each point's result depends only on its neighbourhood, so the
@@ -118,7 +121,7 @@ pub fn compute_fpfh(
     // Each point's nearest `keep` others within the radius, with their distances, in one flat
     // list (`start[i]..start[i + 1]`): chunks of points search with one reused buffer, where
     // a vector per point cost an allocation each.
-    let chunks: Vec<(Vec<u32>, Vec<(u32, f32)>)> = (0..pts.len())
+    let chunks: Vec<NeighbourChunk> = (0..pts.len())
         .collect::<Vec<_>>()
         .par_chunks(64)
         .map_init(Vec::new, |keys: &mut Vec<u64>, chunk| {
