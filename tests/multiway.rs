@@ -154,6 +154,131 @@ fn wrong_loop_closures_are_switched_off_and_poses_recovered_to_the_noise() {
     }
 }
 
+/// A random motion of 10 to 90 degrees and up to 2 m: a registration in a wrong basin.
+fn wrong_motion(r: &mut impl Rng) -> Isometry3<f64> {
+    let axis = nalgebra::Unit::new_normalize(Vector3::new(
+        r.random_range(-1.0..1.0),
+        r.random_range(-1.0..1.0),
+        r.random_range(-1.0..1.0),
+    ));
+    Isometry3::from_parts(
+        Translation3::new(
+            r.random_range(-2.0..2.0),
+            r.random_range(-2.0..2.0),
+            r.random_range(-0.5..0.5),
+        ),
+        UnitQuaternion::from_axis_angle(&axis, r.random_range(10.0f64..90.0).to_radians()),
+    )
+}
+
+/// The failure pattern of 3DMatch's home_at scene (issue 20), on a synthetic loop of scans.
+/// Scan `v` registers wrongly, and consistently, to its predecessor and to `v + 2`: a wrong
+/// odometry edge and a wrong loop that close a triangle with the right loop `(v − 1, v + 2)`.
+/// Its only right edge is the odometry edge to `v + 1` (less overlap on the wrong side: fewer
+/// inliers), and its other loops are wrong at random. Scan `u` overlaps nothing at the fitness
+/// threshold but for one wrong loop closure. The old cycle rule let the wrong triangle vouch
+/// for its edges, rejected `(v, v + 1)` as the one edge of the failed triangle `(v, v + 1,
+/// v + 2)` nothing vouched for, and the line process, trusting the wrong odometry edge, put
+/// `v` where it said; the wrong loop to `u`, a bridge, agreed with any graph and was kept.
+#[test]
+fn a_consistent_wrong_triangle_and_an_unchecked_bridge_are_not_believed() {
+    let n = 16;
+    let (v, u) = (6, 11);
+    let truth: Vec<Isometry3<f64>> = (0..n)
+        .map(|k| {
+            let a = k as f64 / n as f64 * std::f64::consts::TAU;
+            Isometry3::from_parts(
+                Translation3::new(4.0 * a.cos(), 4.0 * a.sin(), 0.1 * (3.0 * a).sin()),
+                UnitQuaternion::from_euler_angles(0.05 * a.sin(), 0.0, a),
+            )
+        })
+        .collect();
+    let mut r = rng(11);
+    let (info, points) = (information(400, 1), 400.0);
+    let (nr, nt) = (0.1f64.to_radians(), 0.003);
+    // Where v's wrong registrations put it: 25 degrees and half a metre off.
+    let misplaced = truth[v]
+        * Isometry3::from_parts(
+            Translation3::new(0.3, -0.4, 0.1),
+            UnitQuaternion::from_euler_angles(0.1, -0.2, 0.35),
+        );
+    let mut edges = Vec::new();
+    let mut wrong = Vec::new();
+    for k in 0..n - 1 {
+        if k + 1 == v {
+            wrong.push(edges.len());
+            let z = truth[k].inverse() * misplaced;
+            edges.push(edge(k, k + 1, z, information(160, 2), 160.0));
+        } else {
+            let z = truth[k].inverse() * truth[k + 1] * noise(&mut r, nr, nt);
+            let mut e = edge(k, k + 1, z, info, points);
+            if k == u || k + 1 == u {
+                e.fitness = 0.1;
+            }
+            edges.push(e);
+        }
+    }
+    for i in 0..n {
+        for j in i + 2..n {
+            let gap = (j - i).min(n - (j - i));
+            if gap > 4 {
+                continue;
+            }
+            let mut e = if (i, j) == (v, v + 2) {
+                wrong.push(edges.len());
+                edge(i, j, misplaced.inverse() * truth[j], info, points)
+            } else if i == v || j == v {
+                wrong.push(edges.len());
+                edge(i, j, wrong_motion(&mut r), info, points)
+            } else {
+                let z = truth[i].inverse() * truth[j] * noise(&mut r, nr, nt);
+                edge(i, j, z, info, points)
+            };
+            if i == u || j == u {
+                e.fitness = 0.1;
+            }
+            edges.push(e);
+        }
+    }
+    // The one loop closure scan u has at the threshold, to a scan it does not overlap.
+    wrong.push(edges.len());
+    let mut e = edge(3, u, wrong_motion(&mut r), info, points);
+    e.fitness = 0.31;
+    edges.push(e);
+    let m = multiway::solve(n, edges, &MultiwayOptions::default()).unwrap();
+    let fate = |i: usize, j: usize| {
+        m.edges
+            .iter()
+            .find(|e| (e.edge.i, e.edge.j) == (i, j))
+            .map(|e| e.fate)
+    };
+    assert_eq!(fate(v, v + 1), Some(EdgeFate::Kept), "v's only right edge");
+    assert_eq!(fate(3, u), Some(EdgeFate::Unverified), "the bridge");
+    for &k in &wrong {
+        let e = &m.edges[k];
+        assert_ne!(
+            e.fate,
+            EdgeFate::Kept,
+            "wrong edge {k} ({}, {}) kept",
+            e.edge.i,
+            e.edge.j
+        );
+    }
+    assert_eq!(m.left_out, vec![u]);
+    let rest: Vec<usize> = (0..n).filter(|&k| k != u).collect();
+    assert_eq!(m.components, vec![rest.clone()]);
+    assert!(m.poses[u].is_none());
+    for &k in &rest {
+        let got = m.poses[k].unwrap();
+        let (rot, trans) = se3::distance(&got, &(truth[0].inverse() * truth[k]));
+        assert!(
+            rot.to_degrees() < 0.3 && trans < 0.02,
+            "scan {k}: {:.3} deg, {trans:.4} m",
+            rot.to_degrees()
+        );
+    }
+}
+
 #[test]
 fn isolated_scans_and_components_are_reported() {
     // Scans 0-1-2 linked, 3-4 linked, 5 alone (its one edge below the fitness threshold).

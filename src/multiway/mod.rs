@@ -3,11 +3,24 @@
 //! ```text
 //! scans ─prepare (zeros, voxel, normals, curvatures; once per scan)─▶ pairs (odometry k→k+1,
 //!   loops: all pairs) ─register each pair (global search, or local from the initial poses)─▶
-//!   edges kept by fitness ─cycles of three that do not close─▶ rejected edges
-//!   ─components─▶ per component: spanning-tree initial poses ─pose graph (LM, line process on
-//!   loops)─▶ poses, with the edges switched off reported ─refinement rounds (kept edges
-//!   registered again from the graph's poses, solved again)─▶ the result
+//!   edges kept by fitness ─cycles of three that do not close─▶ rejected loop edges
+//!   ─components─▶ per component: spanning-tree initial poses (vouched edges first) ─pose graph
+//!   (LM, line process on every edge)─▶ poses, with the edges switched off reported ─loop edges
+//!   no cycle checked (bridges)─▶ unverified, the component split ─refinement rounds (kept
+//!   edges registered again from the graph's poses, solved again)─▶ the result
 //! ```
+//!
+//! **Which edges are believed.** Every edge is a registration that may have converged to a
+//! wrong alignment (repeated structure, low overlap), and at the fitness threshold loop
+//! closures are wrong about as often as right (on 3DMatch's home_at, 135 right and 214 wrong
+//! at fitness 0.3 or more). An edge is believed only when something checks it: a cycle
+//! through it that closes or fails (the cycle test, [`posegraph::cycle_test`], then the line
+//! process of [`posegraph::optimize`], which weighs every cycle at once). A bridge of the graph
+//! is in no cycle, so it always agrees with the graph and no test can reject it: a loop
+//! closure left as a bridge is dropped ([`EdgeFate::Unverified`]) and the scans beyond it form
+//! their own component or are left out, a result the caller sees, instead of a map silently
+//! bent by a coin toss. An odometry bridge is kept: consecutive scans overlap by construction,
+//! and that prior is the only evidence there is for them.
 //! The pairwise stage ([`register_pair`]) is independent per pair: [`register_scans`] runs it
 //! here, one pair after another (each with every thread); a cluster runs it elsewhere and
 //! hands the edges to [`solve`] (the Python package's Ray executor, `d2reg batch`) through the
@@ -149,6 +162,9 @@ pub enum EdgeFate {
     Cycle,
     /// The line process switched it off.
     LineProcess,
+    /// A loop edge no cycle of the final graph contains (a bridge): nothing checked it, so it
+    /// is not trusted, and the scans on its two sides are in separate components.
+    Unverified,
 }
 
 /// An edge and its fate.
@@ -174,7 +190,8 @@ pub struct Multiway {
     /// Connected components of the kept edges, each ascending, the largest first; scans
     /// alone in theirs are in `left_out`.
     pub components: Vec<Vec<usize>>,
-    /// Scans that overlap no other (no kept edge).
+    /// Scans that no kept edge links to another (none overlaps them, or only edges the tests
+    /// rejected or could not check), ascending.
     pub left_out: Vec<usize>,
     /// Every registered pair and its fate.
     pub edges: Vec<EdgeReport>,
@@ -356,6 +373,61 @@ pub fn components(n: usize, edges: impl IntoIterator<Item = (usize, usize)>) -> 
     out
 }
 
+/// Which of `edges` (between `n` nodes) are bridges: edges whose removal separates their two
+/// ends, that is edges in no cycle. A second edge between the same two nodes makes a cycle.
+/// By an iterative depth-first search (Tarjan's low-link), in the order given.
+pub fn bridges(n: usize, edges: impl IntoIterator<Item = (usize, usize)>) -> Vec<bool> {
+    let edges: Vec<(usize, usize)> = edges.into_iter().collect();
+    let mut adjacent: Vec<Vec<(usize, usize)>> = vec![Vec::new(); n];
+    for (k, &(a, b)) in edges.iter().enumerate() {
+        if a < n && b < n && a != b {
+            adjacent[a].push((b, k));
+            adjacent[b].push((a, k));
+        }
+    }
+    let mut bridge = vec![false; edges.len()];
+    // Discovery order and low-link of every node (usize::MAX: not yet reached).
+    let mut order = vec![usize::MAX; n];
+    let mut low = vec![usize::MAX; n];
+    let mut time = 0;
+    for root in 0..n {
+        if order[root] != usize::MAX {
+            continue;
+        }
+        order[root] = time;
+        low[root] = time;
+        time += 1;
+        // (node, the edge it was reached by, next neighbour to look at)
+        let mut stack: Vec<(usize, usize, usize)> = vec![(root, usize::MAX, 0)];
+        while let Some(top) = stack.last_mut() {
+            let (v, via) = (top.0, top.1);
+            if let Some(&(w, k)) = adjacent[v].get(top.2) {
+                top.2 += 1;
+                if k == via {
+                    continue;
+                }
+                if order[w] == usize::MAX {
+                    order[w] = time;
+                    low[w] = time;
+                    time += 1;
+                    stack.push((w, k, 0));
+                } else {
+                    low[v] = low[v].min(order[w]);
+                }
+            } else {
+                stack.pop();
+                if let Some(&(parent, _, _)) = stack.last() {
+                    low[parent] = low[parent].min(low[v]);
+                    if low[v] > order[parent] {
+                        bridge[via] = true;
+                    }
+                }
+            }
+        }
+    }
+    bridge
+}
+
 /// Registers `scans` into one map (see the module docs); `progress` is told after each pair
 /// (pairs done, pairs in all).
 pub fn register_scans(
@@ -513,11 +585,13 @@ pub fn solve(n: usize, edges: Vec<PairEdge>, opts: &MultiwayOptions) -> Result<M
     // Cycles of three that do not close. The radius turns a rotation into a displacement: the
     // median scan's bounding radius is unknown here (edges only), so the correspondence
     // distance's 30-fold (about the schedule's first stage) stands in for it.
-    let rejected = posegraph::reject_by_cycles(&graph, tau, 30.0 * tau);
-    for &g in rejected.iter().rev() {
+    let cycles = posegraph::cycle_test(&graph, tau, 30.0 * tau);
+    let mut vouched = cycles.vouched;
+    for &g in cycles.rejected.iter().rev() {
         fate[graph_edge[g]] = EdgeFate::Cycle;
         graph.remove(g);
         graph_edge.remove(g);
+        vouched.remove(g);
     }
     let comps = components(n, graph.iter().map(|e| (e.i, e.j)));
     let mut poses: Vec<Option<Isometry3<f64>>> = vec![None; n];
@@ -545,7 +619,10 @@ pub fn solve(n: usize, edges: Vec<PairEdge>, opts: &MultiwayOptions) -> Result<M
                 let base = init[comp[0]].inverse();
                 comp.iter().map(|&k| base * init[k]).collect()
             }
-            None => spanning_tree_poses(comp.len(), &sub_edges),
+            None => {
+                let sub_vouched: Vec<bool> = sub.iter().map(|(g, _)| vouched[*g]).collect();
+                spanning_tree_poses(comp.len(), &sub_edges, &sub_vouched)
+            }
         };
         let report = posegraph::optimize(
             &mut p,
@@ -561,11 +638,37 @@ pub fn solve(n: usize, edges: Vec<PairEdge>, opts: &MultiwayOptions) -> Result<M
         for (s, (g, _)) in sub.iter().enumerate() {
             residual[graph_edge[*g]] = Some(report.residuals[s]);
         }
-        for (local, &k) in comp.iter().enumerate() {
-            poses[k] = Some(p[local]);
+        // The edges left on, less the loop edges no cycle checks (see the module docs). The
+        // poses need no new solve: at the optimum a bridge's error is zero, so it constrains
+        // nothing but the relative frame of its two sides.
+        let on: Vec<usize> = (0..sub.len())
+            .filter(|s| fate[graph_edge[sub[*s].0]] == EdgeFate::Kept)
+            .collect();
+        let bridge = bridges(comp.len(), on.iter().map(|&s| (sub[s].1.i, sub[s].1.j)));
+        for (&s, &b) in on.iter().zip(&bridge) {
+            if b && sub[s].1.kind == EdgeKind::Loop {
+                fate[graph_edge[sub[s].0]] = EdgeFate::Unverified;
+            }
         }
-        kept_components.push(comp);
+        let trusted = on
+            .iter()
+            .filter(|&&s| fate[graph_edge[sub[s].0]] == EdgeFate::Kept)
+            .map(|&s| (sub[s].1.i, sub[s].1.j));
+        for part in components(comp.len(), trusted) {
+            if part.len() == 1 {
+                left_out.push(comp[part[0]]);
+                continue;
+            }
+            // Each part in the frame of its first scan.
+            let base = p[part[0]].inverse();
+            for &local in &part {
+                poses[comp[local]] = Some(base * p[local]);
+            }
+            kept_components.push(part.iter().map(|&local| comp[local]).collect::<Vec<_>>());
+        }
     }
+    kept_components.sort_by(|a, b| b.len().cmp(&a.len()).then(a[0].cmp(&b[0])));
+    left_out.sort_unstable();
     let reports = edges
         .into_iter()
         .zip(fate)
@@ -590,13 +693,32 @@ pub fn solve(n: usize, edges: Vec<PairEdge>, opts: &MultiwayOptions) -> Result<M
 }
 
 /// Initial poses of a connected graph from a spanning tree grown from node 0 along the edges
-/// with the most inlier points first (odometry before loops at equal counts).
-fn spanning_tree_poses(n: usize, edges: &[Edge]) -> Vec<Isometry3<f64>> {
+/// the cycle test vouched for first (`vouched`), then the unvouched ones, each by the most
+/// inlier points (odometry before loops at equal counts).
+///
+/// The tree's edges start with zero error, so the line process then judges every other edge
+/// against them and cannot undo a wrong one: a tree edge must be as credible as can be. The
+/// inlier count alone is not: a wrong registration of a large scan can have more inliers than
+/// a right one of a small scan, and where the right edges of a region are weaker than one
+/// wrong edge into it, the tree placed the whole region by the wrong edge (14 fragments of
+/// home_at 85 degrees off, through loop edges no closing triangle vouched for). Unvouched
+/// loop edges are what the cycle test could not confirm, and mostly wrong
+/// ([`posegraph::CycleTest::vouched`]): they place only the scans nothing vouched reaches.
+fn spanning_tree_poses(n: usize, edges: &[Edge], vouched: &[bool]) -> Vec<Isometry3<f64>> {
     let mut order: Vec<usize> = (0..edges.len()).collect();
     order.sort_by(|&a, &b| {
-        let key = |e: &Edge| (e.kind == EdgeKind::Odometry, e.points);
-        let (ka, kb) = (key(&edges[a]), key(&edges[b]));
-        kb.1.total_cmp(&ka.1).then(kb.0.cmp(&ka.0)).then(a.cmp(&b))
+        let key = |k: usize| {
+            (
+                vouched[k],
+                edges[k].kind == EdgeKind::Odometry,
+                edges[k].points,
+            )
+        };
+        let (ka, kb) = (key(a), key(b));
+        kb.0.cmp(&ka.0)
+            .then(kb.2.total_cmp(&ka.2))
+            .then(kb.1.cmp(&ka.1))
+            .then(a.cmp(&b))
     });
     let mut pose: Vec<Option<Isometry3<f64>>> = vec![None; n];
     pose[0] = Some(Isometry3::identity());
@@ -617,4 +739,33 @@ fn spanning_tree_poses(n: usize, edges: &[Edge]) -> Vec<Isometry3<f64>> {
     pose.into_iter()
         .map(|p| p.unwrap_or_else(Isometry3::identity))
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bridges_are_the_edges_in_no_cycle() {
+        // A triangle 0-1-2, a tail 2-3-4, a doubled edge 4-5 (a cycle of two), a self-loop
+        // and an edge out of range (ignored), and a separate pair 6-7.
+        let edges = [
+            (0, 1),
+            (1, 2),
+            (2, 0),
+            (2, 3),
+            (3, 4),
+            (4, 5),
+            (5, 4),
+            (3, 3),
+            (6, 7),
+            (7, 9),
+        ];
+        let b = bridges(9, edges);
+        assert_eq!(
+            b,
+            vec![false, false, false, true, true, false, false, false, true, false]
+        );
+        assert!(bridges(3, []).is_empty());
+    }
 }

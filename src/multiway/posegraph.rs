@@ -1,5 +1,5 @@
-//! A pose graph on SE(3), optimised by Levenberg–Marquardt with a line process on its loop
-//! edges (Choi, Zhou and Koltun 2015, "Robust reconstruction of indoor scenes").
+//! A pose graph on SE(3), optimised by Levenberg–Marquardt with a line process on its edges
+//! (Choi, Zhou and Koltun 2015, "Robust reconstruction of indoor scenes").
 //!
 //! **Frames.** Node `k` has the pose `T_world_k`. An edge `(i, j)` measures `Z_ij ≈ T_i⁻¹ T_j`,
 //! the `T_target_source` of registering scan `j` (source) to scan `i` (target). Its error is the
@@ -9,13 +9,22 @@
 //! that is `eᵀ Ω e` is the sum over the edge's `n` inlier points of their squared
 //! displacement under the discrepancy.
 //!
-//! **Robustness.** A loop edge carries a weight `l ∈ [0, 1]`; the objective is
+//! **Robustness.** Every edge carries a weight `l ∈ [0, 1]`; the objective is
 //! `Σ l eᵀΩe / τ² + μ Σ n (√l − 1)²`, whose minimiser over `l` is `l = (1 / (1 + d²))²` with
 //! `d² = eᵀΩe / (n τ²)`: the squared RMS displacement of the edge's points, in units of the
-//! distance scale `τ`. So a loop edge whose points would move by τ RMS to agree with the
-//! graph gets a quarter weight, and the edges under a quarter are switched off at the end (the
-//! pruning rule of the paper). Odometry edges keep weight 1. Before that, cycles of three edges
-//! that do not close reject edges no consistent cycle vouches for ([`reject_by_cycles`]).
+//! distance scale `τ`. So an edge whose points would move by τ RMS to agree with the graph
+//! gets a quarter weight, and the edges under a quarter are switched off at the end (the
+//! pruning rule of the paper). The paper holds odometry edges at weight 1: there they come
+//! from a tracked camera. Here they are registrations like any other (by the global search
+//! when no initial poses are given) and can be wrong, and an edge held at weight 1 is never
+//! seen to be: its quadratic cost grows without bound, so one grossly wrong odometry edge
+//! outweighs every loop closure that disagrees with it, and the graph bends to it (the loops
+//! are switched off instead). So every edge is weighed alike, and where two edges disagree
+//! about a scan, the one its points (its `Ω`) support more wins. What the trust in odometry
+//! gave, a start in the right basin, comes from the initial poses instead (in
+//! [`super::solve`], a spanning tree of the edges the cycle test vouched for). Before that,
+//! cycles of three edges that do not close reject loop edges no consistent cycle vouches for
+//! ([`cycle_test`]).
 //!
 //! The normal equations are sparse (a 6x6 block per node and per edge); they are solved by
 //! nalgebra-sparse's Cholesky with node 0 fixed (the gauge).
@@ -31,9 +40,10 @@ use crate::se3;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum EdgeKind {
-    /// Consecutive scans: always trusted by the line process (weight 1).
+    /// Consecutive scans, which overlap by construction: vouched for in the cycle test (never
+    /// rejected by it), and weighed by the line process like any edge.
     Odometry,
-    /// Any other pair: weighted by the line process, switched off when it disagrees.
+    /// Any other pair: judged by the cycle test and the line process.
     Loop,
 }
 
@@ -57,8 +67,8 @@ pub struct Edge {
 /// Options of [`optimize`].
 #[derive(Clone, Debug)]
 pub struct GraphOptions {
-    /// Distance scale `τ` of the line process (world units): a loop edge whose points would
-    /// move by `τ` RMS to agree with the graph gets weight ¼ and is switched off.
+    /// Distance scale `τ` of the line process (world units): an edge whose points would move
+    /// by `τ` RMS to agree with the graph gets weight ¼ and is switched off.
     pub tau: f64,
     /// Levenberg–Marquardt iterations at most (per round).
     pub max_iterations: usize,
@@ -79,9 +89,10 @@ impl Default for GraphOptions {
 /// What [`optimize`] did.
 #[derive(Clone, Debug, Serialize)]
 pub struct GraphReport {
-    /// Final line-process weight of every edge (1 for odometry), in the order given.
+    /// Final line-process weight of every edge, in the order given.
     pub weights: Vec<f64>,
-    /// Edges switched off by the line process (weight under ¼), indices into the edges.
+    /// Edges switched off by the line process (weight under ¼), odometry or loop, indices into
+    /// the edges.
     pub switched_off: Vec<usize>,
     /// RMS point displacement `d·τ` of every edge at the result (world units).
     pub residuals: Vec<f64>,
@@ -126,8 +137,9 @@ fn d2(poses: &[Isometry3<f64>], e: &Edge, tau: f64) -> f64 {
 }
 
 /// Optimises `poses` (initial values in, result out) over `edges`: a first round with the line
-/// process on the loop edges, then a second with the edges it switched off left out and every
-/// other edge at weight 1.
+/// process on every edge, then a second with the edges it switched off left out and every
+/// other edge at weight 1. The line process finds the optimum near the initial poses: give
+/// poses the credible edges agree with.
 ///
 /// # Errors
 /// [`Error::InvalidInput`] for an edge naming a node that does not exist, a non-positive `tau`,
@@ -167,24 +179,16 @@ pub fn optimize(
     }
     let mut weights: Vec<f64> = vec![1.0; edges.len()];
     let mut iterations = lm(poses, edges, &mut weights, opts, true)?;
-    let switched_off: Vec<usize> = (0..edges.len())
-        .filter(|&k| edges[k].kind == EdgeKind::Loop && weights[k] < 0.25)
-        .collect();
+    let switched_off: Vec<usize> = (0..edges.len()).filter(|&k| weights[k] < 0.25).collect();
     for w in weights.iter_mut() {
         *w = if *w < 0.25 { 0.0 } else { 1.0 };
-    }
-    for k in (0..edges.len()).filter(|&k| edges[k].kind == EdgeKind::Odometry) {
-        weights[k] = 1.0;
     }
     iterations += lm(poses, edges, &mut weights, opts, false)?;
     let final_weights = {
         // The line-process weights the kept edges would have at the result (diagnostic).
         let mut w: Vec<f64> = edges
             .iter()
-            .map(|e| match e.kind {
-                EdgeKind::Odometry => 1.0,
-                EdgeKind::Loop => (1.0 / (1.0 + d2(poses, e, opts.tau))).powi(2),
-            })
+            .map(|e| (1.0 / (1.0 + d2(poses, e, opts.tau))).powi(2))
             .collect();
         for &k in &switched_off {
             w[k] = w[k].min(0.25 - f64::EPSILON);
@@ -205,7 +209,7 @@ pub fn optimize(
     })
 }
 
-/// `Σ w eᵀΩe / τ²` (plus the line-process penalty when `line` is set).
+/// `Σ w eᵀΩe / τ²`.
 fn objective(poses: &[Isometry3<f64>], edges: &[Edge], w: &[f64], tau: f64) -> f64 {
     edges
         .iter()
@@ -217,17 +221,17 @@ fn objective(poses: &[Isometry3<f64>], edges: &[Edge], w: &[f64], tau: f64) -> f
         .sum()
 }
 
+/// The line process's penalty `Σ n (√l − 1)²`.
 fn penalty(edges: &[Edge], w: &[f64]) -> f64 {
     edges
         .iter()
         .zip(w)
-        .filter(|(e, _)| e.kind == EdgeKind::Loop)
         .map(|(e, &l)| e.points.max(1.0) * (l.sqrt() - 1.0).powi(2))
         .sum()
 }
 
-/// Levenberg–Marquardt on the weighted graph; with `line`, the loop edges' weights are updated
-/// to their closed-form optimum after every accepted step. Returns the iterations run.
+/// Levenberg–Marquardt on the weighted graph; with `line`, the weights are updated to their
+/// closed-form optimum after every accepted step. Returns the iterations run.
 fn lm(
     poses: &mut [Isometry3<f64>],
     edges: &[Edge],
@@ -238,9 +242,7 @@ fn lm(
     let update_weights = |poses: &[Isometry3<f64>], w: &mut [f64]| {
         if line {
             for (k, e) in edges.iter().enumerate() {
-                if e.kind == EdgeKind::Loop {
-                    w[k] = (1.0 / (1.0 + d2(poses, e, opts.tau))).powi(2);
-                }
+                w[k] = (1.0 / (1.0 + d2(poses, e, opts.tau))).powi(2);
             }
         }
     };
@@ -400,12 +402,38 @@ fn solve(
     Some(out)
 }
 
-/// Rejects edges by cycles of three: a triangle `(i, j, k)` whose three edges compose to
+/// Rejects loop edges by cycles of three: a triangle `(i, j, k)` whose three edges compose to
 /// nearly the identity (`Z_ij Z_jk Z_ki`, its points moved by at most `3 τ` at `radius`)
-/// vouches for its edges; in a triangle that does not close, an edge no closing triangle
-/// vouches for is rejected when the other two are vouched for. Returns the rejected edges'
-/// indices, ascending; edges in no triangle are left to the line process.
+/// vouches for its edges; in a triangle that does not close, an edge nothing vouches for is
+/// rejected when the other two are vouched for. Returns the rejected edges' indices,
+/// ascending; edges in no triangle are left to the line process.
+///
+/// An odometry edge counts as vouched for: consecutive scans overlap by construction, so its
+/// prior is at least as good as the word of one closing triangle, and a triangle that does not
+/// close is no evidence against it. Blaming the one unvouched edge of a failed triangle is
+/// right for loop closures, which are wrong about as often as not at low fitness; for odometry
+/// it is not: one closing triangle of three wrong edges (scans misregistered the same way to
+/// a repeated structure) vouches for a wrong edge next to a scan's only right one, and the
+/// rule then rejects that right odometry edge and keeps the wrong one. Odometry edges are
+/// judged by [`optimize`] instead, against every cycle at once.
 pub fn reject_by_cycles(edges: &[Edge], tau: f64, radius: f64) -> Vec<usize> {
+    cycle_test(edges, tau, radius).rejected
+}
+
+/// What [`cycle_test`] found.
+#[derive(Clone, Debug)]
+pub struct CycleTest {
+    /// The rejected edges' indices, ascending ([`reject_by_cycles`]).
+    pub rejected: Vec<usize>,
+    /// Per edge: vouched for (an odometry edge, or an edge of a closing triangle). After the
+    /// test, vouched loop edges are mostly right and the others mostly wrong (on two 3DMatch
+    /// scenes of 60 fragments, at fitness 0.3: 130 right and 21 wrong vouched loops against 2
+    /// right and 127 wrong unvouched ones, and 549 and 37 against 1 and 35).
+    pub vouched: Vec<bool>,
+}
+
+/// [`reject_by_cycles`], and which edges are vouched for.
+pub fn cycle_test(edges: &[Edge], tau: f64, radius: f64) -> CycleTest {
     use std::collections::HashMap;
     // Z between two nodes in either direction, by the first edge joining them.
     let mut by_pair: HashMap<(usize, usize), usize> = HashMap::new();
@@ -447,7 +475,7 @@ pub fn reject_by_cycles(edges: &[Edge], tau: f64, radius: f64) -> Vec<usize> {
             triangles.push(([kab, kbc, kca], trans + radius * rot <= 3.0 * tau));
         }
     }
-    let mut vouched = vec![false; edges.len()];
+    let mut vouched: Vec<bool> = edges.iter().map(|e| e.kind == EdgeKind::Odometry).collect();
     for (t, closes) in &triangles {
         if *closes {
             for &k in t {
@@ -465,7 +493,10 @@ pub fn reject_by_cycles(edges: &[Edge], tau: f64, radius: f64) -> Vec<usize> {
             rejected[k] = true;
         }
     }
-    (0..edges.len()).filter(|&k| rejected[k]).collect()
+    CycleTest {
+        rejected: (0..edges.len()).filter(|&k| rejected[k]).collect(),
+        vouched,
+    }
 }
 
 #[cfg(test)]
@@ -583,5 +614,79 @@ mod tests {
             matches!(&err, Error::Degenerate(m) if m.contains("[2]")),
             "{err}"
         );
+    }
+
+    fn edge(i: usize, j: usize, z: Isometry3<f64>, kind: EdgeKind) -> Edge {
+        Edge {
+            i,
+            j,
+            measurement: z,
+            information: Matrix6::identity() * 100.0,
+            points: 100.0,
+            kind,
+        }
+    }
+
+    #[test]
+    fn a_consistent_wrong_triangle_does_not_reject_a_right_odometry_edge() {
+        // Scans 0..4; scan 1 registered wrongly, and consistently, to 0 and to 3 (where a
+        // repeated structure puts it): the triangle (0, 1, 3) closes with two wrong edges.
+        // Scan 1's one right edge is the odometry edge (1, 2).
+        let truth: Vec<Isometry3<f64>> = (0..4).map(|k| random_pose(40 + k, 0.3, 1.0)).collect();
+        let misplaced = truth[1] * se3::exp(&Vector6::new(0.2, -0.3, 0.4, 0.5, 0.2, -0.1));
+        let rel = |i: usize, j: usize| truth[i].inverse() * truth[j];
+        let edges = |kind_12: EdgeKind| {
+            vec![
+                edge(0, 1, truth[0].inverse() * misplaced, EdgeKind::Odometry),
+                edge(1, 2, rel(1, 2), kind_12),
+                edge(2, 3, rel(2, 3), EdgeKind::Odometry),
+                edge(0, 2, rel(0, 2), EdgeKind::Loop),
+                edge(0, 3, rel(0, 3), EdgeKind::Loop),
+                edge(1, 3, misplaced.inverse() * truth[3], EdgeKind::Loop),
+            ]
+        };
+        // The triangles (0, 1, 2) and (1, 2, 3) do not close, and (1, 2) is the one edge of
+        // each that no closing triangle vouches for: as a loop edge it is rejected, as the
+        // odometry edge it is kept (for the line process to weigh).
+        assert_eq!(reject_by_cycles(&edges(EdgeKind::Loop), 0.01, 1.0), vec![1]);
+        let odometry = edges(EdgeKind::Odometry);
+        assert!(reject_by_cycles(&odometry, 0.01, 1.0).is_empty());
+        let t = cycle_test(&odometry, 0.01, 1.0);
+        assert_eq!(t.vouched, vec![true, true, true, true, true, true]);
+    }
+
+    #[test]
+    fn a_grossly_wrong_odometry_edge_is_switched_off() {
+        // A ring of 8 scans with loops to the scans two ahead; the odometry edge (3, 4) is
+        // wrong by 30 degrees and 0.4 m. Held at weight 1 it would outweigh every loop around
+        // it (its quadratic cost has no bound) and bend the ring.
+        let n = 8;
+        let truth: Vec<Isometry3<f64>> = (0..n)
+            .map(|k| random_pose(60 + k as u64, 0.5, 1.0))
+            .collect();
+        let rel = |i: usize, j: usize| truth[i].inverse() * truth[j];
+        let mut edges = Vec::new();
+        for k in 0..n {
+            let j = (k + 1) % n;
+            let z = if k == 3 {
+                rel(3, 4) * se3::exp(&Vector6::new(0.5, 0.1, -0.1, 0.4, 0.0, 0.1))
+            } else {
+                rel(k, j)
+            };
+            let kind = if j == k + 1 {
+                EdgeKind::Odometry
+            } else {
+                EdgeKind::Loop
+            };
+            edges.push(edge(k, j, z, kind));
+            edges.push(edge(k, (k + 2) % n, rel(k, (k + 2) % n), EdgeKind::Loop));
+        }
+        let mut poses: Vec<Isometry3<f64>> = truth.iter().map(|t| truth[0].inverse() * t).collect();
+        let r = optimize(&mut poses, &edges, &GraphOptions::default()).unwrap();
+        assert_eq!(r.switched_off, vec![6], "{r:?}");
+        for (k, p) in poses.iter().enumerate() {
+            let (rot, trans) = se3::distance(p, &(truth[0].inverse() * truth[k]));
+            assert!(rot < 1e-9 && trans < 1e-9, "scan {k}: {rot} {trans}");
+        }
     }
 }

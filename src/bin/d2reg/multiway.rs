@@ -298,12 +298,13 @@ fn report(m: &Multiway, paths: &[PathBuf]) {
     let count = |f: EdgeFate| m.edges.iter().filter(|e| e.fate == f).count();
     eprintln!(
         "{} pairs: {} kept, {} below the fitness threshold, {} rejected by cycles, {} switched \
-         off by the line process (tau {:.4})",
+         off by the line process, {} loop closures in no cycle left unverified (tau {:.4})",
         m.edges.len(),
         count(EdgeFate::Kept),
         count(EdgeFate::LowFitness),
         count(EdgeFate::Cycle),
         count(EdgeFate::LineProcess),
+        count(EdgeFate::Unverified),
         m.tau
     );
     for (c, comp) in m.components.iter().enumerate() {
@@ -311,7 +312,7 @@ fn report(m: &Multiway, paths: &[PathBuf]) {
     }
     for &k in &m.left_out {
         eprintln!(
-            "warning: scan {k} ({}) overlaps none of the others: left out",
+            "warning: scan {k} ({}) has no checked edge to any other scan: left out",
             paths[k].display()
         );
     }
