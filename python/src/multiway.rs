@@ -65,7 +65,7 @@ fn options(
 /// The result of a multiway registration: `poses` (`T_world_scan` 4x4 arrays, None for a
 /// scan left out; world is the frame of each component's first scan), `components`,
 /// `left_out`, `edges` (every registered pair with its fate: kept, low_fitness, cycle,
-/// line_process), `tau` and `timings_ms`.
+/// line_process, unverified), `tau` and `timings_ms`.
 #[pyclass(name = "MultiwayResult", module = "d2reg", frozen)]
 pub struct MultiwayResult {
     inner: Multiway,
