@@ -170,3 +170,105 @@ fn global_options_are_checked() {
     let e = register_global(&mut be, &two, &c, &GlobalOptions::default()).unwrap_err();
     assert!(e.to_string().contains("source"), "{e}");
 }
+
+/// The multi-start's two-pass scoring: with the whole set in the first pass and every rotation
+/// rescored it is the one-pass scoring; with a quarter it rescores the first pass's best on all
+/// points, on the one-pass scale, and keeps the rest behind them in the first pass's order.
+#[test]
+fn multistart_two_passes_rescore_the_first_pass_best_on_all_points() {
+    use d2reg::field::Model;
+    use d2reg::global::multistart::score_rotations_in_two_passes;
+    use d2reg::global::{score_poses, score_rotations};
+    use std::sync::Arc;
+    let tgt = prepare_features_cloud(&bunny(), 0.004).unwrap();
+    let c = tgt.centroid().unwrap();
+    let data: Vec<glam::Vec3> = tgt.positions().iter().map(|x| *x - c).collect();
+    let cw = c.as_dvec3() + tgt.origin();
+    let centroid = Vector3::new(cw.x, cw.y, cw.z);
+    let model = Arc::new(Model::from_cloud(&tgt).unwrap());
+    let grid = so3_grid(256);
+    let mut be = CpuBackend::new(None).unwrap();
+    let (d, far) = (0.012, 1u64 << 30);
+    let one = score_rotations(
+        &mut be,
+        model.clone(),
+        &data,
+        centroid,
+        centroid,
+        &grid,
+        d,
+        far,
+    )
+    .unwrap();
+    let two = |be: &mut CpuBackend, subset, rescore| {
+        score_rotations_in_two_passes(
+            be,
+            model.clone(),
+            &data,
+            subset,
+            centroid,
+            centroid,
+            &grid,
+            rescore,
+            d,
+            far,
+        )
+        .unwrap()
+    };
+    assert_eq!(two(&mut be, data.len(), grid.len()), one);
+
+    let (subset, rescore) = (data.len() / 4, 16);
+    let got = two(&mut be, subset, rescore);
+    assert_eq!(got.len(), grid.len());
+    let first = score_rotations(
+        &mut be,
+        model.clone(),
+        &data[..subset],
+        centroid,
+        centroid,
+        &grid,
+        d,
+        far,
+    )
+    .unwrap();
+    let mut top: Vec<usize> = first[..rescore].iter().map(|s| s.index).collect();
+    let mut rescored: Vec<usize> = got[..rescore].iter().map(|s| s.index).collect();
+    top.sort_unstable();
+    rescored.sort_unstable();
+    assert_eq!(
+        rescored, top,
+        "the rescored rotations are the first pass's best"
+    );
+    let poses: Vec<Isometry3<f64>> = got[..rescore].iter().map(|s| s.transform).collect();
+    let full = score_poses(
+        &mut be,
+        model.clone(),
+        &data,
+        centroid,
+        centroid,
+        &poses,
+        d,
+        far,
+    )
+    .unwrap();
+    for f in &full {
+        let g = &got[f.index];
+        assert_eq!(
+            (g.score, g.inliers),
+            (f.score, f.inliers),
+            "rescored on all points"
+        );
+        assert_eq!(g.transform, f.transform);
+    }
+    for w in got[..rescore].windows(2) {
+        assert!(w[0].score <= w[1].score, "rescored ones best first");
+    }
+    let rest: Vec<usize> = got[rescore..].iter().map(|s| s.index).collect();
+    let expected: Vec<usize> = first[rescore..].iter().map(|s| s.index).collect();
+    assert_eq!(rest, expected, "the rest in the first pass's order");
+    // The rotation nearest the identity (the bunny against itself) wins.
+    let nearest = (0..grid.len())
+        .min_by(|&a, &b| grid[a].angle().total_cmp(&grid[b].angle()))
+        .unwrap();
+    assert_eq!(got[0].index, nearest);
+}

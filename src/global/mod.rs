@@ -57,6 +57,12 @@ pub use sc2::{sc2, Sc2Options};
 /// source).
 pub const MULTISTART_POINTS: usize = 1500;
 
+/// The multi-start's first pass scores every rotation on every this-many-th of its points.
+pub const MULTISTART_COARSE_STRIDE: usize = 4;
+
+/// Rotations of the multi-start's first pass scored again on all its points.
+pub const MULTISTART_RESCORE: usize = 64;
+
 /// The most rotations [`GlobalOptions::rotations`] may ask for.
 pub const MAX_GLOBAL_ROTATIONS: usize = 1 << 20;
 
@@ -560,13 +566,23 @@ fn register_global_here(
         // fragments leave 5,000 at 5 cm, whose 1,024 rotations took 80% of the search).
         let stride = data.len().div_ceil(MULTISTART_POINTS).max(1);
         let sparse: Vec<Vec3> = data.iter().step_by(stride).copied().collect();
-        let scored = score_rotations(
+        // Every rotation on a quarter of those first (every 4th, moved to the front), the best
+        // MULTISTART_RESCORE on all of them: the grid's scoring was the largest part of a
+        // 3DMatch pair's time.
+        let subset = sparse.len().div_ceil(MULTISTART_COARSE_STRIDE);
+        let ordered: Vec<Vec3> = (0..MULTISTART_COARSE_STRIDE)
+            .flat_map(|r| sparse.iter().skip(r).step_by(MULTISTART_COARSE_STRIDE))
+            .copied()
+            .collect();
+        let scored = multistart::score_rotations_in_two_passes(
             backend,
             model.clone(),
-            &sparse,
+            &ordered,
+            subset,
             cs_w,
             ct_w,
             &so3_grid(opts.rotations.max(1)),
+            MULTISTART_RESCORE,
             (0.1 * extent).max(3.0 * voxel),
             opts.registration.max_field_bytes,
         )?;

@@ -17,7 +17,7 @@ use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 
 use crate::backend::Backend;
 use crate::error::Error;
-use crate::field::{FieldOptions, Model};
+use crate::field::{FieldOptions, Model, SquaredDistanceField};
 use crate::metric::{robust_weight_cost, Metric, RobustKernel};
 use crate::stage::LinearizeParams;
 
@@ -90,6 +90,77 @@ pub fn score_rotations(
     )
 }
 
+/// [`score_rotations`] in two passes, for a grid larger than its basins: every rotation on the
+/// first `subset` points of `data`, then the `rescore` best of those again on all of `data`.
+/// Returns the rescored ones best first, then the rest in the first pass's order (their scores
+/// scaled by `data.len() / subset` onto the second pass's scale). One field and one upload
+/// serve both passes ([`Backend::set_data_with_subset`]).
+///
+/// The grid only has to find the basin of each good rotation, and a truncated cost on a
+/// quarter of the points ranks 1,024 rotations 10-20° apart nearly as the whole set does: the
+/// ranks that matter, the best few distinct basins, come from the second pass.
+#[allow(clippy::too_many_arguments)]
+pub fn score_rotations_in_two_passes(
+    backend: &mut dyn Backend,
+    model: Arc<Model>,
+    data: &[glam::Vec3],
+    subset: usize,
+    source_centroid: nalgebra::Vector3<f64>,
+    target_centroid: nalgebra::Vector3<f64>,
+    rotations: &[UnitQuaternion<f64>],
+    rescore: usize,
+    max_distance: f64,
+    max_field_bytes: u64,
+) -> Result<Vec<Scored>, Error> {
+    let subset = subset.clamp(1, data.len().max(1));
+    let poses: Vec<Isometry3<f64>> = rotations
+        .iter()
+        .map(|q| Translation3::from(target_centroid) * *q * Translation3::from(-source_centroid))
+        .collect();
+    let field = field_for(backend, model, max_distance, max_field_bytes)?;
+    backend.set_data_with_subset(data, subset)?;
+    let at = |p: &[Isometry3<f64>], n: usize, b: &mut dyn Backend| {
+        score_in(
+            b,
+            &field,
+            p,
+            n,
+            source_centroid,
+            target_centroid,
+            max_distance,
+        )
+    };
+    let first = at(&poses, subset, backend)?;
+    let best: Vec<Isometry3<f64>> = first.iter().take(rescore).map(|s| s.transform).collect();
+    let mut out = at(&best, data.len(), backend)?;
+    for s in &mut out {
+        s.index = first[s.index].index;
+    }
+    let scale = data.len() as f64 / subset as f64;
+    out.extend(first.into_iter().skip(rescore).map(|s| Scored {
+        score: s.score * scale,
+        ..s
+    }));
+    Ok(out)
+}
+
+/// The field [`score_poses`] scores in: truncated at `max_distance`, cells a third of it.
+fn field_for(
+    backend: &mut dyn Backend,
+    model: Arc<Model>,
+    max_distance: f64,
+    max_field_bytes: u64,
+) -> Result<SquaredDistanceField, Error> {
+    backend.build_field(
+        model,
+        &FieldOptions {
+            cell: (max_distance / 3.0) as f32,
+            band: max_distance as f32,
+            max_bytes: max_field_bytes,
+        },
+    )
+}
+
 /// Scores world poses `T_target_source` of `data` (as for [`score_rotations`]) against `model`
 /// by the truncated point-to-point cost at `max_distance`, all in one batched call, and returns
 /// them best first (ties by index). This is the field verification of global registration:
@@ -105,16 +176,30 @@ pub fn score_poses(
     max_distance: f64,
     max_field_bytes: u64,
 ) -> Result<Vec<Scored>, Error> {
-    let field = backend.build_field(
-        model,
-        &FieldOptions {
-            cell: (max_distance / 3.0) as f32,
-            band: max_distance as f32,
-            max_bytes: max_field_bytes,
-        },
-    )?;
+    let field = field_for(backend, model, max_distance, max_field_bytes)?;
     backend.set_data(data)?;
-    let n = data.len() as u32;
+    score_in(
+        backend,
+        &field,
+        poses,
+        data.len(),
+        source_centroid,
+        target_centroid,
+        max_distance,
+    )
+}
+
+/// The scoring of [`score_poses`] on the first `n` uploaded data points, in a built field.
+fn score_in(
+    backend: &mut dyn Backend,
+    field: &SquaredDistanceField,
+    poses: &[Isometry3<f64>],
+    n: usize,
+    source_centroid: nalgebra::Vector3<f64>,
+    target_centroid: nalgebra::Vector3<f64>,
+    max_distance: f64,
+) -> Result<Vec<Scored>, Error> {
+    let n = n as u32;
     // In the field the data sit at their centroid and the model at its own: the field pose of
     // a world pose T is Trans(-target centroid) T Trans(source centroid).
     let params: Vec<LinearizeParams> = poses
@@ -131,7 +216,7 @@ pub fn score_poses(
             )
         })
         .collect();
-    let systems = backend.linearize_batch(&field, &params)?;
+    let systems = backend.linearize_batch(field, &params)?;
     let outlier = robust_weight_cost(RobustKernel::None, max_distance as f32, 1.0).1 as f64;
     let mut out: Vec<Scored> = systems
         .iter()

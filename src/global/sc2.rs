@@ -25,7 +25,9 @@
 //! ranks the hypotheses more reliably than either.
 //!
 //! **Cost.** `C` is `N²` distance tests stored as bits (N = 3000: 1.1 MB); the counts are
-//! popcounts of row intersections (`N/64` words each), so a seed costs `deg · N/64` words.
+//! popcounts of row intersections (`N/64` words each), so a seed costs `deg · N/64` words, and
+//! a step of the power iteration `N · 12 · N/64` (the vector as 12 bit planes). On a pair with
+//! a large consensus `C` is 40% ones, which is why nothing here walks a row's ones per entry.
 //! **Determinism.** Every sum runs in a fixed order and every ranking breaks ties by index, so
 //! the result does not depend on the number of threads.
 
@@ -106,77 +108,228 @@ impl BitMatrix {
     }
     /// `#{k : C_ik = C_jk = 1}`.
     fn common(&self, i: usize, j: usize) -> u32 {
-        self.row(i)
-            .iter()
-            .zip(self.row(j))
-            .map(|(a, b)| (a & b).count_ones())
+        popcount::and2(self.row(i), self.row(j))
+    }
+}
+
+/// Population counts of bit rows, with the CPU's `popcnt` instruction where it has one: the
+/// x86-64 baseline lacks it, and its software count (a dozen instructions a word) made the
+/// second-order counts and the power iteration several times slower.
+mod popcount {
+    use super::SCORE_BITS;
+
+    /// Runs `$lanes(args)` compiled with `popcnt` when the CPU has it.
+    macro_rules! dispatch {
+        ($fast:ident, $lanes:ident, $($a:ident),*) => {{
+            #[cfg(target_arch = "x86_64")]
+            if std::is_x86_feature_detected!("popcnt") {
+                // SAFETY: the CPU has popcnt, the only feature `$fast` is compiled with.
+                return unsafe { $fast($($a),*) };
+            }
+            $lanes($($a),*)
+        }};
+    }
+
+    /// `Σ_w popcount(a_w ∧ b_w)`.
+    pub(super) fn and2(a: &[u64], b: &[u64]) -> u32 {
+        dispatch!(and2_popcnt, and2_lanes, a, b)
+    }
+
+    /// `Σ_w popcount(a_w ∧ b_w ∧ c_w)`.
+    pub(super) fn and3(a: &[u64], b: &[u64], c: &[u64]) -> u32 {
+        dispatch!(and3_popcnt, and3_lanes, a, b, c)
+    }
+
+    /// `Σ_b 2^b Σ_w popcount(row_w ∧ plane_{w,b})` with the planes of word `w` at
+    /// `planes[w · SCORE_BITS..]`: a bit row times a vector stored as bit planes.
+    pub(super) fn product(row: &[u64], planes: &[u64]) -> u64 {
+        dispatch!(product_popcnt, product_lanes, row, planes)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "popcnt")]
+    unsafe fn and2_popcnt(a: &[u64], b: &[u64]) -> u32 {
+        and2_lanes(a, b)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "popcnt")]
+    unsafe fn and3_popcnt(a: &[u64], b: &[u64], c: &[u64]) -> u32 {
+        and3_lanes(a, b, c)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "popcnt")]
+    unsafe fn product_popcnt(row: &[u64], planes: &[u64]) -> u64 {
+        product_lanes(row, planes)
+    }
+
+    #[inline(always)]
+    fn and2_lanes(a: &[u64], b: &[u64]) -> u32 {
+        a.iter().zip(b).map(|(x, y)| (x & y).count_ones()).sum()
+    }
+
+    #[inline(always)]
+    fn and3_lanes(a: &[u64], b: &[u64], c: &[u64]) -> u32 {
+        a.iter()
+            .zip(b)
+            .zip(c)
+            .map(|((x, y), z)| (x & y & z).count_ones())
             .sum()
+    }
+
+    #[inline(always)]
+    fn product_lanes(row: &[u64], planes: &[u64]) -> u64 {
+        let mut acc = [0u32; SCORE_BITS];
+        for (&r, pl) in row.iter().zip(planes.chunks_exact(SCORE_BITS)) {
+            if r != 0 {
+                for (a, &p) in acc.iter_mut().zip(pl) {
+                    *a += (r & p).count_ones();
+                }
+            }
+        }
+        acc.iter().enumerate().map(|(b, &a)| (a as u64) << b).sum()
     }
 }
 
 /// First-order compatibility of all pairs. Distances in f32 relative to the clouds' first
 /// points: the test compares lengths at the scale of `τ`, far above f32's resolution there.
-/// Coordinates as separate arrays so that a row's distance loop runs eight lanes wide.
+/// Coordinates as separate arrays so that a row's distance loop runs eight lanes wide, and each
+/// row's bits come straight from the comparisons, 64 at a time.
 fn compatibility(p: &[Point3<f64>], q: &[Point3<f64>], tau: f64) -> BitMatrix {
     let n = p.len();
     let words = n.div_ceil(64);
     let soa = |v: &[Point3<f64>]| -> [Vec<f32>; 3] {
         let o = v[0];
-        std::array::from_fn(|k| v.iter().map(|x| (x[k] - o[k]) as f32).collect())
+        std::array::from_fn(|k| {
+            let mut c: Vec<f32> = v.iter().map(|x| (x[k] - o[k]) as f32).collect();
+            // Padding to whole words; the padded columns' bits are cleared below.
+            c.resize(words * 64, 0.0);
+            c
+        })
     };
     let ([px, py, pz], [qx, qy, qz]) = (soa(p), soa(q));
-    let tau = tau as f32;
+    let cols = Columns {
+        p: [&px, &py, &pz],
+        q: [&qx, &qy, &qz],
+        tau: tau as f32,
+    };
     let mut bits = vec![0u64; n * words];
-    bits.par_chunks_mut(words).enumerate().for_each_init(
-        || vec![0u8; n],
-        |near, (i, row)| {
-            let (ax, ay, az, bx, by, bz) = (px[i], py[i], pz[i], qx[i], qy[i], qz[i]);
-            for j in 0..n {
-                let lp =
-                    ((ax - px[j]).powi(2) + (ay - py[j]).powi(2) + (az - pz[j]).powi(2)).sqrt();
-                let lq =
-                    ((bx - qx[j]).powi(2) + (by - qy[j]).powi(2) + (bz - qz[j]).powi(2)).sqrt();
-                near[j] = ((lp - lq).abs() < tau) as u8;
-            }
-            near[i] = 0;
-            for (word, chunk) in row.iter_mut().zip(near.chunks(64)) {
-                *word = chunk
-                    .iter()
-                    .enumerate()
-                    .fold(0u64, |w, (b, &x)| w | (x as u64) << b);
-            }
-        },
-    );
+    bits.par_chunks_mut(words).enumerate().for_each(|(i, row)| {
+        compatibility_row(&cols, i, row);
+        row[i / 64] &= !(1u64 << (i % 64));
+        if n % 64 != 0 {
+            row[words - 1] &= (1u64 << (n % 64)) - 1;
+        }
+    });
     BitMatrix { n, words, bits }
 }
 
+/// The coordinates of both sides' correspondences, padded to whole words, and `τ`.
+struct Columns<'a> {
+    p: [&'a [f32]; 3],
+    q: [&'a [f32]; 3],
+    tau: f32,
+}
+
+/// Row `i` of `C` into `row` (every column, `i`'s own and the padding included).
+fn compatibility_row(c: &Columns, i: usize, row: &mut [u64]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, the only feature `compatibility_row_avx2` is compiled with.
+        return unsafe { compatibility_row_avx2(c, i, row) };
+    }
+    compatibility_row_lanes(c, i, row)
+}
+
+/// [`compatibility_row_lanes`] compiled with AVX2: eight columns per instruction. IEEE
+/// arithmetic in the same order, so the bits are those of the baseline build.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn compatibility_row_avx2(c: &Columns, i: usize, row: &mut [u64]) {
+    compatibility_row_lanes(c, i, row)
+}
+
+/// One word of the row per 64 columns: `|‖p_i − p_j‖ − ‖q_i − q_j‖| < τ` for each column `j`,
+/// computed into 64 floats (a loop LLVM vectorises) and packed eight comparisons at a time.
+#[inline(always)]
+fn compatibility_row_lanes(c: &Columns, i: usize, row: &mut [u64]) {
+    let [px, py, pz] = c.p;
+    let [qx, qy, qz] = c.q;
+    let (ax, ay, az, bx, by, bz) = (px[i], py[i], pz[i], qx[i], qy[i], qz[i]);
+    let mut d = [0.0f32; 64];
+    for (w, word) in row.iter_mut().enumerate() {
+        let r = w * 64..w * 64 + 64;
+        let (px, py, pz) = (&px[r.clone()], &py[r.clone()], &pz[r.clone()]);
+        let (qx, qy, qz) = (&qx[r.clone()], &qy[r.clone()], &qz[r]);
+        for j in 0..64 {
+            let (ux, uy, uz) = (ax - px[j], ay - py[j], az - pz[j]);
+            let (vx, vy, vz) = (bx - qx[j], by - qy[j], bz - qz[j]);
+            let lp = (ux * ux + uy * uy + uz * uz).sqrt();
+            let lq = (vx * vx + vy * vy + vz * vz).sqrt();
+            d[j] = (lp - lq).abs();
+        }
+        let mut bits = 0u64;
+        for (k, eight) in d.chunks_exact(8).enumerate() {
+            let mut byte = 0u64;
+            for (b, &x) in eight.iter().enumerate() {
+                byte |= ((x < c.tau) as u64) << b;
+            }
+            bits |= byte << (8 * k);
+        }
+        *word = bits;
+    }
+}
+
+/// Bits of the quantised vector in [`spectral_scores`]' power iteration.
+const SCORE_BITS: usize = 12;
+
 /// The leading eigenvector of the 0/1 matrix `C` by power iteration (spectral matching,
 /// Leordeanu and Hebert 2005): a correspondence scores high when it is compatible with many
-/// that score high. The rows as index lists (a gather per entry, not a bit walk); a fixed
-/// iteration count and ordered sums keep it deterministic. Ten iterations order the seeds as
-/// well as thirty: only the ranking is used, and the consensus cluster dominates it early.
+/// that score high. Ten iterations order the seeds as well as thirty: only the ranking is used,
+/// and the consensus cluster dominates it early.
+///
+/// The vector is quantised to [`SCORE_BITS`]-bit integers (scaled so that its largest entry is
+/// `2^SCORE_BITS − 1`) and stored as bit planes laid out like `C`'s rows, so that a row's
+/// product is `Σ_b 2^b · popcount(row ∧ plane_b)`: exact integer arithmetic, the same in any
+/// order and on any thread count, and a cost per row of `SCORE_BITS · N/64` word operations
+/// whatever the row's density. (Sums of `v_j` over each row's set bits cost a dependent
+/// addition per entry, and on a pair with a large consensus `C` is 40% ones: that was two
+/// thirds of SC²'s time.) Entries under 1/4096 of the largest drop to zero, which changes the
+/// ranking of the top seeds by no more than that rounding.
 fn spectral_scores(c: &BitMatrix) -> Vec<f64> {
-    let rows: Vec<Vec<u32>> = (0..c.n)
-        .into_par_iter()
-        .map(|i| c.ones(i).map(|j| j as u32).collect())
-        .collect();
-    let mut v = vec![1.0f32; c.n];
+    let (n, words) = (c.n, c.words);
+    let top = (1u64 << SCORE_BITS) - 1;
+    let mut q = vec![top; n];
+    let mut planes = vec![0u64; words * SCORE_BITS];
+    let mut y = vec![0u64; n];
     for _ in 0..10 {
-        let next: Vec<f32> = rows
-            .par_iter()
-            .map(|r| r.iter().map(|&j| v[j as usize]).sum::<f32>())
+        planes.fill(0);
+        for (j, &x) in q.iter().enumerate() {
+            let (w, bit) = (j / 64, 1u64 << (j % 64));
+            for (b, plane) in planes[w * SCORE_BITS..(w + 1) * SCORE_BITS]
+                .iter_mut()
+                .enumerate()
+            {
+                if x >> b & 1 == 1 {
+                    *plane |= bit;
+                }
+            }
+        }
+        y = (0..n)
+            .into_par_iter()
+            .map(|i| popcount::product(c.row(i), &planes))
             .collect();
-        let norm = next
-            .iter()
-            .map(|&x| x as f64 * x as f64)
-            .sum::<f64>()
-            .sqrt();
-        if !(norm > 0.0) {
+        let most = y.iter().copied().max().unwrap_or(0);
+        if most == 0 {
             break;
         }
-        v = next.into_iter().map(|x| (x as f64 / norm) as f32).collect();
+        // Rounded to the nearest of the 2^SCORE_BITS levels, in integers.
+        for (x, &v) in q.iter_mut().zip(&y) {
+            *x = ((v as u128 * top as u128 + most as u128 / 2) / most as u128) as u64;
+        }
     }
-    v.into_iter().map(f64::from).collect()
+    y.into_iter().map(|x| x as f64).collect()
 }
 
 /// Leading eigenvector of a small symmetric non-negative matrix (row-major, `m × m`).
@@ -293,8 +446,14 @@ pub fn sc2(
             if cand.len() < 2 {
                 return None;
             }
-            cand.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
-            cand.truncate(k1 - 1);
+            // The k1 − 1 largest counts (ties: lower index), found by selection rather than by
+            // sorting the whole row (a thousand or more entries on a pair with a large
+            // consensus); the order among them does not matter, the set is sorted below.
+            let by_count = |a: &(u32, usize), b: &(u32, usize)| b.0.cmp(&a.0).then(a.1.cmp(&b.1));
+            if cand.len() > k1 - 1 {
+                cand.select_nth_unstable_by(k1 - 2, by_count);
+                cand.truncate(k1 - 1);
+            }
             let mut set: Vec<usize> = std::iter::once(s).chain(cand.iter().map(|x| x.1)).collect();
             set.sort_unstable();
             // Second stage: S restricted to the set, and its leading eigenvector as weights.
@@ -307,13 +466,7 @@ pub fn sc2(
             for a in 0..m {
                 for b in a + 1..m {
                     if c.get(set[a], set[b]) {
-                        let n: u32 = c
-                            .row(set[a])
-                            .iter()
-                            .zip(c.row(set[b]))
-                            .zip(&mask)
-                            .map(|((x, y), z)| (x & y & z).count_ones())
-                            .sum();
+                        let n = popcount::and3(c.row(set[a]), c.row(set[b]), &mask);
                         local[a * m + b] = n as f64;
                         local[b * m + a] = n as f64;
                     }
@@ -432,6 +585,67 @@ mod tests {
         }
         let brute: u32 = (0..p.len()).filter(|&k| c.get(3, k) && c.get(9, k)).count() as u32;
         assert_eq!(c.common(3, 9), brute);
+    }
+
+    #[test]
+    fn popcounts_are_the_plain_counts() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let words = 5;
+        let row = |rng: &mut ChaCha8Rng| -> Vec<u64> { (0..words).map(|_| rng.random()).collect() };
+        let (a, b, c) = (row(&mut rng), row(&mut rng), row(&mut rng));
+        let bit = |v: &[u64], k: usize| v[k / 64] >> (k % 64) & 1;
+        let n = words * 64;
+        let two: u32 = (0..n).map(|k| (bit(&a, k) & bit(&b, k)) as u32).sum();
+        let three: u32 = (0..n)
+            .map(|k| (bit(&a, k) & bit(&b, k) & bit(&c, k)) as u32)
+            .sum();
+        assert_eq!(popcount::and2(&a, &b), two);
+        assert_eq!(popcount::and3(&a, &b, &c), three);
+        // A vector of SCORE_BITS-bit integers as planes: the product is Σ_k a_k x_k.
+        let x: Vec<u64> = (0..n)
+            .map(|_| rng.random_range(0..1u64 << SCORE_BITS))
+            .collect();
+        let mut planes = vec![0u64; words * SCORE_BITS];
+        for (k, &v) in x.iter().enumerate() {
+            for b in 0..SCORE_BITS {
+                planes[(k / 64) * SCORE_BITS + b] |= (v >> b & 1) << (k % 64);
+            }
+        }
+        let dot: u64 = (0..n).map(|k| bit(&a, k) * x[k]).sum();
+        assert_eq!(popcount::product(&a, &planes), dot);
+    }
+
+    /// The quantised power iteration ranks the correspondences as a plain f64 power iteration
+    /// of the same matrix does, at the top where the seeds come from.
+    #[test]
+    fn spectral_scores_rank_like_a_float_power_iteration() {
+        let (p, q, _, _) = problem(800, 0.8, 13);
+        let c = compatibility(&p, &q, 0.05);
+        let got = spectral_scores(&c);
+        let mut v = vec![1.0f64; c.n];
+        for _ in 0..10 {
+            let next: Vec<f64> = (0..c.n).map(|i| c.ones(i).map(|j| v[j]).sum()).collect();
+            let norm = next.iter().map(|x| x * x).sum::<f64>().sqrt();
+            v = next.into_iter().map(|x| x / norm).collect();
+        }
+        let top = |s: &[f64], k: usize| -> Vec<usize> {
+            let mut o: Vec<usize> = (0..s.len()).collect();
+            o.sort_by(|&a, &b| s[b].total_cmp(&s[a]).then(a.cmp(&b)));
+            o.truncate(k);
+            o.sort_unstable();
+            o
+        };
+        // The 160 right correspondences are the top 160 of both.
+        assert_eq!(top(&got, 160), top(&v, 160));
+        assert_eq!(top(&v, 160), (640..800).collect::<Vec<_>>());
+        // And the scores are proportional, to the quantisation.
+        let (mg, mv) = (
+            got.iter().cloned().fold(0.0, f64::max),
+            v.iter().cloned().fold(0.0, f64::max),
+        );
+        for (g, f) in got.iter().zip(&v) {
+            assert!((g / mg - f / mv).abs() < 2e-3, "{} {}", g / mg, f / mv);
+        }
     }
 
     #[test]
