@@ -295,8 +295,8 @@ const SCORE_BITS: usize = 12;
 /// order and on any thread count, and a cost per row of `SCORE_BITS · N/64` word operations
 /// whatever the row's density. (Sums of `v_j` over each row's set bits cost a dependent
 /// addition per entry, and on a pair with a large consensus `C` is 40% ones: that was two
-/// thirds of SC²'s time.) Entries under 1/4096 of the largest drop to zero, which changes the
-/// ranking of the top seeds by no more than that rounding.
+/// thirds of SC²'s time.) Entries under half a level (1/8190 of the largest) drop to zero,
+/// which changes the ranking of the top seeds by no more than that rounding.
 fn spectral_scores(c: &BitMatrix) -> Vec<f64> {
     let (n, words) = (c.n, c.words);
     let top = (1u64 << SCORE_BITS) - 1;
