@@ -39,8 +39,10 @@ fn band(count: usize, seed: u64) -> Vec<Vector2<f64>> {
 }
 
 /// One SDM step on 10,000 points with 64 control points: `fit_curve` with one step minus
-/// `fit_curve` with none (which computes the foot points once) is the cost of a step in the
-/// loop (foot points, terms, assembly, solve).
+/// `fit_curve` with none (which computes the foot points once) is the cost of the first step
+/// (foot points, terms, assembly, solve, and the fit's second set of foot-point records, whose
+/// fresh pages fault in once per fit); `(5 steps − 1 step) / 4` is the cost of each further
+/// step of a long fit, which reuses memory the first step touched.
 fn bench_curve_step(c: &mut Criterion) {
     let pts = ellipse_noisy(10_000, 0.02, 1);
     // Start from a converged fit, as the loop's later steps are.
@@ -63,7 +65,7 @@ fn bench_curve_step(c: &mut Criterion) {
     let mut g = c.benchmark_group("fit_curve_10k_64");
     for threads in [1, 2] {
         let p = pool(threads);
-        for steps in [0usize, 1] {
+        for steps in [0usize, 1, 5] {
             let o = FitOptions::default().max_iterations(steps).tolerance(0.0);
             g.bench_with_input(
                 BenchmarkId::new(format!("sdm_{steps}_steps"), threads),

@@ -412,11 +412,20 @@ fn evaluate<const D: usize, S: Shape<D>>(
     options: &FitOptions,
     gram: &[f64],
     warm: Option<&[Foot<D>]>,
+    spare: Vec<Foot<D>>,
 ) -> Eval<D> {
     let feet = match warm {
         None => shape.foot_points(points, options.method, options.samples_per_span),
         Some(previous) => {
-            shape.foot_points_warm(points, options.method, options.samples_per_span, previous)
+            let mut feet = spare;
+            shape.foot_points_warm(
+                points,
+                options.method,
+                options.samples_per_span,
+                previous,
+                &mut feet,
+            );
+            feet
         }
     };
     let k = points.len().max(1) as f64;
@@ -673,7 +682,7 @@ pub fn curve_step_qp<const D: usize>(
     } else {
         Vec::new()
     };
-    let cur = evaluate(initial, points, obstacles, options, &gram, None);
+    let cur = evaluate(initial, points, obstacles, options, &gram, None, Vec::new());
     let (mut h, mut g) = assemble(&cur.feet, points, n);
     add_smoothing(&mut h, &mut g, &gram, initial.control(), options.smoothing);
     let mean_diag = (0..nv).map(|i| h[i * nv + i]).sum::<f64>() / nv as f64;
@@ -753,7 +762,11 @@ fn run<const D: usize, S: Shape<D>>(
     if warming {
         eff.enclose = None;
     }
-    let mut cur = evaluate(&shape, points, obstacles, &eff, &gram, None);
+    let mut cur = evaluate(&shape, points, obstacles, &eff, &gram, None, Vec::new());
+    // The foot-point records of the last discarded state (a rejected trial, or the state an
+    // accepted step replaced), handed to the next evaluation to fill: a long fit then touches
+    // the pages of two sets of records, not of a fresh set per step.
+    let mut spare: Vec<Foot<D>> = Vec::new();
     if options.smoothing == 0.0 {
         check_support(n, &cur.feet)?;
     }
@@ -868,7 +881,15 @@ fn run<const D: usize, S: Shape<D>>(
                 *c += dv;
             }
             // Foot points on the moved shape, started from the current ones.
-            let next = evaluate(&trial, points, obstacles, &eff, &gram, Some(&cur.feet));
+            let next = evaluate(
+                &trial,
+                points,
+                obstacles,
+                &eff,
+                &gram,
+                Some(&cur.feet),
+                std::mem::take(&mut spare),
+            );
             // Lazy obstacle constraints: a sample the step moved into an obstacle although it
             // was farther than the margin (and so unconstrained) gets its constraint,
             // linearised at the current state, and the step is solved again.
@@ -884,6 +905,7 @@ fn run<const D: usize, S: Shape<D>>(
                 }
             }
             if added {
+                spare = next.feet;
                 continue;
             }
             let merit_cur = cur.merit(w, nu);
@@ -909,6 +931,7 @@ fn run<const D: usize, S: Shape<D>>(
             {
                 break None;
             }
+            spare = next.feet;
             if mu >= 1e6 {
                 stop_no_decrease = true;
                 break None;
@@ -920,7 +943,16 @@ fn run<const D: usize, S: Shape<D>>(
                 // The unconstrained fit has converged: switch the constraints on.
                 warming = false;
                 eff.enclose = options.enclose;
-                cur = evaluate(&shape, points, obstacles, &eff, &gram, Some(&cur.feet));
+                let e = evaluate(
+                    &shape,
+                    points,
+                    obstacles,
+                    &eff,
+                    &gram,
+                    Some(&cur.feet),
+                    std::mem::take(&mut spare),
+                );
+                spare = std::mem::replace(&mut cur, e).feet;
                 stop_no_decrease = false;
                 mu = MU_START;
                 continue;
@@ -933,7 +965,7 @@ fn run<const D: usize, S: Shape<D>>(
             break;
         };
         shape = trial;
-        cur = next;
+        spare = std::mem::replace(&mut cur, next).feet;
         mu = (mu * 0.1).max(MU_MIN);
         history.push(report(it + 1, &cur, w, extra));
         let decrease = f_cur - cur.objective(w);
@@ -941,7 +973,16 @@ fn run<const D: usize, S: Shape<D>>(
         if warming && decrease < 0.1 * f_cur {
             warming = false;
             eff.enclose = options.enclose;
-            cur = evaluate(&shape, points, obstacles, &eff, &gram, Some(&cur.feet));
+            let e = evaluate(
+                &shape,
+                points,
+                obstacles,
+                &eff,
+                &gram,
+                Some(&cur.feet),
+                std::mem::take(&mut spare),
+            );
+            spare = std::mem::replace(&mut cur, e).feet;
             mu = MU_START;
             continue;
         }
@@ -987,12 +1028,20 @@ fn run<const D: usize, S: Shape<D>>(
             max_step = max_step.max(dv.norm());
             *c += dv;
         }
-        let next = evaluate(&trial, points, obstacles, &eff, &gram, Some(&cur.feet));
+        let next = evaluate(
+            &trial,
+            points,
+            obstacles,
+            &eff,
+            &gram,
+            Some(&cur.feet),
+            std::mem::take(&mut spare),
+        );
         if next.violation() >= cur.violation() {
             break;
         }
         shape = trial;
-        cur = next;
+        spare = std::mem::replace(&mut cur, next).feet;
         let extra = Extra {
             constraints: cb.len(),
             active: sol.active.len(),

@@ -97,15 +97,19 @@ pub(crate) trait Shape<const D: usize>: Clone + Send + Sync {
     /// otherwise the point's foot point is the nearer of the global search's, from that
     /// sample, and the warm one (they differ only where the nearest sample leads Newton to a
     /// farther local minimum, near a hairpin of the curve). The default is the global search.
+    /// The result replaces `out`'s contents, in its allocation where it is large enough: the
+    /// fitting loop hands back the records of a state it discarded, so that a long fit does
+    /// not fault in fresh pages (2.8 MB for 10,000 points) at every step.
     fn foot_points_warm(
         &self,
         points: &[SVector<f64, D>],
         method: Method,
         per_span: usize,
         previous: &[Foot<D>],
-    ) -> Vec<Foot<D>> {
+        out: &mut Vec<Foot<D>>,
+    ) {
         let _ = previous;
-        self.foot_points(points, method, per_span)
+        *out = self.foot_points(points, method, per_span);
     }
     /// Samples at fixed, uniform parameters.
     fn samples(&self, per_span: usize) -> Vec<Sample<D>>;
@@ -528,7 +532,8 @@ impl<const D: usize> BSplineCurve<D> {
         method: Method,
         per_span: usize,
         previous: Option<&[Foot<D>]>,
-    ) -> Vec<Foot<D>> {
+        out: &mut Vec<Foot<D>>,
+    ) {
         let at = CurveAt::new(self);
         let search = search_samples(&at, per_span);
         let params = &search.params;
@@ -549,8 +554,10 @@ impl<const D: usize> BSplineCurve<D> {
                 .map_or(params[0], |nb| params[nb.index]);
             from_sample(p, u0)
         };
+        out.clear();
         let Some(prev) = previous.filter(|prev| prev.len() == points.len()) else {
-            return points.par_iter().map(global).collect();
+            out.par_extend(points.par_iter().map(global));
+            return;
         };
         // Warm start. Every curve point lies within half an arc between samples of a
         // sample, so the nearest sample is within `r + chord` of `p` when the curve passes
@@ -587,24 +594,20 @@ impl<const D: usize> BSplineCurve<D> {
                 }
                 _ => g,
             };
-        points
-            .par_iter()
-            .zip(prev.par_iter())
-            .map(|(p, f)| {
-                let u0 = f.param[0];
-                let (u, cp, converged) = at.newton(p, u0, WARM_ITERATIONS);
-                let warm = converged.then_some((u, &cp));
-                let r = (cp.x - p).norm() as f32;
-                let q = to_vec3(p);
-                match grid.nearest_within(q, r * (1.0 + 1e-5) + chord * 1.001) {
-                    Some((i, _)) if converged && at.param_distance(params[i], u) <= spacing => {
-                        foot(p, u, &cp)
-                    }
-                    Some((i, _)) => nearer(p, from_sample(p, params[i]), warm),
-                    None => nearer(p, global(p), warm),
+        out.par_extend(points.par_iter().zip(prev.par_iter()).map(|(p, f)| {
+            let u0 = f.param[0];
+            let (u, cp, converged) = at.newton(p, u0, WARM_ITERATIONS);
+            let warm = converged.then_some((u, &cp));
+            let r = (cp.x - p).norm() as f32;
+            let q = to_vec3(p);
+            match grid.nearest_within(q, r * (1.0 + 1e-5) + chord * 1.001) {
+                Some((i, _)) if converged && at.param_distance(params[i], u) <= spacing => {
+                    foot(p, u, &cp)
                 }
-            })
-            .collect()
+                Some((i, _)) => nearer(p, from_sample(p, params[i]), warm),
+                None => nearer(p, global(p), warm),
+            }
+        }));
     }
 }
 
@@ -650,7 +653,9 @@ impl<const D: usize> Shape<D> for BSplineCurve<D> {
         method: Method,
         per_span: usize,
     ) -> Vec<Foot<D>> {
-        self.curve_feet(points, method, per_span, None)
+        let mut out = Vec::new();
+        self.curve_feet(points, method, per_span, None, &mut out);
+        out
     }
 
     fn foot_points_warm(
@@ -659,8 +664,9 @@ impl<const D: usize> Shape<D> for BSplineCurve<D> {
         method: Method,
         per_span: usize,
         previous: &[Foot<D>],
-    ) -> Vec<Foot<D>> {
-        self.curve_feet(points, method, per_span, Some(previous))
+        out: &mut Vec<Foot<D>>,
+    ) {
+        self.curve_feet(points, method, per_span, Some(previous), out)
     }
 
     fn samples(&self, per_span: usize) -> Vec<Sample<D>> {
@@ -914,7 +920,9 @@ mod tests {
                 *c += Vector2::new(a.cos(), a.sin()) * scale;
             }
             let global = moved.foot_points(&pts, Method::Sdm, 16);
-            let warm = moved.foot_points_warm(&pts, Method::Sdm, 16, &before);
+            // Into a buffer that holds other records (more of them than needed): replaced.
+            let mut warm = before.iter().chain(&before).cloned().collect();
+            moved.foot_points_warm(&pts, Method::Sdm, 16, &before, &mut warm);
             assert_same(&warm, &global, 1.0);
         }
         // An open clamped curve through half the ellipse.
@@ -931,7 +939,8 @@ mod tests {
         let mut moved = open.clone();
         moved.control.iter_mut().for_each(|c| c.y += 0.01);
         let global = moved.foot_points(&half, Method::Sdm, 16);
-        let warm = moved.foot_points_warm(&half, Method::Sdm, 16, &before);
+        let mut warm = Vec::new();
+        moved.foot_points_warm(&half, Method::Sdm, 16, &before, &mut warm);
         assert_same(&warm, &global, f64::INFINITY);
     }
 }
