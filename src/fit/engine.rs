@@ -493,6 +493,29 @@ fn evaluate<const D: usize, S: Shape<D>>(
     }
 }
 
+/// `cur` evaluated again on `shape` under `options` (foot points warm from its own), its old
+/// records left in `spare` for the next evaluation to fill.
+fn reevaluate<const D: usize, S: Shape<D>>(
+    shape: &S,
+    points: &[SVector<f64, D>],
+    obstacles: &[&dyn Obstacle<D>],
+    options: &FitOptions,
+    gram: &[f64],
+    cur: &mut Eval<D>,
+    spare: &mut Vec<Foot<D>>,
+) {
+    let e = evaluate(
+        shape,
+        points,
+        obstacles,
+        options,
+        gram,
+        Some(&cur.feet),
+        std::mem::take(spare),
+    );
+    *spare = std::mem::replace(cur, e).feet;
+}
+
 /// `H` (row-major, `nD × nD`) and `g` of the data terms, `1/K Σ` over the foot points, summed
 /// in fixed chunks in order (the result does not depend on the thread count).
 fn assemble<const D: usize>(
@@ -943,16 +966,7 @@ fn run<const D: usize, S: Shape<D>>(
                 // The unconstrained fit has converged: switch the constraints on.
                 warming = false;
                 eff.enclose = options.enclose;
-                let e = evaluate(
-                    &shape,
-                    points,
-                    obstacles,
-                    &eff,
-                    &gram,
-                    Some(&cur.feet),
-                    std::mem::take(&mut spare),
-                );
-                spare = std::mem::replace(&mut cur, e).feet;
+                reevaluate(&shape, points, obstacles, &eff, &gram, &mut cur, &mut spare);
                 stop_no_decrease = false;
                 mu = MU_START;
                 continue;
@@ -973,16 +987,7 @@ fn run<const D: usize, S: Shape<D>>(
         if warming && decrease < 0.1 * f_cur {
             warming = false;
             eff.enclose = options.enclose;
-            let e = evaluate(
-                &shape,
-                points,
-                obstacles,
-                &eff,
-                &gram,
-                Some(&cur.feet),
-                std::mem::take(&mut spare),
-            );
-            spare = std::mem::replace(&mut cur, e).feet;
+            reevaluate(&shape, points, obstacles, &eff, &gram, &mut cur, &mut spare);
             mu = MU_START;
             continue;
         }
