@@ -91,22 +91,7 @@ fn wrong_loop_closures_are_switched_off_and_poses_recovered_to_the_noise() {
             loops += 1;
             let z = if r.random_range(0.0..1.0) < 0.3 {
                 wrong.push(edges.len());
-                let axis = nalgebra::Unit::new_normalize(Vector3::new(
-                    r.random_range(-1.0..1.0),
-                    r.random_range(-1.0..1.0),
-                    r.random_range(-1.0..1.0),
-                ));
-                Isometry3::from_parts(
-                    Translation3::new(
-                        r.random_range(-2.0..2.0),
-                        r.random_range(-2.0..2.0),
-                        r.random_range(-0.5..0.5),
-                    ),
-                    UnitQuaternion::from_axis_angle(
-                        &axis,
-                        r.random_range(10.0f64..90.0).to_radians(),
-                    ),
-                )
+                wrong_motion(&mut r)
             } else {
                 truth[i].inverse() * truth[j] * noise(&mut r, nr, nt)
             };

@@ -493,8 +493,31 @@ fn evaluate<const D: usize, S: Shape<D>>(
     }
 }
 
-/// `cur` evaluated again on `shape` under `options` (foot points warm from its own), its old
-/// records left in `spare` for the next evaluation to fill.
+/// [`evaluate`] of `shape` with foot points warm from `cur`'s, into the records in `spare`
+/// (left empty; the caller hands back the records of whichever state it discards).
+fn evaluate_from<const D: usize, S: Shape<D>>(
+    shape: &S,
+    points: &[SVector<f64, D>],
+    obstacles: &[&dyn Obstacle<D>],
+    options: &FitOptions,
+    gram: &[f64],
+    cur: &Eval<D>,
+    spare: &mut Vec<Foot<D>>,
+) -> Eval<D> {
+    let buf = std::mem::take(spare);
+    evaluate(
+        shape,
+        points,
+        obstacles,
+        options,
+        gram,
+        Some(&cur.feet),
+        buf,
+    )
+}
+
+/// `cur` evaluated again on `shape` under `options` ([`evaluate_from`]), its old records left
+/// in `spare` for the next evaluation to fill.
 fn reevaluate<const D: usize, S: Shape<D>>(
     shape: &S,
     points: &[SVector<f64, D>],
@@ -504,15 +527,7 @@ fn reevaluate<const D: usize, S: Shape<D>>(
     cur: &mut Eval<D>,
     spare: &mut Vec<Foot<D>>,
 ) {
-    let e = evaluate(
-        shape,
-        points,
-        obstacles,
-        options,
-        gram,
-        Some(&cur.feet),
-        std::mem::take(spare),
-    );
+    let e = evaluate_from(shape, points, obstacles, options, gram, cur, spare);
     *spare = std::mem::replace(cur, e).feet;
 }
 
@@ -904,15 +919,7 @@ fn run<const D: usize, S: Shape<D>>(
                 *c += dv;
             }
             // Foot points on the moved shape, started from the current ones.
-            let next = evaluate(
-                &trial,
-                points,
-                obstacles,
-                &eff,
-                &gram,
-                Some(&cur.feet),
-                std::mem::take(&mut spare),
-            );
+            let next = evaluate_from(&trial, points, obstacles, &eff, &gram, &cur, &mut spare);
             // Lazy obstacle constraints: a sample the step moved into an obstacle although it
             // was farther than the margin (and so unconstrained) gets its constraint,
             // linearised at the current state, and the step is solved again.
@@ -1033,15 +1040,7 @@ fn run<const D: usize, S: Shape<D>>(
             max_step = max_step.max(dv.norm());
             *c += dv;
         }
-        let next = evaluate(
-            &trial,
-            points,
-            obstacles,
-            &eff,
-            &gram,
-            Some(&cur.feet),
-            std::mem::take(&mut spare),
-        );
+        let next = evaluate_from(&trial, points, obstacles, &eff, &gram, &cur, &mut spare);
         if next.violation() >= cur.violation() {
             break;
         }

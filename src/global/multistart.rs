@@ -74,10 +74,7 @@ pub fn score_rotations(
     max_distance: f64,
     max_field_bytes: u64,
 ) -> Result<Vec<Scored>, Error> {
-    let poses: Vec<Isometry3<f64>> = rotations
-        .iter()
-        .map(|q| Translation3::from(target_centroid) * *q * Translation3::from(-source_centroid))
-        .collect();
+    let poses = rotation_poses(rotations, source_centroid, target_centroid);
     score_poses(
         backend,
         model,
@@ -113,10 +110,7 @@ pub fn score_rotations_in_two_passes(
     max_field_bytes: u64,
 ) -> Result<Vec<Scored>, Error> {
     let subset = subset.clamp(1, data.len().max(1));
-    let poses: Vec<Isometry3<f64>> = rotations
-        .iter()
-        .map(|q| Translation3::from(target_centroid) * *q * Translation3::from(-source_centroid))
-        .collect();
+    let poses = rotation_poses(rotations, source_centroid, target_centroid);
     let field = field_for(backend, model, max_distance, max_field_bytes)?;
     backend.set_data_with_subset(data, subset)?;
     let at = |p: &[Isometry3<f64>], n: usize, b: &mut dyn Backend| {
@@ -142,6 +136,19 @@ pub fn score_rotations_in_two_passes(
         ..s
     }));
     Ok(out)
+}
+
+/// The world poses of `rotations` about the source's centroid, which each puts on the
+/// target's.
+fn rotation_poses(
+    rotations: &[UnitQuaternion<f64>],
+    source_centroid: nalgebra::Vector3<f64>,
+    target_centroid: nalgebra::Vector3<f64>,
+) -> Vec<Isometry3<f64>> {
+    rotations
+        .iter()
+        .map(|q| Translation3::from(target_centroid) * *q * Translation3::from(-source_centroid))
+        .collect()
 }
 
 /// The field [`score_poses`] scores in: truncated at `max_distance`, cells a third of it.
