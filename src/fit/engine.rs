@@ -1,11 +1,11 @@
 //! The fitting loop shared by curves and surfaces (see the module docs of [`crate::fit`]).
 
-use nalgebra::{DMatrix, DVector, SVector};
+use nalgebra::{DMatrix, DVector, SMatrix, SVector};
 use rayon::prelude::*;
 use serde::Serialize;
 
 use super::obstacle::{Obstacle, ObstacleFoot};
-use super::shapes::{check_support, Foot, Sample, Shape, MAX_BASIS};
+use super::shapes::{check_support, Basis, BasisAt, Foot, Sample, Shape, MAX_BASIS};
 use super::{
     BSplineCurve, BSplineSurface, Enclose, FitError, FitOptions, IterationReport, StopReason,
 };
@@ -532,21 +532,29 @@ fn reevaluate<const D: usize, S: Shape<D>>(
 }
 
 /// `H` (row-major, `nD × nD`) and `g` of the data terms, `1/K Σ` over the foot points, summed
-/// in fixed chunks in order (the result does not depend on the thread count).
+/// in fixed chunks in order (the result does not depend on the thread count). Each point's
+/// basis is formed from its parameter by `at`.
+///
+/// A point with basis weights w adds `(w wᵀ) ⊗ A` to H: blocks that are symmetric (A is) and
+/// come in transposed pairs. Only one block of each pair is accumulated (diagonal blocks at half
+/// weight) into M, and H = M + Mᵀ at the end: about half the multiply-adds, whichever way round
+/// a periodic curve's wrapped indices put a pair.
 fn assemble<const D: usize>(
     feet: &[Foot<D>],
     points: &[SVector<f64, D>],
     n_ctrl: usize,
+    at: &impl BasisAt,
 ) -> (Vec<f64>, Vec<f64>) {
     let nv = n_ctrl * D;
     let k = feet.len().max(1) as f64;
-    // At most 16 chunks of at least 2048 points, and at most 32 MB of partial sums (a 768 x 768
-    // H is 4.7 MB: 16 partials were 75 MB to allocate, fault in and add up).
+    // At most 16 chunks of at least 1024 points (an even count of them splits evenly over two
+    // threads), and at most 32 MB of partial sums (a 768 x 768 H is 4.7 MB: 16 partials were
+    // 75 MB to allocate, fault in and add up).
     let max_parts = (32 << 20) / (nv * nv * 8).max(1);
     let parts_n = feet
         .len()
         .div_ceil(2048)
-        .min(16)
+        .min(4)
         .min(max_parts.max(2))
         .max(1);
     let chunk = feet.len().div_ceil(parts_n).max(1);
@@ -557,50 +565,77 @@ fn assemble<const D: usize>(
             let mut h = vec![0.0; nv * nv];
             let mut g = vec![0.0; nv];
             for (f, p) in fs.iter().zip(ps) {
-                let ar = f.a * (f.x - p);
-                let b = &f.basis;
-                let nb = b.n.min(MAX_BASIS);
-                for i in 0..nb {
-                    let ci = b.index[i] as usize * D;
-                    let wi = b.weight[i] / k;
-                    for a in 0..D {
-                        g[ci + a] += wi * ar[a];
-                    }
-                    // Row block `ci` of H: D rows, each gets `w_i w_j A` at columns `cj..cj+D`.
-                    let wa = f.a * wi;
-                    for a in 0..D {
-                        let row = &mut h[(ci + a) * nv..(ci + a + 1) * nv];
-                        for j in 0..nb {
-                            let cj = b.index[j] as usize * D;
-                            let w = b.weight[j];
-                            let cols = &mut row[cj..cj + D];
-                            for (bb, slot) in cols.iter_mut().enumerate() {
-                                *slot += w * wa[(a, bb)];
-                            }
-                        }
-                    }
+                let b = at.basis(f.param);
+                let ak = f.a / k;
+                let ar = ak * (f.x - p);
+                // Cubic curves (4 functions) with the loops unrolled; anything else as is.
+                if b.n == 4 {
+                    add_point::<D, 4>(&mut h, &mut g, nv, &b, &ak, &ar);
+                } else {
+                    add_point::<D, MAX_BASIS>(&mut h, &mut g, nv, &b, &ak, &ar);
                 }
             }
             (h, g)
         })
         .collect();
-    let mut h = vec![0.0; nv * nv];
+    let mut m = vec![0.0; nv * nv];
     let mut g = vec![0.0; nv];
     for (ph, pg) in parts {
-        h.iter_mut().zip(&ph).for_each(|(a, b)| *a += b);
+        m.iter_mut().zip(&ph).for_each(|(a, b)| *a += b);
         g.iter_mut().zip(&pg).for_each(|(a, b)| *a += b);
+    }
+    let mut h = vec![0.0; nv * nv];
+    for r in 0..nv {
+        for c in r..nv {
+            let v = m[r * nv + c] + m[c * nv + r];
+            h[r * nv + c] = v;
+            h[c * nv + r] = v;
+        }
     }
     (h, g)
 }
 
+/// One point's terms of [`assemble`]: `g += Σᵢ wᵢ A r` and the blocks `(i, j ≥ i)` of
+/// `(w wᵀ) ⊗ A` into `h` (diagonal ones at half weight), over the first `min(b.n, NB)`
+/// functions of `b`; `ak` is the point's form over K and `ar` that times its residual.
+#[inline(always)]
+fn add_point<const D: usize, const NB: usize>(
+    h: &mut [f64],
+    g: &mut [f64],
+    nv: usize,
+    b: &Basis,
+    ak: &SMatrix<f64, D, D>,
+    ar: &SVector<f64, D>,
+) {
+    let nb = b.n.min(NB);
+    for i in 0..nb {
+        let ci = b.index[i] as usize * D;
+        let wi = b.weight[i];
+        for a in 0..D {
+            g[ci + a] += wi * ar[a];
+        }
+        let wa = ak * wi;
+        for j in i..nb {
+            let cj = b.index[j] as usize * D;
+            let w = if j == i { 0.5 * wi } else { b.weight[j] };
+            for a in 0..D {
+                let row = (ci + a) * nv + cj;
+                for (bb, slot) in h[row..row + D].iter_mut().enumerate() {
+                    *slot += w * wa[(a, bb)];
+                }
+            }
+        }
+    }
+}
+
 /// Systems of at least this many unknowns are factored sparse when sparse enough.
-const SPARSE_MIN: usize = 256;
+const SPARSE_MIN: usize = 64;
 
 /// `H x = −g` for the symmetric positive definite `H` (row-major, `n × n`), or `None` when
-/// it has no Cholesky factor. Small or dense systems: nalgebra's dense Cholesky, in place (64
-/// curve control points: 128 unknowns). Large sparse ones (a 16 x 16 surface net: 768
-/// unknowns, each coupled with at most 7 x 7 control points, 6% of the entries): the sparse
-/// Cholesky of `nalgebra-sparse` in the given order. The net's `u`-major numbering makes `H`
+/// it has no Cholesky factor. Small or dense systems: nalgebra's dense Cholesky, in place.
+/// Sparse ones (64 curve control points: 128 unknowns, each coupled with 7 control points,
+/// 11% of the entries; a 16 x 16 surface net: 768 unknowns, each coupled with at most 7 x 7
+/// control points, 6%): the sparse Cholesky of `nalgebra-sparse` in the given order. The net's `u`-major numbering makes `H`
 /// banded (half bandwidth `(p_v + 1 + p_u n_v) D`), so the factor fills in only within the
 /// band; a dense factorisation was 95% of a surface step.
 fn solve_spd(n: usize, h: Vec<f64>, g: &[f64]) -> Option<Vec<f64>> {
@@ -649,6 +684,7 @@ fn constraints<const D: usize>(
     n_obstacles: usize,
     options: &FitOptions,
     nv: usize,
+    at: &impl BasisAt,
 ) -> (Vec<f64>, Vec<f64>, Vec<usize>) {
     let (mut a, mut b, mut ids) = (Vec::new(), Vec::new(), Vec::new());
     let mut row = vec![0.0; nv];
@@ -660,10 +696,11 @@ fn constraints<const D: usize>(
         };
         for (k, (f, p)) in eval.feet.iter().zip(points).enumerate() {
             row.iter_mut().for_each(|v| *v = 0.0);
-            for i in 0..f.basis.n {
-                let ci = f.basis.index[i] as usize * D;
+            let basis = at.basis(f.param);
+            for i in 0..basis.n {
+                let ci = basis.index[i] as usize * D;
                 for d in 0..D {
-                    row[ci + d] -= sign * f.basis.weight[i] * f.normal[d];
+                    row[ci + d] -= sign * basis.weight[i] * f.normal[d];
                 }
             }
             a.extend_from_slice(&row);
@@ -721,13 +758,20 @@ pub fn curve_step_qp<const D: usize>(
         Vec::new()
     };
     let cur = evaluate(initial, points, obstacles, options, &gram, None, Vec::new());
-    let (mut h, mut g) = assemble(&cur.feet, points, n);
+    let (mut h, mut g) = assemble(&cur.feet, points, n, &initial.basis_at());
     add_smoothing(&mut h, &mut g, &gram, initial.control(), options.smoothing);
     let mean_diag = (0..nv).map(|i| h[i * nv + i]).sum::<f64>() / nv as f64;
     for i in 0..nv {
         h[i * nv + i] += MU_START * mean_diag;
     }
-    let (a, b, _) = constraints(&cur, points, obstacles.len(), options, nv);
+    let (a, b, _) = constraints(
+        &cur,
+        points,
+        obstacles.len(),
+        options,
+        nv,
+        &initial.basis_at(),
+    );
     Ok(qp::OwnedQp { n: nv, h, g, a, b })
 }
 
@@ -806,7 +850,7 @@ fn run<const D: usize, S: Shape<D>>(
     // the pages of two sets of records, not of a fresh set per step.
     let mut spare: Vec<Foot<D>> = Vec::new();
     if options.smoothing == 0.0 {
-        check_support(n, &cur.feet)?;
+        check_support(n, &cur.feet, &shape.basis_at())?;
     }
     let report = |it: usize, e: &Eval<D>, w: f64, extra: Extra| IterationReport {
         iteration: it,
@@ -833,10 +877,11 @@ fn run<const D: usize, S: Shape<D>>(
     let t_tol = options.violation_tolerance * rms_radius(points);
     let mut nu = 0.0f64;
     for it in 0..options.max_iterations {
-        let (mut h, mut g) = assemble(&cur.feet, points, n);
+        let (mut h, mut g) = assemble(&cur.feet, points, n, &shape.basis_at());
         add_smoothing(&mut h, &mut g, &gram, shape.control(), w);
         let mean_diag = (0..nv).map(|i| h[i * nv + i]).sum::<f64>() / nv as f64;
-        let (mut ca, mut cb, mut ids) = constraints(&cur, points, obstacles.len(), &eff, nv);
+        let (mut ca, mut cb, mut ids) =
+            constraints(&cur, points, obstacles.len(), &eff, nv, &shape.basis_at());
         let f_cur = cur.objective(w);
         let mut trials = 0;
         let accepted = loop {
@@ -1011,7 +1056,7 @@ fn run<const D: usize, S: Shape<D>>(
         if !constrained || cur.violation() <= t_tol {
             break;
         }
-        let (ca, cb, _) = constraints(&cur, points, obstacles.len(), &eff, nv);
+        let (ca, cb, _) = constraints(&cur, points, obstacles.len(), &eff, nv, &shape.basis_at());
         let id: Vec<f64> = (0..nv * nv)
             .map(|k| if k % (nv + 1) == 0 { 1.0 } else { 0.0 })
             .collect();

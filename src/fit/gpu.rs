@@ -19,7 +19,7 @@ use nalgebra::SVector;
 
 use super::bspline::BSplineCurve;
 use super::engine::{FootForm, FootPoint};
-use super::shapes::{Basis, Foot, Shape, MAX_BASIS};
+use super::shapes::{Foot, Shape};
 use super::Method;
 use crate::gpu::buffers::{
     chunk_ranges, read_back, record_dispatch, upload_storage, upload_uniform,
@@ -283,12 +283,12 @@ impl<const D: usize> GpuFootPoints<D> {
         Ok(self
             .records(curve, method, samples_per_span.max(2))?
             .iter()
-            .map(|r| FootForm::from(&self.to_foot(curve, r)))
+            .map(|r| FootForm::from(&self.to_foot(r)))
             .collect())
     }
 
     /// One record as a foot point in world coordinates (f32 precision).
-    fn to_foot(&self, curve: &BSplineCurve<D>, r: &FootRecord) -> Foot<D> {
+    fn to_foot(&self, r: &FootRecord) -> Foot<D> {
         let mut x = self.origin;
         let mut normal = SVector::<f64, D>::zeros();
         let mut a = nalgebra::SMatrix::<f64, D, D>::zeros();
@@ -299,22 +299,11 @@ impl<const D: usize> GpuFootPoints<D> {
                 a[(i, j)] = r.form(i, j) as f64;
             }
         }
-        let (first, order) = r.basis_range();
-        let mut basis = Basis {
-            n: order as usize,
-            index: [0; MAX_BASIS],
-            weight: [0.0; MAX_BASIS],
-        };
-        for j in 0..(order as usize).min(8) {
-            basis.index[j] = curve.knots.index(first as usize + j) as u32;
-            basis.weight[j] = r.basis_value(j) as f64;
-        }
         Foot {
             param: [r.param() as f64, 0.0],
             x,
             a,
             normal,
-            basis,
         }
     }
 
@@ -517,6 +506,10 @@ impl<const D: usize> GpuCurve<D> {
 }
 
 impl<const D: usize> Shape<D> for GpuCurve<D> {
+    type At<'a> = <BSplineCurve<D> as Shape<D>>::At<'a>;
+    fn basis_at(&self) -> Self::At<'_> {
+        self.curve.basis_at()
+    }
     fn control(&self) -> &[SVector<f64, D>] {
         self.curve.control()
     }

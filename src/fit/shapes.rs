@@ -67,8 +67,17 @@ pub(crate) struct Foot<const D: usize> {
     pub a: SMatrix<f64, D, D>,
     /// Unit normal for enclosing constraints (outward on closed curves; zero on space curves).
     pub normal: SVector<f64, D>,
-    /// Basis at `param`.
-    pub basis: Basis,
+}
+
+impl<const D: usize> Default for Foot<D> {
+    fn default() -> Self {
+        Self {
+            param: [0.0; 2],
+            x: SVector::zeros(),
+            a: SMatrix::zeros(),
+            normal: SVector::zeros(),
+        }
+    }
 }
 
 /// A sample of the fit at a fixed parameter (obstacle constraints).
@@ -78,8 +87,21 @@ pub(crate) struct Sample<const D: usize> {
     pub basis: Basis,
 }
 
+/// The basis functions of a shape at any parameter. A foot point keeps only its parameter:
+/// its basis (the 16-entry arrays of a bicubic surface, 200 bytes) is formed again where a step
+/// needs it, once per step in the assembly, not once per trial in every foot-point pass, and the
+/// records the passes write are then 80 bytes a point on planar curves instead of 280.
+pub(crate) trait BasisAt: Sync {
+    fn basis(&self, param: [f64; 2]) -> Basis;
+}
+
 /// A curve or surface the fitting loop can move.
 pub(crate) trait Shape<const D: usize>: Clone + Send + Sync {
+    /// The shape's basis evaluator (what it shares between parameters built once).
+    type At<'a>: BasisAt
+    where
+        Self: 'a;
+    fn basis_at(&self) -> Self::At<'_>;
     fn control(&self) -> &[SVector<f64, D>];
     fn control_mut(&mut self) -> &mut [SVector<f64, D>];
     /// Foot points and error forms of all data points (global search each time).
@@ -136,10 +158,16 @@ fn curve_form<const D: usize>(
 /// A curve's point and first two derivatives at any parameter, for the foot-point passes:
 /// the periodic uniform cubic (the default closed curve) in closed form, without the basis
 /// arrays of [`super::KnotVector::eval`] (192 bytes copied per evaluation) and without `fmod`.
-struct CurveAt<'a, const D: usize> {
+pub(crate) struct CurveAt<'a, const D: usize> {
     c: &'a BSplineCurve<D>,
     /// Periodic uniform cubic knots: `(τ₀, 1/h)`.
     uniform: Option<(f64, f64)>,
+    /// For those, each span's curve as a cubic in its local coordinate t ∈ [0, 1):
+    /// `x = c₀ + c₁ t + c₂ t² + c₃ t³`. Newton evaluates the curve three or four times a point
+    /// and waits on each evaluation (every step needs the last); Horner's rule on these
+    /// coefficients is a shorter chain than forming the four basis functions and their
+    /// derivatives and combining the control points, and it needs no wrapped indices.
+    spans: Vec<[SVector<f64, D>; 4]>,
     lo: f64,
     hi: f64,
     closed: bool,
@@ -157,9 +185,29 @@ impl<'a, const D: usize> CurveAt<'a, D> {
             .map(|s| s.2 - s.1)
             .fold(0.0, f64::max)
             .max(1e-300);
+        let uniform = c.knots.uniform_cubic();
+        let n = c.control.len();
+        let spans = if uniform.is_some() {
+            // The uniform cubic basis (1−t)³/6, (3t³ − 6t² + 4)/6, (−3t³ + 3t² + 3t + 1)/6, t³/6
+            // of control points k..k+3 (wrapped), collected by powers of t.
+            (0..n)
+                .map(|k| {
+                    let [p0, p1, p2, p3] = [0, 1, 2, 3].map(|j| c.control[(k + j) % n]);
+                    [
+                        (p0 + p1 * 4.0 + p2) / 6.0,
+                        (p2 - p0) * 0.5,
+                        (p0 - p1 * 2.0 + p2) * 0.5,
+                        (p3 - p0 + (p1 - p2) * 3.0) / 6.0,
+                    ]
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
         Self {
             c,
-            uniform: c.knots.uniform_cubic(),
+            uniform,
+            spans,
             lo,
             hi,
             closed: c.is_closed(),
@@ -200,10 +248,9 @@ impl<'a, const D: usize> CurveAt<'a, D> {
         }
     }
 
-    /// The uniform cubic's span, local coordinate and basis (values, first and second
-    /// derivatives) at `u` in the domain.
+    /// The uniform cubic's span and its four basis functions at `u` in the domain.
     #[inline(always)]
-    fn uniform_basis(&self, lo: f64, s: f64, u: f64) -> (usize, [[f64; 4]; 3]) {
+    fn uniform_basis(&self, lo: f64, s: f64, u: f64) -> (usize, [f64; 4]) {
         let n = self.c.control.len();
         let x = (u - lo) * s;
         // x ≥ 0 in the domain: truncation is the floor.
@@ -211,23 +258,13 @@ impl<'a, const D: usize> CurveAt<'a, D> {
         let t = x - k as f64;
         let (t2, t3) = (t * t, t * t * t);
         let w = 1.0 - t;
-        let s2 = s * s;
         (
             k,
             [
-                [
-                    w * w * w / 6.0,
-                    (3.0 * t3 - 6.0 * t2 + 4.0) / 6.0,
-                    (-3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0) / 6.0,
-                    t3 / 6.0,
-                ],
-                [
-                    -0.5 * w * w * s,
-                    (1.5 * t2 - 2.0 * t) * s,
-                    (-1.5 * t2 + t + 0.5) * s,
-                    0.5 * t2 * s,
-                ],
-                [w * s2, (3.0 * t - 2.0) * s2, (-3.0 * t + 1.0) * s2, t * s2],
+                w * w * w / 6.0,
+                (3.0 * t3 - 6.0 * t2 + 4.0) / 6.0,
+                (-3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0) / 6.0,
+                t3 / 6.0,
             ],
         )
     }
@@ -236,19 +273,16 @@ impl<'a, const D: usize> CurveAt<'a, D> {
     #[inline(always)]
     fn point(&self, u: f64) -> CurvePoint<D> {
         if let Some((lo, s)) = self.uniform {
-            let n = self.c.control.len();
-            let (k, v) = self.uniform_basis(lo, s, u);
-            let mut x = SVector::<f64, D>::zeros();
-            let mut d1 = SVector::<f64, D>::zeros();
-            let mut d2 = SVector::<f64, D>::zeros();
-            for j in 0..4 {
-                let i = if k + j >= n { k + j - n } else { k + j };
-                let c = &self.c.control[i];
-                x += c * v[0][j];
-                d1 += c * v[1][j];
-                d2 += c * v[2][j];
+            let x = (u - lo) * s;
+            // x ≥ 0 in the domain: truncation is the floor.
+            let k = (x.max(0.0) as usize).min(self.spans.len() - 1);
+            let t = x - k as f64;
+            let [c0, c1, c2, c3] = &self.spans[k];
+            CurvePoint {
+                x: c0 + (c1 + (c2 + c3 * t) * t) * t,
+                d1: (c1 + (c2 * 2.0 + c3 * (3.0 * t)) * t) * s,
+                d2: (c2 * 2.0 + c3 * (6.0 * t)) * (s * s),
             }
-            CurvePoint { x, d1, d2 }
         } else {
             self.c.combine(&self.c.knots.eval(u, 2))
         }
@@ -267,7 +301,7 @@ impl<'a, const D: usize> CurveAt<'a, D> {
             };
             for j in 0..4 {
                 out.index[j] = (if k + j >= n { k + j - n } else { k + j }) as u32;
-                out.weight[j] = v[0][j];
+                out.weight[j] = v[j];
             }
             out
         } else {
@@ -285,33 +319,69 @@ impl<'a, const D: usize> CurveAt<'a, D> {
         u0: f64,
         iterations: usize,
     ) -> (f64, CurvePoint<D>, bool) {
-        let max_step = self.max_step;
-        let mut u = self.wrap(u0);
-        let mut cp = self.point(u);
-        for _ in 0..iterations {
-            let r = cp.x - p;
-            let g = r.dot(&cp.d1);
-            let s2 = cp.d1.norm_squared();
-            let mut h = s2 + r.dot(&cp.d2);
-            if !(h > 1e-3 * s2) {
-                h = s2; // Gauss–Newton where the full Hessian is not positive
-            }
-            if !(h > 0.0) {
-                return (u, cp, false);
-            }
-            let du = (-g / h).clamp(-max_step, max_step);
-            // Newton converges quadratically from the nearest sample: a step of 1e-10 of a span
-            // moves the foot point by about 1e-10 of the span's length, far below any
-            // tolerance here, so the iteration ends without taking it (and without evaluating
-            // the curve there). (A bound of 1e-14 of the domain, below f64 resolution for many
-            // curves, made most points run all 12 iterations: 4x the foot-point time.)
-            if du.abs() <= 1e-10 * max_step {
-                return (u, cp, true);
-            }
-            u = self.wrap(u + du);
-            cp = self.point(u);
+        let [out] = self.newton_lanes([p], [u0], iterations);
+        out
+    }
+
+    /// [`Self::newton`] for `L` points side by side, each with its own result. A point's
+    /// iterations wait on one another (each step needs the curve where the last one ended);
+    /// the points' chains are independent, so the processor overlaps them.
+    #[inline(always)]
+    fn newton_lanes<const L: usize>(
+        &self,
+        p: [&SVector<f64, D>; L],
+        u0: [f64; L],
+        iterations: usize,
+    ) -> [(f64, CurvePoint<D>, bool); L] {
+        // Per lane: still iterating, converged, or stopped without converging.
+        #[derive(Clone, Copy, PartialEq)]
+        enum State {
+            Running,
+            Converged,
+            Failed,
         }
-        (u, cp, false)
+        let max_step = self.max_step;
+        let mut u = u0.map(|u| self.wrap(u));
+        let mut cp = u.map(|u| self.point(u));
+        let mut state = [State::Running; L];
+        for _ in 0..iterations {
+            let mut running = false;
+            for l in 0..L {
+                if state[l] != State::Running {
+                    continue;
+                }
+                let c = &cp[l];
+                let r = c.x - p[l];
+                let g = r.dot(&c.d1);
+                let s2 = c.d1.norm_squared();
+                let mut h = s2 + r.dot(&c.d2);
+                if !(h > 1e-3 * s2) {
+                    h = s2; // Gauss–Newton where the full Hessian is not positive
+                }
+                if !(h > 0.0) {
+                    state[l] = State::Failed;
+                    continue;
+                }
+                let du = (-g / h).clamp(-max_step, max_step);
+                // Newton converges quadratically from the nearest sample: a step of 1e-10 of a
+                // span moves the foot point by about 1e-10 of the span's length, far below any
+                // tolerance here, so the iteration ends without taking it (and without
+                // evaluating the curve there). (A bound of 1e-14 of the domain, below f64
+                // resolution for many curves, made most points run all 12 iterations: 4x the
+                // foot-point time.)
+                if du.abs() <= 1e-10 * max_step {
+                    state[l] = State::Converged;
+                    continue;
+                }
+                u[l] = self.wrap(u[l] + du);
+                cp[l] = self.point(u[l]);
+                running = true;
+            }
+            if !running {
+                break;
+            }
+        }
+        std::array::from_fn(|l| (u[l], cp[l], state[l] == State::Converged))
     }
 }
 
@@ -365,7 +435,6 @@ fn search_samples<const D: usize>(at: &CurveAt<'_, D>, per_span: usize) -> Searc
 
 /// The foot point at parameter `u` (curve point `cp` there) of `p`, with its error form.
 fn make_foot<const D: usize>(
-    at: &CurveAt<'_, D>,
     p: &SVector<f64, D>,
     u: f64,
     cp: &CurvePoint<D>,
@@ -387,7 +456,6 @@ fn make_foot<const D: usize>(
         x: cp.x,
         a: curve_form(method, &t, kappa_d),
         normal,
-        basis: at.basis(u),
     }
 }
 
@@ -523,6 +591,9 @@ impl SampleGrid {
 /// Newton steps a warm start may take before the point takes the global path.
 const WARM_ITERATIONS: usize = 8;
 
+/// Points the warm pass runs through Newton side by side ([`CurveAt::newton_lanes`]).
+const LANES: usize = 4;
+
 impl<const D: usize> BSplineCurve<D> {
     /// The foot-point pass: global (nearest sample, then Newton) for every point, or warm
     /// started from `previous` (see [`Shape::foot_points_warm`]).
@@ -539,7 +610,7 @@ impl<const D: usize> BSplineCurve<D> {
         let params = &search.params;
         let pos: Vec<glam::Vec3> = search.x.iter().map(to_vec3).collect();
         let foot = |p: &SVector<f64, D>, u: f64, cp: &CurvePoint<D>| {
-            make_foot(&at, p, u, cp, method, search.normal_sign)
+            make_foot(p, u, cp, method, search.normal_sign)
         };
         let tree = std::sync::OnceLock::new();
         // The global path: Newton from the nearest sample.
@@ -547,16 +618,37 @@ impl<const D: usize> BSplineCurve<D> {
             let (u, cp, _) = at.newton(p, u0, 12);
             foot(p, u, &cp)
         };
-        let global = |p: &SVector<f64, D>| {
+        let nearest_sample = |p: &SVector<f64, D>| {
             let tree: &KdTree = tree.get_or_init(|| KdTree::new(&pos));
-            let u0 = tree
-                .nearest(to_vec3(p))
-                .map_or(params[0], |nb| params[nb.index]);
-            from_sample(p, u0)
+            tree.nearest(to_vec3(p))
+                .map_or(params[0], |nb| params[nb.index])
         };
-        out.clear();
+        let global = |p: &SVector<f64, D>| from_sample(p, nearest_sample(p));
+        // Into `out`'s records (the loop's spare set, already of this length: nothing to
+        // write first), `LANES` points at a time through the lane Newton. A fresh set is
+        // filled in parallel, so that its page faults are taken on every thread.
+        if out.len() != points.len() {
+            out.clear();
+            out.par_extend((0..points.len()).into_par_iter().map(|_| Foot::default()));
+        }
         let Some(prev) = previous.filter(|prev| prev.len() == points.len()) else {
-            out.par_extend(points.par_iter().map(global));
+            out.par_chunks_mut(LANES)
+                .zip(points.par_chunks(LANES))
+                .with_min_len(64)
+                .for_each(|(o, ps)| {
+                    let u0: [f64; LANES] =
+                        std::array::from_fn(|l| ps.get(l).map_or(0.0, nearest_sample));
+                    if let Ok(p4) = <&[SVector<f64, D>; LANES]>::try_from(ps) {
+                        let res = at.newton_lanes(std::array::from_fn(|l| &p4[l]), u0, 12);
+                        for ((slot, p), (u, cp, _)) in o.iter_mut().zip(p4).zip(res) {
+                            *slot = foot(p, u, &cp);
+                        }
+                    } else {
+                        for ((slot, p), u0) in o.iter_mut().zip(ps).zip(u0) {
+                            *slot = from_sample(p, u0);
+                        }
+                    }
+                });
             return;
         };
         // Warm start. Every curve point lies within half an arc between samples of a
@@ -594,9 +686,7 @@ impl<const D: usize> BSplineCurve<D> {
                 }
                 _ => g,
             };
-        out.par_extend(points.par_iter().zip(prev.par_iter()).map(|(p, f)| {
-            let u0 = f.param[0];
-            let (u, cp, converged) = at.newton(p, u0, WARM_ITERATIONS);
+        let settle = |p: &SVector<f64, D>, (u, cp, converged): (f64, CurvePoint<D>, bool)| {
             let warm = converged.then_some((u, &cp));
             let r = (cp.x - p).norm() as f32;
             let q = to_vec3(p);
@@ -607,7 +697,30 @@ impl<const D: usize> BSplineCurve<D> {
                 Some((i, _)) => nearer(p, from_sample(p, params[i]), warm),
                 None => nearer(p, global(p), warm),
             }
-        }));
+        };
+        out.par_chunks_mut(LANES)
+            .zip(points.par_chunks(LANES))
+            .zip(prev.par_chunks(LANES))
+            .with_min_len(64)
+            .for_each(|((o, ps), fs)| {
+                if let (Ok(p4), Ok(f4)) = (
+                    <&[SVector<f64, D>; LANES]>::try_from(ps),
+                    <&[Foot<D>; LANES]>::try_from(fs),
+                ) {
+                    let res = at.newton_lanes(
+                        std::array::from_fn(|l| &p4[l]),
+                        f4.map(|f| f.param[0]),
+                        WARM_ITERATIONS,
+                    );
+                    for ((slot, p), r) in o.iter_mut().zip(p4).zip(res) {
+                        *slot = settle(p, r);
+                    }
+                } else {
+                    for ((slot, p), f) in o.iter_mut().zip(ps).zip(fs) {
+                        *slot = settle(p, at.newton(p, f.param[0], WARM_ITERATIONS));
+                    }
+                }
+            });
     }
 }
 
@@ -633,13 +746,30 @@ impl<const D: usize> BSplineCurve<D> {
             .zip(starts.par_iter())
             .map(|(p, &u0)| {
                 let (u, cp, _) = at.newton(p, u0, 12);
-                make_foot(&at, p, u, &cp, method, search.normal_sign)
+                make_foot(p, u, &cp, method, search.normal_sign)
             })
             .collect()
     }
 }
 
+impl<const D: usize> BasisAt for CurveAt<'_, D> {
+    #[inline]
+    fn basis(&self, param: [f64; 2]) -> Basis {
+        CurveAt::basis(self, param[0])
+    }
+}
+
+impl BasisAt for &BSplineSurface {
+    fn basis(&self, [u, v]: [f64; 2]) -> Basis {
+        Basis::from_surface(self, &self.knots_u.eval(u, 0), &self.knots_v.eval(v, 0))
+    }
+}
+
 impl<const D: usize> Shape<D> for BSplineCurve<D> {
+    type At<'a> = CurveAt<'a, D>;
+    fn basis_at(&self) -> CurveAt<'_, D> {
+        CurveAt::new(self)
+    }
     fn control(&self) -> &[SVector<f64, D>] {
         &self.control
     }
@@ -757,6 +887,10 @@ fn span_params(k: &super::KnotVector, per_span: usize) -> Vec<f64> {
 }
 
 impl Shape<3> for BSplineSurface {
+    type At<'a> = &'a BSplineSurface;
+    fn basis_at(&self) -> &BSplineSurface {
+        self
+    }
     fn control(&self) -> &[SVector<f64, 3>] {
         &self.control
     }
@@ -809,7 +943,6 @@ impl Shape<3> for BSplineSurface {
                     x: sp.x,
                     a,
                     normal: fr.n,
-                    basis: Basis::from_surface(self, &bu, &bv),
                 }
             })
             .collect()
@@ -847,11 +980,13 @@ impl Shape<3> for BSplineSurface {
 pub(crate) fn check_support<const D: usize>(
     n_control: usize,
     feet: &[Foot<D>],
+    at: &impl BasisAt,
 ) -> Result<(), FitError> {
     let mut support = vec![0.0f64; n_control];
     for f in feet {
-        for k in 0..f.basis.n {
-            support[f.basis.index[k] as usize] += f.basis.weight[k];
+        let b = at.basis(f.param);
+        for k in 0..b.n {
+            support[b.index[k] as usize] += b.weight[k];
         }
     }
     let unsupported: Vec<usize> = (0..n_control).filter(|&i| !(support[i] > 1e-9)).collect();
@@ -895,10 +1030,57 @@ mod tests {
                 g.x
             );
             assert!((w.a - g.a).amax() <= 1e-9, "point {k}: forms differ");
-            assert_eq!(w.basis.n, g.basis.n);
-            for j in 0..w.basis.n {
-                assert_eq!(w.basis.index[j], g.basis.index[j], "point {k}");
-                assert!((w.basis.weight[j] - g.basis.weight[j]).abs() <= 1e-9);
+        }
+    }
+
+    /// The periodic uniform cubic's closed forms (each span as a cubic in t for the curve and
+    /// its derivatives, the four basis functions) against the general Cox–de Boor evaluation,
+    /// at parameters across every span, its ends and the wrap; and the lane Newton against the
+    /// one-point iteration, lane by lane, bit for bit.
+    #[test]
+    fn closed_forms_and_lane_newton_match_the_general_evaluation() {
+        let mut c = init::circle(Vector2::zeros(), 1.5, 11, 3).unwrap();
+        for (i, p) in c.control.iter_mut().enumerate() {
+            *p += Vector2::new((i as f64 * 1.7).sin(), (i as f64 * 0.9).cos()) * 0.3;
+        }
+        let at = CurveAt::new(&c);
+        assert!(at.uniform.is_some(), "the default closed cubic is uniform");
+        let (lo, hi) = c.knots.domain();
+        let scale = c.control.iter().map(|p| p.norm()).fold(0.0, f64::max);
+        for k in 0..=400 {
+            let u = lo + (hi - lo) * k as f64 / 400.0;
+            let u = at.wrap(u.min(hi - 1e-12));
+            let fast = at.point(u);
+            let slow = c.combine(&c.knots.eval(u, 2));
+            let s = at.uniform.unwrap().1;
+            for (a, b, tol) in [
+                (fast.x, slow.x, 1e-13 * scale),
+                (fast.d1, slow.d1, 1e-13 * scale * s),
+                (fast.d2, slow.d2, 1e-12 * scale * s * s),
+            ] {
+                assert!((a - b).norm() <= tol, "u = {u}: {a} vs {b}");
+            }
+            let fb = at.basis(u);
+            let sb = Basis::from_curve(&c.knots, &c.knots.eval(u, 0));
+            assert_eq!(fb.n, sb.n);
+            for j in 0..fb.n {
+                assert_eq!(fb.index[j], sb.index[j], "u = {u}");
+                assert!((fb.weight[j] - sb.weight[j]).abs() <= 1e-14, "u = {u}");
+            }
+        }
+        let pts = ellipse_points(37, 0.05);
+        for (n, chunk) in pts.chunks(4).enumerate() {
+            let Ok(p4) = <&[Vector2<f64>; 4]>::try_from(chunk) else {
+                continue;
+            };
+            let u0: [f64; 4] =
+                std::array::from_fn(|l| lo + (hi - lo) * ((n * 4 + l) % 9) as f64 / 9.0);
+            let lanes = at.newton_lanes(std::array::from_fn(|l| &p4[l]), u0, 12);
+            for l in 0..4 {
+                let (u, cp, ok) = at.newton(&p4[l], u0[l], 12);
+                assert_eq!(lanes[l].0.to_bits(), u.to_bits());
+                assert_eq!(lanes[l].1.x, cp.x);
+                assert_eq!(lanes[l].2, ok);
             }
         }
     }

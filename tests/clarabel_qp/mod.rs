@@ -52,7 +52,11 @@ pub fn solve(
             .tol_gap_rel(t.gap)
             .tol_feas(t.gap)
             .tol_ktratio(t.ktratio)
-            .max_iter(t.max_iter);
+            .max_iter(t.max_iter)
+            // The KKT system's static regularisation (1e-8 by default) perturbs the solution
+            // at about its own size, which is as close as the default lets Clarabel come to
+            // an exact solver's answer; iterative refinement then corrects the smaller one.
+            .static_regularization_constant(1e-12);
     }
     let settings = settings.build().expect("clarabel settings");
     let cones = [SupportedConeT::NonnegativeConeT(m)];
