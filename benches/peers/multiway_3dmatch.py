@@ -161,7 +161,9 @@ def main():
     ap.add_argument("--d2reg", default=str(ROOT / "target" / "release" / "d2reg"))
     ap.add_argument("--skip-open3d", action="store_true")
     args = ap.parse_args()
-    scene = Path(args.scene)
+    # Absolute: the manifest handed to d2reg lives in a temporary folder, and its paths are
+    # read relative to it.
+    scene = Path(args.scene).resolve()
     frags = sorted(scene.glob("cloud_bin_*.ply"), key=lambda p: int(p.stem.split("_")[-1]))
     if args.fragments:
         frags = frags[: args.fragments]
