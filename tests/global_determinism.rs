@@ -2,7 +2,9 @@
 //! whatever the number of CPU threads; another seed still lands on the same pose.
 
 use d2reg::cpu::CpuBackend;
-use d2reg::global::{register_global, GlobalMethod, GlobalOptions, GlobalRegistration};
+use d2reg::global::{
+    register_global, register_global_unprepared, GlobalMethod, GlobalOptions, GlobalRegistration,
+};
 use d2reg::preprocess::voxel_downsample;
 use d2reg::registration::prepare_target;
 use d2reg::{io, se3, Metric, PointCloud, RegistrationOptions};
@@ -72,4 +74,39 @@ fn same_seed_same_bits_on_one_and_two_threads() {
         dr.to_degrees(),
         dt
     );
+}
+
+/// Preparing the target beside the search (`register_global_unprepared`) gives the result of
+/// preparing it first and then searching, bit for bit, with the default (quadric) metric on a
+/// 3DMatch pair, and hands back the same prepared target.
+#[test]
+fn preparing_beside_the_search_changes_no_bit() {
+    let frag = |k: usize| {
+        let p = format!(
+            "{}/../shared/data/3dmatch/fragments/7-scenes-redkitchen/cloud_bin_{k}.ply",
+            env!("CARGO_MANIFEST_DIR")
+        );
+        io::read(std::path::Path::new(&p)).unwrap().cloud
+    };
+    let (src, tgt) = (frag(1), frag(0));
+    assert!(tgt.normals().is_none(), "the fragments carry no normals");
+    let opts = GlobalOptions::default().registration(RegistrationOptions::default().threads(2));
+    let mut be = CpuBackend::new(Some(2)).unwrap();
+    let mut prepared = tgt.clone();
+    d2reg::cpu::in_pool(Some(2), || prepare_target(&mut prepared, Metric::Quadric))
+        .unwrap()
+        .unwrap();
+    let first = register_global(&mut be, &src, &prepared, &opts).unwrap();
+    let (beside, copy) = register_global_unprepared(&mut be, &src, &tgt, &opts).unwrap();
+    let m = |g: &GlobalRegistration| se3::to_matrix(&g.registration.transform);
+    assert_eq!(m(&first), m(&beside));
+    assert_eq!(first.initial_from, beside.initial_from);
+    assert_eq!(first.candidates.len(), beside.candidates.len());
+    for (a, b) in first.candidates.iter().zip(&beside.candidates) {
+        assert_eq!(se3::to_matrix(&a.refined), se3::to_matrix(&b.refined));
+        assert_eq!(a.fitness.to_bits(), b.fitness.to_bits());
+    }
+    assert_eq!(copy.positions(), prepared.positions());
+    assert_eq!(copy.normals(), prepared.normals());
+    assert_eq!(copy.curvatures(), prepared.curvatures());
 }

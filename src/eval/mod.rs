@@ -8,8 +8,8 @@
 //! ```
 //!
 //! Each `gt.log` pair `(i, j)` registers source `cloud_bin_j` to target `cloud_bin_i` with
-//! [`register_global`] (no initial pose), after the same target preparation as
-//! `d2reg register --global`. A pair **succeeds** when the rotation error is at most 15° and
+//! [`crate::global::register_global_unprepared`] (no initial pose; the target prepared beside
+//! the search, as `d2reg register --global` does). A pair **succeeds** when the rotation error is at most 15° and
 //! the translation error at most 30 cm (the registration recall of Deep Global Registration,
 //! Predator and GeoTransformer). Beside it, the original protocol's criterion: with
 //! `E = T_gt⁻¹ T_est`, `e = (t_E, q_E)` (translation and the vector part of E's unit
@@ -32,7 +32,7 @@ use thiserror::Error;
 
 use crate::backend::Backend;
 use crate::error::Error;
-use crate::global::{register_global, GlobalOptions, GlobalTimings, InitialFrom};
+use crate::global::{register_global_unprepared, GlobalOptions, GlobalTimings, InitialFrom};
 use crate::stats::median;
 pub use gtlog::{read_gt_info, read_gt_log, GtInfo, GtPair};
 
@@ -397,10 +397,10 @@ pub fn evaluate_pair(
     criteria: &Criteria,
 ) -> Result<PairResult, Error> {
     let source = crate::io::read(&pair.source)?.cloud;
-    let mut target = crate::io::read(&pair.target)?.cloud;
+    let target = crate::io::read(&pair.target)?.cloud;
     let t = Instant::now();
-    let run = crate::registration::prepare_target(&mut target, opts.registration.metric)
-        .and_then(|_| register_global(backend, &source, &target, opts));
+    // The target's preparation for the final refinement runs beside the search.
+    let run = register_global_unprepared(backend, &source, &target, opts).map(|(g, _)| g);
     let time_ms = t.elapsed().as_secs_f64() * 1e3;
     let mut out = PairResult {
         scene: pair.scene.clone(),

@@ -431,18 +431,147 @@ pub fn register_global(
     // Every part (features, RANSAC, scoring, candidates, refinement) on one pool of
     // `opts.registration.threads`.
     crate::cpu::in_pool(opts.registration.threads, || {
-        register_global_here(backend, source, target, opts)
+        register_global_here(backend, source, Target::Prepared(target), opts)
     })?
+}
+
+/// [`register_global`] on a target as read, without what the metric needs: prepares a copy of
+/// it ([`crate::registration::prepare_target`] with `opts.registration.metric`) while the
+/// search runs on its points, which the search reads alone, and refines on that copy. The
+/// same result as preparing the target first and calling [`register_global`] (bit for bit on
+/// the CPU backend), in less time on more than one thread. Returns the prepared copy too.
+///
+/// A target that already has normals is prepared first and then searched, since the
+/// preparation may leave out points whose normals are unusable.
+///
+/// # Errors
+/// As [`register_global`] and [`crate::registration::prepare_target`].
+pub fn register_global_unprepared(
+    backend: &mut dyn Backend,
+    source: &PointCloud,
+    target: &PointCloud,
+    opts: &GlobalOptions,
+) -> Result<(GlobalRegistration, PointCloud), Error> {
+    crate::cpu::in_pool(opts.registration.threads, || {
+        if target.normals().is_some() {
+            let mut t = target.clone();
+            crate::registration::prepare_target(&mut t, opts.registration.metric)?;
+            let g = register_global_here(backend, source, Target::Prepared(&t), opts)?;
+            return Ok((g, t));
+        }
+        let mut out = None;
+        let g = register_global_here(backend, source, Target::Unprepared(target, &mut out), opts)?;
+        let prepared = out.ok_or_else(|| Error::InvalidInput("target not prepared".into()))?;
+        Ok((g, prepared))
+    })?
+}
+
+/// The target [`register_global_here`] refines on: prepared by the caller, or to be prepared
+/// (into the slot) beside the search.
+enum Target<'a> {
+    Prepared(&'a PointCloud),
+    Unprepared(&'a PointCloud, &'a mut Option<PointCloud>),
 }
 
 fn register_global_here(
     backend: &mut dyn Backend,
     source: &PointCloud,
-    target: &PointCloud,
+    target: Target<'_>,
     opts: &GlobalOptions,
 ) -> Result<GlobalRegistration, Error> {
     let t_total = Instant::now();
     let mut timings = GlobalTimings::default();
+    // An unprepared target is prepared (a copy, for the final refinement) while the search
+    // runs on its points: the search's stages leave a thread idle now and then, which the
+    // preparation's neighbour searches fill.
+    let (target, found) = match target {
+        Target::Prepared(t) => (t, search(backend, source, t, opts, &mut timings)?),
+        Target::Unprepared(t, slot) => {
+            let mut c = t.clone();
+            let metric = opts.registration.metric;
+            let (prepared, found) = rayon::join(
+                || crate::registration::prepare_target(&mut c, metric),
+                || search(backend, source, t, opts, &mut timings),
+            );
+            prepared?;
+            let found = found?;
+            (&*slot.insert(c), found)
+        }
+    };
+    let Searched {
+        voxel,
+        tau,
+        src_w,
+        tgt_w,
+        corr,
+        candidates,
+        winner,
+        downsampled,
+    } = found;
+
+    let t = Instant::now();
+    let initial = candidates[winner].refined;
+    // The winner is already good to about a voxel: the final schedule starts near there
+    // rather than at a tenth of the extent, where the parts of the source that do not overlap
+    // the target find false neighbours and pull a partial-overlap pair off (0.5-1 m slides
+    // along the floor of indoor scans).
+    let ropts = RegistrationOptions {
+        initial,
+        initial_max_distance: opts.registration.initial_max_distance.or(Some(2.0 * voxel)),
+        ..opts.registration.clone()
+    };
+    let registration = register_with(backend, source, target, &ropts)?;
+    timings.refine = ms(t);
+    let tau2 = tau * tau;
+    let final_t = registration.transform;
+    let inliers = corr
+        .iter()
+        .filter(|&&(i, j)| (final_t * src_w[i as usize] - tgt_w[j as usize]).norm_squared() <= tau2)
+        .count();
+    let match_points = corr
+        .iter()
+        .map(|&(i, j)| [src_w[i as usize], tgt_w[j as usize]])
+        .collect();
+    timings.total = ms(t_total);
+    Ok(GlobalRegistration {
+        registration,
+        initial_from: candidates[winner].from,
+        initial,
+        confidence: candidates[winner].fitness,
+        candidates,
+        winner,
+        correspondences: corr.len(),
+        inliers,
+        voxel,
+        downsampled,
+        timings,
+        match_points,
+    })
+}
+
+/// What the search of [`register_global_here`] found: every candidate with the winner, and
+/// what the final refinement and the result report need.
+struct Searched {
+    voxel: f64,
+    tau: f64,
+    src_w: Vec<Point3<f64>>,
+    tgt_w: Vec<Point3<f64>>,
+    corr: Vec<(u32, u32)>,
+    candidates: Vec<Candidate>,
+    winner: usize,
+    downsampled: [usize; 2],
+}
+
+/// Everything before the final refinement: downsampling and features, the estimators and the
+/// multi-start, the candidates' verification and coarse refinement, the winner. Reads only
+/// the target's points (not its normals or curvatures).
+fn search(
+    backend: &mut dyn Backend,
+    source: &PointCloud,
+    target: &PointCloud,
+    opts: &GlobalOptions,
+    timings: &mut GlobalTimings,
+) -> Result<Searched, Error> {
     check_options(opts)?;
     crate::registration::check_cloud(source, "source")?;
     crate::registration::check_cloud(target, "target")?;
@@ -719,43 +848,14 @@ fn register_global_here(
         })
         .unwrap_or(0);
     timings.candidates = ms(t);
-
-    let t = Instant::now();
-    let initial = candidates[winner].refined;
-    // The winner is already good to about a voxel: the final schedule starts near there
-    // rather than at a tenth of the extent, where the parts of the source that do not overlap
-    // the target find false neighbours and pull a partial-overlap pair off (0.5-1 m slides
-    // along the floor of indoor scans).
-    let ropts = RegistrationOptions {
-        initial,
-        initial_max_distance: opts.registration.initial_max_distance.or(Some(2.0 * voxel)),
-        ..opts.registration.clone()
-    };
-    let registration = register_with(backend, source, target, &ropts)?;
-    timings.refine = ms(t);
-    let tau2 = tau * tau;
-    let final_t = registration.transform;
-    let inliers = corr
-        .iter()
-        .filter(|&&(i, j)| (final_t * src_w[i as usize] - tgt_w[j as usize]).norm_squared() <= tau2)
-        .count();
-    let match_points = corr
-        .iter()
-        .map(|&(i, j)| [src_w[i as usize], tgt_w[j as usize]])
-        .collect();
-    timings.total = ms(t_total);
-    Ok(GlobalRegistration {
-        registration,
-        initial_from: candidates[winner].from,
-        initial,
-        confidence: candidates[winner].fitness,
+    Ok(Searched {
+        voxel,
+        tau,
+        src_w,
+        tgt_w,
+        corr,
         candidates,
         winner,
-        correspondences: corr.len(),
-        inliers,
-        voxel,
         downsampled: [src_d.len(), tgt_d.len()],
-        timings,
-        match_points,
     })
 }

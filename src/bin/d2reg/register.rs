@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
-use d2reg::global::{register_global, GlobalOptions, GlobalRegistration};
+use d2reg::global::{register_global_unprepared, GlobalOptions, GlobalRegistration};
 use d2reg::io::{self, PcdEncoding};
 use d2reg::{se3, BackendChoice, Error, Metric, PointCloud, Registration, RegistrationOptions};
 use serde_json::json;
@@ -188,21 +188,32 @@ pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
         let load = ms(t);
         let t = Instant::now();
         eprintln!(
-            "preprocessing; estimating target {}",
+            "preprocessing; estimating target {}{}",
             match args.metric {
                 Metric::Point => "nothing",
                 Metric::Plane => "normals",
                 Metric::Quadric => "normals and curvatures",
+            },
+            if args.global && args.metric != Metric::Point {
+                " beside the global search"
+            } else {
+                ""
             }
         );
         let names = [
             format!("source {}", args.source.display()),
             format!("target {}", args.target.display()),
         ];
+        // With --global the target's normals and curvatures are estimated beside the search
+        // (`register_global_unprepared`), not here.
         let pair = d2reg::pipeline::prepare_pair(
             &source_full,
             &target,
-            args.metric,
+            if args.global {
+                Metric::Point
+            } else {
+                args.metric
+            },
             &d2reg::pipeline::PairPreparation::default()
                 .keep_zeros(args.keep_zeros)
                 .voxel(args.voxel),
@@ -246,7 +257,7 @@ pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
         if args.global {
             let mut backend = d2reg::make_backend(args.backend, threads)?;
             eprintln!("global search ({})", crate::label(&args.global_method));
-            let g = register_global(
+            let (g, _) = register_global_unprepared(
                 backend.as_mut(),
                 &source,
                 &target,
