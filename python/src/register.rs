@@ -8,7 +8,7 @@ use numpy::{PyArray1, PyArray2};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use d2reg::global::{register_global, GlobalOptions, GlobalRegistration};
+use d2reg::global::{register_global_unprepared, GlobalOptions, GlobalRegistration};
 use d2reg::pipeline::{prepare_pair, PairPreparation};
 use d2reg::{BackendChoice, Metric, RegistrationOptions};
 
@@ -277,10 +277,16 @@ pub fn register(
         .detach(|| {
             let opts = &o.registration;
             d2reg::cpu::in_pool(opts.threads, || {
+                // With the global search the target's normals and curvatures are estimated
+                // beside it (`register_global_unprepared`), as the command line does.
                 let pair = prepare_pair(
                     &source,
                     &target,
-                    opts.metric,
+                    if global_search {
+                        Metric::Point
+                    } else {
+                        opts.metric
+                    },
                     &o.preparation,
                     ["source", "target"],
                 )?;
@@ -289,7 +295,12 @@ pub fn register(
                     let mut g = GlobalOptions::default();
                     g.seed = seed.unwrap_or(0);
                     g.registration = opts.clone();
-                    let mut r = register_global(backend.as_mut(), &pair.source, &pair.target, &g)?;
+                    let (mut r, _) = register_global_unprepared(
+                        backend.as_mut(),
+                        &pair.source,
+                        &pair.target,
+                        &g,
+                    )?;
                     r.registration.timings.preprocess += pair.milliseconds;
                     r.registration.timings.total += pair.milliseconds;
                     Ok((r.registration.clone(), Some(r)))
