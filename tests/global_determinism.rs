@@ -109,4 +109,7 @@ fn preparing_beside_the_search_changes_no_bit() {
     assert_eq!(copy.positions(), prepared.positions());
     assert_eq!(copy.normals(), prepared.normals());
     assert_eq!(copy.curvatures(), prepared.curvatures());
+    // A target that has its normals already is prepared first, then searched: as before.
+    let (again, _) = register_global_unprepared(&mut be, &src, &prepared, &opts).unwrap();
+    assert_eq!(m(&first), m(&again));
 }

@@ -431,7 +431,10 @@ pub fn register_global(
     // Every part (features, RANSAC, scoring, candidates, refinement) on one pool of
     // `opts.registration.threads`.
     crate::cpu::in_pool(opts.registration.threads, || {
-        register_global_here(backend, source, Target::Prepared(target), opts)
+        let t_total = Instant::now();
+        let mut timings = GlobalTimings::default();
+        let found = search(backend, source, target, opts, &mut timings)?;
+        finish(backend, source, target, opts, found, timings, t_total)
     })?
 }
 
@@ -439,7 +442,9 @@ pub fn register_global(
 /// it ([`crate::registration::prepare_target`] with `opts.registration.metric`) while the
 /// search runs on its points, which the search reads alone, and refines on that copy. The
 /// same result as preparing the target first and calling [`register_global`] (bit for bit on
-/// the CPU backend), in less time on more than one thread. Returns the prepared copy too.
+/// the CPU backend), in less time on more than one thread: the search's stages leave a thread
+/// idle now and then, which the preparation's neighbour searches fill. Returns the prepared
+/// copy too.
 ///
 /// A target that already has normals is prepared first and then searched, since the
 /// preparation may leave out points whose normals are unusable.
@@ -452,52 +457,39 @@ pub fn register_global_unprepared(
     target: &PointCloud,
     opts: &GlobalOptions,
 ) -> Result<(GlobalRegistration, PointCloud), Error> {
-    crate::cpu::in_pool(opts.registration.threads, || {
-        if target.normals().is_some() {
-            let mut t = target.clone();
-            crate::registration::prepare_target(&mut t, opts.registration.metric)?;
-            let g = register_global_here(backend, source, Target::Prepared(&t), opts)?;
-            return Ok((g, t));
-        }
-        let mut out = None;
-        let g = register_global_here(backend, source, Target::Unprepared(target, &mut out), opts)?;
-        let prepared = out.ok_or_else(|| Error::InvalidInput("target not prepared".into()))?;
-        Ok((g, prepared))
-    })?
+    let metric = opts.registration.metric;
+    let mut copy = target.clone();
+    if target.normals().is_some() {
+        crate::cpu::in_pool(opts.registration.threads, || {
+            crate::registration::prepare_target(&mut copy, metric)
+        })??;
+        let g = register_global(backend, source, &copy, opts)?;
+        return Ok((g, copy));
+    }
+    let g = crate::cpu::in_pool(opts.registration.threads, || {
+        let t_total = Instant::now();
+        let mut timings = GlobalTimings::default();
+        let (prepared, found) = rayon::join(
+            || crate::registration::prepare_target(&mut copy, metric),
+            || search(backend, source, target, opts, &mut timings),
+        );
+        prepared?;
+        finish(backend, source, &copy, opts, found?, timings, t_total)
+    })??;
+    Ok((g, copy))
 }
 
-/// The target [`register_global_here`] refines on: prepared by the caller, or to be prepared
-/// (into the slot) beside the search.
-enum Target<'a> {
-    Prepared(&'a PointCloud),
-    Unprepared(&'a PointCloud, &'a mut Option<PointCloud>),
-}
-
-fn register_global_here(
+/// After the search: the winner refined on the full clouds (`target` with what the metric
+/// needs), and the result.
+fn finish(
     backend: &mut dyn Backend,
     source: &PointCloud,
-    target: Target<'_>,
+    target: &PointCloud,
     opts: &GlobalOptions,
+    found: Searched,
+    mut timings: GlobalTimings,
+    t_total: Instant,
 ) -> Result<GlobalRegistration, Error> {
-    let t_total = Instant::now();
-    let mut timings = GlobalTimings::default();
-    // An unprepared target is prepared (a copy, for the final refinement) while the search
-    // runs on its points: the search's stages leave a thread idle now and then, which the
-    // preparation's neighbour searches fill.
-    let (target, found) = match target {
-        Target::Prepared(t) => (t, search(backend, source, t, opts, &mut timings)?),
-        Target::Unprepared(t, slot) => {
-            let mut c = t.clone();
-            let metric = opts.registration.metric;
-            let (prepared, found) = rayon::join(
-                || crate::registration::prepare_target(&mut c, metric),
-                || search(backend, source, t, opts, &mut timings),
-            );
-            prepared?;
-            let found = found?;
-            (&*slot.insert(c), found)
-        }
-    };
     let Searched {
         voxel,
         tau,
@@ -549,7 +541,7 @@ fn register_global_here(
     })
 }
 
-/// What the search of [`register_global_here`] found: every candidate with the winner, and
+/// What the search of [`register_global`] found: every candidate with the winner, and
 /// what the final refinement and the result report need.
 struct Searched {
     voxel: f64,
