@@ -121,7 +121,7 @@ pub(crate) trait Shape<const D: usize>: Clone + Send + Sync {
     /// farther local minimum, near a hairpin of the curve). The default is the global search.
     /// The result replaces `out`'s contents, in its allocation where it is large enough: the
     /// fitting loop hands back the records of a state it discarded, so that a long fit does
-    /// not fault in fresh pages (2.8 MB for 10,000 points) at every step.
+    /// not fault in fresh pages (0.8 MB for 10,000 points on a planar curve) at every step.
     fn foot_points_warm(
         &self,
         points: &[SVector<f64, D>],
@@ -591,7 +591,8 @@ impl SampleGrid {
 /// Newton steps a warm start may take before the point takes the global path.
 const WARM_ITERATIONS: usize = 8;
 
-/// Points the warm pass runs through Newton side by side ([`CurveAt::newton_lanes`]).
+/// Points the foot-point passes (warm and global) run through Newton side by side
+/// ([`CurveAt::newton_lanes`]).
 const LANES: usize = 4;
 
 impl<const D: usize> BSplineCurve<D> {
