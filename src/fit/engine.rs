@@ -547,9 +547,9 @@ fn assemble<const D: usize>(
 ) -> (Vec<f64>, Vec<f64>) {
     let nv = n_ctrl * D;
     let k = feet.len().max(1) as f64;
-    // At most 16 chunks of at least 1024 points (an even count of them splits evenly over two
-    // threads), and at most 32 MB of partial sums (a 768 x 768 H is 4.7 MB: 16 partials were
-    // 75 MB to allocate, fault in and add up).
+    // At most 4 chunks of at least 2048 points (set by the point count, not the thread count),
+    // and at most 32 MB of partial sums (a 768 x 768 H is 4.7 MB: 16 partials were 75 MB to
+    // allocate, fault in and add up; each partial of a 64-point curve is 131 KB to fault in).
     let max_parts = (32 << 20) / (nv * nv * 8).max(1);
     let parts_n = feet
         .len()
