@@ -53,9 +53,9 @@ pub fn solve(
             .tol_feas(t.gap)
             .tol_ktratio(t.ktratio)
             .max_iter(t.max_iter)
-            // The KKT system's static regularisation (1e-8 by default) perturbs the solution
-            // at about its own size, which is as close as the default lets Clarabel come to
-            // an exact solver's answer; iterative refinement then corrects the smaller one.
+            // The KKT system's static regularisation (1e-8 by default) moves Clarabel's
+            // solution by about that much, relative: as far as the check allows between it and
+            // an exact solver's. Iterative refinement removes what a 1e-12 one leaves.
             .static_regularization_constant(1e-12);
     }
     let settings = settings.build().expect("clarabel settings");
