@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
-"""small_gicp's cost per point per iteration on two of the workloads of
-`examples/kernel_workloads.rs` (issue 21, item 4: the LiDAR pair at full resolution and a 3DMatch
-pair, each at its reference pose), for BENCHMARKS.md beside d2reg's linearize stage.
+"""small_gicp's cost per point per iteration on the three workloads of
+`examples/kernel_workloads.rs` (issue 21, item 4: the LiDAR pair at full resolution, a 3DMatch
+pair and bun045 onto bun000, each at its reference pose), for BENCHMARKS.md beside d2reg's linearize stage.
 
     python benches/peers/kernel_small_gicp.py [THREADS]     # python: a venv with small_gicp, numpy
 
@@ -54,6 +54,25 @@ def gt_log(path, i, j):
     raise KeyError((i, j))
 
 
+def bunny_conf(path, name):
+    """World-from-scan pose of `name` in a `bun.conf` (tx ty tz qx qy qz qw; the rotation is
+    the conjugate quaternion's, as `d2reg::funnel::bunny_conf_pose` reads it)."""
+    for line in path.read_text().splitlines():
+        f = line.split()
+        if len(f) == 9 and f[0] == "bmesh" and f[1] == name:
+            tx, ty, tz, qx, qy, qz, qw = map(float, f[2:])
+            w, x, y, z = qw, -qx, -qy, -qz
+            n = (w * w + x * x + y * y + z * z) ** 0.5
+            w, x, y, z = w / n, x / n, y / n, z / n
+            M = np.eye(4)
+            M[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
+            M[:3, 3] = [tx, ty, tz]
+            return M
+    raise KeyError(name)
+
+
 def spacing(points, nth):
     """Median nearest-neighbour distance (d2reg's point spacing)."""
     c = small_gicp.PointCloud(points)
@@ -70,6 +89,9 @@ def main():
         ("3dmatch", DATA / "3dmatch/fragments/7-scenes-redkitchen/cloud_bin_1.ply",
          DATA / "3dmatch/fragments/7-scenes-redkitchen/cloud_bin_0.ply",
          gt_log(DATA / "3dmatch/benchmarks/3DMatch/7-scenes-redkitchen/gt.log", 0, 1)),
+        ("bunny", DATA / "stanford_bunny/bun045.ply", DATA / "stanford_bunny/bun000.ply",
+         np.linalg.inv(bunny_conf(DATA / "stanford_bunny/bun.conf", "bun000.ply"))
+         @ bunny_conf(DATA / "stanford_bunny/bun.conf", "bun045.ply")),
     ]
     for name, sp, tp, T in workloads:
         S, Tg = ply_xyz(sp), ply_xyz(tp)

@@ -6,7 +6,8 @@
 //! is the point whose normal makes the smaller angle with the line between them (so the features
 //! do not depend on the order of the pair). In the Darboux frame `u = n_s`,
 //! `v = d × u / |d × u|`, `w = u × v` the pair gives three angles:
-//! `α = v · n_t`, `φ = u · d / |d|`, `θ = atan2(w · n_t, u · n_t)`.
+//! `α = v · n_t`, `φ = u · d / |d|`, `θ = atan2(w · n_t, u · n_t)` (evaluated by a polynomial to
+//! about 3e-7 rad).
 //! The simplified histogram (SPFH) of a point bins these over its neighbours within the radius,
 //! 11 bins each, each sub-histogram scaled to sum 100. The FPFH adds the neighbours' SPFHs
 //! weighted by the inverse of their distance, `FPFH(p) = SPFH(p) + (1/k) Σ SPFH(p_k) / |p − p_k|`,
@@ -54,7 +55,58 @@ pub fn pair_features(ps: Vec3, ns: Vec3, pt: Vec3, nt: Vec3) -> Option<[f32; 3]>
     }
     let v = v / vl;
     let w = u.cross(v);
-    Some([v.dot(n2), phi, w.dot(n2).atan2(u.dot(n2))])
+    Some([v.dot(n2), phi, atan2(w.dot(n2), u.dot(n2))])
+}
+
+/// Coefficients of `atan(a) ≈ a · Σ c_k a^{2k}` on `[0, 1]`: a degree-15 odd polynomial fitted
+/// here (iteratively reweighted least squares towards the minimax fit), 3.7e-8 rad from the
+/// true arctangent before f32 rounding.
+const ATAN: [f32; 8] = [
+    0.999_999_34,
+    -0.333_298_6,
+    0.199_465_66,
+    -0.139_086_29,
+    0.096_421_95,
+    -0.055_912_29,
+    0.021_862_93,
+    -0.004_054_559,
+];
+
+/// `atan2(y, x)` in `[-π, π]` to 3e-7 rad (1.3 ulp at ±π), in operations without branches or calls, so
+/// that the loops over eight lanes in [`compute_fpfh`] compile to vector instructions. libm's
+/// `atan2f` is a call per pair that took about half of the features' time; θ only picks one of
+/// 11 bins of 0.57 rad, where the difference moves a pair only if it lies within 3e-7 rad of a
+/// bin edge (about one pair in 10^6). `atan2(±0, x)` is ±0 for x ≥ 0 and ±π for x < 0 (the sign of y kept, as libm's),
+/// `atan2(0, 0)` is 0, and a NaN gives NaN.
+#[inline]
+fn atan2(y: f32, x: f32) -> f32 {
+    let (ax, ay) = (x.abs(), y.abs());
+    let (lo, hi) = (ax.min(ay), ax.max(ay));
+    // hi = 0 only for x = y = 0 (lo/hi would be NaN).
+    let a = if hi > 0.0 { lo / hi } else { 0.0 };
+    let t = a * a;
+    let mut p = ATAN[7];
+    for &c in ATAN[..7].iter().rev() {
+        p = p * t + c;
+    }
+    let r = a * p;
+    let r = if ay > ax {
+        std::f32::consts::FRAC_PI_2 - r
+    } else {
+        r
+    };
+    let r = if x.is_sign_negative() {
+        std::f32::consts::PI - r
+    } else {
+        r
+    };
+    // NaN inputs: the comparisons above are false, which leaves r finite; keep NaN.
+    let r = if x.is_nan() || y.is_nan() {
+        f32::NAN
+    } else {
+        r
+    };
+    r.copysign(y)
 }
 
 /// The bin of `x` in `[lo, hi)`, values outside in the first or last bin. Truncation, not
@@ -86,7 +138,7 @@ fn add_scaled(h: &mut Fpfh, y: &Fpfh, w: f32) {
 /// scalar does), so every lane equals the scalar result bit for bit; the loops over the lanes
 /// compile to vector instructions, where the scalar function ran one pair at a time (a quarter
 /// of the features' time). Returns `(α, φ, w·n₂, u·n₂)` per lane and whether the lane has a
-/// frame; `θ = atan2(w·n₂, u·n₂)` is left to the caller (libm's, per lane).
+/// frame; `θ = atan2(w·n₂, u·n₂)` is left to the caller ([`atan2`], over the lanes).
 #[inline]
 fn pair_features_lanes(
     ps: Vec3,
@@ -213,14 +265,17 @@ pub fn compute_fpfh(
                     }
                 }
                 let ([alpha, phi, wn, un], ok) = pair_features_lanes(pts[i], normals[i], &pt, &nt);
+                let mut theta = [0.0f32; 8];
+                for l in 0..8 {
+                    theta[l] = atan2(wn[l], un[l]);
+                }
                 for l in 0..group.len() {
                     if !ok[l] {
                         continue;
                     }
-                    let theta = wn[l].atan2(un[l]);
                     h[bin(alpha[l], -1.0, 1.0)] += 1.0;
                     h[BINS + bin(phi[l], -1.0, 1.0)] += 1.0;
-                    h[2 * BINS + bin(theta, -std::f32::consts::PI, std::f32::consts::PI)] += 1.0;
+                    h[2 * BINS + bin(theta[l], -std::f32::consts::PI, std::f32::consts::PI)] += 1.0;
                 }
             }
             normalize(&mut h);
@@ -351,7 +406,7 @@ mod tests {
                 assert_eq!(ok[l], want.is_some(), "case {case} lane {l}");
                 if let Some([a, f, t]) = want {
                     assert_eq!(
-                        [alpha[l], phi[l], wn[l].atan2(un[l])].map(f32::to_bits),
+                        [alpha[l], phi[l], atan2(wn[l], un[l])].map(f32::to_bits),
                         [a, f, t].map(f32::to_bits),
                         "case {case} lane {l}"
                     );
@@ -394,5 +449,48 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn polynomial_atan2_is_within_4e7_of_the_true_angle_with_libms_signs_and_special_values() {
+        let mut worst = 0.0f64;
+        for k in 0..200_000 {
+            // Directions all round, a few lengths, and the axes and diagonals exactly.
+            let ang = k as f64 / 200_000.0 * std::f64::consts::TAU - std::f64::consts::PI;
+            let r = [1e-3, 0.7, 1.0, 3.0][k % 4];
+            let (y, x) = ((r * ang.sin()) as f32, (r * ang.cos()) as f32);
+            let want = (y as f64).atan2(x as f64);
+            worst = worst.max((atan2(y, x) as f64 - want).abs());
+        }
+        // libm's own atan2f is within one ulp, 2.4e-7 at ±π.
+        assert!(worst < 4e-7, "worst error {worst:e} rad");
+        let pi = std::f32::consts::PI;
+        for (y, x) in [
+            (0.0f32, 1.0f32),
+            (-0.0, 1.0),
+            (0.0, -1.0),
+            (-0.0, -1.0),
+            (1.0, 0.0),
+            (-1.0, 0.0),
+            (0.0, 0.0),
+            (-0.0, 0.0),
+            (0.0, -0.0),
+            (1.0, 1.0),
+            (-1.0, -1.0),
+        ] {
+            let (got, want) = (atan2(y, x), y.atan2(x));
+            assert!(
+                (got - want).abs() <= 4e-7,
+                "atan2({y}, {x}) = {got}, libm {want}"
+            );
+            assert_eq!(
+                got.is_sign_negative(),
+                want.is_sign_negative(),
+                "atan2({y}, {x})"
+            );
+        }
+        assert_eq!(atan2(0.0, -1.0), pi);
+        assert_eq!(atan2(-0.0, -1.0), -pi);
+        assert!(atan2(f32::NAN, 1.0).is_nan() && atan2(1.0, f32::NAN).is_nan());
     }
 }
