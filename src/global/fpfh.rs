@@ -78,7 +78,7 @@ const ATAN: [f32; 8] = [
 /// 11 bins of 0.57 rad, where the difference moves a pair only if it lies within 3e-7 rad of a
 /// bin edge (about one pair in 10^6). `atan2(±0, x)` is ±0 for x ≥ 0 and ±π for x < 0 (the sign of y kept, as libm's),
 /// `atan2(0, 0)` is 0, and a NaN gives NaN.
-#[inline]
+#[inline(always)]
 fn atan2(y: f32, x: f32) -> f32 {
     let (ax, ay) = (x.abs(), y.abs());
     let (lo, hi) = (ax.min(ay), ax.max(ay));
@@ -113,7 +113,7 @@ fn atan2(y: f32, x: f32) -> f32 {
 /// `floor`: the two agree for every value this can be given (non-negative after the clamp,
 /// NaN to the first bin), and without SSE4.1 `floor` is a call into libm, which took 5% of the
 /// features' time.
-#[inline]
+#[inline(always)]
 fn bin(x: f32, lo: f32, hi: f32) -> usize {
     let t = (x - lo) / (hi - lo) * BINS as f32;
     (t.max(0.0) as usize).min(BINS - 1)
@@ -139,7 +139,7 @@ fn add_scaled(h: &mut Fpfh, y: &Fpfh, w: f32) {
 /// compile to vector instructions, where the scalar function ran one pair at a time (a quarter
 /// of the features' time). Returns `(α, φ, w·n₂, u·n₂)` per lane and whether the lane has a
 /// frame; `θ = atan2(w·n₂, u·n₂)` is left to the caller ([`atan2`], over the lanes).
-#[inline]
+#[inline(always)]
 fn pair_features_lanes(
     ps: Vec3,
     ns: Vec3,
@@ -175,6 +175,7 @@ fn pair_features_lanes(
     (out, ok)
 }
 
+#[inline(always)]
 fn normalize(h: &mut Fpfh) {
     for k in 0..3 {
         let s: f32 = h[k * BINS..(k + 1) * BINS].iter().sum();
@@ -184,6 +185,59 @@ fn normalize(h: &mut Fpfh) {
             }
         }
     }
+}
+
+/// The SPFH of point `i` from its neighbours `nb` (index, distance), with the CPU's widest
+/// vectors: compiled with AVX2 where the CPU has it, so that the loops over the eight lanes are
+/// one 8-wide instruction each rather than two 4-wide ones. IEEE arithmetic: bit-identical to
+/// the baseline build (Rust does not contract multiplies and adds into FMAs).
+fn spfh(pts: &[Vec3], normals: &[Vec3], i: usize, nb: &[(u32, f32)]) -> Fpfh {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, the only feature `spfh_avx2` is compiled with.
+        return unsafe { spfh_avx2(pts, normals, i, nb) };
+    }
+    spfh_lanes(pts, normals, i, nb)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn spfh_avx2(pts: &[Vec3], normals: &[Vec3], i: usize, nb: &[(u32, f32)]) -> Fpfh {
+    spfh_lanes(pts, normals, i, nb)
+}
+
+/// [`spfh`] for any instruction set.
+#[inline(always)]
+fn spfh_lanes(pts: &[Vec3], normals: &[Vec3], i: usize, nb: &[(u32, f32)]) -> Fpfh {
+    let mut h = [0.0f32; FPFH_LEN];
+    // Eight partners at a time; a short last group repeats its first partner in the spare
+    // lanes, which are then skipped.
+    for group in nb.chunks(8) {
+        let mut pt = [[0.0f32; 8]; 3];
+        let mut nt = [[0.0f32; 8]; 3];
+        for l in 0..8 {
+            let j = group[if l < group.len() { l } else { 0 }].0 as usize;
+            for a in 0..3 {
+                pt[a][l] = pts[j][a];
+                nt[a][l] = normals[j][a];
+            }
+        }
+        let ([alpha, phi, wn, un], ok) = pair_features_lanes(pts[i], normals[i], &pt, &nt);
+        let mut theta = [0.0f32; 8];
+        for l in 0..8 {
+            theta[l] = atan2(wn[l], un[l]);
+        }
+        for l in 0..group.len() {
+            if !ok[l] {
+                continue;
+            }
+            h[bin(alpha[l], -1.0, 1.0)] += 1.0;
+            h[BINS + bin(phi[l], -1.0, 1.0)] += 1.0;
+            h[2 * BINS + bin(theta[l], -std::f32::consts::PI, std::f32::consts::PI)] += 1.0;
+        }
+    }
+    normalize(&mut h);
+    h
 }
 
 /// FPFH descriptors of every point of `cloud` (which must carry normals) from its neighbours
@@ -250,37 +304,7 @@ pub fn compute_fpfh(
     let of = |i: usize| &neigh[start[i]..start[i + 1]];
     let spfh: Vec<Fpfh> = (0..pts.len())
         .into_par_iter()
-        .map(|i| {
-            let mut h = [0.0f32; FPFH_LEN];
-            // Eight partners at a time; a short last group repeats its first partner in the
-            // spare lanes, which are then skipped.
-            for group in of(i).chunks(8) {
-                let mut pt = [[0.0f32; 8]; 3];
-                let mut nt = [[0.0f32; 8]; 3];
-                for l in 0..8 {
-                    let j = group[if l < group.len() { l } else { 0 }].0 as usize;
-                    for a in 0..3 {
-                        pt[a][l] = pts[j][a];
-                        nt[a][l] = normals[j][a];
-                    }
-                }
-                let ([alpha, phi, wn, un], ok) = pair_features_lanes(pts[i], normals[i], &pt, &nt);
-                let mut theta = [0.0f32; 8];
-                for l in 0..8 {
-                    theta[l] = atan2(wn[l], un[l]);
-                }
-                for l in 0..group.len() {
-                    if !ok[l] {
-                        continue;
-                    }
-                    h[bin(alpha[l], -1.0, 1.0)] += 1.0;
-                    h[BINS + bin(phi[l], -1.0, 1.0)] += 1.0;
-                    h[2 * BINS + bin(theta[l], -std::f32::consts::PI, std::f32::consts::PI)] += 1.0;
-                }
-            }
-            normalize(&mut h);
-            h
-        })
+        .map(|i| spfh(pts, normals, i, of(i)))
         .collect();
     Ok((0..pts.len())
         .into_par_iter()
