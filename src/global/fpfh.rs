@@ -72,12 +72,13 @@ const ATAN: [f32; 8] = [
     -0.004_054_559,
 ];
 
-/// `atan2(y, x)` in `[-π, π]` to 3e-7 rad (1.3 ulp at ±π), in operations without branches or calls, so
-/// that the loops over eight lanes in [`compute_fpfh`] compile to vector instructions. libm's
-/// `atan2f` is a call per pair that took about half of the features' time; θ only picks one of
-/// 11 bins of 0.57 rad, where the difference moves a pair only if it lies within 3e-7 rad of a
-/// bin edge (about one pair in 10^6). `atan2(±0, x)` is ±0 for x ≥ 0 and ±π for x < 0 (the sign of y kept, as libm's),
-/// `atan2(0, 0)` is 0, and a NaN gives NaN.
+/// `atan2(y, x)` in `[-π, π]` to 3e-7 rad (1.3 ulp at ±π), in operations without branches or
+/// calls, so that the loops over eight lanes in [`compute_fpfh`] compile to vector
+/// instructions. libm's `atan2f` is a call per pair that took about half of the features'
+/// time; θ only picks one of 11 bins of 0.57 rad, where the difference moves a pair only if it
+/// lies within 3e-7 rad of a bin edge (about one pair in 10^6). `atan2(±0, x)` is ±0 for
+/// x ≥ 0 and ±π for x < 0 (the sign of y kept, as libm's), `atan2(0, 0)` is 0, and a NaN
+/// gives NaN.
 #[inline(always)]
 fn atan2(y: f32, x: f32) -> f32 {
     let (ax, ay) = (x.abs(), y.abs());
