@@ -77,8 +77,7 @@ const ATAN: [f32; 8] = [
 /// instructions. libm's `atan2f` is a call per pair that took about half of the features'
 /// time; θ only picks one of 11 bins of 0.57 rad, where the difference moves a pair only if it
 /// lies within 3e-7 rad of a bin edge (about one pair in 10^6). `atan2(±0, x)` is ±0 for
-/// x ≥ 0 and ±π for x < 0 (the sign of y kept, as libm's), `atan2(0, 0)` is 0, and a NaN
-/// gives NaN.
+/// x ≥ +0 and ±π for x < 0 or x = −0 (the sign of y kept, as libm's), and a NaN gives NaN.
 #[inline(always)]
 fn atan2(y: f32, x: f32) -> f32 {
     let (ax, ay) = (x.abs(), y.abs());
@@ -480,7 +479,7 @@ mod tests {
     fn polynomial_atan2_is_within_4e7_of_the_true_angle_with_libms_signs_and_special_values() {
         let mut worst = 0.0f64;
         for k in 0..200_000 {
-            // Directions all round, a few lengths, and the axes and diagonals exactly.
+            // Directions all round at four lengths (the axes and signed zeros come below).
             let ang = k as f64 / 200_000.0 * std::f64::consts::TAU - std::f64::consts::PI;
             let r = [1e-3, 0.7, 1.0, 3.0][k % 4];
             let (y, x) = ((r * ang.sin()) as f32, (r * ang.cos()) as f32);
