@@ -15,8 +15,8 @@ reference). Each round runs, in alternating order:
 - small_gicp's `align(target, source, registration_type="GICP", downsampling_resolution=V,
   max_correspondence_distance=1.0, num_threads=T)` on the same clouds, read once as float64
   arrays: its downsampling, k-d trees, covariances and GICP.
-Printed: medians, the median of the per-round ratios, and both rotation errors against the
-reference (degrees).
+Printed: medians (d2reg's also split into its preprocess, field and register timings), the
+median of the per-round ratios, and both rotation errors against the reference (degrees).
 """
 import argparse
 import json
@@ -58,7 +58,9 @@ def main():
         wall = (time.perf_counter() - w) * 1e3
         r = json.loads(out)
         tm = r["timings_ms"]
-        return tm["total"] - tm["load"], wall, np.array(r["transform"]), r["backend"]["kind"]
+        parts = (tm["preprocess"], tm["field"], tm["register"])
+        return (tm["total"] - tm["load"], wall, np.array(r["transform"]), r["backend"]["kind"],
+                parts)
 
     def run_sg():
         w = time.perf_counter()
@@ -84,6 +86,9 @@ def main():
           f"{rows[0][0][3]}, extra args {args.extra}")
     print(f"  d2reg total - load  {med(d_ms):7.1f} ms  (min {min(d_ms):.1f}, max {max(d_ms):.1f});"
           f" process wall {med(d_wall):.1f} ms")
+    parts = [med([d[4][k] for d, _ in rows]) for k in range(3)]
+    print(f"  of which (medians)   preprocess {parts[0]:.1f}, field {parts[1]:.1f}, "
+          f"register {parts[2]:.1f} ms")
     print(f"  small_gicp align    {med(s_ms):7.1f} ms  (min {min(s_ms):.1f}, max {max(s_ms):.1f})")
     print(f"  ratio per round: median {med(ratio):.3f} (min {min(ratio):.3f}, max {max(ratio):.3f})")
     print(f"  rotation error: d2reg {rotation_error_deg(rows[-1][0][2], truth):.3f} deg, "
