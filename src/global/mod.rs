@@ -490,52 +490,48 @@ fn finish(
     mut timings: GlobalTimings,
     t_total: Instant,
 ) -> Result<GlobalRegistration, Error> {
-    let Searched {
-        voxel,
-        tau,
-        src_w,
-        tgt_w,
-        corr,
-        candidates,
-        winner,
-        downsampled,
-    } = found;
-
     let t = Instant::now();
-    let initial = candidates[winner].refined;
+    let winner = found.winner;
+    let initial = found.candidates[winner].refined;
     // The winner is already good to about a voxel: the final schedule starts near there
     // rather than at a tenth of the extent, where the parts of the source that do not overlap
     // the target find false neighbours and pull a partial-overlap pair off (0.5-1 m slides
     // along the floor of indoor scans).
     let ropts = RegistrationOptions {
         initial,
-        initial_max_distance: opts.registration.initial_max_distance.or(Some(2.0 * voxel)),
+        initial_max_distance: opts
+            .registration
+            .initial_max_distance
+            .or(Some(2.0 * found.voxel)),
         ..opts.registration.clone()
     };
     let registration = register_with(backend, source, target, &ropts)?;
     timings.refine = ms(t);
-    let tau2 = tau * tau;
+    let tau2 = found.tau * found.tau;
     let final_t = registration.transform;
-    let inliers = corr
+    let (src_w, tgt_w) = (&found.src_w, &found.tgt_w);
+    let inliers = found
+        .corr
         .iter()
         .filter(|&&(i, j)| (final_t * src_w[i as usize] - tgt_w[j as usize]).norm_squared() <= tau2)
         .count();
-    let match_points = corr
+    let match_points = found
+        .corr
         .iter()
         .map(|&(i, j)| [src_w[i as usize], tgt_w[j as usize]])
         .collect();
     timings.total = ms(t_total);
     Ok(GlobalRegistration {
         registration,
-        initial_from: candidates[winner].from,
+        initial_from: found.candidates[winner].from,
         initial,
-        confidence: candidates[winner].fitness,
-        candidates,
+        confidence: found.candidates[winner].fitness,
+        candidates: found.candidates,
         winner,
-        correspondences: corr.len(),
+        correspondences: found.corr.len(),
         inliers,
-        voxel,
-        downsampled,
+        voxel: found.voxel,
+        downsampled: found.downsampled,
         timings,
         match_points,
     })
