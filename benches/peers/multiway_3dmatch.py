@@ -4,7 +4,12 @@ Open3D's multiway pipeline on the same fragments, against each fragment's ground
 (its .info.txt), for BENCHMARKS.md.
 
     python benches/peers/multiway_3dmatch.py SCENE_DIR [--fragments N] [--threads 2]
-        [--d2reg target/release/d2reg] [--skip-open3d]
+        [--d2reg target/release/d2reg] [--skip-open3d] [--skip-d2reg] [--save OUT.json]
+        [--load SAVED.json ...]
+
+`--save` writes each method's poses, kept loop edges and time; `--load` adds the methods of
+earlier saved runs on the same fragments to the table (e.g. the slow Open3D run once, d2reg
+after each change).
 
 d2reg: `d2reg multiway --manifest ... --backend cpu --threads T --json` (all pairs, global
 search per pair, cycle test, line process, one refinement round; defaults otherwise).
@@ -20,8 +25,11 @@ reference node 0.
 
 Reported per method: ATE (RMSE of the fragment positions after mapping fragment 0's
 estimated pose onto its true one), mean and largest rotation error, loop edges kept and how
-many of those are wrong (relative pose off the truth by more than 15 degrees or 30 cm), and
-the wall time of the whole scene.
+many of those are wrong (relative pose off the truth by more than 15 degrees or 30 cm), the
+odometry edges kept that are wrong by the same test (Open3D keeps every consecutive edge with
+fitness 0.3 as certain, so one wrong consecutive registration bends its map), and the wall
+time of the whole scene. For each wrong loop edge kept, `truth_check` says whether the two
+fragments' own geometry moves the ground truth onto it (Open3D installed).
 """
 import argparse
 import json
@@ -60,13 +68,15 @@ def evaluate(poses, truth, edges):
         rot.append(rot_err_deg(q, t))
     wrong_kept = 0
     loops_kept = 0
+    wrong_odometry = 0
     for i, j, z in edges:
+        rel = np.linalg.inv(truth[i]) @ truth[j]
+        wrong = rot_err_deg(z, rel) > 15 or np.linalg.norm(z[:3, 3] - rel[:3, 3]) > 0.3
         if j == i + 1:
+            wrong_odometry += wrong
             continue
         loops_kept += 1
-        rel = np.linalg.inv(truth[i]) @ truth[j]
-        if rot_err_deg(z, rel) > 15 or np.linalg.norm(z[:3, 3] - rel[:3, 3]) > 0.3:
-            wrong_kept += 1
+        wrong_kept += wrong
     return {
         "ate_m": float(np.sqrt(np.mean(np.square(pos_err)))),
         "mean_rot_deg": float(np.mean(rot)),
@@ -74,7 +84,41 @@ def evaluate(poses, truth, edges):
         "left_out": missing,
         "loops_kept": loops_kept,
         "wrong_loops_kept": wrong_kept,
+        "wrong_odometry_kept": wrong_odometry,
     }
+
+
+def truth_check(frags, truth, edges):
+    """For each kept loop edge that `evaluate` counts wrong: is the ground truth itself a
+    minimum of the pair's alignment? Open3D's point-to-plane ICP (an independent judge, coarse
+    to fine, 10 to 2 cm, on 1 cm voxels) starts from the true relative pose; when it ends
+    within 5 cm and 1 degree of the edge, the two fragments' own geometry moves the truth onto
+    the edge, and the edge disagrees with the ground truth rather than with the data.
+    Returns (i, j, the ICP's end off the truth in m, off the edge in m, off the edge in deg)."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    out = []
+    for i, j, z in edges:
+        if j == i + 1:
+            continue
+        rel = np.linalg.inv(truth[i]) @ truth[j]
+        if rot_err_deg(z, rel) <= 15 and np.linalg.norm(z[:3, 3] - rel[:3, 3]) <= 0.3:
+            continue
+        clouds = []
+        for k in (i, j):
+            c = o3d.io.read_point_cloud(str(frags[k])).voxel_down_sample(0.01)
+            c.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.05, max_nn=30))
+            clouds.append(c)
+        r = rel
+        for d in (0.1, 0.05, 0.03, 0.02):
+            r = reg.registration_icp(
+                clouds[1], clouds[0], d, r, reg.TransformationEstimationPointToPlane(),
+                reg.ICPConvergenceCriteria(max_iteration=60),
+            ).transformation
+        out.append((i, j, float(np.linalg.norm(r[:3, 3] - rel[:3, 3])),
+                    float(np.linalg.norm(r[:3, 3] - z[:3, 3])), rot_err_deg(r, z)))
+    return out
 
 
 def run_d2reg(binary, frags, threads):
@@ -160,6 +204,9 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--d2reg", default=str(ROOT / "target" / "release" / "d2reg"))
     ap.add_argument("--skip-open3d", action="store_true")
+    ap.add_argument("--skip-d2reg", action="store_true")
+    ap.add_argument("--save", help="write each method's poses, kept loop edges and time here")
+    ap.add_argument("--load", nargs="*", default=[], help="saved runs to add to the table")
     args = ap.parse_args()
     # Absolute: the manifest handed to d2reg lives in a temporary folder, and its paths are
     # read relative to it.
@@ -168,25 +215,55 @@ def main():
     if args.fragments:
         frags = frags[: args.fragments]
     truth = [read_info(f.with_suffix(".info.txt")) for f in frags]
-    rows = []
-    poses, kept, wall, fates = run_d2reg(args.d2reg, frags, args.threads)
-    rows.append(("d2reg multiway", evaluate(poses, truth, kept), wall, fates))
+    rows, saved = [], {}
+
+    def record(name, poses, kept, wall, fates):
+        rows.append((name, evaluate(poses, truth, kept), wall, fates))
+        saved[name] = {
+            "poses": [None if p is None else np.asarray(p).tolist() for p in poses],
+            "kept": [[i, j, np.asarray(z).tolist()] for i, j, z in kept],
+            "wall_s": wall,
+        }
+
+    if not args.skip_d2reg:
+        record("d2reg multiway", *run_d2reg(args.d2reg, frags, args.threads))
     if not args.skip_open3d:
         import os
 
         os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
-        poses, kept, wall = run_open3d(frags, args.threads)
-        rows.append(("Open3D multiway (FPFH + RANSAC + ICP, LM)", evaluate(poses, truth, kept), wall, None))
+        record("Open3D multiway (FPFH + RANSAC + ICP, LM)", *run_open3d(frags, args.threads), None)
+    for path in args.load:
+        for name, r in json.loads(Path(path).read_text()).items():
+            if len(r["poses"]) != len(frags):
+                sys.exit(f"{path}: {name} has {len(r['poses'])} poses, this run {len(frags)} fragments")
+            poses = [None if p is None else np.array(p) for p in r["poses"]]
+            record(f"{name} ({Path(path).name})", poses, [(i, j, np.array(z)) for i, j, z in r["kept"]],
+                   r["wall_s"], None)
     print(f"{scene.name}, {len(frags)} fragments, {args.threads} threads")
-    print("| method | ATE m | mean / max rotation error deg | loops kept (wrong) | scans left out | time s |")
-    print("|---|---|---|---|---|---|")
+    print("| method | ATE m | mean / max rotation error deg | loops kept (wrong) | wrong odometry edges kept "
+          "| scans left out | time s |")
+    print("|---|---|---|---|---|---|---|")
     for name, e, wall, fates in rows:
         print(
             f"| {name} | {e['ate_m']:.3f} | {e['mean_rot_deg']:.2f} / {e['max_rot_deg']:.2f} | "
-            f"{e['loops_kept']} ({e['wrong_loops_kept']}) | {e['left_out']} | {wall:.1f} |"
+            f"{e['loops_kept']} ({e['wrong_loops_kept']}) | {e['wrong_odometry_kept']} | {e['left_out']} | {wall:.1f} |"
         )
         if fates:
             print(f"  d2reg edge fates: {fates}")
+    try:
+        checks = {name: truth_check(frags, truth, [(i, j, np.array(z)) for i, j, z in saved[name]["kept"]])
+                  for name, *_ in rows}
+    except ImportError:
+        checks = {}
+    for name, wrong in checks.items():
+        for i, j, off_truth, off_edge, off_deg in wrong:
+            moved = off_edge <= 0.05 and off_deg <= 1.0
+            print(f"  {name}: wrong loop {i}-{j}: ICP from the truth ends {off_truth:.3f} m from it and "
+                  f"{off_edge:.3f} m / {off_deg:.2f} deg from the edge"
+                  + (" (the data move the truth onto the edge)" if moved else ""))
+        saved[name]["truth_check"] = wrong
+    if args.save:
+        Path(args.save).write_text(json.dumps(saved))
 
 
 if __name__ == "__main__":

@@ -39,6 +39,7 @@ fn _d2reg(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(multiway::multiway, m)?)?;
     m.add_function(wrap_pyfunction!(multiway::multiway_jobs, m)?)?;
     m.add_function(wrap_pyfunction!(multiway::run_job, m)?)?;
+    m.add_function(wrap_pyfunction!(multiway::run_jobs, m)?)?;
     m.add_function(wrap_pyfunction!(multiway::multiway_solve, m)?)?;
     Ok(())
 }

@@ -1,5 +1,5 @@
 //! Multiway registration from Python: the whole run in this process (`multiway`), or its parts
-//! for an executor that spreads the pairwise stage (`multiway_jobs`, `run_job`,
+//! for an executor that spreads the pairwise stage (`multiway_jobs`, `run_job` / `run_jobs`,
 //! `multiway_solve`, `MultiwayResult.refinement_jobs` / `solve_refined`; the package's
 //! `d2reg.multiway(..., executor="ray")` drives them). Jobs and edges cross processes as JSON
 //! strings, whose floats round-trip exactly, so every executor gives the same edges and poses.
@@ -313,6 +313,25 @@ pub fn run_job(py: Python<'_>, job: &str, threads: Option<usize>) -> PyResult<St
     let job: mw::PairJob = serde_json::from_str(job).map_err(|e| invalid(format!("job: {e}")))?;
     let edge = py.detach(|| mw::run_job(&job, threads)).py()?;
     to_json(&edge)
+}
+
+/// Runs several pairwise jobs in this process, in order, with the GIL released, each scan read
+/// and prepared once however many of them name it (a Ray task's block of pairs); returns the
+/// edges as JSON strings, in the jobs' order.
+#[pyfunction]
+#[pyo3(signature = (jobs, threads = None))]
+pub fn run_jobs(
+    py: Python<'_>,
+    jobs: Vec<String>,
+    threads: Option<usize>,
+) -> PyResult<Vec<String>> {
+    let jobs: Vec<mw::PairJob> = jobs
+        .iter()
+        .enumerate()
+        .map(|(k, j)| serde_json::from_str(j).map_err(|e| invalid(format!("job {k}: {e}"))))
+        .collect::<PyResult<_>>()?;
+    let edges = py.detach(|| mw::run_jobs(&jobs, threads)).py()?;
+    edges.iter().map(to_json).collect()
 }
 
 /// Solves the pose graph of `n` scans over `edges` (JSON strings from `run_job`, in the jobs'

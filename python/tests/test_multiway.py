@@ -33,12 +33,18 @@ def test_single_process_poses_match_bun_conf(single):
     assert "MultiwayResult(4 scans" in repr(single)
 
 
-def test_ray_gives_the_single_process_edges_and_poses(single):
+@pytest.mark.parametrize("tasks", [None, 1])
+def test_ray_gives_the_single_process_edges_and_poses(single, tasks, monkeypatch):
     # The test script installs Ray and sets D2REG_REQUIRE_RAY=1: there a missing Ray fails.
     if os.environ.get("D2REG_REQUIRE_RAY") == "1":
         import ray
     else:
         ray = pytest.importorskip("ray")
+    if tasks is not None:
+        # Tiles of side 2 over the 4 scans: a task registers up to 4 pairs, each of its scans
+        # read and prepared once.
+        tiles = d2reg._multiway._tiles
+        monkeypatch.setattr(d2reg._multiway, "_tiles", lambda jobs, n, _: tiles(jobs, n, tasks))
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         r = d2reg.multiway([str(BUNNY / n) for n in NAMES], backend="cpu", threads=1, executor="ray")
@@ -47,6 +53,22 @@ def test_ray_gives_the_single_process_edges_and_poses(single):
     assert edges_without_timings(r) == edges_without_timings(single)
     for a, b in zip(r.poses, single.poses):
         assert np.array_equal(a, b)
+
+
+def test_tiles_cover_every_pair_once_in_blocks_of_consecutive_scans():
+    import json
+
+    n = 60
+    jobs = [json.dumps({"i": i, "j": j}) for i in range(n) for j in range(i + 1, n)]
+    # About (n/b)^2 / 2 tiles of side b = n / sqrt(2 tasks): 15 gives 4 + 6, 42 gives 2 + 1.
+    for tasks, want in [(8, 10), (1, 3), (10**6, len(jobs))]:
+        tiles = d2reg._multiway._tiles(jobs, n, tasks)
+        assert len(tiles) == want, (tasks, len(tiles))
+        assert sorted(k for t in tiles for k in t) == list(range(len(jobs)))
+        for t in tiles:
+            scans = {json.loads(jobs[k])["i"] for k in t} | {json.loads(jobs[k])["j"] for k in t}
+            # A tile of side b names at most 2b scans.
+            assert len(scans) <= 2 * max(1, int(n / (2 * tasks) ** 0.5)), (tasks, len(scans))
 
 
 def test_bad_executor_and_inputs():

@@ -6,8 +6,7 @@ use nalgebra::Isometry3;
 use serde::{Deserialize, Serialize};
 
 use super::{
-    initial_of, pairs, prepare_scans, refinement, register_pair, Multiway, MultiwayOptions,
-    PairEdge,
+    initial_of, pairs, prepare_scan, refinement, register_pair, Multiway, MultiwayOptions, PairEdge,
 };
 use crate::cloud::PointCloud;
 use crate::error::Error;
@@ -142,8 +141,56 @@ fn job(
 }
 
 /// Runs `job` in this process with `threads` threads: reads both scans, prepares them as
-/// [`prepare_scans`] does and registers them ([`register_pair`]).
+/// [`super::prepare_scans`] does and registers them ([`register_pair`]).
 pub fn run_job(job: &PairJob, threads: Option<usize>) -> Result<PairEdge, Error> {
+    run_jobs(std::slice::from_ref(job), threads)?
+        .pop()
+        .ok_or_else(|| Error::InvalidInput("a job gave no edge".into()))
+}
+
+/// Runs `jobs` in this process, in order, with `threads` threads, reading and preparing each
+/// scan once however many of them name it. A Ray task or a `d2reg batch` shard given many
+/// pairs then pays for preparing its scans (at most every scan once, as the single-process run
+/// does, and holding them as it does), not for twice its pairs: on a 60-fragment 3DMatch scene
+/// one job at a time prepares 3,540 scans for 1,770 pairs. Each edge is the one [`run_job`]
+/// gives, since a prepared scan depends on its file and the job's preparation and metric only.
+pub fn run_jobs(jobs: &[PairJob], threads: Option<usize>) -> Result<Vec<PairEdge>, Error> {
+    crate::cpu::in_pool(threads, || {
+        // Prepared scans, and the index of each (file, voxel, zeros, metric) among them.
+        let mut prepared: Vec<PointCloud> = Vec::new();
+        let mut index = std::collections::HashMap::new();
+        let mut edges = Vec::with_capacity(jobs.len());
+        for job in jobs {
+            let opts = job_options(job, threads)?;
+            let mut slot = |path: &std::path::PathBuf| -> Result<usize, Error> {
+                let key = (
+                    path.clone(),
+                    job.voxel.map(f64::to_bits),
+                    job.keep_zeros,
+                    job.metric.clone(),
+                );
+                if let Some(&k) = index.get(&key) {
+                    return Ok(k);
+                }
+                let cloud = crate::io::read(path)?.cloud;
+                prepared.push(prepare_scan(&cloud, &opts, &path.display().to_string())?);
+                index.insert(key, prepared.len() - 1);
+                Ok(prepared.len() - 1)
+            };
+            let (t, s) = (slot(&job.target)?, slot(&job.source)?);
+            let mut edge =
+                register_pair(&prepared, t, s, job.initial.map(|p| p.isometry()), &opts)?;
+            edge.i = job.i;
+            edge.j = job.j;
+            edge.odometry = job.j == job.i + 1;
+            edges.push(edge);
+        }
+        Ok(edges)
+    })?
+}
+
+/// The options [`run_job`] registers `job` with.
+fn job_options(job: &PairJob, threads: Option<usize>) -> Result<MultiwayOptions, Error> {
     let mut opts = MultiwayOptions::default();
     opts.preparation.voxel = job.voxel;
     opts.preparation.keep_zeros = job.keep_zeros;
@@ -158,16 +205,5 @@ pub fn run_job(job: &PairJob, threads: Option<usize>) -> Result<PairEdge, Error>
         .map_err(|e: Error| e.context(format!("job backend {:?}", job.backend)))?;
     opts.registration.threads = threads;
     opts.registration.initial_max_distance = job.initial_max_distance;
-    crate::cpu::in_pool(threads, || {
-        let clouds = [
-            crate::io::read(&job.target)?.cloud,
-            crate::io::read(&job.source)?.cloud,
-        ];
-        let prepared = prepare_scans(&clouds, &opts)?;
-        let mut edge = register_pair(&prepared, 0, 1, job.initial.map(|p| p.isometry()), &opts)?;
-        edge.i = job.i;
-        edge.j = job.j;
-        edge.odometry = job.j == job.i + 1;
-        Ok(edge)
-    })?
+    Ok(opts)
 }

@@ -39,7 +39,7 @@ use crate::pipeline::{prepare_cloud, PairPreparation};
 use crate::registration::prepare_target;
 use crate::se3;
 use crate::RegistrationOptions;
-pub use jobs::{jobs, refinement_jobs, run_job, ExactPose, PairJob};
+pub use jobs::{jobs, refinement_jobs, run_job, run_jobs, ExactPose, PairJob};
 pub use posegraph::{Edge, EdgeKind, GraphOptions, GraphReport};
 
 /// Which pairs besides the consecutive ones are registered.
@@ -292,12 +292,19 @@ pub fn prepare_scans(
     scans
         .iter()
         .enumerate()
-        .map(|(k, c)| {
-            let (mut c, _) = prepare_cloud(c, &opts.preparation, &format!("scan {k}"))?;
-            prepare_target(&mut c, opts.registration.metric)?;
-            Ok(c)
-        })
+        .map(|(k, c)| prepare_scan(c, opts, &format!("scan {k}")))
         .collect()
+}
+
+/// One scan of [`prepare_scans`], named `what` in errors.
+pub fn prepare_scan(
+    scan: &PointCloud,
+    opts: &MultiwayOptions,
+    what: &str,
+) -> Result<PointCloud, Error> {
+    let (mut c, _) = prepare_cloud(scan, &opts.preparation, what)?;
+    prepare_target(&mut c, opts.registration.metric)?;
+    Ok(c)
 }
 
 /// Registers scan `j` (source) to scan `i` (target), both prepared ([`prepare_scans`]): from

@@ -409,15 +409,16 @@ pub fn run_batch(args: &BatchArgs) -> Result<ExitCode, Error> {
             })
         })
         .collect::<Result<_, _>>()?;
-    let mine: Vec<&multiway::PairJob> = jobs
-        .iter()
+    let total = jobs.len();
+    let mine: Vec<multiway::PairJob> = jobs
+        .into_iter()
         .enumerate()
         .filter(|(idx, _)| idx % n == k - 1)
         .map(|(_, j)| j)
         .collect();
+    // One call, so that each scan is read and prepared once for the whole shard.
     let mut out = String::new();
-    for job in &mine {
-        let edge = multiway::run_job(job, threads)?;
+    for edge in multiway::run_jobs(&mine, threads)? {
         out += &serde_json::to_string(&edge).map_err(|e| Error::InvalidInput(e.to_string()))?;
         out.push('\n');
     }
@@ -425,7 +426,7 @@ pub fn run_batch(args: &BatchArgs) -> Result<ExitCode, Error> {
     eprintln!(
         "shard {k}/{n}: {} of {} pairs registered into {}",
         mine.len(),
-        jobs.len(),
+        total,
         args.out.display()
     );
     Ok(ExitCode::SUCCESS)
