@@ -7,7 +7,7 @@ Open3D's multiway pipeline on the same fragments, against each fragment's ground
         [--d2reg target/release/d2reg] [--skip-open3d] [--skip-d2reg] [--save OUT.json]
         [--load SAVED.json ...]
 
-`--save` writes each method's poses, kept loop edges and time; `--load` adds the methods of
+`--save` writes each method's poses, kept edges and time; `--load` adds the methods of
 earlier saved runs on the same fragments to the table (e.g. the slow Open3D run once, d2reg
 after each change).
 
@@ -205,7 +205,7 @@ def main():
     ap.add_argument("--d2reg", default=str(ROOT / "target" / "release" / "d2reg"))
     ap.add_argument("--skip-open3d", action="store_true")
     ap.add_argument("--skip-d2reg", action="store_true")
-    ap.add_argument("--save", help="write each method's poses, kept loop edges and time here")
+    ap.add_argument("--save", help="write each method's poses, kept edges and time here")
     ap.add_argument("--load", nargs="*", default=[], help="saved runs to add to the table")
     args = ap.parse_args()
     # Absolute: the manifest handed to d2reg lives in a temporary folder, and its paths are

@@ -61,9 +61,9 @@ def multiway(
     the cluster), so that a task reads and prepares each of its scans once (the scans must be
     paths; call ``ray.init`` first, locally or with a cluster's address), then solves the pose
     graph here; the edges and poses are the same as in this process. ``threads`` is each
-    registration's thread count (and each Ray task's ``num_cpus``). Other options: ``loops`` ("all", "overlap", "none"), ``initial_poses``
-    ((n, 4, 4) T_world_scan), ``voxel``, ``min_fitness``, ``metric``, ``backend``, ``seed``,
-    ``tau``, ``keep_zeros``.
+    registration's thread count (and each Ray task's ``num_cpus``). Other options: ``loops``
+    ("all", "overlap", "none"), ``initial_poses`` ((n, 4, 4) T_world_scan), ``voxel``,
+    ``min_fitness``, ``metric``, ``backend``, ``seed``, ``tau``, ``keep_zeros``.
     """
     if executor is None:
         return _d2reg.multiway(scans, threads=threads, refine=refine, **options)
