@@ -3,7 +3,8 @@
 
 use d2reg::cpu::CpuBackend;
 use d2reg::global::{
-    register_global, register_global_unprepared, GlobalMethod, GlobalOptions, GlobalRegistration,
+    register_global, register_global_scans, register_global_unprepared, GlobalMethod,
+    GlobalOptions, GlobalRegistration, GlobalScan,
 };
 use d2reg::preprocess::voxel_downsample;
 use d2reg::registration::prepare_target;
@@ -112,4 +113,53 @@ fn preparing_beside_the_search_changes_no_bit() {
     // A target that has its normals already is prepared first, then searched: as before.
     let (again, _) = register_global_unprepared(&mut be, &src, &prepared, &opts).unwrap();
     assert_eq!(m(&first), m(&again));
+}
+
+/// A scan's part of the search made beforehand (`GlobalScan`, as multiway registration makes
+/// one per scan) changes no bit: on a 3DMatch pair whose two fragments have different voxels
+/// (so one scan's part is used and the other's is not), with either or both handed over, and
+/// with one made under another voxel (not used).
+#[test]
+fn precomputed_scans_change_no_bit() {
+    let frag = |k: usize| {
+        let p = format!(
+            "{}/../shared/data/3dmatch/fragments/7-scenes-redkitchen/cloud_bin_{k}.ply",
+            env!("CARGO_MANIFEST_DIR")
+        );
+        let mut c = io::read(std::path::Path::new(&p)).unwrap().cloud;
+        d2reg::cpu::in_pool(Some(2), || prepare_target(&mut c, Metric::Quadric))
+            .unwrap()
+            .unwrap();
+        c
+    };
+    let (src, tgt) = (frag(1), frag(0));
+    let opts = GlobalOptions::default().registration(RegistrationOptions::default().threads(2));
+    let mut be = CpuBackend::new(Some(2)).unwrap();
+    let plain = register_global(&mut be, &src, &tgt, &opts).unwrap();
+    let (s, t) = (
+        GlobalScan::new(&src, &opts).unwrap(),
+        GlobalScan::new(&tgt, &opts).unwrap(),
+    );
+    assert_ne!(
+        s.voxel(),
+        t.voxel(),
+        "the pair should exercise a scan made at another voxel"
+    );
+    let other = GlobalScan::new(&src, &opts.clone().voxel(0.08)).unwrap();
+    let m = |g: &GlobalRegistration| se3::to_matrix(&g.registration.transform);
+    for scans in [
+        [Some(&s), Some(&t)],
+        [Some(&s), None],
+        [None, Some(&t)],
+        [Some(&other), Some(&t)],
+    ] {
+        let g = register_global_scans(&mut be, &src, &tgt, scans, &opts).unwrap();
+        assert_eq!(m(&g), m(&plain));
+        assert_eq!(g.candidates.len(), plain.candidates.len());
+        for (a, b) in g.candidates.iter().zip(&plain.candidates) {
+            assert_eq!(se3::to_matrix(&a.refined), se3::to_matrix(&b.refined));
+            assert_eq!(a.fitness.to_bits(), b.fitness.to_bits());
+            assert_eq!(a.verified_cost.to_bits(), b.verified_cost.to_bits());
+        }
+    }
 }

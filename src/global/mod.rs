@@ -24,6 +24,7 @@ pub mod multistart;
 pub mod ransac;
 pub mod sc2;
 
+use std::borrow::Cow;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -433,7 +434,80 @@ pub fn register_global(
     crate::cpu::in_pool(opts.registration.threads, || {
         let t_total = Instant::now();
         let mut timings = GlobalTimings::default();
-        let found = search(backend, source, target, opts, &mut timings)?;
+        let found = search(backend, source, target, [None, None], opts, &mut timings)?;
+        finish(backend, source, target, opts, found, timings, t_total)
+    })?
+}
+
+/// What the global search computes from one cloud alone: the voxel it would pick for the
+/// cloud ([`default_voxel`], or [`GlobalOptions::voxel`]) and, at that voxel, the downsampled
+/// cloud with its normals and its FPFH descriptors; a third of a 3DMatch pair's search.
+/// A caller that registers one scan in many pairs (multiway registration: every scan is in
+/// n − 1 of them) makes it once per scan and hands it to [`register_global_scans`], whose
+/// search uses it whenever the pair's voxel is the scan's own: always for one of the two
+/// scans, since a pair's voxel is the larger of theirs. The result is the same bit for bit.
+pub struct GlobalScan {
+    voxel: f64,
+    /// `voxel` is the cloud's [`default_voxel`] (not [`GlobalOptions::voxel`]).
+    default: bool,
+    radius: f32,
+    downsampled: PointCloud,
+    fpfh: Option<Vec<Fpfh>>,
+}
+
+impl GlobalScan {
+    /// The search's own part of `cloud` under `opts` (the same options as the searches it
+    /// is handed to; one made under other options is not used).
+    ///
+    /// # Errors
+    /// As [`register_global`] for the cloud alone.
+    pub fn new(cloud: &PointCloud, opts: &GlobalOptions) -> Result<Self, Error> {
+        check_options(opts)?;
+        crate::registration::check_cloud(cloud, "scan")?;
+        crate::cpu::in_pool(opts.registration.threads, || {
+            let voxel = match opts.voxel {
+                Some(v) => checked_voxel(v)?,
+                None => default_voxel(cloud)?,
+            };
+            let downsampled = prepare_features_cloud(cloud, voxel)?;
+            let radius = (opts.feature_radius_voxels * voxel) as f32;
+            let fpfh = if opts.method.sc2() || opts.method.ransac() {
+                Some(compute_fpfh(&downsampled, radius, 100)?)
+            } else {
+                None
+            };
+            Ok(Self {
+                voxel,
+                default: opts.voxel.is_none(),
+                radius,
+                downsampled,
+                fpfh,
+            })
+        })?
+    }
+
+    /// The voxel the search would pick for this cloud alone.
+    pub fn voxel(&self) -> f64 {
+        self.voxel
+    }
+}
+
+/// [`register_global`] with what was computed beforehand from either cloud alone
+/// (`scans`: source, target; see [`GlobalScan`]). The same result bit for bit.
+///
+/// # Errors
+/// As [`register_global`].
+pub fn register_global_scans(
+    backend: &mut dyn Backend,
+    source: &PointCloud,
+    target: &PointCloud,
+    scans: [Option<&GlobalScan>; 2],
+    opts: &GlobalOptions,
+) -> Result<GlobalRegistration, Error> {
+    crate::cpu::in_pool(opts.registration.threads, || {
+        let t_total = Instant::now();
+        let mut timings = GlobalTimings::default();
+        let found = search(backend, source, target, scans, opts, &mut timings)?;
         finish(backend, source, target, opts, found, timings, t_total)
     })?
 }
@@ -471,7 +545,7 @@ pub fn register_global_unprepared(
         let mut timings = GlobalTimings::default();
         let (prepared, found) = rayon::join(
             || crate::registration::prepare_target(&mut copy, metric),
-            || search(backend, source, target, opts, &mut timings),
+            || search(backend, source, target, [None, None], opts, &mut timings),
         );
         prepared?;
         finish(backend, source, &copy, opts, found?, timings, t_total)
@@ -550,6 +624,42 @@ struct Searched {
     downsampled: [usize; 2],
 }
 
+/// The cloud the search uses at `voxel`: the scan's, made at that voxel, or made here.
+fn downsampled_at<'a>(
+    scan: Option<&'a GlobalScan>,
+    cloud: &PointCloud,
+    voxel: f64,
+) -> Result<Cow<'a, PointCloud>, Error> {
+    match scan {
+        Some(s) => Ok(Cow::Borrowed(&s.downsampled)),
+        None => prepare_features_cloud(cloud, voxel).map(Cow::Owned),
+    }
+}
+
+/// FPFH of the downsampled cloud `d` at `radius`: the scan's, made at that radius, or made
+/// here.
+fn features_of<'a>(
+    scan: Option<&'a GlobalScan>,
+    d: &PointCloud,
+    radius: f32,
+) -> Result<Cow<'a, [Fpfh]>, Error> {
+    match scan.and_then(|s| s.fpfh.as_deref().filter(|_| s.radius == radius)) {
+        Some(f) => Ok(Cow::Borrowed(f)),
+        None => compute_fpfh(d, radius, 100).map(Cow::Owned),
+    }
+}
+
+/// `v` as a global voxel size, or the error that names it.
+fn checked_voxel(v: f64) -> Result<f64, Error> {
+    if v > 0.0 && v.is_finite() {
+        Ok(v)
+    } else {
+        Err(Error::InvalidInput(format!(
+            "global voxel size must be positive, got {v}"
+        )))
+    }
+}
+
 /// Everything before the final refinement: downsampling and features, the estimators and the
 /// multi-start, the candidates' verification and coarse refinement, the winner. Reads only
 /// the target's points (not its normals or curvatures).
@@ -557,6 +667,7 @@ fn search(
     backend: &mut dyn Backend,
     source: &PointCloud,
     target: &PointCloud,
+    scans: [Option<&GlobalScan>; 2],
     opts: &GlobalOptions,
     timings: &mut GlobalTimings,
 ) -> Result<Searched, Error> {
@@ -564,21 +675,26 @@ fn search(
     crate::registration::check_cloud(source, "source")?;
     crate::registration::check_cloud(target, "target")?;
     let voxel = match opts.voxel {
-        Some(v) if v > 0.0 && v.is_finite() => v,
-        Some(v) => {
-            return Err(Error::InvalidInput(format!(
-                "global voxel size must be positive, got {v}"
-            )))
-        }
+        Some(v) => checked_voxel(v)?,
         // The larger of the two clouds' voxels keeps both near the budget (a small target
         // fragment's voxel would leave a large source three times the points).
-        None => default_voxel(source)?.max(default_voxel(target)?),
+        None => {
+            let own = |scan: Option<&GlobalScan>, cloud| match scan {
+                Some(s) if s.default => Ok(s.voxel),
+                _ => default_voxel(cloud),
+            };
+            own(scans[0], source)?.max(own(scans[1], target)?)
+        }
     };
+    let radius = (opts.feature_radius_voxels * voxel) as f32;
+    // A scan's precomputed part serves when it was made at this voxel.
+    let [src_scan, tgt_scan] = scans.map(|s| s.filter(|s| s.voxel == voxel));
     let t = Instant::now();
-    let src_d = prepare_features_cloud(source, voxel)?;
-    let tgt_d = prepare_features_cloud(target, voxel)?;
-    crate::registration::check_cloud(&src_d, "downsampled source")?;
-    crate::registration::check_cloud(&tgt_d, "downsampled target")?;
+    let src_d = downsampled_at(src_scan, source, voxel)?;
+    let tgt_d = downsampled_at(tgt_scan, target, voxel)?;
+    let (src_d, tgt_d) = (src_d.as_ref(), tgt_d.as_ref());
+    crate::registration::check_cloud(src_d, "downsampled source")?;
+    crate::registration::check_cloud(tgt_d, "downsampled target")?;
     timings.preprocess = ms(t);
     // The default voxel leaves a few thousand points; the features, their matching and the
     // multi-start scoring grow with the count (superlinearly for the features, whose radius is
@@ -593,17 +709,16 @@ fn search(
             tgt_d.len()
         );
     }
-    let (src_w, tgt_w) = (world_points(&src_d), world_points(&tgt_d));
+    let (src_w, tgt_w) = (world_points(src_d), world_points(tgt_d));
     let tau = opts.inlier_distance_voxels * voxel;
 
     let mut proposals: Vec<(InitialFrom, Isometry3<f64>, f64)> = Vec::new();
     let mut corr: Vec<(u32, u32)> = Vec::new();
     if opts.method.sc2() || opts.method.ransac() {
         let t = Instant::now();
-        let radius = (opts.feature_radius_voxels * voxel) as f32;
         let (fs, ft) = rayon::join(
-            || compute_fpfh(&src_d, radius, 100),
-            || compute_fpfh(&tgt_d, radius, 100),
+            || features_of(src_scan, src_d, radius),
+            || features_of(tgt_scan, tgt_d, radius),
         );
         let (fs, ft) = (fs?, ft?);
         timings.features = ms(t);
@@ -674,8 +789,8 @@ fn search(
     let extent = (hi - lo).length() as f64;
     let cs = src_d.centroid().unwrap_or(Vec3::ZERO);
     let data: Vec<Vec3> = src_d.positions().iter().map(|p| *p - cs).collect();
-    let (cs_w, ct_w) = (world_centroid(&src_d), world_centroid(&tgt_d));
-    let model = Arc::new(Model::from_cloud(&tgt_d)?);
+    let (cs_w, ct_w) = (world_centroid(src_d), world_centroid(tgt_d));
+    let model = Arc::new(Model::from_cloud(tgt_d)?);
     if opts.method.multistart() {
         let t = Instant::now();
         // The grid only ranks rotations 10-20° apart, which an even subset of the source tells
@@ -783,7 +898,7 @@ fn search(
         if ks.is_empty() {
             continue;
         }
-        let prepared = Prepared::new(backend, &src_d, &tgt_d, &coarse_opts(initial_max))?;
+        let prepared = Prepared::new(backend, src_d, tgt_d, &coarse_opts(initial_max))?;
         let rs: Vec<Result<Registration, Error>> = ks
             .par_iter()
             .map(|&k| prepared.register(&poses[k]))

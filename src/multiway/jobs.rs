@@ -6,10 +6,12 @@ use nalgebra::Isometry3;
 use serde::{Deserialize, Serialize};
 
 use super::{
-    initial_of, pairs, prepare_scan, refinement, register_pair, Multiway, MultiwayOptions, PairEdge,
+    global_scans, initial_of, pairs, prepare_scan, refinement, register_pair, Multiway,
+    MultiwayOptions, PairEdge,
 };
 use crate::cloud::PointCloud;
 use crate::error::Error;
+use crate::global::GlobalScan;
 
 /// A pose with its exact quaternion and translation (a 4x4 matrix would be re-orthonormalised
 /// on the way back), so that a pairwise job registered elsewhere starts from the very pose the
@@ -158,6 +160,8 @@ pub fn run_jobs(jobs: &[PairJob], threads: Option<usize>) -> Result<Vec<PairEdge
     crate::cpu::in_pool(threads, || {
         // Prepared scans, and the index of each (file, voxel, zeros, metric) among them.
         let mut prepared: Vec<PointCloud> = Vec::new();
+        // Each prepared scan's part of the global search, made when a job first needs it.
+        let mut global: Vec<Option<GlobalScan>> = Vec::new();
         let mut index = std::collections::HashMap::new();
         let mut edges = Vec::with_capacity(jobs.len());
         for job in jobs {
@@ -174,12 +178,20 @@ pub fn run_jobs(jobs: &[PairJob], threads: Option<usize>) -> Result<Vec<PairEdge
                 }
                 let cloud = crate::io::read(path)?.cloud;
                 prepared.push(prepare_scan(&cloud, &opts, &path.display().to_string())?);
+                global.push(None);
                 index.insert(key, prepared.len() - 1);
                 Ok(prepared.len() - 1)
             };
             let (t, s) = (slot(&job.target)?, slot(&job.source)?);
-            let mut edge =
-                register_pair(&prepared, t, s, job.initial.map(|p| p.isometry()), &opts)?;
+            if job.initial.is_none() {
+                for k in [t, s] {
+                    if global[k].is_none() {
+                        global[k] = global_scans(std::slice::from_ref(&prepared[k]), &opts)?.pop();
+                    }
+                }
+            }
+            let initial = job.initial.map(|p| p.isometry());
+            let mut edge = register_pair(&prepared, &global, t, s, initial, &opts)?;
             edge.i = job.i;
             edge.j = job.j;
             edge.odometry = job.j == job.i + 1;

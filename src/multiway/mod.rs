@@ -34,7 +34,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::cloud::PointCloud;
 use crate::error::Error;
-use crate::global::{register_global, GlobalOptions};
+use crate::global::{register_global_scans, GlobalOptions, GlobalScan};
 use crate::pipeline::{prepare_cloud, PairPreparation};
 use crate::registration::prepare_target;
 use crate::se3;
@@ -307,10 +307,33 @@ pub fn prepare_scan(
     Ok(c)
 }
 
+/// The options of the global search of every pair of a run under `opts`.
+fn global_options(opts: &MultiwayOptions) -> GlobalOptions {
+    GlobalOptions {
+        seed: opts.seed,
+        registration: opts.registration.clone(),
+        ..Default::default()
+    }
+}
+
+/// Each prepared scan's part of the global search ([`GlobalScan`]: its voxel, downsampled
+/// cloud and FPFH), made once so that the n − 1 searches a scan takes part in share it.
+pub fn global_scans(
+    prepared: &[PointCloud],
+    opts: &MultiwayOptions,
+) -> Result<Vec<GlobalScan>, Error> {
+    let g = global_options(opts);
+    prepared.iter().map(|c| GlobalScan::new(c, &g)).collect()
+}
+
 /// Registers scan `j` (source) to scan `i` (target), both prepared ([`prepare_scans`]): from
 /// `initial` (`T_i_j`, see [`initial_of`]) when given, else by the global search.
+///
+/// `global` holds, by the same index, each scan's part of the global search made beforehand
+/// ([`global_scans`]; empty or `None`: made here), which the search uses where it can.
 pub fn register_pair(
     prepared: &[PointCloud],
+    global: &[Option<GlobalScan>],
     i: usize,
     j: usize,
     initial: Option<Isometry3<f64>>,
@@ -327,12 +350,15 @@ pub fn register_pair(
         None => {
             let mut backend =
                 crate::make_backend(opts.registration.backend, opts.registration.threads)?;
-            let g = GlobalOptions {
-                seed: opts.seed,
-                registration: opts.registration.clone(),
-                ..Default::default()
-            };
-            register_global(backend.as_mut(), source, target, &g)?.registration
+            let scan = |k: usize| global.get(k).and_then(Option::as_ref);
+            register_global_scans(
+                backend.as_mut(),
+                source,
+                target,
+                [scan(j), scan(i)],
+                &global_options(opts),
+            )?
+            .registration
         }
     };
     let h = r.information_about([0.0, 0.0, 0.0]);
@@ -462,6 +488,15 @@ pub fn register_scans(
     }
     let t = std::time::Instant::now();
     let prepared = crate::cpu::in_pool(opts.registration.threads, || prepare_scans(scans, opts))??;
+    // Without initial poses every pair runs the global search.
+    let global: Vec<Option<GlobalScan>> = if opts.initial_poses.is_none() {
+        global_scans(&prepared, opts)?
+            .into_iter()
+            .map(Some)
+            .collect()
+    } else {
+        Vec::new()
+    };
     let prepare = t.elapsed().as_secs_f64() * 1e3;
     let t = std::time::Instant::now();
     let todo = pairs(&prepared, opts.loops, opts.initial_poses.as_deref())?;
@@ -469,7 +504,7 @@ pub fn register_scans(
     for (k, &(i, j)) in todo.iter().enumerate() {
         let initial = initial_of(opts, i, j);
         edges.push(crate::cpu::in_pool(opts.registration.threads, || {
-            register_pair(&prepared, i, j, initial, opts)
+            register_pair(&prepared, &global, i, j, initial, opts)
         })??);
         progress(k + 1, todo.len());
     }
@@ -480,7 +515,7 @@ pub fn register_scans(
         for &(k, t_ij) in &r.pairs {
             let (i, j) = (edges[k].i, edges[k].j);
             edges[k] = crate::cpu::in_pool(opts.registration.threads, || {
-                register_pair(&prepared, i, j, Some(t_ij), &r.options)
+                register_pair(&prepared, &[], i, j, Some(t_ij), &r.options)
             })??;
         }
         m = solve(scans.len(), edges.clone(), &r.options)?;
