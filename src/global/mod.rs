@@ -493,7 +493,8 @@ impl GlobalScan {
 }
 
 /// [`register_global`] with what was computed beforehand from either cloud alone
-/// (`scans`: source, target; see [`GlobalScan`]). The same result bit for bit.
+/// (`scans`: source, target, each made from that very cloud; see [`GlobalScan`]). The same
+/// result bit for bit.
 ///
 /// # Errors
 /// As [`register_global`].
