@@ -19,6 +19,15 @@ fn load(n: &str) -> PointCloud {
     voxel_downsample(&io::read(std::path::Path::new(&p)).unwrap().cloud, 0.002).unwrap()
 }
 
+/// Fragment `k` of 3DMatch's redkitchen, as read.
+fn redkitchen(k: usize) -> PointCloud {
+    let p = format!(
+        "{}/../shared/data/3dmatch/fragments/7-scenes-redkitchen/cloud_bin_{k}.ply",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    io::read(std::path::Path::new(&p)).unwrap().cloud
+}
+
 fn run(src: &PointCloud, tgt: &PointCloud, threads: usize, seed: u64) -> GlobalRegistration {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
@@ -82,14 +91,7 @@ fn same_seed_same_bits_on_one_and_two_threads() {
 /// 3DMatch pair, and hands back the same prepared target.
 #[test]
 fn preparing_beside_the_search_changes_no_bit() {
-    let frag = |k: usize| {
-        let p = format!(
-            "{}/../shared/data/3dmatch/fragments/7-scenes-redkitchen/cloud_bin_{k}.ply",
-            env!("CARGO_MANIFEST_DIR")
-        );
-        io::read(std::path::Path::new(&p)).unwrap().cloud
-    };
-    let (src, tgt) = (frag(1), frag(0));
+    let (src, tgt) = (redkitchen(1), redkitchen(0));
     assert!(tgt.normals().is_none(), "the fragments carry no normals");
     let opts = GlobalOptions::default().registration(RegistrationOptions::default().threads(2));
     let mut be = CpuBackend::new(Some(2)).unwrap();
@@ -122,11 +124,7 @@ fn preparing_beside_the_search_changes_no_bit() {
 #[test]
 fn precomputed_scans_change_no_bit() {
     let frag = |k: usize| {
-        let p = format!(
-            "{}/../shared/data/3dmatch/fragments/7-scenes-redkitchen/cloud_bin_{k}.ply",
-            env!("CARGO_MANIFEST_DIR")
-        );
-        let mut c = io::read(std::path::Path::new(&p)).unwrap().cloud;
+        let mut c = redkitchen(k);
         d2reg::cpu::in_pool(Some(2), || prepare_target(&mut c, Metric::Quadric))
             .unwrap()
             .unwrap();
