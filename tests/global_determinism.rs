@@ -144,6 +144,15 @@ fn precomputed_scans_change_no_bit() {
         "the pair should exercise a scan made at another voxel"
     );
     let other = GlobalScan::new(&src, &opts.clone().voxel(0.08)).unwrap();
+    // A bad voxel is refused by name, as the search refuses it.
+    for v in [0.0, -1.0, f64::NAN] {
+        let err = GlobalScan::new(&src, &opts.clone().voxel(v)).err().unwrap();
+        assert!(
+            err.to_string()
+                .contains("global voxel size must be positive"),
+            "{err}"
+        );
+    }
     let m = |g: &GlobalRegistration| se3::to_matrix(&g.registration.transform);
     for scans in [
         [Some(&s), Some(&t)],

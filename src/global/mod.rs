@@ -429,14 +429,9 @@ pub fn register_global(
     target: &PointCloud,
     opts: &GlobalOptions,
 ) -> Result<GlobalRegistration, Error> {
-    // Every part (features, RANSAC, scoring, candidates, refinement) on one pool of
-    // `opts.registration.threads`.
-    crate::cpu::in_pool(opts.registration.threads, || {
-        let t_total = Instant::now();
-        let mut timings = GlobalTimings::default();
-        let found = search(backend, source, target, [None, None], opts, &mut timings)?;
-        finish(backend, source, target, opts, found, timings, t_total)
-    })?
+    // Every part (features, RANSAC, scoring, candidates, refinement) runs there on one pool
+    // of `opts.registration.threads`.
+    register_global_scans(backend, source, target, [None, None], opts)
 }
 
 /// What the global search computes from one cloud alone: the voxel it would pick for the

@@ -6,7 +6,7 @@ use nalgebra::Isometry3;
 use serde::{Deserialize, Serialize};
 
 use super::{
-    global_scans, initial_of, pairs, prepare_scan, refinement, register_pair, Multiway,
+    global_options, initial_of, pairs, prepare_scan, refinement, register_pair, Multiway,
     MultiwayOptions, PairEdge,
 };
 use crate::cloud::PointCloud;
@@ -186,7 +186,7 @@ pub fn run_jobs(jobs: &[PairJob], threads: Option<usize>) -> Result<Vec<PairEdge
             if job.initial.is_none() {
                 for k in [t, s] {
                     if global[k].is_none() {
-                        global[k] = global_scans(std::slice::from_ref(&prepared[k]), &opts)?.pop();
+                        global[k] = Some(GlobalScan::new(&prepared[k], &global_options(&opts))?);
                     }
                 }
             }

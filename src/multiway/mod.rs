@@ -308,7 +308,7 @@ pub fn prepare_scan(
 }
 
 /// The options of the global search of every pair of a run under `opts`.
-fn global_options(opts: &MultiwayOptions) -> GlobalOptions {
+pub(super) fn global_options(opts: &MultiwayOptions) -> GlobalOptions {
     GlobalOptions {
         seed: opts.seed,
         registration: opts.registration.clone(),
