@@ -272,3 +272,59 @@ fn multistart_two_passes_rescore_the_first_pass_best_on_all_points() {
         .unwrap();
     assert_eq!(got[0].index, nearest);
 }
+
+/// The winner's plane fit: on a plane, a pose that lifts the data by `e` scores
+/// `(1 − e²/s²)³` per point, 0 from the scale on; sliding within the plane costs nothing; data
+/// farther than the reach from every model point score 0.
+#[test]
+fn plane_fit_scores_the_tangent_plane_residual_with_tukeys_weight() {
+    use d2reg::field::Model;
+    use d2reg::global::plane_fitness_poses;
+    use std::sync::Arc;
+    let h = 0.01;
+    let grid: Vec<glam::Vec3> = (-30..=30)
+        .flat_map(|i| (-30..=30).map(move |j| glam::Vec3::new(i as f32 * h, j as f32 * h, 0.0)))
+        .collect();
+    let mut tgt = PointCloud::new(glam::DVec3::ZERO, grid.clone()).unwrap();
+    tgt.set_normals(Some(vec![glam::Vec3::Z; grid.len()]))
+        .unwrap();
+    let model = Arc::new(Model::from_cloud(&tgt).unwrap());
+    // The data: the middle of the plane, so that every point keeps model points around it.
+    let data: Vec<glam::Vec3> = grid
+        .iter()
+        .filter(|p| p.x.abs() <= 0.1 && p.y.abs() <= 0.1)
+        .copied()
+        .collect();
+    let zero = Vector3::zeros();
+    let (reach, s) = (0.03, 0.01);
+    let lift = |x: f64, z: f64| Isometry3::translation(x, 0.0, z);
+    let poses = [
+        lift(0.0, 0.0),
+        lift(0.0, 0.3 * s),
+        lift(0.0, 0.7 * s),
+        lift(0.0, 1.2 * s),
+        lift(0.004, 0.5 * s),
+        lift(0.0, 5.0 * reach),
+    ];
+    let mut be = CpuBackend::new(None).unwrap();
+    let got =
+        plane_fitness_poses(&mut be, model, &data, zero, zero, &poses, reach, s, 1 << 30).unwrap();
+    let tukey = |e: f64| (1.0 - (e / s).powi(2)).max(0.0).powi(3);
+    let want = [
+        1.0,
+        tukey(0.3 * s),
+        tukey(0.7 * s),
+        0.0,
+        tukey(0.5 * s),
+        0.0,
+    ];
+    eprintln!("plane fit {got:?}, expected {want:?}");
+    for (g, w) in got.iter().zip(want) {
+        assert!((g - w).abs() <= 1e-4, "{got:?} against {want:?}");
+    }
+    // No data or no pose: nothing to score.
+    let mut be = CpuBackend::new(None).unwrap();
+    let model = Arc::new(Model::from_cloud(&tgt).unwrap());
+    let none = plane_fitness_poses(&mut be, model, &[], zero, zero, &poses, reach, s, 1 << 30);
+    assert_eq!(none.unwrap(), vec![0.0; poses.len()]);
+}

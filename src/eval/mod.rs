@@ -384,6 +384,9 @@ pub struct CandidateCheck {
     pub fitness: f64,
     /// FPFH matches within the inlier distance at the refined pose.
     pub match_inliers: usize,
+    /// Its coarsely refined pose (the proposed one if not refined), `T_target_source`,
+    /// row-major.
+    pub transform: [[f64; 4]; 4],
 }
 
 /// Registers one pair as the module docs describe.
@@ -459,6 +462,7 @@ pub fn evaluate_pair(
                         refined: c.refined_coarsely,
                         fitness: c.fitness,
                         match_inliers: c.match_inliers,
+                        transform: crate::se3::to_matrix(&c.refined),
                     }
                 })
                 .collect();

@@ -196,6 +196,29 @@ pub fn score_poses(
     )
 }
 
+/// The linearize parameters of world poses `T_target_source` in the field's frame, where the
+/// data sit at their centroid and the model at its own: the field pose of a world pose T is
+/// Trans(-target centroid) T Trans(source centroid).
+#[allow(clippy::too_many_arguments)]
+fn field_params(
+    poses: &[Isometry3<f64>],
+    n: u32,
+    source_centroid: nalgebra::Vector3<f64>,
+    target_centroid: nalgebra::Vector3<f64>,
+    max_distance: f64,
+    metric: Metric,
+    kernel: RobustKernel,
+    scale: f64,
+) -> Vec<LinearizeParams> {
+    poses
+        .iter()
+        .map(|t| {
+            let f = Translation3::from(-target_centroid) * t * Translation3::from(source_centroid);
+            LinearizeParams::new(&f, max_distance as f32, metric, kernel, scale as f32, n)
+        })
+        .collect()
+}
+
 /// The scoring of [`score_poses`] on the first `n` uploaded data points, in a built field.
 fn score_in(
     backend: &mut dyn Backend,
@@ -207,22 +230,16 @@ fn score_in(
     max_distance: f64,
 ) -> Result<Vec<Scored>, Error> {
     let n = n as u32;
-    // In the field the data sit at their centroid and the model at its own: the field pose of
-    // a world pose T is Trans(-target centroid) T Trans(source centroid).
-    let params: Vec<LinearizeParams> = poses
-        .iter()
-        .map(|t| {
-            let f = Translation3::from(-target_centroid) * t * Translation3::from(source_centroid);
-            LinearizeParams::new(
-                &f,
-                max_distance as f32,
-                Metric::Point,
-                crate::metric::RobustKernel::None,
-                1.0,
-                n,
-            )
-        })
-        .collect();
+    let params = field_params(
+        poses,
+        n,
+        source_centroid,
+        target_centroid,
+        max_distance,
+        Metric::Point,
+        RobustKernel::None,
+        1.0,
+    );
     let systems = backend.linearize_batch(field, &params)?;
     let outlier = robust_weight_cost(RobustKernel::None, max_distance as f32, 1.0).1 as f64;
     let mut out: Vec<Scored> = systems
@@ -238,4 +255,51 @@ fn score_in(
         .collect();
     out.sort_by(|a, b| a.score.total_cmp(&b.score).then(a.index.cmp(&b.index)));
     Ok(out)
+}
+
+/// How closely each world pose `T_target_source` lays `data` on the target's surface: every
+/// data point whose nearest model point lies within `reach` scores `u³`, with
+/// `u = max(0, 1 − e²/s²)` and `e` its distance to that point's tangent plane, `s = scale`
+/// (that is `1 − ρ(e)/ρ(∞)` for Tukey's biweight ρ at scale `s`); the rest score 0. Returns
+/// the mean score per pose, in `poses` order, from one batched call.
+///
+/// Why the tangent plane and a scale well under `reach`: at a right pose the overlap lies on
+/// the target's surface to within the sampling's own error, at a wrong one that lays similar
+/// structure on the target (a cabinet on the wrong cabinet, a room corner on another) only to
+/// within a good part of a voxel; the point-to-point share within `reach` cannot tell the two
+/// apart, since voxel centroids lie up to a voxel from each other on one surface.
+#[allow(clippy::too_many_arguments)]
+pub fn plane_fitness_poses(
+    backend: &mut dyn Backend,
+    model: Arc<Model>,
+    data: &[glam::Vec3],
+    source_centroid: nalgebra::Vector3<f64>,
+    target_centroid: nalgebra::Vector3<f64>,
+    poses: &[Isometry3<f64>],
+    reach: f64,
+    scale: f64,
+    max_field_bytes: u64,
+) -> Result<Vec<f64>, Error> {
+    if poses.is_empty() || data.is_empty() {
+        return Ok(vec![0.0; poses.len()]);
+    }
+    let field = field_for(backend, model, reach, max_field_bytes)?;
+    backend.set_data(data)?;
+    let params = field_params(
+        poses,
+        data.len() as u32,
+        source_centroid,
+        target_centroid,
+        reach,
+        Metric::Plane,
+        RobustKernel::Tukey,
+        scale,
+    );
+    let systems = backend.linearize_batch(&field, &params)?;
+    // Tukey's cost is ρ(∞)·(1 − u³) within the scale and ρ(∞) = s²/3 beyond it.
+    let rho_max = scale * scale / 3.0;
+    Ok(systems
+        .iter()
+        .map(|s| (s.inliers as f64 - s.cost / rho_max).max(0.0) / data.len() as f64)
+        .collect())
 }
