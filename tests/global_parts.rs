@@ -273,13 +273,15 @@ fn multistart_two_passes_rescore_the_first_pass_best_on_all_points() {
     assert_eq!(got[0].index, nearest);
 }
 
-/// The winner's plane fit: on a plane, a pose that lifts the data by `e` scores
+/// The verification's plane fit: on a plane, a pose that lifts the data by `e` scores
 /// `(1 − e²/s²)³` per point, 0 from the scale on; sliding within the plane costs nothing; data
-/// farther than the reach from every model point score 0.
+/// farther than the maximum distance from every model point score 0. The point-to-point
+/// measures beside it are those of `score_poses`; bad distances are refused.
 #[test]
 fn plane_fit_scores_the_tangent_plane_residual_with_tukeys_weight() {
     use d2reg::field::Model;
-    use d2reg::global::plane_fitness_poses;
+    use d2reg::global::multistart::verification_field;
+    use d2reg::global::{plane_fit_in, score_poses};
     use std::sync::Arc;
     let h = 0.01;
     let grid: Vec<glam::Vec3> = (-30..=30)
@@ -307,8 +309,8 @@ fn plane_fit_scores_the_tangent_plane_residual_with_tukeys_weight() {
         lift(0.0, 5.0 * reach),
     ];
     let mut be = CpuBackend::new(None).unwrap();
-    let got =
-        plane_fitness_poses(&mut be, model, &data, zero, zero, &poses, reach, s, 1 << 30).unwrap();
+    let field = verification_field(&mut be, model.clone(), reach, 1 << 30).unwrap();
+    let got = plane_fit_in(&mut be, &field, &data, zero, zero, &poses, reach, s).unwrap();
     let tukey = |e: f64| (1.0 - (e / s).powi(2)).max(0.0).powi(3);
     let want = [
         1.0,
@@ -318,13 +320,28 @@ fn plane_fit_scores_the_tangent_plane_residual_with_tukeys_weight() {
         tukey(0.5 * s),
         0.0,
     ];
-    eprintln!("plane fit {got:?}, expected {want:?}");
-    for (g, w) in got.iter().zip(want) {
-        assert!((g - w).abs() <= 1e-4, "{got:?} against {want:?}");
+    let fits: Vec<f64> = got.iter().map(|f| f.fit).collect();
+    eprintln!("plane fit {fits:?}, expected {want:?}");
+    for (g, w) in fits.iter().zip(want) {
+        assert!((g - w).abs() <= 1e-4, "{fits:?} against {want:?}");
     }
-    // No data or no pose: nothing to score.
-    let mut be = CpuBackend::new(None).unwrap();
-    let model = Arc::new(Model::from_cloud(&tgt).unwrap());
-    let none = plane_fitness_poses(&mut be, model, &[], zero, zero, &poses, reach, s, 1 << 30);
-    assert_eq!(none.unwrap(), vec![0.0; poses.len()]);
+    // Within the maximum distance but the farthest pose; its cost is all truncation.
+    let shares: Vec<f64> = got.iter().map(|f| f.share).collect();
+    assert_eq!(shares, [1.0, 1.0, 1.0, 1.0, 1.0, 0.0]);
+    let scored = score_poses(&mut be, model, &data, zero, zero, &poses, reach, 1 << 30).unwrap();
+    for v in &scored {
+        let mine = got[v.index].point_cost;
+        assert!(
+            (mine - v.score).abs() <= 1e-5 * v.score.max(1e-9),
+            "{mine} {}",
+            v.score
+        );
+    }
+    // No data or no pose: nothing to score; a distance beyond the field's band, or none.
+    let none = plane_fit_in(&mut be, &field, &[], zero, zero, &poses, reach, s).unwrap();
+    assert!(none.iter().all(|f| f.fit == 0.0 && f.share == 0.0));
+    for d in [2.0 * reach, 0.0, f64::NAN] {
+        let e = plane_fit_in(&mut be, &field, &data, zero, zero, &poses, d, s).unwrap_err();
+        assert!(e.to_string().contains("band"), "{e}");
+    }
 }

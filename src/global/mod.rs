@@ -6,10 +6,12 @@
 //!   ─┬─ FPFH ─ matches both ways ─┬─ SC² consensus sets (default) ──┐
 //!    │                            └─ RANSAC, 3-point Kabsch ────────┤ hypotheses
 //!    └─ SO(3) grid scored in one batch on the field ─────────────────┘
-//! hypotheses ─ verified in the target's field, all in one batched call
-//!   ─ the best (field share × matches explained) refined coarsely on the downsampled clouds
-//!   ─ the winner: the closest fit on the target's tangent planes (times the fourth root of
-//!     the matches explained), scored in one batched call ─ refinement on the full clouds
+//! hypotheses ─ verified in the target's field, all in one batched call: how closely each
+//!     lays the source on the target's tangent planes, times the fourth root of the matches
+//!     it explains
+//!   ─ the best refined coarsely on the downsampled clouds
+//!   ─ the winner by the same evidence at a finer scale, scored in one batched call
+//!   ─ refinement on the full clouds
 //! ```
 //! The result says which stage produced the winning initial pose ([`InitialFrom`]).
 //!
@@ -51,7 +53,7 @@ pub const GLOBAL_POINTS_WARN: usize = 10_000;
 
 pub use fpfh::{compute_fpfh, Fpfh};
 pub use matching::{match_features, Match, MatchOptions};
-pub use multistart::{plane_fitness_poses, score_poses, score_rotations, so3_grid};
+pub use multistart::{plane_fit_in, score_poses, score_rotations, so3_grid, PlaneFit};
 pub use ransac::{ransac, Hypothesis, RansacOptions};
 pub use sc2::{sc2, Sc2Options};
 
@@ -216,6 +218,10 @@ pub struct Candidate {
     /// Share of downsampled source points within the verification distance at the proposed
     /// pose.
     pub verified_fraction: f64,
+    /// [`Candidate::plane_fit`] at the proposed pose on the proposals' own scale
+    /// ([`PROPOSED_FIT_SCALE_VOXELS`]): with the matches explained, what decides which
+    /// candidates are refined.
+    pub proposed_fit: f64,
     /// Whether it was among the best verified and so refined.
     pub refined_coarsely: bool,
     /// Its pose after the coarse refinement (the proposed pose if not refined).
@@ -236,6 +242,15 @@ pub struct Candidate {
 
 /// The scale of [`Candidate::plane_fit`], in voxels.
 pub const PLANE_FIT_SCALE_VOXELS: f64 = 0.5;
+
+/// The scale of [`Candidate::proposed_fit`], in voxels.
+pub const PROPOSED_FIT_SCALE_VOXELS: f64 = 2.0;
+
+/// The weight of `n` FPFH matches explained beside a plane fit: its fourth root (of `n + 1`,
+/// so that a search without matches ranks by the fit alone).
+fn match_weight(n: usize) -> f64 {
+    ((n + 1) as f64).powf(0.25)
+}
 
 /// Milliseconds per part of [`register_global`].
 #[derive(Clone, Debug, Default, Serialize)]
@@ -421,7 +436,7 @@ pub const MAX_GLOBAL_MATCHES: usize = 20_000;
 /// downsample + normals ─ FPFH ─ matches ─┬─ SC² hypotheses ─────┐
 ///                                        └─ RANSAC hypotheses ──┤ (as `opts.method` says)
 /// SO(3) multi-start, scored in the field ───────────────────────┤
-/// every candidate scored in the target's field in one batched call (truncated cost)
+/// every candidate scored in the target's field in one batched call (plane fit, matches)
 ///   ─ the best `refine` refined coarsely on the downsampled clouds (parallel)
 ///   ─ the closest fit on the target's tangent planes wins ─ refinement on the full clouds
 ///     with `opts.registration`
@@ -849,39 +864,42 @@ fn search(
         ));
     }
 
-    // Verification: every candidate on one scale, the truncated cost of the downsampled source
-    // in the target's field, in one batched call; the best few are refined coarsely on the
-    // downsampled clouds, in parallel, with the point-to-plane metric and a common final
-    // distance so that their fitness values compare.
+    // Verification: every candidate on one scale, in one batched call in one field of the
+    // target (the plane fit with the point-to-point measures beside it); the best few are
+    // refined coarsely on the downsampled clouds, in parallel, with the point-to-plane metric
+    // and a common final distance so that their fitness values compare; the winner is scored
+    // in the same field.
     let t = Instant::now();
     let poses: Vec<Isometry3<f64>> = proposals.iter().map(|p| p.1).collect();
-    let verified = score_poses(
+    let reach = 3.0 * voxel;
+    let field =
+        multistart::verification_field(backend, model, reach, opts.registration.max_field_bytes)?;
+    let verified = plane_fit_in(
         backend,
-        model.clone(),
+        &field,
         &data,
         cs_w,
         ct_w,
         &poses,
-        3.0 * voxel,
-        opts.registration.max_field_bytes,
+        reach,
+        PROPOSED_FIT_SCALE_VOXELS * voxel,
     )?;
-    let mut verify = vec![(0.0, 0.0); poses.len()];
-    for v in &verified {
-        verify[v.index] = (v.score, v.inliers as f64 / data.len().max(1) as f64);
-    }
-    // Which to refine: the field's share of the source near the target times the matches
-    // explained, at the proposed poses (too coarse for the winner's plane fit); then the
-    // truncated cost, which alone decides for the multi-start without matches.
     let explained: Vec<usize> = poses
         .par_iter()
         .map(|p| count_inliers(p, &corr, &src_w, &tgt_w, tau))
         .collect();
-    let mut order: Vec<usize> = verified.iter().map(|v| v.index).collect();
-    let key = |k: usize| verify[k].1 * explained[k] as f64;
+    // Which to refine: the closest fit on the target's tangent planes at the proposed poses,
+    // on the scale the proposals are good to (the estimators' inlier distance, 2 voxels; the
+    // winner's half voxel would rank their error, not their truth), times the fourth root of
+    // the matches explained, as the winner's below; then the truncated cost. On 120 pairs of
+    // each list this refines a right candidate in 2-3 more pairs than the point-to-point
+    // share within 3 voxels times the matches did.
+    let key = |k: usize| verified[k].fit * match_weight(explained[k]);
+    let mut order: Vec<usize> = (0..poses.len()).collect();
     order.sort_by(|&a, &b| {
         key(b)
             .total_cmp(&key(a))
-            .then(verify[a].0.total_cmp(&verify[b].0))
+            .then(verified[a].point_cost.total_cmp(&verified[b].point_cost))
             .then(a.cmp(&b))
     });
     let chosen: Vec<usize> = order.into_iter().take(opts.refine).collect();
@@ -912,13 +930,14 @@ fn search(
     }
     let mut candidates: Vec<Candidate> = proposals
         .into_iter()
-        .zip(&verify)
-        .map(|((from, proposed, score), &(cost, fraction))| Candidate {
+        .zip(&verified)
+        .map(|((from, proposed, score), v)| Candidate {
             from,
             proposed,
             score,
-            verified_cost: cost,
-            verified_fraction: fraction,
+            verified_cost: v.point_cost,
+            verified_fraction: v.share,
+            proposed_fit: v.fit,
             refined_coarsely: false,
             refined: proposed,
             fitness: 0.0,
@@ -948,21 +967,20 @@ fn search(
     // against 143 and 159 by coarse fitness times matches; scales of 0.3-1 voxel and roots
     // from the 10th to the 4th are within a few pairs of it.
     let fine_poses: Vec<Isometry3<f64>> = chosen.iter().map(|&k| candidates[k].refined).collect();
-    let fine = plane_fitness_poses(
+    let fine = plane_fit_in(
         backend,
-        model,
+        &field,
         &data,
         cs_w,
         ct_w,
         &fine_poses,
         1.5 * voxel,
         PLANE_FIT_SCALE_VOXELS * voxel,
-        opts.registration.max_field_bytes,
     )?;
     for (&k, f) in chosen.iter().zip(fine) {
-        candidates[k].plane_fit = f;
+        candidates[k].plane_fit = f.fit;
     }
-    let support = |c: &Candidate| c.plane_fit * ((c.match_inliers + 1) as f64).powf(0.25);
+    let support = |c: &Candidate| c.plane_fit * match_weight(c.match_inliers);
     let winner = chosen
         .iter()
         .copied()

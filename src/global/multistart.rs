@@ -257,49 +257,92 @@ fn score_in(
     Ok(out)
 }
 
-/// How closely each world pose `T_target_source` lays `data` on the target's surface: every
-/// data point whose nearest model point lies within `reach` scores `u³`, with
-/// `u = max(0, 1 − e²/s²)` and `e` its distance to that point's tangent plane, `s = scale`
-/// (that is `1 − ρ(e)/ρ(∞)` for Tukey's biweight ρ at scale `s`); the rest score 0. Returns
-/// the mean score per pose, in `poses` order, from one batched call.
-///
-/// Why the tangent plane and a scale well under `reach`: at a right pose the overlap lies on
-/// the target's surface to within the sampling's own error, at a wrong one that lays similar
-/// structure on the target (a cabinet on the wrong cabinet, a room corner on another) only to
-/// within a good part of a voxel; the point-to-point share within `reach` cannot tell the two
-/// apart, since voxel centroids lie up to a voxel from each other on one surface.
-#[allow(clippy::too_many_arguments)]
-pub fn plane_fitness_poses(
+/// The field verification's measures of one pose ([`plane_fit_in`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PlaneFit {
+    /// How closely the pose lays the data on the target's surface, in [0, 1]: the mean over
+    /// the data of `u³`, `u = max(0, 1 − e²/s²)`, with `e` a point's distance to its nearest
+    /// model point's tangent plane and `s` the scale (that is `1 − ρ(e)/ρ(∞)` for Tukey's
+    /// biweight ρ); points without a model point within the maximum distance score 0.
+    pub fit: f64,
+    /// Share of the data with a model point within the maximum distance.
+    pub share: f64,
+    /// Truncated point-to-point cost `Σ min(|x − f|², d²)` at the maximum distance `d` (the
+    /// score of [`score_poses`]).
+    pub point_cost: f64,
+}
+
+/// The field the verification scores in: truncated at `max_distance`, cells a third of it
+/// (the field of [`score_poses`]). One field serves every maximum distance up to its own.
+pub fn verification_field(
     backend: &mut dyn Backend,
     model: Arc<Model>,
+    max_distance: f64,
+    max_field_bytes: u64,
+) -> Result<SquaredDistanceField, Error> {
+    field_for(backend, model, max_distance, max_field_bytes)
+}
+
+/// How closely each world pose `T_target_source` lays `data` on the target's surface
+/// ([`PlaneFit`]), with the point-to-point measures beside it, all poses in one batched call
+/// in a built [`verification_field`]. Returns them in `poses` order.
+///
+/// Why the tangent plane, on a scale well under the maximum distance: at a right pose the
+/// overlap lies on the target's surface to within the sampling's own error, at a wrong one
+/// that lays similar structure on the target (a cabinet on the wrong cabinet, a room corner
+/// on another) only to within a good part of a voxel; the point-to-point share cannot tell
+/// the two apart, since voxel centroids lie up to a voxel from each other on one surface.
+///
+/// # Errors
+/// `max_distance` beyond the field's band, and what the backend's stages return.
+#[allow(clippy::too_many_arguments)]
+pub fn plane_fit_in(
+    backend: &mut dyn Backend,
+    field: &SquaredDistanceField,
     data: &[glam::Vec3],
     source_centroid: nalgebra::Vector3<f64>,
     target_centroid: nalgebra::Vector3<f64>,
     poses: &[Isometry3<f64>],
-    reach: f64,
+    max_distance: f64,
     scale: f64,
-    max_field_bytes: u64,
-) -> Result<Vec<f64>, Error> {
+) -> Result<Vec<PlaneFit>, Error> {
+    let zero = PlaneFit {
+        fit: 0.0,
+        share: 0.0,
+        point_cost: 0.0,
+    };
     if poses.is_empty() || data.is_empty() {
-        return Ok(vec![0.0; poses.len()]);
+        return Ok(vec![zero; poses.len()]);
     }
-    let field = field_for(backend, model, reach, max_field_bytes)?;
+    let band = field.grid.band_cells as f64 * field.grid.cell as f64;
+    if !(max_distance > 0.0 && max_distance <= band * (1.0 + 1e-6)) || !(scale > 0.0) {
+        return Err(Error::InvalidInput(format!(
+            "plane fit: maximum distance {max_distance} must be positive and within the \
+             field's band {band}, and the scale {scale} positive"
+        )));
+    }
     backend.set_data(data)?;
+    let n = data.len();
     let params = field_params(
         poses,
-        data.len() as u32,
+        n as u32,
         source_centroid,
         target_centroid,
-        reach,
+        max_distance,
         Metric::Plane,
         RobustKernel::Tukey,
         scale,
     );
-    let systems = backend.linearize_batch(&field, &params)?;
+    let systems = backend.linearize_batch(field, &params)?;
     // Tukey's cost is ρ(∞)·(1 − u³) within the scale and ρ(∞) = s²/3 beyond it.
     let rho_max = scale * scale / 3.0;
+    let d2 = max_distance * max_distance;
     Ok(systems
         .iter()
-        .map(|s| (s.inliers as f64 - s.cost / rho_max).max(0.0) / data.len() as f64)
+        .map(|s| PlaneFit {
+            fit: (s.inliers as f64 - s.cost / rho_max).max(0.0) / n as f64,
+            share: s.inliers as f64 / n as f64,
+            point_cost: s.sq_dist + (n as u64).saturating_sub(s.inliers) as f64 * d2,
+        })
         .collect())
 }
