@@ -315,7 +315,7 @@ pub fn plane_fit_in(
         return Ok(vec![zero; poses.len()]);
     }
     let band = field.grid.band_cells as f64 * field.grid.cell as f64;
-    if !(max_distance > 0.0 && max_distance <= band * (1.0 + 1e-6)) || !(scale > 0.0) {
+    if !(max_distance > 0.0 && max_distance <= band * (1.0 + 1e-6) && scale > 0.0) {
         return Err(Error::InvalidInput(format!(
             "plane fit: maximum distance {max_distance} must be positive and within the \
              field's band {band}, and the scale {scale} positive"
