@@ -384,6 +384,10 @@ pub struct CandidateCheck {
     pub fitness: f64,
     /// FPFH matches within the inlier distance at the refined pose.
     pub match_inliers: usize,
+    /// [`crate::global::Candidate::proposed_fit`].
+    pub proposed_fit: f64,
+    /// [`crate::global::Candidate::plane_fit`] (0 if not refined).
+    pub plane_fit: f64,
     /// Its coarsely refined pose (the proposed one if not refined), `T_target_source`,
     /// row-major.
     pub transform: [[f64; 4]; 4],
@@ -462,6 +466,8 @@ pub fn evaluate_pair(
                         refined: c.refined_coarsely,
                         fitness: c.fitness,
                         match_inliers: c.match_inliers,
+                        proposed_fit: c.proposed_fit,
+                        plane_fit: c.plane_fit,
                         transform: crate::se3::to_matrix(&c.refined),
                     }
                 })

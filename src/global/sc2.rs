@@ -12,13 +12,15 @@
 //!
 //! ```text
 //! C (bit rows) ─ leading eigenvector of C (spectral score) ─ seeds: best scores, spread in space
+//!      (and, before them, the first `distinctive_seeds` matches in the caller's order)
 //! seed s ─ its 30 compatible correspondences of largest S_sj ─ local S, its leading eigenvector
 //!        ─ weighted Kabsch ─ refit to the inliers of all correspondences ─ hypothesis
 //! hypotheses ─ ranked by inliers (ties: seed order) ─ distinct ones kept
 //! ```
 //!
 //! What this builds of the paper: the hard first-order matrix, spectral seeds with spatial
-//! non-maximum suppression, the two-stage consensus set from second-order counts, weighted
+//! non-maximum suppression (with an option of ours to seed from the most distinctive matches
+//! too, which the global search uses), the two-stage consensus set from second-order counts, weighted
 //! Kabsch with the local spectral weights, and inlier counting to rank the hypotheses. It
 //! leaves out the paper's soft (Gaussian) compatibility in the eigenvector and its final
 //! re-weighted refinement; the field verification that follows in [`super::register_global`]
@@ -52,6 +54,10 @@ pub struct Sc2Options {
     /// Two seeds' source points are at least this far apart (non-maximum suppression, so that
     /// the seeds do not all come from one patch).
     pub seed_spacing: f64,
+    /// Seeds taken first from the correspondences in their given order (by distinctiveness,
+    /// as [`super::match_features`] orders them), before the best spectral scores fill up to
+    /// `seeds`; 0 is the paper's choice, spectral scores alone.
+    pub distinctive_seeds: usize,
     /// Size of each seed's consensus set (the paper's first stage, 30).
     pub consensus: usize,
     /// Hypotheses returned (distinct ones, best first).
@@ -64,6 +70,7 @@ impl Default for Sc2Options {
             inlier_distance: 0.1,
             seeds: 100,
             seed_spacing: 0.0,
+            distinctive_seeds: 0,
             consensus: 30,
             keep: 8,
         }
@@ -74,6 +81,7 @@ crate::options::setters!(Sc2Options {
     inlier_distance: f64,
     seeds: usize,
     seed_spacing: f64,
+    distinctive_seeds: usize,
     consensus: usize,
     keep: usize,
 } optional {
@@ -416,14 +424,34 @@ pub fn sc2(
     let c = compatibility(&p, &q, tau);
     let score = spectral_scores(&c);
 
-    // Seeds: best spectral scores first (ties by index), at least `seed_spacing` apart.
+    // Seeds, at least `seed_spacing` apart: spectral scores ranked best first (ties by index).
     let mut order: Vec<usize> = (0..c.n).collect();
     order.sort_by(|&a, &b| score[b].total_cmp(&score[a]).then(a.cmp(&b)));
     let spacing2 = opts.seed_spacing * opts.seed_spacing;
     let mut seeds: Vec<usize> = Vec::new();
+    // The most distinctive matches first (the caller's order), then the spectral scores. The
+    // leading eigenvector belongs to the largest consistent cluster; at low overlap that is
+    // often a wrong one (repeated structure), and the whole neighbourhood of its members ranks
+    // above the right consensus. The matches' own order knows nothing of clusters.
+    let take = opts.distinctive_seeds.min(opts.seeds.max(1));
+    for i in 0..c.n {
+        if seeds.len() >= take {
+            break;
+        }
+        if score[i] > 0.0
+            && seeds
+                .iter()
+                .all(|&s| (p[s] - p[i]).norm_squared() >= spacing2)
+        {
+            seeds.push(i);
+        }
+    }
     for &i in &order {
         if seeds.len() >= opts.seeds.max(1) {
             break;
+        }
+        if seeds.contains(&i) {
+            continue;
         }
         if score[i] <= 0.0 {
             break;
@@ -563,6 +591,59 @@ mod tests {
                 best.inliers
             );
         }
+    }
+
+    /// A large wrong cluster (correspondences consistent with another motion) owns the leading
+    /// eigenvector, so spectral seeds alone never reach the small right one; seeds from the
+    /// front of the matches' order (where the right ones are put here, as the most distinctive)
+    /// do.
+    #[test]
+    fn distinctive_seeds_reach_a_consensus_that_the_spectral_scores_rank_below_a_larger_one() {
+        let (mut p, mut q, t, _) = problem(30, 0.0, 11);
+        let (pw, _, _, _) = problem(300, 0.0, 12);
+        // The wrong cluster: another motion's correspondences in the same box, after the
+        // right ones; both sets in one list.
+        let other = Isometry3::from_parts(
+            Translation3::new(-0.5, 0.3, 1.1),
+            UnitQuaternion::from_scaled_axis(Vector3::new(-1.3, 0.4, 2.2)),
+        );
+        p.extend(pw.iter().copied());
+        q.extend(pw.iter().map(|x| other * x));
+        let corr: Vec<(u32, u32)> = (0..p.len() as u32).map(|k| (k, k)).collect();
+        let run = |distinctive| {
+            sc2(
+                &p,
+                &q,
+                &corr,
+                &Sc2Options {
+                    inlier_distance: 0.05,
+                    seed_spacing: 0.1,
+                    seeds: 10,
+                    distinctive_seeds: distinctive,
+                    keep: 10,
+                    ..Default::default()
+                },
+            )
+            .unwrap()
+        };
+        let finds = |hyps: &[Hypothesis], m: &Isometry3<f64>| {
+            hyps.iter().any(|h| {
+                let (dr, dt) = se3::distance(&h.transform, m);
+                dr.to_degrees() < 1.0 && dt < 0.02
+            })
+        };
+        let spectral = run(0);
+        assert!(finds(&spectral, &other), "the large cluster is found");
+        assert!(
+            !finds(&spectral, &t),
+            "spectral seeds alone miss the small one"
+        );
+        let mixed = run(3);
+        assert!(finds(&mixed, &t), "a distinctive seed finds the small one");
+        assert!(
+            finds(&mixed, &other),
+            "and the spectral seeds still the large one"
+        );
     }
 
     #[test]
