@@ -345,3 +345,57 @@ fn plane_fit_scores_the_tangent_plane_residual_with_tukeys_weight() {
         assert!(e.to_string().contains("band"), "{e}");
     }
 }
+
+/// Fragment `k` of a 3DMatch scene in `../shared`, as read.
+fn fragment(scene: &str, k: usize) -> PointCloud {
+    let p = format!(
+        "{}/../shared/data/3dmatch/fragments/{scene}/cloud_bin_{k}.ply",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    io::read(std::path::Path::new(&p)).unwrap().cloud
+}
+
+/// The confidence is a threshold a pipeline can use: a right registration of two overlapping
+/// room fragments scores above 0.3, fragments of two different rooms (no pose is right)
+/// below the 0.2 that the docs suggest.
+#[test]
+fn confidence_tells_an_overlapping_pair_from_fragments_of_different_rooms() {
+    use d2reg::global::register_global_unprepared;
+    let (kitchen, home) = (
+        "7-scenes-redkitchen",
+        "sun3d-home_at-home_at_scan1_2013_jan_1",
+    );
+    let mut be = CpuBackend::new(None).unwrap();
+    let opts = GlobalOptions::default();
+    let run = |be: &mut CpuBackend, s: &PointCloud, t: &PointCloud| {
+        register_global_unprepared(be, s, t, &opts).unwrap().0
+    };
+    let right = run(&mut be, &fragment(kitchen, 1), &fragment(kitchen, 0));
+    // gt.log's (0, 1) entry: T_target_source of this pair.
+    let truth = se3::from_matrix(
+        &[
+            [0.996926560, 0.0668735757, -0.0406664421, -0.115576939],
+            [-0.0661289946, 0.997617877, 0.0194008687, -0.0387705398],
+            [0.0418675510, -0.0166517807, 0.998977765, 0.114874890],
+            [0.0, 0.0, 0.0, 1.0],
+        ],
+        1e-4, // gt.log prints 9 digits
+    )
+    .unwrap();
+    let (dr, dt) = se3::distance(&right.registration.transform, &truth);
+    assert!(
+        dr.to_degrees() < 5.0 && dt < 0.1,
+        "{:.2}°, {dt:.3} m",
+        dr.to_degrees()
+    );
+    let mut wrong = Vec::new();
+    for (h, k) in [(3, 0), (10, 20), (40, 5)] {
+        wrong.push(run(&mut be, &fragment(home, h), &fragment(kitchen, k)).confidence);
+    }
+    eprintln!(
+        "right pair {:.3}, other rooms {wrong:.3?}",
+        right.confidence
+    );
+    assert!(right.confidence > 0.3, "{}", right.confidence);
+    assert!(wrong.iter().all(|&c| c < 0.2), "{wrong:?}");
+}

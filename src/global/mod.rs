@@ -119,6 +119,21 @@ impl std::str::FromStr for GlobalMethod {
     }
 }
 
+/// How the global search ranks its candidates, for refinement and for the winner.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Ranking {
+    /// By the plane fit in the target's field ([`multistart::plane_fit_in`]: 2 voxels at the
+    /// proposed poses, half a voxel after the coarse refinement) times the fourth root of the
+    /// matches explained. Right more often on 3DMatch and 3DLoMatch pairs.
+    #[default]
+    PlaneFit,
+    /// By the share of the source near the target times the matches explained (point to point
+    /// within 3 voxels at the proposed poses, the coarse fitness after refinement): the
+    /// ranking of d2reg before 2026-12-22, which [`crate::multiway`] keeps (see there).
+    Fitness,
+}
+
 /// Which stage produced the initial pose of the refinement.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -153,6 +168,8 @@ pub struct GlobalOptions {
     /// Of those, the seeds taken from the most distinctive matches before the spectral
     /// scores choose the rest ([`Sc2Options::distinctive_seeds`]).
     pub distinctive_seeds: usize,
+    /// How candidates are ranked.
+    pub ranking: Ranking,
     /// RANSAC samples.
     pub ransac_iterations: usize,
     /// Inlier distance of SC² and RANSAC, in voxels.
@@ -179,6 +196,7 @@ impl Default for GlobalOptions {
             max_matches: 3000,
             seeds: 100,
             distinctive_seeds: 30,
+            ranking: Ranking::PlaneFit,
             ransac_iterations: 20_000,
             inlier_distance_voxels: 2.0,
             rotations: 1024,
@@ -196,6 +214,7 @@ crate::options::setters!(GlobalOptions {
     max_matches: usize,
     seeds: usize,
     distinctive_seeds: usize,
+    ranking: Ranking,
     ransac_iterations: usize,
     inlier_distance_voxels: f64,
     rotations: usize,
@@ -238,7 +257,7 @@ pub struct Candidate {
     /// FPFH matches within the inlier distance at the refined pose.
     pub match_inliers: usize,
     /// How closely the refined pose lays the downsampled source on the target's surface, in
-    /// [0, 1] ([`multistart::plane_fitness_poses`] at [`PLANE_FIT_SCALE_VOXELS`]; 0 if not
+    /// [0, 1] ([`multistart::plane_fit_in`] at [`PLANE_FIT_SCALE_VOXELS`]; 0 if not
     /// refined): the main evidence of the winner's choice.
     pub plane_fit: f64,
     /// RMSE of the coarse refinement.
@@ -298,9 +317,12 @@ pub struct GlobalRegistration {
     pub correspondences: usize,
     /// Matches within the inlier distance at the final pose.
     pub inliers: usize,
-    /// The winner's coarse fitness: the share of downsampled source points within 1.5 voxels
-    /// of the target after the coarse refinement. A pair whose clouds overlap by a share `o`
-    /// scores about `o` when right; a wrong pose scores lower. Threshold it to reject pairs.
+    /// The winner's plane fit ([`Candidate::plane_fit`], in [0, 1]): how closely its coarsely
+    /// refined pose lays the downsampled source on the target's tangent planes. A right pose
+    /// of a pair whose clouds overlap by a share `o` scores somewhat under `o`; a wrong one
+    /// that covers as much scores lower, since it fits only to part of a voxel. Threshold it
+    /// to reject pairs: on the two 3DMatch scenes in `../shared`, 0.2 keeps 587 of 662 3DMatch
+    /// pairs at a precision of 98.3%, 0.25 keeps 171 of 814 3DLoMatch pairs at 84.8%.
     pub confidence: f64,
     /// Voxel size used.
     pub voxel: f64,
@@ -624,7 +646,7 @@ fn finish(
         registration,
         initial_from: found.candidates[winner].from,
         initial,
-        confidence: found.candidates[winner].fitness,
+        confidence: found.candidates[winner].plane_fit,
         candidates: found.candidates,
         winner,
         correspondences: found.corr.len(),
@@ -903,7 +925,10 @@ fn search(
     // the matches explained, as the winner's below; then the truncated cost. On 120 pairs of
     // each list this refines a right candidate in 2-3 more pairs than the point-to-point
     // share within 3 voxels times the matches did.
-    let key = |k: usize| verified[k].fit * match_weight(explained[k]);
+    let key = |k: usize| match opts.ranking {
+        Ranking::PlaneFit => verified[k].fit * match_weight(explained[k]),
+        Ranking::Fitness => verified[k].share * explained[k] as f64,
+    };
     let mut order: Vec<usize> = (0..poses.len()).collect();
     order.sort_by(|&a, &b| {
         key(b)
@@ -966,7 +991,7 @@ fn search(
     }
     // The winner: the closest fit of the source on the target's surface after the coarse
     // refinement, with the FPFH matches it explains as a weak second factor. The fit is
-    // [`multistart::plane_fitness_poses`] at half a voxel: a right pose lays the overlap on
+    // [`multistart::plane_fit_in`] at half a voxel: a right pose lays the overlap on
     // the target to within the sampling's error, a wrong one that covers as much (one big
     // plane on another, a cabinet on the wrong cabinet) only to within a good part of a voxel.
     // The matches were found without any pose, so they are independent evidence against
@@ -989,7 +1014,10 @@ fn search(
     for (&k, f) in chosen.iter().zip(fine) {
         candidates[k].plane_fit = f.fit;
     }
-    let support = |c: &Candidate| c.plane_fit * match_weight(c.match_inliers);
+    let support = |c: &Candidate| match opts.ranking {
+        Ranking::PlaneFit => c.plane_fit * match_weight(c.match_inliers),
+        Ranking::Fitness => c.fitness * c.match_inliers as f64,
+    };
     let winner = chosen
         .iter()
         .copied()

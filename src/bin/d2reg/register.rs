@@ -374,7 +374,7 @@ pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
         if let Some(g) = &global {
             println!(
                 "global: initial pose from {} (candidate {} of {}), {} of {} FPFH matches \
-                 inliers, confidence {:.3} (coarse fitness), voxel {:.4}, {:.1} ms",
+                 inliers, confidence {:.3} (plane fit), voxel {:.4}, {:.1} ms",
                 crate::label(&g.initial_from),
                 g.winner,
                 g.candidates.len(),
