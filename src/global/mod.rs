@@ -134,6 +134,19 @@ pub enum Ranking {
     Fitness,
 }
 
+impl std::str::FromStr for Ranking {
+    type Err = crate::error::Error;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "plane-fit" | "plane_fit" => Ok(Self::PlaneFit),
+            "fitness" => Ok(Self::Fitness),
+            _ => Err(crate::error::Error::InvalidInput(format!(
+                "unknown ranking '{s}' (expected plane-fit or fitness)"
+            ))),
+        }
+    }
+}
+
 /// Which stage produced the initial pose of the refinement.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -991,15 +1004,16 @@ fn search(
     }
     // The winner: the closest fit of the source on the target's surface after the coarse
     // refinement, with the FPFH matches it explains as a weak second factor. The fit is
-    // [`multistart::plane_fit_in`] at half a voxel: a right pose lays the overlap on
-    // the target to within the sampling's error, a wrong one that covers as much (one big
-    // plane on another, a cabinet on the wrong cabinet) only to within a good part of a voxel.
+    // [`multistart::plane_fit_in`] at half a voxel: a right pose lays the overlap on the
+    // target to within the sampling's error, a wrong one that covers as much (a cabinet on
+    // the wrong cabinet, one room corner on another) only to within a good part of a voxel.
     // The matches were found without any pose, so they are independent evidence against
     // repeated structure; their fourth root lets them break near-ties without outvoting the
-    // fit. On the two 3DMatch scenes' pairs whose refined candidates hold both a right and a
-    // wrong pose, this picks a right one in 149 of 158 (3DMatch) and 185 of 209 (3DLoMatch)
-    // against 143 and 159 by coarse fitness times matches; scales of 0.3-1 voxel and roots
-    // from the 10th to the 4th are within a few pairs of it.
+    // fit. Scored offline (the same measure with Open3D's normals) on the two 3DMatch scenes'
+    // pairs whose refined candidates hold both a right and a wrong pose, this picks a right
+    // one in 149 of 158 (3DMatch) and 185 of 209 (3DLoMatch) against 143 and 159 by coarse
+    // fitness times matches; scales of 0.3-1 voxel and roots from the 10th to the 4th are
+    // within a few pairs of it. In the search, recall went from 90.2% / 30.3% to 91.1% / 32.8%.
     let fine_poses: Vec<Isometry3<f64>> = chosen.iter().map(|&k| candidates[k].refined).collect();
     let fine = plane_fit_in(
         backend,

@@ -19,12 +19,12 @@
 //! ```
 //!
 //! What this builds of the paper: the hard first-order matrix, spectral seeds with spatial
-//! non-maximum suppression (with an option of ours to seed from the most distinctive matches
-//! too, which the global search uses), the two-stage consensus set from second-order counts, weighted
-//! Kabsch with the local spectral weights, and inlier counting to rank the hypotheses. It
-//! leaves out the paper's soft (Gaussian) compatibility in the eigenvector and its final
-//! re-weighted refinement; the field verification that follows in [`super::register_global`]
-//! ranks the hypotheses more reliably than either.
+//! non-maximum suppression (with an option of ours, which the global search uses, to seed
+//! from the most distinctive matches too), the two-stage consensus set from second-order
+//! counts, weighted Kabsch with the local spectral weights, and inlier counting to rank the
+//! hypotheses. It leaves out the paper's soft (Gaussian) compatibility in the eigenvector and
+//! its final re-weighted refinement; the field verification that follows in
+//! [`super::register_global`] ranks the hypotheses more reliably than either.
 //!
 //! **Cost.** `C` is `N²` distance tests stored as bits (N = 3000: 1.1 MB); the counts are
 //! popcounts of row intersections (`N/64` words each), so a seed costs `deg · N/64` words, and

@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use d2reg::eval::{self, Benchmark, Criteria, PairResult, Selection, Summary};
-use d2reg::global::{GlobalMethod, GlobalOptions};
+use d2reg::global::{GlobalMethod, GlobalOptions, Ranking};
 use d2reg::{BackendChoice, Error, RegistrationOptions};
 use serde_json::json;
 
@@ -83,6 +83,13 @@ pub struct ThreeDMatchArgs {
     /// SC² seeds (default: the library's).
     #[arg(long)]
     pub seeds: Option<usize>,
+    /// Of the SC² seeds, those from the most distinctive matches (default: the library's).
+    #[arg(long)]
+    pub distinctive_seeds: Option<usize>,
+    /// How candidates are ranked: plane-fit (the default) or fitness (d2reg's ranking before
+    /// 2026-12-22, which multiway keeps).
+    #[arg(long, default_value = "plane-fit")]
+    pub ranking: Ranking,
     /// The most FPFH matches (default: the library's).
     #[arg(long)]
     pub max_matches: Option<usize>,
@@ -149,6 +156,8 @@ fn three_d_match(args: &ThreeDMatchArgs) -> Result<(), Error> {
         .refine(args.refine.unwrap_or(d.refine))
         .max_matches(args.max_matches.unwrap_or(d.max_matches))
         .seeds(args.seeds.unwrap_or(d.seeds))
+        .distinctive_seeds(args.distinctive_seeds.unwrap_or(d.distinctive_seeds))
+        .ranking(args.ranking)
         .method(args.global_method)
         .voxel(args.global_voxel)
         .seed(args.seed)
