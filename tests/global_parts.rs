@@ -399,3 +399,14 @@ fn confidence_tells_an_overlapping_pair_from_fragments_of_different_rooms() {
     assert!(right.confidence > 0.3, "{}", right.confidence);
     assert!(wrong.iter().all(|&c| c < 0.2), "{wrong:?}");
 }
+
+/// The ranking's names, as the command line spells them; an unknown one is named in the error.
+#[test]
+fn rankings_parse_by_name() {
+    use d2reg::global::Ranking;
+    assert_eq!("plane-fit".parse::<Ranking>().unwrap(), Ranking::PlaneFit);
+    assert_eq!("fitness".parse::<Ranking>().unwrap(), Ranking::Fitness);
+    let e = "best".parse::<Ranking>().unwrap_err().to_string();
+    assert!(e.contains("'best'") && e.contains("plane-fit"), "{e}");
+    assert_eq!(Ranking::default(), Ranking::PlaneFit);
+}
