@@ -130,7 +130,7 @@ pub enum Ranking {
     PlaneFit,
     /// By the share of the source near the target times the matches explained (point to point
     /// within 3 voxels at the proposed poses, the coarse fitness after refinement): the
-    /// ranking of d2reg before 2026-12-22, which [`crate::multiway`] keeps (see there).
+    /// ranking of d2reg before 2026-12-22, kept to reproduce earlier results.
     Fitness,
 }
 

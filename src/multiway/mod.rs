@@ -34,7 +34,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::cloud::PointCloud;
 use crate::error::Error;
-use crate::global::{register_global_scans, GlobalOptions, GlobalScan, Ranking};
+use crate::global::{register_global_scans, GlobalOptions, GlobalScan};
 use crate::pipeline::{prepare_cloud, PairPreparation};
 use crate::registration::prepare_target;
 use crate::se3;
@@ -308,20 +308,10 @@ pub fn prepare_scan(
 }
 
 /// The options of the global search of every pair of a run under `opts`.
-///
-/// With the ranking and the seeds of d2reg before 2026-12-22 ([`Ranking::Fitness`], no
-/// distinctive seeds), with which the edge checks below were built and measured. The newer
-/// default ranks more low-overlap pairs right, but on 3DMatch's home_at it also turns one
-/// wrong loop (fragments 10-41) into the same wrong pose as its neighbour's (10-40); the two
-/// then close a triangle with the odometry edge 40-41, which vouches for both, and the map
-/// bends by 1.6 m. Until the cycle test tells such near-duplicate loops from independent
-/// evidence, multiway keeps the ranking whose maps were measured.
 pub(super) fn global_options(opts: &MultiwayOptions) -> GlobalOptions {
     GlobalOptions {
         seed: opts.seed,
         registration: opts.registration.clone(),
-        ranking: Ranking::Fitness,
-        distinctive_seeds: 0,
         ..Default::default()
     }
 }

@@ -404,9 +404,12 @@ fn solve(
 
 /// Rejects loop edges by cycles of three: a triangle `(i, j, k)` whose three edges compose to
 /// nearly the identity (`Z_ij Z_jk Z_ki`, its points moved by at most `3 τ` at `radius`)
-/// vouches for its edges; in a triangle that does not close, an edge nothing vouches for is
-/// rejected when the other two are vouched for. Returns the rejected edges' indices,
-/// ascending; edges in no triangle are left to the line process.
+/// vouches for its edges, unless exactly one of them is an odometry edge (then its two loops
+/// join one scan to two consecutive, overlapping scans, and are wrong together when that
+/// scan matches repeated structure: on 3DMatch's home_at, loops 10-40 and 10-41 closed such
+/// a triangle 1-3 m off the truth); in a triangle that does not close, an edge nothing
+/// vouches for is rejected when the other two are vouched for. Returns the rejected edges'
+/// indices, ascending; edges in no triangle are left to the line process.
 ///
 /// An odometry edge counts as vouched for: consecutive scans overlap by construction, so its
 /// prior is at least as good as the word of one closing triangle, and a triangle that does not
@@ -425,9 +428,10 @@ pub fn reject_by_cycles(edges: &[Edge], tau: f64, radius: f64) -> Vec<usize> {
 pub struct CycleTest {
     /// The rejected edges' indices, ascending ([`reject_by_cycles`]).
     pub rejected: Vec<usize>,
-    /// Per edge: vouched for (an odometry edge, or an edge of a closing triangle). After the
-    /// test, vouched loop edges are mostly right and the others mostly wrong (on two 3DMatch
-    /// scenes of 60 fragments, at fitness 0.3: 130 right and 21 wrong vouched loops against 2
+    /// Per edge: vouched for (an odometry edge, or an edge of a closing triangle that does not
+    /// hold exactly one odometry edge). After the test, vouched loop edges are mostly right
+    /// and the others mostly wrong (on two 3DMatch scenes of 60 fragments, at fitness 0.3,
+    /// when every closing triangle vouched: 130 right and 21 wrong vouched loops against 2
     /// right and 127 wrong unvouched ones, and 549 and 37 against 1 and 35).
     pub vouched: Vec<bool>,
 }
@@ -477,7 +481,15 @@ pub fn cycle_test(edges: &[Edge], tau: f64, radius: f64) -> CycleTest {
     }
     let mut vouched: Vec<bool> = edges.iter().map(|e| e.kind == EdgeKind::Odometry).collect();
     for (t, closes) in &triangles {
-        if *closes {
+        let odometry = t
+            .iter()
+            .filter(|&&k| edges[k].kind == EdgeKind::Odometry)
+            .count();
+        // One odometry edge and two loops: the loops join one scan to two consecutive ones,
+        // which overlap by construction, so a wrong alignment of that scan to repeated
+        // structure makes both loops wrong in the same way and the triangle closes anyway.
+        // Its closing is one piece of evidence seen twice, not a check.
+        if *closes && odometry != 1 {
             for &k in t {
                 vouched[k] = true;
             }
@@ -645,14 +657,44 @@ mod tests {
                 edge(1, 3, misplaced.inverse() * truth[3], EdgeKind::Loop),
             ]
         };
-        // The triangles (0, 1, 2) and (1, 2, 3) do not close, and (1, 2) is the one edge of
-        // each that no closing triangle vouches for: as a loop edge it is rejected, as the
-        // odometry edge it is kept (for the line process to weigh).
-        assert_eq!(reject_by_cycles(&edges(EdgeKind::Loop), 0.01, 1.0), vec![1]);
+        // The closing triangles (0, 1, 3) and (0, 2, 3) hold one odometry edge each, so they
+        // vouch for nothing. As a loop edge, (1, 2) shares each failing triangle, (0, 1, 2)
+        // and (1, 2, 3), with another unvouched loop, so nothing is rejected by cycles (the
+        // line process weighs them).
+        let loop_12 = edges(EdgeKind::Loop);
+        assert!(reject_by_cycles(&loop_12, 0.01, 1.0).is_empty());
+        // As the odometry edge, (1, 2) is kept whatever the triangles say; (0, 1, 2) fails with
+        // the loop (0, 2) as its one unvouched edge and (1, 2, 3) with (1, 3), so both loops
+        // are rejected: the wrong one and, next to the wrong odometry edge (0, 1), a right one.
         let odometry = edges(EdgeKind::Odometry);
-        assert!(reject_by_cycles(&odometry, 0.01, 1.0).is_empty());
+        assert_eq!(reject_by_cycles(&odometry, 0.01, 1.0), vec![3, 5]);
         let t = cycle_test(&odometry, 0.01, 1.0);
-        assert_eq!(t.vouched, vec![true, true, true, true, true, true]);
+        assert_eq!(t.vouched, vec![true, true, true, false, false, false]);
+    }
+
+    #[test]
+    fn two_wrong_loops_from_one_scan_to_consecutive_scans_do_not_vouch_for_each_other() {
+        // A chain 0-1-2-3-4 of right odometry edges; scan 0 matched wrongly, and consistently,
+        // to the overlapping scans 3 and 4 (repeated structure): the triangle (0, 3, 4)
+        // closes. Right loops (0, 2) and (2, 4) close triangles with two odometry edges.
+        let truth: Vec<Isometry3<f64>> = (0..5).map(|k| random_pose(70 + k, 0.3, 1.0)).collect();
+        let misplaced = truth[0] * se3::exp(&Vector6::new(0.3, 0.2, -0.4, 0.6, -0.3, 0.2));
+        let rel = |i: usize, j: usize| truth[i].inverse() * truth[j];
+        let mut edges: Vec<Edge> = (0..4)
+            .map(|k| edge(k, k + 1, rel(k, k + 1), EdgeKind::Odometry))
+            .collect();
+        edges.push(edge(0, 2, rel(0, 2), EdgeKind::Loop));
+        edges.push(edge(2, 4, rel(2, 4), EdgeKind::Loop));
+        edges.push(edge(0, 3, misplaced.inverse() * truth[3], EdgeKind::Loop));
+        edges.push(edge(0, 4, misplaced.inverse() * truth[4], EdgeKind::Loop));
+        let t = cycle_test(&edges, 0.01, 1.0);
+        // (0, 3, 4) closes but vouches for neither wrong loop; (0, 2, 3) and (0, 2, 4) fail
+        // with a vouched right loop, so each wrong loop is the one unvouched edge and goes.
+        assert_eq!(
+            t.vouched,
+            vec![true, true, true, true, true, true, false, false]
+        );
+        assert_eq!(t.rejected, vec![6, 7]);
     }
 
     #[test]

@@ -87,7 +87,7 @@ pub struct ThreeDMatchArgs {
     #[arg(long)]
     pub distinctive_seeds: Option<usize>,
     /// How candidates are ranked: plane-fit (the default) or fitness (d2reg's ranking before
-    /// 2026-12-22, which multiway keeps).
+    /// 2026-12-22).
     #[arg(long, default_value = "plane-fit")]
     pub ranking: Ranking,
     /// The most FPFH matches (default: the library's).
