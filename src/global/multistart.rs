@@ -111,7 +111,7 @@ pub fn score_rotations_in_two_passes(
 ) -> Result<Vec<Scored>, Error> {
     let subset = subset.clamp(1, data.len().max(1));
     let poses = rotation_poses(rotations, source_centroid, target_centroid);
-    let field = field_for(backend, model, max_distance, max_field_bytes)?;
+    let field = verification_field(backend, model, max_distance, max_field_bytes)?;
     backend.set_data_with_subset(data, subset)?;
     let at = |p: &[Isometry3<f64>], n: usize, b: &mut dyn Backend| {
         score_in(
@@ -151,8 +151,9 @@ fn rotation_poses(
         .collect()
 }
 
-/// The field [`score_poses`] scores in: truncated at `max_distance`, cells a third of it.
-fn field_for(
+/// The field the verification scores in (and [`score_poses`]): truncated at `max_distance`,
+/// cells a third of it. One field serves every maximum distance up to its own.
+pub fn verification_field(
     backend: &mut dyn Backend,
     model: Arc<Model>,
     max_distance: f64,
@@ -183,7 +184,7 @@ pub fn score_poses(
     max_distance: f64,
     max_field_bytes: u64,
 ) -> Result<Vec<Scored>, Error> {
-    let field = field_for(backend, model, max_distance, max_field_bytes)?;
+    let field = verification_field(backend, model, max_distance, max_field_bytes)?;
     backend.set_data(data)?;
     score_in(
         backend,
@@ -270,17 +271,6 @@ pub struct PlaneFit {
     /// Truncated point-to-point cost `Σ min(|x − f|², d²)` at the maximum distance `d` (the
     /// score of [`score_poses`]).
     pub point_cost: f64,
-}
-
-/// The field the verification scores in: truncated at `max_distance`, cells a third of it
-/// (the field of [`score_poses`]). One field serves every maximum distance up to its own.
-pub fn verification_field(
-    backend: &mut dyn Backend,
-    model: Arc<Model>,
-    max_distance: f64,
-    max_field_bytes: u64,
-) -> Result<SquaredDistanceField, Error> {
-    field_for(backend, model, max_distance, max_field_bytes)
 }
 
 /// How closely each world pose `T_target_source` lays `data` on the target's surface
