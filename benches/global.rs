@@ -7,7 +7,8 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use d2reg::cpu::CpuBackend;
 use d2reg::funnel::{bunny_conf_truth, run_funnel, FunnelOptions, Sweep};
 use d2reg::global::{
-    compute_fpfh, default_voxel, prepare_features_cloud, register_global, GlobalOptions,
+    compute_fpfh, default_voxel, prepare_features_cloud, register_global, FeatureNormals,
+    GlobalOptions,
 };
 use d2reg::registration::prepare_target;
 use d2reg::{io, Metric, PointCloud, RegistrationOptions};
@@ -43,7 +44,7 @@ fn bench(c: &mut Criterion) {
     .unwrap()
     .cloud;
     let voxel = default_voxel(&frag).unwrap();
-    let frag = prepare_features_cloud(&frag, voxel).unwrap();
+    let frag = prepare_features_cloud(&frag, voxel, FeatureNormals::default()).unwrap();
     g.bench_function("fpfh_3dmatch_redkitchen_0", |b| {
         b.iter(|| compute_fpfh(&frag, (5.0 * voxel) as f32, 100).unwrap())
     });

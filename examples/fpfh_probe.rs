@@ -7,7 +7,8 @@
 use std::time::Instant;
 
 use d2reg::global::{
-    compute_fpfh, default_voxel, match_features, prepare_features_cloud, MatchOptions,
+    compute_fpfh, default_voxel, match_features, prepare_features_cloud, FeatureNormals,
+    MatchOptions,
 };
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -26,7 +27,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let path = format!("{dir}{scene}/cloud_bin_{i}.ply");
         let c = d2reg::io::read(std::path::Path::new(&path))?.cloud;
         let voxel = default_voxel(&c)?;
-        clouds.push((path, prepare_features_cloud(&c, voxel)?, voxel));
+        clouds.push((
+            path,
+            prepare_features_cloud(&c, voxel, FeatureNormals::default())?,
+            voxel,
+        ));
     }
     d2reg::cpu::in_pool(Some(threads), || -> Result<(), d2reg::Error> {
         let mut feats = Vec::new();

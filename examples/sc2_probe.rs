@@ -8,8 +8,8 @@
 use std::time::Instant;
 
 use d2reg::global::{
-    compute_fpfh, default_voxel, match_features, prepare_features_cloud, sc2, MatchOptions,
-    Sc2Options,
+    compute_fpfh, default_voxel, match_features, prepare_features_cloud, sc2, FeatureNormals,
+    MatchOptions, Sc2Options,
 };
 use nalgebra::Point3;
 
@@ -27,8 +27,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let (target, source) = (read(i)?, read(j)?);
             let voxel = default_voxel(&source)?.max(default_voxel(&target)?);
             let (s, t) = (
-                prepare_features_cloud(&source, voxel)?,
-                prepare_features_cloud(&target, voxel)?,
+                prepare_features_cloud(&source, voxel, FeatureNormals::default())?,
+                prepare_features_cloud(&target, voxel, FeatureNormals::default())?,
             );
             let radius = (5.0 * voxel) as f32;
             let (fs, ft) = (

@@ -5,7 +5,7 @@
 use d2reg::cpu::CpuBackend;
 use d2reg::global::{
     compute_fpfh, match_features, prepare_features_cloud, ransac, register_global, so3_grid,
-    GlobalOptions, RansacOptions,
+    FeatureNormals, GlobalOptions, RansacOptions,
 };
 use d2reg::{io, se3, PointCloud};
 use nalgebra::{Isometry3, Point3, UnitQuaternion, Vector3};
@@ -49,7 +49,9 @@ fn so3_grid_covers_random_rotations_within_its_spacing() {
 
 #[test]
 fn fpfh_is_invariant_to_a_rigid_motion() {
-    let cloud = prepare_features_cloud(&bunny(), 0.005).unwrap();
+    // Normals toward the centroid, which moves with the cloud (the sensor-facing default would
+    // see the moved copy's origin 2 m away and fall back to the centroid there).
+    let cloud = prepare_features_cloud(&bunny(), 0.005, FeatureNormals::Centroid).unwrap();
     let m = Isometry3::new(Vector3::new(0.3, -0.1, 0.2), Vector3::new(1.0, 2.0, -0.5));
     let moved = cloud.transformed(&m);
     // Recompute normals on the moved cloud too: the orientation convention must move with it.
@@ -101,7 +103,7 @@ fn fpfh_needs_normals_and_a_positive_radius() {
         .unwrap_err()
         .to_string()
         .contains("normals"));
-    let d = prepare_features_cloud(&c, 0.01).unwrap();
+    let d = prepare_features_cloud(&c, 0.01, FeatureNormals::default()).unwrap();
     assert!(compute_fpfh(&d, -1.0, 50)
         .unwrap_err()
         .to_string()
@@ -180,7 +182,7 @@ fn multistart_two_passes_rescore_the_first_pass_best_on_all_points() {
     use d2reg::global::multistart::score_rotations_in_two_passes;
     use d2reg::global::{score_poses, score_rotations};
     use std::sync::Arc;
-    let tgt = prepare_features_cloud(&bunny(), 0.004).unwrap();
+    let tgt = prepare_features_cloud(&bunny(), 0.004, FeatureNormals::default()).unwrap();
     let c = tgt.centroid().unwrap();
     let data: Vec<glam::Vec3> = tgt.positions().iter().map(|x| *x - c).collect();
     let cw = c.as_dvec3() + tgt.origin();
@@ -409,4 +411,92 @@ fn rankings_parse_by_name() {
     let e = "best".parse::<Ranking>().unwrap_err().to_string();
     assert!(e.contains("'best'") && e.contains("plane-fit"), "{e}");
     assert_eq!(Ranking::default(), Ranking::PlaneFit);
+}
+
+/// The features' normals face the cloud's recorded viewpoint, else the origin of its
+/// coordinates when that could be the sensor, else its centroid; and the viewpoint moves with
+/// the cloud, so a moved scan keeps facing its own sensor.
+#[test]
+fn feature_normals_face_the_sensor_the_cloud_implies() {
+    use d2reg::glam::{DVec3, Vec3};
+    // A patch 1-3 m in front of the origin, as an RGB-D frame stores it.
+    let pts: Vec<Vec3> = (0..400)
+        .map(|k| {
+            Vec3::new(
+                (k % 20) as f32 * 0.1 - 1.0,
+                (k / 20) as f32 * 0.1 - 1.0,
+                2.0,
+            )
+        })
+        .collect();
+    let near = PointCloud::new(DVec3::ZERO, pts).unwrap();
+    let centroid = near.centroid().unwrap().as_dvec3() + near.origin();
+    assert_eq!(FeatureNormals::Sensor.toward(&near), DVec3::ZERO);
+    assert_eq!(FeatureNormals::Centroid.toward(&near), centroid);
+    // Moved 100 m away (map coordinates): the origin says nothing of the sensor.
+    let far = near.transformed(&Isometry3::translation(100.0, 0.0, 0.0));
+    let far_centroid = far.centroid().unwrap().as_dvec3() + far.origin();
+    assert!((FeatureNormals::Sensor.toward(&far) - far_centroid).length() < 1e-9);
+    // A recorded viewpoint wins, and moves with the cloud.
+    let mut seen = near.clone();
+    seen.set_viewpoint(Some(DVec3::new(0.0, 0.0, 5.0)));
+    assert_eq!(
+        FeatureNormals::Sensor.toward(&seen),
+        DVec3::new(0.0, 0.0, 5.0)
+    );
+    let moved = seen.transformed(&Isometry3::translation(100.0, 0.0, 0.0));
+    assert!((FeatureNormals::Sensor.toward(&moved) - DVec3::new(100.0, 0.0, 5.0)).length() < 1e-9);
+    // The normals of the downsampled cloud face that point.
+    let d = prepare_features_cloud(&near, 0.15, FeatureNormals::Sensor).unwrap();
+    let n = d.normals().unwrap();
+    assert!((0..d.len()).all(|i| {
+        let w = d.world(i);
+        n[i].as_dvec3().dot(-w) > 0.0
+    }));
+}
+
+/// On low-overlap room fragments (3DLoMatch pairs of redkitchen), normals that face each
+/// fragment's sensor give far more right FPFH matches than normals that face each fragment's
+/// centroid: the centroids of two partly overlapping fragments lie in different places, so
+/// the surfaces between them get opposite signs in the two and their descriptors differ.
+#[test]
+fn sensor_facing_normals_give_more_right_matches_on_low_overlap_fragments() {
+    let scene = "7-scenes-redkitchen";
+    let gt = d2reg::eval::read_gt_log(format!(
+        "{}/../shared/data/3dmatch/benchmarks/3DLoMatch/{scene}/gt.log",
+        env!("CARGO_MANIFEST_DIR")
+    ))
+    .unwrap();
+    let voxel = 0.05;
+    let mut right = [0usize; 2];
+    // Every 50th pair of the list: ten pairs spread over the scene.
+    for p in gt.iter().step_by(50).take(10) {
+        let (target, source) = (fragment(scene, p.i), fragment(scene, p.j));
+        for (k, normals) in [FeatureNormals::Sensor, FeatureNormals::Centroid]
+            .into_iter()
+            .enumerate()
+        {
+            let s = prepare_features_cloud(&source, voxel, normals).unwrap();
+            let t = prepare_features_cloud(&target, voxel, normals).unwrap();
+            let (fs, ft) = (
+                compute_fpfh(&s, 0.25, 100).unwrap(),
+                compute_fpfh(&t, 0.25, 100).unwrap(),
+            );
+            let matches =
+                match_features(&fs, &ft, &d2reg::global::MatchOptions::default().max(3000));
+            right[k] += matches
+                .iter()
+                .filter(|m| {
+                    let (a, b) = (s.world(m.source as usize), t.world(m.target as usize));
+                    let a = p.transform * Point3::new(a.x, a.y, a.z);
+                    (a - Point3::new(b.x, b.y, b.z)).norm() < 0.1
+                })
+                .count();
+        }
+    }
+    eprintln!(
+        "right matches of 10 pairs: sensor {}, centroid {}",
+        right[0], right[1]
+    );
+    assert!(2 * right[0] >= 3 * right[1], "{right:?}");
 }

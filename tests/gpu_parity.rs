@@ -1506,7 +1506,12 @@ fn global_verification_scores_poses_as_the_cpu_does() {
     let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../shared/data/stanford_bunny/bun000.ply");
     let full = d2reg::io::read(&p).unwrap().cloud;
-    let tgt = d2reg::global::prepare_features_cloud(&full, 0.004).unwrap();
+    let tgt = d2reg::global::prepare_features_cloud(
+        &full,
+        0.004,
+        d2reg::global::FeatureNormals::default(),
+    )
+    .unwrap();
     let c = tgt.centroid().unwrap();
     let data: Vec<Vec3> = tgt.positions().iter().map(|x| *x - c).collect();
     let cw = c.as_dvec3() + tgt.origin();

@@ -14,8 +14,8 @@
 //! and is scaled again to sum 100 per angle, so that it does not depend on the sampling density.
 //!
 //! Normals must be oriented consistently across the two clouds (the sign of `n` changes the
-//! features): [`super::prepare_features_cloud`] points them toward each cloud's centroid, which
-//! moves with the cloud.
+//! features): [`super::prepare_features_cloud`] points them toward each cloud's sensor
+//! ([`super::FeatureNormals`]).
 
 use glam::Vec3;
 use rayon::prelude::*;

@@ -2,7 +2,7 @@
 //! offsets), followed by the ordinary refinement in the field.
 //!
 //! ```text
-//! source, target ─ voxel downsample (about 4,000 points) ─ normals (toward each cloud's centroid)
+//! source, target ─ voxel downsample (about 4,000 points) ─ normals (toward each cloud's sensor)
 //!   ─┬─ FPFH ─ matches both ways ─┬─ SC² consensus sets (default) ──┐
 //!    │                            └─ RANSAC, 3-point Kabsch ────────┤ hypotheses
 //!    └─ SO(3) grid scored in one batch on the field ─────────────────┘
@@ -147,6 +147,64 @@ impl std::str::FromStr for Ranking {
     }
 }
 
+/// Where the normals of the features point. FPFH changes with their sign, so a surface that
+/// both clouds hold must get the same sign in both.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FeatureNormals {
+    /// Toward the sensor, which sees every surface it scanned from the same side, whatever
+    /// else either cloud holds: the cloud's recorded viewpoint ([`PointCloud::viewpoint`]),
+    /// else the origin of its coordinates (where scans keep their sensor: RGB-D frames and the
+    /// fragments fused from them, LiDAR sweeps, PCD's default viewpoint), unless that origin
+    /// lies farther from the cloud's bounding box than the box's diagonal (a cloud moved into
+    /// map or world coordinates), then the centroid. On the 3DMatch fragments this more than
+    /// doubles the share of right FPFH matches on low-overlap pairs (BENCHMARKS.md).
+    #[default]
+    Sensor,
+    /// Toward each cloud's own centroid: independent of the frame, but the centroids of two
+    /// partly overlapping scans lie in different places, so surfaces between them get opposite
+    /// signs in the two (d2reg's convention before 2026-12-22, kept to reproduce results).
+    Centroid,
+}
+
+impl FeatureNormals {
+    /// The point (world coordinates) that the normals of `cloud`'s features face.
+    pub fn toward(self, cloud: &PointCloud) -> glam::DVec3 {
+        let centroid = cloud.centroid().unwrap_or(Vec3::ZERO).as_dvec3() + cloud.origin();
+        match self {
+            Self::Centroid => centroid,
+            Self::Sensor => cloud.viewpoint().unwrap_or_else(|| {
+                let Some((lo, hi)) = cloud.bounds() else {
+                    return centroid;
+                };
+                let (lo, hi) = (
+                    lo.as_dvec3() + cloud.origin(),
+                    hi.as_dvec3() + cloud.origin(),
+                );
+                let gap = glam::DVec3::ZERO.clamp(lo, hi).length();
+                if gap <= (hi - lo).length() {
+                    glam::DVec3::ZERO
+                } else {
+                    centroid
+                }
+            }),
+        }
+    }
+}
+
+impl std::str::FromStr for FeatureNormals {
+    type Err = crate::error::Error;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "sensor" => Ok(Self::Sensor),
+            "centroid" => Ok(Self::Centroid),
+            _ => Err(crate::error::Error::InvalidInput(format!(
+                "unknown feature normals '{s}' (expected sensor or centroid)"
+            ))),
+        }
+    }
+}
+
 /// Which stage produced the initial pose of the refinement.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -183,6 +241,8 @@ pub struct GlobalOptions {
     pub distinctive_seeds: usize,
     /// How candidates are ranked.
     pub ranking: Ranking,
+    /// Where the features' normals point.
+    pub feature_normals: FeatureNormals,
     /// RANSAC samples.
     pub ransac_iterations: usize,
     /// Inlier distance of SC² and RANSAC, in voxels.
@@ -210,6 +270,7 @@ impl Default for GlobalOptions {
             seeds: 100,
             distinctive_seeds: 30,
             ranking: Ranking::PlaneFit,
+            feature_normals: FeatureNormals::Sensor,
             ransac_iterations: 20_000,
             inlier_distance_voxels: 2.0,
             rotations: 1024,
@@ -228,6 +289,7 @@ crate::options::setters!(GlobalOptions {
     seeds: usize,
     distinctive_seeds: usize,
     ranking: Ranking,
+    feature_normals: FeatureNormals,
     ransac_iterations: usize,
     inlier_distance_voxels: f64,
     rotations: usize,
@@ -386,18 +448,20 @@ pub fn default_voxel(target: &PointCloud) -> Result<f64, Error> {
     Ok(v.clamp(v0 / 4.0, v0))
 }
 
-/// The downsampled cloud the global searches use: voxel centroids with PCA normals pointed
-/// toward the cloud's centroid. That orientation moves with the cloud, so both clouds of a pair
-/// get the same convention however they are posed (the sign matters to FPFH and is irrelevant
-/// to the plane metric).
-pub fn prepare_features_cloud(cloud: &PointCloud, voxel: f64) -> Result<PointCloud, Error> {
+/// The downsampled cloud the global searches use: voxel centroids with PCA normals signed by
+/// `normals` (the sign matters to FPFH and is irrelevant to the plane metric).
+pub fn prepare_features_cloud(
+    cloud: &PointCloud,
+    voxel: f64,
+    normals: FeatureNormals,
+) -> Result<PointCloud, Error> {
+    let toward = normals.toward(cloud);
     let mut d = voxel_downsample(cloud, voxel)?;
-    let c = d.centroid().unwrap_or(Vec3::ZERO).as_dvec3() + d.origin();
     estimate_normals(
         &mut d,
         &NormalOptions {
             neighborhood: Neighborhood::Auto,
-            orientation: crate::preprocess::Orientation::Viewpoint(c),
+            orientation: crate::preprocess::Orientation::Viewpoint(toward),
         },
     )?;
     Ok(d)
@@ -510,6 +574,7 @@ pub struct GlobalScan {
     /// `voxel` is the cloud's [`default_voxel`] (not [`GlobalOptions::voxel`]).
     default: bool,
     radius: f32,
+    normals: FeatureNormals,
     downsampled: PointCloud,
     fpfh: Option<Vec<Fpfh>>,
 }
@@ -528,7 +593,7 @@ impl GlobalScan {
                 Some(v) => checked_voxel(v)?,
                 None => default_voxel(cloud)?,
             };
-            let downsampled = prepare_features_cloud(cloud, voxel)?;
+            let downsampled = prepare_features_cloud(cloud, voxel, opts.feature_normals)?;
             let radius = (opts.feature_radius_voxels * voxel) as f32;
             let fpfh = if opts.method.sc2() || opts.method.ransac() {
                 Some(compute_fpfh(&downsampled, radius, 100)?)
@@ -539,6 +604,7 @@ impl GlobalScan {
                 voxel,
                 default: opts.voxel.is_none(),
                 radius,
+                normals: opts.feature_normals,
                 downsampled,
                 fpfh,
             })
@@ -689,10 +755,11 @@ fn downsampled_at<'a>(
     scan: Option<&'a GlobalScan>,
     cloud: &PointCloud,
     voxel: f64,
+    normals: FeatureNormals,
 ) -> Result<Cow<'a, PointCloud>, Error> {
     match scan {
         Some(s) => Ok(Cow::Borrowed(&s.downsampled)),
-        None => prepare_features_cloud(cloud, voxel).map(Cow::Owned),
+        None => prepare_features_cloud(cloud, voxel, normals).map(Cow::Owned),
     }
 }
 
@@ -747,11 +814,12 @@ fn search(
         }
     };
     let radius = (opts.feature_radius_voxels * voxel) as f32;
-    // A scan's precomputed part serves when it was made at this voxel.
-    let [src_scan, tgt_scan] = scans.map(|s| s.filter(|s| s.voxel == voxel));
+    // A scan's precomputed part serves when it was made at this voxel, its normals so signed.
+    let [src_scan, tgt_scan] =
+        scans.map(|s| s.filter(|s| s.voxel == voxel && s.normals == opts.feature_normals));
     let t = Instant::now();
-    let src_d = downsampled_at(src_scan, source, voxel)?;
-    let tgt_d = downsampled_at(tgt_scan, target, voxel)?;
+    let src_d = downsampled_at(src_scan, source, voxel, opts.feature_normals)?;
+    let tgt_d = downsampled_at(tgt_scan, target, voxel, opts.feature_normals)?;
     let (src_d, tgt_d) = (src_d.as_ref(), tgt_d.as_ref());
     crate::registration::check_cloud(src_d, "downsampled source")?;
     crate::registration::check_cloud(tgt_d, "downsampled target")?;

@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use d2reg::eval::{self, Benchmark, Criteria, PairResult, Selection, Summary};
-use d2reg::global::{GlobalMethod, GlobalOptions, Ranking};
+use d2reg::global::{FeatureNormals, GlobalMethod, GlobalOptions, Ranking};
 use d2reg::{BackendChoice, Error, RegistrationOptions};
 use serde_json::json;
 
@@ -90,6 +90,10 @@ pub struct ThreeDMatchArgs {
     /// 2026-12-22).
     #[arg(long, default_value = "plane-fit")]
     pub ranking: Ranking,
+    /// Where the features' normals point: sensor (the default: the cloud's viewpoint, else the
+    /// origin of its coordinates) or centroid (d2reg's convention before 2026-12-22).
+    #[arg(long, default_value = "sensor")]
+    pub feature_normals: FeatureNormals,
     /// The most FPFH matches (default: the library's).
     #[arg(long)]
     pub max_matches: Option<usize>,
@@ -158,6 +162,7 @@ fn three_d_match(args: &ThreeDMatchArgs) -> Result<(), Error> {
         .seeds(args.seeds.unwrap_or(d.seeds))
         .distinctive_seeds(args.distinctive_seeds.unwrap_or(d.distinctive_seeds))
         .ranking(args.ranking)
+        .feature_normals(args.feature_normals)
         .method(args.global_method)
         .voxel(args.global_voxel)
         .seed(args.seed)
