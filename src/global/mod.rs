@@ -455,8 +455,9 @@ pub fn prepare_features_cloud(
     voxel: f64,
     normals: FeatureNormals,
 ) -> Result<PointCloud, Error> {
-    let toward = normals.toward(cloud);
     let mut d = voxel_downsample(cloud, voxel)?;
+    // From the downsampled cloud, whose centroid the searches before `Sensor` used.
+    let toward = normals.toward(&d);
     estimate_normals(
         &mut d,
         &NormalOptions {
