@@ -396,8 +396,8 @@ pub struct GlobalRegistration {
     /// refined pose lays the downsampled source on the target's tangent planes. A right pose
     /// of a pair whose clouds overlap by a share `o` scores somewhat under `o`; a wrong one
     /// that covers as much scores lower, since it fits only to part of a voxel. Threshold it
-    /// to reject pairs: on the two 3DMatch scenes in `../shared`, 0.2 keeps 587 of 662 3DMatch
-    /// pairs at a precision of 98.3%, 0.25 keeps 171 of 814 3DLoMatch pairs at 84.8%.
+    /// to reject pairs: on the two 3DMatch scenes in `../shared`, 0.2 keeps 601 of 662 3DMatch
+    /// pairs at a precision of 98.8%, 0.3 keeps 124 of 814 3DLoMatch pairs at 92.7%.
     pub confidence: f64,
     /// Voxel size used.
     pub voxel: f64,

@@ -4,8 +4,8 @@
 //! scans ─prepare (zeros, voxel, normals, curvatures; once per scan)─▶ pairs (odometry k→k+1,
 //!   loops: all pairs) ─register each pair (global search, or local from the initial poses)─▶
 //!   edges kept by fitness ─cycles of three that do not close─▶ rejected loop edges
-//!   ─components─▶ per component: spanning-tree initial poses (vouched edges first) ─pose graph
-//!   (LM, line process on every edge)─▶ poses, with the edges switched off reported ─loop edges
+//!   ─components─▶ per component: spanning-tree initial poses (vouched edges first, those
+//!   two triangles vouch for before the rest) ─pose graph (LM, line process on every edge)─▶ poses, with the edges switched off reported ─loop edges
 //!   no cycle checked (bridges)─▶ unverified, the component split ─refinement rounds (kept
 //!   edges registered again from the graph's poses, solved again)─▶ the result
 //! ```
@@ -628,12 +628,13 @@ pub fn solve(n: usize, edges: Vec<PairEdge>, opts: &MultiwayOptions) -> Result<M
     // median scan's bounding radius is unknown here (edges only), so the correspondence
     // distance's 30-fold (about the schedule's first stage) stands in for it.
     let cycles = posegraph::cycle_test(&graph, tau, 30.0 * tau);
-    let mut vouched = cycles.vouched;
+    let (mut vouched, mut closings) = (cycles.vouched, cycles.closings);
     for &g in cycles.rejected.iter().rev() {
         fate[graph_edge[g]] = EdgeFate::Cycle;
         graph.remove(g);
         graph_edge.remove(g);
         vouched.remove(g);
+        closings.remove(g);
     }
     let comps = components(n, graph.iter().map(|e| (e.i, e.j)));
     let mut poses: Vec<Option<Isometry3<f64>>> = vec![None; n];
@@ -662,8 +663,14 @@ pub fn solve(n: usize, edges: Vec<PairEdge>, opts: &MultiwayOptions) -> Result<M
                 comp.iter().map(|&k| base * init[k]).collect()
             }
             None => {
-                let sub_vouched: Vec<bool> = sub.iter().map(|(g, _)| vouched[*g]).collect();
-                spanning_tree_poses(comp.len(), &sub_edges, &sub_vouched)
+                let credit: Vec<Credit> = sub
+                    .iter()
+                    .map(|(g, e)| Credit {
+                        vouched: vouched[*g],
+                        confirmed: e.kind == EdgeKind::Odometry || closings[*g] >= 2,
+                    })
+                    .collect();
+                spanning_tree_poses(comp.len(), &sub_edges, &credit)
             }
         };
         let report = posegraph::optimize(
@@ -734,9 +741,19 @@ pub fn solve(n: usize, edges: Vec<PairEdge>, opts: &MultiwayOptions) -> Result<M
     })
 }
 
+/// What the cycle test says of an edge, for [`spanning_tree_poses`].
+#[derive(Clone, Copy, Debug)]
+struct Credit {
+    /// Vouched for ([`posegraph::CycleTest::vouched`]).
+    vouched: bool,
+    /// An odometry edge, or a loop that two closing triangles vouch for
+    /// ([`posegraph::CycleTest::closings`]).
+    confirmed: bool,
+}
+
 /// Initial poses of a connected graph from a spanning tree grown from node 0 along the edges
-/// the cycle test vouched for first (`vouched`), then the unvouched ones, each by the most
-/// inlier points (odometry before loops at equal counts).
+/// the cycle test vouched for first (`credit`), confirmed ones before the others, then the
+/// unvouched ones, each by the most inlier points (odometry before loops at equal counts).
 ///
 /// The tree's edges start with zero error, so the line process then judges every other edge
 /// against them and cannot undo a wrong one: a tree edge must be as credible as can be. The
@@ -746,20 +763,26 @@ pub fn solve(n: usize, edges: Vec<PairEdge>, opts: &MultiwayOptions) -> Result<M
 /// home_at 85 degrees off, through loop edges no closing triangle vouched for). Unvouched
 /// loop edges are what the cycle test could not confirm, and mostly wrong
 /// ([`posegraph::CycleTest::vouched`]): they place only the scans nothing vouched reaches.
-fn spanning_tree_poses(n: usize, edges: &[Edge], vouched: &[bool]) -> Vec<Isometry3<f64>> {
+/// One closing triangle is weaker evidence than two: a scan that matches repeated structure
+/// the same wrong way in two scans that overlap each other closes one triangle with them
+/// (home_at's scan 11, 96 degrees off, with scans 26 and 28, whose loops then out-pointed the
+/// right odometry edge 21-22 and placed scans 22-32 by the wrong pose).
+fn spanning_tree_poses(n: usize, edges: &[Edge], credit: &[Credit]) -> Vec<Isometry3<f64>> {
     let mut order: Vec<usize> = (0..edges.len()).collect();
     order.sort_by(|&a, &b| {
         let key = |k: usize| {
             (
-                vouched[k],
+                credit[k].vouched,
+                credit[k].confirmed,
                 edges[k].kind == EdgeKind::Odometry,
                 edges[k].points,
             )
         };
         let (ka, kb) = (key(a), key(b));
         kb.0.cmp(&ka.0)
-            .then(kb.2.total_cmp(&ka.2))
             .then(kb.1.cmp(&ka.1))
+            .then(kb.3.total_cmp(&ka.3))
+            .then(kb.2.cmp(&ka.2))
             .then(a.cmp(&b))
     });
     let mut pose: Vec<Option<Isometry3<f64>>> = vec![None; n];
@@ -786,6 +809,85 @@ fn spanning_tree_poses(n: usize, edges: &[Edge], vouched: &[bool]) -> Vec<Isomet
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Region {3, 4, 5} joins {0, 1, 2} by a right odometry edge (2, 3) of few points and by
+    /// two wrong loops (1, 3), (1, 5) of many: scan 1 matched repeated structure that scans 3
+    /// and 5 share, the same wrong way in both, so the triangle (1, 3, 5) closes and vouches
+    /// for them. Each closes that one triangle only; the tree must take the odometry edge and
+    /// place the region right, where ranking the vouched edges by points alone placed it by
+    /// the wrong loops.
+    #[test]
+    fn the_spanning_tree_takes_twice_confirmed_edges_before_loops_one_triangle_vouches_for() {
+        use nalgebra::Vector6;
+        let truth: Vec<Isometry3<f64>> = (0..6)
+            .map(|k| {
+                se3::exp(&Vector6::new(
+                    0.1 * k as f64,
+                    -0.05,
+                    0.02,
+                    0.5 * k as f64,
+                    0.1,
+                    0.0,
+                ))
+            })
+            .collect();
+        let misplaced = truth[1] * se3::exp(&Vector6::new(0.9, -0.4, 0.3, 0.5, 0.2, -0.3));
+        let rel = |i: usize, j: usize| truth[i].inverse() * truth[j];
+        let edge = |i: usize, j: usize, measurement, points: f64, kind| Edge {
+            i,
+            j,
+            measurement,
+            information: nalgebra::Matrix6::identity(),
+            points,
+            kind,
+        };
+        let mut edges: Vec<Edge> = (0..5)
+            .map(|k| {
+                let points = if k == 2 { 1000.0 } else { 5000.0 };
+                edge(k, k + 1, rel(k, k + 1), points, EdgeKind::Odometry)
+            })
+            .collect();
+        edges.push(edge(3, 5, rel(3, 5), 9000.0, EdgeKind::Loop));
+        edges.push(edge(
+            1,
+            3,
+            misplaced.inverse() * truth[3],
+            7000.0,
+            EdgeKind::Loop,
+        ));
+        edges.push(edge(
+            1,
+            5,
+            misplaced.inverse() * truth[5],
+            7000.0,
+            EdgeKind::Loop,
+        ));
+        let t = posegraph::cycle_test(&edges, 0.01, 1.0);
+        // Nothing is rejected: the one triangle that fails, (1, 2, 3), holds only vouched
+        // edges, so the cycle test leaves the wrong loops to the tree and the graph.
+        assert!(t.rejected.is_empty(), "{:?}", t.rejected);
+        assert!(t.vouched[6] && t.vouched[7]);
+        assert_eq!((t.closings[5], t.closings[6], t.closings[7]), (2, 1, 1));
+        let credit = |confirm: bool| -> Vec<Credit> {
+            (0..edges.len())
+                .map(|k| Credit {
+                    vouched: t.vouched[k],
+                    confirmed: confirm
+                        && (edges[k].kind == EdgeKind::Odometry || t.closings[k] >= 2),
+                })
+                .collect()
+        };
+        let off = |poses: &[Isometry3<f64>], k: usize| {
+            se3::distance(&poses[k], &(truth[0].inverse() * truth[k])).1
+        };
+        let poses = spanning_tree_poses(6, &edges, &credit(true));
+        for k in 0..6 {
+            assert!(off(&poses, k) < 1e-9, "scan {k}: {} m", off(&poses, k));
+        }
+        // Without the second triangle's word the wrong loops' points win.
+        let by_points = spanning_tree_poses(6, &edges, &credit(false));
+        assert!(off(&by_points, 3) > 0.1);
+    }
 
     #[test]
     fn bridges_are_the_edges_in_no_cycle() {

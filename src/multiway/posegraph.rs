@@ -434,6 +434,10 @@ pub struct CycleTest {
     /// when every closing triangle vouched: 130 right and 21 wrong vouched loops against 2
     /// right and 127 wrong unvouched ones, and 549 and 37 against 1 and 35).
     pub vouched: Vec<bool>,
+    /// Per edge: the closing triangles that vouch for it (those that do not hold exactly one
+    /// odometry edge). A wrong loop seldom has two: on home_at's 60 fragments, 11 of 293
+    /// wrong loops against 75 of 152 right ones.
+    pub closings: Vec<usize>,
 }
 
 /// [`reject_by_cycles`], and which edges are vouched for.
@@ -480,6 +484,7 @@ pub fn cycle_test(edges: &[Edge], tau: f64, radius: f64) -> CycleTest {
         }
     }
     let mut vouched: Vec<bool> = edges.iter().map(|e| e.kind == EdgeKind::Odometry).collect();
+    let mut closings = vec![0usize; edges.len()];
     for (t, closes) in &triangles {
         let odometry = t
             .iter()
@@ -492,6 +497,7 @@ pub fn cycle_test(edges: &[Edge], tau: f64, radius: f64) -> CycleTest {
         if *closes && odometry != 1 {
             for &k in t {
                 vouched[k] = true;
+                closings[k] += 1;
             }
         }
     }
@@ -508,6 +514,7 @@ pub fn cycle_test(edges: &[Edge], tau: f64, radius: f64) -> CycleTest {
     CycleTest {
         rejected: (0..edges.len()).filter(|&k| rejected[k]).collect(),
         vouched,
+        closings,
     }
 }
 
