@@ -5,9 +5,10 @@
 //!   loops: all pairs) ─register each pair (global search, or local from the initial poses)─▶
 //!   edges kept by fitness ─cycles of three that do not close─▶ rejected loop edges
 //!   ─components─▶ per component: spanning-tree initial poses (vouched edges first, those
-//!   two triangles vouch for before the rest) ─pose graph (LM, line process on every edge)─▶ poses, with the edges switched off reported ─loop edges
-//!   no cycle checked (bridges)─▶ unverified, the component split ─refinement rounds (kept
-//!   edges registered again from the graph's poses, solved again)─▶ the result
+//!   two triangles vouch for before the rest) ─pose graph (LM, line process on every edge)─▶
+//!   poses, with the edges switched off reported ─loop edges no cycle checked (bridges)─▶
+//!   unverified, the component split ─refinement rounds (kept edges registered again from
+//!   the graph's poses, solved again)─▶ the result
 //! ```
 //!
 //! **Which edges are believed.** Every edge is a registration that may have converged to a
