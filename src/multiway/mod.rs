@@ -766,8 +766,8 @@ struct Credit {
 /// ([`posegraph::CycleTest::vouched`]): they place only the scans nothing vouched reaches.
 /// One closing triangle is weaker evidence than two: a scan that matches repeated structure
 /// the same wrong way in two scans that overlap each other closes one triangle with them
-/// (home_at's scan 11, 96 degrees off, with scans 26 and 28, whose loops then out-pointed the
-/// right odometry edge 21-22 and placed scans 22-32 by the wrong pose).
+/// (home_at's scan 11, 96 degrees off, with scans 26 and 28, whose loops then outranked the
+/// right odometry edge 21-22 by their inlier points and placed scans 22-32 by the wrong pose).
 fn spanning_tree_poses(n: usize, edges: &[Edge], credit: &[Credit]) -> Vec<Isometry3<f64>> {
     let mut order: Vec<usize> = (0..edges.len()).collect();
     order.sort_by(|&a, &b| {
