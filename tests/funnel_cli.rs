@@ -122,6 +122,42 @@ fn register_global_reports_where_the_initial_pose_came_from() {
     assert_eq!(doc["converged"], true);
 }
 
+/// `--global-normals` takes sensor or centroid, names a wrong value, and needs `--global`.
+#[test]
+fn register_global_normals_are_parsed_and_checked() {
+    let run = |extra: &[&str]| {
+        d2reg()
+            .args(["register", &bunny("bun315.ply"), &bunny("bun000.ply")])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let bad = run(&["--global", "--global-normals", "inward"]);
+    assert_eq!(bad.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&bad.stderr);
+    assert!(
+        e.contains("'inward'") && e.contains("sensor or centroid"),
+        "{e}"
+    );
+    let alone = run(&["--global-normals", "centroid"]);
+    assert_eq!(alone.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&alone.stderr).contains("--global"));
+    let ok = run(&[
+        "--global",
+        "--global-normals",
+        "centroid",
+        "--metric",
+        "plane",
+        "--voxel",
+        "0.002",
+    ]);
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+}
+
 #[test]
 fn funnel_cli_per_metric_runs_equal_one_library_call_over_all_metrics() {
     // The command runs one metric at a time (to report progress); its results must be those

@@ -218,6 +218,8 @@ fn three_d_match(args: &ThreeDMatchArgs) -> Result<(), Error> {
             "threads": threads,
             "backend": crate::label(&args.backend),
             "global_method": crate::label(&args.global_method),
+            "ranking": crate::label(&args.ranking),
+            "feature_normals": crate::label(&args.feature_normals),
             "summaries": summaries,
             "pairs": results,
         });

@@ -77,6 +77,11 @@ pub struct RegisterArgs {
     /// the larger cloud, within 1/200 and 1/50 of its diagonal).
     #[arg(long, requires = "global")]
     pub global_voxel: Option<f64>,
+    /// Where the global search's feature normals point: sensor (the cloud's viewpoint, else the
+    /// origin of its coordinates, where scans keep their sensor) or centroid (for clouds moved
+    /// out of their sensor's frame).
+    #[arg(long, default_value = "sensor", requires = "global")]
+    pub global_normals: d2reg::global::FeatureNormals,
     /// Seed of the global RANSAC.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -264,6 +269,7 @@ pub fn run(args: &RegisterArgs) -> Result<ExitCode, Error> {
                 &GlobalOptions::default()
                     .method(args.global_method)
                     .voxel(args.global_voxel)
+                    .feature_normals(args.global_normals)
                     .seed(args.seed)
                     .registration(opts),
             )?;
