@@ -136,6 +136,7 @@ def register(
     kernel_scale: Optional[float] = None,
     threads: Optional[int] = None,
     global_search: bool = False,
+    global_normals: str = "sensor",
     seed: Optional[int] = None,
     keep_zeros: bool = False,
 ) -> Registration: ...

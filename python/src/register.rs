@@ -233,7 +233,8 @@ impl Registration {
 #[pyo3(signature = (
     source, target, *, init = None, metric = "quadric", backend = "auto", voxel = None,
     max_distance = None, max_iterations = None, kernel = None, kernel_scale = None,
-    threads = None, global_search = false, seed = None, keep_zeros = false
+    threads = None, global_search = false, global_normals = "sensor", seed = None,
+    keep_zeros = false
 ))]
 #[allow(clippy::too_many_arguments)]
 pub fn register(
@@ -250,9 +251,11 @@ pub fn register(
     kernel_scale: Option<f64>,
     threads: Option<usize>,
     global_search: bool,
+    global_normals: &str,
     seed: Option<u64>,
     keep_zeros: bool,
 ) -> PyResult<Registration> {
+    let normals = parse::<d2reg::global::FeatureNormals>(global_normals, "global_normals")?;
     let o = options(
         init,
         metric,
@@ -294,6 +297,7 @@ pub fn register(
                     let mut backend = d2reg::make_backend(opts.backend, opts.threads)?;
                     let mut g = GlobalOptions::default();
                     g.seed = seed.unwrap_or(0);
+                    g.feature_normals = normals;
                     g.registration = opts.clone();
                     let (mut r, _) = register_global_unprepared(
                         backend.as_mut(),

@@ -166,6 +166,7 @@ def test_prepared_target_equals_register_and_scores_batch_as_single(bunny):
         (lambda: d2reg.register(BUNNY / "bun045.ply", BUNNY / "bun000.ply", voxel=-1.0), d2reg.InvalidInput, "voxel"),
         (lambda: d2reg.register(BUNNY / "bun045.ply", BUNNY / "bun000.ply", threads=0), d2reg.InvalidInput, "threads"),
         (lambda: d2reg.register(BUNNY / "bun045.ply", BUNNY / "bun000.ply", init=np.eye(4), global_search=True), d2reg.InvalidInput, "global search"),
+        (lambda: d2reg.register(BUNNY / "bun045.ply", BUNNY / "bun000.ply", global_search=True, global_normals="inward"), d2reg.InvalidInput, "sensor or centroid"),
         (lambda: d2reg.write("/nonexistent/dir/out.ply", np.eye(3)), d2reg.WriteError, "/nonexistent/dir"),
         (lambda: d2reg.write("out.txt", np.eye(3)), d2reg.InvalidInput, "unknown extension"),
     ],
