@@ -388,6 +388,8 @@ pub struct CandidateCheck {
     pub proposed_fit: f64,
     /// [`crate::global::Candidate::plane_fit`] (0 if not refined).
     pub plane_fit: f64,
+    /// [`crate::global::Candidate::free_space`] (0 if not refined or not tested).
+    pub free_space: f64,
     /// Its coarsely refined pose (the proposed one if not refined), `T_target_source`,
     /// row-major.
     pub transform: [[f64; 4]; 4],
@@ -468,6 +470,7 @@ pub fn evaluate_pair(
                         match_inliers: c.match_inliers,
                         proposed_fit: c.proposed_fit,
                         plane_fit: c.plane_fit,
+                        free_space: c.free_space,
                         transform: crate::se3::to_matrix(&c.refined),
                     }
                 })

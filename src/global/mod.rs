@@ -22,6 +22,7 @@
 //! count of the CPU backend.
 
 pub mod fpfh;
+pub mod free_space;
 pub mod matching;
 pub mod multistart;
 pub mod ransac;
@@ -335,6 +336,10 @@ pub struct Candidate {
     /// [0, 1] ([`multistart::plane_fit_in`] at [`PLANE_FIT_SCALE_VOXELS`]; 0 if not
     /// refined): the main evidence of the winner's choice.
     pub plane_fit: f64,
+    /// Share of the coarsely refined source's points that the target's sensor sees through
+    /// ([`free_space`]: in front of the surface it saw first); 0 where the sensor is not known
+    /// or the candidate was not refined.
+    pub free_space: f64,
     /// RMSE of the coarse refinement.
     pub rmse: f64,
 }
@@ -344,6 +349,12 @@ pub const PLANE_FIT_SCALE_VOXELS: f64 = 0.5;
 
 /// The scale of [`Candidate::proposed_fit`], in voxels.
 pub const PROPOSED_FIT_SCALE_VOXELS: f64 = 2.0;
+/// Angular bin of the free-space test, in voxels at the target's median range from its
+/// sensor ([`free_space`]).
+pub const FREE_SPACE_BIN_VOXELS: f64 = 0.5;
+/// How far in front of the target's seen surface a source point must lie to be in free
+/// space, in voxels.
+pub const FREE_SPACE_MARGIN_VOXELS: f64 = 2.0;
 
 /// The weight of `n` FPFH matches explained beside a plane fit: its fourth root (of `n + 1`,
 /// so that a search without matches ranks by the fit alone).
@@ -1060,6 +1071,7 @@ fn search(
             rmse: 0.0,
             match_inliers: 0,
             plane_fit: 0.0,
+            free_space: 0.0,
         })
         .collect();
     for (k, r) in refined {
@@ -1097,8 +1109,31 @@ fn search(
     for (&k, f) in chosen.iter().zip(fine) {
         candidates[k].plane_fit = f.fit;
     }
+    // Free space (`free_space`'s docs): a wrong pose that lays one large plane on another
+    // leaves the rest of the source where the target's sensor saw nothing. Bins of half a
+    // voxel at the target's median range, a margin of two voxels (the estimators' inlier
+    // distance). Scored offline on the candidates of all pairs of the two 3DMatch scenes (on
+    // Open3D's 5 cm voxels, 0.01 rad, 0.1-0.2 m): 17-18 more 3DLoMatch pairs and one more
+    // 3DMatch pair pick a right candidate, none of the others a wrong one.
+    if let Some(map) = free_space::sensor_of(tgt_d, opts.feature_normals).and_then(|s| {
+        let ranges: Vec<f64> = tgt_w
+            .iter()
+            .map(|p| (glam::DVec3::new(p.x, p.y, p.z) - s).length())
+            .collect();
+        let median = crate::stats::median(ranges)?;
+        free_space::FreeSpace::new(&tgt_w, s, FREE_SPACE_BIN_VOXELS * voxel / median)
+    }) {
+        let margin = FREE_SPACE_MARGIN_VOXELS * voxel;
+        let shares: Vec<f64> = chosen
+            .par_iter()
+            .map(|&k| map.violation(&src_w, &candidates[k].refined, margin))
+            .collect();
+        for (&k, v) in chosen.iter().zip(shares) {
+            candidates[k].free_space = v;
+        }
+    }
     let support = |c: &Candidate| match opts.ranking {
-        Ranking::PlaneFit => c.plane_fit * match_weight(c.match_inliers),
+        Ranking::PlaneFit => c.plane_fit * match_weight(c.match_inliers) * (1.0 - c.free_space),
         Ranking::Fitness => c.fitness * c.match_inliers as f64,
     };
     let winner = chosen
