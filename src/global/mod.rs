@@ -10,7 +10,8 @@
 //!     lays the source on the target's tangent planes, times the fourth root of the matches
 //!     it explains
 //!   ─ the best refined coarsely on the downsampled clouds
-//!   ─ the winner by the same evidence at a finer scale, scored in one batched call
+//!   ─ the winner by the same evidence at a finer scale, scored in one batched call, less the
+//!     share of the source its pose puts where the target's sensor saw free space
 //!   ─ refinement on the full clouds
 //! ```
 //! The result says which stage produced the winning initial pose ([`InitialFrom`]).
@@ -126,7 +127,8 @@ impl std::str::FromStr for GlobalMethod {
 pub enum Ranking {
     /// By the plane fit in the target's field ([`multistart::plane_fit_in`]: 2 voxels at the
     /// proposed poses, half a voxel after the coarse refinement) times the fourth root of the
-    /// matches explained. Right more often on 3DMatch and 3DLoMatch pairs.
+    /// matches explained; the winner also times 1 − [`Candidate::free_space`]. Right more
+    /// often on 3DMatch and 3DLoMatch pairs.
     #[default]
     PlaneFit,
     /// By the share of the source near the target times the matches explained (point to point
@@ -407,8 +409,8 @@ pub struct GlobalRegistration {
     /// refined pose lays the downsampled source on the target's tangent planes. A right pose
     /// of a pair whose clouds overlap by a share `o` scores somewhat under `o`; a wrong one
     /// that covers as much scores lower, since it fits only to part of a voxel. Threshold it
-    /// to reject pairs: on the two 3DMatch scenes in `../shared`, 0.2 keeps 601 of 662 3DMatch
-    /// pairs at a precision of 98.8%, 0.3 keeps 124 of 814 3DLoMatch pairs at 92.7%.
+    /// to reject pairs: on the two 3DMatch scenes in `../shared`, 0.2 keeps 600 of 662 3DMatch
+    /// pairs at a precision of 99.0%, 0.3 keeps 121 of 814 3DLoMatch pairs at 95.9%.
     pub confidence: f64,
     /// Voxel size used.
     pub voxel: f64,
@@ -1112,9 +1114,8 @@ fn search(
     // Free space (`free_space`'s docs): a wrong pose that lays one large plane on another
     // leaves the rest of the source where the target's sensor saw nothing. Bins of half a
     // voxel at the target's median range, a margin of two voxels (the estimators' inlier
-    // distance). Scored offline on the candidates of all pairs of the two 3DMatch scenes (on
-    // Open3D's 5 cm voxels, 0.01 rad, 0.1-0.2 m): 17-18 more 3DLoMatch pairs and one more
-    // 3DMatch pair pick a right candidate, none of the others a wrong one.
+    // distance). On all pairs of the two 3DMatch scenes it gained 22 pairs and lost 10:
+    // 3DMatch 97.4% -> 97.6%, 3DLoMatch 54.4% -> 55.8%.
     if let Some(map) = free_space::sensor_of(tgt_d, opts.feature_normals).and_then(|s| {
         let ranges: Vec<f64> = tgt_w
             .iter()
