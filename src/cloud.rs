@@ -441,6 +441,12 @@ impl PointCloud {
         )
     }
 
+    /// [`Self::bounds`] in world coordinates.
+    pub fn world_bounds(&self) -> Option<(DVec3, DVec3)> {
+        let (lo, hi) = self.bounds()?;
+        Some((lo.as_dvec3() + self.origin, hi.as_dvec3() + self.origin))
+    }
+
     /// Centroid of the working coordinates (f64 accumulation), `None` for an empty cloud.
     pub fn centroid(&self) -> Option<Vec3> {
         if self.is_empty() {

@@ -28,11 +28,7 @@ pub fn sensor_of(target: &PointCloud, normals: FeatureNormals) -> Option<DVec3> 
     if normals != FeatureNormals::Sensor {
         return None;
     }
-    let (lo, hi) = target.bounds()?;
-    let (lo, hi) = (
-        lo.as_dvec3() + target.origin(),
-        hi.as_dvec3() + target.origin(),
-    );
+    let (lo, hi) = target.world_bounds()?;
     let s = normals.toward(target);
     (s.clamp(lo, hi) != s).then_some(s)
 }
@@ -176,6 +172,18 @@ mod tests {
         // Half the copy slid sideways over the wall's edge: only the part still in view counts,
         // and it is in front of nothing but the wall it stands on.
         assert_eq!(at(0.0, 1.0), 0.0);
+    }
+
+    /// No depth map without points, from a sensor at the target's centroid, or with a bin
+    /// that is not positive.
+    #[test]
+    fn a_depth_map_needs_points_away_from_the_sensor_and_a_positive_bin() {
+        let p = vec![Point3::new(0.0, 0.0, 2.0)];
+        assert!(FreeSpace::new(&[], DVec3::ZERO, 0.01).is_none());
+        assert!(FreeSpace::new(&p, DVec3::new(0.0, 0.0, 2.0), 0.01).is_none());
+        assert!(FreeSpace::new(&p, DVec3::ZERO, 0.0).is_none());
+        assert!(FreeSpace::new(&p, DVec3::ZERO, f64::NAN).is_none());
+        assert!(FreeSpace::new(&p, DVec3::ZERO, 0.01).is_some());
     }
 
     /// The sensor of a camera frame (the origin, outside the data's box) is taken; the origin

@@ -177,13 +177,9 @@ impl FeatureNormals {
         match self {
             Self::Centroid => centroid,
             Self::Sensor => cloud.viewpoint().unwrap_or_else(|| {
-                let Some((lo, hi)) = cloud.bounds() else {
+                let Some((lo, hi)) = cloud.world_bounds() else {
                     return centroid;
                 };
-                let (lo, hi) = (
-                    lo.as_dvec3() + cloud.origin(),
-                    hi.as_dvec3() + cloud.origin(),
-                );
                 let gap = glam::DVec3::ZERO.clamp(lo, hi).length();
                 if gap <= (hi - lo).length() {
                     glam::DVec3::ZERO
